@@ -1,0 +1,217 @@
+//! Per-step observables of trajectories and their ensemble statistics.
+//!
+//! A [`Probe`] turns a state into a fixed row of named numbers (`sx`, `sy`, `sz`, `fidelity`,
+//! `energy`); an [`Accumulator`] sums rows over trajectories in a fixed order, so an ensemble
+//! split into the same chunks gives bit-identical means on any number of threads.
+
+use crate::error::{PhysicsError, Result};
+use crate::models::Model;
+use crate::noise::WienerNoise;
+use crate::sparse::SparseOp;
+use crate::state::State;
+use crate::stepper::Stepper;
+use nalgebra::DVector;
+use num_complex::Complex64;
+
+/// What fidelity is measured against.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Target {
+    /// A pure qubit state given by its unit Bloch vector `n`: `F = (1 + n . r) / 2` with `r` the
+    /// (reduced) qubit Bloch vector.
+    Bloch([f64; 3]),
+    /// A pure state of the whole system: `F = <psi_T| rho |psi_T>`.
+    Pure(DVector<Complex64>),
+}
+
+/// Computes the per-step observables of one model.
+#[derive(Clone, Debug)]
+pub struct Probe {
+    names: Vec<&'static str>,
+    ops: Vec<SparseOp>,
+    target: Option<Target>,
+    energy: SparseOp,
+}
+
+impl Probe {
+    /// A probe of `model`'s observables, the fidelity to `target` (if any) and the energy
+    /// `<H(lambda_E)>`, where `lambda_E` is the model's energy control or `applied_lambda`.
+    pub fn new(model: &dyn Model, target: Option<Target>, applied_lambda: f64) -> Result<Self> {
+        match &target {
+            Some(Target::Bloch(n)) => {
+                if !model.has_qubit() {
+                    return Err(PhysicsError::InvalidState(format!(
+                        "a Bloch-vector target needs a model with one qubit; {} has none",
+                        model.name()
+                    )));
+                }
+                let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+                if !len.is_finite() || (len - 1.0).abs() > 1e-6 {
+                    return Err(PhysicsError::InvalidState(format!(
+                        "target Bloch vector {n:?} is not a unit vector"
+                    )));
+                }
+            }
+            Some(Target::Pure(v)) => {
+                if v.len() != model.dim() {
+                    return Err(PhysicsError::DimensionMismatch {
+                        expected: model.dim(),
+                        got: v.len(),
+                    });
+                }
+            }
+            None => {}
+        }
+        let mut names: Vec<&'static str> = model.observables().iter().map(|(n, _)| *n).collect();
+        let ops = model.observables().iter().map(|(_, o)| o.clone()).collect();
+        if target.is_some() {
+            names.push("fidelity");
+        }
+        names.push("energy");
+        let energy = model.hamiltonian(model.energy_control().unwrap_or(applied_lambda));
+        Ok(Self {
+            names,
+            ops,
+            target,
+            energy,
+        })
+    }
+
+    /// Names of the columns [`Probe::measure`] writes.
+    pub fn names(&self) -> &[&'static str] {
+        &self.names
+    }
+
+    /// Writes one row of observables of `state` into `out` (length `names().len()`).
+    pub fn measure(&self, state: &State, out: &mut [f64]) {
+        let k = self.ops.len();
+        for (o, op) in out.iter_mut().zip(&self.ops) {
+            *o = state.expect(op).re;
+        }
+        let mut col = k;
+        match &self.target {
+            Some(Target::Bloch(n)) => {
+                out[col] = 0.5 * (1.0 + n[0] * out[0] + n[1] * out[1] + n[2] * out[2]);
+                col += 1;
+            }
+            Some(Target::Pure(v)) => {
+                out[col] = state.fidelity_pure(v);
+                col += 1;
+            }
+            None => {}
+        }
+        out[col] = state.expect(&self.energy).re;
+    }
+}
+
+/// Runs one open-loop trajectory of `steps` steps under constant `lambda` and writes the probe's
+/// row at every time `t_k = k dt`, `k = 0..=steps`, into `out` (row-major).
+pub fn open_loop_trajectory(
+    stepper: &mut Stepper,
+    init: &State,
+    lambda: f64,
+    steps: usize,
+    noise: &mut WienerNoise,
+    probe: &Probe,
+    out: &mut [f64],
+) -> Result<()> {
+    let k = probe.names().len();
+    debug_assert_eq!(out.len(), (steps + 1) * k);
+    let mut state = init.clone();
+    let n = stepper.channels();
+    let mut dw = vec![0.0; n];
+    let mut dr = vec![0.0; n];
+    probe.measure(&state, &mut out[..k]);
+    for s in 1..=steps {
+        noise.fill(&mut dw);
+        stepper.simulate(&mut state, lambda, &dw, &mut dr)?;
+        probe.measure(&state, &mut out[s * k..(s + 1) * k]);
+    }
+    Ok(())
+}
+
+/// Running sums of rows over trajectories: mean and standard error of the mean per entry.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Accumulator {
+    len: usize,
+    count: u64,
+    sum: Vec<f64>,
+    sum_sq: Vec<f64>,
+}
+
+impl Accumulator {
+    /// An empty accumulator of rows of `len` numbers.
+    pub fn new(len: usize) -> Self {
+        Self {
+            len,
+            count: 0,
+            sum: vec![0.0; len],
+            sum_sq: vec![0.0; len],
+        }
+    }
+
+    /// Adds one trajectory's values.
+    pub fn add(&mut self, values: &[f64]) {
+        assert_eq!(values.len(), self.len, "row length differs");
+        for ((s, q), v) in self.sum.iter_mut().zip(&mut self.sum_sq).zip(values) {
+            *s += v;
+            *q += v * v;
+        }
+        self.count += 1;
+    }
+
+    /// Adds another accumulator's sums (order matters for bit-identical floating sums).
+    pub fn merge(&mut self, other: &Accumulator) {
+        assert_eq!(other.len, self.len, "row length differs");
+        for i in 0..self.len {
+            self.sum[i] += other.sum[i];
+            self.sum_sq[i] += other.sum_sq[i];
+        }
+        self.count += other.count;
+    }
+
+    /// Number of trajectories added.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// Sample means.
+    pub fn mean(&self) -> Vec<f64> {
+        let n = self.count.max(1) as f64;
+        self.sum.iter().map(|s| s / n).collect()
+    }
+
+    /// Standard errors of the means, `sqrt(var / n)` with the unbiased sample variance (0 for
+    /// fewer than two trajectories).
+    pub fn sem(&self) -> Vec<f64> {
+        let n = self.count as f64;
+        if self.count < 2 {
+            return vec![0.0; self.len];
+        }
+        self.sum
+            .iter()
+            .zip(&self.sum_sq)
+            .map(|(s, q)| {
+                let var = ((q - s * s / n) / (n - 1.0)).max(0.0);
+                (var / n).sqrt()
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn accumulator_mean_and_sem() {
+        let mut a = Accumulator::new(2);
+        for v in [[1.0, 10.0], [2.0, 10.0], [3.0, 10.0], [4.0, 10.0]] {
+            a.add(&v);
+        }
+        assert_eq!(a.mean(), vec![2.5, 10.0]);
+        let sem = a.sem();
+        // Sample variance of 1..4 is 5/3; s.e. = sqrt(5/3 / 4).
+        assert!((sem[0] - (5.0f64 / 12.0).sqrt()).abs() < 1e-15);
+        assert_eq!(sem[1], 0.0);
+    }
+}

@@ -1,0 +1,74 @@
+//! The controller's quantum filter: the state estimate updated from the record `dr` alone.
+//!
+//! It runs the same SME as the simulator with `dW` replaced by the innovation
+//! `sqrt(eta) (dr - Tr[(c + c^dag) rho_f] dt)`, starting from the announced initial state. With
+//! a correct model and initial state it reproduces the true conditional state.
+
+use crate::error::{PhysicsError, Result};
+use crate::models::Model;
+use crate::state::State;
+use crate::stepper::{Scheme, Stepper};
+
+/// A state estimate driven by the measurement record.
+#[derive(Clone, Debug)]
+pub struct Filter {
+    stepper: Stepper,
+    state: State,
+}
+
+impl Filter {
+    /// A filter for `model` starting from `initial` (a density matrix for the Euler and Rouchon
+    /// schemes, a state vector for SSE).
+    pub fn new(model: &dyn Model, scheme: Scheme, dt: f64, initial: State) -> Result<Self> {
+        if initial.dim() != model.dim() {
+            return Err(PhysicsError::DimensionMismatch {
+                expected: model.dim(),
+                got: initial.dim(),
+            });
+        }
+        let state = match scheme {
+            Scheme::Sse => initial,
+            Scheme::Euler | Scheme::Rouchon => initial.into_density(),
+        };
+        if let (Scheme::Sse, State::Density(_)) = (scheme, &state) {
+            return Err(PhysicsError::StateKind {
+                scheme: scheme.name(),
+                kind: state.kind(),
+            });
+        }
+        Ok(Self {
+            stepper: Stepper::new(model, scheme, dt)?,
+            state,
+        })
+    }
+
+    /// Incorporates the record increments `dr` of one interval under the held control `lambda`.
+    pub fn update(&mut self, lambda: f64, dr: &[f64]) -> Result<()> {
+        self.stepper.step(&mut self.state, lambda, dr)
+    }
+
+    /// The current estimate.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// Restarts from a new initial state of the same dimension.
+    pub fn reset(&mut self, initial: State) -> Result<()> {
+        if initial.dim() != self.state.dim() {
+            return Err(PhysicsError::DimensionMismatch {
+                expected: self.state.dim(),
+                got: initial.dim(),
+            });
+        }
+        self.state = match self.stepper.scheme() {
+            Scheme::Sse => initial,
+            _ => initial.into_density(),
+        };
+        Ok(())
+    }
+
+    /// The stepper the filter integrates with.
+    pub fn stepper(&self) -> &Stepper {
+        &self.stepper
+    }
+}

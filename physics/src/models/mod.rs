@@ -1,0 +1,107 @@
+//! Quantum systems under continuous homodyne measurement.
+//!
+//! Every model has a Hamiltonian affine in the control, `H(lambda) = H_drift + lambda H_control`,
+//! and diffusive measurement channels `(c, eta)` where `c` already carries the local-oscillator
+//! phase (`c e^{-i phi}`). One file per system.
+
+mod ising;
+mod qubit;
+mod qubit_cavity;
+
+pub use ising::{IsingChain, IsingParams, MAX_SPINS, MeasurementNorm, PAPER_G};
+pub use qubit::{Qubit, QubitParams};
+pub use qubit_cavity::{MAX_MODE_DIM, QubitCavity, QubitCavityParams};
+
+use crate::error::{Result, check};
+use crate::sparse::SparseOp;
+use num_complex::Complex64;
+use serde::{Deserialize, Serialize};
+
+/// One diffusive measurement channel: `dr = Tr[(c + c^dag) rho] dt + dW / sqrt(eta)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Channel {
+    /// The measured operator `c`, including the local-oscillator phase factor `e^{-i phi}`.
+    pub op: SparseOp,
+    /// Detection efficiency in (0, 1].
+    pub eta: f64,
+}
+
+/// A continuously measured quantum system with a scalar control `lambda`.
+pub trait Model: Send + Sync {
+    /// Short name (`qubit`, `qubit-cavity`, `ising`).
+    fn name(&self) -> &'static str;
+    /// Hilbert-space dimension.
+    fn dim(&self) -> usize;
+    /// `H(0)`.
+    fn h_drift(&self) -> &SparseOp;
+    /// `dH / dlambda`.
+    fn h_control(&self) -> &SparseOp;
+    /// The measurement channels.
+    fn channels(&self) -> &[Channel];
+    /// Named Hermitian observables reported per step: `sx`, `sy`, `sz` of the qubit (of the
+    /// reduced qubit for the cavity model; averaged over sites for a chain).
+    fn observables(&self) -> &[(&'static str, SparseOp)];
+    /// The control value whose Hamiltonian defines the reported energy, if the model has a
+    /// fixed one (the Ising chain's `lambda_T`); `None` means the applied control.
+    fn energy_control(&self) -> Option<f64> {
+        None
+    }
+    /// Whether the first three observables are the Pauli expectations of one (possibly
+    /// reduced) qubit, so a Bloch-vector target makes sense.
+    fn has_qubit(&self) -> bool {
+        true
+    }
+    /// `H(lambda) = H_drift + lambda H_control`.
+    fn hamiltonian(&self, lambda: f64) -> SparseOp {
+        self.h_drift()
+            .add_scaled(self.h_control(), Complex64::new(lambda, 0.0))
+    }
+}
+
+/// A model chosen by name with its parameters: the serde form used by configs and messages.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "model", rename_all = "kebab-case")]
+pub enum ModelSpec {
+    /// A driven qubit measured on its decay channel.
+    Qubit(QubitParams),
+    /// A qubit coupled to a damped cavity mode whose output is measured.
+    QubitCavity(QubitCavityParams),
+    /// The mixed-field Ising chain with a collective measurement.
+    Ising(IsingParams),
+}
+
+impl ModelSpec {
+    /// Validates the parameters and builds the model's operators.
+    pub fn build(&self) -> Result<Box<dyn Model>> {
+        Ok(match self {
+            ModelSpec::Qubit(p) => Box::new(Qubit::new(p.clone())?),
+            ModelSpec::QubitCavity(p) => Box::new(QubitCavity::new(p.clone())?),
+            ModelSpec::Ising(p) => Box::new(IsingChain::new(p.clone())?),
+        })
+    }
+}
+
+/// Checks a detection efficiency: `0 < eta <= 1`.
+pub(crate) fn check_eta(eta: f64) -> Result<()> {
+    check(
+        "eta",
+        eta,
+        eta > 0.0 && eta <= 1.0,
+        "efficiency must lie in (0, 1]",
+    )
+}
+
+/// Checks a rate: finite and `>= 0`.
+pub(crate) fn check_rate(name: &'static str, v: f64) -> Result<()> {
+    check(name, v, v >= 0.0, "must be finite and non-negative")
+}
+
+/// Checks a real parameter: finite.
+pub(crate) fn check_finite(name: &'static str, v: f64) -> Result<()> {
+    check(name, v, true, "must be finite")
+}
+
+/// The local-oscillator phase factor `e^{-i phi}` times `sqrt(rate)`.
+pub(crate) fn channel_prefactor(rate: f64, phi: f64) -> Complex64 {
+    Complex64::from_polar(rate.sqrt(), -phi)
+}

@@ -1,0 +1,195 @@
+//! Heap-free fixed-size fast path for one qubit with one measurement channel.
+//!
+//! The same update equations as [`crate::stepper`], written out on 2x2 matrices (row-major
+//! `[a00, a01, a10, a11]`) so a trajectory step costs a few dozen flops and no allocation.
+
+use crate::sparse::SparseOp;
+use num_complex::Complex64;
+
+type C = Complex64;
+const ZERO: C = C::new(0.0, 0.0);
+const ONE: C = C::new(1.0, 0.0);
+
+/// A 2x2 complex matrix, row-major.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Mat2(pub [C; 4]);
+
+impl Mat2 {
+    /// The identity.
+    pub const IDENTITY: Mat2 = Mat2([ONE, ZERO, ZERO, ONE]);
+
+    /// Reads a 2x2 sparse operator.
+    pub fn from_sparse(op: &SparseOp) -> Mat2 {
+        assert_eq!(op.dim(), 2, "Mat2 needs a 2x2 operator");
+        let mut m = [ZERO; 4];
+        for (r, c, v) in op.triplets() {
+            m[2 * r + c] = v;
+        }
+        Mat2(m)
+    }
+
+    /// Matrix product `self * b`.
+    #[inline(always)]
+    pub fn mul(&self, b: &Mat2) -> Mat2 {
+        let [a0, a1, a2, a3] = self.0;
+        let [b0, b1, b2, b3] = b.0;
+        Mat2([
+            a0 * b0 + a1 * b2,
+            a0 * b1 + a1 * b3,
+            a2 * b0 + a3 * b2,
+            a2 * b1 + a3 * b3,
+        ])
+    }
+
+    /// `self * b^dag`.
+    #[inline(always)]
+    pub fn mul_adjoint(&self, b: &Mat2) -> Mat2 {
+        self.mul(&b.adjoint())
+    }
+
+    /// Conjugate transpose.
+    #[inline(always)]
+    pub fn adjoint(&self) -> Mat2 {
+        let [a0, a1, a2, a3] = self.0;
+        Mat2([a0.conj(), a2.conj(), a1.conj(), a3.conj()])
+    }
+
+    /// `self + s * b`.
+    #[inline(always)]
+    pub fn add_scaled(&self, b: &Mat2, s: C) -> Mat2 {
+        let mut out = self.0;
+        for (o, bv) in out.iter_mut().zip(b.0) {
+            *o += s * bv;
+        }
+        Mat2(out)
+    }
+
+    /// `self + s * b` for a real scalar.
+    #[inline(always)]
+    pub fn add_scaled_re(&self, b: &Mat2, s: f64) -> Mat2 {
+        let mut out = self.0;
+        for (o, bv) in out.iter_mut().zip(b.0) {
+            *o += bv * s;
+        }
+        Mat2(out)
+    }
+
+    /// Trace.
+    #[inline(always)]
+    pub fn trace(&self) -> C {
+        self.0[0] + self.0[3]
+    }
+
+    /// The Hermitian part, with real diagonal, divided by the real trace: the last operation of
+    /// every density-matrix step.
+    #[inline(always)]
+    fn hermitian_normalised(&self) -> Mat2 {
+        let inv = 1.0 / (self.0[0].re + self.0[3].re);
+        let off = (self.0[1] + self.0[2].conj()) * (0.5 * inv);
+        Mat2([
+            C::new(self.0[0].re * inv, 0.0),
+            off,
+            off.conj(),
+            C::new(self.0[3].re * inv, 0.0),
+        ])
+    }
+
+    /// The Hermitian part with real diagonal (no normalisation).
+    #[inline(always)]
+    fn hermitian(&self) -> Mat2 {
+        let off = (self.0[1] + self.0[2].conj()) * 0.5;
+        Mat2([
+            C::new(self.0[0].re, 0.0),
+            off,
+            off.conj(),
+            C::new(self.0[3].re, 0.0),
+        ])
+    }
+}
+
+/// Precomputed operators of one qubit with one channel `c` of efficiency `eta` at step `dt`.
+#[derive(Clone, Debug)]
+pub struct QubitKernel {
+    dt: f64,
+    eta: f64,
+    sqrt_eta: f64,
+    c: Mat2,
+    record: Mat2,
+    // Rouchon-Ralph: M = k0 + lambda k1 + dy k2 + (dy^2 - dt) k3.
+    k0: Mat2,
+    k1: Mat2,
+    k2: Mat2,
+    k3: Mat2,
+    // Euler: G = g0 + lambda g1 with G = -iH - c^dag c / 2.
+    g0: Mat2,
+    g1: Mat2,
+}
+
+impl QubitKernel {
+    /// Builds the kernel for `H(lambda) = h0 + lambda h1` and channel `(c, eta)`.
+    pub fn new(h0: &SparseOp, h1: &SparseOp, c: &SparseOp, eta: f64, dt: f64) -> Self {
+        let minus_i = C::new(0.0, -1.0);
+        let h0 = Mat2::from_sparse(h0);
+        let h1 = Mat2::from_sparse(h1);
+        let c = Mat2::from_sparse(c);
+        let cdc = c.adjoint().mul(&c);
+        let g0 = Mat2([ZERO; 4])
+            .add_scaled(&h0, minus_i)
+            .add_scaled_re(&cdc, -0.5);
+        let g1 = Mat2([ZERO; 4]).add_scaled(&h1, minus_i);
+        Self {
+            dt,
+            eta,
+            sqrt_eta: eta.sqrt(),
+            record: c.add_scaled_re(&c.adjoint(), 1.0),
+            k0: Mat2::IDENTITY.add_scaled_re(&g0, dt),
+            k1: Mat2([ZERO; 4]).add_scaled_re(&g1, dt),
+            k2: Mat2([ZERO; 4]).add_scaled_re(&c, eta.sqrt()),
+            k3: Mat2([ZERO; 4]).add_scaled_re(&c.mul(&c), eta / 2.0),
+            g0,
+            g1,
+            c,
+        }
+    }
+
+    /// `Tr[(c + c^dag) rho]`, the mean of `dr / dt`.
+    #[inline(always)]
+    pub fn record_mean(&self, rho: &Mat2) -> f64 {
+        self.record.mul(rho).trace().re
+    }
+
+    /// One Rouchon-Ralph step (see [`crate::stepper::Scheme::Rouchon`]).
+    #[inline]
+    pub fn rouchon(&self, rho: &Mat2, lambda: f64, dr: f64) -> Mat2 {
+        let dy = self.sqrt_eta * dr;
+        let m = self
+            .k0
+            .add_scaled_re(&self.k1, lambda)
+            .add_scaled_re(&self.k2, dy)
+            .add_scaled_re(&self.k3, dy * dy - self.dt);
+        let mut out = m.mul(rho).mul_adjoint(&m);
+        if self.eta < 1.0 {
+            let jump = self.c.mul(rho).mul_adjoint(&self.c);
+            out = out.add_scaled_re(&jump, (1.0 - self.eta) * self.dt);
+        }
+        out.hermitian_normalised()
+    }
+
+    /// One Euler-Maruyama step (see [`crate::stepper::Scheme::Euler`]).
+    #[inline]
+    pub fn euler(&self, rho: &Mat2, lambda: f64, dr: f64) -> Mat2 {
+        let mean = self.record_mean(rho);
+        let dw = self.sqrt_eta * (dr - mean * self.dt);
+        let a = self.sqrt_eta * dw;
+        let y = Mat2::IDENTITY.0.map(|z| z * (0.5 * (1.0 - a * mean)));
+        let y = Mat2(y)
+            .add_scaled_re(&self.g0, self.dt)
+            .add_scaled_re(&self.g1, self.dt * lambda)
+            .add_scaled_re(&self.c, a);
+        let t = y.mul(rho);
+        let jump = self.c.mul(rho).mul_adjoint(&self.c);
+        t.add_scaled_re(&t.adjoint(), 1.0)
+            .add_scaled_re(&jump, self.dt)
+            .hermitian()
+    }
+}

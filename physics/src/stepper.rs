@@ -1,0 +1,434 @@
+//! Integrators of the stochastic master equation driven by the measurement record.
+//!
+//! Conventions (PHYSICS.md): hbar = 1, Ito calculus, `dW` Wiener increments of variance `dt`.
+//! For each channel `(c, eta)`
+//!
+//! ```text
+//! d rho = -i[H, rho] dt + D[c] rho dt + sqrt(eta) H[c] rho dW
+//! dr    = Tr[(c + c^dag) rho] dt + dW / sqrt(eta)
+//! ```
+//!
+//! A stepper consumes the record increment `dr`, never the noise: the simulator turns its true
+//! `dW` into `dr` ([`Stepper::simulate`]) and a controller's filter feeds the `dr` it receives
+//! ([`Stepper::step`]). The innovation `sqrt(eta) (dr - Tr[(c + c^dag) rho] dt)` then equals the
+//! true `dW` exactly when the filter state equals the true state.
+
+use crate::error::{PhysicsError, Result, check};
+use crate::models::Model;
+use crate::qubit_kernel::{Mat2, QubitKernel};
+use crate::sparse::{SparseCombination, SparseOp, adjoint_into};
+use crate::state::State;
+use nalgebra::{DMatrix, DVector};
+use num_complex::Complex64;
+use serde::{Deserialize, Serialize};
+
+type C = Complex64;
+
+/// The integration scheme.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Scheme {
+    /// Euler-Maruyama on the density matrix, strong order 1/2:
+    /// `rho' = rho + dt (-i[H, rho] + D[c] rho) + sqrt(eta) H[c] rho dW`.
+    /// Preserves trace and hermiticity, but loses positivity at large `dt`.
+    Euler,
+    /// The Rouchon-Ralph Kraus map (PRA 91, 012118, 2015), positive by construction:
+    /// `dy = sqrt(eta) dr`, `M = 1 - (iH + c^dag c/2) dt + sqrt(eta) c dy + (eta/2) c^2 (dy^2 - dt)`,
+    /// `rho' = [M rho M^dag + (1 - eta) c rho c^dag dt] / Tr[...]`.
+    #[default]
+    Rouchon,
+    /// Stochastic Schroedinger equation for pure states at `eta = 1`: the same Kraus operator on
+    /// the state vector, `psi' = M psi / |M psi|`.
+    Sse,
+}
+
+impl Scheme {
+    /// Lower-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scheme::Euler => "euler",
+            Scheme::Rouchon => "rouchon",
+            Scheme::Sse => "sse",
+        }
+    }
+}
+
+impl std::str::FromStr for Scheme {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "euler" => Ok(Scheme::Euler),
+            "rouchon" => Ok(Scheme::Rouchon),
+            "sse" => Ok(Scheme::Sse),
+            other => Err(format!(
+                "unknown scheme {other:?} (expected euler, rouchon or sse)"
+            )),
+        }
+    }
+}
+
+/// Sparse-operator kernel for any dimension and any number of channels.
+#[derive(Clone, Debug)]
+struct SparseKernel {
+    /// Kraus operator `M` (Rouchon, SSE) or Euler's drift operator `Y`, as coefficients over
+    /// fixed operators.
+    combo: SparseCombination,
+    coefs: Vec<C>,
+    jumps: Vec<SparseOp>,
+    a: DMatrix<C>,
+    b: DMatrix<C>,
+    out: DMatrix<C>,
+    v: DVector<C>,
+}
+
+#[derive(Clone, Debug)]
+enum Kernel {
+    Qubit(Box<QubitKernel>),
+    Sparse(Box<SparseKernel>),
+}
+
+/// Integrates one model's SME (or SSE) with a fixed scheme and time step, in place and without
+/// allocating per step. Cloning a stepper gives an independent one (own scratch).
+#[derive(Clone, Debug)]
+pub struct Stepper {
+    scheme: Scheme,
+    dt: f64,
+    dim: usize,
+    etas: Vec<f64>,
+    sqrt_etas: Vec<f64>,
+    record_ops: Vec<SparseOp>,
+    means: Vec<f64>,
+    kernel: Kernel,
+}
+
+impl Stepper {
+    /// Builds a stepper for `model` with time step `dt > 0`. The SSE scheme needs `eta = 1` on
+    /// every channel.
+    pub fn new(model: &dyn Model, scheme: Scheme, dt: f64) -> Result<Self> {
+        check("dt", dt, dt > 0.0, "time step must be finite and positive")?;
+        let channels = model.channels();
+        if scheme == Scheme::Sse {
+            if let Some(ch) = channels.iter().find(|ch| ch.eta != 1.0) {
+                return Err(PhysicsError::InvalidParameter {
+                    name: "eta",
+                    value: ch.eta,
+                    reason: "the sse scheme (pure states) needs eta = 1; use rouchon or euler",
+                });
+            }
+        }
+        let dim = model.dim();
+        let etas: Vec<f64> = channels.iter().map(|ch| ch.eta).collect();
+        let sqrt_etas: Vec<f64> = etas.iter().map(|e| e.sqrt()).collect();
+        let record_ops = channels
+            .iter()
+            .map(|ch| ch.op.add_scaled(&ch.op.adjoint(), C::new(1.0, 0.0)))
+            .collect();
+        let kernel = if dim == 2 && channels.len() == 1 && scheme != Scheme::Sse {
+            Kernel::Qubit(Box::new(QubitKernel::new(
+                model.h_drift(),
+                model.h_control(),
+                &channels[0].op,
+                channels[0].eta,
+                dt,
+            )))
+        } else {
+            Kernel::Sparse(Box::new(Self::sparse_kernel(model, scheme, dt)))
+        };
+        Ok(Self {
+            scheme,
+            dt,
+            dim,
+            means: vec![0.0; etas.len()],
+            etas,
+            sqrt_etas,
+            record_ops,
+            kernel,
+        })
+    }
+
+    fn sparse_kernel(model: &dyn Model, scheme: Scheme, dt: f64) -> SparseKernel {
+        let dim = model.dim();
+        let channels = model.channels();
+        let id = SparseOp::identity(dim);
+        let minus_i = C::new(0.0, -1.0);
+        let re = |v: f64| C::new(v, 0.0);
+        let cdc = channels.iter().fold(SparseOp::zeros(dim), |acc, ch| {
+            acc.add_scaled(&ch.op.adjoint().mul(&ch.op), re(1.0))
+        });
+        // G = -i H_drift - sum c^dag c / 2 and the control part -i H_control.
+        let g0 = model.h_drift().scaled(minus_i).add_scaled(&cdc, re(-0.5));
+        let g1 = model.h_control().scaled(minus_i);
+        let mut ops: Vec<SparseOp> = Vec::new();
+        match scheme {
+            Scheme::Rouchon | Scheme::Sse => {
+                // M = [1 + dt G0] + lambda [dt G1] + sum_j dy_j [sqrt(eta_j) c_j]
+                //   + sum_{j<=k} q_jk [K3_jk], q_jj = dy_j^2 - dt, q_jk = dy_j dy_k,
+                //   K3_jj = eta_j c_j^2 / 2, K3_jk = sqrt(eta_j eta_k) (c_j c_k + c_k c_j) / 2.
+                ops.push(id.add_scaled(&g0, re(dt)));
+                ops.push(g1.scaled(re(dt)));
+                for ch in channels {
+                    ops.push(ch.op.scaled(re(ch.eta.sqrt())));
+                }
+                for (j, cj) in channels.iter().enumerate() {
+                    for ck in &channels[j..] {
+                        let s = (cj.eta * ck.eta).sqrt() / 2.0;
+                        let sym = if std::ptr::eq(cj, ck) {
+                            cj.op.mul(&cj.op)
+                        } else {
+                            cj.op.mul(&ck.op).add_scaled(&ck.op.mul(&cj.op), re(1.0))
+                        };
+                        ops.push(sym.scaled(re(s)));
+                    }
+                }
+            }
+            Scheme::Euler => {
+                // Y = a0 1 + dt G0 + dt lambda G1 + sum_j sqrt(eta_j) dW_j c_j, with
+                // a0 = (1 - sum_j sqrt(eta_j) dW_j m_j) / 2; rho' = Y rho + rho Y^dag + dt sum c rho c^dag.
+                ops.push(id);
+                ops.push(g0);
+                ops.push(g1);
+                for ch in channels {
+                    ops.push(ch.op.clone());
+                }
+            }
+        }
+        let refs: Vec<&SparseOp> = ops.iter().collect();
+        let combo = SparseCombination::new(&refs);
+        let dense_dim = if scheme == Scheme::Sse { 0 } else { dim };
+        SparseKernel {
+            coefs: vec![C::new(0.0, 0.0); ops.len()],
+            combo,
+            jumps: channels.iter().map(|ch| ch.op.clone()).collect(),
+            a: DMatrix::zeros(dense_dim, dense_dim),
+            b: DMatrix::zeros(dense_dim, dense_dim),
+            out: DMatrix::zeros(dense_dim, dense_dim),
+            v: DVector::zeros(dim),
+        }
+    }
+
+    /// The scheme.
+    pub fn scheme(&self) -> Scheme {
+        self.scheme
+    }
+
+    /// The time step.
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    /// Number of measurement channels (record increments per step).
+    pub fn channels(&self) -> usize {
+        self.etas.len()
+    }
+
+    /// Writes `Tr[(c_j + c_j^dag) rho]` per channel into `out`: the expected `dr_j / dt`.
+    pub fn record_mean(&self, state: &State, out: &mut [f64]) {
+        for (o, op) in out.iter_mut().zip(&self.record_ops) {
+            *o = state.expect(op).re;
+        }
+    }
+
+    /// Advances the true state by one step with noise `dw` (one Wiener increment per channel,
+    /// variance `dt`), writing the record increments `dr` it produced, then integrating with them.
+    pub fn simulate(
+        &mut self,
+        state: &mut State,
+        lambda: f64,
+        dw: &[f64],
+        dr: &mut [f64],
+    ) -> Result<()> {
+        self.check_lengths(state, dw.len())?;
+        let mut means = std::mem::take(&mut self.means);
+        self.record_mean(state, &mut means);
+        for j in 0..dw.len() {
+            dr[j] = means[j] * self.dt + dw[j] / self.sqrt_etas[j];
+        }
+        self.means = means;
+        self.step(state, lambda, dr)
+    }
+
+    fn check_lengths(&self, state: &State, record: usize) -> Result<()> {
+        if record != self.etas.len() {
+            return Err(PhysicsError::RecordLength {
+                expected: self.etas.len(),
+                got: record,
+            });
+        }
+        if state.dim() != self.dim {
+            return Err(PhysicsError::DimensionMismatch {
+                expected: self.dim,
+                got: state.dim(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Advances `state` by one step under the held control `lambda`, given the record
+    /// increments `dr` of this interval (one per channel).
+    pub fn step(&mut self, state: &mut State, lambda: f64, dr: &[f64]) -> Result<()> {
+        self.check_lengths(state, dr.len())?;
+        match (self.scheme, state) {
+            (Scheme::Sse, State::Pure(psi)) => {
+                let Kernel::Sparse(k) = &mut self.kernel else {
+                    unreachable!("sse always uses the sparse kernel")
+                };
+                Self::kraus_coefs(&mut k.coefs, &self.sqrt_etas, lambda, dr, self.dt);
+                let m = k.combo.evaluate(&k.coefs);
+                m.mul_vec_into(psi.as_slice(), k.v.as_mut_slice());
+                let norm = k.v.norm();
+                k.v.unscale_mut(norm);
+                std::mem::swap(psi, &mut k.v);
+                Ok(())
+            }
+            (scheme @ (Scheme::Rouchon | Scheme::Euler), State::Density(rho)) => {
+                match &mut self.kernel {
+                    Kernel::Qubit(q) => {
+                        let s = rho.as_mut_slice();
+                        // nalgebra is column-major: [a00, a10, a01, a11].
+                        let m = Mat2([s[0], s[2], s[1], s[3]]);
+                        let next = if scheme == Scheme::Rouchon {
+                            q.rouchon(&m, lambda, dr[0])
+                        } else {
+                            q.euler(&m, lambda, dr[0])
+                        };
+                        let [a00, a01, a10, a11] = next.0;
+                        s.copy_from_slice(&[a00, a10, a01, a11]);
+                    }
+                    Kernel::Sparse(k) => {
+                        if scheme == Scheme::Rouchon {
+                            Self::kraus_coefs(&mut k.coefs, &self.sqrt_etas, lambda, dr, self.dt);
+                            rouchon_dense(k, rho, &self.etas, self.dt);
+                        } else {
+                            self.means
+                                .iter_mut()
+                                .zip(&self.record_ops)
+                                .for_each(|(m, op)| *m = op.trace_with(rho).re);
+                            euler_coefs(
+                                &mut k.coefs,
+                                &self.sqrt_etas,
+                                &self.means,
+                                lambda,
+                                dr,
+                                self.dt,
+                            );
+                            euler_dense(k, rho, self.dt);
+                        }
+                    }
+                }
+                Ok(())
+            }
+            (scheme, state) => Err(PhysicsError::StateKind {
+                scheme: scheme.name(),
+                kind: state.kind(),
+            }),
+        }
+    }
+
+    /// Coefficients of the Kraus operator over the fixed operators (see `sparse_kernel`).
+    fn kraus_coefs(coefs: &mut [C], sqrt_etas: &[f64], lambda: f64, dr: &[f64], dt: f64) {
+        let n = dr.len();
+        coefs[0] = C::new(1.0, 0.0);
+        coefs[1] = C::new(lambda, 0.0);
+        let mut p = 2;
+        for j in 0..n {
+            coefs[p] = C::new(sqrt_etas[j] * dr[j], 0.0);
+            p += 1;
+        }
+        for j in 0..n {
+            let dyj = sqrt_etas[j] * dr[j];
+            for k in j..n {
+                let dyk = sqrt_etas[k] * dr[k];
+                coefs[p] = C::new(if j == k { dyj * dyj - dt } else { dyj * dyk }, 0.0);
+                p += 1;
+            }
+        }
+    }
+}
+
+fn euler_coefs(
+    coefs: &mut [C],
+    sqrt_etas: &[f64],
+    means: &[f64],
+    lambda: f64,
+    dr: &[f64],
+    dt: f64,
+) {
+    let mut a0 = 1.0;
+    for j in 0..dr.len() {
+        let dw = sqrt_etas[j] * (dr[j] - means[j] * dt);
+        a0 -= sqrt_etas[j] * dw * means[j];
+        coefs[3 + j] = C::new(sqrt_etas[j] * dw, 0.0);
+    }
+    coefs[0] = C::new(0.5 * a0, 0.0);
+    coefs[1] = C::new(dt, 0.0);
+    coefs[2] = C::new(dt * lambda, 0.0);
+}
+
+/// `out += s * op * (op * rho)^dag = s * op rho op^dag` using scratch `a`, `b`.
+fn add_sandwich(
+    op: &SparseOp,
+    rho: &DMatrix<C>,
+    s: f64,
+    a: &mut DMatrix<C>,
+    b: &mut DMatrix<C>,
+    out: &mut DMatrix<C>,
+) {
+    op.mul_dense_into(rho, a);
+    adjoint_into(a, b);
+    op.mul_dense_into(b, a);
+    out.iter_mut().zip(a.iter()).for_each(|(o, x)| *o += x * s);
+}
+
+fn rouchon_dense(k: &mut SparseKernel, rho: &mut DMatrix<C>, etas: &[f64], dt: f64) {
+    let m = k.combo.evaluate(&k.coefs);
+    // out = M (M rho)^dag = M rho M^dag (rho Hermitian).
+    m.mul_dense_into(rho, &mut k.a);
+    adjoint_into(&k.a, &mut k.b);
+    m.mul_dense_into(&k.b, &mut k.out);
+    for (c, &eta) in k.jumps.iter().zip(etas) {
+        if eta < 1.0 {
+            add_sandwich(c, rho, (1.0 - eta) * dt, &mut k.a, &mut k.b, &mut k.out);
+        }
+    }
+    hermitian_normalised_into(&k.out, rho);
+}
+
+fn euler_dense(k: &mut SparseKernel, rho: &mut DMatrix<C>, dt: f64) {
+    let y = k.combo.evaluate(&k.coefs);
+    // out = Y rho + (Y rho)^dag + dt sum_j c_j rho c_j^dag.
+    y.mul_dense_into(rho, &mut k.a);
+    adjoint_into(&k.a, &mut k.out);
+    k.out.iter_mut().zip(k.a.iter()).for_each(|(o, x)| *o += x);
+    for c in &k.jumps {
+        add_sandwich(c, rho, dt, &mut k.a, &mut k.b, &mut k.out);
+    }
+    let n = rho.nrows();
+    for j in 0..n {
+        for i in 0..=j {
+            let v = if i == j {
+                C::new(k.out[(i, i)].re, 0.0)
+            } else {
+                (k.out[(i, j)] + k.out[(j, i)].conj()) * 0.5
+            };
+            rho[(i, j)] = v;
+            rho[(j, i)] = v.conj();
+        }
+    }
+}
+
+/// Writes the Hermitian part of `src` divided by its real trace into `dst`.
+fn hermitian_normalised_into(src: &DMatrix<C>, dst: &mut DMatrix<C>) {
+    let n = src.nrows();
+    let inv = 1.0 / (0..n).map(|i| src[(i, i)].re).sum::<f64>();
+    for j in 0..n {
+        for i in 0..=j {
+            let v = if i == j {
+                C::new(src[(i, i)].re * inv, 0.0)
+            } else {
+                (src[(i, j)] + src[(j, i)].conj()) * (0.5 * inv)
+            };
+            dst[(i, j)] = v;
+            dst[(j, i)] = v.conj();
+        }
+    }
+}
