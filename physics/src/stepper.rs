@@ -432,3 +432,55 @@ fn hermitian_normalised_into(src: &DMatrix<C>, dst: &mut DMatrix<C>) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::{Qubit, QubitParams};
+    use crate::noise::WienerNoise;
+
+    /// The fixed-size qubit kernel and the general sparse kernel integrate the same equations.
+    #[test]
+    fn qubit_kernel_matches_sparse_kernel() {
+        let q = Qubit::new(QubitParams { eps: 0.3, eta: 0.6, phi: 0.4, ..Default::default() }).unwrap();
+        for scheme in [Scheme::Rouchon, Scheme::Euler] {
+            let mut fast = Stepper::new(&q, scheme, 0.02).unwrap();
+            assert!(matches!(fast.kernel, Kernel::Qubit(_)));
+            let mut general = fast.clone();
+            general.kernel = Kernel::Sparse(Box::new(Stepper::sparse_kernel(&q, scheme, 0.02)));
+            let mut a = State::from_bloch([0.2, -0.5, 0.1]).unwrap();
+            let mut b = a.clone();
+            let mut noise = WienerNoise::new(1, 2, 0.02);
+            let (mut dw, mut dr_a, mut dr_b) = ([0.0], [0.0], [0.0]);
+            for k in 0..300 {
+                noise.fill(&mut dw);
+                let lambda = (k as f64 * 0.1).sin();
+                fast.simulate(&mut a, lambda, &dw, &mut dr_a).unwrap();
+                general.simulate(&mut b, lambda, &dw, &mut dr_b).unwrap();
+            }
+            let d = (a.to_density() - b.to_density()).norm();
+            assert!(d < 1e-12, "{scheme:?}: kernels differ by {d}");
+        }
+    }
+
+    /// The same seed gives the same trajectory bit for bit.
+    #[test]
+    fn same_seed_gives_bit_identical_trajectories() {
+        let q = Qubit::new(QubitParams::default()).unwrap();
+        let run = |seed| {
+            let mut s = Stepper::new(&q, Scheme::Rouchon, 0.03).unwrap();
+            let mut rho = State::from_bloch([0.0, 0.0, 1.0]).unwrap();
+            let mut noise = WienerNoise::new(seed, 0, 0.03);
+            let (mut dw, mut dr) = ([0.0], [0.0]);
+            let mut record = Vec::new();
+            for _ in 0..100 {
+                noise.fill(&mut dw);
+                s.simulate(&mut rho, 0.5, &dw, &mut dr).unwrap();
+                record.push(dr[0].to_bits());
+            }
+            (record, rho)
+        };
+        assert_eq!(run(11), run(11));
+        assert_ne!(run(11).0, run(12).0);
+    }
+}
