@@ -3,6 +3,7 @@
 //! A [`Probe`] turns a state into a fixed row of named numbers (`sx`, `sy`, `sz`, `fidelity`,
 //! `energy`); an [`Accumulator`] sums rows over trajectories in a fixed order, so an ensemble
 //! split into the same chunks gives bit-identical means on any number of threads.
+//! [`run_parallel`] runs an ensemble that way on a rayon pool.
 
 use crate::error::{PhysicsError, Result};
 use crate::models::Model;
@@ -51,15 +52,13 @@ impl Probe {
                     )));
                 }
             }
-            Some(Target::Pure(v)) => {
-                if v.len() != model.dim() {
-                    return Err(PhysicsError::DimensionMismatch {
-                        expected: model.dim(),
-                        got: v.len(),
-                    });
-                }
+            Some(Target::Pure(v)) if v.len() != model.dim() => {
+                return Err(PhysicsError::DimensionMismatch {
+                    expected: model.dim(),
+                    got: v.len(),
+                });
             }
-            None => {}
+            Some(Target::Pure(_)) | None => {}
         }
         let mut names: Vec<&'static str> = model.observables().iter().map(|(n, _)| *n).collect();
         let ops = model.observables().iter().map(|(_, o)| o.clone()).collect();
@@ -198,6 +197,56 @@ impl Accumulator {
     }
 }
 
+/// Trajectories per chunk of [`run_parallel`]: each chunk is summed sequentially and the
+/// chunks are merged in index order, which fixes the floating-point summation order.
+pub const CHUNK: usize = 32;
+
+/// Runs `traj` trajectories on `threads` threads (0: all cores) and returns their accumulated
+/// rows. `make` builds one worker's scratch (e.g. a stepper clone) per chunk; `run(worker, k,
+/// row)` fills trajectory `k`'s row. `progress(n)` is called after each chunk of `n`
+/// trajectories. The result does not depend on `threads`.
+pub fn run_parallel<W, M, F>(
+    traj: usize,
+    row_len: usize,
+    threads: usize,
+    make: M,
+    run: F,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Accumulator>
+where
+    M: Fn() -> W + Sync,
+    F: Fn(&mut W, usize, &mut [f64]) -> Result<()> + Sync,
+{
+    use rayon::prelude::*;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| PhysicsError::Numerical(format!("cannot start {threads} threads: {e}")))?;
+    let chunks: Vec<Result<Accumulator>> = pool.install(|| {
+        (0..traj.div_ceil(CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let mut worker = make();
+                let mut acc = Accumulator::new(row_len);
+                let mut row = vec![0.0; row_len];
+                let range = c * CHUNK..((c + 1) * CHUNK).min(traj);
+                let n = range.len();
+                for k in range {
+                    run(&mut worker, k, &mut row)?;
+                    acc.add(&row);
+                }
+                progress(n);
+                Ok(acc)
+            })
+            .collect()
+    });
+    let mut total = Accumulator::new(row_len);
+    for chunk in chunks {
+        total.merge(&chunk?);
+    }
+    Ok(total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -213,5 +262,33 @@ mod tests {
         // Sample variance of 1..4 is 5/3; s.e. = sqrt(5/3 / 4).
         assert!((sem[0] - (5.0f64 / 12.0).sqrt()).abs() < 1e-15);
         assert_eq!(sem[1], 0.0);
+    }
+
+    #[test]
+    fn parallel_ensemble_does_not_depend_on_thread_count() {
+        use crate::models::{Qubit, QubitParams};
+        use crate::stepper::Scheme;
+        let q = Qubit::new(QubitParams::default()).unwrap();
+        let probe = Probe::new(&q, Some(Target::Bloch([0.0, 1.0, 0.0])), 0.0).unwrap();
+        let init = State::from_bloch([0.0, 0.0, 1.0]).unwrap();
+        let steps = 50;
+        let row = (steps + 1) * probe.names().len();
+        let run = |threads| {
+            run_parallel(
+                100,
+                row,
+                threads,
+                || Stepper::new(&q, Scheme::Rouchon, 0.03).unwrap(),
+                |stepper, k, out| {
+                    let mut noise = WienerNoise::new(9, k as u64, 0.03);
+                    open_loop_trajectory(stepper, &init, 1.0, steps, &mut noise, &probe, out)
+                },
+                &|_| {},
+            )
+            .unwrap()
+        };
+        let one = run(1);
+        assert_eq!(one.count(), 100);
+        assert_eq!(one, run(2));
     }
 }

@@ -79,32 +79,6 @@ impl Mat2 {
     pub fn trace(&self) -> C {
         self.0[0] + self.0[3]
     }
-
-    /// The Hermitian part, with real diagonal, divided by the real trace: the last operation of
-    /// every density-matrix step.
-    #[inline(always)]
-    fn hermitian_normalised(&self) -> Mat2 {
-        let inv = 1.0 / (self.0[0].re + self.0[3].re);
-        let off = (self.0[1] + self.0[2].conj()) * (0.5 * inv);
-        Mat2([
-            C::new(self.0[0].re * inv, 0.0),
-            off,
-            off.conj(),
-            C::new(self.0[3].re * inv, 0.0),
-        ])
-    }
-
-    /// The Hermitian part with real diagonal (no normalisation).
-    #[inline(always)]
-    fn hermitian(&self) -> Mat2 {
-        let off = (self.0[1] + self.0[2].conj()) * 0.5;
-        Mat2([
-            C::new(self.0[0].re, 0.0),
-            off,
-            off.conj(),
-            C::new(self.0[3].re, 0.0),
-        ])
-    }
 }
 
 /// Precomputed operators of one qubit with one channel `c` of efficiency `eta` at step `dt`.
@@ -120,6 +94,8 @@ pub struct QubitKernel {
     k1: Mat2,
     k2: Mat2,
     k3: Mat2,
+    /// Whether `c^2 != 0` (it vanishes for `sigma_-`, saving work on the critical path).
+    has_k3: bool,
     // Euler: G = g0 + lambda g1 with G = -iH - c^dag c / 2.
     g0: Mat2,
     g1: Mat2,
@@ -146,33 +122,42 @@ impl QubitKernel {
             k1: Mat2([ZERO; 4]).add_scaled_re(&g1, dt),
             k2: Mat2([ZERO; 4]).add_scaled_re(&c, eta.sqrt()),
             k3: Mat2([ZERO; 4]).add_scaled_re(&c.mul(&c), eta / 2.0),
+            has_k3: c.mul(&c).0.iter().any(|z| *z != ZERO),
             g0,
             g1,
             c,
         }
     }
 
-    /// `Tr[(c + c^dag) rho]`, the mean of `dr / dt`.
+    /// `Tr[(c + c^dag) rho]`, the mean of `dr / dt`, for a Hermitian `rho`.
     #[inline(always)]
     pub fn record_mean(&self, rho: &Mat2) -> f64 {
-        self.record.mul(rho).trace().re
+        let r = &self.record.0;
+        // Tr[R rho] = R00 rho00 + R11 rho11 + 2 Re(R01 rho10), R and rho Hermitian.
+        r[0].re * rho.0[0].re + r[3].re * rho.0[3].re + 2.0 * (r[1] * rho.0[2]).re
     }
 
     /// One Rouchon-Ralph step (see [`crate::stepper::Scheme::Rouchon`]).
     #[inline]
     pub fn rouchon(&self, rho: &Mat2, lambda: f64, dr: f64) -> Mat2 {
         let dy = self.sqrt_eta * dr;
-        let m = self
+        let mut m = self
             .k0
             .add_scaled_re(&self.k1, lambda)
-            .add_scaled_re(&self.k2, dy)
-            .add_scaled_re(&self.k3, dy * dy - self.dt);
-        let mut out = m.mul(rho).mul_adjoint(&m);
-        if self.eta < 1.0 {
-            let jump = self.c.mul(rho).mul_adjoint(&self.c);
-            out = out.add_scaled_re(&jump, (1.0 - self.eta) * self.dt);
+            .add_scaled_re(&self.k2, dy);
+        if self.has_k3 {
+            m = m.add_scaled_re(&self.k3, dy * dy - self.dt);
         }
-        out.hermitian_normalised()
+        let (mut r00, mut r01, mut r11) = sandwich(&m, rho);
+        if self.eta < 1.0 {
+            let (j00, j01, j11) = sandwich(&self.c, rho);
+            let w = (1.0 - self.eta) * self.dt;
+            r00 += w * j00;
+            r01 += j01 * w;
+            r11 += w * j11;
+        }
+        let inv = 1.0 / (r00 + r11);
+        hermitian(r00 * inv, r01 * inv, r11 * inv)
     }
 
     /// One Euler-Maruyama step (see [`crate::stepper::Scheme::Euler`]).
@@ -181,15 +166,53 @@ impl QubitKernel {
         let mean = self.record_mean(rho);
         let dw = self.sqrt_eta * (dr - mean * self.dt);
         let a = self.sqrt_eta * dw;
-        let y = Mat2::IDENTITY.0.map(|z| z * (0.5 * (1.0 - a * mean)));
-        let y = Mat2(y)
-            .add_scaled_re(&self.g0, self.dt)
-            .add_scaled_re(&self.g1, self.dt * lambda)
-            .add_scaled_re(&self.c, a);
-        let t = y.mul(rho);
-        let jump = self.c.mul(rho).mul_adjoint(&self.c);
-        t.add_scaled_re(&t.adjoint(), 1.0)
-            .add_scaled_re(&jump, self.dt)
-            .hermitian()
+        let y = Mat2([
+            C::new(0.5 * (1.0 - a * mean), 0.0),
+            ZERO,
+            ZERO,
+            C::new(0.5 * (1.0 - a * mean), 0.0),
+        ])
+        .add_scaled_re(&self.g0, self.dt)
+        .add_scaled_re(&self.g1, self.dt * lambda)
+        .add_scaled_re(&self.c, a);
+        // rho' = Y rho + (Y rho)^dag + dt c rho c^dag.
+        let t = mul_hermitian(&y, rho);
+        let (j00, j01, j11) = sandwich(&self.c, rho);
+        hermitian(
+            2.0 * t.0[0].re + self.dt * j00,
+            t.0[1] + t.0[2].conj() + j01 * self.dt,
+            2.0 * t.0[3].re + self.dt * j11,
+        )
     }
+}
+
+/// `m * rho` for a Hermitian `rho = [[a, b], [conj b, d]]` with real `a`, `d`.
+#[inline(always)]
+fn mul_hermitian(m: &Mat2, rho: &Mat2) -> Mat2 {
+    let (a, b, d) = (rho.0[0].re, rho.0[1], rho.0[3].re);
+    let bc = b.conj();
+    let [m0, m1, m2, m3] = m.0;
+    Mat2([
+        m0 * a + m1 * bc,
+        m0 * b + m1 * d,
+        m2 * a + m3 * bc,
+        m2 * b + m3 * d,
+    ])
+}
+
+/// The independent entries `(r00, r01, r11)` of the Hermitian `m rho m^dag`.
+#[inline(always)]
+fn sandwich(m: &Mat2, rho: &Mat2) -> (f64, C, f64) {
+    let [t00, t01, t10, t11] = mul_hermitian(m, rho).0;
+    let [m0, m1, m2, m3] = m.0;
+    let r00 = (t00 * m0.conj() + t01 * m1.conj()).re;
+    let r01 = t00 * m2.conj() + t01 * m3.conj();
+    let r11 = (t10 * m2.conj() + t11 * m3.conj()).re;
+    (r00, r01, r11)
+}
+
+/// The Hermitian matrix `[[r00, r01], [conj r01, r11]]`.
+#[inline(always)]
+fn hermitian(r00: f64, r01: C, r11: f64) -> Mat2 {
+    Mat2([C::new(r00, 0.0), r01, r01.conj(), C::new(r11, 0.0)])
 }

@@ -173,16 +173,25 @@ impl SparseOp {
     }
 
     /// `out = self * x` for a state vector `x`.
+    #[inline]
     pub fn mul_vec_into(&self, x: &[Complex64], out: &mut [Complex64]) {
         debug_assert_eq!(x.len(), self.dim);
         debug_assert_eq!(out.len(), self.dim);
-        for (r, o) in out.iter_mut().enumerate() {
-            let mut acc = Complex64::new(0.0, 0.0);
-            for p in self.row_ptr[r]..self.row_ptr[r + 1] {
-                acc += self.vals[p] * x[self.cols[p]];
-            }
-            *o = acc;
+        for (o, w) in out.iter_mut().zip(self.row_ptr.windows(2)) {
+            *o = self.row_dot(w[0], w[1], x);
         }
+    }
+
+    /// `sum_p vals[p] x[cols[p]]` over the stored entries `start..end` of one row.
+    #[inline(always)]
+    fn row_dot(&self, start: usize, end: usize, x: &[Complex64]) -> Complex64 {
+        let (mut re, mut im) = (0.0, 0.0);
+        for (&c, v) in self.cols[start..end].iter().zip(&self.vals[start..end]) {
+            let xv = x[c];
+            re += v.re * xv.re - v.im * xv.im;
+            im += v.re * xv.im + v.im * xv.re;
+        }
+        Complex64::new(re, im)
     }
 
     /// `out = self * d` for a dense `dim x dim` matrix `d` (column-major).
@@ -190,33 +199,68 @@ impl SparseOp {
         let n = self.dim;
         debug_assert_eq!(d.shape(), (n, n));
         debug_assert_eq!(out.shape(), (n, n));
-        let ds = d.as_slice();
-        let os = out.as_mut_slice();
-        for j in 0..n {
-            let dcol = &ds[j * n..(j + 1) * n];
-            let ocol = &mut os[j * n..(j + 1) * n];
+        for (dcol, ocol) in d
+            .as_slice()
+            .chunks_exact(n)
+            .zip(out.as_mut_slice().chunks_exact_mut(n))
+        {
             self.mul_vec_into(dcol, ocol);
+        }
+    }
+
+    /// `out (+)= s * x * self^dag` for a dense `dim x dim` matrix `x` (column-major), written
+    /// (`assign`) or added; with `upper_only` just the upper triangle (`i <= j`) of `out` is
+    /// touched, for products known to be Hermitian.
+    ///
+    /// Column `j` of the product is `sum_p conj(S[j, c_p]) x[:, c_p]` over row `j` of `self`: a
+    /// few contiguous complex axpys per column, which is what makes this fast for small
+    /// systems (unlike per-row dot products with short rows).
+    pub fn mul_adjoint_right_into(
+        &self,
+        x: &DMatrix<Complex64>,
+        s: f64,
+        assign: bool,
+        upper_only: bool,
+        out: &mut DMatrix<Complex64>,
+    ) {
+        let n = self.dim;
+        debug_assert_eq!(x.shape(), (n, n));
+        debug_assert_eq!(out.shape(), (n, n));
+        let xs = x.as_slice();
+        for (j, ocol) in out.as_mut_slice().chunks_exact_mut(n).enumerate() {
+            let rows = if upper_only { j + 1 } else { n };
+            let ocol = &mut ocol[..rows];
+            if assign {
+                ocol.fill(Complex64::new(0.0, 0.0));
+            }
+            for p in self.row_ptr[j]..self.row_ptr[j + 1] {
+                let w = self.vals[p].conj() * s;
+                let c = self.cols[p];
+                let xcol = &xs[c * n..c * n + rows];
+                for (o, xv) in ocol.iter_mut().zip(xcol) {
+                    o.re += w.re * xv.re - w.im * xv.im;
+                    o.im += w.re * xv.im + w.im * xv.re;
+                }
+            }
         }
     }
 
     /// `<x| self |x>` for a state vector.
     pub fn expect_vec(&self, x: &[Complex64]) -> Complex64 {
         let mut acc = Complex64::new(0.0, 0.0);
-        for (r, xr) in x.iter().enumerate() {
-            let mut row = Complex64::new(0.0, 0.0);
-            for p in self.row_ptr[r]..self.row_ptr[r + 1] {
-                row += self.vals[p] * x[self.cols[p]];
-            }
-            acc += xr.conj() * row;
+        for (xr, w) in x.iter().zip(self.row_ptr.windows(2)) {
+            acc += xr.conj() * self.row_dot(w[0], w[1], x);
         }
         acc
     }
 
     /// `Tr[self * rho]` for a dense matrix.
     pub fn trace_with(&self, rho: &DMatrix<Complex64>) -> Complex64 {
+        // Tr[S rho] = sum_r sum_p S[r, c_p] rho[c_p, r]: row r of S against column r of rho.
+        let n = self.dim;
         let mut acc = Complex64::new(0.0, 0.0);
-        for (r, c, v) in self.triplets() {
-            acc += v * rho[(c, r)];
+        for (col, w) in rho.as_slice().chunks_exact(n).zip(self.row_ptr.windows(2)) {
+            acc += self.row_dot(w[0], w[1], col);
         }
         acc
     }
@@ -232,11 +276,12 @@ impl SparseOp {
 /// A fixed linear combination pattern `sum_t coef_t * op_t` whose coefficients change every
 /// step (e.g. the Kraus operator `M(lambda, dy)`), evaluated without allocating.
 ///
-/// All terms are laid on the union sparsity pattern once; `evaluate` then only writes values.
+/// All terms are laid on the union sparsity pattern once, each term keeping only its own
+/// slots, so `evaluate` costs the terms' entries, not terms x pattern.
 #[derive(Clone, Debug)]
 pub struct SparseCombination {
     pattern: SparseOp,
-    terms: Vec<Vec<Complex64>>,
+    terms: Vec<(Vec<usize>, Vec<Complex64>)>,
 }
 
 impl SparseCombination {
@@ -244,7 +289,7 @@ impl SparseCombination {
     pub fn new(ops: &[&SparseOp]) -> Self {
         assert!(!ops.is_empty(), "a combination needs at least one operator");
         let dim = ops[0].dim;
-        // Union pattern: sum of |entries| (non-zero wherever any operator is non-zero).
+        // Union pattern: sum of (|entry| + 1), non-zero wherever any operator is non-zero.
         let union = SparseOp::from_triplets(
             dim,
             ops.iter().flat_map(|op| {
@@ -252,22 +297,21 @@ impl SparseCombination {
                     .map(|(r, c, v)| (r, c, Complex64::new(v.norm() + 1.0, 0.0)))
             }),
         );
-        let mut terms = Vec::with_capacity(ops.len());
-        for op in ops {
-            assert_eq!(op.dim, dim, "operator dimensions differ");
-            let mut vals = vec![Complex64::new(0.0, 0.0); union.nnz()];
-            for r in 0..dim {
-                let urange = union.row_ptr[r]..union.row_ptr[r + 1];
-                for p in op.row_ptr[r]..op.row_ptr[r + 1] {
-                    let c = op.cols[p];
-                    let slot = union.cols[urange.clone()]
-                        .binary_search(&c)
-                        .expect("union pattern contains every entry");
-                    vals[urange.start + slot] = op.vals[p];
-                }
-            }
-            terms.push(vals);
-        }
+        let terms = ops
+            .iter()
+            .map(|op| {
+                assert_eq!(op.dim, dim, "operator dimensions differ");
+                op.triplets()
+                    .map(|(r, c, v)| {
+                        let start = union.row_ptr[r];
+                        let slot = union.cols[start..union.row_ptr[r + 1]]
+                            .binary_search(&c)
+                            .expect("union pattern contains every entry");
+                        (start + slot, v)
+                    })
+                    .unzip()
+            })
+            .collect();
         Self {
             pattern: union,
             terms,
@@ -275,20 +319,19 @@ impl SparseCombination {
     }
 
     /// Writes `sum_t coefs[t] * op_t` into the pattern and returns it.
+    #[inline]
     pub fn evaluate(&mut self, coefs: &[Complex64]) -> &SparseOp {
         debug_assert_eq!(coefs.len(), self.terms.len());
-        for (k, v) in self.pattern.vals.iter_mut().enumerate() {
-            let mut acc = Complex64::new(0.0, 0.0);
-            for (t, c) in coefs.iter().enumerate() {
-                acc += c * self.terms[t][k];
+        let vals = &mut self.pattern.vals;
+        vals.fill(Complex64::new(0.0, 0.0));
+        for (c, (slots, tv)) in coefs.iter().zip(&self.terms) {
+            if *c == Complex64::new(0.0, 0.0) {
+                continue;
             }
-            *v = acc;
+            for (&slot, v) in slots.iter().zip(tv) {
+                vals[slot] += c * v;
+            }
         }
-        &self.pattern
-    }
-
-    /// The last evaluated operator.
-    pub fn current(&self) -> &SparseOp {
         &self.pattern
     }
 }
@@ -364,6 +407,25 @@ mod tests {
         let got = combo.evaluate(&coefs).to_dense();
         let want = a.to_dense() * coefs[0] + b.to_dense() * coefs[1] + i.to_dense() * coefs[2];
         assert!((got - want).norm() < 1e-14);
+    }
+
+    #[test]
+    fn right_adjoint_product_matches_dense() {
+        let a = SparseOp::from_dense(&random_dense(6, 7));
+        let b = random_dense(6, 8);
+        let mut full = DMatrix::zeros(6, 6);
+        a.mul_adjoint_right_into(&b, 1.0, true, false, &mut full);
+        assert!((&full - &b * a.to_dense().adjoint()).norm() < 1e-13);
+        let mut out = DMatrix::from_element(6, 6, c(9.0, 9.0));
+        a.mul_adjoint_right_into(&b, 2.0, true, true, &mut out);
+        a.mul_adjoint_right_into(&b, 0.5, false, true, &mut out);
+        let want = (&b * a.to_dense().adjoint()) * c(2.5, 0.0);
+        for j in 0..6 {
+            for i in 0..6 {
+                let expected = if i <= j { want[(i, j)] } else { c(9.0, 9.0) };
+                assert!((out[(i, j)] - expected).norm() < 1e-13);
+            }
+        }
     }
 
     #[test]

@@ -105,7 +105,7 @@ pub fn lanczos(h: &SparseOp, max_iter: usize, tol: f64) -> Result<Spectrum> {
         let b = w.norm();
         let m = alpha.len();
         let done = m == m_max || b < 1e-14;
-        if done || m % 10 == 0 {
+        if done || m.is_multiple_of(10) {
             let t = DMatrix::from_fn(m, m, |r, c| {
                 if r == c {
                     alpha[r]

@@ -107,14 +107,14 @@ impl Stepper {
     pub fn new(model: &dyn Model, scheme: Scheme, dt: f64) -> Result<Self> {
         check("dt", dt, dt > 0.0, "time step must be finite and positive")?;
         let channels = model.channels();
-        if scheme == Scheme::Sse {
-            if let Some(ch) = channels.iter().find(|ch| ch.eta != 1.0) {
-                return Err(PhysicsError::InvalidParameter {
-                    name: "eta",
-                    value: ch.eta,
-                    reason: "the sse scheme (pure states) needs eta = 1; use rouchon or euler",
-                });
-            }
+        if let Some(ch) = channels.iter().find(|ch| ch.eta != 1.0)
+            && scheme == Scheme::Sse
+        {
+            return Err(PhysicsError::InvalidParameter {
+                name: "eta",
+                value: ch.eta,
+                reason: "the sse scheme (pure states) needs eta = 1; use rouchon or euler",
+            });
         }
         let dim = model.dim();
         let etas: Vec<f64> = channels.iter().map(|ch| ch.eta).collect();
@@ -364,72 +364,70 @@ fn euler_coefs(
     coefs[2] = C::new(dt * lambda, 0.0);
 }
 
-/// `out += s * op * (op * rho)^dag = s * op rho op^dag` using scratch `a`, `b`.
-fn add_sandwich(
+/// Upper triangle of `out (+)= s * op rho op^dag` with scratch `a`, `b`: `b = rho op^dag`,
+/// `a = b^dag = op rho`, `out = a op^dag`.
+fn sandwich_upper(
     op: &SparseOp,
     rho: &DMatrix<C>,
     s: f64,
+    assign: bool,
     a: &mut DMatrix<C>,
     b: &mut DMatrix<C>,
     out: &mut DMatrix<C>,
 ) {
-    op.mul_dense_into(rho, a);
-    adjoint_into(a, b);
-    op.mul_dense_into(b, a);
-    out.iter_mut().zip(a.iter()).for_each(|(o, x)| *o += x * s);
+    op.mul_adjoint_right_into(rho, 1.0, true, false, b);
+    adjoint_into(b, a);
+    op.mul_adjoint_right_into(a, s, assign, true, out);
 }
 
 fn rouchon_dense(k: &mut SparseKernel, rho: &mut DMatrix<C>, etas: &[f64], dt: f64) {
     let m = k.combo.evaluate(&k.coefs);
-    // out = M (M rho)^dag = M rho M^dag (rho Hermitian).
-    m.mul_dense_into(rho, &mut k.a);
-    adjoint_into(&k.a, &mut k.b);
-    m.mul_dense_into(&k.b, &mut k.out);
+    // M rho M^dag is Hermitian: only its upper triangle is computed.
+    sandwich_upper(m, rho, 1.0, true, &mut k.a, &mut k.b, &mut k.out);
     for (c, &eta) in k.jumps.iter().zip(etas) {
         if eta < 1.0 {
-            add_sandwich(c, rho, (1.0 - eta) * dt, &mut k.a, &mut k.b, &mut k.out);
+            sandwich_upper(
+                c,
+                rho,
+                (1.0 - eta) * dt,
+                false,
+                &mut k.a,
+                &mut k.b,
+                &mut k.out,
+            );
         }
     }
-    hermitian_normalised_into(&k.out, rho);
+    let n = rho.nrows();
+    let inv = 1.0 / (0..n).map(|i| k.out[(i, i)].re).sum::<f64>();
+    mirror_upper(&k.out, inv, rho);
 }
 
 fn euler_dense(k: &mut SparseKernel, rho: &mut DMatrix<C>, dt: f64) {
     let y = k.combo.evaluate(&k.coefs);
-    // out = Y rho + (Y rho)^dag + dt sum_j c_j rho c_j^dag.
-    y.mul_dense_into(rho, &mut k.a);
-    adjoint_into(&k.a, &mut k.out);
-    k.out.iter_mut().zip(k.a.iter()).for_each(|(o, x)| *o += x);
-    for c in &k.jumps {
-        add_sandwich(c, rho, dt, &mut k.a, &mut k.b, &mut k.out);
-    }
+    // out = Y rho + rho Y^dag + dt sum_j c_j rho c_j^dag, upper triangle, with b = rho Y^dag.
+    y.mul_adjoint_right_into(rho, 1.0, true, false, &mut k.b);
     let n = rho.nrows();
     for j in 0..n {
         for i in 0..=j {
-            let v = if i == j {
-                C::new(k.out[(i, i)].re, 0.0)
-            } else {
-                (k.out[(i, j)] + k.out[(j, i)].conj()) * 0.5
-            };
-            rho[(i, j)] = v;
-            rho[(j, i)] = v.conj();
+            k.out[(i, j)] = k.b[(i, j)] + k.b[(j, i)].conj();
         }
     }
+    for c in &k.jumps {
+        sandwich_upper(c, rho, dt, false, &mut k.a, &mut k.b, &mut k.out);
+    }
+    mirror_upper(&k.out, 1.0, rho);
 }
 
-/// Writes the Hermitian part of `src` divided by its real trace into `dst`.
-fn hermitian_normalised_into(src: &DMatrix<C>, dst: &mut DMatrix<C>) {
+/// Writes the Hermitian matrix whose upper triangle is `s * src`'s (diagonal made real) into `dst`.
+fn mirror_upper(src: &DMatrix<C>, s: f64, dst: &mut DMatrix<C>) {
     let n = src.nrows();
-    let inv = 1.0 / (0..n).map(|i| src[(i, i)].re).sum::<f64>();
     for j in 0..n {
-        for i in 0..=j {
-            let v = if i == j {
-                C::new(src[(i, i)].re * inv, 0.0)
-            } else {
-                (src[(i, j)] + src[(j, i)].conj()) * (0.5 * inv)
-            };
+        for i in 0..j {
+            let v = src[(i, j)] * s;
             dst[(i, j)] = v;
             dst[(j, i)] = v.conj();
         }
+        dst[(j, j)] = C::new(src[(j, j)].re * s, 0.0);
     }
 }
 
@@ -442,7 +440,13 @@ mod tests {
     /// The fixed-size qubit kernel and the general sparse kernel integrate the same equations.
     #[test]
     fn qubit_kernel_matches_sparse_kernel() {
-        let q = Qubit::new(QubitParams { eps: 0.3, eta: 0.6, phi: 0.4, ..Default::default() }).unwrap();
+        let q = Qubit::new(QubitParams {
+            eps: 0.3,
+            eta: 0.6,
+            phi: 0.4,
+            ..Default::default()
+        })
+        .unwrap();
         for scheme in [Scheme::Rouchon, Scheme::Euler] {
             let mut fast = Stepper::new(&q, scheme, 0.02).unwrap();
             assert!(matches!(fast.kernel, Kernel::Qubit(_)));

@@ -18,7 +18,14 @@ use physics::{Model, Scheme, State, Stepper, WienerNoise};
 const FINE_LEVEL: u32 = 13;
 const PATHS: usize = 64;
 
-fn final_state(model: &dyn Model, scheme: Scheme, init: &State, lambda: f64, fine_dw: &[f64], level: u32) -> State {
+fn final_state(
+    model: &dyn Model,
+    scheme: Scheme,
+    init: &State,
+    lambda: f64,
+    fine_dw: &[f64],
+    level: u32,
+) -> State {
     let factor = 1usize << (FINE_LEVEL - level);
     let dt = 1.0 / (1u64 << level) as f64;
     let mut stepper = Stepper::new(model, scheme, dt).unwrap();
@@ -32,19 +39,32 @@ fn final_state(model: &dyn Model, scheme: Scheme, init: &State, lambda: f64, fin
 }
 
 /// Least-squares slope of log(err) against log(dt) over the coarse levels.
-fn strong_order(model: &dyn Model, scheme: Scheme, init: &State, lambda: f64, levels: &[u32]) -> f64 {
+fn strong_order(
+    model: &dyn Model,
+    scheme: Scheme,
+    init: &State,
+    lambda: f64,
+    levels: &[u32],
+) -> f64 {
     let fine_dt = 1.0 / (1u64 << FINE_LEVEL) as f64;
     let mut err = vec![0.0; levels.len()];
     for p in 0..PATHS {
         let mut noise = WienerNoise::new(99, p as u64, fine_dt);
         let mut fine = vec![0.0; 1 << FINE_LEVEL];
         noise.fill(&mut fine);
-        let reference = final_state(model, Scheme::Rouchon, init, lambda, &fine, FINE_LEVEL).to_density();
+        let reference =
+            final_state(model, Scheme::Rouchon, init, lambda, &fine, FINE_LEVEL).to_density();
         for (e, &level) in err.iter_mut().zip(levels) {
-            *e += dist(&final_state(model, scheme, init, lambda, &fine, level).to_density(), &reference) / PATHS as f64;
+            *e += dist(
+                &final_state(model, scheme, init, lambda, &fine, level).to_density(),
+                &reference,
+            ) / PATHS as f64;
         }
     }
-    let xs: Vec<f64> = levels.iter().map(|&l| -(l as f64) * std::f64::consts::LN_2).collect();
+    let xs: Vec<f64> = levels
+        .iter()
+        .map(|&l| -(l as f64) * std::f64::consts::LN_2)
+        .collect();
     let ys: Vec<f64> = err.iter().map(|e| e.ln()).collect();
     let n = xs.len() as f64;
     let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
@@ -56,22 +76,42 @@ fn strong_order(model: &dyn Model, scheme: Scheme, init: &State, lambda: f64, le
 
 #[test]
 fn qubit_strong_orders() {
-    let q = Qubit::new(QubitParams { eps: 0.5, kappa: 1.0, eta: 0.7, phi: 0.0 }).unwrap();
+    let q = Qubit::new(QubitParams {
+        eps: 0.5,
+        kappa: 1.0,
+        eta: 0.7,
+        phi: 0.0,
+    })
+    .unwrap();
     let init = State::from_bloch([0.0, 0.6, -0.8]).unwrap();
     let euler = strong_order(&q, Scheme::Euler, &init, 1.0, &[5, 6, 7, 8, 9]);
     let rouchon = strong_order(&q, Scheme::Rouchon, &init, 1.0, &[5, 6, 7, 8, 9]);
     eprintln!("qubit strong orders: euler {euler:.3}, rouchon {rouchon:.3}");
     assert!((0.4..=0.75).contains(&euler), "Euler strong order {euler}");
-    assert!((0.85..=1.2).contains(&rouchon), "Rouchon strong order {rouchon}");
+    assert!(
+        (0.85..=1.2).contains(&rouchon),
+        "Rouchon strong order {rouchon}"
+    );
 }
 
 #[test]
 fn cavity_strong_orders() {
-    let m = QubitCavity::new(QubitCavityParams { kappa: 1.0, eta: 0.7, d: 4, ..Default::default() }).unwrap();
-    let init = State::from_bloch([0.6, 0.0, 0.8]).unwrap().tensor(&State::basis(4, 0).unwrap());
+    let m = QubitCavity::new(QubitCavityParams {
+        kappa: 1.0,
+        eta: 0.7,
+        d: 4,
+        ..Default::default()
+    })
+    .unwrap();
+    let init = State::from_bloch([0.6, 0.0, 0.8])
+        .unwrap()
+        .tensor(&State::basis(4, 0).unwrap());
     let euler = strong_order(&m, Scheme::Euler, &init, 0.5, &[5, 6, 7, 8, 9]);
     let rouchon = strong_order(&m, Scheme::Rouchon, &init, 0.5, &[5, 6, 7, 8, 9]);
     eprintln!("cavity strong orders: euler {euler:.3}, rouchon {rouchon:.3}");
     assert!((0.4..=0.75).contains(&euler), "Euler strong order {euler}");
-    assert!((0.85..=1.2).contains(&rouchon), "Rouchon strong order {rouchon}");
+    assert!(
+        (0.85..=1.2).contains(&rouchon),
+        "Rouchon strong order {rouchon}"
+    );
 }

@@ -9,7 +9,15 @@ use physics::{Filter, Lindblad, Model, Scheme, State, Stepper, WienerNoise};
 
 /// Runs truth and filter side by side; returns the final distances (filter, unconditioned
 /// Lindblad mean) to the true state.
-fn track(model: &dyn Model, scheme: Scheme, truth0: &State, filter0: &State, dt: f64, steps: usize, seed: u64) -> (f64, f64) {
+fn track(
+    model: &dyn Model,
+    scheme: Scheme,
+    truth0: &State,
+    filter0: &State,
+    dt: f64,
+    steps: usize,
+    seed: u64,
+) -> (f64, f64) {
     let mut sim = Stepper::new(model, scheme, dt).unwrap();
     let mut filter = Filter::new(model, scheme, dt, filter0.clone()).unwrap();
     let mut truth = truth0.clone();
@@ -34,10 +42,15 @@ fn filter_with_correct_model_equals_truth() {
     let init = State::from_bloch([0.3, 0.4, 0.5]).unwrap();
     for scheme in [Scheme::Rouchon, Scheme::Euler] {
         let (d, _) = track(&q, scheme, &init, &init, 0.01, 500, 3);
-        assert!(d < 1e-12, "qubit {scheme:?}: filter differs from truth by {d}");
+        assert!(
+            d < 1e-12,
+            "qubit {scheme:?}: filter differs from truth by {d}"
+        );
     }
     let m = QubitCavity::new(QubitCavityParams::default()).unwrap();
-    let init = State::from_bloch([0.6, 0.0, 0.8]).unwrap().tensor(&State::basis(6, 0).unwrap());
+    let init = State::from_bloch([0.6, 0.0, 0.8])
+        .unwrap()
+        .tensor(&State::basis(6, 0).unwrap());
     let (d, _) = track(&m, Scheme::Rouchon, &init, &init, 0.01, 300, 4);
     assert!(d < 1e-12, "cavity: filter differs from truth by {d}");
 }
@@ -47,7 +60,12 @@ fn filter_from_a_wrong_initial_state_converges_and_beats_the_unconditioned_mean(
     // Truth starts pure, the filter maximally mixed. After t = 12 / kappa the filter's mean
     // distance to the truth over 40 records is below 1e-2, and far below that of the
     // unconditioned (Lindblad) state, which knows the initial state but not the record.
-    let q = Qubit::new(QubitParams { eta: 0.7, kappa: 1.0, ..Default::default() }).unwrap();
+    let q = Qubit::new(QubitParams {
+        eta: 0.7,
+        kappa: 1.0,
+        ..Default::default()
+    })
+    .unwrap();
     let truth0 = State::from_bloch([0.0, 0.6, -0.8]).unwrap();
     let wrong = State::maximally_mixed(2);
     let (mut filt, mut unc) = (0.0, 0.0);
@@ -58,7 +76,10 @@ fn filter_from_a_wrong_initial_state_converges_and_beats_the_unconditioned_mean(
     }
     eprintln!("mean distance to truth: filter {filt:.2e}, unconditioned {unc:.2e}");
     assert!(filt < 1e-2, "filter did not converge: {filt}");
-    assert!(filt < 0.1 * unc, "filter {filt} is no better than the unconditioned mean {unc}");
+    assert!(
+        filt < 0.1 * unc,
+        "filter {filt} is no better than the unconditioned mean {unc}"
+    );
 }
 
 #[test]

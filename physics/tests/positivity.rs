@@ -5,7 +5,14 @@ use physics::models::{Qubit, QubitCavity, QubitCavityParams, QubitParams};
 use physics::{Model, Scheme, State, Stepper, WienerNoise};
 
 /// Smallest eigenvalue seen over `traj` trajectories of `steps` steps, and the largest trace error.
-fn extremes(model: &dyn Model, scheme: Scheme, init: &State, dt: f64, steps: usize, traj: usize) -> (f64, f64) {
+fn extremes(
+    model: &dyn Model,
+    scheme: Scheme,
+    init: &State,
+    dt: f64,
+    steps: usize,
+    traj: usize,
+) -> (f64, f64) {
     let mut stepper = Stepper::new(model, scheme, dt).unwrap();
     let (mut min_eig, mut trace_err) = (f64::INFINITY, 0.0f64);
     let mut dw = [0.0];
@@ -26,22 +33,47 @@ fn extremes(model: &dyn Model, scheme: Scheme, init: &State, dt: f64, steps: usi
 #[test]
 fn rouchon_stays_positive_where_euler_does_not() {
     let dt = 0.2;
-    let q = Qubit::new(QubitParams { kappa: 1.0, eta: 1.0, ..Default::default() }).unwrap();
+    let q = Qubit::new(QubitParams {
+        kappa: 1.0,
+        eta: 1.0,
+        ..Default::default()
+    })
+    .unwrap();
     let init = State::from_bloch([0.0, 0.0, -1.0]).unwrap();
     let (euler_min, _) = extremes(&q, Scheme::Euler, &init, dt, 50, 20);
     let (rouchon_min, rouchon_tr) = extremes(&q, Scheme::Rouchon, &init, dt, 50, 20);
     eprintln!("qubit dt = {dt}: min eigenvalue euler {euler_min:.3e}, rouchon {rouchon_min:.3e}");
-    assert!(euler_min < -0.05, "Euler unexpectedly stayed positive ({euler_min})");
-    assert!(rouchon_min > -1e-12, "Rouchon lost positivity ({rouchon_min})");
+    assert!(
+        euler_min < -0.05,
+        "Euler unexpectedly stayed positive ({euler_min})"
+    );
+    assert!(
+        rouchon_min > -1e-12,
+        "Rouchon lost positivity ({rouchon_min})"
+    );
     // Rouchon normalises every step (Euler's trace is checked where it stays bounded, in the
     // Lindblad tests: once it has lost positivity its entries grow without bound).
     assert!(rouchon_tr < 1e-12);
 
-    let m = QubitCavity::new(QubitCavityParams { kappa: 2.0, eta: 0.7, d: 4, ..Default::default() }).unwrap();
-    let init = State::from_bloch([0.0, 0.0, -1.0]).unwrap().tensor(&State::basis(4, 1).unwrap());
+    let m = QubitCavity::new(QubitCavityParams {
+        kappa: 2.0,
+        eta: 0.7,
+        d: 4,
+        ..Default::default()
+    })
+    .unwrap();
+    let init = State::from_bloch([0.0, 0.0, -1.0])
+        .unwrap()
+        .tensor(&State::basis(4, 1).unwrap());
     let (euler_min, _) = extremes(&m, Scheme::Euler, &init, dt, 50, 20);
     let (rouchon_min, rouchon_tr) = extremes(&m, Scheme::Rouchon, &init, dt, 50, 20);
     eprintln!("cavity dt = {dt}: min eigenvalue euler {euler_min:.3e}, rouchon {rouchon_min:.3e}");
-    assert!(euler_min < -0.05, "Euler unexpectedly stayed positive ({euler_min})");
-    assert!(rouchon_min > -1e-12 && rouchon_tr < 1e-12, "Rouchon lost positivity ({rouchon_min})");
+    assert!(
+        euler_min < -0.05,
+        "Euler unexpectedly stayed positive ({euler_min})"
+    );
+    assert!(
+        rouchon_min > -1e-12 && rouchon_tr < 1e-12,
+        "Rouchon lost positivity ({rouchon_min})"
+    );
 }

@@ -2,7 +2,9 @@
 //! record give the same state, `rho = |psi><psi|`, for every model (to 1e-10 over the whole
 //! trajectory). For the qubit this also checks the fixed-size kernel against the sparse one.
 
-use physics::models::{IsingChain, IsingParams, MeasurementNorm, Qubit, QubitCavity, QubitCavityParams, QubitParams};
+use physics::models::{
+    IsingChain, IsingParams, MeasurementNorm, Qubit, QubitCavity, QubitCavityParams, QubitParams,
+};
 use physics::{Model, Scheme, State, Stepper, WienerNoise, spectrum};
 
 fn compare(model: &dyn Model, psi0: State, dt: f64, steps: usize) {
@@ -21,25 +23,67 @@ fn compare(model: &dyn Model, psi0: State, dt: f64, steps: usize) {
         worst = worst.max((rho.to_density() - psi.to_density()).norm());
     }
     eprintln!("{}: largest |rho - |psi><psi|| = {worst:.2e}", model.name());
-    assert!(worst < 1e-10, "{}: SSE and density matrix differ by {worst}", model.name());
+    assert!(
+        worst < 1e-10,
+        "{}: SSE and density matrix differ by {worst}",
+        model.name()
+    );
 }
 
 #[test]
 fn sse_matches_density_matrix_at_unit_efficiency() {
-    let q = Qubit::new(QubitParams { eta: 1.0, eps: 0.4, ..Default::default() }).unwrap();
-    compare(&q, State::pure_from_bloch([0.6, 0.0, 0.8]).unwrap(), 0.01, 1000);
-    let m = QubitCavity::new(QubitCavityParams { eta: 1.0, kappa: 0.5, d: 5, ..Default::default() }).unwrap();
-    compare(&m, State::pure_from_bloch([0.0, 1.0, 0.0]).unwrap().tensor(&State::basis(5, 0).unwrap()), 0.01, 1000);
-    let chain = IsingChain::new(IsingParams { n: 4, norm: MeasurementNorm::Mean, ..Default::default() }).unwrap();
-    let g = spectrum::ground_state(&chain, chain.params().lambda_0).unwrap().ground_state;
+    let q = Qubit::new(QubitParams {
+        eta: 1.0,
+        eps: 0.4,
+        ..Default::default()
+    })
+    .unwrap();
+    compare(
+        &q,
+        State::pure_from_bloch([0.6, 0.0, 0.8]).unwrap(),
+        0.01,
+        1000,
+    );
+    let m = QubitCavity::new(QubitCavityParams {
+        eta: 1.0,
+        kappa: 0.5,
+        d: 5,
+        ..Default::default()
+    })
+    .unwrap();
+    compare(
+        &m,
+        State::pure_from_bloch([0.0, 1.0, 0.0])
+            .unwrap()
+            .tensor(&State::basis(5, 0).unwrap()),
+        0.01,
+        1000,
+    );
+    let chain = IsingChain::new(IsingParams {
+        n: 4,
+        norm: MeasurementNorm::Mean,
+        ..Default::default()
+    })
+    .unwrap();
+    let g = spectrum::ground_state(&chain, chain.params().lambda_0)
+        .unwrap()
+        .ground_state;
     compare(&chain, State::Pure(g), 1e-4, 1500);
 }
 
 #[test]
 fn sse_refuses_inefficient_detection_and_density_matrices() {
-    let q = Qubit::new(QubitParams { eta: 0.7, ..Default::default() }).unwrap();
+    let q = Qubit::new(QubitParams {
+        eta: 0.7,
+        ..Default::default()
+    })
+    .unwrap();
     assert!(Stepper::new(&q, Scheme::Sse, 0.01).is_err());
-    let q1 = Qubit::new(QubitParams { eta: 1.0, ..Default::default() }).unwrap();
+    let q1 = Qubit::new(QubitParams {
+        eta: 1.0,
+        ..Default::default()
+    })
+    .unwrap();
     let mut sse = Stepper::new(&q1, Scheme::Sse, 0.01).unwrap();
     let mut rho = State::maximally_mixed(2);
     assert!(sse.step(&mut rho, 0.0, &[0.0]).is_err());

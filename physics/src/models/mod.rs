@@ -71,6 +71,15 @@ pub enum ModelSpec {
 }
 
 impl ModelSpec {
+    /// The model's short name (`qubit`, `qubit-cavity`, `ising`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            ModelSpec::Qubit(_) => "qubit",
+            ModelSpec::QubitCavity(_) => "qubit-cavity",
+            ModelSpec::Ising(_) => "ising",
+        }
+    }
+
     /// Validates the parameters and builds the model's operators.
     pub fn build(&self) -> Result<Box<dyn Model>> {
         Ok(match self {

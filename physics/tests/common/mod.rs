@@ -6,7 +6,7 @@ use num_complex::Complex64;
 use physics::{Lindblad, Model, Scheme, State, Stepper, WienerNoise};
 
 /// Frobenius distance between two dense matrices.
-pub fn dist(a: &DMatrix<Complex64>, b: &DMatrix<Complex64>) -> f64 {
+pub(crate) fn dist(a: &DMatrix<Complex64>, b: &DMatrix<Complex64>) -> f64 {
     (a - b).norm()
 }
 
@@ -16,7 +16,7 @@ pub fn dist(a: &DMatrix<Complex64>, b: &DMatrix<Complex64>) -> f64 {
 /// Also checks unit trace and hermiticity of every trajectory at every checkpoint.
 /// Returns the largest deviation as a fraction of its bound (1 = at the bound).
 #[allow(clippy::too_many_arguments)]
-pub fn assert_ensemble_matches_lindblad(
+pub(crate) fn assert_ensemble_matches_lindblad(
     model: &dyn Model,
     scheme: Scheme,
     init: &State,

@@ -1,0 +1,196 @@
+//! `qloop ensemble`: an in-process ensemble of one model under open-loop (constant) control,
+//! with per-step means and standard errors of the qubit observables, fidelity and energy.
+
+use crate::args::{ModelArgs, ModelKind};
+use crate::config::merge_with_file;
+use crate::progress::progress_bar;
+use crate::states::{initial_state, target};
+use anyhow::{Result, bail};
+use clap::Args;
+use physics::ensemble::{Probe, open_loop_trajectory, run_parallel};
+use physics::{ModelSpec, Scheme, Stepper, WienerNoise};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use std::path::PathBuf;
+
+/// Options of `qloop ensemble`.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct EnsembleArgs {
+    /// TOML file with any of these options (keys as the flags, with '_' for '-'); flags win.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Model and parameters.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub model: ModelArgs,
+    /// Constant control lambda held over the whole run [default: 0].
+    #[arg(long, allow_negative_numbers = true)]
+    pub lambda: Option<f64>,
+    /// Time step [default: 0.03; ising T/2000].
+    #[arg(long, allow_negative_numbers = true)]
+    pub dt: Option<f64>,
+    /// Number of steps [default: 100; ising 2000, i.e. the paper's g T = 5.56].
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Number of trajectories [default: 1000].
+    #[arg(long)]
+    pub traj: Option<usize>,
+    /// Seed of the noise (trajectory k uses ChaCha8 stream k) [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Integrator: euler, rouchon or sse (pure states, eta = 1) [default: rouchon; ising sse at eta = 1].
+    #[arg(long)]
+    pub scheme: Option<Scheme>,
+    /// Initial state: qubit Bloch vector x,y,z (cavity in vacuum; every spin of a chain) or
+    /// ground [default: the paper's sqrt(7/12)|0> + sqrt(5/12)|1>; ising ground of H(lambda_0)].
+    #[arg(long, allow_hyphen_values = true)]
+    pub init: Option<String>,
+    /// Fidelity target: unit Bloch vector x,y,z or ground (ising: of H(lambda_T)) [default: 0,1,0; ising ground].
+    #[arg(long, allow_hyphen_values = true)]
+    pub target: Option<String>,
+    /// Worker threads, 0 for all cores [default: 0]. Results do not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print one JSON object on stdout instead of a table.
+    #[arg(long)]
+    #[serde(default)]
+    pub json: bool,
+}
+
+/// Per-step ensemble statistics.
+#[derive(Clone, Debug)]
+pub struct EnsembleReport {
+    /// Times `t_k = k dt`, `k = 0..=steps`.
+    pub t: Vec<f64>,
+    /// Observable names, in column order.
+    pub names: Vec<&'static str>,
+    /// Means, `mean[k][j]` for time `k` and observable `j`.
+    pub mean: Vec<Vec<f64>>,
+    /// Standard errors of the means, same layout.
+    pub sem: Vec<Vec<f64>>,
+    /// Number of trajectories.
+    pub traj: usize,
+    /// The resolved model.
+    pub spec: ModelSpec,
+    /// The scheme used.
+    pub scheme: Scheme,
+}
+
+impl EnsembleReport {
+    /// The JSON report: `{"t":[..], "observables":{"sx":{"mean":[..],"sem":[..]}, ..}, ..}`.
+    pub fn to_json(&self) -> Value {
+        let mut obs = serde_json::Map::new();
+        for (j, name) in self.names.iter().enumerate() {
+            obs.insert(
+                (*name).to_string(),
+                json!({
+                    "mean": self.mean.iter().map(|r| r[j]).collect::<Vec<_>>(),
+                    "sem": self.sem.iter().map(|r| r[j]).collect::<Vec<_>>(),
+                }),
+            );
+        }
+        json!({
+            "t": self.t,
+            "observables": obs,
+            "traj": self.traj,
+            "scheme": self.scheme.name(),
+            "spec": self.spec,
+        })
+    }
+}
+
+/// Runs the ensemble described by `args` (already merged with its config file).
+pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleReport> {
+    let n = args.model.single_n()?;
+    let spec = args.model.spec(n)?;
+    let model = spec.build()?;
+    let is_ising = args.model.kind() == ModelKind::Ising;
+    let lambda = args.lambda.unwrap_or(0.0);
+    let (steps, dt) = match (&spec, args.steps, args.dt) {
+        (ModelSpec::Ising(p), steps, dt) => {
+            let steps = steps.unwrap_or(2000);
+            (steps, dt.unwrap_or(p.duration / steps as f64))
+        }
+        (_, steps, dt) => (steps.unwrap_or(100), dt.unwrap_or(0.03)),
+    };
+    let default_scheme = if is_ising && model.channels().iter().all(|c| c.eta == 1.0) {
+        Scheme::Sse
+    } else {
+        Scheme::Rouchon
+    };
+    let scheme = args.scheme.unwrap_or(default_scheme);
+    let traj = args.traj.unwrap_or(1000);
+    if traj == 0 || steps == 0 {
+        bail!("--traj and --steps must be positive");
+    }
+    let seed = args.seed.unwrap_or(0);
+    let stepper = Stepper::new(model.as_ref(), scheme, dt)?;
+    let init = initial_state(&spec, model.as_ref(), args.init.as_deref(), lambda, scheme)?;
+    let probe = Probe::new(
+        model.as_ref(),
+        Some(target(&spec, model.as_ref(), args.target.as_deref())?),
+        lambda,
+    )?;
+    let k = probe.names().len();
+    let bar = progress_bar(traj as u64, "trajectories", show_progress);
+    let acc = run_parallel(
+        traj,
+        (steps + 1) * k,
+        args.threads.unwrap_or(0),
+        || stepper.clone(),
+        |stepper, idx, row| {
+            let mut noise = WienerNoise::new(seed, idx as u64, dt);
+            open_loop_trajectory(stepper, &init, lambda, steps, &mut noise, &probe, row)
+        },
+        &|done| bar.inc(done as u64),
+    )?;
+    bar.finish_and_clear();
+    let (mean, sem) = (acc.mean(), acc.sem());
+    Ok(EnsembleReport {
+        t: (0..=steps).map(|s| s as f64 * dt).collect(),
+        names: probe.names().to_vec(),
+        mean: mean.chunks(k).map(<[f64]>::to_vec).collect(),
+        sem: sem.chunks(k).map(<[f64]>::to_vec).collect(),
+        traj,
+        spec,
+        scheme,
+    })
+}
+
+/// Entry point of `qloop ensemble`.
+pub fn run(args: EnsembleArgs) -> Result<()> {
+    let args = merge_with_file(&args, args.config.as_deref())?;
+    let report = compute(&args, !args.json)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report.to_json())?);
+        return Ok(());
+    }
+    println!(
+        "{} ensemble: {} trajectories, {} steps of dt = {}, scheme {}",
+        report.spec.name(),
+        report.traj,
+        report.t.len() - 1,
+        report.t.get(1).copied().unwrap_or(0.0),
+        report.scheme.name()
+    );
+    print!("{:>9}", "t");
+    for name in &report.names {
+        print!("  {name:>20}");
+    }
+    println!();
+    let rows = report.t.len();
+    let shown: Vec<usize> = (0..=10)
+        .map(|i| i * (rows - 1) / 10)
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    for k in shown {
+        print!("{:>9.4}", report.t[k]);
+        for j in 0..report.names.len() {
+            print!("  {:>11.5} ± {:<7.5}", report.mean[k][j], report.sem[k][j]);
+        }
+        println!();
+    }
+    Ok(())
+}

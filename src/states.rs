@@ -1,0 +1,89 @@
+//! Initial states and targets named on the command line (`x,y,z` Bloch vectors or `ground`).
+
+use crate::args::parse_bloch;
+use anyhow::{Result, bail};
+use physics::ensemble::Target;
+use physics::{Model, ModelSpec, Scheme, State, spectrum};
+
+/// The paper's example initial state `sqrt(7/12)|0> + sqrt(5/12)|1>` as a Bloch vector.
+pub fn paper_initial_bloch() -> [f64; 3] {
+    [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0]
+}
+
+/// The product state of `n` copies of a qubit state.
+fn product(one: &State, n: usize) -> State {
+    (1..n).fold(one.clone(), |acc, _| acc.tensor(one))
+}
+
+/// The initial state named by `init` for `model`, in the representation `scheme` integrates:
+/// `ground` is the ground state of `H(lambda_0)` (the Ising chain's `lambda_0`, else `lambda`);
+/// `x,y,z` is a qubit Bloch vector (with the cavity in vacuum; on every spin of a chain).
+/// Defaults: the paper's example state for the qubit models, `ground` for the chain.
+pub fn initial_state(
+    spec: &ModelSpec,
+    model: &dyn Model,
+    init: Option<&str>,
+    lambda: f64,
+    scheme: Scheme,
+) -> Result<State> {
+    let init = init.unwrap_or(match spec {
+        ModelSpec::Ising(_) => "ground",
+        _ => "",
+    });
+    let state = if init == "ground" {
+        let l0 = match spec {
+            ModelSpec::Ising(p) => p.lambda_0,
+            _ => lambda,
+        };
+        State::Pure(spectrum::ground_state(model, l0)?.ground_state)
+    } else {
+        let r = if init.is_empty() {
+            paper_initial_bloch()
+        } else {
+            parse_bloch(init)?
+        };
+        let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+        let qubit = if (len - 1.0).abs() < 1e-9 {
+            State::pure_from_bloch(r)?
+        } else {
+            State::from_bloch(r)?
+        };
+        match spec {
+            ModelSpec::Qubit(_) => qubit,
+            ModelSpec::QubitCavity(p) => qubit.tensor(&State::basis(p.d, 0)?),
+            ModelSpec::Ising(p) => product(&qubit, p.n),
+        }
+    };
+    Ok(match (scheme, state) {
+        (Scheme::Sse, s @ State::Pure(_)) => s,
+        (Scheme::Sse, State::Density(_)) => {
+            bail!("the sse scheme needs a pure initial state (a unit Bloch vector or ground)")
+        }
+        (_, s) => s.into_density(),
+    })
+}
+
+/// The fidelity target named by `target`: a unit Bloch vector `x,y,z` of the (reduced) qubit,
+/// or `ground`, the ground state of `H(lambda_T)` (Ising chain). Defaults: `0,1,0` (the
+/// paper's `(|0> + i|1>)/sqrt2`) for the qubit models, `ground` for the chain.
+pub fn target(spec: &ModelSpec, model: &dyn Model, target: Option<&str>) -> Result<Target> {
+    match (spec, target) {
+        (ModelSpec::Ising(p), None | Some("ground")) => Ok(Target::Pure(
+            spectrum::ground_state(model, p.lambda_t)?.ground_state,
+        )),
+        (ModelSpec::Ising(p), Some(s)) => {
+            let State::Pure(one) = State::pure_from_bloch(parse_bloch(s)?)? else {
+                unreachable!()
+            };
+            let State::Pure(v) = product(&State::Pure(one), p.n) else {
+                unreachable!()
+            };
+            Ok(Target::Pure(v))
+        }
+        (_, None) => Ok(Target::Bloch([0.0, 1.0, 0.0])),
+        (_, Some("ground")) => {
+            bail!("target ground is for the ising chain; give a qubit Bloch vector x,y,z")
+        }
+        (_, Some(s)) => Ok(Target::Bloch(parse_bloch(s)?)),
+    }
+}
