@@ -14,6 +14,7 @@
 //! `sigma_- = |0><1|`; Bloch vector `(<sx>, <sy>, <sz>)`; Ito form with `Var dW = dt`.
 
 pub mod ensemble;
+pub mod episode;
 mod error;
 mod filter;
 mod lindblad;
@@ -27,6 +28,7 @@ mod state;
 mod stepper;
 
 pub use error::{PhysicsError, Result};
+pub use episode::{EpisodeSpec, Simulator, StateData, TargetSpec, Truth};
 pub use filter::Filter;
 pub use lindblad::Lindblad;
 pub use models::{Model, ModelSpec};

@@ -27,7 +27,7 @@ pub struct Channel {
 }
 
 /// A continuously measured quantum system with a scalar control `lambda`.
-pub trait Model: Send + Sync {
+pub trait Model: Send + Sync + std::fmt::Debug {
     /// Short name (`qubit`, `qubit-cavity`, `ising`).
     fn name(&self) -> &'static str;
     /// Hilbert-space dimension.

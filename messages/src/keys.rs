@@ -1,0 +1,117 @@
+//! Zenoh key expressions of the protocol, all under a configurable prefix (default `qloop`).
+//!
+//! | key | publisher | payload |
+//! |---|---|---|
+//! | `<prefix>/run/<run>/spec` | sim (also a queryable) | `EpisodeSpec` |
+//! | `<prefix>/run/<run>/measurement` | sim or lab bridge | `Measurement` |
+//! | `<prefix>/run/<run>/control` | the active controller | `Control` |
+//! | `<prefix>/run/<run>/shadow/<controller>` | standby controllers | `Control` |
+//! | `<prefix>/run/<run>/active` | operator / CLI | `Active` |
+//! | `<prefix>/run/<run>/truth` | sim only | `Truth` |
+//! | `<prefix>/run/<run>/outcome` | sim | `Outcome` |
+//! | `<prefix>/run/<run>/stats` | sim | `LoopStats` |
+//! | `<prefix>/controller/<id>` | each controller | `ControllerStatus` |
+
+/// The default key prefix.
+pub const DEFAULT_PREFIX: &str = "qloop";
+
+/// Checks that a prefix, run id or controller id is one non-empty chunk of a key expression.
+pub fn valid_chunk(s: &str) -> bool {
+    !s.is_empty() && !s.contains(['/', '*', '$', '?', '#', ' '])
+}
+
+/// The keys of one run.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunKeys {
+    prefix: String,
+    run: String,
+}
+
+impl RunKeys {
+    /// Keys of `run` under `prefix`. Both must be single key chunks (no `/`, `*`, spaces).
+    pub fn new(prefix: &str, run: &str) -> crate::Result<Self> {
+        for (what, s) in [("prefix", prefix), ("run", run)] {
+            if !valid_chunk(s) {
+                return Err(crate::MessageError::Invalid { message: "key", reason: format!("{what} {s:?} must be a non-empty key chunk without '/', '*', '$', '?', '#' or spaces") });
+            }
+        }
+        Ok(Self { prefix: prefix.into(), run: run.into() })
+    }
+
+    /// The run id.
+    pub fn run(&self) -> &str {
+        &self.run
+    }
+
+    /// The prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    fn key(&self, leaf: &str) -> String {
+        format!("{}/run/{}/{}", self.prefix, self.run, leaf)
+    }
+
+    /// `<prefix>/run/<run>/spec`.
+    pub fn spec(&self) -> String {
+        self.key("spec")
+    }
+    /// `<prefix>/run/<run>/measurement`.
+    pub fn measurement(&self) -> String {
+        self.key("measurement")
+    }
+    /// `<prefix>/run/<run>/control`.
+    pub fn control(&self) -> String {
+        self.key("control")
+    }
+    /// `<prefix>/run/<run>/shadow/<controller>`.
+    pub fn shadow(&self, controller: &str) -> String {
+        self.key(&format!("shadow/{controller}"))
+    }
+    /// `<prefix>/run/<run>/shadow/*`: every standby controller.
+    pub fn shadow_all(&self) -> String {
+        self.key("shadow/*")
+    }
+    /// `<prefix>/run/<run>/active`.
+    pub fn active(&self) -> String {
+        self.key("active")
+    }
+    /// `<prefix>/run/<run>/truth`.
+    pub fn truth(&self) -> String {
+        self.key("truth")
+    }
+    /// `<prefix>/run/<run>/outcome`.
+    pub fn outcome(&self) -> String {
+        self.key("outcome")
+    }
+    /// `<prefix>/run/<run>/stats`.
+    pub fn stats(&self) -> String {
+        self.key("stats")
+    }
+    /// `<prefix>/run/<run>/**`: everything of the run (what a recorder subscribes to).
+    pub fn all(&self) -> String {
+        self.key("**")
+    }
+}
+
+/// `<prefix>/controller/<id>`.
+pub fn controller_status(prefix: &str, id: &str) -> String {
+    format!("{prefix}/controller/{id}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_follow_the_design_table() {
+        let k = RunKeys::new("qloop", "r1").unwrap();
+        assert_eq!(k.measurement(), "qloop/run/r1/measurement");
+        assert_eq!(k.shadow("gru"), "qloop/run/r1/shadow/gru");
+        assert_eq!(k.all(), "qloop/run/r1/**");
+        assert_eq!(controller_status("qloop", "c1"), "qloop/controller/c1");
+        assert!(RunKeys::new("qloop", "a/b").is_err());
+        assert!(RunKeys::new("", "a").is_err());
+        assert!(RunKeys::new("qloop", "x*").is_err());
+    }
+}

@@ -1,0 +1,328 @@
+//! One feedback episode as data ([`EpisodeSpec`]) and its simulator side ([`Simulator`]).
+//!
+//! Timing (DESIGN.md): measurement `k` carries the record `dr` integrated over interval `k`;
+//! the controller answers with control `k`, computed from `dr_0..dr_k`, which the simulator
+//! holds over interval `k + 1` (zero-order hold). Interval 0 uses `initial_control`.
+//! Episode `e` of seed `s` draws its noise from ChaCha8 stream `e` of seed `s`.
+
+use crate::ensemble::{Probe, Target};
+use crate::error::{PhysicsError, Result, check};
+use crate::models::{Model, ModelSpec};
+use crate::noise::WienerNoise;
+use crate::state::State;
+use crate::stepper::{Scheme, Stepper};
+use nalgebra::{DMatrix, DVector};
+use num_complex::Complex64;
+use serde::{Deserialize, Serialize};
+
+/// A state as plain numbers: a state vector (`pure`, `dim` amplitudes) or a density matrix
+/// (`dim * dim` entries, row-major), real and imaginary parts apart.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StateData {
+    /// Hilbert-space dimension.
+    pub dim: usize,
+    /// Whether this is a state vector.
+    pub pure: bool,
+    /// Real parts.
+    pub re: Vec<f64>,
+    /// Imaginary parts.
+    pub im: Vec<f64>,
+}
+
+impl StateData {
+    /// The numbers of a state.
+    pub fn from_state(s: &State) -> Self {
+        match s {
+            State::Pure(v) => Self { dim: v.len(), pure: true, re: v.iter().map(|z| z.re).collect(), im: v.iter().map(|z| z.im).collect() },
+            State::Density(m) => {
+                let n = m.nrows();
+                let row_major: Vec<Complex64> = (0..n).flat_map(|i| (0..n).map(move |j| (i, j))).map(|(i, j)| m[(i, j)]).collect();
+                Self { dim: n, pure: false, re: row_major.iter().map(|z| z.re).collect(), im: row_major.iter().map(|z| z.im).collect() }
+            }
+        }
+    }
+
+    /// The validated state.
+    pub fn to_state(&self) -> Result<State> {
+        let len = if self.pure { self.dim } else { self.dim * self.dim };
+        if self.dim == 0 || self.re.len() != len || self.im.len() != len {
+            return Err(PhysicsError::InvalidState(format!(
+                "state data of dimension {} needs {len} real and imaginary parts, got {} and {}",
+                self.dim,
+                self.re.len(),
+                self.im.len()
+            )));
+        }
+        let z: Vec<Complex64> = self.re.iter().zip(&self.im).map(|(&r, &i)| Complex64::new(r, i)).collect();
+        if self.pure { State::pure(z) } else { State::density(DMatrix::from_row_slice(self.dim, self.dim, &z)) }
+    }
+}
+
+/// What an episode's fidelity is measured against.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TargetSpec {
+    /// A pure state of the (reduced) qubit, by its unit Bloch vector.
+    Bloch([f64; 3]),
+    /// A pure state of the whole system.
+    Pure {
+        /// Real parts of the amplitudes.
+        re: Vec<f64>,
+        /// Imaginary parts.
+        im: Vec<f64>,
+    },
+}
+
+impl TargetSpec {
+    /// The probe target.
+    pub fn to_target(&self) -> Target {
+        match self {
+            TargetSpec::Bloch(n) => Target::Bloch(*n),
+            TargetSpec::Pure { re, im } => Target::Pure(DVector::from_iterator(re.len(), re.iter().zip(im).map(|(&r, &i)| Complex64::new(r, i)))),
+        }
+    }
+
+    /// The target as a state vector of a system of dimension `dim` (the qubit factor first,
+    /// any other factor in its ground/vacuum state |0>, for a Bloch target).
+    pub fn to_vector(&self, dim: usize) -> Result<DVector<Complex64>> {
+        match self {
+            TargetSpec::Bloch(n) => {
+                let State::Pure(q) = State::pure_from_bloch(*n)? else { unreachable!("pure_from_bloch is pure") };
+                let rest = dim / 2;
+                if rest * 2 != dim {
+                    return Err(PhysicsError::DimensionMismatch { expected: 2 * rest, got: dim });
+                }
+                let mut vac = DVector::zeros(rest);
+                vac[0] = Complex64::new(1.0, 0.0);
+                Ok(q.kronecker(&vac))
+            }
+            TargetSpec::Pure { re, im } => {
+                if re.len() != dim || im.len() != dim {
+                    return Err(PhysicsError::DimensionMismatch { expected: dim, got: re.len() });
+                }
+                let v = DVector::from_iterator(dim, re.iter().zip(im).map(|(&r, &i)| Complex64::new(r, i)));
+                let norm = v.norm();
+                if (norm - 1.0).abs() > 1e-6 {
+                    return Err(PhysicsError::InvalidState(format!("target amplitudes have norm {norm}, not 1")));
+                }
+                Ok(v)
+            }
+        }
+    }
+}
+
+/// Everything that defines one episode, in the simulator and in every controller.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSpec {
+    /// The model and its parameters.
+    pub model: ModelSpec,
+    /// Integrator of the true state (and the default for filters).
+    pub scheme: Scheme,
+    /// Time step.
+    pub dt: f64,
+    /// Number of measurement intervals.
+    pub steps: usize,
+    /// Seed of the noise.
+    pub seed: u64,
+    /// Episode index: the noise stream within the seed.
+    pub episode: u64,
+    /// The initial state (announced to controllers).
+    pub initial: StateData,
+    /// The fidelity target.
+    pub target: TargetSpec,
+    /// Smallest allowed control.
+    pub lambda_min: f64,
+    /// Largest allowed control.
+    pub lambda_max: f64,
+    /// Control held over interval 0.
+    pub initial_control: f64,
+}
+
+impl EpisodeSpec {
+    /// Checks the numbers that the model does not check itself.
+    pub fn validate(&self) -> Result<()> {
+        check("dt", self.dt, self.dt > 0.0, "time step must be finite and positive")?;
+        check("lambda_min", self.lambda_min, self.lambda_min <= self.lambda_max, "must not exceed lambda_max")?;
+        check("lambda_max", self.lambda_max, true, "must be finite")?;
+        check(
+            "initial_control",
+            self.initial_control,
+            self.initial_control >= self.lambda_min && self.initial_control <= self.lambda_max,
+            "must lie within [lambda_min, lambda_max]",
+        )?;
+        if self.steps == 0 {
+            return Err(PhysicsError::InvalidParameter { name: "steps", value: 0.0, reason: "an episode needs at least one step" });
+        }
+        Ok(())
+    }
+
+    /// Clips a control to the episode's bounds.
+    pub fn clip(&self, lambda: f64) -> f64 {
+        lambda.clamp(self.lambda_min, self.lambda_max)
+    }
+
+    /// Whether `lambda` is a finite control within bounds.
+    pub fn in_bounds(&self, lambda: f64) -> bool {
+        lambda.is_finite() && lambda >= self.lambda_min && lambda <= self.lambda_max
+    }
+}
+
+/// Per-step evaluation numbers of the true state (never shown to policies).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Truth {
+    /// Fidelity to the target.
+    pub fidelity: f64,
+    /// Energy (see [`Probe`]).
+    pub energy: f64,
+    /// `(<sx>, <sy>, <sz>)` of the (reduced) qubit or the per-spin means.
+    pub bloch: [f64; 3],
+    /// Purity `Tr rho^2`.
+    pub purity: f64,
+}
+
+/// The simulator side of an episode: the true state, its noise, and the held control.
+#[derive(Debug)]
+pub struct Simulator {
+    spec: EpisodeSpec,
+    model: Box<dyn Model>,
+    stepper: Stepper,
+    state: State,
+    noise: WienerNoise,
+    probe: Probe,
+    dw: Vec<f64>,
+    dr: Vec<f64>,
+    step: usize,
+}
+
+impl Simulator {
+    /// Validates `spec` and prepares step 0.
+    pub fn new(spec: EpisodeSpec) -> Result<Self> {
+        spec.validate()?;
+        let model = spec.model.build()?;
+        let stepper = Stepper::new(model.as_ref(), spec.scheme, spec.dt)?;
+        let initial = spec.initial.to_state()?;
+        if initial.dim() != model.dim() {
+            return Err(PhysicsError::DimensionMismatch { expected: model.dim(), got: initial.dim() });
+        }
+        let state = match spec.scheme {
+            Scheme::Sse => match initial {
+                s @ State::Pure(_) => s,
+                State::Density(_) => return Err(PhysicsError::StateKind { scheme: "sse", kind: "density" }),
+            },
+            _ => initial.into_density(),
+        };
+        let probe = Probe::new(model.as_ref(), Some(spec.target.to_target()), spec.initial_control)?;
+        let n = stepper.channels();
+        Ok(Self {
+            noise: WienerNoise::new(spec.seed, spec.episode, spec.dt),
+            spec,
+            model,
+            stepper,
+            state,
+            probe,
+            dw: vec![0.0; n],
+            dr: vec![0.0; n],
+            step: 0,
+        })
+    }
+
+    /// Integrates the next interval under the held control `lambda` and returns its record
+    /// increments `dr`, or `None` once all steps are done.
+    pub fn advance(&mut self, lambda: f64) -> Result<Option<&[f64]>> {
+        if self.step >= self.spec.steps {
+            return Ok(None);
+        }
+        self.noise.fill(&mut self.dw);
+        self.stepper.simulate(&mut self.state, lambda, &self.dw, &mut self.dr)?;
+        self.step += 1;
+        Ok(Some(&self.dr))
+    }
+
+    /// Number of intervals integrated so far.
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+
+    /// The evaluation numbers of the current true state.
+    pub fn truth(&self) -> Truth {
+        let mut row = vec![0.0; self.probe.names().len()];
+        self.probe.measure(&self.state, &mut row);
+        // Probe columns: sx, sy, sz, fidelity, energy.
+        Truth { bloch: [row[0], row[1], row[2]], fidelity: row[3], energy: row[4], purity: self.state.purity() }
+    }
+
+    /// The spec.
+    pub fn spec(&self) -> &EpisodeSpec {
+        &self.spec
+    }
+
+    /// The model.
+    pub fn model(&self) -> &dyn Model {
+        self.model.as_ref()
+    }
+
+    /// The true state (for tests and evaluation only).
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::QubitParams;
+
+    fn spec() -> EpisodeSpec {
+        EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams::default()),
+            scheme: Scheme::Rouchon,
+            dt: 0.03,
+            steps: 5,
+            seed: 1,
+            episode: 0,
+            initial: StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap()),
+            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+            lambda_min: -4.0,
+            lambda_max: 4.0,
+            initial_control: 0.0,
+        }
+    }
+
+    #[test]
+    fn state_data_round_trips_and_validates() {
+        let s = State::from_bloch([0.1, 0.2, 0.3]).unwrap();
+        assert_eq!(StateData::from_state(&s).to_state().unwrap(), s);
+        let p = State::pure_from_bloch([0.0, 1.0, 0.0]).unwrap();
+        assert_eq!(StateData::from_state(&p).to_state().unwrap(), p);
+        let bad = StateData { dim: 2, pure: true, re: vec![1.0, 1.0], im: vec![0.0, 0.0] };
+        assert!(bad.to_state().is_err());
+        let short = StateData { dim: 2, pure: false, re: vec![1.0], im: vec![0.0] };
+        assert!(short.to_state().is_err());
+    }
+
+    #[test]
+    fn simulator_runs_exactly_the_given_steps() {
+        let mut sim = Simulator::new(spec()).unwrap();
+        let mut n = 0;
+        while sim.advance(0.5).unwrap().is_some() {
+            n += 1;
+        }
+        assert_eq!(n, 5);
+        assert_eq!(sim.steps_done(), 5);
+        let t = sim.truth();
+        assert!((t.fidelity - 0.5 * (1.0 + t.bloch[1])).abs() < 1e-14);
+    }
+
+    #[test]
+    fn invalid_specs_are_rejected() {
+        let mut s = spec();
+        s.lambda_min = 5.0;
+        assert!(Simulator::new(s).is_err());
+        let mut s = spec();
+        s.initial_control = 9.0;
+        assert!(Simulator::new(s).is_err());
+        let mut s = spec();
+        s.steps = 0;
+        assert!(Simulator::new(s).is_err());
+    }
+}
