@@ -3,9 +3,12 @@
 
 use anyhow::{Result, bail};
 use clap::{Args, ValueEnum};
-use physics::ModelSpec;
+use messages::keys::RunKeys;
 use physics::models::{IsingParams, MeasurementNorm, QubitCavityParams, QubitParams};
+use physics::{EpisodeSpec, ModelSpec, Scheme, StateData, TargetSpec};
 use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use transport::{DEFAULT_ENDPOINT, Mode, ZenohOptions};
 
 /// Which physical system.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize, Default)]
@@ -173,6 +176,184 @@ impl ModelArgs {
                 })
             }
         })
+    }
+}
+
+/// Where a node goes when given no endpoint: the simulator listens on the default endpoint,
+/// everything else connects to it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DefaultEndpoint {
+    /// Listen on [`DEFAULT_ENDPOINT`].
+    Listen,
+    /// Connect to [`DEFAULT_ENDPOINT`].
+    Connect,
+}
+
+/// Zenoh session and key options shared by every networked command.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ZenohArgs {
+    /// Zenoh mode: peer, client or router [default: peer].
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable) [default for the simulator:
+    /// tcp/127.0.0.1:7447 when no endpoint or config is given].
+    #[arg(long)]
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to, e.g. tcp/192.0.2.10:7447 or a router (repeatable) [default for
+    /// controllers and recorders: tcp/127.0.0.1:7447 when no endpoint or config is given].
+    #[arg(long)]
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// Zenoh JSON5 config file (applied first; the flags above override it).
+    #[arg(long = "zenoh-config")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Enable multicast scouting (off by default).
+    #[arg(long)]
+    #[serde(default)]
+    pub multicast: bool,
+    /// Key prefix of every message [default: qloop].
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Run id: the key chunk that separates concurrent runs [default: r0].
+    #[arg(long)]
+    pub run: Option<String>,
+}
+
+impl ZenohArgs {
+    /// The session options, with the default endpoint when none is configured.
+    pub fn options(&self, default: DefaultEndpoint) -> ZenohOptions {
+        let mut o = ZenohOptions {
+            mode: self.mode,
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            config: self.zenoh_config.clone(),
+            multicast: self.multicast,
+        };
+        if o.listen.is_empty() && o.connect.is_empty() && o.config.is_none() {
+            match default {
+                DefaultEndpoint::Listen => o.listen.push(DEFAULT_ENDPOINT.into()),
+                DefaultEndpoint::Connect => o.connect.push(DEFAULT_ENDPOINT.into()),
+            }
+        }
+        o
+    }
+
+    /// The run's keys.
+    pub fn keys(&self) -> Result<RunKeys> {
+        Ok(RunKeys::new(
+            self.prefix
+                .as_deref()
+                .unwrap_or(messages::keys::DEFAULT_PREFIX),
+            self.run.as_deref().unwrap_or("r0"),
+        )?)
+    }
+}
+
+/// The episodes a simulator serves: model, timing, states and control bounds.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct EpisodeArgs {
+    /// Model and parameters.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub model: ModelArgs,
+    /// Number of episodes (episode k uses noise stream k of the seed).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Steps per episode [default: 100; ising 2000].
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Time step [default: 0.03; ising T/steps].
+    #[arg(long, allow_negative_numbers = true)]
+    pub dt: Option<f64>,
+    /// Seed of the noise [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Integrator of the true state [default: rouchon; ising sse at eta = 1].
+    #[arg(long)]
+    pub scheme: Option<Scheme>,
+    /// Initial state: Bloch x,y,z or ground [default: the paper's sqrt(7/12)|0> + sqrt(5/12)|1>; ising ground].
+    #[arg(long, allow_hyphen_values = true)]
+    pub init: Option<String>,
+    /// Fidelity target: unit Bloch x,y,z or ground [default: 0,1,0; ising ground of H(lambda_T)].
+    #[arg(long, allow_hyphen_values = true)]
+    pub target: Option<String>,
+    /// Control bound L: controls lie in [-L, L] [default: 4, the paper's code].
+    #[arg(long = "lambda-max", allow_negative_numbers = true)]
+    pub lambda_max: Option<f64>,
+    /// Control held over the first interval [default: 0].
+    #[arg(long = "initial-control", allow_negative_numbers = true)]
+    pub initial_control: Option<f64>,
+}
+
+/// Steps and time step of a model's runs: the given values, else 100 steps of 0.03 (the paper's
+/// code), or for the chain 2000 steps over its duration `T`.
+pub fn steps_and_dt(spec: &ModelSpec, steps: Option<usize>, dt: Option<f64>) -> (usize, f64) {
+    match spec {
+        ModelSpec::Ising(p) => {
+            let steps = steps.unwrap_or(2000);
+            (steps, dt.unwrap_or(p.duration / steps as f64))
+        }
+        _ => (steps.unwrap_or(100), dt.unwrap_or(0.03)),
+    }
+}
+
+/// The default scheme of a model: SSE for a chain at unit efficiency, else Rouchon.
+pub fn default_scheme(spec: &ModelSpec) -> Scheme {
+    match spec {
+        ModelSpec::Ising(p) if p.eta == 1.0 => Scheme::Sse,
+        _ => Scheme::Rouchon,
+    }
+}
+
+impl EpisodeArgs {
+    /// The episode specs, `default_episodes` of them unless `--episodes` says otherwise.
+    pub fn specs(&self, default_episodes: u64) -> Result<Vec<EpisodeSpec>> {
+        let model_spec = self.model.spec(self.model.single_n()?)?;
+        let model = model_spec.build()?;
+        let (steps, dt) = steps_and_dt(&model_spec, self.steps, self.dt);
+        let scheme = self.scheme.unwrap_or(default_scheme(&model_spec));
+        let l = self.lambda_max.unwrap_or(4.0);
+        if !(l.is_finite() && l >= 0.0) {
+            bail!("--lambda-max must be finite and non-negative, got {l}");
+        }
+        let initial_control = self.initial_control.unwrap_or(0.0);
+        let init = crate::states::initial_state(
+            &model_spec,
+            model.as_ref(),
+            self.init.as_deref(),
+            initial_control,
+            scheme,
+        )?;
+        let target =
+            match crate::states::target(&model_spec, model.as_ref(), self.target.as_deref())? {
+                physics::ensemble::Target::Bloch(n) => TargetSpec::Bloch(n),
+                physics::ensemble::Target::Pure(v) => TargetSpec::Pure {
+                    re: v.iter().map(|z| z.re).collect(),
+                    im: v.iter().map(|z| z.im).collect(),
+                },
+            };
+        let episodes = self.episodes.unwrap_or(default_episodes);
+        if episodes == 0 {
+            bail!("--episodes must be positive");
+        }
+        let specs: Vec<EpisodeSpec> = (0..episodes)
+            .map(|episode| EpisodeSpec {
+                model: model_spec.clone(),
+                scheme,
+                dt,
+                steps,
+                seed: self.seed.unwrap_or(0),
+                episode,
+                initial: StateData::from_state(&init),
+                target: target.clone(),
+                lambda_min: -l,
+                lambda_max: l,
+                initial_control,
+            })
+            .collect();
+        specs[0].validate()?;
+        Ok(specs)
     }
 }
 

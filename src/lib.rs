@@ -7,5 +7,8 @@ pub mod args;
 pub mod bench;
 pub mod commands;
 pub mod config;
+pub mod plot;
 pub mod progress;
+pub mod recording;
+pub mod replay;
 pub mod states;

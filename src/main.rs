@@ -1,7 +1,9 @@
 //! `qloop`: measurement-based feedback control of quantum systems.
 
 use clap::{Parser, Subcommand};
-use qloop::commands::{bench, ensemble, ground};
+use qloop::commands::{
+    bench, control, demo, ensemble, ground, inspect, record, replay, resim, sim,
+};
 use std::process::ExitCode;
 
 /// Measurement-based feedback control of continuously monitored quantum systems.
@@ -14,6 +16,20 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: simulator, controllers and recorder as Zenoh peers on loopback; a table, a recording and a plot under runs/.
+    Demo(Box<demo::DemoArgs>),
+    /// Simulator node: serves episodes over Zenoh (listens on tcp/127.0.0.1:7447 by default).
+    Sim(Box<sim::SimArgs>),
+    /// Controller node: runs a policy over Zenoh (connects to tcp/127.0.0.1:7447 by default).
+    Control(control::ControlArgs),
+    /// Zenoh -> MCAP recorder.
+    Record(record::RecordArgs),
+    /// Summary of a recording: channels, counts, episodes, outcomes.
+    Inspect(inspect::InspectArgs),
+    /// Re-feed a recording's measurements to a policy and compare its controls (exit 1 at the first divergence).
+    Replay(replay::ReplayArgs),
+    /// Re-simulate a recording from its spec, seed and controls and compare every measurement bit for bit.
+    Resim(resim::ResimArgs),
     /// In-process ensemble of one model under constant control: per-step means and s.e.
     Ensemble(ensemble::EnsembleArgs),
     /// Exact ground energies and gaps of a model's H(lambda).
@@ -23,14 +39,28 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    // Die quietly on a closed pipe (`qloop inspect F | head`) like other command-line tools.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport=warn".into()),
         )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo(a) => demo::run(*a),
+        Command::Sim(a) => sim::run(*a),
+        Command::Control(a) => control::run(a),
+        Command::Record(a) => record::run(a),
+        Command::Inspect(a) => inspect::run(a),
+        Command::Replay(a) => replay::run(a),
+        Command::Resim(a) => resim::run(a),
         Command::Ensemble(a) => ensemble::run(a),
         Command::Ground(a) => ground::run(a),
         Command::Bench(a) => bench::run(a),

@@ -23,9 +23,25 @@ pub enum PolicyError {
     /// `act` was called before `reset`.
     #[error("policy {0} was not reset for an episode")]
     NotReset(String),
-    /// A policy name or option could not be parsed.
+    /// A policy name or option could not be parsed, or an option value is out of range.
     #[error("invalid policy {0:?}: {1}")]
     InvalidName(String, String),
+    /// A policy returned a control that is not finite or lies outside the episode's bounds.
+    #[error(
+        "policy {policy} returned control {lambda} at step {step}, outside [{lambda_min}, {lambda_max}] or not finite"
+    )]
+    BadControl {
+        /// Policy name.
+        policy: String,
+        /// The step whose control it is.
+        step: u64,
+        /// The rejected value.
+        lambda: f64,
+        /// The episode's smallest allowed control.
+        lambda_min: f64,
+        /// The episode's largest allowed control.
+        lambda_max: f64,
+    },
 }
 
 /// Result alias of this crate.

@@ -6,14 +6,22 @@ use physics::models::{IsingParams, MeasurementNorm, QubitCavityParams, QubitPara
 use physics::{EpisodeSpec, ModelSpec, Scheme, StateData, TargetSpec};
 
 fn invalid(reason: impl Into<String>) -> MessageError {
-    MessageError::Invalid { message: "qloop.v1.EpisodeSpec", reason: reason.into() }
+    MessageError::Invalid {
+        message: "qloop.v1.EpisodeSpec",
+        reason: reason.into(),
+    }
 }
 
 /// The wire form of a model spec.
 pub fn model_to_wire(m: &ModelSpec) -> v1::ModelSpec {
     use v1::model_spec::Model;
     let model = match m {
-        ModelSpec::Qubit(p) => Model::Qubit(v1::QubitParams { eps: p.eps, kappa: p.kappa, eta: p.eta, phi: p.phi }),
+        ModelSpec::Qubit(p) => Model::Qubit(v1::QubitParams {
+            eps: p.eps,
+            kappa: p.kappa,
+            eta: p.eta,
+            phi: p.phi,
+        }),
         ModelSpec::QubitCavity(p) => Model::QubitCavity(v1::QubitCavityParams {
             eps: p.eps,
             kappa: p.kappa,
@@ -47,7 +55,12 @@ pub fn model_to_wire(m: &ModelSpec) -> v1::ModelSpec {
 pub fn model_from_wire(m: &v1::ModelSpec) -> Result<ModelSpec> {
     use v1::model_spec::Model;
     Ok(match m.model.as_ref().ok_or_else(|| invalid("no model"))? {
-        Model::Qubit(p) => ModelSpec::Qubit(QubitParams { eps: p.eps, kappa: p.kappa, eta: p.eta, phi: p.phi }),
+        Model::Qubit(p) => ModelSpec::Qubit(QubitParams {
+            eps: p.eps,
+            kappa: p.kappa,
+            eta: p.eta,
+            phi: p.phi,
+        }),
         Model::QubitCavity(p) => ModelSpec::QubitCavity(QubitCavityParams {
             eps: p.eps,
             kappa: p.kappa,
@@ -64,7 +77,9 @@ pub fn model_from_wire(m: &v1::ModelSpec) -> Result<ModelSpec> {
             kappa: p.kappa,
             eta: p.eta,
             phi: p.phi,
-            norm: match v1::MeasurementNorm::try_from(p.norm).map_err(|_| invalid(format!("unknown measurement norm {}", p.norm)))? {
+            norm: match v1::MeasurementNorm::try_from(p.norm)
+                .map_err(|_| invalid(format!("unknown measurement norm {}", p.norm)))?
+            {
                 v1::MeasurementNorm::Collective => MeasurementNorm::Collective,
                 v1::MeasurementNorm::PerSpin => MeasurementNorm::PerSpin,
                 v1::MeasurementNorm::Mean => MeasurementNorm::Mean,
@@ -77,11 +92,21 @@ pub fn model_from_wire(m: &v1::ModelSpec) -> Result<ModelSpec> {
 }
 
 fn state_to_wire(s: &StateData) -> v1::StateData {
-    v1::StateData { dim: s.dim as u32, pure: s.pure, re: s.re.clone(), im: s.im.clone() }
+    v1::StateData {
+        dim: s.dim as u32,
+        pure: s.pure,
+        re: s.re.clone(),
+        im: s.im.clone(),
+    }
 }
 
 fn state_from_wire(s: &v1::StateData) -> StateData {
-    StateData { dim: s.dim as usize, pure: s.pure, re: s.re.clone(), im: s.im.clone() }
+    StateData {
+        dim: s.dim as usize,
+        pure: s.pure,
+        re: s.re.clone(),
+        im: s.im.clone(),
+    }
 }
 
 /// The wire form of an episode spec; the network fields (`run`, clock, timeouts, episodes)
@@ -102,8 +127,17 @@ pub fn episode_to_wire(spec: &EpisodeSpec) -> v1::EpisodeSpec {
         initial: Some(state_to_wire(&spec.initial)),
         target: Some(v1::Target {
             target: Some(match &spec.target {
-                TargetSpec::Bloch([x, y, z]) => Target::Bloch(v1::BlochVector { x: *x, y: *y, z: *z }),
-                TargetSpec::Pure { re, im } => Target::Pure(v1::StateData { dim: re.len() as u32, pure: true, re: re.clone(), im: im.clone() }),
+                TargetSpec::Bloch([x, y, z]) => Target::Bloch(v1::BlochVector {
+                    x: *x,
+                    y: *y,
+                    z: *z,
+                }),
+                TargetSpec::Pure { re, im } => Target::Pure(v1::StateData {
+                    dim: re.len() as u32,
+                    pure: true,
+                    re: re.clone(),
+                    im: im.clone(),
+                }),
             }),
         }),
         lambda_min: spec.lambda_min,
@@ -116,13 +150,23 @@ pub fn episode_to_wire(spec: &EpisodeSpec) -> v1::EpisodeSpec {
 /// The physics episode spec of a wire message (validated with `EpisodeSpec::validate`).
 pub fn episode_from_wire(w: &v1::EpisodeSpec) -> Result<EpisodeSpec> {
     use v1::target::Target;
-    let target = match w.target.as_ref().and_then(|t| t.target.as_ref()).ok_or_else(|| invalid("no target"))? {
+    let target = match w
+        .target
+        .as_ref()
+        .and_then(|t| t.target.as_ref())
+        .ok_or_else(|| invalid("no target"))?
+    {
         Target::Bloch(b) => TargetSpec::Bloch([b.x, b.y, b.z]),
-        Target::Pure(s) => TargetSpec::Pure { re: s.re.clone(), im: s.im.clone() },
+        Target::Pure(s) => TargetSpec::Pure {
+            re: s.re.clone(),
+            im: s.im.clone(),
+        },
     };
     let spec = EpisodeSpec {
         model: model_from_wire(w.model.as_ref().ok_or_else(|| invalid("no model"))?)?,
-        scheme: match v1::Scheme::try_from(w.scheme).map_err(|_| invalid(format!("unknown scheme {}", w.scheme)))? {
+        scheme: match v1::Scheme::try_from(w.scheme)
+            .map_err(|_| invalid(format!("unknown scheme {}", w.scheme)))?
+        {
             v1::Scheme::Rouchon => Scheme::Rouchon,
             v1::Scheme::Euler => Scheme::Euler,
             v1::Scheme::Sse => Scheme::Sse,
@@ -131,7 +175,11 @@ pub fn episode_from_wire(w: &v1::EpisodeSpec) -> Result<EpisodeSpec> {
         steps: w.steps as usize,
         seed: w.seed,
         episode: w.episode,
-        initial: state_from_wire(w.initial.as_ref().ok_or_else(|| invalid("no initial state"))?),
+        initial: state_from_wire(
+            w.initial
+                .as_ref()
+                .ok_or_else(|| invalid("no initial state"))?,
+        ),
         target,
         lambda_min: w.lambda_min,
         lambda_max: w.lambda_max,
@@ -149,9 +197,19 @@ mod tests {
     #[test]
     fn episode_specs_round_trip_for_every_model() {
         let models = [
-            ModelSpec::Qubit(QubitParams { eps: 0.5, ..Default::default() }),
-            ModelSpec::QubitCavity(QubitCavityParams { d: 4, ..Default::default() }),
-            ModelSpec::Ising(IsingParams { n: 3, norm: MeasurementNorm::Mean, ..Default::default() }),
+            ModelSpec::Qubit(QubitParams {
+                eps: 0.5,
+                ..Default::default()
+            }),
+            ModelSpec::QubitCavity(QubitCavityParams {
+                d: 4,
+                ..Default::default()
+            }),
+            ModelSpec::Ising(IsingParams {
+                n: 3,
+                norm: MeasurementNorm::Mean,
+                ..Default::default()
+            }),
         ];
         for model in models {
             let spec = EpisodeSpec {
@@ -162,7 +220,10 @@ mod tests {
                 seed: 9,
                 episode: 4,
                 initial: StateData::from_state(&State::from_bloch([0.1, 0.2, 0.3]).unwrap()),
-                target: TargetSpec::Pure { re: vec![0.6, 0.8], im: vec![0.0, 0.0] },
+                target: TargetSpec::Pure {
+                    re: vec![0.6, 0.8],
+                    im: vec![0.0, 0.0],
+                },
                 lambda_min: -2.0,
                 lambda_max: 3.0,
                 initial_control: 0.5,

@@ -32,10 +32,18 @@ impl RunKeys {
     pub fn new(prefix: &str, run: &str) -> crate::Result<Self> {
         for (what, s) in [("prefix", prefix), ("run", run)] {
             if !valid_chunk(s) {
-                return Err(crate::MessageError::Invalid { message: "key", reason: format!("{what} {s:?} must be a non-empty key chunk without '/', '*', '$', '?', '#' or spaces") });
+                return Err(crate::MessageError::Invalid {
+                    message: "key",
+                    reason: format!(
+                        "{what} {s:?} must be a non-empty key chunk without '/', '*', '$', '?', '#' or spaces"
+                    ),
+                });
             }
         }
-        Ok(Self { prefix: prefix.into(), run: run.into() })
+        Ok(Self {
+            prefix: prefix.into(),
+            run: run.into(),
+        })
     }
 
     /// The run id.
@@ -99,6 +107,24 @@ pub fn controller_status(prefix: &str, id: &str) -> String {
     format!("{prefix}/controller/{id}")
 }
 
+/// The protobuf message type carried on `key` (the MCAP schema name), from its last chunks.
+pub fn schema_for_key(key: &str) -> Option<&'static str> {
+    let mut rev = key.rsplit('/');
+    let leaf = rev.next()?;
+    let parent = rev.next().unwrap_or("");
+    Some(match (parent, leaf) {
+        (_, "spec") => "qloop.v1.EpisodeSpec",
+        (_, "measurement") => "qloop.v1.Measurement",
+        (_, "control") | ("shadow", _) => "qloop.v1.Control",
+        (_, "active") => "qloop.v1.Active",
+        (_, "truth") => "qloop.v1.Truth",
+        (_, "outcome") => "qloop.v1.Outcome",
+        (_, "stats") => "qloop.v1.LoopStats",
+        ("controller", _) => "qloop.v1.ControllerStatus",
+        _ => return None,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -113,5 +139,12 @@ mod tests {
         assert!(RunKeys::new("qloop", "a/b").is_err());
         assert!(RunKeys::new("", "a").is_err());
         assert!(RunKeys::new("qloop", "x*").is_err());
+        assert_eq!(schema_for_key(&k.shadow("gru")), Some("qloop.v1.Control"));
+        assert_eq!(schema_for_key(&k.control()), Some("qloop.v1.Control"));
+        assert_eq!(
+            schema_for_key("qloop/controller/c1"),
+            Some("qloop.v1.ControllerStatus")
+        );
+        assert_eq!(schema_for_key("qloop/run/r1/unknown"), None);
     }
 }

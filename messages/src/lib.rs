@@ -16,7 +16,8 @@ pub mod v1 {
 
 /// The encoded `google.protobuf.FileDescriptorSet` of `qloop.proto`: the schema data of every
 /// MCAP channel (encoding `protobuf`), so standard readers decode the messages.
-pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/qloop_v1_descriptor.bin"));
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/qloop_v1_descriptor.bin"));
 
 /// Errors decoding or converting wire messages.
 #[derive(Debug, thiserror::Error)]
@@ -49,7 +50,10 @@ pub trait Wire: prost::Message + Default + Sized {
 
     /// Decodes a payload, naming the message type in the error.
     fn decode_bytes(bytes: &[u8]) -> Result<Self> {
-        Self::decode(bytes).map_err(|source| MessageError::Decode { message: Self::FULL_NAME, source })
+        Self::decode(bytes).map_err(|source| MessageError::Decode {
+            message: Self::FULL_NAME,
+            source,
+        })
     }
 }
 
@@ -61,7 +65,17 @@ macro_rules! wire {
     };
 }
 
-wire!(EpisodeSpec, Measurement, Control, Truth, Outcome, LoopStats, Active, ControllerStatus, Timing);
+wire!(
+    EpisodeSpec,
+    Measurement,
+    Control,
+    Truth,
+    Outcome,
+    LoopStats,
+    Active,
+    ControllerStatus,
+    Timing
+);
 
 #[cfg(test)]
 mod tests {
@@ -71,15 +85,31 @@ mod tests {
 
     #[test]
     fn messages_round_trip() {
-        let m = v1::Measurement { episode: 3, step: 7, t: 0.24, dr: vec![0.01, -0.2] };
-        assert_eq!(v1::Measurement::decode_bytes(&m.encode_to_vec()).unwrap(), m);
-        let c = v1::Control { episode: 3, step: 7, lambda: vec![1.5], controller: "greedy".into() };
+        let m = v1::Measurement {
+            episode: 3,
+            step: 7,
+            t: 0.24,
+            dr: vec![0.01, -0.2],
+        };
+        assert_eq!(
+            v1::Measurement::decode_bytes(&m.encode_to_vec()).unwrap(),
+            m
+        );
+        let c = v1::Control {
+            episode: 3,
+            step: 7,
+            lambda: vec![1.5],
+            controller: "greedy".into(),
+        };
         assert_eq!(v1::Control::decode_bytes(&c.encode_to_vec()).unwrap(), c);
         let o = v1::Outcome {
             episode: 1,
             steps: 100,
             final_fidelity: 0.8,
-            rejections: vec![v1::Rejection { reason: "nan".into(), count: 2 }],
+            rejections: vec![v1::Rejection {
+                reason: "nan".into(),
+                count: 2,
+            }],
             ..Default::default()
         };
         assert_eq!(v1::Outcome::decode_bytes(&o.encode_to_vec()).unwrap(), o);
@@ -94,7 +124,16 @@ mod tests {
     #[test]
     fn descriptor_set_names_every_message() {
         let fds = prost_types_fds(FILE_DESCRIPTOR_SET);
-        for name in ["EpisodeSpec", "Measurement", "Control", "Truth", "Outcome", "LoopStats", "Active", "ControllerStatus"] {
+        for name in [
+            "EpisodeSpec",
+            "Measurement",
+            "Control",
+            "Truth",
+            "Outcome",
+            "LoopStats",
+            "Active",
+            "ControllerStatus",
+        ] {
             assert!(fds.contains(&name.to_string()), "descriptor lacks {name}");
         }
     }
@@ -125,7 +164,12 @@ mod tests {
         fields(&file)
             .into_iter()
             .filter(|(t, _)| *t == 4)
-            .filter_map(|(_, m)| fields(&m).into_iter().find(|(t, _)| *t == 1).map(|(_, n)| String::from_utf8(n.to_vec()).unwrap()))
+            .filter_map(|(_, m)| {
+                fields(&m)
+                    .into_iter()
+                    .find(|(t, _)| *t == 1)
+                    .map(|(_, n)| String::from_utf8(n.to_vec()).unwrap())
+            })
             .collect()
     }
 }

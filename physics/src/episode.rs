@@ -33,18 +33,35 @@ impl StateData {
     /// The numbers of a state.
     pub fn from_state(s: &State) -> Self {
         match s {
-            State::Pure(v) => Self { dim: v.len(), pure: true, re: v.iter().map(|z| z.re).collect(), im: v.iter().map(|z| z.im).collect() },
+            State::Pure(v) => Self {
+                dim: v.len(),
+                pure: true,
+                re: v.iter().map(|z| z.re).collect(),
+                im: v.iter().map(|z| z.im).collect(),
+            },
             State::Density(m) => {
                 let n = m.nrows();
-                let row_major: Vec<Complex64> = (0..n).flat_map(|i| (0..n).map(move |j| (i, j))).map(|(i, j)| m[(i, j)]).collect();
-                Self { dim: n, pure: false, re: row_major.iter().map(|z| z.re).collect(), im: row_major.iter().map(|z| z.im).collect() }
+                let row_major: Vec<Complex64> = (0..n)
+                    .flat_map(|i| (0..n).map(move |j| (i, j)))
+                    .map(|(i, j)| m[(i, j)])
+                    .collect();
+                Self {
+                    dim: n,
+                    pure: false,
+                    re: row_major.iter().map(|z| z.re).collect(),
+                    im: row_major.iter().map(|z| z.im).collect(),
+                }
             }
         }
     }
 
     /// The validated state.
     pub fn to_state(&self) -> Result<State> {
-        let len = if self.pure { self.dim } else { self.dim * self.dim };
+        let len = if self.pure {
+            self.dim
+        } else {
+            self.dim * self.dim
+        };
         if self.dim == 0 || self.re.len() != len || self.im.len() != len {
             return Err(PhysicsError::InvalidState(format!(
                 "state data of dimension {} needs {len} real and imaginary parts, got {} and {}",
@@ -53,8 +70,17 @@ impl StateData {
                 self.im.len()
             )));
         }
-        let z: Vec<Complex64> = self.re.iter().zip(&self.im).map(|(&r, &i)| Complex64::new(r, i)).collect();
-        if self.pure { State::pure(z) } else { State::density(DMatrix::from_row_slice(self.dim, self.dim, &z)) }
+        let z: Vec<Complex64> = self
+            .re
+            .iter()
+            .zip(&self.im)
+            .map(|(&r, &i)| Complex64::new(r, i))
+            .collect();
+        if self.pure {
+            State::pure(z)
+        } else {
+            State::density(DMatrix::from_row_slice(self.dim, self.dim, &z))
+        }
     }
 }
 
@@ -78,7 +104,10 @@ impl TargetSpec {
     pub fn to_target(&self) -> Target {
         match self {
             TargetSpec::Bloch(n) => Target::Bloch(*n),
-            TargetSpec::Pure { re, im } => Target::Pure(DVector::from_iterator(re.len(), re.iter().zip(im).map(|(&r, &i)| Complex64::new(r, i)))),
+            TargetSpec::Pure { re, im } => Target::Pure(DVector::from_iterator(
+                re.len(),
+                re.iter().zip(im).map(|(&r, &i)| Complex64::new(r, i)),
+            )),
         }
     }
 
@@ -87,10 +116,15 @@ impl TargetSpec {
     pub fn to_vector(&self, dim: usize) -> Result<DVector<Complex64>> {
         match self {
             TargetSpec::Bloch(n) => {
-                let State::Pure(q) = State::pure_from_bloch(*n)? else { unreachable!("pure_from_bloch is pure") };
+                let State::Pure(q) = State::pure_from_bloch(*n)? else {
+                    unreachable!("pure_from_bloch is pure")
+                };
                 let rest = dim / 2;
                 if rest * 2 != dim {
-                    return Err(PhysicsError::DimensionMismatch { expected: 2 * rest, got: dim });
+                    return Err(PhysicsError::DimensionMismatch {
+                        expected: 2 * rest,
+                        got: dim,
+                    });
                 }
                 let mut vac = DVector::zeros(rest);
                 vac[0] = Complex64::new(1.0, 0.0);
@@ -98,12 +132,20 @@ impl TargetSpec {
             }
             TargetSpec::Pure { re, im } => {
                 if re.len() != dim || im.len() != dim {
-                    return Err(PhysicsError::DimensionMismatch { expected: dim, got: re.len() });
+                    return Err(PhysicsError::DimensionMismatch {
+                        expected: dim,
+                        got: re.len(),
+                    });
                 }
-                let v = DVector::from_iterator(dim, re.iter().zip(im).map(|(&r, &i)| Complex64::new(r, i)));
+                let v = DVector::from_iterator(
+                    dim,
+                    re.iter().zip(im).map(|(&r, &i)| Complex64::new(r, i)),
+                );
                 let norm = v.norm();
                 if (norm - 1.0).abs() > 1e-6 {
-                    return Err(PhysicsError::InvalidState(format!("target amplitudes have norm {norm}, not 1")));
+                    return Err(PhysicsError::InvalidState(format!(
+                        "target amplitudes have norm {norm}, not 1"
+                    )));
                 }
                 Ok(v)
             }
@@ -141,8 +183,18 @@ pub struct EpisodeSpec {
 impl EpisodeSpec {
     /// Checks the numbers that the model does not check itself.
     pub fn validate(&self) -> Result<()> {
-        check("dt", self.dt, self.dt > 0.0, "time step must be finite and positive")?;
-        check("lambda_min", self.lambda_min, self.lambda_min <= self.lambda_max, "must not exceed lambda_max")?;
+        check(
+            "dt",
+            self.dt,
+            self.dt > 0.0,
+            "time step must be finite and positive",
+        )?;
+        check(
+            "lambda_min",
+            self.lambda_min,
+            self.lambda_min <= self.lambda_max,
+            "must not exceed lambda_max",
+        )?;
         check("lambda_max", self.lambda_max, true, "must be finite")?;
         check(
             "initial_control",
@@ -151,7 +203,11 @@ impl EpisodeSpec {
             "must lie within [lambda_min, lambda_max]",
         )?;
         if self.steps == 0 {
-            return Err(PhysicsError::InvalidParameter { name: "steps", value: 0.0, reason: "an episode needs at least one step" });
+            return Err(PhysicsError::InvalidParameter {
+                name: "steps",
+                value: 0.0,
+                reason: "an episode needs at least one step",
+            });
         }
         Ok(())
     }
@@ -202,16 +258,28 @@ impl Simulator {
         let stepper = Stepper::new(model.as_ref(), spec.scheme, spec.dt)?;
         let initial = spec.initial.to_state()?;
         if initial.dim() != model.dim() {
-            return Err(PhysicsError::DimensionMismatch { expected: model.dim(), got: initial.dim() });
+            return Err(PhysicsError::DimensionMismatch {
+                expected: model.dim(),
+                got: initial.dim(),
+            });
         }
         let state = match spec.scheme {
             Scheme::Sse => match initial {
                 s @ State::Pure(_) => s,
-                State::Density(_) => return Err(PhysicsError::StateKind { scheme: "sse", kind: "density" }),
+                State::Density(_) => {
+                    return Err(PhysicsError::StateKind {
+                        scheme: "sse",
+                        kind: "density",
+                    });
+                }
             },
             _ => initial.into_density(),
         };
-        let probe = Probe::new(model.as_ref(), Some(spec.target.to_target()), spec.initial_control)?;
+        let probe = Probe::new(
+            model.as_ref(),
+            Some(spec.target.to_target()),
+            spec.initial_control,
+        )?;
         let n = stepper.channels();
         Ok(Self {
             noise: WienerNoise::new(spec.seed, spec.episode, spec.dt),
@@ -233,7 +301,8 @@ impl Simulator {
             return Ok(None);
         }
         self.noise.fill(&mut self.dw);
-        self.stepper.simulate(&mut self.state, lambda, &self.dw, &mut self.dr)?;
+        self.stepper
+            .simulate(&mut self.state, lambda, &self.dw, &mut self.dr)?;
         self.step += 1;
         Ok(Some(&self.dr))
     }
@@ -248,7 +317,12 @@ impl Simulator {
         let mut row = vec![0.0; self.probe.names().len()];
         self.probe.measure(&self.state, &mut row);
         // Probe columns: sx, sy, sz, fidelity, energy.
-        Truth { bloch: [row[0], row[1], row[2]], fidelity: row[3], energy: row[4], purity: self.state.purity() }
+        Truth {
+            bloch: [row[0], row[1], row[2]],
+            fidelity: row[3],
+            energy: row[4],
+            purity: self.state.purity(),
+        }
     }
 
     /// The spec.
@@ -294,9 +368,19 @@ mod tests {
         assert_eq!(StateData::from_state(&s).to_state().unwrap(), s);
         let p = State::pure_from_bloch([0.0, 1.0, 0.0]).unwrap();
         assert_eq!(StateData::from_state(&p).to_state().unwrap(), p);
-        let bad = StateData { dim: 2, pure: true, re: vec![1.0, 1.0], im: vec![0.0, 0.0] };
+        let bad = StateData {
+            dim: 2,
+            pure: true,
+            re: vec![1.0, 1.0],
+            im: vec![0.0, 0.0],
+        };
         assert!(bad.to_state().is_err());
-        let short = StateData { dim: 2, pure: false, re: vec![1.0], im: vec![0.0] };
+        let short = StateData {
+            dim: 2,
+            pure: false,
+            re: vec![1.0],
+            im: vec![0.0],
+        };
         assert!(short.to_state().is_err());
     }
 

@@ -27,8 +27,8 @@ pub mod spectrum;
 mod state;
 mod stepper;
 
-pub use error::{PhysicsError, Result};
 pub use episode::{EpisodeSpec, Simulator, StateData, TargetSpec, Truth};
+pub use error::{PhysicsError, Result};
 pub use filter::Filter;
 pub use lindblad::Lindblad;
 pub use models::{Model, ModelSpec};

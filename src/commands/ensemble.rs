@@ -1,7 +1,7 @@
 //! `qloop ensemble`: an in-process ensemble of one model under open-loop (constant) control,
 //! with per-step means and standard errors of the qubit observables, fidelity and energy.
 
-use crate::args::{ModelArgs, ModelKind};
+use crate::args::{ModelArgs, default_scheme, steps_and_dt};
 use crate::config::merge_with_file;
 use crate::progress::progress_bar;
 use crate::states::{initial_state, target};
@@ -105,21 +105,9 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let n = args.model.single_n()?;
     let spec = args.model.spec(n)?;
     let model = spec.build()?;
-    let is_ising = args.model.kind() == ModelKind::Ising;
     let lambda = args.lambda.unwrap_or(0.0);
-    let (steps, dt) = match (&spec, args.steps, args.dt) {
-        (ModelSpec::Ising(p), steps, dt) => {
-            let steps = steps.unwrap_or(2000);
-            (steps, dt.unwrap_or(p.duration / steps as f64))
-        }
-        (_, steps, dt) => (steps.unwrap_or(100), dt.unwrap_or(0.03)),
-    };
-    let default_scheme = if is_ising && model.channels().iter().all(|c| c.eta == 1.0) {
-        Scheme::Sse
-    } else {
-        Scheme::Rouchon
-    };
-    let scheme = args.scheme.unwrap_or(default_scheme);
+    let (steps, dt) = steps_and_dt(&spec, args.steps, args.dt);
+    let scheme = args.scheme.unwrap_or(default_scheme(&spec));
     let traj = args.traj.unwrap_or(1000);
     if traj == 0 || steps == 0 {
         bail!("--traj and --steps must be positive");

@@ -1,5 +1,12 @@
 //! One module per subcommand; each has an `Args` struct and a `run`.
 
 pub mod bench;
+pub mod control;
+pub mod demo;
 pub mod ensemble;
 pub mod ground;
+pub mod inspect;
+pub mod record;
+pub mod replay;
+pub mod resim;
+pub mod sim;

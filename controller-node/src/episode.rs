@@ -1,0 +1,380 @@
+//! The in-process feedback loop of a simulator and a policy, with DESIGN.md's timing, and
+//! ensembles of such episodes.
+//!
+//! Timing: interval 0 is integrated under `spec.initial_control`; measurement `k` carries the
+//! record `dr_k` of interval `k`; the policy answers control `k` from `dr_0..dr_k`, which the
+//! simulator holds over interval `k + 1`. The policy never sees the record of the interval its
+//! control acts on. The control answered to the last measurement is recorded but acts on no
+//! interval.
+
+use crate::{Observation, Policy, PolicyError, Result};
+use physics::ensemble::run_parallel;
+use physics::{EpisodeSpec, PhysicsError, Simulator};
+use serde::{Deserialize, Serialize};
+use std::sync::Mutex;
+
+/// One episode's record, controls and outcomes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeRun {
+    /// `dr[k]`: the record increments of interval `k` (one per channel), `k = 0..steps`.
+    pub dr: Vec<Vec<f64>>,
+    /// `controls[k]`: control `k`, the policy's answer to measurement `k`, held over interval
+    /// `k + 1` (the last acts on no interval).
+    pub controls: Vec<f64>,
+    /// Fidelity of the true state at `t_k = k dt`, `k = 0..=steps` (`[0]` is the initial state).
+    pub fidelity: Vec<f64>,
+    /// Energy of the true state at `t_k`, `k = 0..=steps` (see `physics::Truth::energy`).
+    pub energy: Vec<f64>,
+}
+
+impl EpisodeRun {
+    /// The fidelity at the end of the episode.
+    pub fn final_fidelity(&self) -> f64 {
+        self.fidelity.last().copied().unwrap_or(f64::NAN)
+    }
+
+    /// The energy at the end of the episode.
+    pub fn final_energy(&self) -> f64 {
+        self.energy.last().copied().unwrap_or(f64::NAN)
+    }
+
+    /// The control held over interval `k`: the initial control for `k = 0`, else control
+    /// `k - 1`.
+    pub fn applied(&self, spec: &EpisodeSpec, k: usize) -> Option<f64> {
+        match k {
+            0 => Some(spec.initial_control),
+            _ => self.controls.get(k - 1).copied(),
+        }
+    }
+}
+
+/// Accepts `lambda` as control `step` of `spec` if it is finite and within the bounds; else
+/// [`PolicyError::BadControl`]. A control is never clipped silently.
+pub fn check_control(spec: &EpisodeSpec, policy: &str, step: u64, lambda: f64) -> Result<f64> {
+    if spec.in_bounds(lambda) {
+        Ok(lambda)
+    } else {
+        Err(PolicyError::BadControl {
+            policy: policy.to_string(),
+            step,
+            lambda,
+            lambda_min: spec.lambda_min,
+            lambda_max: spec.lambda_max,
+        })
+    }
+}
+
+/// Runs one episode of `spec` under `policy` (which is reset first) and returns its record,
+/// controls, and the true state's fidelity and energy at every step.
+pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn Policy) -> Result<EpisodeRun> {
+    let mut sim = Simulator::new(spec.clone())?;
+    policy.reset(spec)?;
+    let steps = spec.steps;
+    let mut run = EpisodeRun {
+        dr: Vec::with_capacity(steps),
+        controls: Vec::with_capacity(steps),
+        fidelity: Vec::with_capacity(steps + 1),
+        energy: Vec::with_capacity(steps + 1),
+    };
+    let t0 = sim.truth();
+    run.fidelity.push(t0.fidelity);
+    run.energy.push(t0.energy);
+    let mut lambda = spec.initial_control;
+    for k in 0..steps {
+        let dr = sim
+            .advance(lambda)?
+            .ok_or_else(|| {
+                PhysicsError::Numerical(format!("simulator ended after {k} of {steps} steps"))
+            })?
+            .to_vec();
+        let truth = sim.truth();
+        run.fidelity.push(truth.fidelity);
+        run.energy.push(truth.energy);
+        let step = k as u64;
+        let next = policy.act(&Observation {
+            step,
+            dr: &dr,
+            applied: lambda,
+        })?;
+        lambda = check_control(spec, policy.name(), step, next)?;
+        run.controls.push(lambda);
+        run.dr.push(dr);
+    }
+    Ok(run)
+}
+
+/// A per-step mean with its standard error.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Curve {
+    /// Means per step.
+    pub mean: Vec<f64>,
+    /// Standard errors of the means (unbiased sample variance; 0 for one episode).
+    pub sem: Vec<f64>,
+}
+
+/// A mean with its standard error.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// The mean.
+    pub mean: f64,
+    /// Its standard error.
+    pub sem: f64,
+}
+
+impl Curve {
+    /// The last entry.
+    pub fn last(&self) -> Estimate {
+        Estimate {
+            mean: self.mean.last().copied().unwrap_or(f64::NAN),
+            sem: self.sem.last().copied().unwrap_or(f64::NAN),
+        }
+    }
+}
+
+/// Ensemble statistics of [`run_ensemble`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EnsembleSummary {
+    /// Number of episodes.
+    pub episodes: u64,
+    /// Times `t_k = k dt`, `k = 0..=steps`.
+    pub t: Vec<f64>,
+    /// Fidelity at `t_0..t_steps`.
+    pub fidelity: Curve,
+    /// Energy at `t_0..t_steps`.
+    pub energy: Curve,
+    /// Control `k`, `k = 0..steps`.
+    pub controls: Curve,
+}
+
+impl EnsembleSummary {
+    /// Mean and standard error of the final fidelity.
+    pub fn final_fidelity(&self) -> Estimate {
+        self.fidelity.last()
+    }
+
+    /// Mean and standard error of the final energy.
+    pub fn final_energy(&self) -> Estimate {
+        self.energy.last()
+    }
+}
+
+/// Runs `episodes` episodes, episode `k` with spec `spec_for_episode(k)` under a policy from
+/// `make_policy` (one per chunk of [`physics::ensemble::CHUNK`] episodes, reset before each
+/// episode), on `threads` threads (0: all cores). Every episode must have the same number of
+/// steps and time step. The result does not depend on `threads`; on failure the error of the
+/// lowest-numbered failing episode is returned.
+pub fn run_ensemble(
+    spec_for_episode: impl Fn(u64) -> EpisodeSpec + Sync,
+    episodes: u64,
+    make_policy: impl Fn() -> Box<dyn Policy> + Sync,
+    threads: usize,
+) -> Result<EnsembleSummary> {
+    let first = spec_for_episode(0);
+    first.validate()?;
+    let (steps, dt) = (first.steps, first.dt);
+    let traj = usize::try_from(episodes).map_err(|_| PhysicsError::InvalidParameter {
+        name: "episodes",
+        value: episodes as f64,
+        reason: "too many episodes for this platform",
+    })?;
+    let row_len = 3 * steps + 2;
+    let failures: Mutex<Vec<(usize, PolicyError)>> = Mutex::new(Vec::new());
+    let fail = |k: usize, e: PolicyError| {
+        let msg = e.to_string();
+        if let Ok(mut f) = failures.lock() {
+            f.push((k, e));
+        }
+        PhysicsError::Numerical(format!("episode {k}: {msg}"))
+    };
+    let acc = run_parallel(
+        traj,
+        row_len,
+        threads,
+        &make_policy,
+        |policy, k, row| {
+            let spec = spec_for_episode(k as u64);
+            if spec.steps != steps || spec.dt != dt {
+                return Err(fail(
+                    k,
+                    PhysicsError::InvalidParameter {
+                        name: "steps",
+                        value: spec.steps as f64,
+                        reason: "every episode of an ensemble needs the same steps and dt",
+                    }
+                    .into(),
+                ));
+            }
+            let run = run_episode(&spec, policy.as_mut()).map_err(|e| fail(k, e))?;
+            row[..=steps].copy_from_slice(&run.fidelity);
+            row[steps + 1..2 * steps + 2].copy_from_slice(&run.energy);
+            row[2 * steps + 2..].copy_from_slice(&run.controls);
+            Ok(())
+        },
+        &|_| {},
+    );
+    let acc = match acc {
+        Ok(acc) => acc,
+        Err(e) => {
+            let mut list = failures.into_inner().unwrap_or_else(|p| p.into_inner());
+            list.sort_by_key(|(k, _)| *k);
+            return Err(match list.into_iter().next() {
+                Some((_, policy_error)) => policy_error,
+                None => e.into(),
+            });
+        }
+    };
+    let (mean, sem) = (acc.mean(), acc.sem());
+    let curve = |r: std::ops::Range<usize>| Curve {
+        mean: mean[r.clone()].to_vec(),
+        sem: sem[r].to_vec(),
+    };
+    Ok(EnsembleSummary {
+        episodes,
+        t: (0..=steps).map(|k| k as f64 * dt).collect(),
+        fidelity: curve(0..steps + 1),
+        energy: curve(steps + 1..2 * steps + 2),
+        controls: curve(2 * steps + 2..row_len),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policies::{Constant, ConstantConfig, Zero};
+    use physics::models::{ModelSpec, QubitParams};
+    use physics::{Scheme, State, StateData, TargetSpec};
+
+    fn spec(steps: usize) -> EpisodeSpec {
+        EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams::default()),
+            scheme: Scheme::Rouchon,
+            dt: 0.03,
+            steps,
+            seed: 3,
+            episode: 0,
+            initial: StateData::from_state(&State::from_bloch([0.0, 0.0, -1.0]).unwrap()),
+            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+            lambda_min: -4.0,
+            lambda_max: 4.0,
+            initial_control: 0.7,
+        }
+    }
+
+    /// A policy that records what it sees and answers a fixed sequence.
+    struct Script {
+        answers: Vec<f64>,
+        seen: Vec<(u64, f64, f64)>,
+    }
+
+    impl Policy for Script {
+        fn name(&self) -> &str {
+            "script"
+        }
+        fn reset(&mut self, _spec: &EpisodeSpec) -> Result<()> {
+            self.seen.clear();
+            Ok(())
+        }
+        fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+            self.seen.push((obs.step, obs.dr[0], obs.applied));
+            Ok(self.answers[obs.step as usize])
+        }
+    }
+
+    /// The loop follows DESIGN.md's timing: interval 0 under the initial control, interval k+1
+    /// under control k; the simulator driven by hand with those controls gives the same record.
+    #[test]
+    fn timing_matches_design() {
+        let s = spec(6);
+        let answers = vec![0.1, -0.2, 0.3, -0.4, 0.5, -0.6];
+        let mut p = Script {
+            answers: answers.clone(),
+            seen: Vec::new(),
+        };
+        let run = run_episode(&s, &mut p).unwrap();
+        assert_eq!(run.controls, answers);
+        assert_eq!(run.fidelity.len(), 7);
+        assert_eq!(run.energy.len(), 7);
+        assert_eq!(run.dr.len(), 6);
+        let mut sim = Simulator::new(s.clone()).unwrap();
+        assert_eq!(sim.truth().fidelity, run.fidelity[0]);
+        let held: Vec<f64> = std::iter::once(0.7)
+            .chain(answers[..5].iter().copied())
+            .collect();
+        for (k, &lambda) in held.iter().enumerate() {
+            assert_eq!(run.applied(&s, k), Some(lambda));
+            let dr = sim.advance(lambda).unwrap().unwrap()[0];
+            assert_eq!(dr.to_bits(), run.dr[k][0].to_bits(), "interval {k}");
+            assert_eq!(p.seen[k], (k as u64, dr, lambda));
+            assert_eq!(sim.truth().fidelity, run.fidelity[k + 1]);
+        }
+        // Initial state -z, target +y: F(0) = 1/2.
+        assert!((run.fidelity[0] - 0.5).abs() < 1e-15);
+    }
+
+    #[test]
+    fn bad_controls_are_rejected() {
+        for bad in [f64::NAN, f64::INFINITY, 4.5, -4.0001] {
+            let mut p = Script {
+                answers: vec![0.0, bad, 0.0],
+                seen: Vec::new(),
+            };
+            let err = run_episode(&spec(3), &mut p).unwrap_err();
+            assert!(
+                matches!(err, PolicyError::BadControl { step: 1, .. }),
+                "{bad}: {err}"
+            );
+        }
+    }
+
+    #[test]
+    fn ensemble_is_thread_count_independent_and_matches_single_runs() {
+        let make = |e: u64| EpisodeSpec {
+            episode: e,
+            ..spec(20)
+        };
+        let policy =
+            || -> Box<dyn Policy> { Box::new(Constant::new(ConstantConfig { lambda: 1.5 })) };
+        let one = run_ensemble(make, 70, policy, 1).unwrap();
+        let three = run_ensemble(make, 70, policy, 3).unwrap();
+        assert_eq!(one, three);
+        assert_eq!(one.fidelity.mean.len(), 21);
+        assert_eq!(one.controls.mean, vec![1.5; 20]);
+        // The mean of the final fidelities of single runs (summed in the same chunk order).
+        let mut chunks = Vec::new();
+        for c in 0..70usize.div_ceil(physics::ensemble::CHUNK) {
+            let mut s = 0.0;
+            for e in c * physics::ensemble::CHUNK..((c + 1) * physics::ensemble::CHUNK).min(70) {
+                let mut p = Constant::new(ConstantConfig { lambda: 1.5 });
+                s += run_episode(&make(e as u64), &mut p)
+                    .unwrap()
+                    .final_fidelity();
+            }
+            chunks.push(s);
+        }
+        let mean = chunks.iter().sum::<f64>() / 70.0;
+        assert_eq!(one.final_fidelity().mean, mean);
+        assert!(one.final_fidelity().sem > 0.0);
+    }
+
+    #[test]
+    fn ensemble_reports_the_first_failing_episode() {
+        // Episodes 40 and later have an invalid initial control of 9 + episode.
+        let make = |e: u64| EpisodeSpec {
+            episode: e,
+            initial_control: if e >= 40 { 9.0 + e as f64 } else { 0.0 },
+            ..spec(5)
+        };
+        let err = run_ensemble(make, 100, || Box::new(Zero::new()), 4).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                PolicyError::Physics(PhysicsError::InvalidParameter {
+                    name: "initial_control",
+                    value: 49.0,
+                    ..
+                })
+            ),
+            "{err}"
+        );
+    }
+}

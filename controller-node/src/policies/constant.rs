@@ -1,0 +1,56 @@
+//! Constant control, the open-loop drive `lambda(t) = lambda_c` (clipped to the bounds).
+
+use crate::{Observation, Policy, PolicyError, Result};
+use physics::EpisodeSpec;
+use serde::{Deserialize, Serialize};
+
+/// Configuration of the constant policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct ConstantConfig {
+    /// The control held at every step (clipped to the episode's bounds). Default 0.
+    pub lambda: f64,
+}
+
+/// Always `lambda_c`, clipped to the episode's bounds.
+#[derive(Clone, Debug)]
+pub struct Constant {
+    config: ConstantConfig,
+    name: String,
+    control: Option<f64>,
+}
+
+impl Constant {
+    /// The constant policy of `config`.
+    pub fn new(config: ConstantConfig) -> Self {
+        Self {
+            name: format!("constant={}", config.lambda),
+            config,
+            control: None,
+        }
+    }
+}
+
+impl Policy for Constant {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
+        self.control = None;
+        spec.validate()?;
+        if !self.config.lambda.is_finite() {
+            return Err(PolicyError::InvalidName(
+                self.name.clone(),
+                "the constant control must be finite".into(),
+            ));
+        }
+        self.control = Some(spec.clip(self.config.lambda));
+        Ok(())
+    }
+
+    fn act(&mut self, _obs: &Observation<'_>) -> Result<f64> {
+        self.control
+            .ok_or_else(|| PolicyError::NotReset(self.name.clone()))
+    }
+}

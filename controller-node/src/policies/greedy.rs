@@ -1,0 +1,826 @@
+//! Locally optimal (greedy) feedback, PHYSICS.md "Feedback": each step the rotation
+//! `U = exp(-i theta H_c)` that maximises the filter state's fidelity `Tr[P U rho_f U^dag]`,
+//! held as `lambda = theta / dt`; for a qubit the closed form `theta* = atan2(B, A)`.
+//!
+//! # Qubit closed form
+//!
+//! Write `H_c = delta I + (omega / 2) u . sigma` (unit axis `u`; the qubit model has `H_c = sx/2`,
+//! so `u = x`, `omega = 1`). Then `U` rotates the Bloch vector `r` of the filter state by the
+//! angle `phi = omega theta` about `u` (right-handed; for `u = x` to first order
+//! `U^dag sy U = sy - theta sz`, `U^dag sz U = sz + theta sy`), and with the target's Bloch
+//! vector `n`
+//!
+//! ```text
+//! F(phi) = (1 + (n.u)(u.r) + A cos phi + B sin phi) / 2,
+//! A = n.r - (n.u)(u.r),   B = n.(u x r),
+//! ```
+//!
+//! which for `u = x` is PHYSICS.md's `A = n_y y + n_z z`, `B = n_z y - n_y z`. The maximum is at
+//! `phi* = atan2(B, A)` (up to multiples of 2 pi). `F` is a sinusoid of `phi`: if some
+//! `phi* + 2 pi k` is feasible the one of least `|phi|` is chosen; otherwise `F` decreases
+//! monotonically with the distance to `phi*` on the circle, so the best feasible angle is the
+//! endpoint of `[omega lambda_min dt, omega lambda_max dt]` nearer to `phi*` on the circle (not
+//! on the line: for bounds `[1, 2]` and `phi* = -3`, the endpoint 2 wins).
+//!
+//! # Any other model
+//!
+//! With `H_c = V D V^dag` (dense Hermitian eigendecomposition, once per setup),
+//! `rho~ = V^dag rho V`, `P~ = V^dag P V`,
+//!
+//! ```text
+//! F(theta) = sum_jk P~_kj rho~_jk exp(-i theta (d_j - d_k)) = sum_m Re[C_m exp(-i theta w_m)]
+//! ```
+//!
+//! over the distinct non-negative differences `w_m` of eigenvalues, so one evaluation costs a
+//! few sines and cosines. `F` is sampled on a grid over the bounds (at least
+//! [`GreedyConfig::grid`] points and at least 8 per period of the fastest `w_m`, at most
+//! [`MAX_GRID`]), and the best grid point refined by golden-section search within its two
+//! neighbours. The target projector `P` is `|psi_T><psi_T|` for a pure target and, for a Bloch
+//! target on a composite model, the reduced-qubit projector `|psi_T><psi_T| (x) I` (or
+//! `|psi_T, 0><psi_T, 0|` without [`GreedyConfig::reduced`]).
+//!
+//! The drift `H_drift` and the dissipation over the next interval are not part of the rule: it is
+//! the instantaneous-rotation form of PHYSICS.md.
+
+use super::common::{Bounds, C, Setup, new_filter, restart_filter, target_projector};
+use crate::{Observation, Policy, PolicyError, Result};
+use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use physics::{EpisodeSpec, Filter, State};
+use serde::{Deserialize, Serialize};
+
+/// Largest number of grid points of the numeric search.
+pub const MAX_GRID: usize = 4097;
+
+/// Configuration of the greedy policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GreedyConfig {
+    /// For a Bloch-vector target on a composite model: maximise the reduced qubit fidelity
+    /// (projector `|psi_T><psi_T| (x) I`, what the simulator reports) rather than the overlap
+    /// with `|psi_T> (x) |0>`. Ignored for pure targets and on a bare qubit. Default `true`.
+    pub reduced: bool,
+    /// Use the numeric maximisation even where the qubit closed form applies (for tests and
+    /// cross-checks). Default `false`.
+    pub force_numeric: bool,
+    /// Least number of grid points of the numeric search over the bounds. Default 33.
+    pub grid: usize,
+}
+
+impl Default for GreedyConfig {
+    fn default() -> Self {
+        Self {
+            reduced: true,
+            force_numeric: false,
+            grid: 33,
+        }
+    }
+}
+
+/// The greedy (locally optimal) policy: see the module documentation.
+#[derive(Debug)]
+pub struct Greedy {
+    config: GreedyConfig,
+    name: String,
+    prepared: Option<Prepared>,
+    ready: bool,
+}
+
+/// What one setup (model, scheme, step, target, bounds) fixes; ensembles reuse it.
+#[derive(Debug)]
+struct Prepared {
+    setup: Setup,
+    bounds: Bounds,
+    solver: Solver,
+    filter: Filter,
+}
+
+#[derive(Debug)]
+enum Solver {
+    Bloch(BlochRotation),
+    Numeric(Box<NumericSearch>),
+}
+
+impl Greedy {
+    /// A greedy policy with `config`.
+    pub fn new(config: GreedyConfig) -> Self {
+        Self {
+            config,
+            name: "greedy".to_string(),
+            prepared: None,
+            ready: false,
+        }
+    }
+
+    /// The controller's filter (after `reset`): the state estimate the rule acts on.
+    pub fn filter(&self) -> Option<&Filter> {
+        self.prepared
+            .as_ref()
+            .filter(|_| self.ready)
+            .map(|p| &p.filter)
+    }
+
+    /// Whether the current episode uses the qubit closed form (else the numeric search).
+    pub fn uses_closed_form(&self) -> bool {
+        matches!(
+            self.prepared,
+            Some(Prepared {
+                solver: Solver::Bloch(_),
+                ..
+            })
+        )
+    }
+
+    fn prepare(&self, spec: &EpisodeSpec) -> Result<Prepared> {
+        let model = spec.model.build()?;
+        let p = target_projector(
+            model.as_ref(),
+            &spec.target,
+            self.config.reduced,
+            &self.name,
+        )?;
+        let hc = model.h_control().to_dense();
+        let bounds = Bounds::of(spec);
+        let solver = if model.dim() == 2 && !self.config.force_numeric {
+            Solver::Bloch(BlochRotation::new(&hc, &p))
+        } else {
+            let (tmin, tmax) = bounds.theta();
+            Solver::Numeric(Box::new(NumericSearch::new(
+                &hc,
+                &p,
+                self.config.grid,
+                tmax - tmin,
+            )?))
+        };
+        Ok(Prepared {
+            setup: Setup::of(spec),
+            bounds,
+            solver,
+            filter: new_filter(model.as_ref(), spec)?,
+        })
+    }
+}
+
+impl Default for Greedy {
+    fn default() -> Self {
+        Self::new(GreedyConfig::default())
+    }
+}
+
+impl Policy for Greedy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
+        self.ready = false;
+        spec.validate()?;
+        if self.config.grid < 2 {
+            return Err(PolicyError::InvalidName(
+                self.name.clone(),
+                format!("grid needs at least 2 points, got {}", self.config.grid),
+            ));
+        }
+        match &mut self.prepared {
+            Some(p) if p.setup == Setup::of(spec) => restart_filter(&mut p.filter, spec)?,
+            _ => {
+                self.prepared = None;
+                self.prepared = Some(self.prepare(spec)?);
+            }
+        }
+        self.ready = true;
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+        let Some(p) = self.prepared.as_mut().filter(|_| self.ready) else {
+            return Err(PolicyError::NotReset(self.name.clone()));
+        };
+        p.filter.update(obs.applied, obs.dr)?;
+        let (tmin, tmax) = p.bounds.theta();
+        let theta = match &mut p.solver {
+            Solver::Bloch(b) => b.best_angle(qubit_bloch(p.filter.state()), tmin, tmax),
+            Solver::Numeric(s) => {
+                s.load(p.filter.state());
+                s.maximise(tmin, tmax)
+            }
+        };
+        p.bounds.control(theta, &self.name)
+    }
+}
+
+/// The Bloch vector of a qubit state, without allocating.
+pub(crate) fn qubit_bloch(s: &State) -> [f64; 3] {
+    match s {
+        State::Density(m) => {
+            let r10 = m[(1, 0)];
+            [2.0 * r10.re, 2.0 * r10.im, (m[(0, 0)] - m[(1, 1)]).re]
+        }
+        State::Pure(v) => {
+            let (a, b) = (v[0], v[1]);
+            let r10 = b * a.conj();
+            [2.0 * r10.re, 2.0 * r10.im, a.norm_sqr() - b.norm_sqr()]
+        }
+    }
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// The qubit closed form: target Bloch vector `n`, control axis `u` and rate `omega`.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct BlochRotation {
+    n: [f64; 3],
+    axis: [f64; 3],
+    rate: f64,
+}
+
+impl BlochRotation {
+    /// From the dense 2x2 control Hamiltonian and target projector.
+    pub(crate) fn new(hc: &DMatrix<C>, p: &DMatrix<C>) -> Self {
+        // H_c = delta I + h . sigma with h = (Re H10, Im H10, (H00 - H11) / 2).
+        let h = [
+            hc[(1, 0)].re,
+            hc[(1, 0)].im,
+            0.5 * (hc[(0, 0)] - hc[(1, 1)]).re,
+        ];
+        let len = dot(h, h).sqrt();
+        let axis = if len > 0.0 {
+            [h[0] / len, h[1] / len, h[2] / len]
+        } else {
+            [1.0, 0.0, 0.0]
+        };
+        let n = [
+            2.0 * p[(1, 0)].re,
+            2.0 * p[(1, 0)].im,
+            (p[(0, 0)] - p[(1, 1)]).re,
+        ];
+        Self {
+            n,
+            axis,
+            rate: 2.0 * len,
+        }
+    }
+
+    /// The fidelity-maximising `theta` in `[theta_min, theta_max]` for filter Bloch vector `r`.
+    pub(crate) fn best_angle(&self, r: [f64; 3], theta_min: f64, theta_max: f64) -> f64 {
+        if self.rate <= 0.0 {
+            return 0.0_f64.clamp(theta_min, theta_max);
+        }
+        let u = self.axis;
+        let ur = dot(u, r);
+        let a = dot(self.n, r) - dot(self.n, u) * ur;
+        let b = dot(self.n, cross(u, r));
+        let phi = best_phase(b.atan2(a), self.rate * theta_min, self.rate * theta_max);
+        (phi / self.rate).clamp(theta_min, theta_max)
+    }
+}
+
+/// The `phi` in `[lo, hi]` that maximises `cos(phi - phi_star)`: the `phi_star + 2 pi k` of least
+/// `|phi|` when one is feasible, else the endpoint nearer to `phi_star` on the circle.
+pub(crate) fn best_phase(phi_star: f64, lo: f64, hi: f64) -> f64 {
+    use std::f64::consts::TAU;
+    let c = 0.0_f64.clamp(lo, hi);
+    let k0 = ((c - phi_star) / TAU).round();
+    let mut best: Option<f64> = None;
+    for k in [k0 - 1.0, k0, k0 + 1.0] {
+        let p = phi_star + k * TAU;
+        if p >= lo && p <= hi && best.is_none_or(|b| p.abs() < b.abs()) {
+            best = Some(p);
+        }
+    }
+    if let Some(p) = best {
+        return p;
+    }
+    let dist = |p: f64| {
+        let d = (p - phi_star).rem_euclid(TAU);
+        d.min(TAU - d)
+    };
+    let (dl, dh) = (dist(lo), dist(hi));
+    if dl < dh || (dl == dh && lo.abs() <= hi.abs()) {
+        lo
+    } else {
+        hi
+    }
+}
+
+/// One term `w rho~_jk` of the coefficient `C_m`.
+#[derive(Clone, Copy, Debug)]
+struct Pair {
+    j: usize,
+    k: usize,
+    m: usize,
+    w: C,
+}
+
+/// The numeric maximisation of `F(theta) = sum_m Re[C_m exp(-i theta w_m)]`.
+#[derive(Clone, Debug)]
+pub(crate) struct NumericSearch {
+    /// Eigenvectors of `H_c`; `None` when `H_c` is diagonal (the basis is its eigenbasis).
+    v: Option<DMatrix<C>>,
+    freqs: Vec<f64>,
+    pairs: Vec<Pair>,
+    coefs: Vec<C>,
+    tmp: DMatrix<C>,
+    rt: DMatrix<C>,
+    psi: DVector<C>,
+    grid: usize,
+}
+
+impl NumericSearch {
+    /// Precomputes the eigendecomposition of `hc`, the frequencies and the projector weights.
+    /// `width` is the length of the feasible `theta` interval (it sets the grid density).
+    pub(crate) fn new(hc: &DMatrix<C>, p: &DMatrix<C>, grid: usize, width: f64) -> Result<Self> {
+        let n = hc.nrows();
+        let diagonal = (0..n).all(|j| (0..n).all(|i| i == j || hc[(i, j)] == C::new(0.0, 0.0)));
+        let (d, v): (Vec<f64>, Option<DMatrix<C>>) = if diagonal {
+            ((0..n).map(|i| hc[(i, i)].re).collect(), None)
+        } else {
+            let herm = (hc + hc.adjoint()) * C::new(0.5, 0.0);
+            let eig = SymmetricEigen::try_new(herm, 1e-14, 10_000).ok_or_else(|| {
+                physics::PhysicsError::Numerical(
+                    "eigendecomposition of the control Hamiltonian did not converge".into(),
+                )
+            })?;
+            (
+                eig.eigenvalues.iter().copied().collect(),
+                Some(eig.eigenvectors),
+            )
+        };
+        let pt = match &v {
+            Some(v) => v.adjoint() * p * v,
+            None => p.clone(),
+        };
+        let scale = d.iter().fold(1.0_f64, |a, x| a.max(x.abs()));
+        let tol = 1e-9 * scale;
+        // Distinct positive frequencies, clustered within `tol`.
+        let mut diffs: Vec<f64> = (0..n)
+            .flat_map(|j| (0..n).map(move |k| (j, k)))
+            .map(|(j, k)| d[j] - d[k])
+            .filter(|w| *w > tol)
+            .collect();
+        diffs.sort_by(f64::total_cmp);
+        let mut freqs = vec![0.0];
+        for w in diffs {
+            if let Some(&last) = freqs.last()
+                && w - last > tol
+            {
+                freqs.push(w);
+            }
+        }
+        let pmax = pt.iter().fold(0.0_f64, |a, z| a.max(z.norm()));
+        let mut pairs = Vec::new();
+        let mut used = vec![false; freqs.len()];
+        for j in 0..n {
+            for k in 0..n {
+                let w = d[j] - d[k];
+                let (m, factor) = if w.abs() <= tol {
+                    (0, 1.0)
+                } else if w > 0.0 {
+                    // The last frequency at most w + tol: the cluster w belongs to.
+                    let m = freqs.partition_point(|f| *f <= w + tol) - 1;
+                    (m, 2.0)
+                } else {
+                    continue;
+                };
+                let weight = pt[(k, j)] * factor;
+                if weight.norm() <= 1e-15 * pmax {
+                    continue;
+                }
+                used[m] = true;
+                pairs.push(Pair { j, k, m, w: weight });
+            }
+        }
+        // Drop frequencies no pair uses and renumber.
+        let mut remap = vec![0; freqs.len()];
+        let mut kept = Vec::new();
+        for (m, f) in freqs.iter().enumerate() {
+            if used[m] || m == 0 {
+                remap[m] = kept.len();
+                kept.push(*f);
+            }
+        }
+        for p in &mut pairs {
+            p.m = remap[p.m];
+        }
+        let wmax = kept.iter().fold(0.0_f64, |a, f| a.max(*f));
+        let needed = (8.0 * width * wmax / std::f64::consts::TAU).ceil() + 1.0;
+        let grid = if needed.is_finite() {
+            grid.max((needed.min(MAX_GRID as f64)) as usize)
+        } else {
+            grid.max(MAX_GRID)
+        };
+        Ok(Self {
+            v,
+            coefs: vec![C::new(0.0, 0.0); kept.len()],
+            freqs: kept,
+            pairs,
+            tmp: DMatrix::zeros(n, n),
+            rt: DMatrix::zeros(n, n),
+            psi: DVector::zeros(n),
+            grid,
+        })
+    }
+
+    /// Computes the coefficients `C_m` of `state`.
+    pub(crate) fn load(&mut self, state: &State) {
+        let Self {
+            v,
+            pairs,
+            coefs,
+            tmp,
+            rt,
+            psi,
+            ..
+        } = self;
+        coefs.fill(C::new(0.0, 0.0));
+        let one = C::new(1.0, 0.0);
+        let zero = C::new(0.0, 0.0);
+        match state {
+            State::Density(rho) => {
+                let r: &DMatrix<C> = match v {
+                    Some(v) => {
+                        tmp.gemm_ad(one, v, rho, zero);
+                        rt.gemm(one, tmp, v, zero);
+                        rt
+                    }
+                    None => rho,
+                };
+                for p in pairs.iter() {
+                    coefs[p.m] += p.w * r[(p.j, p.k)];
+                }
+            }
+            State::Pure(x) => {
+                let a: &DVector<C> = match v {
+                    Some(v) => {
+                        psi.gemv_ad(one, v, x, zero);
+                        psi
+                    }
+                    None => x,
+                };
+                for p in pairs.iter() {
+                    coefs[p.m] += p.w * a[p.j] * a[p.k].conj();
+                }
+            }
+        }
+    }
+
+    /// `F(theta)` of the loaded state.
+    pub(crate) fn fidelity(&self, theta: f64) -> f64 {
+        self.coefs
+            .iter()
+            .zip(&self.freqs)
+            .map(|(c, w)| {
+                let (s, co) = (theta * w).sin_cos();
+                c.re * co + c.im * s
+            })
+            .sum()
+    }
+
+    /// The `theta` in `[lo, hi]` of largest `F` (grid search, then golden section).
+    pub(crate) fn maximise(&self, lo: f64, hi: f64) -> f64 {
+        if hi <= lo {
+            return lo;
+        }
+        let n = self.grid;
+        let h = (hi - lo) / (n - 1) as f64;
+        let at = |i: usize| if i + 1 == n { hi } else { lo + i as f64 * h };
+        let (mut best_i, mut best_f) = (0, f64::NEG_INFINITY);
+        for i in 0..n {
+            let f = self.fidelity(at(i));
+            if f > best_f {
+                best_f = f;
+                best_i = i;
+            }
+        }
+        let (mut a, mut b) = (at(best_i.saturating_sub(1)), at((best_i + 1).min(n - 1)));
+        let g = 0.5 * (5.0_f64.sqrt() - 1.0);
+        let mut c = b - g * (b - a);
+        let mut d = a + g * (b - a);
+        let (mut fc, mut fd) = (self.fidelity(c), self.fidelity(d));
+        for _ in 0..200 {
+            if b - a <= 1e-12 * (1.0 + a.abs().max(b.abs())) {
+                break;
+            }
+            if fc >= fd {
+                b = d;
+                d = c;
+                fd = fc;
+                c = b - g * (b - a);
+                fc = self.fidelity(c);
+            } else {
+                a = c;
+                c = d;
+                fc = fd;
+                d = a + g * (b - a);
+                fd = self.fidelity(d);
+            }
+        }
+        let t = 0.5 * (a + b);
+        if self.fidelity(t) > best_f {
+            t
+        } else {
+            at(best_i)
+        }
+    }
+
+    /// Number of grid points used.
+    #[cfg(test)]
+    pub(crate) fn grid(&self) -> usize {
+        self.grid
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use physics::models::{ModelSpec, QubitCavity, QubitCavityParams, QubitParams};
+    use physics::{Model, Scheme, StateData, TargetSpec};
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_unit(rng: &mut ChaCha8Rng) -> [f64; 3] {
+        loop {
+            let v = [
+                rng.random::<f64>() * 2.0 - 1.0,
+                rng.random::<f64>() * 2.0 - 1.0,
+                rng.random::<f64>() * 2.0 - 1.0,
+            ];
+            let l = dot(v, v).sqrt();
+            if l > 0.1 && l <= 1.0 {
+                return [v[0] / l, v[1] / l, v[2] / l];
+            }
+        }
+    }
+
+    /// The exact unitary `exp(-i theta H_c)` of a dense Hermitian `H_c`.
+    fn unitary(hc: &DMatrix<C>, theta: f64) -> DMatrix<C> {
+        (hc * C::new(0.0, -theta)).exp()
+    }
+
+    fn exact_fidelity(hc: &DMatrix<C>, p: &DMatrix<C>, rho: &DMatrix<C>, theta: f64) -> f64 {
+        let u = unitary(hc, theta);
+        (p * &u * rho * u.adjoint()).trace().re
+    }
+
+    fn sx_half() -> DMatrix<C> {
+        physics::operators::sigma_x()
+            .scaled(C::new(0.5, 0.0))
+            .to_dense()
+    }
+
+    fn projector(n: [f64; 3]) -> DMatrix<C> {
+        State::pure_from_bloch(n).unwrap().to_density()
+    }
+
+    /// The closed form's theta is at least as good as every angle of a fine grid over the bounds,
+    /// each evaluated with the exact unitary: the sign of `atan2(B, A)` and the clipping rule.
+    #[test]
+    fn closed_form_beats_a_fine_grid_with_the_exact_unitary() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let hc = sx_half();
+        let bounds = [
+            (-0.12, 0.12),
+            (-1.2, 1.2),
+            (1.0, 2.0),
+            (-2.5, -0.3),
+            (-7.0, 7.0),
+        ];
+        for trial in 0..400 {
+            let n = random_unit(&mut rng);
+            let len = rng.random::<f64>();
+            let r0 = random_unit(&mut rng);
+            let r = [r0[0] * len, r0[1] * len, r0[2] * len];
+            let p = projector(n);
+            let rho = State::from_bloch(r).unwrap().to_density();
+            let rot = BlochRotation::new(&hc, &p);
+            let (lo, hi) = bounds[trial % bounds.len()];
+            let theta = rot.best_angle(r, lo, hi);
+            assert!((lo..=hi).contains(&theta), "{theta} outside [{lo}, {hi}]");
+            let f = exact_fidelity(&hc, &p, &rho, theta);
+            for i in 0..=2000 {
+                let t = lo + (hi - lo) * i as f64 / 2000.0;
+                let g = exact_fidelity(&hc, &p, &rho, t);
+                assert!(
+                    f >= g - 1e-12,
+                    "trial {trial}: F({theta}) = {f} < F({t}) = {g}"
+                );
+            }
+        }
+    }
+
+    /// Fixed example of the sign: target +y, state +z. Rotating by +theta about x takes z to
+    /// y' = -sin(theta) z, so the best rotation is theta = -pi/2 (clipped: the lower bound).
+    #[test]
+    fn sign_on_a_known_example() {
+        let rot = BlochRotation::new(&sx_half(), &projector([0.0, 1.0, 0.0]));
+        let t = rot.best_angle([0.0, 0.0, 1.0], -10.0, 10.0);
+        assert!((t + std::f64::consts::FRAC_PI_2).abs() < 1e-15, "{t}");
+        assert_eq!(rot.best_angle([0.0, 0.0, 1.0], -0.12, 0.12), -0.12);
+        assert_eq!(rot.best_angle([0.0, 0.0, -1.0], -0.12, 0.12), 0.12);
+        // Already at the target: no rotation.
+        assert!(rot.best_angle([0.0, 1.0, 0.0], -0.12, 0.12).abs() < 1e-15);
+    }
+
+    #[test]
+    fn clipping_uses_the_circle_not_the_line() {
+        // phi* = -3 with bounds [1, 2]: 2 is 1.28 from -3 + 2 pi, 1 is 2.28 from it.
+        assert_eq!(best_phase(-3.0, 1.0, 2.0), 2.0);
+        assert_eq!(best_phase(3.0, -0.12, 0.12), 0.12);
+        assert_eq!(best_phase(-3.1, -0.12, 0.12), -0.12);
+        // A feasible maximum of least |phi|.
+        let p = best_phase(3.0, -10.0, 10.0);
+        assert!((p - 3.0).abs() < 1e-15);
+        let p = best_phase(3.0, 4.0, 20.0);
+        assert!((p - (3.0 + std::f64::consts::TAU)).abs() < 1e-14);
+    }
+
+    /// The numeric path on the qubit reproduces the closed form within 1e-6 in theta.
+    #[test]
+    fn numeric_search_matches_closed_form_on_the_qubit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let hc = sx_half();
+        for trial in 0..500 {
+            let n = random_unit(&mut rng);
+            let r0 = random_unit(&mut rng);
+            let len = 0.2 + 0.8 * rng.random::<f64>();
+            let r = [r0[0] * len, r0[1] * len, r0[2] * len];
+            let p = projector(n);
+            let rot = BlochRotation::new(&hc, &p);
+            // Skip nearly flat F (A = B = 0 up to 1e-2): the maximiser is ill-defined there.
+            let (ur, nr) = (r[0], dot(n, r));
+            let a = nr - n[0] * ur;
+            let b = dot(n, cross([1.0, 0.0, 0.0], r));
+            if a.hypot(b) < 1e-2 {
+                continue;
+            }
+            let (lo, hi) = [(-0.12, 0.12), (-1.2, 1.2), (-3.0, 3.0)][trial % 3];
+            let search_rho = State::from_bloch(r).unwrap();
+            let mut s = NumericSearch::new(&hc, &p, 33, hi - lo).unwrap();
+            s.load(&search_rho);
+            let tn = s.maximise(lo, hi);
+            let tc = rot.best_angle(r, lo, hi);
+            assert!(
+                (tn - tc).abs() < 1e-6,
+                "trial {trial}: numeric {tn} vs closed form {tc}"
+            );
+            // F of the coefficients equals the exact-unitary fidelity.
+            let f = exact_fidelity(&hc, &p, &search_rho.to_density(), 0.37);
+            assert!((s.fidelity(0.37) - f).abs() < 1e-13);
+        }
+    }
+
+    /// On the qubit-cavity model the numeric search finds the best angle of a fine grid evaluated
+    /// with the exact unitary, for both projectors and for pure and mixed states.
+    #[test]
+    fn numeric_search_on_qubit_cavity_beats_fine_grid() {
+        let m = QubitCavity::new(QubitCavityParams {
+            d: 4,
+            ..Default::default()
+        })
+        .unwrap();
+        let hc = m.h_control().to_dense();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let dim = m.dim();
+        for trial in 0..60 {
+            let reduced = trial % 2 == 0;
+            let p = target_projector(&m, &TargetSpec::Bloch(random_unit(&mut rng)), reduced, "t")
+                .unwrap();
+            // A random state: pure, or a mixture of two pure states.
+            let mut amp = || {
+                let v: Vec<C> = (0..dim)
+                    .map(|_| C::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5))
+                    .collect();
+                let v = DVector::from_vec(v);
+                let nrm = v.norm();
+                v / C::new(nrm, 0.0)
+            };
+            let a = amp();
+            let b = amp();
+            let state = if trial % 3 == 0 {
+                State::Pure(a)
+            } else {
+                State::density(
+                    (&a * a.adjoint()) * C::new(0.6, 0.0) + (&b * b.adjoint()) * C::new(0.4, 0.0),
+                )
+                .unwrap()
+            };
+            let (lo, hi) = (-1.2, 1.2);
+            let mut s = NumericSearch::new(&hc, &p, 33, hi - lo).unwrap();
+            assert_eq!(s.freqs.len(), 2, "sx/2 (x) I has frequencies 0 and 1");
+            s.load(&state);
+            let t = s.maximise(lo, hi);
+            let rho = state.to_density();
+            let f = exact_fidelity(&hc, &p, &rho, t);
+            assert!((s.fidelity(t) - f).abs() < 1e-12);
+            for i in 0..=1000 {
+                let u = lo + (hi - lo) * i as f64 / 1000.0;
+                let g = exact_fidelity(&hc, &p, &rho, u);
+                assert!(f >= g - 1e-12, "trial {trial}: F({t}) = {f} < F({u}) = {g}");
+            }
+        }
+    }
+
+    /// A diagonal control with many frequencies (an Ising-like sum of sz) gets a denser grid and
+    /// still finds the global maximum.
+    #[test]
+    fn diagonal_control_with_many_frequencies() {
+        let n = 16;
+        let hc = DMatrix::from_fn(n, n, |i, j| {
+            if i == j {
+                C::new(i.count_ones() as f64 * 2.0 - 4.0, 0.0)
+            } else {
+                C::new(0.0, 0.0)
+            }
+        });
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let psi = DVector::from_fn(n, |_, _| {
+            C::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5)
+        });
+        let psi = &psi / C::new(psi.norm(), 0.0);
+        let target = DVector::from_fn(n, |_, _| {
+            C::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5)
+        });
+        let target = &target / C::new(target.norm(), 0.0);
+        let p = &target * target.adjoint();
+        let (lo, hi) = (-3.0, 3.0);
+        let mut s = NumericSearch::new(&hc, &p, 33, hi - lo).unwrap();
+        assert!(s.v.is_none());
+        assert!(s.grid() > 33, "grid {}", s.grid());
+        let state = State::Pure(psi);
+        s.load(&state);
+        let t = s.maximise(lo, hi);
+        let rho = state.to_density();
+        let f = exact_fidelity(&hc, &p, &rho, t);
+        for i in 0..=6000 {
+            let u = lo + (hi - lo) * i as f64 / 6000.0;
+            assert!(f >= exact_fidelity(&hc, &p, &rho, u) - 1e-10);
+        }
+    }
+
+    fn qubit_spec(steps: usize) -> EpisodeSpec {
+        let r = [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0];
+        EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams::default()),
+            scheme: Scheme::Rouchon,
+            dt: 0.03,
+            steps,
+            seed: 1,
+            episode: 0,
+            initial: StateData::from_state(&State::from_bloch(r).unwrap()),
+            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+            lambda_min: -4.0,
+            lambda_max: 4.0,
+            initial_control: 0.0,
+        }
+    }
+
+    /// On a recorded episode the forced-numeric policy gives the closed-form controls.
+    #[test]
+    fn forced_numeric_policy_matches_closed_form_policy() {
+        let spec = qubit_spec(100);
+        let mut closed = Greedy::default();
+        let mut numeric = Greedy::new(GreedyConfig {
+            force_numeric: true,
+            ..Default::default()
+        });
+        closed.reset(&spec).unwrap();
+        numeric.reset(&spec).unwrap();
+        assert!(closed.uses_closed_form() && !numeric.uses_closed_form());
+        let mut sim = physics::Simulator::new(spec.clone()).unwrap();
+        let mut lambda = 0.0;
+        for k in 0..spec.steps {
+            let dr = sim.advance(lambda).unwrap().unwrap().to_vec();
+            let obs = Observation {
+                step: k as u64,
+                dr: &dr,
+                applied: lambda,
+            };
+            let a = closed.act(&obs).unwrap();
+            let b = numeric.act(&obs).unwrap();
+            assert!((a - b).abs() * spec.dt < 1e-6, "step {k}: {a} vs {b}");
+            lambda = a;
+        }
+    }
+
+    #[test]
+    fn act_before_reset_is_an_error() {
+        let mut g = Greedy::default();
+        let err = g
+            .act(&Observation {
+                step: 0,
+                dr: &[0.0],
+                applied: 0.0,
+            })
+            .unwrap_err();
+        assert!(matches!(err, PolicyError::NotReset(_)));
+    }
+}

@@ -1,0 +1,73 @@
+//! Zero control, the open-loop baseline: `lambda = 0` (clipped to the bounds, so an episode whose
+//! bounds exclude 0 gets the nearest allowed value).
+
+use crate::{Observation, Policy, PolicyError, Result};
+use physics::EpisodeSpec;
+
+/// Always `0`, clipped to the episode's bounds.
+#[derive(Clone, Debug, Default)]
+pub struct Zero {
+    control: Option<f64>,
+}
+
+impl Zero {
+    /// The zero policy.
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+impl Policy for Zero {
+    fn name(&self) -> &str {
+        "zero"
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
+        self.control = None;
+        spec.validate()?;
+        self.control = Some(spec.clip(0.0));
+        Ok(())
+    }
+
+    fn act(&mut self, _obs: &Observation<'_>) -> Result<f64> {
+        self.control
+            .ok_or_else(|| PolicyError::NotReset(self.name().to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use physics::models::{ModelSpec, QubitParams};
+    use physics::{Scheme, State, StateData, TargetSpec};
+
+    #[test]
+    fn zero_is_clipped_to_the_bounds() {
+        let mut spec = EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams::default()),
+            scheme: Scheme::Rouchon,
+            dt: 0.03,
+            steps: 3,
+            seed: 0,
+            episode: 0,
+            initial: StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap()),
+            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+            lambda_min: -4.0,
+            lambda_max: 4.0,
+            initial_control: 0.0,
+        };
+        let obs = Observation {
+            step: 0,
+            dr: &[0.1],
+            applied: 0.0,
+        };
+        let mut z = Zero::new();
+        assert!(matches!(z.act(&obs), Err(PolicyError::NotReset(_))));
+        z.reset(&spec).unwrap();
+        assert_eq!(z.act(&obs).unwrap(), 0.0);
+        spec.lambda_min = 1.0;
+        spec.initial_control = 1.0;
+        z.reset(&spec).unwrap();
+        assert_eq!(z.act(&obs).unwrap(), 1.0);
+    }
+}

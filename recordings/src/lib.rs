@@ -1,0 +1,46 @@
+//! MCAP recordings of qloop traffic (DESIGN.md, "Recording and replay").
+//!
+//! One channel per key expression, message encoding `protobuf`, schema the FileDescriptorSet
+//! of the message type ([`messages::FILE_DESCRIPTOR_SET`]), so Foxglove and the official MCAP
+//! readers decode every message. Log time is receive (or write) time, publish time the
+//! sender's, from the put's timing attachment. Metadata records carry the spec, seed and code
+//! version.
+
+mod reader;
+mod recorder;
+mod writer;
+
+pub use reader::{RecordedMessage, Recording, read_bytes, read_recording};
+pub use recorder::Recorder;
+pub use writer::{McapLog, SharedLog};
+
+/// Errors of recordings.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    /// File system error.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The MCAP library rejected a write or a read.
+    #[error("mcap: {0}")]
+    Mcap(#[from] mcap::McapError),
+    /// A message on a channel does not decode as its schema.
+    #[error(transparent)]
+    Message(#[from] messages::MessageError),
+    /// Zenoh failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The file has no usable content.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, RecordingError>;
+
+/// The code version written into every recording's metadata.
+pub const CODE_VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,40 @@
+//! The simulator node: integrates the true state of each episode and speaks the protocol of
+//! DESIGN.md over Zenoh. Per episode it publishes the spec (also answered by a queryable),
+//! waits for a controller to announce it is ready, then per step publishes the measurement and
+//! the truth, takes the control back (rejecting and counting bad ones), and at the end
+//! publishes the outcome and the loop statistics.
+
+mod control_check;
+mod node;
+
+pub use control_check::{ControlCheck, Rejection};
+pub use node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve};
+
+/// Errors of the simulator node.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The physics core rejected the episode.
+    #[error(transparent)]
+    Physics(#[from] physics::PhysicsError),
+    /// A recording could not be written.
+    #[error(transparent)]
+    Recording(#[from] recordings::RecordingError),
+    /// Zenoh failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// No controller announced itself ready in time.
+    #[error(
+        "no controller ready for run {run} episode {episode} within {seconds} s (is `qloop control` running and connected?)"
+    )]
+    NoController {
+        /// Run id.
+        run: String,
+        /// Episode.
+        episode: u64,
+        /// How long the simulator waited.
+        seconds: f64,
+    },
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, SimError>;

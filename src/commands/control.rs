@@ -1,0 +1,108 @@
+//! `qloop control --policy P`: the controller node.
+
+use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::config::merge_with_file;
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use controller_node::node::{ControllerConfig, serve};
+use controller_node::policies::{PolicyConfig, build};
+use recordings::McapLog;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Options of `qloop control`.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ControlArgs {
+    /// TOML file with any of these options (keys as the flags, with '_' for '-'); flags win.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Zenoh session and keys.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub zenoh: ZenohArgs,
+    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>] [default: greedy].
+    #[arg(long)]
+    pub policy: Option<String>,
+    /// Controller id (its name on the wire) [default: the policy string].
+    #[arg(long)]
+    pub id: Option<String>,
+    /// Standby: publish on the shadow key instead of driving the run.
+    #[arg(long)]
+    #[serde(default)]
+    pub shadow: bool,
+    /// Stop after this many episodes [default: serve until interrupted or idle].
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Stop after this many seconds without traffic [default: never].
+    #[arg(long = "idle-s")]
+    pub idle_s: Option<f64>,
+    /// Record this node's own traffic to an MCAP file.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Print one JSON summary on stdout when done.
+    #[arg(long)]
+    #[serde(default)]
+    pub json: bool,
+}
+
+/// Entry point of `qloop control`.
+pub fn run(args: ControlArgs) -> Result<()> {
+    let args = merge_with_file(&args, args.config.as_deref())?;
+    let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
+    let policy_cfg: PolicyConfig = policy_str.parse()?;
+    let id = args
+        .id
+        .clone()
+        .unwrap_or_else(|| policy_str.replace(['/', '*', ' ', '$', '?', '#'], "_"));
+    if !messages::keys::valid_chunk(&id) {
+        bail!("controller id {id:?} must be one key chunk (no '/', '*', spaces)");
+    }
+    let idle = match args.idle_s {
+        Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
+        Some(s) => bail!("--idle-s must be positive, got {s}"),
+        None => None,
+    };
+    let cfg = ControllerConfig {
+        keys: args.zenoh.keys()?,
+        id: id.clone(),
+        shadow: args.shadow,
+        episodes: args.episodes,
+        idle,
+    };
+    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let log = match &args.record {
+        Some(p) => Some(
+            McapLog::create(p)
+                .with_context(|| format!("creating recording {}", p.display()))?
+                .shared(),
+        ),
+        None => None,
+    };
+    tracing::info!(%id, policy = %policy_str, run = cfg.keys.run(), "controller serving");
+    let report = serve(&session, &cfg, build(&policy_cfg), log.clone());
+    if let Some(log) = log {
+        log.finish()?;
+    }
+    let report = report?;
+    let mut compute = report.compute_ns.clone();
+    compute.sort_unstable();
+    let p50 = compute.get(compute.len() / 2).copied().unwrap_or(0);
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string(
+                &json!({"id": id, "episodes": report.episodes, "controls": report.controls, "ignored": report.ignored,
+                                           "policy_errors": report.policy_errors, "compute_p50_ns": p50})
+            )?
+        );
+    } else {
+        println!(
+            "{id}: {} episodes, {} controls, {} ignored measurements, {} policy errors, act p50 {p50} ns",
+            report.episodes, report.controls, report.ignored, report.policy_errors
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,276 @@
+//! `qloop demo`, the main job: a simulator, controllers and a recorder as Zenoh peers on
+//! loopback in one process; episodes of the paper's qubit example under each policy; a table,
+//! an MCAP recording and a PNG plot under `runs/`.
+
+use crate::args::EpisodeArgs;
+use crate::plot::{Curve, curves_png};
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use controller_node::node::{ControllerConfig, serve as serve_controller};
+use controller_node::policies::{PolicyConfig, build};
+use messages::keys::RunKeys;
+use physics::Simulator;
+use recordings::{CODE_VERSION, McapLog, Recorder};
+use serde_json::json;
+use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve as serve_sim};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use transport::{ZenohOptions, free_loopback_port, loopback_endpoint};
+use zenoh::Wait;
+
+/// Options of `qloop demo`.
+#[derive(Args, Clone, Debug)]
+pub struct DemoArgs {
+    /// The episodes (model flags, --steps, --seed, ...): the paper's qubit example by default.
+    #[command(flatten)]
+    pub episode: EpisodeArgs,
+    /// Policies to compare, comma-separated [default: greedy,paqs,random,zero].
+    #[arg(long, value_delimiter = ',')]
+    pub policy: Vec<String>,
+    /// Folder for the recording and the plot.
+    #[arg(long, default_value = "runs")]
+    pub out: PathBuf,
+    /// Print one JSON object on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One policy's results.
+#[derive(Debug)]
+pub struct PolicyResult {
+    /// The policy string.
+    pub policy: String,
+    /// The simulator's per-episode reports.
+    pub reports: Vec<EpisodeReport>,
+}
+
+fn mean_sem(x: &[f64]) -> (f64, f64) {
+    let n = x.len() as f64;
+    let m = x.iter().sum::<f64>() / n;
+    let var = if x.len() > 1 {
+        x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (m, (var / n).sqrt())
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        0.0
+    } else {
+        sorted[((p * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)]
+    }
+}
+
+/// Runs the demo and returns each policy's reports (also used by tests).
+pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<Vec<PolicyResult>> {
+    let specs = args.episode.specs(200)?;
+    let policies: Vec<String> = if args.policy.is_empty() {
+        ["greedy", "paqs", "random", "zero"]
+            .map(String::from)
+            .to_vec()
+    } else {
+        args.policy.clone()
+    };
+    let configs: Vec<PolicyConfig> = policies
+        .iter()
+        .map(|p| p.parse::<PolicyConfig>())
+        .collect::<std::result::Result<_, _>>()?;
+    let port = free_loopback_port()?;
+    let endpoint = loopback_endpoint(port);
+    let sim_session = ZenohOptions::listening(&endpoint).open()?;
+    let ctrl_session = ZenohOptions::connecting(&endpoint).open()?;
+    let rec_session = ZenohOptions::connecting(&endpoint).open()?;
+    let prefix = messages::keys::DEFAULT_PREFIX;
+    let (recorder, log) = match recording {
+        Some(path) => {
+            let mut log =
+                McapLog::create(path).with_context(|| format!("creating {}", path.display()))?;
+            let mut meta = BTreeMap::new();
+            meta.insert("code_version".to_string(), CODE_VERSION.to_string());
+            meta.insert("job".to_string(), "qloop demo".to_string());
+            meta.insert("seed".to_string(), specs[0].seed.to_string());
+            meta.insert("episodes".to_string(), specs.len().to_string());
+            meta.insert("policies".to_string(), policies.join(","));
+            meta.insert("spec".to_string(), serde_json::to_string(&specs[0])?);
+            log.metadata("qloop", meta)?;
+            let log = log.shared();
+            let rec = Recorder::start(
+                &rec_session,
+                &[format!("{prefix}/run/**"), format!("{prefix}/controller/*")],
+                log.clone(),
+            )?;
+            (Some(rec), Some(log))
+        }
+        None => (None, None),
+    };
+    // Barrier: once the recorder's session answers a query, the simulator's session has seen
+    // the recorder's subscriptions (declarations travel in order on the link).
+    let ready_key = format!("{prefix}/demo/recorder-ready");
+    let _ready = rec_session
+        .declare_queryable(ready_key.as_str())
+        .callback(|q| {
+            let key = q.key_expr().clone();
+            let _ = q.reply(key, Vec::<u8>::new()).wait();
+        });
+    let _ready = _ready.wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let replies = sim_session
+            .get(ready_key.as_str())
+            .timeout(Duration::from_millis(200))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        if replies.recv().is_ok_and(|r| r.result().is_ok()) {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("the in-process Zenoh peers did not connect within 10 s");
+        }
+    }
+    let mut results = Vec::new();
+    for (name, cfg) in policies.iter().zip(&configs) {
+        let run = format!("demo-{}", name.replace(['=', '.'], "_"));
+        let keys = RunKeys::new(prefix, &run)?;
+        let ccfg = ControllerConfig {
+            keys: keys.clone(),
+            id: name.clone(),
+            shadow: false,
+            episodes: Some(specs.len() as u64),
+            idle: Some(Duration::from_secs(30)),
+        };
+        let policy = build(cfg);
+        let session = ctrl_session.clone();
+        let controller =
+            std::thread::spawn(move || serve_controller(&session, &ccfg, policy, None));
+        let scfg = SimConfig {
+            keys,
+            clock: ClockMode::Lockstep {
+                timeout: Duration::from_secs(2),
+            },
+            fallback: Fallback::Hold,
+            start_timeout: Duration::from_secs(10),
+            controller: Some(name.clone()),
+        };
+        let reports = serve_sim(&sim_session, &scfg, &specs, None);
+        let served = controller
+            .join()
+            .map_err(|_| anyhow::anyhow!("controller thread panicked"))??;
+        let reports = reports?;
+        tracing::info!(policy = %name, episodes = served.episodes, "policy done");
+        results.push(PolicyResult {
+            policy: name.clone(),
+            reports,
+        });
+    }
+    if let (Some(rec), Some(log)) = (recorder, log) {
+        // Let the last messages reach the recorder before closing the file.
+        std::thread::sleep(Duration::from_millis(200));
+        rec.stop()?;
+        log.finish()?;
+    }
+    Ok(results)
+}
+
+/// Entry point of `qloop demo`.
+pub fn run(args: DemoArgs) -> Result<()> {
+    let start = Instant::now();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mcap = args.out.join("demo.mcap");
+    let png = args.out.join("demo-fidelity.png");
+    let results = run_demo(&args, Some(&mcap))?;
+    let specs = args.episode.specs(200)?;
+    let f0 = Simulator::new(specs[0].clone())?.truth().fidelity;
+    let dt = specs[0].dt;
+    let mut curves = Vec::new();
+    let mut rows = Vec::new();
+    for r in &results {
+        let steps = r.reports[0].fidelity.len();
+        let mut mean = vec![f0];
+        let mut sem = vec![0.0];
+        for k in 0..steps {
+            let (m, s) = mean_sem(&r.reports.iter().map(|e| e.fidelity[k]).collect::<Vec<_>>());
+            mean.push(m);
+            sem.push(s);
+        }
+        curves.push(Curve {
+            name: r.policy.clone(),
+            t: (0..=steps).map(|k| k as f64 * dt).collect(),
+            mean,
+            sem,
+        });
+        let finals: Vec<f64> = r.reports.iter().map(|e| e.outcome.final_fidelity).collect();
+        let (fm, fs) = mean_sem(&finals);
+        let mut lat: Vec<f64> = Vec::new();
+        let (mut lat_sum, mut lat_n) = (0.0, 0u64);
+        for e in &r.reports {
+            lat_sum += e.stats.latency_mean_us * e.stats.samples as f64;
+            lat_n += e.stats.samples as u64;
+            lat.push(e.stats.latency_p99_us);
+        }
+        lat.sort_by(f64::total_cmp);
+        let missing: u32 = r.reports.iter().map(|e| e.outcome.missing).sum();
+        let rejected: u32 = r.reports.iter().map(|e| e.outcome.rejected).sum();
+        rows.push((
+            r.policy.clone(),
+            fm,
+            fs,
+            lat_sum / lat_n.max(1) as f64,
+            percentile(&lat, 0.5),
+            missing,
+            rejected,
+        ));
+    }
+    curves_png(
+        &png,
+        &format!(
+            "mean fidelity to the target, {} episodes per policy",
+            specs.len()
+        ),
+        "t (1/kappa)",
+        "fidelity",
+        &curves,
+    )?;
+    let seconds = start.elapsed().as_secs_f64();
+    if args.json {
+        let v = json!({
+            "episodes": specs.len(),
+            "seed": specs[0].seed,
+            "policies": rows.iter().map(|(p, fm, fs, lm, l99, miss, rej)| json!({"policy": p, "final_fidelity": {"mean": fm, "sem": fs},
+                "latency_us": {"mean": lm, "p99_median_over_episodes": l99}, "missing": miss, "rejected": rej})).collect::<Vec<_>>(),
+            "recording": mcap.display().to_string(),
+            "plot": png.display().to_string(),
+            "seconds": seconds,
+        });
+        println!("{}", serde_json::to_string(&v)?);
+        return Ok(());
+    }
+    println!(
+        "qloop demo: {} episodes x {} steps per policy (dt = {dt}), seed {}, simulator and controllers over Zenoh on loopback (lockstep)",
+        specs.len(),
+        specs[0].steps,
+        specs[0].seed
+    );
+    println!(
+        "\n{:<12} {:>22} {:>16} {:>16} {:>8} {:>9}",
+        "policy", "final fidelity", "loop mean [us]", "loop p99 [us]", "missing", "rejected"
+    );
+    for (p, fm, fs, lm, l99, miss, rej) in &rows {
+        println!(
+            "{p:<12} {:>13.4} ± {:<6.4} {lm:>16.1} {l99:>16.1} {miss:>8} {rej:>9}",
+            fm, fs
+        );
+    }
+    println!(
+        "\nloop p99: the median over episodes of each episode's p99 round trip (measurement published -> control received)"
+    );
+    println!(
+        "recording: {}   plot: {}   ({seconds:.1} s)",
+        mcap.display(),
+        png.display()
+    );
+    Ok(())
+}

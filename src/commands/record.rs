@@ -1,0 +1,93 @@
+//! `qloop record`: the Zenoh -> MCAP recorder.
+
+use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::config::merge_with_file;
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use recordings::{CODE_VERSION, McapLog, Recorder};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Options of `qloop record`.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct RecordArgs {
+    /// TOML file with any of these options (keys as the flags, with '_' for '-'); flags win.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Zenoh session and keys.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub zenoh: ZenohArgs,
+    /// The MCAP file to write.
+    #[arg(long, short)]
+    pub output: Option<PathBuf>,
+    /// Record every run under the prefix, not just --run.
+    #[arg(long)]
+    #[serde(default)]
+    pub all: bool,
+    /// Stop after this many seconds [default: until Ctrl-C].
+    #[arg(long = "duration-s")]
+    pub duration_s: Option<f64>,
+}
+
+/// Entry point of `qloop record`.
+pub fn run(args: RecordArgs) -> Result<()> {
+    let args = merge_with_file(&args, args.config.as_deref())?;
+    let Some(output) = args.output.clone() else {
+        bail!("--output F.mcap is required")
+    };
+    let keys = args.zenoh.keys()?;
+    let subscriptions = if args.all {
+        vec![
+            format!("{}/run/**", keys.prefix()),
+            format!("{}/controller/*", keys.prefix()),
+        ]
+    } else {
+        vec![keys.all(), format!("{}/controller/*", keys.prefix())]
+    };
+    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let mut log =
+        McapLog::create(&output).with_context(|| format!("creating {}", output.display()))?;
+    let mut meta = BTreeMap::new();
+    meta.insert("code_version".to_string(), CODE_VERSION.to_string());
+    meta.insert("recorder".to_string(), "qloop record".to_string());
+    meta.insert("subscriptions".to_string(), subscriptions.join(" "));
+    log.metadata("qloop", meta)?;
+    let log = log.shared();
+    let recorder = Recorder::start(&session, &subscriptions, log.clone())?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    std::thread::spawn(move || {
+        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            rt.block_on(async {
+                if tokio::signal::ctrl_c().await.is_ok() {
+                    flag.store(true, Ordering::SeqCst);
+                }
+            });
+        }
+    });
+    eprintln!(
+        "recording {subscriptions:?} to {} (Ctrl-C to stop)",
+        output.display()
+    );
+    let start = Instant::now();
+    let limit = args.duration_s.map(Duration::from_secs_f64);
+    while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let (recorded, failed) = recorder.stop()?;
+    log.finish()?;
+    eprintln!(
+        "{recorded} messages recorded to {} ({failed} failed)",
+        output.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,64 @@
+//! `qloop replay F.mcap`: re-feed a recording to a policy and compare its controls.
+
+use crate::replay::replay;
+use anyhow::{Result, bail};
+use clap::Args;
+use controller_node::policies::PolicyConfig;
+use recordings::read_recording;
+use std::path::PathBuf;
+
+/// Options of `qloop replay`.
+#[derive(Args, Clone, Debug)]
+pub struct ReplayArgs {
+    /// The MCAP file.
+    pub file: PathBuf,
+    /// Policy to replay [default: the recorded controller's id].
+    #[arg(long)]
+    pub policy: Option<String>,
+    /// Allowed |difference| per control [default: 0, bit-exact].
+    #[arg(long, default_value_t = 0.0)]
+    pub tolerance: f64,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Entry point of `qloop replay`; fails (exit 1) at the first divergence.
+pub fn run(args: ReplayArgs) -> Result<()> {
+    let rec = read_recording(&args.file)?;
+    let policy = args
+        .policy
+        .as_deref()
+        .map(str::parse::<PolicyConfig>)
+        .transpose()?;
+    if args.tolerance.is_nan() || args.tolerance < 0.0 {
+        bail!("--tolerance must be non-negative");
+    }
+    let c = replay(&rec, policy.as_ref(), args.tolerance)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&c)?);
+    }
+    match &c.divergence {
+        None => {
+            if !args.json {
+                println!(
+                    "replay ok: {} episodes, {} controls identical",
+                    c.episodes, c.compared
+                );
+            }
+            Ok(())
+        }
+        Some(d) => bail!(
+            "replay diverged at run {} episode {} step {}: {} recorded {:e} ({:#018x}), computed {:e} ({:#018x}) after {} matching controls",
+            d.run,
+            d.episode,
+            d.step,
+            d.what,
+            d.recorded,
+            d.recorded.to_bits(),
+            d.computed,
+            d.computed.to_bits(),
+            c.compared - 1
+        ),
+    }
+}

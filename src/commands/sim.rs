@@ -1,0 +1,134 @@
+//! `qloop sim`: the simulator node.
+
+use crate::args::{DefaultEndpoint, EpisodeArgs, ZenohArgs};
+use crate::config::merge_with_file;
+use crate::recording::open_log;
+use anyhow::{Result, bail};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use sim_node::{ClockMode, Fallback, SimConfig, serve};
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Options of `qloop sim`.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct SimArgs {
+    /// TOML file with any of these options (keys as the flags, with '_' for '-'); flags win.
+    #[arg(long)]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Zenoh session and keys.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub zenoh: ZenohArgs,
+    /// The episodes to serve.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub episode: EpisodeArgs,
+    /// Clock: lockstep (wait for each control) or realtime (fixed period) [default: lockstep].
+    #[arg(long)]
+    pub clock: Option<String>,
+    /// Lockstep: how long to wait for one control, in ms [default: 1000].
+    #[arg(long = "timeout-ms")]
+    pub timeout_ms: Option<u64>,
+    /// Realtime: the step period in microseconds [default: 1000].
+    #[arg(long = "period-us")]
+    pub period_us: Option<u64>,
+    /// What a missing control becomes: hold (the last one) or zero [default: hold].
+    #[arg(long)]
+    pub fallback: Option<String>,
+    /// The active controller's id at start [default: the first controller that announces itself].
+    #[arg(long)]
+    pub controller: Option<String>,
+    /// How long to wait for a ready controller per episode, in seconds [default: 30].
+    #[arg(long = "start-timeout-s")]
+    pub start_timeout_s: Option<f64>,
+    /// Record this node's own traffic to an MCAP file.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Print one JSON object with every outcome on stdout.
+    #[arg(long)]
+    #[serde(default)]
+    pub json: bool,
+}
+
+/// The simulator configuration of these options.
+pub fn sim_config(args: &SimArgs) -> Result<SimConfig> {
+    let clock = match args.clock.as_deref().unwrap_or("lockstep") {
+        "lockstep" => ClockMode::Lockstep {
+            timeout: Duration::from_millis(args.timeout_ms.unwrap_or(1000)),
+        },
+        "realtime" => ClockMode::Realtime {
+            period: Duration::from_micros(args.period_us.unwrap_or(1000)),
+        },
+        other => bail!("unknown clock {other:?} (expected lockstep or realtime)"),
+    };
+    let fallback = match args.fallback.as_deref().unwrap_or("hold") {
+        "hold" => Fallback::Hold,
+        "zero" => Fallback::Zero,
+        other => bail!("unknown fallback {other:?} (expected hold or zero)"),
+    };
+    let start = args.start_timeout_s.unwrap_or(30.0);
+    if !(start.is_finite() && start > 0.0) {
+        bail!("--start-timeout-s must be positive");
+    }
+    Ok(SimConfig {
+        keys: args.zenoh.keys()?,
+        clock,
+        fallback,
+        start_timeout: Duration::from_secs_f64(start),
+        controller: args.controller.clone(),
+    })
+}
+
+/// Entry point of `qloop sim`.
+pub fn run(args: SimArgs) -> Result<()> {
+    let args = merge_with_file(&args, args.config.as_deref())?;
+    let cfg = sim_config(&args)?;
+    let specs = args.episode.specs(1)?;
+    let session = args.zenoh.options(DefaultEndpoint::Listen).open()?;
+    tracing::info!(
+        run = cfg.keys.run(),
+        episodes = specs.len(),
+        "simulator serving"
+    );
+    let log = args
+        .record
+        .as_deref()
+        .map(|p| open_log(p, &specs, cfg.keys.run()))
+        .transpose()?;
+    let reports = serve(&session, &cfg, &specs, log.clone());
+    if let Some(log) = log {
+        crate::recording::finish_log(log)?;
+    }
+    let reports = reports?;
+    if args.json {
+        let outcomes: Vec<_> = reports
+            .iter()
+            .map(|r| {
+                json!({"episode": r.outcome.episode, "final_fidelity": r.outcome.final_fidelity, "final_energy": r.outcome.final_energy,
+                       "missing": r.outcome.missing, "late": r.outcome.late, "rejected": r.outcome.rejected,
+                       "latency_p50_us": r.stats.latency_p50_us, "latency_p99_us": r.stats.latency_p99_us})
+            })
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string(&json!({ "run": cfg.keys.run(), "outcomes": outcomes }))?
+        );
+    } else {
+        for r in &reports {
+            println!(
+                "episode {:>4}: final fidelity {:.4}, missing {}, late {}, rejected {}, loop p50 {:.0} us, p99 {:.0} us",
+                r.outcome.episode,
+                r.outcome.final_fidelity,
+                r.outcome.missing,
+                r.outcome.late,
+                r.outcome.rejected,
+                r.stats.latency_p50_us,
+                r.stats.latency_p99_us
+            );
+        }
+    }
+    Ok(())
+}

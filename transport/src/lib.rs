@@ -1,0 +1,241 @@
+//! Zenoh sessions for qloop nodes.
+//!
+//! Defaults keep everything on this machine: peer mode, multicast scouting off, explicit TCP
+//! endpoints on 127.0.0.1 (a simulator listens, controllers and recorders connect). Other
+//! machines or a `zenohd` router are reached with `connect`/`listen` endpoints or a JSON5
+//! config file, whose settings the explicit options then override.
+
+use messages::v1::Timing;
+use prost::Message;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::time::{SystemTime, UNIX_EPOCH};
+use zenoh::{Session, Wait};
+
+/// The default endpoint: the simulator listens here, other nodes connect here.
+pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Errors opening or using a session.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// Zenoh rejected the configuration or failed to open.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The config file could not be read.
+    #[error("zenoh config {path}: {reason}")]
+    Config {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, TransportError>;
+
+fn zerr(e: impl std::fmt::Display) -> TransportError {
+    TransportError::Zenoh(e.to_string())
+}
+
+/// The Zenoh role of a session.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// A peer (the default): talks directly to the peers it connects to or accepts.
+    #[default]
+    Peer,
+    /// A client of a router.
+    Client,
+    /// A router (other nodes connect to it).
+    Router,
+}
+
+impl Mode {
+    fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "peer" => Ok(Mode::Peer),
+            "client" => Ok(Mode::Client),
+            "router" => Ok(Mode::Router),
+            other => Err(format!(
+                "unknown zenoh mode {other:?} (expected peer, client or router)"
+            )),
+        }
+    }
+}
+
+/// How to open a session.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ZenohOptions {
+    /// Role of the session.
+    pub mode: Option<Mode>,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+    /// A Zenoh JSON5 config file applied first.
+    pub config: Option<PathBuf>,
+    /// Enable multicast scouting (off by default: nothing leaves the configured endpoints).
+    pub multicast: bool,
+}
+
+impl ZenohOptions {
+    /// A peer listening on `endpoint`.
+    pub fn listening(endpoint: &str) -> Self {
+        Self {
+            listen: vec![endpoint.into()],
+            ..Default::default()
+        }
+    }
+
+    /// A peer connecting to `endpoint`.
+    pub fn connecting(endpoint: &str) -> Self {
+        Self {
+            connect: vec![endpoint.into()],
+            ..Default::default()
+        }
+    }
+
+    /// The zenoh configuration these options describe.
+    pub fn to_config(&self) -> Result<zenoh::Config> {
+        let mut config = match &self.config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| TransportError::Config {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?,
+            None => zenoh::Config::default(),
+        };
+        let json = |v: &[String]| serde_json::to_string(v).map_err(zerr);
+        if self.config.is_none() || self.mode.is_some() {
+            config
+                .insert_json5(
+                    "mode",
+                    &format!("\"{}\"", self.mode.unwrap_or_default().as_str()),
+                )
+                .map_err(zerr)?;
+        }
+        if !self.listen.is_empty() {
+            config
+                .insert_json5("listen/endpoints", &json(&self.listen)?)
+                .map_err(zerr)?;
+        }
+        if !self.connect.is_empty() {
+            config
+                .insert_json5("connect/endpoints", &json(&self.connect)?)
+                .map_err(zerr)?;
+        }
+        if self.config.is_none() || self.multicast {
+            config
+                .insert_json5(
+                    "scouting/multicast/enabled",
+                    if self.multicast { "true" } else { "false" },
+                )
+                .map_err(zerr)?;
+        }
+        Ok(config)
+    }
+
+    /// Opens the session (blocking).
+    pub fn open(&self) -> Result<Session> {
+        let config = self.to_config()?;
+        let session = zenoh::open(config).wait().map_err(zerr)?;
+        tracing::debug!(zid = %session.zid(), listen = ?self.listen, connect = ?self.connect, "zenoh session open");
+        Ok(session)
+    }
+}
+
+/// A free TCP port on 127.0.0.1 (bound, read and released; for tests and the demo).
+pub fn free_loopback_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+/// `tcp/127.0.0.1:<port>`.
+pub fn loopback_endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// Wall-clock time since the Unix epoch in nanoseconds (for timing attachments only).
+pub fn unix_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// The attachment bytes of a put: when it was sent and how long its computation took.
+pub fn timing_attachment(compute_ns: u64) -> Vec<u8> {
+    Timing {
+        sent_unix_ns: unix_ns(),
+        compute_ns,
+    }
+    .encode_to_vec()
+}
+
+/// The timing attachment of a sample, if it has a valid one.
+pub fn read_timing(sample: &zenoh::sample::Sample) -> Option<Timing> {
+    sample
+        .attachment()
+        .and_then(|a| Timing::decode(a.to_bytes().as_ref()).ok())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_become_a_loopback_config() {
+        let c = ZenohOptions::listening("tcp/127.0.0.1:7999")
+            .to_config()
+            .unwrap();
+        let text = format!("{c}");
+        assert!(text.contains("127.0.0.1:7999"), "{text}");
+        assert!("peer".parse::<Mode>().is_ok() && "bogus".parse::<Mode>().is_err());
+        let missing = ZenohOptions {
+            config: Some("/nonexistent/zenoh.json5".into()),
+            ..Default::default()
+        };
+        assert!(matches!(
+            missing.to_config(),
+            Err(TransportError::Config { .. })
+        ));
+    }
+
+    #[test]
+    fn two_peers_exchange_a_put_with_timing() {
+        let port = free_loopback_port().unwrap();
+        let a = ZenohOptions::listening(&loopback_endpoint(port))
+            .open()
+            .unwrap();
+        let b = ZenohOptions::connecting(&loopback_endpoint(port))
+            .open()
+            .unwrap();
+        let sub = b.declare_subscriber("qloop/test/ping").wait().unwrap();
+        // Declarations propagate asynchronously: retry the put until it arrives (bounded).
+        let mut got = None;
+        for _ in 0..50 {
+            a.put("qloop/test/ping", vec![1u8, 2, 3])
+                .attachment(timing_attachment(42))
+                .wait()
+                .unwrap();
+            if let Ok(Some(s)) = sub.recv_timeout(std::time::Duration::from_millis(100)) {
+                got = Some(s);
+                break;
+            }
+        }
+        let s = got.expect("no sample within 5 s");
+        assert_eq!(s.payload().to_bytes().as_ref(), &[1, 2, 3]);
+        assert_eq!(read_timing(&s).unwrap().compute_ns, 42);
+    }
+}
