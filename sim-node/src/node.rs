@@ -25,9 +25,10 @@ pub enum ClockMode {
         /// How long to wait for one control.
         timeout: Duration,
     },
-    /// One step per `period`; a control that arrives after its step's deadline is applied late
-    /// (counted as late), one that has not arrived when the next interval is integrated is
-    /// missing (the fallback applies).
+    /// One step per `period`: measurement `k` is published at tick `k + 1` and interval `k + 1`
+    /// is integrated at tick `k + 2` with control `k` if it has arrived; if not, that interval
+    /// runs on the fallback (counted as missing) and control `k`, when it comes, is applied
+    /// from the next interval on (counted as late).
     Realtime {
         /// The step period.
         period: Duration,
@@ -373,6 +374,7 @@ fn run_episode(
     let keys = &cfg.keys;
     let (meas_key, truth_key, control_key) = (keys.measurement(), keys.truth(), keys.control());
     let mut lambda = spec.initial_control;
+    let mut last_answered: Option<u64> = None;
     let mut trace: Trace = (
         Vec::with_capacity(spec.steps),
         Vec::with_capacity(spec.steps),
@@ -467,13 +469,21 @@ fn run_episode(
                 Ok((value, _)) => {
                     lambda = value;
                     answered = true;
+                    last_answered = Some(k);
                     tally
                         .latencies_us
                         .push(received.duration_since(sent).as_secs_f64() * 1e6);
-                    if let ClockMode::Realtime { period } = cfg.clock
-                        && received > start + period * (k as u32 + 1) + period / 2
-                    {
-                        tally.late += 1;
+                }
+                Err(Rejection::RepeatedStep) if matches!(cfg.clock, ClockMode::Realtime { .. }) => {
+                    // Realtime: a control that missed its interval is applied now, late.
+                    match late_control(&payload, &check, last_answered) {
+                        Some((step, value)) => {
+                            lambda = value;
+                            last_answered = Some(step);
+                            tally.late += 1;
+                            tracing::debug!(step, now = k, "late control applied");
+                        }
+                        None => tally.reject(Rejection::RepeatedStep, k),
                     }
                 }
                 Err(why) => tally.reject(why, k),
@@ -489,6 +499,20 @@ fn run_episode(
         }
     }
     Ok(trace)
+}
+
+/// In realtime mode, a valid control for an earlier step that has not been superseded.
+fn late_control(
+    payload: &[u8],
+    now: &ControlCheck<'_>,
+    last_answered: Option<u64>,
+) -> Option<(u64, f64)> {
+    let step = v1::Control::decode_bytes(payload).ok()?.step;
+    if last_answered.is_some_and(|a| step <= a) {
+        return None;
+    }
+    let earlier = ControlCheck { step, ..*now };
+    earlier.check(payload).ok().map(|(value, _)| (step, value))
 }
 
 fn loop_stats(episode: u64, latencies: &mut [f64]) -> v1::LoopStats {
