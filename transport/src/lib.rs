@@ -213,6 +213,55 @@ mod tests {
     }
 
     #[test]
+    fn a_json5_config_file_is_applied_and_flags_override_it() {
+        let port = free_loopback_port().unwrap();
+        let dir = std::env::temp_dir().join(format!("qloop-zenoh-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("zenoh.json5");
+        std::fs::write(
+            &file,
+            format!("{{ mode: 'peer', listen: {{ endpoints: ['tcp/127.0.0.1:{port}'] }}, scouting: {{ multicast: {{ enabled: false }} }} }}"),
+        )
+        .unwrap();
+        let from_file = ZenohOptions {
+            config: Some(file.clone()),
+            ..Default::default()
+        };
+        assert!(
+            format!("{}", from_file.to_config().unwrap()).contains(&format!("127.0.0.1:{port}"))
+        );
+        let other = free_loopback_port().unwrap();
+        let overridden = ZenohOptions {
+            config: Some(file),
+            listen: vec![loopback_endpoint(other)],
+            ..Default::default()
+        };
+        let text = format!("{}", overridden.to_config().unwrap());
+        assert!(
+            text.contains(&format!("127.0.0.1:{other}"))
+                && !text.contains(&format!("127.0.0.1:{port}\"")),
+            "{text}"
+        );
+        // The file's session really listens there.
+        let a = from_file.open().unwrap();
+        let b = ZenohOptions::connecting(&loopback_endpoint(port))
+            .open()
+            .unwrap();
+        let sub = b.declare_subscriber("qloop/test/json5").wait().unwrap();
+        let got = (0..50).find_map(|_| {
+            a.put("qloop/test/json5", vec![7u8]).wait().unwrap();
+            sub.recv_timeout(std::time::Duration::from_millis(100))
+                .ok()
+                .flatten()
+        });
+        assert!(
+            got.is_some(),
+            "no sample through the session configured by file"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
     fn two_peers_exchange_a_put_with_timing() {
         let port = free_loopback_port().unwrap();
         let a = ZenohOptions::listening(&loopback_endpoint(port))
