@@ -2,16 +2,32 @@
 //!
 //! Each figure times a seeded workload on one core (or on all cores for the throughput
 //! figures) and keeps the best of three repeats, which is the least disturbed by other load.
+//! Latency figures over Zenoh are percentiles of one long series (two sessions of this process
+//! over TCP loopback, after a warm-up), the least of three such rounds.
 
 use crate::args::{ModelArgs, ModelKind};
 use crate::commands::ensemble::{EnsembleArgs, compute as ensemble};
-use anyhow::Result;
+use anyhow::{Context, Result, anyhow, bail};
+use controller_node::episode::run_episode;
+use controller_node::node::{ControllerConfig, serve as serve_controller};
+use controller_node::policies::{GreedyConfig, PaqsConfig, PolicyConfig, build};
+use controller_node::{Observation, Policy};
+use messages::keys::RunKeys;
+use messages::{Wire, v1};
 use physics::models::{
-    IsingChain, IsingParams, Qubit, QubitCavity, QubitCavityParams, QubitParams,
+    IsingChain, IsingParams, ModelSpec, Qubit, QubitCavity, QubitCavityParams, QubitParams,
 };
-use physics::{Model, Scheme, State, Stepper, WienerNoise, spectrum};
+use physics::{
+    EpisodeSpec, Model, Scheme, State, StateData, Stepper, TargetSpec, WienerNoise, spectrum,
+};
+use prost::Message;
+use recordings::McapLog;
 use serde::Serialize;
-use std::time::Instant;
+use sim_node::{ClockMode, Fallback, SimConfig, serve as serve_sim};
+use std::sync::mpsc::{RecvTimeoutError, channel};
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::{Session, Wait};
 
 /// One measured figure.
 #[derive(Clone, Debug, Serialize)]
@@ -161,12 +177,455 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
             rates[1] / rates[0]
         ),
     ));
+    out.extend(policy_figures(scale)?);
+    out.extend(loop_figures(scale)?);
+    out.push(mcap_figure(scale)?);
     Ok(out)
+}
+
+/// The paper's qubit scenario: default qubit, dt = 0.03, initial Bloch vector
+/// `(2 sqrt(35) / 12, 0, 1 / 6)`, target `+y`, bounds `[-4, 4]`.
+fn paper_qubit_spec(steps: usize, seed: u64, episode: u64) -> Result<EpisodeSpec> {
+    Ok(EpisodeSpec {
+        model: ModelSpec::Qubit(QubitParams::default()),
+        scheme: Scheme::Rouchon,
+        dt: 0.03,
+        steps,
+        seed,
+        episode,
+        initial: StateData::from_state(&State::from_bloch(crate::states::paper_initial_bloch())?),
+        target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+        lambda_min: -4.0,
+        lambda_max: 4.0,
+        initial_control: 0.0,
+    })
+}
+
+/// ns per `act` call (policy rule plus filter update) of `cfg` on a recorded paper-qubit episode:
+/// the episode is run once under the policy, then its `(dr, applied)` sequence is fed to `act`
+/// pass after pass (a `reset` before each, not timed), `calls` calls per repeat, best of three.
+fn policy_ns_per_step(cfg: &PolicyConfig, calls: usize) -> Result<f64> {
+    let steps = 100;
+    let spec = paper_qubit_spec(steps, 7, 0)?;
+    let mut policy = build(cfg);
+    let run = run_episode(&spec, policy.as_mut())?;
+    let applied: Vec<f64> = (0..steps)
+        .map(|k| run.applied(&spec, k).unwrap_or(spec.initial_control))
+        .collect();
+    let pass = |policy: &mut dyn Policy, check: bool| -> Result<()> {
+        policy.reset(&spec)?;
+        for (k, dr) in run.dr.iter().enumerate() {
+            let lambda = policy.act(&Observation {
+                step: k as u64,
+                dr,
+                applied: applied[k],
+            })?;
+            if check && lambda.to_bits() != run.controls[k].to_bits() {
+                bail!(
+                    "{cfg}: replayed control {lambda} at step {k} differs from the episode's {}",
+                    run.controls[k]
+                );
+            }
+            std::hint::black_box(lambda);
+        }
+        Ok(())
+    };
+    // The replay reproduces the episode's controls (so the timed passes do the same work).
+    pass(policy.as_mut(), true)?;
+    let passes = calls.div_ceil(steps).max(1);
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let mut total = Duration::ZERO;
+        for _ in 0..passes {
+            policy.reset(&spec)?;
+            let start = Instant::now();
+            for (k, dr) in run.dr.iter().enumerate() {
+                let lambda = policy.act(&Observation {
+                    step: k as u64,
+                    dr,
+                    applied: applied[k],
+                })?;
+                std::hint::black_box(lambda);
+            }
+            total += start.elapsed();
+        }
+        best = best.min(total.as_nanos() as f64 / (passes * steps) as f64);
+    }
+    Ok(best)
+}
+
+/// `greedy_ns_per_step` and `paqs_ns_per_step`.
+fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
+    let calls = ((5e5 * scale) as usize).max(100);
+    let mut out = Vec::new();
+    for (name, cfg) in [
+        ("greedy", PolicyConfig::Greedy(GreedyConfig::default())),
+        ("paqs", PolicyConfig::Paqs(PaqsConfig::default())),
+    ] {
+        let ns = policy_ns_per_step(&cfg, calls)?;
+        out.push(figure(
+            &format!("{name}_ns_per_step"),
+            ns,
+            "ns",
+            &format!(
+                "one {name} act (rule + filter update) on a recorded paper-qubit episode (dt 0.03, target +y, bounds [-4, 4]); goal <= 300 ns"
+            ),
+        ));
+    }
+    Ok(out)
+}
+
+/// The `p` quantile of sorted `v` (nearest rank, as the simulator's loop statistics).
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    match sorted.len() {
+        0 => f64::NAN,
+        n => sorted[((p * (n - 1) as f64).round() as usize).min(n - 1)],
+    }
+}
+
+fn zerr(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow!("zenoh: {e}")
+}
+
+/// The controller id of the loop benchmark (also the `controller` field of the ping-pong's pongs,
+/// so both carry payloads of the same size).
+const BENCH_CONTROLLER: &str = "bench-zero";
+
+/// A `Measurement` of step `step` with one record increment, as the simulator publishes it.
+fn measurement_bytes(step: u64, dr: f64) -> Vec<u8> {
+    v1::Measurement {
+        episode: 1,
+        step,
+        t: (step + 1) as f64 * 0.03,
+        dr: vec![dr],
+    }
+    .encode_to_vec()
+}
+
+/// Lockstep loop latencies: `sim_node::serve` and `controller_node::node::serve` (zero policy)
+/// on sessions `sim` and `ctrl`; a warm-up episode of `warm` steps, then one of `steps` steps
+/// whose loop statistics are returned, with the count of missing controls. `round` makes the
+/// run's keys distinct from other rounds'.
+fn lockstep_loop(
+    sim: &Session,
+    ctrl: &Session,
+    steps: usize,
+    warm: usize,
+    round: usize,
+) -> Result<(v1::LoopStats, u32)> {
+    let keys = RunKeys::new("qloop", &format!("bench-loop-{round}"))?;
+    let ccfg = ControllerConfig {
+        keys: keys.clone(),
+        id: BENCH_CONTROLLER.into(),
+        shadow: false,
+        episodes: Some(2),
+        idle: Some(Duration::from_secs(5)),
+    };
+    let session = ctrl.clone();
+    let controller = std::thread::spawn(move || {
+        serve_controller(&session, &ccfg, build(&PolicyConfig::Zero), None)
+    });
+    let scfg = SimConfig {
+        keys,
+        clock: ClockMode::Lockstep {
+            timeout: Duration::from_secs(1),
+        },
+        fallback: Fallback::Hold,
+        start_timeout: Duration::from_secs(10),
+        controller: Some(BENCH_CONTROLLER.into()),
+    };
+    let specs = [
+        paper_qubit_spec(warm, 11, 0)?,
+        paper_qubit_spec(steps, 11, 1)?,
+    ];
+    let reports = serve_sim(sim, &scfg, &specs, None);
+    let served = controller
+        .join()
+        .map_err(|_| anyhow!("loop benchmark: controller thread panicked"))?;
+    let reports = reports.context("loop benchmark: simulator")?;
+    served.map_err(|e| anyhow!("loop benchmark: controller: {e}"))?;
+    let last = reports
+        .last()
+        .ok_or_else(|| anyhow!("loop benchmark: no episode served"))?;
+    Ok((last.stats, last.outcome.missing))
+}
+
+/// Raw Zenoh round trips from session `a` to `b` and back with the loop's payloads: a
+/// `Measurement` ping, answered in `b`'s subscriber callback by a `Control` pong (`put().wait()`,
+/// `Block`, express). `warm` round trips, then `n` timed ones (publish on `a` to the pong's arrival
+/// in `a`'s callback, as the simulator times the loop). Returns the sorted latencies in us and
+/// the count of lost pings (each wait is bounded by 1 s). `round` makes the keys distinct from
+/// other rounds'.
+fn pingpong(
+    a: &Session,
+    b: &Session,
+    n: usize,
+    warm: usize,
+    round: usize,
+) -> Result<(Vec<f64>, u64)> {
+    let (ping_key, pong_key) = (
+        format!("qloop/bench/{round}/ping"),
+        format!("qloop/bench/{round}/pong"),
+    );
+    let pong_pub = b
+        .declare_publisher(pong_key.clone())
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .wait()
+        .map_err(zerr)?;
+    let _responder = b
+        .declare_subscriber(ping_key.as_str())
+        .callback(move |s| {
+            let payload = s.payload().to_bytes();
+            let step = v1::Measurement::decode_bytes(&payload).map_or(0, |m| m.step);
+            let pong = v1::Control {
+                episode: 1,
+                step,
+                lambda: vec![0.0],
+                controller: BENCH_CONTROLLER.into(),
+            }
+            .encode_to_vec();
+            if let Err(e) = pong_pub.put(pong).wait() {
+                tracing::warn!(error = %e, "bench: cannot answer ping");
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+    let (tx, rx) = channel::<(u64, Instant)>();
+    let _pongs = a
+        .declare_subscriber(pong_key.as_str())
+        .callback(move |s| {
+            let at = Instant::now();
+            if let Ok(c) = v1::Control::decode_bytes(&s.payload().to_bytes()) {
+                let _ = tx.send((c.step, at));
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+    let ping_pub = a
+        .declare_publisher(ping_key.clone())
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .wait()
+        .map_err(zerr)?;
+    // Declarations propagate asynchronously: ping until a pong comes back (bounded).
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let probe = u64::MAX / 2;
+    loop {
+        ping_pub
+            .put(measurement_bytes(probe, 0.1))
+            .wait()
+            .map_err(zerr)?;
+        if rx.recv_timeout(Duration::from_millis(100)).is_ok() {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("ping-pong benchmark: no pong within 10 s");
+        }
+    }
+    std::thread::sleep(Duration::from_millis(50));
+    while rx.try_recv().is_ok() {}
+    let mut noise = WienerNoise::new(5, 0, 0.03);
+    let (mut lat, mut lost) = (Vec::with_capacity(n), 0u64);
+    for i in 0..(warm + n) as u64 {
+        let ping = measurement_bytes(i, noise.standard_normal() * 0.03f64.sqrt());
+        let sent = Instant::now();
+        ping_pub.put(ping).wait().map_err(zerr)?;
+        let timeout = sent + Duration::from_secs(1);
+        loop {
+            match rx.recv_timeout(timeout.saturating_duration_since(Instant::now())) {
+                Ok((step, at)) if step == i => {
+                    if i >= warm as u64 {
+                        lat.push(at.duration_since(sent).as_secs_f64() * 1e6);
+                    }
+                    break;
+                }
+                Ok(_) => continue,
+                Err(RecvTimeoutError::Timeout) => {
+                    lost += 1;
+                    break;
+                }
+                Err(RecvTimeoutError::Disconnected) => {
+                    bail!("ping-pong benchmark: pong subscriber closed")
+                }
+            }
+        }
+    }
+    if lat.is_empty() {
+        bail!("ping-pong benchmark: every ping was lost");
+    }
+    lat.sort_by(f64::total_cmp);
+    Ok((lat, lost))
+}
+
+/// Loop round trip over Zenoh against a raw ping-pong of the same payloads, on two sessions of
+/// this process over TCP loopback. Three rounds, each a lockstep episode and a ping-pong of the
+/// same length (alternating which goes first); each percentile is the least of the three rounds
+/// (the least disturbed by other load, as the best-of-three timings above).
+fn loop_figures(scale: f64) -> Result<Vec<Figure>> {
+    let n = ((5000.0 * scale) as usize).max(50);
+    let warm = (n / 10).max(20);
+    let rounds = 3;
+    let port = transport::free_loopback_port()?;
+    let endpoint = transport::loopback_endpoint(port);
+    let a = transport::ZenohOptions::listening(&endpoint)
+        .open()
+        .map_err(zerr)?;
+    let b = transport::ZenohOptions::connecting(&endpoint)
+        .open()
+        .map_err(zerr)?;
+    let measured = (|| -> Result<_> {
+        let mut loops = Vec::new();
+        let mut pings = Vec::new();
+        for round in 0..rounds {
+            if round % 2 == 0 {
+                loops.push(lockstep_loop(&a, &b, n, warm, round)?);
+                pings.push(pingpong(&a, &b, n, warm, round)?);
+            } else {
+                pings.push(pingpong(&a, &b, n, warm, round)?);
+                loops.push(lockstep_loop(&a, &b, n, warm, round)?);
+            }
+        }
+        Ok((loops, pings))
+    })();
+    let _ = b.close().wait();
+    let _ = a.close().wait();
+    let (loops, pings) = measured?;
+    let least = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.1}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let l50s: Vec<f64> = loops.iter().map(|(s, _)| s.latency_p50_us).collect();
+    let l99s: Vec<f64> = loops.iter().map(|(s, _)| s.latency_p99_us).collect();
+    let p50s: Vec<f64> = pings.iter().map(|(v, _)| percentile(v, 0.5)).collect();
+    let p99s: Vec<f64> = pings.iter().map(|(v, _)| percentile(v, 0.99)).collect();
+    let (l50, l99, pp50, pp99) = (least(&l50s), least(&l99s), least(&p50s), least(&p99s));
+    let samples = loops.iter().map(|(s, _)| s.samples).min().unwrap_or(0);
+    let missing: u32 = loops.iter().map(|(_, m)| m).sum();
+    let lost: u64 = pings.iter().map(|(_, l)| l).sum();
+    let pp_samples = pings.iter().map(|(v, _)| v.len()).min().unwrap_or(0);
+    let loop_max = loops
+        .iter()
+        .map(|(s, _)| s.latency_max_us)
+        .fold(0.0, f64::max);
+    let pp_max = pings
+        .iter()
+        .filter_map(|(v, _)| v.last().copied())
+        .fold(0.0, f64::max);
+    Ok(vec![
+        figure(
+            "loop_p50_us",
+            l50,
+            "us",
+            &format!(
+                "lockstep sim-node <-> controller-node (zero policy) over Zenoh TCP loopback, measurement published -> control received; median of {samples} steps after {warm} warm-up steps, least of {rounds} rounds [{}]; {missing} missing",
+                list(&l50s)
+            ),
+        ),
+        figure(
+            "loop_p99_us",
+            l99,
+            "us",
+            &format!(
+                "same, 99th percentile, least of {rounds} rounds [{}]; max {loop_max:.1} us",
+                list(&l99s)
+            ),
+        ),
+        figure(
+            "zenoh_pingpong_p50_us",
+            pp50,
+            "us",
+            &format!(
+                "raw Zenoh ping-pong, same sessions and payloads (Measurement {} B / Control {} B, no timing attachment), answered by put().wait() in the subscriber callback; median of {pp_samples}, least of {rounds} rounds [{}]; {lost} lost",
+                measurement_bytes(n as u64, 0.1).len(),
+                v1::Control {
+                    episode: 1,
+                    step: n as u64,
+                    lambda: vec![0.0],
+                    controller: BENCH_CONTROLLER.into()
+                }
+                .encoded_len(),
+                list(&p50s)
+            ),
+        ),
+        figure(
+            "zenoh_pingpong_p99_us",
+            pp99,
+            "us",
+            &format!(
+                "same, 99th percentile, least of {rounds} rounds [{}]; max {pp_max:.1} us",
+                list(&p99s)
+            ),
+        ),
+        figure(
+            "loop_over_pingpong_p50",
+            l50 / pp50,
+            "ratio",
+            "loop_p50_us / zenoh_pingpong_p50_us; goal <= 1.5",
+        ),
+        figure(
+            "loop_over_pingpong_p99",
+            l99 / pp99,
+            "ratio",
+            "loop_p99_us / zenoh_pingpong_p99_us; goal <= 3",
+        ),
+    ])
+}
+
+/// Removes a file when dropped (the benchmark's temporary recording).
+struct RemoveOnDrop(std::path::PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// `mcap_write_msgs_per_s`: `McapLog` create, `n` Measurement messages on one topic, finish.
+fn mcap_figure(scale: f64) -> Result<Figure> {
+    let n = ((5e5 * scale) as usize).max(1000);
+    let mut noise = WienerNoise::new(9, 0, 0.03);
+    let payloads: Vec<Vec<u8>> = (0..n as u64)
+        .map(|k| measurement_bytes(k, noise.standard_normal() * 0.03f64.sqrt()))
+        .collect();
+    let bytes: usize = payloads.iter().map(Vec::len).sum();
+    let topic = "qloop/run/bench/measurement";
+    let mut best = f64::INFINITY;
+    for rep in 0..3 {
+        let path =
+            std::env::temp_dir().join(format!("qloop-bench-{}-{rep}.mcap", std::process::id()));
+        let _guard = RemoveOnDrop(path.clone());
+        let start = Instant::now();
+        let mut log = McapLog::create(&path)?;
+        for (k, p) in payloads.iter().enumerate() {
+            let t = 1_000_000_000 + k as u64 * 30_000_000;
+            log.write(topic, v1::Measurement::FULL_NAME, p, t, t)?;
+        }
+        log.finish()?;
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    Ok(figure(
+        "mcap_write_msgs_per_s",
+        n as f64 / best,
+        "msgs/s",
+        &format!(
+            "recordings::McapLog (zstd chunks): create, {n} distinct Measurement messages ({:.1} B each) on one topic, finish; best of 3",
+            bytes as f64 / n as f64
+        ),
+    ))
 }
 
 /// Prints figures as an aligned table.
 pub fn print_table(figures: &[Figure]) {
     for f in figures {
-        println!("{:<42} {:>14.1} {:<8} {}", f.name, f.value, f.unit, f.note);
+        // Ratios and other small values need more than one decimal.
+        let digits = if f.value.abs() < 10.0 { 3 } else { 1 };
+        println!(
+            "{:<42} {:>14.digits$} {:<8} {}",
+            f.name, f.value, f.unit, f.note
+        );
     }
 }

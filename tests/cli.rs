@@ -247,6 +247,15 @@ fn bench_json_lists_every_figure() {
         "cavity_d6_rouchon_ns_per_step",
         "ising_n8_sse_ns_per_step",
         "ensemble_qubit_steps_per_s_all_threads",
+        "greedy_ns_per_step",
+        "paqs_ns_per_step",
+        "loop_p50_us",
+        "loop_p99_us",
+        "zenoh_pingpong_p50_us",
+        "zenoh_pingpong_p99_us",
+        "loop_over_pingpong_p50",
+        "loop_over_pingpong_p99",
+        "mcap_write_msgs_per_s",
     ] {
         assert!(names.contains(&want), "missing {want} in {names:?}");
     }
