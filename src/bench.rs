@@ -298,6 +298,7 @@ fn measurement_bytes(step: u64, dr: f64) -> Vec<u8> {
         step,
         t: (step + 1) as f64 * 0.03,
         dr: vec![dr],
+        applied: Some(0.0),
     }
     .encode_to_vec()
 }

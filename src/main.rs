@@ -2,7 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, control, demo, ensemble, ground, inspect, record, replay, resim, sim,
+    bench, control, demo, ensemble, ground, inspect, record, replay, resim, sim, swap,
 };
 use std::process::ExitCode;
 
@@ -22,6 +22,8 @@ enum Command {
     Sim(Box<sim::SimArgs>),
     /// Controller node: runs a policy over Zenoh (connects to tcp/127.0.0.1:7447 by default).
     Control(control::ControlArgs),
+    /// Make another controller drive a run, at the next step boundary.
+    Swap(swap::SwapArgs),
     /// Zenoh -> MCAP recorder.
     Record(record::RecordArgs),
     /// Summary of a recording: channels, counts, episodes, outcomes.
@@ -57,6 +59,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => demo::run(*a),
         Command::Sim(a) => sim::run(*a),
         Command::Control(a) => control::run(a),
+        Command::Swap(a) => swap::run(a),
         Command::Record(a) => record::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Replay(a) => replay::run(a),

@@ -30,6 +30,8 @@ pub struct RecordedEpisode {
     pub controls: Vec<v1::Control>,
     /// The outcome, if recorded.
     pub outcome: Option<v1::Outcome>,
+    /// Standby controllers' controls by controller and step (first per step).
+    pub shadow: BTreeMap<String, BTreeMap<u64, f64>>,
 }
 
 impl RecordedEpisode {
@@ -90,6 +92,7 @@ pub fn episodes(rec: &Recording) -> Result<Vec<RecordedEpisode>> {
                     truth: BTreeMap::new(),
                     controls: Vec::new(),
                     outcome: None,
+                    shadow: BTreeMap::new(),
                 });
             }
         } else if m.topic.ends_with("/measurement") {
@@ -109,6 +112,18 @@ pub fn episodes(rec: &Recording) -> Result<Vec<RecordedEpisode>> {
             {
                 out[i].controls.push(x);
             }
+        } else if m.topic.contains("/shadow/") {
+            if let Ok(x) = v1::Control::decode_bytes(&m.data)
+                && let Some(i) = find(&mut out, x.episode)
+                && let [lambda] = x.lambda[..]
+            {
+                out[i]
+                    .shadow
+                    .entry(x.controller)
+                    .or_default()
+                    .entry(x.step)
+                    .or_insert(lambda);
+            }
         } else if m.topic.ends_with("/outcome") {
             let x = v1::Outcome::decode_bytes(&m.data)?;
             if let Some(i) = find(&mut out, x.episode) {
@@ -120,6 +135,53 @@ pub fn episodes(rec: &Recording) -> Result<Vec<RecordedEpisode>> {
         bail!("the recording has no episode spec");
     }
     Ok(out)
+}
+
+/// How a standby controller's controls differed from the applied ones in one episode.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ShadowDisagreement {
+    /// Run id.
+    pub run: String,
+    /// Episode.
+    pub episode: u64,
+    /// The standby controller.
+    pub controller: String,
+    /// Steps where both a shadow control and the applied control are known.
+    pub steps: usize,
+    /// Mean |shadow - applied|.
+    pub mean_abs: f64,
+    /// Largest |shadow - applied|.
+    pub max_abs: f64,
+    /// Per step `(step, shadow - applied)`.
+    pub per_step: Vec<(u64, f64)>,
+}
+
+/// The disagreement of every standby controller with the control that was applied (control
+/// `k` is applied over interval `k + 1`, as recorded in the truth).
+pub fn shadow_disagreement(eps: &[RecordedEpisode]) -> Vec<ShadowDisagreement> {
+    let mut out = Vec::new();
+    for ep in eps {
+        for (controller, controls) in &ep.shadow {
+            let per_step: Vec<(u64, f64)> = controls
+                .iter()
+                .filter_map(|(&k, &v)| ep.truth.get(&(k + 1)).map(|t| (k, v - t.lambda)))
+                .collect();
+            if per_step.is_empty() {
+                continue;
+            }
+            let n = per_step.len();
+            out.push(ShadowDisagreement {
+                run: ep.run.clone(),
+                episode: ep.spec.episode,
+                controller: controller.clone(),
+                steps: n,
+                mean_abs: per_step.iter().map(|(_, d)| d.abs()).sum::<f64>() / n as f64,
+                max_abs: per_step.iter().map(|(_, d)| d.abs()).fold(0.0, f64::max),
+                per_step,
+            });
+        }
+    }
+    out
 }
 
 /// Where a comparison first failed.
@@ -179,12 +241,17 @@ pub fn replay(
         let mut p = build(&cfg);
         p.reset(&ep.spec)?;
         for (&k, m) in &ep.measurements {
-            let applied = ep.applied(k).with_context(|| {
-                format!(
-                    "episode {} step {k}: applied control unknown",
-                    ep.spec.episode
-                )
-            })?;
+            // What the controller saw: the applied control carried by the measurement, else the
+            // one the truth recorded.
+            let applied = match m.applied {
+                Some(a) => a,
+                None => ep.applied(k).with_context(|| {
+                    format!(
+                        "episode {} step {k}: applied control unknown",
+                        ep.spec.episode
+                    )
+                })?,
+            };
             let got = p.act(&Observation {
                 step: k,
                 dr: &m.dr,

@@ -2,9 +2,15 @@
 //!
 //! Receive -> decode -> act -> encode -> publish, in the subscriber callback (the fastest path
 //! measured on this stack). On each new episode spec the policy is reset and the node announces
-//! itself ready on `<prefix>/controller/<id>`; the simulator starts the episode when it hears
-//! that. A standby node (`shadow`) publishes on `<prefix>/run/<run>/shadow/<id>` instead and
-//! follows the applied controls of the active controller.
+//! itself ready on `<prefix>/controller/<id>`; the simulator starts the episode when the active
+//! controller is ready.
+//!
+//! Roles: the active controller publishes on `<prefix>/run/<run>/control`; a standby controller
+//! runs the same loop but publishes on `<prefix>/run/<run>/shadow/<id>`, for live comparison.
+//! Both feed their filters the control the simulator actually applied (`Measurement.applied`),
+//! so a standby follows the active controller's actions. An `Active` message on
+//! `<prefix>/run/<run>/active` naming this id makes it active (it re-sends its control for the
+//! step in progress, so the swap loses no step); naming another id makes it standby.
 
 use crate::{Observation, Policy};
 use messages::convert::episode_from_wire;
@@ -26,7 +32,7 @@ pub struct ControllerConfig {
     pub keys: RunKeys,
     /// This controller's id (its name in `Control.controller` and `Active`).
     pub id: String,
-    /// Publish on the shadow key (standby) instead of the control key.
+    /// Start as a standby (shadow) controller instead of the active one.
     pub shadow: bool,
     /// Stop after this many episodes (`None`: serve until the process ends or `idle` passes).
     pub episodes: Option<u64>,
@@ -51,12 +57,16 @@ fn zerr(e: impl std::fmt::Display) -> NodeError {
 pub struct NodeReport {
     /// Episodes completed (final step answered).
     pub episodes: u64,
-    /// Controls published.
+    /// Controls published on the control key (as the active controller).
     pub controls: u64,
+    /// Controls published on the shadow key (as a standby).
+    pub shadow_controls: u64,
     /// Measurements ignored (unknown episode, out of order, malformed).
     pub ignored: u64,
     /// Policy errors (the simulator applies its fallback).
     pub policy_errors: u64,
+    /// Role changes received on the active key.
+    pub role_changes: u64,
     /// Wall time of `act` calls, in nanoseconds, one per control.
     pub compute_ns: Vec<u64>,
 }
@@ -66,6 +76,8 @@ struct Episode {
     episode: u64,
     next_step: u64,
     applied: f64,
+    /// The encoded control of the last step answered, re-sent on becoming active.
+    last_control: Option<Vec<u8>>,
 }
 
 struct State {
@@ -73,10 +85,18 @@ struct State {
     episode: Option<Episode>,
     report: NodeReport,
     last_activity: Instant,
+    active: bool,
+    /// A measurement named an episode other than the one being served.
+    unknown_episode: bool,
 }
 
-enum Event {
-    EpisodeDone,
+struct Publishers<'a> {
+    control: zenoh::pubsub::Publisher<'a>,
+    shadow: zenoh::pubsub::Publisher<'a>,
+    status: zenoh::pubsub::Publisher<'a>,
+    control_key: String,
+    shadow_key: String,
+    status_key: String,
 }
 
 fn record(
@@ -92,6 +112,31 @@ fn record(
     }
 }
 
+fn announce(st: &State, id: &str, run: &str, pubs: &Publishers<'_>, log: &Option<SharedLog>) {
+    let Some(ep) = &st.episode else { return };
+    let status = v1::ControllerStatus {
+        id: id.to_string(),
+        policy: st.policy.name().to_string(),
+        run: run.to_string(),
+        active: st.active,
+        episode: ep.episode,
+        step: ep.next_step,
+    }
+    .encode_to_vec();
+    if let Err(e) = pubs.status.put(status.clone()).wait() {
+        tracing::error!(error = %e, "cannot publish status");
+    }
+    let now = transport::unix_ns();
+    record(
+        log,
+        &pubs.status_key,
+        v1::ControllerStatus::FULL_NAME,
+        &status,
+        now,
+        now,
+    );
+}
+
 /// Serves `policy` for run `cfg.keys` until `cfg.episodes` are done or `cfg.idle` passes with
 /// no traffic. Records its own traffic into `log` when given.
 pub fn serve(
@@ -101,41 +146,47 @@ pub fn serve(
     log: Option<SharedLog>,
 ) -> Result<NodeReport, NodeError> {
     let keys = cfg.keys.clone();
-    let out_key = if cfg.shadow {
-        keys.shadow(&cfg.id)
-    } else {
-        keys.control()
+    let publisher = |key: &str| {
+        session
+            .declare_publisher(key.to_string())
+            .congestion_control(CongestionControl::Block)
+            .express(true)
+            .wait()
+            .map_err(zerr)
     };
-    let status_key = controller_status(keys.prefix(), &cfg.id);
-    let control_pub = session
-        .declare_publisher(out_key.clone())
-        .congestion_control(CongestionControl::Block)
-        .express(true)
-        .wait()
-        .map_err(zerr)?;
-    let status_pub = session
-        .declare_publisher(status_key.clone())
-        .congestion_control(CongestionControl::Block)
-        .wait()
-        .map_err(zerr)?;
+    let (control_key, shadow_key, status_key) = (
+        keys.control(),
+        keys.shadow(&cfg.id),
+        controller_status(keys.prefix(), &cfg.id),
+    );
+    let pubs = Arc::new(Publishers {
+        control: publisher(&control_key)?,
+        shadow: publisher(&shadow_key)?,
+        status: publisher(&status_key)?,
+        control_key,
+        shadow_key,
+        status_key,
+    });
     let state = Arc::new(Mutex::new(State {
         policy,
         episode: None,
         report: NodeReport::default(),
         last_activity: Instant::now(),
+        active: !cfg.shadow,
+        unknown_episode: false,
     }));
-    let (tx, rx) = channel::<Event>();
+    let (tx, rx) = channel::<()>();
+    let (id, run) = (cfg.id.clone(), keys.run().to_string());
 
     let on_spec = {
-        let (state, log, status_key, id, run) = (
+        let (state, log, pubs, id, run) = (
             state.clone(),
             log.clone(),
-            status_key.clone(),
-            cfg.id.clone(),
-            keys.run().to_string(),
+            pubs.clone(),
+            id.clone(),
+            run.clone(),
         );
-        let shadow = cfg.shadow;
-        move |payload: &[u8], topic: &str, status_pub: &zenoh::pubsub::Publisher<'_>| {
+        move |payload: &[u8], topic: &str| {
             let now = transport::unix_ns();
             let wire = match v1::EpisodeSpec::decode_bytes(payload) {
                 Ok(w) => w,
@@ -177,38 +228,15 @@ pub fn serve(
                 spec,
                 episode: wire.episode,
                 next_step: 0,
+                last_control: None,
             });
-            let status = v1::ControllerStatus {
-                id: id.clone(),
-                policy: st.policy.name().to_string(),
-                run: run.clone(),
-                active: !shadow,
-                episode: wire.episode,
-                step: 0,
-            }
-            .encode_to_vec();
-            drop(st);
-            if let Err(e) = status_pub.put(status.clone()).wait() {
-                tracing::error!(error = %e, "cannot announce readiness");
-            }
-            record(
-                &log,
-                &status_key,
-                v1::ControllerStatus::FULL_NAME,
-                &status,
-                now,
-                now,
-            );
+            announce(&st, &id, &run, &pubs, &log);
         }
     };
     let on_spec = Arc::new(on_spec);
-    let status_pub = Arc::new(status_pub);
-
     let spec_cb = {
-        let (on_spec, status_pub) = (on_spec.clone(), status_pub.clone());
-        move |s: zenoh::sample::Sample| {
-            on_spec(&s.payload().to_bytes(), s.key_expr().as_str(), &status_pub)
-        }
+        let on_spec = on_spec.clone();
+        move |s: zenoh::sample::Sample| on_spec(&s.payload().to_bytes(), s.key_expr().as_str())
     };
     let _spec_sub = session
         .declare_subscriber(keys.spec())
@@ -217,8 +245,14 @@ pub fn serve(
         .map_err(zerr)?;
 
     let meas_cb = {
-        let (state, log, tx) = (state.clone(), log.clone(), tx.clone());
-        let (id, out_key, target) = (cfg.id.clone(), out_key.clone(), cfg.episodes);
+        let (state, log, tx, pubs, id, target) = (
+            state.clone(),
+            log.clone(),
+            tx.clone(),
+            pubs.clone(),
+            id.clone(),
+            cfg.episodes,
+        );
         move |s: zenoh::sample::Sample| {
             let received_ns = transport::unix_ns();
             let payload = s.payload().to_bytes();
@@ -231,7 +265,8 @@ pub fn serve(
                 received_ns,
                 sent_ns,
             );
-            let Ok(mut st) = state.lock() else { return };
+            let Ok(mut guard) = state.lock() else { return };
+            let st = &mut *guard;
             st.last_activity = Instant::now();
             let m = match v1::Measurement::decode_bytes(&payload) {
                 Ok(m) => m,
@@ -241,7 +276,6 @@ pub fn serve(
                     return;
                 }
             };
-            let st = &mut *st;
             let Some(ep) = st
                 .episode
                 .as_mut()
@@ -252,50 +286,61 @@ pub fn serve(
                     step = m.step,
                     "measurement for no episode in progress ignored"
                 );
+                st.unknown_episode |= st.episode.as_ref().is_none_or(|e| e.episode != m.episode);
                 st.report.ignored += 1;
                 return;
             };
+            let applied = m.applied.unwrap_or(ep.applied);
             let started = Instant::now();
-            let obs = Observation {
+            let result = st.policy.act(&Observation {
                 step: m.step,
                 dr: &m.dr,
-                applied: ep.applied,
-            };
-            let lambda = match st.policy.act(&obs) {
-                Ok(l) => l,
+                applied,
+            });
+            let compute_ns = started.elapsed().as_nanos() as u64;
+            ep.next_step += 1;
+            let last = ep.next_step as usize >= ep.spec.steps;
+            match result {
+                Ok(lambda) => {
+                    ep.applied = lambda;
+                    let control = v1::Control {
+                        episode: m.episode,
+                        step: m.step,
+                        lambda: vec![lambda],
+                        controller: id.clone(),
+                    }
+                    .encode_to_vec();
+                    let (publisher, key) = if st.active {
+                        (&pubs.control, &pubs.control_key)
+                    } else {
+                        (&pubs.shadow, &pubs.shadow_key)
+                    };
+                    let sent = transport::unix_ns();
+                    if let Err(e) = publisher
+                        .put(control.clone())
+                        .attachment(transport::timing_attachment(compute_ns))
+                        .wait()
+                    {
+                        tracing::error!(error = %e, "cannot publish control");
+                    }
+                    record(&log, key, v1::Control::FULL_NAME, &control, sent, sent);
+                    if st.active {
+                        st.report.controls += 1;
+                    } else {
+                        st.report.shadow_controls += 1;
+                    }
+                    st.report.compute_ns.push(compute_ns);
+                    ep.last_control = Some(control);
+                }
                 Err(e) => {
                     tracing::error!(error = %e, step = m.step, "policy failed; the simulator will apply its fallback");
                     st.report.policy_errors += 1;
-                    ep.next_step += 1;
-                    return;
                 }
-            };
-            let compute_ns = started.elapsed().as_nanos() as u64;
-            ep.applied = lambda;
-            ep.next_step += 1;
-            let last = ep.next_step as usize >= ep.spec.steps;
-            let control = v1::Control {
-                episode: m.episode,
-                step: m.step,
-                lambda: vec![lambda],
-                controller: id.clone(),
             }
-            .encode_to_vec();
-            let sent = transport::unix_ns();
-            if let Err(e) = control_pub
-                .put(control.clone())
-                .attachment(transport::timing_attachment(compute_ns))
-                .wait()
-            {
-                tracing::error!(error = %e, "cannot publish control");
-            }
-            record(&log, &out_key, v1::Control::FULL_NAME, &control, sent, sent);
-            st.report.controls += 1;
-            st.report.compute_ns.push(compute_ns);
             if last {
                 st.report.episodes += 1;
                 if target.is_some_and(|t| st.report.episodes >= t) {
-                    let _ = tx.send(Event::EpisodeDone);
+                    let _ = tx.send(());
                 }
             }
         }
@@ -306,31 +351,94 @@ pub fn serve(
         .wait()
         .map_err(zerr)?;
 
-    // A spec published before this node started is fetched from the simulator's queryable.
-    if let Ok(replies) = session
-        .get(keys.spec())
-        .timeout(Duration::from_millis(500))
-        .wait()
-    {
-        while let Ok(reply) = replies.recv() {
-            if let Ok(sample) = reply.result() {
-                on_spec(
-                    &sample.payload().to_bytes(),
-                    sample.key_expr().as_str(),
-                    &status_pub,
+    let active_cb = {
+        let (state, log, pubs, id, run) = (
+            state.clone(),
+            log.clone(),
+            pubs.clone(),
+            id.clone(),
+            run.clone(),
+        );
+        move |s: zenoh::sample::Sample| {
+            let payload = s.payload().to_bytes();
+            let Ok(a) = v1::Active::decode_bytes(&payload) else {
+                tracing::warn!("malformed active message ignored");
+                return;
+            };
+            let now = transport::unix_ns();
+            record(
+                &log,
+                s.key_expr().as_str(),
+                v1::Active::FULL_NAME,
+                &payload,
+                now,
+                now,
+            );
+            let Ok(mut st) = state.lock() else { return };
+            let active = a.controller == id;
+            if active == st.active {
+                return;
+            }
+            st.active = active;
+            st.report.role_changes += 1;
+            tracing::info!(%id, active, "role changed");
+            if active
+                && let Some(control) = st.episode.as_ref().and_then(|e| e.last_control.clone())
+            {
+                // The simulator may be waiting for this step's control from us now.
+                if let Err(e) = pubs.control.put(control.clone()).wait() {
+                    tracing::error!(error = %e, "cannot re-send control");
+                }
+                record(
+                    &log,
+                    &pubs.control_key,
+                    v1::Control::FULL_NAME,
+                    &control,
+                    now,
+                    now,
                 );
             }
+            announce(&st, &id, &run, &pubs, &log);
         }
-    }
+    };
+    let _active_sub = session
+        .declare_subscriber(keys.active())
+        .callback(active_cb)
+        .wait()
+        .map_err(zerr)?;
 
+    // A spec published before this node started (or missed while its subscriptions were
+    // propagating) is fetched from the simulator's queryable, polled while no episode is known
+    // or a measurement named an episode this node has not seen.
+    let fetch_spec = || {
+        if let Ok(replies) = session
+            .get(keys.spec())
+            .timeout(Duration::from_millis(200))
+            .wait()
+        {
+            while let Ok(reply) = replies.recv() {
+                if let Ok(sample) = reply.result() {
+                    on_spec(&sample.payload().to_bytes(), sample.key_expr().as_str());
+                }
+            }
+        }
+    };
     loop {
+        let (needs_spec, idle_for) = state
+            .lock()
+            .map(|mut s| {
+                (
+                    s.episode.is_none() || std::mem::take(&mut s.unknown_episode),
+                    s.last_activity.elapsed(),
+                )
+            })
+            .unwrap_or_default();
+        if needs_spec {
+            fetch_spec();
+        }
         match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(Event::EpisodeDone) => break,
+            Ok(()) => break,
             Err(_) => {
-                let idle_for = state
-                    .lock()
-                    .map(|s| s.last_activity.elapsed())
-                    .unwrap_or_default();
                 if cfg.idle.is_some_and(|idle| idle_for > idle) {
                     tracing::info!(seconds = idle_for.as_secs_f64(), "idle; stopping");
                     break;

@@ -90,6 +90,7 @@ mod tests {
             step: 7,
             t: 0.24,
             dr: vec![0.01, -0.2],
+            applied: Some(1.5),
         };
         assert_eq!(
             v1::Measurement::decode_bytes(&m.encode_to_vec()).unwrap(),

@@ -261,7 +261,7 @@ pub fn serve(
                         let active_now = active.lock().ok().and_then(|g| g.clone());
                         if st.run == keys.run()
                             && st.episode == spec.episode
-                            && active_now.as_deref().is_none_or(|a| a == st.id)
+                            && active_now.as_deref().map_or(st.active, |a| a == st.id)
                         {
                             if active_now.is_none()
                                 && let Ok(mut g) = active.lock()
@@ -397,6 +397,7 @@ fn run_episode(
             step: k,
             t,
             dr: dr.clone(),
+            applied: Some(lambda),
         }
         .encode_to_vec();
         let now = transport::unix_ns();

@@ -4,7 +4,7 @@
 
 use crate::args::EpisodeArgs;
 use crate::plot::{Curve, curves_png};
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::Args;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
 use controller_node::policies::{PolicyConfig, build};
@@ -17,7 +17,6 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint};
-use zenoh::Wait;
 
 /// Options of `qloop demo`.
 #[derive(Args, Clone, Debug)]
@@ -106,30 +105,14 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
         }
         None => (None, None),
     };
-    // Barrier: once the recorder's session answers a query, the simulator's session has seen
-    // the recorder's subscriptions (declarations travel in order on the link).
-    let ready_key = format!("{prefix}/demo/recorder-ready");
-    let _ready = rec_session
-        .declare_queryable(ready_key.as_str())
-        .callback(|q| {
-            let key = q.key_expr().clone();
-            let _ = q.reply(key, Vec::<u8>::new()).wait();
-        });
-    let _ready = _ready.wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        let replies = sim_session
-            .get(ready_key.as_str())
-            .timeout(Duration::from_millis(200))
-            .wait()
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-        if replies.recv().is_ok_and(|r| r.result().is_ok()) {
-            break;
-        }
-        if Instant::now() > deadline {
-            bail!("the in-process Zenoh peers did not connect within 10 s");
-        }
-    }
+    // Once the recorder's session answers a query, the simulator's session knows the
+    // recorder's subscriptions.
+    transport::wait_until_reachable(
+        &sim_session,
+        &rec_session,
+        &format!("{prefix}/demo/recorder-ready"),
+        Duration::from_secs(10),
+    )?;
     let mut results = Vec::new();
     for (name, cfg) in policies.iter().zip(&configs) {
         let run = format!("demo-{}", name.replace(['=', '.'], "_"));

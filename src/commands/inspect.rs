@@ -30,6 +30,9 @@ pub fn run(args: InspectArgs) -> Result<()> {
             .filter(|(t, s)| seen.insert((t.clone(), s.episode)))
             .collect()
     };
+    let shadows = crate::replay::episodes(&rec)
+        .map(|e| crate::replay::shadow_disagreement(&e))
+        .unwrap_or_default();
     let undecodable = rec
         .messages
         .iter()
@@ -49,6 +52,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
                 "rejections": o.rejections.iter().map(|r| json!({"reason": r.reason, "count": r.count})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
             "stats": stats.iter().map(|(t, s)| json!({"topic": t, "episode": s.episode, "latency_p50_us": s.latency_p50_us, "latency_p99_us": s.latency_p99_us})).collect::<Vec<_>>(),
             "undecodable_controls": undecodable,
+            "shadow": shadows,
             "metadata": rec.metadata.iter().map(|(n, m)| json!({"name": n, "entries": m})).collect::<Vec<_>>(),
         });
         println!("{}", serde_json::to_string(&v)?);
@@ -92,6 +96,19 @@ pub fn run(args: InspectArgs) -> Result<()> {
             println!(
                 "{run:<24} {:>7} {:>10.4} {:>8} {:>5} {:>8}  {why}",
                 o.episode, o.final_fidelity, o.missing, o.late, o.rejected
+            );
+        }
+    }
+    if !shadows.is_empty() {
+        println!("\nstandby controllers vs the applied control");
+        println!(
+            "{:<24} {:>7} {:<16} {:>6} {:>12} {:>12}",
+            "run", "episode", "controller", "steps", "mean |diff|", "max |diff|"
+        );
+        for d in &shadows {
+            println!(
+                "{:<24} {:>7} {:<16} {:>6} {:>12.4} {:>12.4}",
+                d.run, d.episode, d.controller, d.steps, d.mean_abs, d.max_abs
             );
         }
     }

@@ -10,3 +10,4 @@ pub mod record;
 pub mod replay;
 pub mod resim;
 pub mod sim;
+pub mod swap;

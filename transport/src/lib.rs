@@ -155,6 +155,43 @@ impl ZenohOptions {
     }
 }
 
+/// Blocks until `from` can reach `to`: `to` answers a query on `key` (declared here for the
+/// purpose). Declarations travel in order on a link, so afterwards `from` also knows every
+/// subscriber that `to` declared before the call.
+pub fn wait_until_reachable(
+    from: &Session,
+    to: &Session,
+    key: &str,
+    timeout: std::time::Duration,
+) -> Result<()> {
+    let queryable = to
+        .declare_queryable(key)
+        .callback(|q| {
+            let k = q.key_expr().clone();
+            let _ = q.reply(k, Vec::<u8>::new()).wait();
+        })
+        .wait()
+        .map_err(zerr)?;
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let replies = from
+            .get(key)
+            .timeout(std::time::Duration::from_millis(200))
+            .wait()
+            .map_err(zerr)?;
+        if replies.recv().is_ok_and(|r| r.result().is_ok()) {
+            break;
+        }
+        if std::time::Instant::now() > deadline {
+            return Err(TransportError::Zenoh(format!(
+                "no answer on {key} within {timeout:?}"
+            )));
+        }
+    }
+    queryable.undeclare().wait().map_err(zerr)?;
+    Ok(())
+}
+
 /// A free TCP port on 127.0.0.1 (bound, read and released; for tests and the demo).
 pub fn free_loopback_port() -> std::io::Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?
