@@ -8,6 +8,7 @@ pub mod bench;
 pub mod commands;
 pub mod config;
 pub mod plot;
+pub mod policies;
 pub mod progress;
 pub mod recording;
 pub mod replay;

@@ -2,7 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, control, demo, ensemble, ground, inspect, record, replay, resim, sim, swap,
+    bench, control, dataset, demo, ensemble, ground, inspect, record, replay, resim, sim, swap,
+    train,
 };
 use std::process::ExitCode;
 
@@ -36,6 +37,10 @@ enum Command {
     Ensemble(ensemble::EnsembleArgs),
     /// Exact ground energies and gaps of a model's H(lambda).
     Ground(ground::GroundArgs),
+    /// Teacher trajectories (greedy or PaQS) for training, as safetensors shards.
+    Dataset(dataset::DatasetArgs),
+    /// Train a policy (the transformer) on a teacher dataset.
+    Train(train::TrainArgs),
     /// Performance figures (ns per trajectory step, ensemble throughput).
     Bench(bench::BenchArgs),
 }
@@ -67,6 +72,8 @@ fn main() -> ExitCode {
         Command::Ensemble(a) => ensemble::run(a),
         Command::Ground(a) => ground::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Dataset(a) => dataset::run(a),
+        Command::Train(a) => train::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

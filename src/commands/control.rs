@@ -5,7 +5,6 @@ use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use controller_node::node::{ControllerConfig, serve};
-use controller_node::policies::{PolicyConfig, build};
 use recordings::McapLog;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -23,9 +22,12 @@ pub struct ControlArgs {
     #[command(flatten)]
     #[serde(flatten)]
     pub zenoh: ZenohArgs,
-    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>] [default: greedy].
+    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>], transformer (with --weights) [default: greedy].
     #[arg(long)]
     pub policy: Option<String>,
+    /// Weights of a trained policy (a folder written by `qloop train`), for --policy transformer.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
     /// Controller id (its name on the wire) [default: the policy string].
     #[arg(long)]
     pub id: Option<String>,
@@ -52,7 +54,7 @@ pub struct ControlArgs {
 pub fn run(args: ControlArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
     let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
-    let policy_cfg: PolicyConfig = policy_str.parse()?;
+    let policy = crate::policies::policy_by_name(&policy_str, args.weights.as_deref())?;
     let id = args
         .id
         .clone()
@@ -82,7 +84,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
         None => None,
     };
     tracing::info!(%id, policy = %policy_str, run = cfg.keys.run(), "controller serving");
-    let report = serve(&session, &cfg, build(&policy_cfg), log.clone());
+    let report = serve(&session, &cfg, policy, log.clone());
     if let Some(log) = log {
         log.finish()?;
     }

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod control;
+pub mod dataset;
 pub mod demo;
 pub mod ensemble;
 pub mod ground;
@@ -11,3 +12,4 @@ pub mod replay;
 pub mod resim;
 pub mod sim;
 pub mod swap;
+pub mod train;

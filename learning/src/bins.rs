@@ -1,0 +1,102 @@
+//! Discretisation of the control `lambda` into bins (PHYSICS.md "Learning": the source code
+//! uses 51 bins on [-4, 4]).
+//!
+//! Bin `k` of `n` bins on `[lo, hi]` has centre `lo + k (hi - lo) / (n - 1)`; a control is
+//! clipped to `[lo, hi]` and mapped to the nearest centre.
+
+use crate::error::{LearningError, Result};
+use serde::{Deserialize, Serialize};
+
+/// `count` equally spaced bin centres from `min` to `max` (both included).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Bins {
+    /// Number of bins (at least 2). Default 51.
+    pub count: usize,
+    /// Centre of the first bin. Default -4.
+    pub min: f64,
+    /// Centre of the last bin. Default 4.
+    pub max: f64,
+}
+
+impl Default for Bins {
+    /// The source code's 51 bins on [-4, 4].
+    fn default() -> Self {
+        Self {
+            count: 51,
+            min: -4.0,
+            max: 4.0,
+        }
+    }
+}
+
+impl Bins {
+    /// Checks `count >= 2` and `min < max`, both finite.
+    pub fn validate(&self) -> Result<()> {
+        if self.count < 2 || self.min >= self.max || !self.min.is_finite() || !self.max.is_finite()
+        {
+            return Err(LearningError::Config(format!(
+                "bins need count >= 2 and finite min < max, got {self:?}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Spacing of the centres.
+    pub fn width(&self) -> f64 {
+        (self.max - self.min) / (self.count - 1) as f64
+    }
+
+    /// Centre of bin `k` (clamped to the last bin).
+    pub fn centre(&self, k: usize) -> f64 {
+        let k = k.min(self.count - 1);
+        if k == self.count - 1 {
+            self.max
+        } else {
+            self.min + k as f64 * self.width()
+        }
+    }
+
+    /// The bin of the nearest centre to `lambda` clipped to `[min, max]` (NaN maps to the
+    /// middle bin).
+    pub fn index(&self, lambda: f64) -> usize {
+        if lambda.is_nan() {
+            return self.count / 2;
+        }
+        let x = (lambda.clamp(self.min, self.max) - self.min) / self.width();
+        (x.round() as usize).min(self.count - 1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_bins_map_to_nearest_centres() {
+        let b = Bins::default();
+        b.validate().unwrap();
+        assert!((b.width() - 0.16).abs() < 1e-12);
+        assert_eq!(b.index(0.0), 25);
+        assert_eq!(b.centre(25), 0.0);
+        assert_eq!(b.index(-4.0), 0);
+        assert_eq!(b.index(4.0), 50);
+        assert_eq!(b.index(100.0), 50);
+        assert_eq!(b.index(-7.0), 0);
+        assert_eq!(b.index(0.079), 25);
+        assert_eq!(b.index(0.081), 26);
+        for k in 0..b.count {
+            assert_eq!(b.index(b.centre(k)), k);
+        }
+        assert!(Bins { count: 1, ..b }.validate().is_err());
+        assert!(
+            Bins {
+                min: 1.0,
+                max: 1.0,
+                ..b
+            }
+            .validate()
+            .is_err()
+        );
+    }
+}

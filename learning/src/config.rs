@@ -1,0 +1,151 @@
+//! The configuration of the transformer policy's network ([`ModelConfig`]).
+
+use crate::bins::Bins;
+use crate::error::{LearningError, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// How token positions are encoded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Positions {
+    /// A learned embedding per position (`enc.pos`, `dec.pos`).
+    #[default]
+    Learned,
+    /// The fixed sinusoids of Vaswani et al. (2017): `PE(p, 2i) = sin(p / 10000^(2i/d))`,
+    /// `PE(p, 2i + 1) = cos(p / 10000^(2i/d))`.
+    Sinusoidal,
+}
+
+/// Sizes and input conventions of the encoder-decoder network. The defaults are the small CPU
+/// model of PHYSICS.md "Learning" (2 + 2 layers, d_model 64, 4 heads); the paper used 6 + 6
+/// layers, d_model 512, 8 heads, context 1024 ([`ModelConfig::paper`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Encoder blocks (self-attention + feed-forward). Default 2.
+    pub encoder_layers: usize,
+    /// Decoder blocks (masked self-attention + cross-attention + feed-forward). Default 2.
+    pub decoder_layers: usize,
+    /// Width of every token. Default 64.
+    pub d_model: usize,
+    /// Attention heads (must divide `d_model`). Default 4.
+    pub heads: usize,
+    /// Hidden width of the feed-forward layers. Default 128.
+    pub ff: usize,
+    /// Most steps per episode (the encoder sees `context + 1` tokens). Default 128.
+    pub context: usize,
+    /// Output bins: their number and the control range `[min, max]`. Default 51 on [-4, 4].
+    pub bins: Bins,
+    /// Factor applied to each record increment before its linear embedding; training sets it
+    /// to `1 / sqrt(dt)` of the data, so that the noise part has unit variance. Default
+    /// `1 / sqrt(0.03)`.
+    pub dr_scale: f64,
+    /// Position encoding. Default learned.
+    pub positions: Positions,
+    /// Epsilon of the layer norms. Default 1e-5.
+    pub layer_norm_eps: f64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            encoder_layers: 2,
+            decoder_layers: 2,
+            d_model: 64,
+            heads: 4,
+            ff: 128,
+            context: 128,
+            bins: Bins::default(),
+            dr_scale: 1.0 / 0.03f64.sqrt(),
+            positions: Positions::Learned,
+            layer_norm_eps: 1e-5,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// The source paper's size: 6 + 6 layers, d_model 512, 8 heads, context 1024 (its
+    /// feed-forward width is not stated; 4 d_model as in Vaswani et al.).
+    pub fn paper() -> Self {
+        Self {
+            encoder_layers: 6,
+            decoder_layers: 6,
+            d_model: 512,
+            heads: 8,
+            ff: 2048,
+            context: 1024,
+            ..Self::default()
+        }
+    }
+
+    /// A tiny model for tests (1 + 1 layers, d_model 16, 2 heads).
+    pub fn tiny() -> Self {
+        Self {
+            encoder_layers: 1,
+            decoder_layers: 1,
+            d_model: 16,
+            heads: 2,
+            ff: 32,
+            ..Self::default()
+        }
+    }
+
+    /// Checks that the sizes are consistent.
+    pub fn validate(&self) -> Result<()> {
+        self.bins.validate()?;
+        let bad = |why: String| Err(LearningError::Config(why));
+        if self.d_model == 0 || self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
+            return bad(format!(
+                "heads ({}) must divide d_model ({})",
+                self.heads, self.d_model
+            ));
+        }
+        if self.ff == 0 || self.context == 0 || self.decoder_layers == 0 {
+            return bad("ff, context and decoder_layers must be positive".into());
+        }
+        if self.positions == Positions::Sinusoidal && !self.d_model.is_multiple_of(2) {
+            return bad("sinusoidal positions need an even d_model".into());
+        }
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !positive(self.dr_scale) || !positive(self.layer_norm_eps) {
+            return bad("dr_scale and layer_norm_eps must be finite and positive".into());
+        }
+        Ok(())
+    }
+
+    /// Width of one attention head.
+    pub fn head_dim(&self) -> usize {
+        self.d_model / self.heads
+    }
+
+    /// Reads a JSON config.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| LearningError::io(path, e))?;
+        let cfg: Self = serde_json::from_str(&text).map_err(|e| LearningError::json(path, e))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Writes the config as JSON.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        let text = serde_json::to_string_pretty(self).map_err(|e| LearningError::json(path, e))?;
+        std::fs::write(path, text).map_err(|e| LearningError::io(path, e))
+    }
+}
+
+/// The sinusoidal position table, `n` rows of width `d` (row-major).
+pub(crate) fn sinusoids(n: usize, d: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; n * d];
+    for p in 0..n {
+        for i in 0..d / 2 {
+            let freq = 10000f64.powf(-((2 * i) as f64) / d as f64);
+            let a = p as f64 * freq;
+            out[p * d + 2 * i] = a.sin() as f32;
+            out[p * d + 2 * i + 1] = a.cos() as f32;
+        }
+    }
+    out
+}

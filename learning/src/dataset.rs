@@ -1,0 +1,636 @@
+//! Teacher trajectories on the qubit for supervised training (PHYSICS.md "Learning").
+//!
+//! Trajectory `i` of a [`DatasetConfig`] with seed `s`:
+//! - its initial state is drawn from ChaCha8 stream `i` of `splitmix64(s ^ DOMAIN)`: with
+//!   probability `mixed_fraction` a mixed state (Bloch vector uniform in the unit ball), else a
+//!   pure state (uniform on the Bloch sphere);
+//! - its noise is the simulator's, episode `i` of seed `s` ([`physics::EpisodeSpec`]);
+//! - the teacher (greedy or PaQS, [`controller_node::policies::build`]) drives the episode with
+//!   DESIGN.md's timing: control `k` is computed from `dr_0..dr_k` and held over interval
+//!   `k + 1`; interval 0 uses control 0.
+//!
+//! Every trajectory has its own seeds, so the data do not depend on the number of threads.
+//!
+//! # Files
+//!
+//! A dataset folder holds `metadata.json` and shards `shard-00000.safetensors`, ... . The
+//! metadata is a [`Metadata`]: `format` (= [`FORMAT`]), the generating [`DatasetConfig`]
+//! (teacher, eta, eps, kappa, dt, steps, bounds, target, bins, seed), the number of
+//! trajectories and steps, and the shards in order with their trajectory counts. Shard `j`
+//! holds trajectories `offset_j .. offset_j + n_j` as little-endian tensors:
+//!
+//! | name | dtype | shape | content |
+//! |---|---|---|---|
+//! | `rho0` | F32 | `[n, 8]` | `Re rho0` row-major (4), then `Im rho0` row-major (4) |
+//! | `dr` | F32 | `[n, steps]` | record increment `dr_k` of interval `k` |
+//! | `control` | F32 | `[n, steps]` | the teacher's control `k` (from `dr_0..dr_k`) |
+//! | `bin` | U32 | `[n, steps]` | the bin of control `k` ([`Bins::index`]) |
+//! | `final_fidelity` | F32 | `[n]` | fidelity of the true state after the last interval |
+
+use crate::bins::Bins;
+use crate::error::{LearningError, Result};
+use controller_node::episode::run_episode;
+use controller_node::policies::{GreedyConfig, PolicyConfig, build};
+use indicatif::{ProgressBar, ProgressStyle};
+use physics::models::{ModelSpec, QubitParams};
+use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The `format` string of [`Metadata`].
+pub const FORMAT: &str = "qloop-teacher-v1";
+
+/// Name of the metadata file in a dataset folder.
+pub const METADATA_FILE: &str = "metadata.json";
+
+/// Configuration of a teacher dataset on the qubit (defaults: the source paper's training
+/// scenario, PHYSICS.md "Systems" 1, with its code's dt = 0.03 and 100 steps).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DatasetConfig {
+    /// The teacher policy (greedy or PaQS). Default greedy.
+    pub teacher: PolicyConfig,
+    /// Detection efficiency. Default 0.7.
+    pub eta: f64,
+    /// Detuning `eps` of `eps/2 sz`. Default 0.
+    pub eps: f64,
+    /// Decay rate of the measured channel. Default 1.
+    pub kappa: f64,
+    /// Time step. Default 0.03.
+    pub dt: f64,
+    /// Steps per trajectory. Default 100.
+    pub steps: usize,
+    /// Control bounds `[-lambda_max, lambda_max]`. Default 4.
+    pub lambda_max: f64,
+    /// Target Bloch vector. Default `(0, 1, 0)`, `(|0> + i|1>)/sqrt2`.
+    pub target: [f64; 3],
+    /// Number of trajectories. Default 1000.
+    pub trajectories: usize,
+    /// Probability that an initial state is mixed (Bloch vector inside the ball). Default 0.5.
+    pub mixed_fraction: f64,
+    /// Seed of initial states and noise. Default 0.
+    pub seed: u64,
+    /// Control bins of the targets. Default 51 on [-4, 4].
+    pub bins: Bins,
+    /// Trajectories per shard file. Default 4096.
+    pub shard_size: usize,
+}
+
+impl Default for DatasetConfig {
+    fn default() -> Self {
+        let q = QubitParams::default();
+        Self {
+            teacher: PolicyConfig::Greedy(GreedyConfig::default()),
+            eta: q.eta,
+            eps: q.eps,
+            kappa: q.kappa,
+            dt: 0.03,
+            steps: 100,
+            lambda_max: 4.0,
+            target: [0.0, 1.0, 0.0],
+            trajectories: 1000,
+            mixed_fraction: 0.5,
+            seed: 0,
+            bins: Bins::default(),
+            shard_size: 4096,
+        }
+    }
+}
+
+impl DatasetConfig {
+    /// Checks the numbers that the episode spec does not check.
+    pub fn validate(&self) -> Result<()> {
+        self.bins.validate()?;
+        if !matches!(
+            self.teacher,
+            PolicyConfig::Greedy(_) | PolicyConfig::Paqs(_)
+        ) {
+            return Err(LearningError::Config(format!(
+                "the teacher must be greedy or paqs, got {}",
+                self.teacher
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.mixed_fraction) {
+            return Err(LearningError::Config(format!(
+                "mixed_fraction must lie in [0, 1], got {}",
+                self.mixed_fraction
+            )));
+        }
+        if self.shard_size == 0 {
+            return Err(LearningError::Config("shard_size must be positive".into()));
+        }
+        self.spec(0, [0.0, 0.0, 1.0])?.validate()?;
+        Ok(())
+    }
+
+    /// The episode spec of trajectory `i` from initial Bloch vector `r`.
+    pub fn spec(&self, i: u64, r: [f64; 3]) -> Result<EpisodeSpec> {
+        Ok(EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams {
+                eps: self.eps,
+                kappa: self.kappa,
+                eta: self.eta,
+                ..QubitParams::default()
+            }),
+            scheme: Scheme::Rouchon,
+            dt: self.dt,
+            steps: self.steps,
+            seed: self.seed,
+            episode: i,
+            initial: StateData::from_state(&State::from_bloch(r)?),
+            target: TargetSpec::Bloch(self.target),
+            lambda_min: -self.lambda_max,
+            lambda_max: self.lambda_max,
+            initial_control: 0.0,
+        })
+    }
+
+    /// The initial Bloch vector of trajectory `i` (see the module documentation).
+    pub fn initial_bloch(&self, i: u64) -> [f64; 3] {
+        const DOMAIN: u64 = 0x696e_6974_2d73_7461; // "init-sta"
+        let mut rng = ChaCha8Rng::seed_from_u64(splitmix64(self.seed ^ DOMAIN));
+        rng.set_stream(i);
+        let mixed = rng.random::<f64>() < self.mixed_fraction;
+        let z = 2.0 * rng.random::<f64>() - 1.0;
+        let phi = std::f64::consts::TAU * rng.random::<f64>();
+        let s = (1.0 - z * z).max(0.0).sqrt();
+        let radius = if mixed {
+            rng.random::<f64>().cbrt()
+        } else {
+            1.0
+        };
+        [radius * s * phi.cos(), radius * s * phi.sin(), radius * z]
+    }
+}
+
+/// SplitMix64's finaliser: a bijective mixing of 64 bits.
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The 8 input numbers of a qubit state: `Re rho` row-major, then `Im rho` row-major.
+pub fn rho_features(state: &State) -> Result<[f32; 8]> {
+    if state.dim() != 2 {
+        return Err(LearningError::Config(format!(
+            "the initial-state token needs a qubit, got dimension {}",
+            state.dim()
+        )));
+    }
+    let m = state.to_density();
+    let mut out = [0.0f32; 8];
+    for i in 0..2 {
+        for j in 0..2 {
+            out[2 * i + j] = m[(i, j)].re as f32;
+            out[4 + 2 * i + j] = m[(i, j)].im as f32;
+        }
+    }
+    Ok(out)
+}
+
+/// One shard's entry in [`Metadata`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    /// File name within the dataset folder.
+    pub file: String,
+    /// Trajectories in the shard.
+    pub trajectories: usize,
+}
+
+/// The contents of `metadata.json` (see the module documentation).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Metadata {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// How the data were generated.
+    pub config: DatasetConfig,
+    /// Number of trajectories.
+    pub trajectories: usize,
+    /// Steps per trajectory.
+    pub steps: usize,
+    /// Shards in trajectory order.
+    pub shards: Vec<ShardInfo>,
+}
+
+/// Teacher trajectories in memory, trajectory-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dataset {
+    /// How the data were generated.
+    pub config: DatasetConfig,
+    /// Steps per trajectory.
+    pub steps: usize,
+    /// `[n * 8]`: the initial-state features ([`rho_features`]).
+    pub rho0: Vec<f32>,
+    /// `[n * steps]`: record increments.
+    pub dr: Vec<f32>,
+    /// `[n * steps]`: the teacher's controls.
+    pub control: Vec<f32>,
+    /// `[n * steps]`: the teacher's bins.
+    pub bin: Vec<u32>,
+    /// `[n]`: final fidelity of each trajectory under the teacher.
+    pub final_fidelity: Vec<f32>,
+}
+
+impl Dataset {
+    /// Number of trajectories.
+    pub fn len(&self) -> usize {
+        self.final_fidelity.len()
+    }
+
+    /// Whether there are no trajectories.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The trajectories `idx` (in that order) as a new dataset.
+    pub fn select(&self, idx: &[usize]) -> Dataset {
+        let t = self.steps;
+        let mut out = Dataset {
+            config: self.config.clone(),
+            steps: t,
+            rho0: Vec::with_capacity(idx.len() * 8),
+            dr: Vec::with_capacity(idx.len() * t),
+            control: Vec::with_capacity(idx.len() * t),
+            bin: Vec::with_capacity(idx.len() * t),
+            final_fidelity: Vec::with_capacity(idx.len()),
+        };
+        for &i in idx {
+            out.rho0.extend_from_slice(&self.rho0[i * 8..(i + 1) * 8]);
+            out.dr.extend_from_slice(&self.dr[i * t..(i + 1) * t]);
+            out.control
+                .extend_from_slice(&self.control[i * t..(i + 1) * t]);
+            out.bin.extend_from_slice(&self.bin[i * t..(i + 1) * t]);
+            out.final_fidelity.push(self.final_fidelity[i]);
+        }
+        out
+    }
+
+    /// Splits off the last `ceil(fraction * n)` trajectories (at least one when `fraction > 0`
+    /// and `n >= 2`) as a validation set: `(train, validation)`.
+    pub fn split(&self, fraction: f64) -> (Dataset, Dataset) {
+        let n = self.len();
+        let mut v = ((fraction.clamp(0.0, 1.0)) * n as f64).ceil() as usize;
+        if n >= 2 {
+            v = v.min(n - 1);
+        }
+        let idx: Vec<usize> = (0..n).collect();
+        (self.select(&idx[..n - v]), self.select(&idx[n - v..]))
+    }
+
+    /// Mean final fidelity of the teacher over the trajectories.
+    pub fn mean_final_fidelity(&self) -> f64 {
+        self.final_fidelity.iter().map(|&f| f as f64).sum::<f64>() / self.len().max(1) as f64
+    }
+
+    /// Writes `metadata.json` and the shards into `dir` (created if missing).
+    pub fn save(&self, dir: impl AsRef<Path>) -> Result<Metadata> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|e| LearningError::io(dir, e))?;
+        let (n, t) = (self.len(), self.steps);
+        let size = self.config.shard_size.max(1);
+        let mut shards = Vec::new();
+        for (j, start) in (0..n).step_by(size).enumerate() {
+            let end = (start + size).min(n);
+            let m = end - start;
+            let file = format!("shard-{j:05}.safetensors");
+            let path = dir.join(&file);
+            let rho0 = f32_bytes(&self.rho0[start * 8..end * 8]);
+            let dr = f32_bytes(&self.dr[start * t..end * t]);
+            let control = f32_bytes(&self.control[start * t..end * t]);
+            let bin: Vec<u8> = self.bin[start * t..end * t]
+                .iter()
+                .flat_map(|b| b.to_le_bytes())
+                .collect();
+            let fid = f32_bytes(&self.final_fidelity[start..end]);
+            let st = |e: safetensors::SafeTensorError| LearningError::Safetensors {
+                path: path.display().to_string(),
+                reason: e.to_string(),
+            };
+            let views = vec![
+                (
+                    "rho0",
+                    TensorView::new(Dtype::F32, vec![m, 8], &rho0).map_err(st)?,
+                ),
+                (
+                    "dr",
+                    TensorView::new(Dtype::F32, vec![m, t], &dr).map_err(st)?,
+                ),
+                (
+                    "control",
+                    TensorView::new(Dtype::F32, vec![m, t], &control).map_err(st)?,
+                ),
+                (
+                    "bin",
+                    TensorView::new(Dtype::U32, vec![m, t], &bin).map_err(st)?,
+                ),
+                (
+                    "final_fidelity",
+                    TensorView::new(Dtype::F32, vec![m], &fid).map_err(st)?,
+                ),
+            ];
+            safetensors::tensor::serialize_to_file(views, None, &path).map_err(st)?;
+            shards.push(ShardInfo {
+                file,
+                trajectories: m,
+            });
+        }
+        let meta = Metadata {
+            format: FORMAT.to_string(),
+            config: self.config.clone(),
+            trajectories: n,
+            steps: t,
+            shards,
+        };
+        let path = dir.join(METADATA_FILE);
+        let text =
+            serde_json::to_string_pretty(&meta).map_err(|e| LearningError::json(&path, e))?;
+        std::fs::write(&path, text).map_err(|e| LearningError::io(&path, e))?;
+        Ok(meta)
+    }
+
+    /// Reads a dataset folder written by [`Dataset::save`], checking shapes and dtypes.
+    pub fn load(dir: impl AsRef<Path>) -> Result<Dataset> {
+        let dir = dir.as_ref();
+        let path = dir.join(METADATA_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| LearningError::io(&path, e))?;
+        let meta: Metadata =
+            serde_json::from_str(&text).map_err(|e| LearningError::json(&path, e))?;
+        if meta.format != FORMAT {
+            return Err(LearningError::Dataset(format!(
+                "{} has format {:?}, expected {FORMAT:?}",
+                path.display(),
+                meta.format
+            )));
+        }
+        let t = meta.steps;
+        let mut out = Dataset {
+            config: meta.config.clone(),
+            steps: t,
+            rho0: Vec::new(),
+            dr: Vec::new(),
+            control: Vec::new(),
+            bin: Vec::new(),
+            final_fidelity: Vec::new(),
+        };
+        for shard in &meta.shards {
+            let path = dir.join(&shard.file);
+            let bytes = std::fs::read(&path).map_err(|e| LearningError::io(&path, e))?;
+            let st = SafeTensors::deserialize(&bytes).map_err(|e| LearningError::Safetensors {
+                path: path.display().to_string(),
+                reason: e.to_string(),
+            })?;
+            let m = shard.trajectories;
+            let get = |name: &str, dtype: Dtype, shape: Vec<usize>| -> Result<&[u8]> {
+                let view = st.tensor(name).map_err(|e| LearningError::Safetensors {
+                    path: path.display().to_string(),
+                    reason: e.to_string(),
+                })?;
+                if view.dtype() != dtype || view.shape() != shape.as_slice() {
+                    return Err(LearningError::Dataset(format!(
+                        "{}: tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
+                        path.display(),
+                        view.dtype(),
+                        view.shape()
+                    )));
+                }
+                Ok(view.data())
+            };
+            out.rho0
+                .extend(f32_from(get("rho0", Dtype::F32, vec![m, 8])?));
+            out.dr.extend(f32_from(get("dr", Dtype::F32, vec![m, t])?));
+            out.control
+                .extend(f32_from(get("control", Dtype::F32, vec![m, t])?));
+            out.bin.extend(
+                get("bin", Dtype::U32, vec![m, t])?
+                    .chunks_exact(4)
+                    .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+            );
+            out.final_fidelity
+                .extend(f32_from(get("final_fidelity", Dtype::F32, vec![m])?));
+        }
+        if out.len() != meta.trajectories {
+            return Err(LearningError::Dataset(format!(
+                "metadata announces {} trajectories, shards hold {}",
+                meta.trajectories,
+                out.len()
+            )));
+        }
+        if let Some(&b) = out
+            .bin
+            .iter()
+            .find(|&&b| b as usize >= out.config.bins.count)
+        {
+            return Err(LearningError::Dataset(format!(
+                "bin {b} out of range for {} bins",
+                out.config.bins.count
+            )));
+        }
+        Ok(out)
+    }
+}
+
+fn f32_bytes(x: &[f32]) -> Vec<u8> {
+    x.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn f32_from(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+}
+
+/// One generated trajectory.
+struct Trajectory {
+    rho0: [f32; 8],
+    dr: Vec<f32>,
+    control: Vec<f32>,
+    bin: Vec<u32>,
+    final_fidelity: f32,
+}
+
+fn trajectory(cfg: &DatasetConfig, i: usize) -> Result<Trajectory> {
+    let r = cfg.initial_bloch(i as u64);
+    let spec = cfg.spec(i as u64, r)?;
+    let rho0 = rho_features(&spec.initial.to_state()?)?;
+    let mut teacher = build(&cfg.teacher);
+    let run = run_episode(&spec, teacher.as_mut())?;
+    Ok(Trajectory {
+        rho0,
+        dr: run.dr.iter().map(|d| d[0] as f32).collect(),
+        control: run.controls.iter().map(|&c| c as f32).collect(),
+        bin: run
+            .controls
+            .iter()
+            .map(|&c| cfg.bins.index(c) as u32)
+            .collect(),
+        final_fidelity: run.final_fidelity() as f32,
+    })
+}
+
+/// Generates the dataset of `cfg` on rayon's pool (all cores unless configured otherwise),
+/// with a progress bar on stderr when `progress` is set. The result does not depend on the
+/// number of threads.
+pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
+    cfg.validate()?;
+    let n = cfg.trajectories;
+    let bar = if progress {
+        let bar = ProgressBar::new(n as u64);
+        if let Ok(style) = ProgressStyle::with_template(
+            "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} ({per_sec}, eta {eta})",
+        ) {
+            bar.set_style(style);
+        }
+        bar.set_message(format!("teacher {}", cfg.teacher));
+        bar
+    } else {
+        ProgressBar::hidden()
+    };
+    let trajs: Vec<Trajectory> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let t = trajectory(cfg, i);
+            bar.inc(1);
+            t
+        })
+        .collect::<Result<_>>()?;
+    bar.finish_and_clear();
+    let t = cfg.steps;
+    let mut out = Dataset {
+        config: cfg.clone(),
+        steps: t,
+        rho0: Vec::with_capacity(n * 8),
+        dr: Vec::with_capacity(n * t),
+        control: Vec::with_capacity(n * t),
+        bin: Vec::with_capacity(n * t),
+        final_fidelity: Vec::with_capacity(n),
+    };
+    for tr in trajs {
+        out.rho0.extend_from_slice(&tr.rho0);
+        out.dr.extend(tr.dr);
+        out.control.extend(tr.control);
+        out.bin.extend(tr.bin);
+        out.final_fidelity.push(tr.final_fidelity);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> DatasetConfig {
+        DatasetConfig {
+            trajectories: 24,
+            steps: 30,
+            shard_size: 10,
+            seed: 5,
+            ..DatasetConfig::default()
+        }
+    }
+
+    #[test]
+    fn generation_is_thread_independent_and_round_trips() {
+        let cfg = small();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| generate(&cfg, false))
+            .unwrap();
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap()
+            .install(|| generate(&cfg, false))
+            .unwrap();
+        assert_eq!(one, two);
+        assert_eq!(one.len(), 24);
+        assert_eq!(one.dr.len(), 24 * 30);
+        let dir = std::env::temp_dir().join(format!("qloop-dataset-test-{}", std::process::id()));
+        let meta = one.save(&dir).unwrap();
+        assert_eq!(meta.shards.len(), 3);
+        assert_eq!(meta.shards[2].trajectories, 4);
+        let back = Dataset::load(&dir).unwrap();
+        assert_eq!(back, one);
+        std::fs::remove_dir_all(&dir).unwrap();
+        // Bins are the nearest centres of the teacher's controls, which lie within bounds.
+        for (&c, &b) in one.control.iter().zip(&one.bin) {
+            assert!(c.abs() <= 4.0);
+            assert!(
+                (cfg.bins.centre(b as usize) - c as f64).abs() <= cfg.bins.width() / 2.0 + 1e-6
+            );
+        }
+        // The greedy teacher acts: not all controls are zero.
+        assert!(one.control.iter().any(|&c| c.abs() > 0.1));
+    }
+
+    #[test]
+    fn initial_states_are_valid_and_mixed_as_configured() {
+        let cfg = DatasetConfig {
+            mixed_fraction: 0.5,
+            ..small()
+        };
+        let (mut pure, mut mixed) = (0, 0);
+        let mut mean = [0.0; 3];
+        let n = 4000;
+        for i in 0..n {
+            let r = cfg.initial_bloch(i);
+            let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+            assert!(len <= 1.0 + 1e-12);
+            if (len - 1.0).abs() < 1e-12 {
+                pure += 1;
+            } else {
+                mixed += 1;
+            }
+            for k in 0..3 {
+                mean[k] += r[k] / n as f64;
+            }
+            let f = rho_features(&State::from_bloch(r).unwrap()).unwrap();
+            // Tr rho = 1, Hermitian: rho01 = conj(rho10).
+            assert!((f[0] + f[3] - 1.0).abs() < 1e-6);
+            assert!((f[1] - f[2]).abs() < 1e-6 && (f[5] + f[6]).abs() < 1e-6);
+        }
+        // Binomial(4000, 1/2): 5 standard deviations are ~158.
+        assert!((pure as i64 - mixed as i64).abs() < 316, "{pure} {mixed}");
+        // Isotropic: each mean component has standard error < 1/sqrt(3 n) ~ 0.009.
+        for m in mean {
+            assert!(m.abs() < 0.05, "{mean:?}");
+        }
+        let all_pure = DatasetConfig {
+            mixed_fraction: 0.0,
+            ..small()
+        };
+        let r = all_pure.initial_bloch(7);
+        assert!(((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_configs_are_rejected() {
+        for cfg in [
+            DatasetConfig {
+                teacher: PolicyConfig::Zero,
+                ..small()
+            },
+            DatasetConfig {
+                mixed_fraction: 1.5,
+                ..small()
+            },
+            DatasetConfig {
+                dt: -1.0,
+                ..small()
+            },
+            DatasetConfig {
+                shard_size: 0,
+                ..small()
+            },
+        ] {
+            assert!(generate(&cfg, false).is_err(), "{cfg:?}");
+        }
+    }
+}

@@ -1,0 +1,27 @@
+//! Transformer feedback policies for the continuously measured qubit (PHYSICS.md "Learning").
+//!
+//! - [`dataset`]: teacher trajectories (greedy or PaQS) as safetensors shards plus JSON
+//!   metadata ([`Dataset`], [`DatasetConfig`], [`dataset::generate`]).
+//! - [`bins`]: the discretisation of the control into bins ([`Bins`]).
+//! - [`config`] and [`transformer`]: the encoder-decoder network in candle ([`ModelConfig`],
+//!   [`PolicyNet`] = [`transformer::QuantumEncoder`] + [`transformer::QuantumDecoder`]).
+//! - [`train`]: cross-entropy training with AdamW or RAdam, clipping, early stopping,
+//!   checkpoints ([`train::train`], [`TrainConfig`]).
+//! - [`policy`]: [`TransformerPolicy`], the trained network as a `controller_node::Policy`,
+//!   with an incremental O(context) step ([`FastNet`]).
+
+pub mod bins;
+pub mod config;
+pub mod dataset;
+mod error;
+pub mod policy;
+pub mod train;
+pub mod transformer;
+
+pub use bins::Bins;
+pub use config::{ModelConfig, Positions};
+pub use dataset::{Dataset, DatasetConfig};
+pub use error::{LearningError, Result};
+pub use policy::{FastNet, FastState, TransformerPolicy};
+pub use train::{TrainConfig, TrainReport, Trained};
+pub use transformer::PolicyNet;

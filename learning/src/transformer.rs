@@ -1,0 +1,492 @@
+//! The encoder-decoder transformer of the source paper's feedback policy (PHYSICS.md
+//! "Learning"), in candle, built only from ops that have backward passes (hand-written layer
+//! norm, `ops::softmax(x, D::Minus1)`, no fused or flash kernels; STACK.md).
+//!
+//! # Tokens and causality
+//!
+//! - [`QuantumEncoder`]: token 0 is the initial state (`Re rho0`, `Im rho0`: 8 numbers, a
+//!   linear layer); token `j + 1` is the record increment `dr_j` (times
+//!   [`ModelConfig::dr_scale`], a linear layer from 1 number); plus positions. Its
+//!   self-attention is causally masked, so the output at token `j + 1` depends on the initial
+//!   state and `dr_0..dr_j` only.
+//! - [`QuantumDecoder`]: token `t` is the control held over interval `t` (a learned embedding
+//!   of its bin; a start token of index `bins` for `t = 0`), plus positions; causally masked
+//!   self-attention over tokens `0..=t`; cross-attention to encoder tokens `0..=t + 1` (the
+//!   initial state and `dr_0..dr_t`); feed-forward; the logits over the bins. With DESIGN.md's
+//!   timing, the output at `t` is control `t`, computed from `dr_0..dr_t` and held over
+//!   interval `t + 1`.
+//!
+//! Blocks are pre-norm: `x += Attn(LN(x))`, `x += FF(LN(x))`, `FF = W2 gelu(W1 x)` (tanh form),
+//! and a final layer norm closes each stack. Weights are named by [`VarBuilder`] prefixes:
+//! `enc.init`, `enc.dr`, `enc.pos`, `enc.layers.{i}.{ln1,attn.{q,k,v,o},ln2,ff.{fc1,fc2}}`,
+//! `enc.ln_f`, `dec.tok`, `dec.pos`, `dec.layers.{i}.{ln1,self_attn,ln2,cross_attn,ln3,ff}`,
+//! `dec.ln_f`, `dec.head`.
+
+use crate::config::{ModelConfig, Positions, sinusoids};
+use crate::error::Result;
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{Embedding, Init, Linear, VarBuilder};
+
+/// A large negative number added to masked attention scores (exp underflows to exactly 0).
+const MASKED: f32 = -1e9;
+
+/// Layer norm written out from differentiable ops: `(x - mean) / sqrt(var + eps) * w + b` over
+/// the last dimension.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    /// Weights `weight` (ones) and `bias` (zeros) of width `d` under `vb`.
+    pub fn new(d: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
+            eps,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)
+    }
+}
+
+/// Multi-head attention of queries from `x` over keys and values from `memory`, with an
+/// additive mask.
+#[derive(Clone, Debug)]
+pub struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    /// Projections `q`, `k`, `v`, `o` (each `d -> d`) under `vb`.
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.d_model;
+        Ok(Self {
+            q: candle_nn::linear(d, d, vb.pp("q"))?,
+            k: candle_nn::linear(d, d, vb.pp("k"))?,
+            v: candle_nn::linear(d, d, vb.pp("v"))?,
+            o: candle_nn::linear(d, d, vb.pp("o"))?,
+            heads: cfg.heads,
+        })
+    }
+
+    fn split(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, l, d) = x.dims3()?;
+        x.reshape((b, l, self.heads, d / self.heads))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// `x`: `[B, L, d]`, `memory`: `[B, S, d]`, `mask`: `[L, S]` (0 or [`MASKED`]) ->
+    /// `[B, L, d]`.
+    pub fn forward(&self, x: &Tensor, memory: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (b, l, d) = x.dims3()?;
+        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
+        let q = self.split(&self.q.forward(x)?)?;
+        let k = self.split(&self.k.forward(memory)?)?;
+        let v = self.split(&self.v.forward(memory)?)?;
+        let scores = (q.matmul(&k.t()?.contiguous()?)? * scale)?.broadcast_add(mask)?;
+        let p = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let y = p.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?;
+        Ok(self.o.forward(&y)?)
+    }
+}
+
+/// `W2 gelu(W1 x)`.
+#[derive(Clone, Debug)]
+pub struct FeedForward {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl FeedForward {
+    /// Layers `fc1` (`d -> ff`) and `fc2` (`ff -> d`) under `vb`.
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: candle_nn::linear(cfg.d_model, cfg.ff, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(cfg.ff, cfg.d_model, vb.pp("fc2"))?,
+        })
+    }
+}
+
+impl Module for FeedForward {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+    }
+}
+
+/// A position table: learned (a variable) or sinusoidal (a constant).
+#[derive(Clone, Debug)]
+struct PositionTable(Tensor);
+
+impl PositionTable {
+    fn new(cfg: &ModelConfig, n: usize, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.d_model;
+        Ok(Self(match cfg.positions {
+            Positions::Learned => vb.get_with_hints(
+                (n, d),
+                "weight",
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.1,
+                },
+            )?,
+            Positions::Sinusoidal => Tensor::from_vec(sinusoids(n, d), (n, d), vb.device())?,
+        }))
+    }
+
+    /// Rows `0..len` as `[1, len, d]`.
+    fn first(&self, len: usize) -> Result<Tensor> {
+        Ok(self.0.narrow(0, 0, len)?.unsqueeze(0)?)
+    }
+}
+
+/// `[l, s]` mask: position `i` may attend to `j` iff `j <= i + shift`.
+fn causal_mask(l: usize, s: usize, shift: usize, device: &Device) -> Result<Tensor> {
+    let v: Vec<f32> = (0..l)
+        .flat_map(|i| (0..s).map(move |j| if j <= i + shift { 0.0 } else { MASKED }))
+        .collect();
+    Ok(Tensor::from_vec(v, (l, s), device)?)
+}
+
+#[derive(Clone, Debug)]
+struct EncoderBlock {
+    ln1: LayerNorm,
+    attn: Attention,
+    ln2: LayerNorm,
+    ff: FeedForward,
+}
+
+/// The encoder over the initial-state token and one token per record increment (causally
+/// masked; see the module documentation).
+#[derive(Clone, Debug)]
+pub struct QuantumEncoder {
+    init: Linear,
+    dr: Linear,
+    pos: PositionTable,
+    layers: Vec<EncoderBlock>,
+    ln_f: LayerNorm,
+    dr_scale: f64,
+}
+
+impl QuantumEncoder {
+    /// The encoder of `cfg` under `vb` (prefix `enc` in [`PolicyNet`]).
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.d_model;
+        let eps = cfg.layer_norm_eps;
+        let layers = (0..cfg.encoder_layers)
+            .map(|i| {
+                let vb = vb.pp("layers").pp(i);
+                Ok(EncoderBlock {
+                    ln1: LayerNorm::new(d, eps, vb.pp("ln1"))?,
+                    attn: Attention::new(cfg, vb.pp("attn"))?,
+                    ln2: LayerNorm::new(d, eps, vb.pp("ln2"))?,
+                    ff: FeedForward::new(cfg, vb.pp("ff"))?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            init: candle_nn::linear(8, d, vb.pp("init"))?,
+            dr: candle_nn::linear(1, d, vb.pp("dr"))?,
+            pos: PositionTable::new(cfg, cfg.context + 1, vb.pp("pos"))?,
+            layers,
+            ln_f: LayerNorm::new(d, eps, vb.pp("ln_f"))?,
+            dr_scale: cfg.dr_scale,
+        })
+    }
+
+    /// `rho0`: `[B, 8]`, `dr`: `[B, T]` -> `[B, T + 1, d]`.
+    pub fn forward(&self, rho0: &Tensor, dr: &Tensor) -> Result<Tensor> {
+        let t = dr.dim(1)?;
+        let init = self.init.forward(rho0)?.unsqueeze(1)?;
+        let rec = self.dr.forward(&(dr * self.dr_scale)?.unsqueeze(2)?)?;
+        let mut x = Tensor::cat(&[&init, &rec], 1)?.broadcast_add(&self.pos.first(t + 1)?)?;
+        let mask = causal_mask(t + 1, t + 1, 0, x.device())?;
+        for blk in &self.layers {
+            let h = blk.ln1.forward(&x)?;
+            x = (&x + blk.attn.forward(&h, &h, &mask)?)?;
+            x = (&x + blk.ff.forward(&blk.ln2.forward(&x)?)?)?;
+        }
+        Ok(self.ln_f.forward(&x)?)
+    }
+}
+
+#[derive(Clone, Debug)]
+struct DecoderBlock {
+    ln1: LayerNorm,
+    self_attn: Attention,
+    ln2: LayerNorm,
+    cross_attn: Attention,
+    ln3: LayerNorm,
+    ff: FeedForward,
+}
+
+/// The decoder over the control tokens, with cross-attention to the encoder (see the module
+/// documentation).
+#[derive(Clone, Debug)]
+pub struct QuantumDecoder {
+    tok: Embedding,
+    pos: PositionTable,
+    layers: Vec<DecoderBlock>,
+    ln_f: LayerNorm,
+    head: Linear,
+}
+
+impl QuantumDecoder {
+    /// The decoder of `cfg` under `vb` (prefix `dec` in [`PolicyNet`]).
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.d_model;
+        let eps = cfg.layer_norm_eps;
+        let layers = (0..cfg.decoder_layers)
+            .map(|i| {
+                let vb = vb.pp("layers").pp(i);
+                Ok(DecoderBlock {
+                    ln1: LayerNorm::new(d, eps, vb.pp("ln1"))?,
+                    self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
+                    ln2: LayerNorm::new(d, eps, vb.pp("ln2"))?,
+                    cross_attn: Attention::new(cfg, vb.pp("cross_attn"))?,
+                    ln3: LayerNorm::new(d, eps, vb.pp("ln3"))?,
+                    ff: FeedForward::new(cfg, vb.pp("ff"))?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let tok = vb.pp("tok").get_with_hints(
+            (cfg.bins.count + 1, d),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.1,
+            },
+        )?;
+        Ok(Self {
+            tok: Embedding::new(tok, d),
+            pos: PositionTable::new(cfg, cfg.context, vb.pp("pos"))?,
+            layers,
+            ln_f: LayerNorm::new(d, eps, vb.pp("ln_f"))?,
+            head: candle_nn::linear(d, cfg.bins.count, vb.pp("head"))?,
+        })
+    }
+
+    /// `prev`: `[B, T]` (u32 token ids: the bin held over interval `t`, or `bins` at `t = 0`),
+    /// `memory`: the encoder output `[B, T + 1, d]` -> logits `[B, T, bins]`.
+    pub fn forward(&self, prev: &Tensor, memory: &Tensor) -> Result<Tensor> {
+        let t = prev.dim(1)?;
+        let s = memory.dim(1)?;
+        let mut x = self.tok.forward(prev)?.broadcast_add(&self.pos.first(t)?)?;
+        let self_mask = causal_mask(t, t, 0, x.device())?;
+        let cross_mask = causal_mask(t, s, 1, x.device())?;
+        for blk in &self.layers {
+            let h = blk.ln1.forward(&x)?;
+            x = (&x + blk.self_attn.forward(&h, &h, &self_mask)?)?;
+            let h = blk.ln2.forward(&x)?;
+            x = (&x + blk.cross_attn.forward(&h, memory, &cross_mask)?)?;
+            x = (&x + blk.ff.forward(&blk.ln3.forward(&x)?)?)?;
+        }
+        Ok(self.head.forward(&self.ln_f.forward(&x)?)?)
+    }
+}
+
+/// The whole network: [`QuantumEncoder`] (prefix `enc`) and [`QuantumDecoder`] (prefix `dec`).
+#[derive(Clone, Debug)]
+pub struct PolicyNet {
+    /// The encoder.
+    pub encoder: QuantumEncoder,
+    /// The decoder.
+    pub decoder: QuantumDecoder,
+    config: ModelConfig,
+}
+
+impl PolicyNet {
+    /// Builds the network of `cfg` (validated) with weights from `vb` (a `VarMap` for training,
+    /// safetensors for loading).
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            encoder: QuantumEncoder::new(cfg, vb.pp("enc"))?,
+            decoder: QuantumDecoder::new(cfg, vb.pp("dec"))?,
+            config: cfg.clone(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// Logits `[B, T, bins]` of controls `0..T` from `rho0` `[B, 8]`, `dr` `[B, T]` (f32) and
+    /// the decoder tokens `prev` `[B, T]` (u32, see [`QuantumDecoder::forward`]).
+    pub fn forward(&self, rho0: &Tensor, dr: &Tensor, prev: &Tensor) -> Result<Tensor> {
+        let memory = self.encoder.forward(rho0, dr)?;
+        self.decoder.forward(prev, &memory)
+    }
+}
+
+/// Decoder input tokens for teacher forcing: row `b` is `[start, bin_0, .., bin_{T-2}]` for
+/// the teacher's bins `bins[b * t..(b + 1) * t]`, with `start = n_bins`.
+pub fn shift_right(bins: &[u32], t: usize, n_bins: usize) -> Vec<u32> {
+    let mut out = Vec::with_capacity(bins.len());
+    for row in bins.chunks_exact(t) {
+        out.push(n_bins as u32);
+        out.extend_from_slice(&row[..t - 1]);
+    }
+    out
+}
+
+/// The dtype of every weight and activation.
+pub const DTYPE: DType = DType::F32;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    fn net(cfg: &ModelConfig) -> (VarMap, PolicyNet) {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DTYPE, &Device::Cpu);
+        let net = PolicyNet::new(cfg, vb).unwrap();
+        (vm, net)
+    }
+
+    fn inputs(b: usize, t: usize, seed: u32) -> (Tensor, Tensor, Tensor) {
+        // Deterministic pseudo-random inputs without an RNG crate: a Weyl sequence.
+        let f = |k: usize| (((k as f64 + seed as f64) * 0.618_034).fract() - 0.5) as f32;
+        let rho0: Vec<f32> = (0..b * 8).map(f).collect();
+        let dr: Vec<f32> = (0..b * t).map(|k| 0.3 * f(k + 1000)).collect();
+        let prev: Vec<u32> = (0..b * t)
+            .map(|k| ((k * 7 + seed as usize) % 52) as u32)
+            .collect();
+        let dev = Device::Cpu;
+        (
+            Tensor::from_vec(rho0, (b, 8), &dev).unwrap(),
+            Tensor::from_vec(dr, (b, t), &dev).unwrap(),
+            Tensor::from_vec(prev, (b, t), &dev).unwrap(),
+        )
+    }
+
+    #[test]
+    fn every_parameter_gets_a_gradient() {
+        for positions in [Positions::Learned, Positions::Sinusoidal] {
+            let cfg = ModelConfig {
+                positions,
+                ..ModelConfig::default()
+            };
+            let (vm, net) = net(&cfg);
+            let (rho0, dr, prev) = inputs(3, 12, 1);
+            let logits = net.forward(&rho0, &dr, &prev).unwrap();
+            assert_eq!(logits.dims(), &[3, 12, 51]);
+            let targets = Tensor::from_vec(
+                (0..36u32).map(|k| (k * 5) % 51).collect::<Vec<_>>(),
+                36,
+                &Device::Cpu,
+            )
+            .unwrap();
+            let loss = candle_nn::loss::cross_entropy(&logits.reshape((36, 51)).unwrap(), &targets)
+                .unwrap();
+            let grads = loss.backward().unwrap();
+            let vars = vm.data().lock().unwrap();
+            // Encoder: init, dr (2 each), 2 x (2 norms x 2 + attention 8 + ff 4), ln_f 2 = 38;
+            // decoder: tok 1, 2 x (3 norms x 2 + 2 attentions x 8 + ff 4), ln_f 2, head 2 = 57.
+            let expected = 38 + 57;
+            let learned = if positions == Positions::Learned {
+                2
+            } else {
+                0
+            };
+            assert_eq!(vars.len(), expected + learned, "{positions:?}");
+            for (name, var) in vars.iter() {
+                let g = grads
+                    .get(var.as_tensor())
+                    .unwrap_or_else(|| panic!("{name} has no gradient"));
+                let norm = g
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(norm > 0.0 && norm.is_finite(), "{name}: |g|^2 = {norm}");
+            }
+        }
+    }
+
+    #[test]
+    fn control_t_sees_only_dr_up_to_t() {
+        let cfg = ModelConfig::default();
+        let (_vm, net) = net(&cfg);
+        let (b, t) = (2, 20);
+        let (rho0, dr, prev) = inputs(b, t, 3);
+        let base = net.forward(&rho0, &dr, &prev).unwrap();
+        let base: Vec<Vec<Vec<f32>>> = base.to_vec3().unwrap();
+        let dr_v: Vec<Vec<f32>> = dr.to_vec2().unwrap();
+        for j in [0usize, 5, 13, 19] {
+            let mut pert = dr_v.clone();
+            for row in pert.iter_mut() {
+                row[j] += 2.5;
+            }
+            let flat: Vec<f32> = pert.into_iter().flatten().collect();
+            let dr2 = Tensor::from_vec(flat, (b, t), &Device::Cpu).unwrap();
+            let out: Vec<Vec<Vec<f32>>> =
+                net.forward(&rho0, &dr2, &prev).unwrap().to_vec3().unwrap();
+            for bb in 0..b {
+                for step in 0..t {
+                    let diff = base[bb][step]
+                        .iter()
+                        .zip(&out[bb][step])
+                        .map(|(x, y)| (x - y).abs())
+                        .fold(0.0f32, f32::max);
+                    if step < j {
+                        assert!(diff <= 1e-6, "dr_{j} changed control {step} by {diff}");
+                    } else if step == j {
+                        // Control j is computed from dr_j: it must react.
+                        assert!(diff > 1e-4, "dr_{j} did not change control {j}");
+                    }
+                }
+            }
+        }
+        // Likewise the decoder token t (the control held over interval t) reaches only steps >= t.
+        let prev_v: Vec<Vec<u32>> = prev.to_vec2().unwrap();
+        let mut p2 = prev_v.clone();
+        p2[0][10] = (p2[0][10] + 9) % 51;
+        let p2 = Tensor::from_vec(
+            p2.into_iter().flatten().collect::<Vec<_>>(),
+            (b, t),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let out: Vec<Vec<Vec<f32>>> = net.forward(&rho0, &dr, &p2).unwrap().to_vec3().unwrap();
+        for step in 0..10 {
+            for (x, y) in base[0][step].iter().zip(&out[0][step]) {
+                assert!((x - y).abs() <= 1e-6);
+            }
+        }
+        assert!(
+            base[0][10]
+                .iter()
+                .zip(&out[0][10])
+                .any(|(x, y)| (x - y).abs() > 1e-4)
+        );
+    }
+
+    #[test]
+    fn shift_right_prepends_the_start_token() {
+        assert_eq!(
+            shift_right(&[1, 2, 3, 4, 5, 6], 3, 51),
+            vec![51, 1, 2, 51, 4, 5]
+        );
+    }
+}

@@ -1,0 +1,124 @@
+//! `qloop train --policy transformer`: train a feedback policy on a teacher dataset.
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use learning::train::{OptimizerKind, TrainIo, train};
+use learning::{Dataset, ModelConfig, TrainConfig};
+use serde_json::json;
+use std::path::PathBuf;
+
+/// Options of `qloop train`.
+#[derive(Args, Clone, Debug)]
+pub struct TrainArgs {
+    /// Which policy to train (transformer; rnn, gru and decision-transformer are not built yet).
+    #[arg(long, default_value = "transformer")]
+    pub policy: String,
+    /// Dataset folder written by `qloop dataset`.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Checkpoint folder (model.safetensors + model.json + train.json).
+    #[arg(long, short)]
+    pub out: PathBuf,
+    /// Model size preset: default (2+2 layers, d 64), tiny or paper (6+6, d 512).
+    #[arg(long, default_value = "default")]
+    pub preset: String,
+    /// Start from these weights (a checkpoint folder or its model.safetensors) to fine-tune.
+    #[arg(long = "init-from")]
+    pub init_from: Option<PathBuf>,
+    /// Optimiser: radam or adamw.
+    #[arg(long, default_value = "radam")]
+    pub optimizer: String,
+    /// Learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Batch size.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Maximum epochs (early stopping on the validation loss may stop sooner).
+    #[arg(long, default_value_t = 100)]
+    pub epochs: usize,
+    /// Stop after this many optimiser steps.
+    #[arg(long = "max-steps")]
+    pub max_steps: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long = "max-seconds")]
+    pub max_seconds: Option<f64>,
+    /// Threads (one is faster than two for small models on this machine).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Seed of the initialisation and the batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print one JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Entry point of `qloop train`.
+pub fn run(args: TrainArgs) -> Result<()> {
+    if args.policy != "transformer" {
+        bail!(
+            "training {:?} is not built yet (only --policy transformer)",
+            args.policy
+        );
+    }
+    let model = match args.preset.as_str() {
+        "default" => ModelConfig::default(),
+        "tiny" => ModelConfig::tiny(),
+        "paper" => ModelConfig::paper(),
+        other => bail!("unknown preset {other:?} (expected default, tiny or paper)"),
+    };
+    let optimizer = match args.optimizer.as_str() {
+        "radam" => OptimizerKind::RAdam,
+        "adamw" => OptimizerKind::AdamW,
+        other => bail!("unknown optimizer {other:?} (expected radam or adamw)"),
+    };
+    let data = Dataset::load(&args.data)
+        .with_context(|| format!("reading dataset {}", args.data.display()))?;
+    let cfg = TrainConfig {
+        optimizer,
+        lr: args.lr,
+        batch_size: args.batch,
+        epochs: args.epochs,
+        seed: args.seed,
+        threads: args.threads,
+        max_seconds: args.max_seconds,
+        max_steps: args.max_steps,
+        progress: !args.json,
+        ..TrainConfig::default()
+    };
+    let init_from = args.init_from.map(|p| {
+        if p.is_dir() {
+            p.join("model.safetensors")
+        } else {
+            p
+        }
+    });
+    let io = TrainIo {
+        init_from,
+        checkpoint_dir: Some(args.out.clone()),
+    };
+    let trained = train(&data, &model, &cfg, &io)?;
+    let r = &trained.report;
+    let best = r.best.and_then(|i| r.curve.get(i));
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string(
+                &json!({"out": args.out.display().to_string(), "steps": r.steps, "step_ms": r.step_ms,
+                "initial_val_loss": r.initial_val_loss, "best_val_loss": best.map(|b| b.val_loss), "stopped": r.stopped})
+            )?
+        );
+    } else {
+        println!(
+            "{} steps ({:.1} ms each), validation loss {:.4} -> {}; stopped: {}; checkpoint {}",
+            r.steps,
+            r.step_ms,
+            r.initial_val_loss,
+            best.map_or("-".into(), |b| format!("{:.4}", b.val_loss)),
+            r.stopped,
+            args.out.display()
+        );
+    }
+    Ok(())
+}
