@@ -10,6 +10,7 @@ use controller_node::node::{ControllerConfig, serve as serve_controller};
 use controller_node::policies::{PolicyConfig, build};
 use messages::keys::RunKeys;
 use physics::Simulator;
+use physics::ensemble::Accumulator;
 use recordings::{CODE_VERSION, McapLog, Recorder};
 use serde_json::json;
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve as serve_sim};
@@ -42,17 +43,6 @@ pub struct PolicyResult {
     pub policy: String,
     /// The simulator's per-episode reports.
     pub reports: Vec<EpisodeReport>,
-}
-
-fn mean_sem(x: &[f64]) -> (f64, f64) {
-    let n = x.len() as f64;
-    let m = x.iter().sum::<f64>() / n;
-    let var = if x.len() > 1 {
-        x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
-    (m, (var / n).sqrt())
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -172,21 +162,23 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let mut rows = Vec::new();
     for r in &results {
         let steps = r.reports[0].fidelity.len();
-        let mut mean = vec![f0];
-        let mut sem = vec![0.0];
-        for k in 0..steps {
-            let (m, s) = mean_sem(&r.reports.iter().map(|e| e.fidelity[k]).collect::<Vec<_>>());
-            mean.push(m);
-            sem.push(s);
+        // Per-step statistics over episodes with the ensemble accumulator; the curve's last
+        // point is the final fidelity of each episode.
+        let mut acc = Accumulator::new(steps);
+        for e in &r.reports {
+            acc.add(&e.fidelity);
         }
+        let (mean, sem): (Vec<f64>, Vec<f64>) = (
+            std::iter::once(f0).chain(acc.mean()).collect(),
+            std::iter::once(0.0).chain(acc.sem()).collect(),
+        );
+        let (fm, fs) = (mean[steps], sem[steps]);
         curves.push(Curve {
             name: r.policy.clone(),
             t: (0..=steps).map(|k| k as f64 * dt).collect(),
             mean,
             sem,
         });
-        let finals: Vec<f64> = r.reports.iter().map(|e| e.outcome.final_fidelity).collect();
-        let (fm, fs) = mean_sem(&finals);
         let mut lat: Vec<f64> = Vec::new();
         let (mut lat_sum, mut lat_n) = (0.0, 0u64);
         for e in &r.reports {
