@@ -12,4 +12,5 @@ pub mod policies;
 pub mod progress;
 pub mod recording;
 pub mod replay;
+pub mod shipped;
 pub mod states;

@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, control, dataset, demo, ensemble, ground, inspect, record, replay, resim, sim, swap,
-    train,
+    bench, control, dataset, demo, ensemble, eval, ground, inspect, record, replay, resim, sim,
+    swap, train,
 };
 use std::process::ExitCode;
 
@@ -41,6 +41,8 @@ enum Command {
     Dataset(dataset::DatasetArgs),
     /// Train a policy (the transformer) on a teacher dataset.
     Train(train::TrainArgs),
+    /// Evaluate the transformer against its teacher and baselines in the paper's scenarios.
+    Eval(eval::EvalArgs),
     /// Performance figures (ns per trajectory step, ensemble throughput).
     Bench(bench::BenchArgs),
 }
@@ -74,6 +76,7 @@ fn main() -> ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Dataset(a) => dataset::run(a),
         Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,22 +1,48 @@
 //! Policies by name for the commands: every analytic policy of `controller-node` plus the
-//! trained transformer (`transformer`, weights from a checkpoint folder).
+//! trained transformer (`transformer`: the shipped default model, another shipped model, or a
+//! checkpoint folder written by `qloop train`).
 
+use crate::shipped::{DEFAULT_MODEL, SHIPPED, shipped};
 use anyhow::{Context, Result, bail};
 use controller_node::Policy;
 use controller_node::policies::{PolicyConfig, build};
 use learning::TransformerPolicy;
 use std::path::Path;
 
-/// Builds the policy named `name`; `transformer` loads `weights` (a folder written by
-/// `qloop train`).
-pub fn policy_by_name(name: &str, weights: Option<&Path>) -> Result<Box<dyn Policy>> {
-    if name == "transformer" {
-        let Some(dir) = weights else {
-            bail!("--policy transformer needs --weights DIR (a folder written by `qloop train`)")
+/// The transformer of `weights`: a checkpoint folder (or its `model.safetensors`'s folder), or
+/// the name of a shipped model; `None` is the shipped default ([`DEFAULT_MODEL`]).
+pub fn load_transformer(weights: Option<&str>) -> Result<TransformerPolicy> {
+    let name = weights.unwrap_or(DEFAULT_MODEL);
+    let path = Path::new(name);
+    if path.exists() {
+        let dir = if path.is_file() {
+            path.parent().unwrap_or(Path::new("."))
+        } else {
+            path
         };
-        return Ok(Box::new(TransformerPolicy::load(dir).with_context(
-            || format!("loading transformer weights from {}", dir.display()),
-        )?));
+        return TransformerPolicy::load(dir)
+            .with_context(|| format!("loading transformer weights from {}", dir.display()));
+    }
+    match shipped(name) {
+        Some(m) => m.policy(),
+        None => bail!(
+            "no checkpoint folder {name:?} and no shipped model of that name (shipped: {})",
+            SHIPPED
+                .iter()
+                .map(|m| m.name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+/// Builds the policy named `name`; `transformer` loads `weights` ([`load_transformer`]).
+pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Policy>> {
+    if name == "transformer" {
+        return Ok(Box::new(load_transformer(weights)?));
+    }
+    if weights.is_some() {
+        bail!("--weights applies to --policy transformer only, not {name:?}");
     }
     let cfg: PolicyConfig = name.parse()?;
     Ok(build(&cfg))

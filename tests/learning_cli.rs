@@ -79,11 +79,19 @@ fn dataset_then_train_then_serve_the_transformer() {
     .specs(1)
     .unwrap()
     .remove(0);
-    let mut p = qloop::policies::policy_by_name("transformer", Some(&model)).unwrap();
+    let mut p =
+        qloop::policies::policy_by_name("transformer", Some(model.to_str().unwrap())).unwrap();
     let run = controller_node::episode::run_episode(&spec, p.as_mut()).unwrap();
     assert_eq!(run.controls.len(), 20);
     assert!(run.controls.iter().all(|&l| spec.in_bounds(l)));
-    assert!(qloop::policies::policy_by_name("transformer", None).is_err());
-    assert!(qloop::policies::policy_by_name("transformer", Some(&dir.join("missing"))).is_err());
+    // Without weights the shipped default model serves the paper's episode.
+    let mut shipped = qloop::policies::policy_by_name("transformer", None).unwrap();
+    let run = controller_node::episode::run_episode(&spec, shipped.as_mut()).unwrap();
+    assert_eq!(run.controls.len(), 20);
+    let missing = dir.join("missing");
+    assert!(
+        qloop::policies::policy_by_name("transformer", Some(missing.to_str().unwrap())).is_err()
+    );
+    assert!(qloop::policies::policy_by_name("greedy", Some("qubit-fig2")).is_err());
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -8,12 +8,17 @@
 //! - [`train`]: cross-entropy training with AdamW or RAdam, clipping, early stopping,
 //!   checkpoints ([`train::train`], [`TrainConfig`]).
 //! - [`policy`]: [`TransformerPolicy`], the trained network as a `controller_node::Policy`,
-//!   with an incremental O(context) step ([`FastNet`]).
+//!   run by [`fastnet`]'s incremental O(context) step ([`FastNet`], with the f32 kernels of
+//!   [`kernels`] on AVX2 + FMA where available).
 
 pub mod bins;
 pub mod config;
 pub mod dataset;
 mod error;
+pub mod fastnet;
+pub mod fidelity_loss;
+pub mod init;
+pub mod kernels;
 pub mod policy;
 pub mod train;
 pub mod transformer;
@@ -22,6 +27,8 @@ pub use bins::Bins;
 pub use config::{ModelConfig, Positions};
 pub use dataset::{Dataset, DatasetConfig};
 pub use error::{LearningError, Result};
-pub use policy::{FastNet, FastState, TransformerPolicy};
+pub use fastnet::{FastNet, FastState};
+pub use kernels::Simd;
+pub use policy::TransformerPolicy;
 pub use train::{TrainConfig, TrainReport, Trained};
 pub use transformer::PolicyNet;

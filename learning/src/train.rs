@@ -10,12 +10,14 @@
 //! [`ModelConfig`]) and [`REPORT_FILE`] (the [`TrainReport`]).
 
 use crate::config::ModelConfig;
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, DatasetConfig};
 use crate::error::{LearningError, Result};
+use crate::fidelity_loss::{expected_fidelity_loss, next_fidelities};
+use crate::init::seeded_var_builder;
 use crate::transformer::{DTYPE, PolicyNet, shift_right};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -214,6 +216,10 @@ pub struct TrainConfig {
     pub val_fraction: f64,
     /// Global gradient-norm clip. Default 1.
     pub clip_norm: f64,
+    /// Weight of the fidelity loss ([`crate::fidelity_loss`]) added to the cross-entropy
+    /// during training; 0 (the default) trains on cross-entropy alone. Validation and early
+    /// stopping always use the cross-entropy.
+    pub fidelity_weight: f64,
     /// Seed of the batch order. Default 0.
     pub seed: u64,
     /// Threads of the training pool. Default 1.
@@ -241,6 +247,7 @@ impl Default for TrainConfig {
             patience: 5,
             val_fraction: 0.1,
             clip_norm: 1.0,
+            fidelity_weight: 0.0,
             seed: 0,
             threads: 1,
             max_seconds: None,
@@ -279,10 +286,15 @@ pub struct TrainReport {
     pub steps: u64,
     /// Mean wall time of one optimiser step (forward, backward, clip, update), ms.
     pub step_ms: f64,
-    /// Why training stopped (`epochs`, `patience`, `time`: `max_seconds` or `max_steps`).
+    /// Why training stopped: `epochs`, `patience`, `time` (`max_seconds`) or `steps`
+    /// (`max_steps`).
     pub stopped: String,
     /// Threads of the training pool.
     pub threads: usize,
+    /// How the training data were generated (teacher, eta, eps, dt, target, ...); serving
+    /// checks an episode's target and time step against it.
+    #[serde(default)]
+    pub data: Option<DatasetConfig>,
 }
 
 impl TrainReport {
@@ -359,13 +371,28 @@ pub fn batch(data: &Dataset, idx: &[usize], device: &Device) -> Result<[Tensor; 
 
 /// Mean cross-entropy per control of `net` on the trajectories `idx` of `data`.
 pub fn loss_on(net: &PolicyNet, data: &Dataset, idx: &[usize]) -> Result<Tensor> {
-    let [rho0, dr, prev, target] = batch(data, idx, &Device::Cpu)?;
+    objective(net, data, idx, 0.0)
+}
+
+/// The training objective on the trajectories `idx` of `data`: the mean cross-entropy plus
+/// `fidelity_weight` times the fidelity loss ([`crate::fidelity_loss`]; skipped at 0).
+pub fn objective(
+    net: &PolicyNet,
+    data: &Dataset,
+    idx: &[usize],
+    fidelity_weight: f64,
+) -> Result<Tensor> {
+    let dev = Device::Cpu;
+    let [rho0, dr, prev, target] = batch(data, idx, &dev)?;
     let logits = net.forward(&rho0, &dr, &prev)?;
     let (b, t, n) = logits.dims3()?;
-    Ok(candle_nn::loss::cross_entropy(
-        &logits.reshape((b * t, n))?,
-        &target,
-    )?)
+    let ce = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &target)?;
+    if fidelity_weight == 0.0 {
+        return Ok(ce);
+    }
+    let table = next_fidelities(data, idx)?;
+    let fl = expected_fidelity_loss(&logits, &table, &dev)?;
+    Ok((ce + fl.affine(fidelity_weight, 0.0)?)?)
 }
 
 fn evaluate(net: &PolicyNet, data: &Dataset, batch_size: usize) -> Result<f64> {
@@ -447,6 +474,12 @@ fn train_in_pool(
             "batch_size, lr and clip_norm must be positive".into(),
         ));
     }
+    if !(cfg.fidelity_weight.is_finite() && cfg.fidelity_weight >= 0.0) {
+        return Err(LearningError::Config(format!(
+            "fidelity_weight must be finite and non-negative, got {}",
+            cfg.fidelity_weight
+        )));
+    }
     let (train_set, val_set) = data.split(cfg.val_fraction);
     if train_set.is_empty() || val_set.is_empty() {
         return Err(LearningError::Dataset(format!(
@@ -456,7 +489,10 @@ fn train_in_pool(
     }
     let device = Device::Cpu;
     let mut varmap = VarMap::new();
-    let net = PolicyNet::new(&config, VarBuilder::from_varmap(&varmap, DTYPE, &device))?;
+    let net = PolicyNet::new(
+        &config,
+        seeded_var_builder(&varmap, cfg.seed, DTYPE, &device),
+    )?;
     if let Some(path) = &io.init_from {
         varmap.load(path)?;
     }
@@ -497,6 +533,7 @@ fn train_in_pool(
         step_ms: 0.0,
         stopped: "epochs".into(),
         threads: cfg.threads.max(1),
+        data: Some(data.config.clone()),
     };
     let mut best_val = initial_val_loss;
     let mut best_weights = snapshot(&named)?;
@@ -522,7 +559,7 @@ fn train_in_pool(
         order.shuffle(&mut rng);
         for (j, chunk) in order.chunks(cfg.batch_size).enumerate() {
             let t0 = Instant::now();
-            let loss = loss_on(&net, &train_set, chunk)?;
+            let loss = objective(&net, &train_set, chunk, cfg.fidelity_weight)?;
             let mut grads = loss.backward()?;
             clip_grad_norm(&mut grads, &vars, cfg.clip_norm)?;
             opt.step(&grads)?;
@@ -533,10 +570,11 @@ fn train_in_pool(
             acc_n += 1;
             bar.inc(1);
             let last = j + 1 == batches_per_epoch;
-            let timed_out = cfg
+            let out_of_time = cfg
                 .max_seconds
-                .is_some_and(|s| start.elapsed().as_secs_f64() >= s)
-                || cfg.max_steps.is_some_and(|m| report.steps >= m);
+                .is_some_and(|s| start.elapsed().as_secs_f64() >= s);
+            let out_of_steps = cfg.max_steps.is_some_and(|m| report.steps >= m);
+            let timed_out = out_of_time || out_of_steps;
             let periodic = cfg.eval_every > 0 && report.steps.is_multiple_of(cfg.eval_every as u64);
             if last || periodic || timed_out {
                 let val_loss = evaluate(&net, &val_set, cfg.batch_size)?;
@@ -564,7 +602,7 @@ fn train_in_pool(
                     since_best += 1;
                 }
                 if timed_out {
-                    report.stopped = "time".into();
+                    report.stopped = if out_of_steps { "steps" } else { "time" }.into();
                     break 'epochs;
                 }
                 if since_best >= cfg.patience.max(1) {

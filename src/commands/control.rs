@@ -22,12 +22,13 @@ pub struct ControlArgs {
     #[command(flatten)]
     #[serde(flatten)]
     pub zenoh: ZenohArgs,
-    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>], transformer (with --weights) [default: greedy].
+    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>], transformer (the shipped model, or --weights) [default: greedy].
     #[arg(long)]
     pub policy: Option<String>,
-    /// Weights of a trained policy (a folder written by `qloop train`), for --policy transformer.
+    /// Weights for --policy transformer: a folder written by `qloop train`, or a shipped model
+    /// (qubit-fig2, qubit-fig4a, qubit-fig4b) [default: qubit-fig2].
     #[arg(long)]
-    pub weights: Option<PathBuf>,
+    pub weights: Option<String>,
     /// Controller id (its name on the wire) [default: the policy string].
     #[arg(long)]
     pub id: Option<String>,

@@ -1,5 +1,6 @@
 //! `qloop dataset`: teacher trajectories on the qubit for training (safetensors shards + JSON).
 
+use crate::args::parse_bloch;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use controller_node::policies::PolicyConfig;
@@ -44,6 +45,9 @@ pub struct DatasetArgs {
     /// Fraction of mixed initial states (the rest are pure, uniform on the Bloch sphere).
     #[arg(long = "mixed-fraction", default_value_t = 0.5)]
     pub mixed_fraction: f64,
+    /// Target state as a unit Bloch vector `x,y,z` [default: 0,1,0, i.e. (|0> + i|1>)/sqrt2].
+    #[arg(long, default_value = "0,1,0", allow_hyphen_values = true)]
+    pub target: String,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -69,6 +73,7 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         trajectories: args.trajectories,
         mixed_fraction: args.mixed_fraction,
         seed: args.seed,
+        target: parse_bloch(&args.target)?,
         bins: Bins {
             count: args.bins,
             min: -args.lambda_max,

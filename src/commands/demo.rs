@@ -7,7 +7,6 @@ use crate::plot::{Curve, curves_png};
 use anyhow::{Context, Result};
 use clap::Args;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
-use controller_node::policies::{PolicyConfig, build};
 use messages::keys::RunKeys;
 use physics::Simulator;
 use physics::ensemble::Accumulator;
@@ -25,9 +24,13 @@ pub struct DemoArgs {
     /// The episodes (model flags, --steps, --seed, ...): the paper's qubit example by default.
     #[command(flatten)]
     pub episode: EpisodeArgs,
-    /// Policies to compare, comma-separated [default: greedy,paqs,random,zero].
+    /// Policies to compare, comma-separated [default: transformer,greedy,paqs,random,zero].
     #[arg(long, value_delimiter = ',')]
     pub policy: Vec<String>,
+    /// Weights of the transformer: a folder written by `qloop train` or a shipped model
+    /// [default: qubit-fig2, the shipped model of this scenario].
+    #[arg(long)]
+    pub weights: Option<String>,
     /// Folder for the recording and the plot.
     #[arg(long, default_value = "runs")]
     pub out: PathBuf,
@@ -57,16 +60,24 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<Vec<PolicyResult>> {
     let specs = args.episode.specs(200)?;
     let policies: Vec<String> = if args.policy.is_empty() {
-        ["greedy", "paqs", "random", "zero"]
+        ["transformer", "greedy", "paqs", "random", "zero"]
             .map(String::from)
             .to_vec()
     } else {
         args.policy.clone()
     };
-    let configs: Vec<PolicyConfig> = policies
+    // Every policy is built (and its weights loaded) before any node starts.
+    let built: Vec<Box<dyn controller_node::Policy>> = policies
         .iter()
-        .map(|p| p.parse::<PolicyConfig>())
-        .collect::<std::result::Result<_, _>>()?;
+        .map(|p| {
+            let weights = if p == "transformer" {
+                args.weights.as_deref()
+            } else {
+                None
+            };
+            crate::policies::policy_by_name(p, weights)
+        })
+        .collect::<Result<_>>()?;
     let port = free_loopback_port()?;
     let endpoint = loopback_endpoint(port);
     let sim_session = ZenohOptions::listening(&endpoint).open()?;
@@ -104,7 +115,7 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
         Duration::from_secs(10),
     )?;
     let mut results = Vec::new();
-    for (name, cfg) in policies.iter().zip(&configs) {
+    for (name, policy) in policies.iter().zip(built) {
         let run = format!("demo-{}", name.replace(['=', '.'], "_"));
         let keys = RunKeys::new(prefix, &run)?;
         let ccfg = ControllerConfig {
@@ -114,7 +125,6 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
             episodes: Some(specs.len() as u64),
             idle: Some(Duration::from_secs(30)),
         };
-        let policy = build(cfg);
         let session = ctrl_session.clone();
         let controller =
             std::thread::spawn(move || serve_controller(&session, &ccfg, policy, None));

@@ -5,6 +5,7 @@ pub mod control;
 pub mod dataset;
 pub mod demo;
 pub mod ensemble;
+pub mod eval;
 pub mod ground;
 pub mod inspect;
 pub mod record;

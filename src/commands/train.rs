@@ -31,6 +31,11 @@ pub struct TrainArgs {
     /// Learning rate.
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
+    /// Weight of the fidelity loss through the simulated next state, added to the
+    /// cross-entropy (0: cross-entropy only). Validation and early stopping use the
+    /// cross-entropy.
+    #[arg(long = "fidelity-weight", default_value_t = 0.0)]
+    pub fidelity_weight: f64,
     /// Batch size.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
@@ -78,6 +83,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let cfg = TrainConfig {
         optimizer,
         lr: args.lr,
+        fidelity_weight: args.fidelity_weight,
         batch_size: args.batch,
         epochs: args.epochs,
         seed: args.seed,

@@ -1,0 +1,179 @@
+//! Seeded initialisation of a network's variables. candle's own `Init::var` draws from the
+//! device's unseeded generator; [`seeded_var_builder`] draws each variable from a ChaCha8
+//! stream chosen by the seed and the variable's name, so that the same seed gives the same
+//! initial weights in any construction order.
+
+use candle_core::{DType, Device, Shape, Tensor, Var};
+use candle_nn::init::NormalOrUniform;
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// FNV-1a of a name: the stream of its variable.
+fn name_stream(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
+
+/// A [`VarMap`] whose new variables are drawn from seeded streams.
+struct Seeded {
+    varmap: VarMap,
+    seed: u64,
+}
+
+/// The distribution an [`Init`] stands for on a shape: a constant, uniform on `[lo, up)`, or
+/// normal with a mean and deviation (candle's definitions, `Kaiming` included).
+enum Draw {
+    Const(f64),
+    Uniform(f64, f64),
+    Normal(f64, f64),
+}
+
+fn draw_of(init: Init, shape: &Shape) -> Draw {
+    match init {
+        Init::Const(c) => Draw::Const(c),
+        Init::Uniform { lo, up } => Draw::Uniform(lo, up),
+        Init::Randn { mean, stdev } => Draw::Normal(mean, stdev),
+        Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
+            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+            match dist {
+                NormalOrUniform::Uniform => {
+                    let bound = 3f64.sqrt() * std;
+                    Draw::Uniform(-bound, bound)
+                }
+                NormalOrUniform::Normal => Draw::Normal(0.0, std),
+            }
+        }
+    }
+}
+
+impl SimpleBackend for Seeded {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let mut data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("the VarMap lock is poisoned".into()))?;
+        if let Some(v) = data.get(name) {
+            if v.shape() != &s {
+                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", v.shape());
+            }
+            return Ok(v.as_tensor().clone());
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        rng.set_stream(name_stream(name));
+        let n = s.elem_count();
+        let values: Vec<f64> = match draw_of(h, &s) {
+            Draw::Const(c) => vec![c; n],
+            Draw::Uniform(lo, up) => (0..n)
+                .map(|_| lo + (up - lo) * rng.random::<f64>())
+                .collect(),
+            Draw::Normal(m, sd) => (0..n)
+                .map(|_| m + sd * rng.sample::<f64, _>(StandardNormal))
+                .collect(),
+        };
+        let t = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
+        let var = Var::from_tensor(&t)?;
+        let out = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(out)
+    }
+
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        candle_core::bail!("{name}: a seeded VarMap needs the shape of every variable")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap
+            .data()
+            .lock()
+            .map(|d| d.contains_key(name))
+            .unwrap_or(false)
+    }
+}
+
+/// A [`VarBuilder`] that creates the variables of `varmap` (which it shares) from seeded
+/// streams: the same `seed` gives bit-identical initial weights.
+pub fn seeded_var_builder(
+    varmap: &VarMap,
+    seed: u64,
+    dtype: DType,
+    dev: &Device,
+) -> VarBuilder<'static> {
+    let backend: Box<dyn SimpleBackend> = Box::new(Seeded {
+        varmap: varmap.clone(),
+        seed,
+    });
+    VarBuilder::from_backend(backend, dtype, dev.clone())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{ModelConfig, PolicyNet};
+
+    fn weights(seed: u64) -> Vec<(String, Vec<f32>)> {
+        let vm = VarMap::new();
+        PolicyNet::new(
+            &ModelConfig::tiny(),
+            seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let mut all: Vec<(String, Vec<f32>)> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| {
+                (
+                    k.clone(),
+                    v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+                )
+            })
+            .collect();
+        all.sort_by(|a, b| a.0.cmp(&b.0));
+        all
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_weights_and_another_seed_others() {
+        let (a, b, c) = (weights(3), weights(3), weights(4));
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        // Layer-norm weights are the constant 1; linear weights follow candle's default
+        // Kaiming normal (ReLU gain: std sqrt(2 / fan_in) = 0.354 at d_model 16; 256 samples,
+        // s.e. of the std about 4%).
+        let ln = a.iter().find(|(k, _)| k.ends_with("ln1.weight")).unwrap();
+        assert!(ln.1.iter().all(|&v| v == 1.0));
+        let q = a
+            .iter()
+            .find(|(k, _)| k.ends_with("attn.q.weight"))
+            .unwrap();
+        let n = q.1.len() as f32;
+        let mean = q.1.iter().sum::<f32>() / n;
+        let sd = (q.1.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n).sqrt();
+        assert!(
+            (sd - 0.3536).abs() < 0.06 && mean.abs() < 0.07,
+            "mean {mean}, sd {sd}"
+        );
+    }
+}

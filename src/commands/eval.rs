@@ -1,0 +1,486 @@
+//! `qloop eval`: the transformer against its teacher and the baselines on held-out noise and
+//! initial states, in the source paper's scenarios (Fig. 2 at eps = 0 and the unseen
+//! eps = 0.5, both Fig. 4 examples, and random initial states); mean fidelity vs time with
+//! s.e., final fidelity, times to thresholds, the inference time per step of each policy; a
+//! table, a JSON report and one PNG plot per scenario.
+
+use crate::plot::{Curve, curves_png};
+use crate::states::paper_initial_bloch;
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use controller_node::episode::{EnsembleSummary, run_ensemble, run_episode};
+use controller_node::{Observation, Policy};
+use learning::DatasetConfig;
+use physics::models::{ModelSpec, QubitParams};
+use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Options of `qloop eval`.
+#[derive(Args, Clone, Debug)]
+pub struct EvalArgs {
+    /// Scenarios, comma-separated: fig2, fig2-eps0.5, fig4a, fig4b, random-init
+    /// [default: all of them].
+    #[arg(long, value_delimiter = ',')]
+    pub scenario: Vec<String>,
+    /// Policies, comma-separated [default: transformer,greedy,paqs,random,zero].
+    #[arg(long, value_delimiter = ',')]
+    pub policy: Vec<String>,
+    /// Transformer weights for every scenario (a `qloop train` folder or a shipped model)
+    /// [default: the shipped model of each scenario].
+    #[arg(long)]
+    pub weights: Option<String>,
+    /// Trajectories per policy and scenario.
+    #[arg(long, default_value_t = 1000)]
+    pub trajectories: u64,
+    /// Noise seed (and seed of the random initial states); the default lies outside the
+    /// seeds that `scripts/train-models.sh` trains on (1, 2, 3).
+    #[arg(long, default_value_t = 1_000_003)]
+    pub seed: u64,
+    /// Fidelity thresholds whose first-passage time of the mean curve is reported.
+    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.75")]
+    pub thresholds: Vec<f64>,
+    /// Episodes of the single-threaded inference-time measurement (0: skip it).
+    #[arg(long = "timing-episodes", default_value_t = 50)]
+    pub timing_episodes: usize,
+    /// Threads of the ensembles (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Folder for `eval.json` and the plots.
+    #[arg(long, default_value = "runs/eval")]
+    pub out: PathBuf,
+    /// Print the JSON report on stdout instead of the tables.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Initial states of a scenario.
+#[derive(Clone, Copy, Debug)]
+enum Initial {
+    /// Every episode starts from this Bloch vector.
+    Fixed([f64; 3]),
+    /// Episode `k` starts from the `k`-th state of the training distribution (half pure and
+    /// uniform on the sphere, half mixed and uniform in the ball) drawn with the eval seed.
+    Random,
+}
+
+/// One evaluation scenario.
+#[derive(Clone, Copy, Debug)]
+struct Scenario {
+    name: &'static str,
+    about: &'static str,
+    eta: f64,
+    eps: f64,
+    initial: Initial,
+    target: [f64; 3],
+    model: &'static str,
+}
+
+const SQRT_HALF: f64 = std::f64::consts::FRAC_1_SQRT_2;
+
+/// The scenarios of the source paper (PHYSICS.md, system 1).
+fn scenarios() -> Vec<Scenario> {
+    let fig2_target = [0.0, 1.0, 0.0];
+    vec![
+        Scenario {
+            name: "fig2",
+            about: "Fig. 2: sqrt(7/12)|0> + sqrt(5/12)|1> to (|0> + i|1>)/sqrt2, eta 0.7, eps 0",
+            eta: 0.7,
+            eps: 0.0,
+            initial: Initial::Fixed(paper_initial_bloch()),
+            target: fig2_target,
+            model: "qubit-fig2",
+        },
+        Scenario {
+            name: "fig2-eps0.5",
+            about: "Fig. 2 with the detuning eps = 0.5, unseen in training",
+            eta: 0.7,
+            eps: 0.5,
+            initial: Initial::Fixed(paper_initial_bloch()),
+            target: fig2_target,
+            model: "qubit-fig2",
+        },
+        Scenario {
+            name: "fig4a",
+            about: "Fig. 4: 0.7|0><0| + 0.3|1><1| to sqrt(0.3)|0> + i sqrt(0.7)|1>, eta 0.8",
+            eta: 0.8,
+            eps: 0.0,
+            initial: Initial::Fixed([0.0, 0.0, 0.4]),
+            target: [0.0, 2.0 * 0.21f64.sqrt(), -0.4],
+            model: "qubit-fig4a",
+        },
+        Scenario {
+            name: "fig4b",
+            about: "Fig. 4: [[0.6, 0.2+0.1i], [0.2-0.1i, 0.4]] to |0>/sqrt2 + (1+i)/2 |1>, eta 0.65",
+            eta: 0.65,
+            eps: 0.0,
+            initial: Initial::Fixed([0.4, -0.2, 0.2]),
+            target: [SQRT_HALF, SQRT_HALF, 0.0],
+            model: "qubit-fig4b",
+        },
+        Scenario {
+            name: "random-init",
+            about: "held-out initial states from the training distribution, eta 0.7, eps 0",
+            eta: 0.7,
+            eps: 0.0,
+            initial: Initial::Random,
+            target: fig2_target,
+            model: "qubit-fig2",
+        },
+    ]
+}
+
+impl Scenario {
+    /// The spec of episode `k`.
+    fn spec(&self, seed: u64, k: u64) -> Result<EpisodeSpec> {
+        let r = match self.initial {
+            Initial::Fixed(r) => r,
+            Initial::Random => DatasetConfig {
+                seed,
+                ..DatasetConfig::default()
+            }
+            .initial_bloch(k),
+        };
+        let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+        let state = if (len - 1.0).abs() < 1e-9 {
+            State::pure_from_bloch(r)?
+        } else {
+            State::from_bloch(r)?
+        };
+        Ok(EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams {
+                eta: self.eta,
+                eps: self.eps,
+                ..QubitParams::default()
+            }),
+            scheme: Scheme::Rouchon,
+            dt: 0.03,
+            steps: 100,
+            seed,
+            episode: k,
+            initial: StateData::from_state(&state),
+            target: TargetSpec::Bloch(self.target),
+            lambda_min: -4.0,
+            lambda_max: 4.0,
+            initial_control: 0.0,
+        })
+    }
+}
+
+/// A policy that records the wall time of each `act`.
+struct Timed {
+    inner: Box<dyn Policy>,
+    micros: Vec<f64>,
+}
+
+impl Policy for Timed {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+        self.inner.reset(spec)
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> controller_node::Result<f64> {
+        let t0 = Instant::now();
+        let out = self.inner.act(obs);
+        self.micros.push(t0.elapsed().as_secs_f64() * 1e6);
+        out
+    }
+}
+
+/// Mean and standard error.
+#[derive(Clone, Copy, Debug, Serialize)]
+struct MeanSem {
+    mean: f64,
+    sem: f64,
+}
+
+/// One policy's results in one scenario.
+#[derive(Debug, Serialize)]
+struct PolicyEval {
+    policy: String,
+    final_fidelity: MeanSem,
+    /// Mean over the last half of the episode of the mean fidelity curve.
+    late_fidelity: f64,
+    /// First time the mean fidelity reaches each threshold (`null`: never).
+    time_to_threshold: Vec<Option<f64>>,
+    /// Mean fidelity at `t`, and its s.e.
+    mean: Vec<f64>,
+    sem: Vec<f64>,
+}
+
+/// One scenario's results.
+#[derive(Debug, Serialize)]
+struct ScenarioEval {
+    name: String,
+    about: String,
+    eta: f64,
+    eps: f64,
+    target: [f64; 3],
+    transformer_weights: String,
+    trajectories: u64,
+    t: Vec<f64>,
+    thresholds: Vec<f64>,
+    policies: Vec<PolicyEval>,
+    plot: String,
+    seconds: f64,
+}
+
+/// Inference time of one policy.
+#[derive(Debug, Serialize)]
+struct Timing {
+    policy: String,
+    steps: usize,
+    p50_us: f64,
+    p99_us: f64,
+    mean_us: f64,
+}
+
+/// The whole report (`eval.json`).
+#[derive(Debug, Serialize)]
+struct Report {
+    seed: u64,
+    scenarios: Vec<ScenarioEval>,
+    inference: Vec<Timing>,
+    seconds: f64,
+}
+
+fn quantile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((p * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)]
+}
+
+/// A factory of fresh copies of policy `name` (weights loaded once).
+fn factory(name: &str, weights: &str) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
+    if name == "transformer" {
+        let p = crate::policies::load_transformer(Some(weights))?;
+        return Ok(Box::new(move || Box::new(p.clone())));
+    }
+    let cfg: controller_node::policies::PolicyConfig = name.parse()?;
+    Ok(Box::new(move || controller_node::policies::build(&cfg)))
+}
+
+fn evaluate(
+    args: &EvalArgs,
+    sc: &Scenario,
+    policies: &[String],
+    bar: &indicatif::ProgressBar,
+) -> Result<ScenarioEval> {
+    let start = Instant::now();
+    let weights = args.weights.clone().unwrap_or_else(|| sc.model.to_string());
+    let first = sc.spec(args.seed, 0)?;
+    let dt = first.dt;
+    let t: Vec<f64> = (0..=first.steps).map(|k| k as f64 * dt).collect();
+    let mut out = Vec::new();
+    let mut curves = Vec::new();
+    for name in policies {
+        let make = factory(name, &weights)?;
+        // Every policy sees the same noise streams and initial states (common random numbers).
+        let spec_for = |k: u64| sc.spec(args.seed, k).expect("validated by the first spec");
+        let summary: EnsembleSummary =
+            run_ensemble(spec_for, args.trajectories, &*make, args.threads)
+                .with_context(|| format!("{}: policy {name}", sc.name))?;
+        let f = &summary.fidelity;
+        let half = f.mean.len() / 2;
+        let late = f.mean[half..].iter().sum::<f64>() / (f.mean.len() - half) as f64;
+        let time_to_threshold = args
+            .thresholds
+            .iter()
+            .map(|&thr| f.mean.iter().position(|&m| m >= thr).map(|k| t[k]))
+            .collect();
+        curves.push(Curve {
+            name: name.clone(),
+            t: t.clone(),
+            mean: f.mean.clone(),
+            sem: f.sem.clone(),
+        });
+        bar.inc(1);
+        let last = summary.final_fidelity();
+        out.push(PolicyEval {
+            policy: name.clone(),
+            final_fidelity: MeanSem {
+                mean: last.mean,
+                sem: last.sem,
+            },
+            late_fidelity: late,
+            time_to_threshold,
+            mean: f.mean.clone(),
+            sem: f.sem.clone(),
+        });
+    }
+    let plot = args.out.join(format!("{}-fidelity.png", sc.name));
+    curves_png(
+        &plot,
+        &format!(
+            "{}: mean fidelity, {} trajectories per policy",
+            sc.name, args.trajectories
+        ),
+        "t (1/kappa)",
+        "fidelity",
+        &curves,
+    )?;
+    Ok(ScenarioEval {
+        name: sc.name.into(),
+        about: sc.about.into(),
+        eta: sc.eta,
+        eps: sc.eps,
+        target: sc.target,
+        transformer_weights: weights,
+        trajectories: args.trajectories,
+        t,
+        thresholds: args.thresholds.clone(),
+        policies: out,
+        plot: plot.display().to_string(),
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Per-step inference time of each policy on the Fig. 2 scenario, one thread, one run.
+fn inference_times(args: &EvalArgs, policies: &[String]) -> Result<Vec<Timing>> {
+    let sc = scenarios()[0];
+    let weights = args.weights.clone().unwrap_or_else(|| sc.model.to_string());
+    let mut out = Vec::new();
+    for name in policies {
+        let make = factory(name, &weights)?;
+        let mut timed = Timed {
+            inner: make(),
+            micros: Vec::new(),
+        };
+        for k in 0..args.timing_episodes as u64 {
+            run_episode(&sc.spec(args.seed, k)?, &mut timed)?;
+        }
+        let mut v = timed.micros;
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        v.sort_by(f64::total_cmp);
+        out.push(Timing {
+            policy: name.clone(),
+            steps: v.len(),
+            p50_us: quantile(&v, 0.5),
+            p99_us: quantile(&v, 0.99),
+            mean_us: mean,
+        });
+    }
+    Ok(out)
+}
+
+fn print_tables(report: &Report) {
+    for sc in &report.scenarios {
+        println!(
+            "\n{} — {} ({} trajectories per policy, transformer weights {})",
+            sc.name, sc.about, sc.trajectories, sc.transformer_weights
+        );
+        let thr: String = sc
+            .thresholds
+            .iter()
+            .map(|t| format!(" {:>10}", format!("t(F>={t})")))
+            .collect();
+        println!(
+            "{:<12} {:>20} {:>12}{thr}",
+            "policy", "final fidelity", "late mean"
+        );
+        for p in &sc.policies {
+            let times: String = p
+                .time_to_threshold
+                .iter()
+                .map(|t| match t {
+                    Some(t) => format!(" {t:>10.2}"),
+                    None => format!(" {:>10}", "-"),
+                })
+                .collect();
+            println!(
+                "{:<12} {:>11.4} ± {:<6.4} {:>12.4}{times}",
+                p.policy, p.final_fidelity.mean, p.final_fidelity.sem, p.late_fidelity
+            );
+        }
+        println!("plot: {}", sc.plot);
+    }
+    if !report.inference.is_empty() {
+        println!("\ninference time per step (act, one thread, fig2 scenario, same run)");
+        println!(
+            "{:<12} {:>8} {:>10} {:>10} {:>10}",
+            "policy", "steps", "p50 [us]", "p99 [us]", "mean [us]"
+        );
+        for t in &report.inference {
+            println!(
+                "{:<12} {:>8} {:>10.3} {:>10.3} {:>10.3}",
+                t.policy, t.steps, t.p50_us, t.p99_us, t.mean_us
+            );
+        }
+    }
+    println!(
+        "\n'late mean': the mean fidelity curve averaged over the second half of the episode; \
+         t(F>=x): first time the mean curve reaches x."
+    );
+}
+
+/// Entry point of `qloop eval`.
+pub fn run(args: EvalArgs) -> Result<()> {
+    let start = Instant::now();
+    if args.trajectories == 0 {
+        bail!("--trajectories must be positive");
+    }
+    if let Some(bad) = args.thresholds.iter().find(|t| !t.is_finite()) {
+        bail!("threshold {bad} is not finite");
+    }
+    let all = scenarios();
+    let chosen: Vec<Scenario> = if args.scenario.is_empty() {
+        all.clone()
+    } else {
+        args.scenario
+            .iter()
+            .map(|n| {
+                all.iter().copied().find(|s| s.name == n).with_context(|| {
+                    format!(
+                        "unknown scenario {n:?} (expected one of {})",
+                        all.iter().map(|s| s.name).collect::<Vec<_>>().join(", ")
+                    )
+                })
+            })
+            .collect::<Result<_>>()?
+    };
+    let policies: Vec<String> = if args.policy.is_empty() {
+        ["transformer", "greedy", "paqs", "random", "zero"]
+            .map(String::from)
+            .to_vec()
+    } else {
+        args.policy.clone()
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let bar = crate::progress::progress_bar(
+        (chosen.len() * policies.len()) as u64,
+        "ensembles (scenario x policy)",
+        !args.json && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+    );
+    let mut results = Vec::new();
+    for sc in &chosen {
+        results.push(evaluate(&args, sc, &policies, &bar)?);
+    }
+    bar.finish_and_clear();
+    let inference = if args.timing_episodes > 0 {
+        inference_times(&args, &policies)?
+    } else {
+        Vec::new()
+    };
+    let report = Report {
+        seed: args.seed,
+        scenarios: results,
+        inference,
+        seconds: start.elapsed().as_secs_f64(),
+    };
+    let path = args.out.join("eval.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print_tables(&report);
+        println!("report: {}   ({:.1} s)", path.display(), report.seconds);
+    }
+    Ok(())
+}
