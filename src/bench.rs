@@ -12,6 +12,7 @@ use controller_node::episode::run_episode;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
 use controller_node::policies::{GreedyConfig, PaqsConfig, PolicyConfig, build};
 use controller_node::{Observation, Policy};
+use learning::{Simd, TransformerPolicy};
 use messages::keys::RunKeys;
 use messages::{Wire, v1};
 use physics::models::{
@@ -178,6 +179,7 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
         ),
     ));
     out.extend(policy_figures(scale)?);
+    out.push(dataset_figure(scale)?);
     out.extend(loop_figures(scale)?);
     out.push(mcap_figure(scale)?);
     Ok(out)
@@ -201,13 +203,13 @@ fn paper_qubit_spec(steps: usize, seed: u64, episode: u64) -> Result<EpisodeSpec
     })
 }
 
-/// ns per `act` call (policy rule plus filter update) of `cfg` on a recorded paper-qubit episode:
-/// the episode is run once under the policy, then its `(dr, applied)` sequence is fed to `act`
-/// pass after pass (a `reset` before each, not timed), `calls` calls per repeat, best of three.
-fn policy_ns_per_step(cfg: &PolicyConfig, calls: usize) -> Result<f64> {
+/// ns per `act` call of the policy `make()` builds on a recorded paper-qubit episode: the
+/// episode is run once under the policy, then its `(dr, applied)` sequence is fed to `act` pass
+/// after pass (a `reset` before each, not timed), `calls` calls per repeat, best of three.
+fn policy_ns_per_step(name: &str, make: &dyn Fn() -> Box<dyn Policy>, calls: usize) -> Result<f64> {
     let steps = 100;
     let spec = paper_qubit_spec(steps, 7, 0)?;
-    let mut policy = build(cfg);
+    let mut policy = make();
     let run = run_episode(&spec, policy.as_mut())?;
     let applied: Vec<f64> = (0..steps)
         .map(|k| run.applied(&spec, k).unwrap_or(spec.initial_control))
@@ -222,7 +224,7 @@ fn policy_ns_per_step(cfg: &PolicyConfig, calls: usize) -> Result<f64> {
             })?;
             if check && lambda.to_bits() != run.controls[k].to_bits() {
                 bail!(
-                    "{cfg}: replayed control {lambda} at step {k} differs from the episode's {}",
+                    "{name}: replayed control {lambda} at step {k} differs from the episode's {}",
                     run.controls[k]
                 );
             }
@@ -254,15 +256,20 @@ fn policy_ns_per_step(cfg: &PolicyConfig, calls: usize) -> Result<f64> {
     Ok(best)
 }
 
-/// `greedy_ns_per_step` and `paqs_ns_per_step`.
+/// `greedy_ns_per_step`, `paqs_ns_per_step`, the shipped transformer's step on each
+/// instruction set, and its ratio to PaQS (the paper's timing comparison).
 fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
     let calls = ((5e5 * scale) as usize).max(100);
     let mut out = Vec::new();
+    let mut paqs_ns = f64::NAN;
     for (name, cfg) in [
         ("greedy", PolicyConfig::Greedy(GreedyConfig::default())),
         ("paqs", PolicyConfig::Paqs(PaqsConfig::default())),
     ] {
-        let ns = policy_ns_per_step(&cfg, calls)?;
+        let ns = policy_ns_per_step(name, &|| build(&cfg), calls)?;
+        if name == "paqs" {
+            paqs_ns = ns;
+        }
         out.push(figure(
             &format!("{name}_ns_per_step"),
             ns,
@@ -272,7 +279,78 @@ fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
             ),
         ));
     }
+    let shipped = crate::policies::load_transformer(None)?;
+    let cfg = shipped.net().config().clone();
+    let size = format!(
+        "{}+{} layers, d_model {}, ff {}",
+        cfg.encoder_layers, cfg.decoder_layers, cfg.d_model, cfg.ff
+    );
+    let t_calls = ((2e4 * scale) as usize).max(100);
+    let mut simd_ns = Vec::new();
+    for simd in [Simd::Avx2Fma, Simd::Portable] {
+        if !simd.available() {
+            continue;
+        }
+        let net = shipped.net().clone().with_simd(simd)?;
+        let data = shipped.trained_on().cloned();
+        let make = || -> Box<dyn Policy> {
+            Box::new(TransformerPolicy::new(net.clone()).with_training_data(data.clone()))
+        };
+        let ns = policy_ns_per_step("transformer", &make, t_calls)?;
+        simd_ns.push((simd, ns));
+        let (tag, goal) = match simd {
+            Simd::Avx2Fma => ("", "; goal <= 20 us"),
+            Simd::Portable => ("_portable", ""),
+        };
+        out.push(figure(
+            &format!("transformer{tag}_us_per_step"),
+            ns / 1e3,
+            "us",
+            &format!(
+                "one act of the shipped transformer ({size}; {simd:?} kernels), mean over 100-step episodes{goal}"
+            ),
+        ));
+    }
+    if let Some((_, ns)) = simd_ns.first() {
+        out.push(figure(
+            "transformer_over_paqs_step_ratio",
+            ns / paqs_ns,
+            "x",
+            "transformer act / PaQS act, same run (the paper's laptop: PaQS with a gradient solver 19.05 s vs transformer 0.23 s per 100 steps)",
+        ));
+    }
     Ok(out)
+}
+
+/// Seconds to generate (all cores) and write a teacher dataset of the paper's scale, 200
+/// initial states x 1000 trajectories x 1000 steps, extrapolated from a measured slice.
+fn dataset_figure(scale: f64) -> Result<Figure> {
+    let n = ((1000.0 * scale) as usize).max(20);
+    let cfg = learning::DatasetConfig {
+        trajectories: n,
+        steps: 1000,
+        seed: 5,
+        ..learning::DatasetConfig::default()
+    };
+    let dir = std::env::temp_dir().join(format!("qloop-bench-data-{}", std::process::id()));
+    let _guard = RemoveOnDrop(dir.clone());
+    let start = Instant::now();
+    let data = learning::dataset::generate(&cfg, false)?;
+    let generated = start.elapsed().as_secs_f64();
+    data.save(&dir)?;
+    let total = start.elapsed().as_secs_f64();
+    let factor = 200_000.0 / n as f64;
+    Ok(figure(
+        "dataset_paper_scale_s",
+        total * factor,
+        "s",
+        &format!(
+            "qloop dataset at 200 x 1000 trajectories x 1000 steps (greedy, all cores), extrapolated from {n} trajectories: generation {:.0} s + writing {:.0} s; {:.1} GB",
+            generated * factor,
+            (total - generated) * factor,
+            200_000.0 * 1000.0 * 16.0 / 1e9
+        ),
+    ))
 }
 
 /// The `p` quantile of sorted `v` (nearest rank, as the simulator's loop statistics).
@@ -581,7 +659,11 @@ struct RemoveOnDrop(std::path::PathBuf);
 
 impl Drop for RemoveOnDrop {
     fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.0);
+        let _ = if self.0.is_dir() {
+            std::fs::remove_dir_all(&self.0)
+        } else {
+            std::fs::remove_file(&self.0)
+        };
     }
 }
 

@@ -7,7 +7,6 @@
 
 use anyhow::{Context, Result, bail};
 use controller_node::Observation;
-use controller_node::policies::{PolicyConfig, build};
 use messages::convert::episode_from_wire;
 use messages::v1;
 use physics::{EpisodeSpec, Simulator};
@@ -73,28 +72,37 @@ pub fn episodes(rec: &Recording) -> Result<Vec<RecordedEpisode>> {
             .unwrap_or("")
             .to_string()
     };
+    // Specs first: across keys the recorder's order is not the publication order, so a
+    // measurement or control may be recorded before its episode's spec.
+    use messages::Wire;
+    for m in rec.messages.iter().filter(|m| m.topic.ends_with("/spec")) {
+        let run = run_of(&m.topic);
+        let w = v1::EpisodeSpec::decode_bytes(&m.data)?;
+        if !out
+            .iter()
+            .any(|e| e.run == run && e.spec.episode == w.episode)
+        {
+            let spec = episode_from_wire(&w)
+                .with_context(|| format!("recorded spec of episode {}", w.episode))?;
+            out.push(RecordedEpisode {
+                run,
+                spec,
+                measurements: BTreeMap::new(),
+                truth: BTreeMap::new(),
+                controls: Vec::new(),
+                outcome: None,
+                shadow: BTreeMap::new(),
+            });
+        }
+    }
     for m in &rec.messages {
         let run = run_of(&m.topic);
         let find = |out: &mut Vec<RecordedEpisode>, episode: u64| {
             out.iter_mut()
                 .position(|e| e.run == run && e.spec.episode == episode)
         };
-        use messages::Wire;
         if m.topic.ends_with("/spec") {
-            let w = v1::EpisodeSpec::decode_bytes(&m.data)?;
-            if find(&mut out, w.episode).is_none() {
-                let spec = episode_from_wire(&w)
-                    .with_context(|| format!("recorded spec of episode {}", w.episode))?;
-                out.push(RecordedEpisode {
-                    run: run.clone(),
-                    spec,
-                    measurements: BTreeMap::new(),
-                    truth: BTreeMap::new(),
-                    controls: Vec::new(),
-                    outcome: None,
-                    shadow: BTreeMap::new(),
-                });
-            }
+            continue;
         } else if m.topic.ends_with("/measurement") {
             let x = v1::Measurement::decode_bytes(&m.data)?;
             if let Some(i) = find(&mut out, x.episode) {
@@ -212,11 +220,14 @@ pub struct Comparison {
     pub divergence: Option<Divergence>,
 }
 
-/// Replays every episode through `policy` (default: the recorded controller's id parsed as a
-/// policy) and compares controls: equal bits when `tolerance` is 0, else `|diff| <= tolerance`.
+/// Replays every episode through the policy named `policy` (default: the recorded controller's
+/// id parsed as a policy name; `transformer` with `weights`, see
+/// [`crate::policies::policy_by_name`]) and compares controls: equal bits when `tolerance` is
+/// 0, else `|diff| <= tolerance`.
 pub fn replay(
     rec: &Recording,
-    policy: Option<&PolicyConfig>,
+    policy: Option<&str>,
+    weights: Option<&str>,
     tolerance: f64,
 ) -> Result<Comparison> {
     let mut compared = 0;
@@ -229,16 +240,10 @@ pub fn replay(
                 ep.run
             )
         };
-        let cfg = match policy {
-            Some(p) => p.clone(),
-            None => first.controller.parse::<PolicyConfig>().with_context(|| {
-                format!(
-                    "recorded controller {:?} is not a policy name; give --policy",
-                    first.controller
-                )
-            })?,
-        };
-        let mut p = build(&cfg);
+        let cfg = policy.unwrap_or(&first.controller);
+        let mut p = crate::policies::policy_by_name(cfg, weights).with_context(|| {
+            format!("recorded controller {cfg:?} is not a policy name; give --policy")
+        })?;
         p.reset(&ep.spec)?;
         for (&k, m) in &ep.measurements {
             // What the controller saw: the applied control carried by the measurement, else the

@@ -26,7 +26,7 @@ fn golden_recordings_replay_bit_for_bit() {
     for f in golden() {
         let rec = read_recording(&f).unwrap();
         assert!(rec.damage.is_none(), "{}: {:?}", f.display(), rec.damage);
-        let c = replay(&rec, None, 0.0).unwrap();
+        let c = replay(&rec, None, None, 0.0).unwrap();
         assert!(
             c.divergence.is_none(),
             "{}: {:?}",
@@ -93,7 +93,7 @@ fn a_tampered_recording_fails_both_checks() {
     let mut m = messages::v1::Measurement::decode_bytes(&rec.messages[j].data).unwrap();
     m.dr[0] += 1.0;
     rec.messages[j].data = m.encode_to_vec();
-    let d = replay(&rec, None, 0.0)
+    let d = replay(&rec, None, None, 0.0)
         .unwrap()
         .divergence
         .expect("replay missed a changed record");

@@ -95,3 +95,65 @@ fn dataset_then_train_then_serve_the_transformer() {
     assert!(qloop::policies::policy_by_name("greedy", Some("qubit-fig2")).is_err());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `qloop eval` on the paper's Fig. 2 scenario with the shipped weights: the JSON report has
+/// every policy with a curve from t = 0 to T, the teacher and the transformer are far above
+/// the random and zero policies (beyond 5 combined standard errors), the plot and the report
+/// are written, and the inference-time table lists every policy.
+#[test]
+fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
+    let dir = std::env::temp_dir().join(format!("qloop-eval-{}", std::process::id()));
+    let r = qloop(&[
+        "eval",
+        "--scenario",
+        "fig2",
+        "--trajectories",
+        "200",
+        "--timing-episodes",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+        "--json",
+    ]);
+    let sc = &r["scenarios"][0];
+    assert_eq!(sc["name"], "fig2");
+    assert_eq!(sc["transformer_weights"], "qubit-fig2");
+    let t = sc["t"].as_array().unwrap();
+    assert_eq!(t.len(), 101);
+    let get = |name: &str| -> (f64, f64) {
+        let p = sc["policies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["policy"] == name)
+            .unwrap_or_else(|| panic!("no {name} in {sc}"));
+        assert_eq!(p["mean"].as_array().unwrap().len(), 101);
+        let f = &p["final_fidelity"];
+        (f["mean"].as_f64().unwrap(), f["sem"].as_f64().unwrap())
+    };
+    let (random, zero) = (get("random"), get("zero"));
+    for better in ["greedy", "paqs", "transformer"] {
+        let b = get(better);
+        for (base, base_name) in [(random, "random"), (zero, "zero")] {
+            let gap = b.0 - base.0;
+            let se = (b.1 * b.1 + base.1 * base.1).sqrt();
+            assert!(gap > 5.0 * se, "{better} {b:?} vs {base_name} {base:?}");
+        }
+    }
+    assert!(std::path::Path::new(sc["plot"].as_str().unwrap()).exists());
+    assert!(dir.join("eval.json").exists());
+    let timed: Vec<&str> = r["inference"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["policy"].as_str().unwrap())
+        .collect();
+    assert_eq!(timed, ["transformer", "greedy", "paqs", "random", "zero"]);
+    let bad = Command::new(env!("CARGO_BIN_EXE_qloop"))
+        .args(["eval", "--scenario", "fig9", "--out", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown scenario"));
+    std::fs::remove_dir_all(&dir).ok();
+}

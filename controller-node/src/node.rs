@@ -67,6 +67,9 @@ pub struct NodeReport {
     pub policy_errors: u64,
     /// Role changes received on the active key.
     pub role_changes: u64,
+    /// Steps fed to the policy from the simulator's history (joining or restarting
+    /// mid-episode), without publishing their controls.
+    pub caught_up: u64,
     /// Wall time of `act` calls, in nanoseconds, one per control.
     pub compute_ns: Vec<u64>,
 }
@@ -88,6 +91,8 @@ struct State {
     active: bool,
     /// A measurement named an episode other than the one being served.
     unknown_episode: bool,
+    /// A measurement skipped steps of the episode being served: fetch the history.
+    behind: bool,
 }
 
 struct Publishers<'a> {
@@ -137,6 +142,90 @@ fn announce(st: &State, id: &str, run: &str, pubs: &Publishers<'_>, log: &Option
     );
 }
 
+/// Why the node's main loop wakes up.
+enum Wake {
+    /// The episodes asked for are done.
+    Done,
+    /// A measurement skipped steps: fetch the history.
+    Behind,
+}
+
+/// What [`step`] needs besides the state.
+struct StepContext<'a> {
+    pubs: Arc<Publishers<'a>>,
+    id: String,
+    log: Option<SharedLog>,
+    target: Option<u64>,
+    tx: std::sync::mpsc::Sender<Wake>,
+}
+
+/// Feeds `m`, the next measurement of the episode in progress, to the policy and publishes the
+/// control (on the control or the shadow key, by role) when `publish`; counts a finished
+/// episode.
+fn step(st: &mut State, m: &v1::Measurement, publish: bool, ctx: &StepContext<'_>) {
+    let Some(ep) = st.episode.as_mut() else {
+        return;
+    };
+    let applied = m.applied.unwrap_or(ep.applied);
+    let started = Instant::now();
+    let result = st.policy.act(&Observation {
+        step: m.step,
+        dr: &m.dr,
+        applied,
+    });
+    let compute_ns = started.elapsed().as_nanos() as u64;
+    ep.next_step += 1;
+    let last = ep.next_step as usize >= ep.spec.steps;
+    match result {
+        Ok(lambda) => {
+            ep.applied = lambda;
+            let control = v1::Control {
+                episode: m.episode,
+                step: m.step,
+                lambda: vec![lambda],
+                controller: ctx.id.clone(),
+            }
+            .encode_to_vec();
+            if publish {
+                let pubs = &ctx.pubs;
+                let (publisher, key) = if st.active {
+                    (&pubs.control, &pubs.control_key)
+                } else {
+                    (&pubs.shadow, &pubs.shadow_key)
+                };
+                let sent = transport::unix_ns();
+                if let Err(e) = publisher
+                    .put(control.clone())
+                    .attachment(transport::timing_attachment(compute_ns))
+                    .wait()
+                {
+                    tracing::error!(error = %e, "cannot publish control");
+                }
+                record(&ctx.log, key, v1::Control::FULL_NAME, &control, sent, sent);
+                if st.active {
+                    st.report.controls += 1;
+                } else {
+                    st.report.shadow_controls += 1;
+                }
+                st.report.compute_ns.push(compute_ns);
+            } else {
+                st.report.caught_up += 1;
+            }
+            ep.last_control = Some(control);
+        }
+        Err(e) => {
+            tracing::error!(error = %e, step = m.step, "policy failed; the simulator will apply its fallback");
+            st.report.policy_errors += 1;
+        }
+    }
+    if last {
+        st.report.episodes += 1;
+        if ctx.target.is_some_and(|t| st.report.episodes >= t) {
+            let _ = ctx.tx.send(Wake::Done);
+        }
+    }
+}
+
 /// Serves `policy` for run `cfg.keys` until `cfg.episodes` are done or `cfg.idle` passes with
 /// no traffic. Records its own traffic into `log` when given.
 pub fn serve(
@@ -174,8 +263,9 @@ pub fn serve(
         last_activity: Instant::now(),
         active: !cfg.shadow,
         unknown_episode: false,
+        behind: false,
     }));
-    let (tx, rx) = channel::<()>();
+    let (tx, rx) = channel::<Wake>();
     let (id, run) = (cfg.id.clone(), keys.run().to_string());
 
     let on_spec = {
@@ -244,15 +334,15 @@ pub fn serve(
         .wait()
         .map_err(zerr)?;
 
+    let ctx = Arc::new(StepContext {
+        pubs: pubs.clone(),
+        id: id.clone(),
+        log: log.clone(),
+        target: cfg.episodes,
+        tx: tx.clone(),
+    });
     let meas_cb = {
-        let (state, log, tx, pubs, id, target) = (
-            state.clone(),
-            log.clone(),
-            tx.clone(),
-            pubs.clone(),
-            id.clone(),
-            cfg.episodes,
-        );
+        let (state, log, ctx) = (state.clone(), log.clone(), ctx.clone());
         move |s: zenoh::sample::Sample| {
             let received_ns = transport::unix_ns();
             let payload = s.payload().to_bytes();
@@ -276,11 +366,26 @@ pub fn serve(
                     return;
                 }
             };
-            let Some(ep) = st
+            if let Some(ep) = &st.episode
+                && ep.episode == m.episode
+                && m.step > ep.next_step
+            {
+                // Joined (or restarted) mid-episode: catch up from the simulator's history.
+                tracing::debug!(
+                    step = m.step,
+                    next = ep.next_step,
+                    "behind; fetching history"
+                );
+                st.behind = true;
+                st.report.ignored += 1;
+                let _ = ctx.tx.send(Wake::Behind);
+                return;
+            }
+            if !st
                 .episode
-                .as_mut()
-                .filter(|e| e.episode == m.episode && e.next_step == m.step)
-            else {
+                .as_ref()
+                .is_some_and(|e| e.episode == m.episode && e.next_step == m.step)
+            {
                 tracing::debug!(
                     episode = m.episode,
                     step = m.step,
@@ -289,60 +394,8 @@ pub fn serve(
                 st.unknown_episode |= st.episode.as_ref().is_none_or(|e| e.episode != m.episode);
                 st.report.ignored += 1;
                 return;
-            };
-            let applied = m.applied.unwrap_or(ep.applied);
-            let started = Instant::now();
-            let result = st.policy.act(&Observation {
-                step: m.step,
-                dr: &m.dr,
-                applied,
-            });
-            let compute_ns = started.elapsed().as_nanos() as u64;
-            ep.next_step += 1;
-            let last = ep.next_step as usize >= ep.spec.steps;
-            match result {
-                Ok(lambda) => {
-                    ep.applied = lambda;
-                    let control = v1::Control {
-                        episode: m.episode,
-                        step: m.step,
-                        lambda: vec![lambda],
-                        controller: id.clone(),
-                    }
-                    .encode_to_vec();
-                    let (publisher, key) = if st.active {
-                        (&pubs.control, &pubs.control_key)
-                    } else {
-                        (&pubs.shadow, &pubs.shadow_key)
-                    };
-                    let sent = transport::unix_ns();
-                    if let Err(e) = publisher
-                        .put(control.clone())
-                        .attachment(transport::timing_attachment(compute_ns))
-                        .wait()
-                    {
-                        tracing::error!(error = %e, "cannot publish control");
-                    }
-                    record(&log, key, v1::Control::FULL_NAME, &control, sent, sent);
-                    if st.active {
-                        st.report.controls += 1;
-                    } else {
-                        st.report.shadow_controls += 1;
-                    }
-                    st.report.compute_ns.push(compute_ns);
-                    ep.last_control = Some(control);
-                }
-                Err(e) => {
-                    tracing::error!(error = %e, step = m.step, "policy failed; the simulator will apply its fallback");
-                    st.report.policy_errors += 1;
-                }
             }
-            if last {
-                st.report.episodes += 1;
-                if target.is_some_and(|t| st.report.episodes >= t) {
-                    let _ = tx.send(());
-                }
-            }
+            step(st, &m, true, &ctx);
         }
     };
     let _meas_sub = session
@@ -423,21 +476,82 @@ pub fn serve(
             }
         }
     };
+    // Steps missed while joining or restarting mid-episode are fed from the simulator's
+    // history; only the newest step's control is published (the simulator waits for it).
+    let catch_up = || {
+        let Ok(replies) = session
+            .get(keys.history())
+            .timeout(Duration::from_millis(500))
+            .wait()
+        else {
+            return;
+        };
+        while let Ok(reply) = replies.recv() {
+            let Ok(sample) = reply.result() else { continue };
+            let history = match v1::History::decode_bytes(&sample.payload().to_bytes()) {
+                Ok(h) => h,
+                Err(e) => {
+                    tracing::warn!(error = %e, "malformed history ignored");
+                    continue;
+                }
+            };
+            let Ok(mut guard) = state.lock() else { return };
+            let st = &mut *guard;
+            if st
+                .episode
+                .as_ref()
+                .is_none_or(|e| e.episode != history.episode)
+            {
+                continue;
+            }
+            let newest = history.measurements.last().map(|m| m.step);
+            let mut fed = 0;
+            for m in &history.measurements {
+                let Some(next) = st.episode.as_ref().map(|e| e.next_step) else {
+                    break;
+                };
+                if m.step < next {
+                    continue;
+                }
+                if m.step > next {
+                    tracing::warn!(
+                        step = m.step,
+                        next,
+                        "history has a gap; waiting for the next measurement"
+                    );
+                    break;
+                }
+                step(st, m, Some(m.step) == newest, &ctx);
+                fed += 1;
+            }
+            tracing::info!(
+                steps = fed,
+                episode = history.episode,
+                "caught up from the simulator's history"
+            );
+        }
+    };
     loop {
-        let (needs_spec, idle_for) = state
+        let (needs_spec, behind, idle_for) = state
             .lock()
             .map(|mut s| {
                 (
                     s.episode.is_none() || std::mem::take(&mut s.unknown_episode),
+                    std::mem::take(&mut s.behind),
                     s.last_activity.elapsed(),
                 )
             })
-            .unwrap_or_default();
+            .unwrap_or((false, false, Duration::ZERO));
         if needs_spec {
             fetch_spec();
         }
+        if behind {
+            catch_up();
+            continue;
+        }
         match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(()) => break,
+            Ok(Wake::Done) => break,
+            Ok(Wake::Behind) => continue,
             Err(_) => {
                 if cfg.idle.is_some_and(|idle| idle_for > idle) {
                     tracing::info!(seconds = idle_for.as_secs_f64(), "idle; stopping");

@@ -84,6 +84,10 @@ impl RunKeys {
     pub fn active(&self) -> String {
         self.key("active")
     }
+    /// `<prefix>/run/<run>/history`: the simulator's queryable of the episode in progress.
+    pub fn history(&self) -> String {
+        self.key("history")
+    }
     /// `<prefix>/run/<run>/truth`.
     pub fn truth(&self) -> String {
         self.key("truth")
@@ -120,6 +124,7 @@ pub fn schema_for_key(key: &str) -> Option<&'static str> {
         (_, "truth") => "qloop.v1.Truth",
         (_, "outcome") => "qloop.v1.Outcome",
         (_, "stats") => "qloop.v1.LoopStats",
+        (_, "history") => "qloop.v1.History",
         ("controller", _) => "qloop.v1.ControllerStatus",
         _ => return None,
     })

@@ -74,7 +74,8 @@ wire!(
     LoopStats,
     Active,
     ControllerStatus,
-    Timing
+    Timing,
+    History
 );
 
 #[cfg(test)]

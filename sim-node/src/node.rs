@@ -218,6 +218,23 @@ pub fn serve(
         .wait()
         .map_err(zerr)?;
 
+    // The measurements of the episode in progress, for controllers that join mid-episode.
+    let history: Arc<Mutex<v1::History>> = Arc::new(Mutex::new(v1::History::default()));
+    let history_for_queries = history.clone();
+    let history_key = keys.history();
+    let _history_queryable = session
+        .declare_queryable(keys.history())
+        .callback(move |q| {
+            let bytes = history_for_queries.lock().ok().map(|h| h.encode_to_vec());
+            if let Some(bytes) = bytes
+                && let Err(e) = q.reply(history_key.as_str(), bytes).wait()
+            {
+                tracing::warn!(error = %e, "cannot answer history query");
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+
     let mut reports = Vec::with_capacity(specs.len());
     for spec in specs {
         let mut wire = episode_to_wire(spec);
@@ -243,6 +260,12 @@ pub fn serve(
         }
         let mut tally = Tally::default();
         let mut sim = Simulator::new(spec.clone())?;
+        if let Ok(mut h) = history.lock() {
+            *h = v1::History {
+                episode: spec.episode,
+                measurements: Vec::with_capacity(spec.steps),
+            };
+        }
         // Announce until a controller says it is ready (a controller that starts late still
         // gets the spec; it can also query it).
         let deadline = Instant::now() + cfg.start_timeout;
@@ -301,7 +324,7 @@ pub fn serve(
             });
         }
         let report = run_episode(
-            &mut sim, cfg, &rx, &active, &log, &mut tally, &pub_meas, &pub_truth,
+            &mut sim, cfg, &rx, &active, &log, &mut tally, &pub_meas, &pub_truth, &history,
         )?;
         let outcome = v1::Outcome {
             episode: spec.episode,
@@ -369,6 +392,7 @@ fn run_episode(
     tally: &mut Tally,
     pub_meas: &zenoh::pubsub::Publisher<'_>,
     pub_truth: &zenoh::pubsub::Publisher<'_>,
+    history: &Mutex<v1::History>,
 ) -> Result<Trace> {
     let spec = sim.spec().clone();
     let keys = &cfg.keys;
@@ -392,14 +416,18 @@ fn run_episode(
                 (start + period * (k as u32 + 1)).saturating_duration_since(Instant::now()),
             );
         }
-        let meas = v1::Measurement {
+        let measurement = v1::Measurement {
             episode: spec.episode,
             step: k,
             t,
             dr: dr.clone(),
             applied: Some(lambda),
+        };
+        let meas = measurement.encode_to_vec();
+        // In the history before it goes out: a controller that sees it and asks finds it.
+        if let Ok(mut h) = history.lock() {
+            h.measurements.push(measurement);
         }
-        .encode_to_vec();
         let now = transport::unix_ns();
         let sent = Instant::now();
         pub_meas

@@ -33,6 +33,10 @@ pub struct RecordArgs {
     /// Stop after this many seconds [default: until Ctrl-C].
     #[arg(long = "duration-s")]
     pub duration_s: Option<f64>,
+    /// Stop (and close the file) once this many seconds pass without a new message, after the
+    /// first one: e.g. when the simulator exits or dies [default: never].
+    #[arg(long = "idle-s")]
+    pub idle_s: Option<f64>,
 }
 
 /// Entry point of `qloop record`.
@@ -78,10 +82,29 @@ pub fn run(args: RecordArgs) -> Result<()> {
         "recording {subscriptions:?} to {} (Ctrl-C to stop)",
         output.display()
     );
+    for (name, v) in [("--duration-s", args.duration_s), ("--idle-s", args.idle_s)] {
+        if let Some(v) = v
+            && !(v.is_finite() && v > 0.0)
+        {
+            bail!("{name} must be positive, got {v}");
+        }
+    }
     let start = Instant::now();
     let limit = args.duration_s.map(Duration::from_secs_f64);
+    let idle = args.idle_s.map(Duration::from_secs_f64);
+    let (mut seen, mut last_change) = (0u64, Instant::now());
     while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
         std::thread::sleep(Duration::from_millis(50));
+        let now_seen = recorder.recorded();
+        if now_seen != seen {
+            (seen, last_change) = (now_seen, Instant::now());
+        } else if seen > 0 && idle.is_some_and(|i| last_change.elapsed() >= i) {
+            eprintln!(
+                "no message for {:.1} s; stopping",
+                last_change.elapsed().as_secs_f64()
+            );
+            break;
+        }
     }
     let (recorded, failed) = recorder.stop()?;
     log.finish()?;

@@ -3,7 +3,6 @@
 use crate::replay::replay;
 use anyhow::{Result, bail};
 use clap::Args;
-use controller_node::policies::PolicyConfig;
 use recordings::read_recording;
 use std::path::PathBuf;
 
@@ -15,6 +14,10 @@ pub struct ReplayArgs {
     /// Policy to replay [default: the recorded controller's id].
     #[arg(long)]
     pub policy: Option<String>,
+    /// Weights of a replayed transformer: a `qloop train` folder or a shipped model
+    /// [default: qubit-fig2].
+    #[arg(long)]
+    pub weights: Option<String>,
     /// Allowed |difference| per control [default: 0, bit-exact].
     #[arg(long, default_value_t = 0.0)]
     pub tolerance: f64,
@@ -26,15 +29,15 @@ pub struct ReplayArgs {
 /// Entry point of `qloop replay`; fails (exit 1) at the first divergence.
 pub fn run(args: ReplayArgs) -> Result<()> {
     let rec = read_recording(&args.file)?;
-    let policy = args
-        .policy
-        .as_deref()
-        .map(str::parse::<PolicyConfig>)
-        .transpose()?;
     if args.tolerance.is_nan() || args.tolerance < 0.0 {
         bail!("--tolerance must be non-negative");
     }
-    let c = replay(&rec, policy.as_ref(), args.tolerance)?;
+    let c = replay(
+        &rec,
+        args.policy.as_deref(),
+        args.weights.as_deref(),
+        args.tolerance,
+    )?;
     if args.json {
         println!("{}", serde_json::to_string(&c)?);
     }
