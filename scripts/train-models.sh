@@ -22,6 +22,6 @@ pick() { [[ ${#sel[@]} -eq 0 ]] || [[ " ${sel[*]} " == *" $1 "* ]]; }
 # Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2.
 if pick fig2; then model fig2 3000 --seed 1; fi
 # Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>.
-if pick fig4a; then model fig4a 1000 --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
+if pick fig4a; then model fig4a 600 --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
 # Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>.
-if pick fig4b; then model fig4b 1000 --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi
+if pick fig4b; then model fig4b 600 --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi

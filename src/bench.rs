@@ -178,10 +178,40 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
             rates[1] / rates[0]
         ),
     ));
-    out.extend(policy_figures(scale)?);
-    out.push(dataset_figure(scale)?);
-    out.extend(loop_figures(scale)?);
-    out.push(mcap_figure(scale)?);
+    Ok(out)
+}
+
+/// The groups of figures, in the order `qloop bench` runs them.
+pub const GROUPS: [&str; 6] = ["physics", "policy", "dataset", "loop", "load", "mcap"];
+
+/// Every figure of the groups named in `only` (all of [`GROUPS`] when empty).
+pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
+    if let Some(bad) = only.iter().find(|g| !GROUPS.contains(&g.as_str())) {
+        bail!(
+            "unknown figure group {bad:?} (expected one of {})",
+            GROUPS.join(", ")
+        );
+    }
+    let want = |g: &str| only.is_empty() || only.iter().any(|o| o == g);
+    let mut out = Vec::new();
+    if want("physics") {
+        out.extend(physics_figures(scale)?);
+    }
+    if want("policy") {
+        out.extend(policy_figures(scale)?);
+    }
+    if want("dataset") {
+        out.push(dataset_figure(scale)?);
+    }
+    if want("loop") {
+        out.extend(loop_figures(scale)?);
+    }
+    if want("load") {
+        out.extend(load_figures(scale)?);
+    }
+    if want("mcap") {
+        out.push(mcap_figure(scale)?);
+    }
     Ok(out)
 }
 
@@ -535,6 +565,105 @@ fn pingpong(
     }
     lat.sort_by(f64::total_cmp);
     Ok((lat, lost))
+}
+
+/// The load test: 100 lockstep runs at once, served by one simulator session (one thread per
+/// run) and one controller session (one PaQS policy per run), two sessions of this process
+/// over TCP loopback; steps lost (missing or rejected controls) and the round-trip percentiles
+/// over every step of every run.
+fn load_figures(scale: f64) -> Result<Vec<Figure>> {
+    let runs = 100usize;
+    let steps = ((1000.0 * scale) as usize).max(50);
+    let endpoint = transport::loopback_endpoint(transport::free_loopback_port()?);
+    let sim_session = transport::ZenohOptions::listening(&endpoint)
+        .open()
+        .map_err(zerr)?;
+    let ctrl_session = transport::ZenohOptions::connecting(&endpoint)
+        .open()
+        .map_err(zerr)?;
+    let keys: Vec<RunKeys> = (0..runs)
+        .map(|i| RunKeys::new("qloop", &format!("load-{i}")))
+        .collect::<std::result::Result<_, _>>()?;
+    let sims: Vec<SimConfig> = keys
+        .iter()
+        .map(|k| SimConfig {
+            keys: k.clone(),
+            clock: ClockMode::Lockstep {
+                timeout: Duration::from_secs(5),
+            },
+            fallback: Fallback::Hold,
+            start_timeout: Duration::from_secs(30),
+            controller: Some("paqs".into()),
+        })
+        .collect();
+    let ctrls: Vec<ControllerConfig> = keys
+        .iter()
+        .map(|k| ControllerConfig {
+            keys: k.clone(),
+            id: "paqs".into(),
+            shadow: false,
+            episodes: Some(1),
+            idle: Some(Duration::from_secs(60)),
+        })
+        .collect();
+    let specs: Vec<Vec<EpisodeSpec>> = (0..runs as u64)
+        .map(|i| paper_qubit_spec(steps, 100 + i, 0).map(|s| vec![s]))
+        .collect::<Result<_>>()?;
+    let policies: Vec<Box<dyn Policy>> = (0..runs)
+        .map(|_| build(&PolicyConfig::Paqs(PaqsConfig::default())))
+        .collect();
+    let start = Instant::now();
+    let (reports, served) = std::thread::scope(|scope| {
+        let ctrl = scope
+            .spawn(|| controller_node::node::serve_runs(&ctrl_session, &ctrls, policies, None));
+        let reports = sim_node::serve_runs(&sim_session, &sims, &specs, None);
+        (reports, ctrl.join())
+    });
+    let wall = start.elapsed().as_secs_f64();
+    let _ = ctrl_session.close().wait();
+    let _ = sim_session.close().wait();
+    let served = served.map_err(|_| anyhow!("controller threads panicked"))?;
+    for r in served {
+        r.map_err(zerr)?;
+    }
+    let (mut lost, mut lat, mut done) = (0u64, Vec::new(), 0usize);
+    for r in reports {
+        for e in r.map_err(zerr)? {
+            lost += (e.outcome.missing + e.outcome.rejected) as u64;
+            done += e.applied.len();
+            lat.extend(e.latencies_us);
+        }
+    }
+    lat.sort_by(f64::total_cmp);
+    let note = format!(
+        "{runs} lockstep runs x {steps} steps at once (one sim session, one thread per run; one controller session, one PaQS per run; TCP loopback); {done} steps in {wall:.1} s"
+    );
+    Ok(vec![
+        figure(
+            "load_lost_steps",
+            lost as f64,
+            "steps",
+            &format!("{note}: missing + rejected controls; goal 0"),
+        ),
+        figure(
+            "load_p50_us",
+            percentile(&lat, 0.5),
+            "us",
+            "same, round trip over every step of every run, median",
+        ),
+        figure(
+            "load_p99_us",
+            percentile(&lat, 0.99),
+            "us",
+            "same, 99th percentile",
+        ),
+        figure(
+            "load_steps_per_s",
+            done as f64 / wall,
+            "steps/s",
+            "same, aggregate loop steps per second",
+        ),
+    ])
 }
 
 /// Loop round trip over Zenoh against a raw ping-pong of the same payloads, on two sessions of

@@ -256,10 +256,21 @@ fn bench_json_lists_every_figure() {
         "loop_over_pingpong_p50",
         "loop_over_pingpong_p99",
         "mcap_write_msgs_per_s",
+        "transformer_us_per_step",
+        "transformer_over_paqs_step_ratio",
+        "dataset_paper_scale_s",
+        "load_lost_steps",
+        "load_p50_us",
+        "load_p99_us",
     ] {
         assert!(names.contains(&want), "missing {want} in {names:?}");
     }
     for f in v["figures"].as_array().unwrap() {
+        if f["name"] == "load_lost_steps" {
+            // 100 lockstep runs at once lose no step.
+            assert_eq!(f["value"].as_f64().unwrap(), 0.0, "{f}");
+            continue;
+        }
         assert!(
             f["value"].as_f64().unwrap() > 0.0 && f["unit"].is_string() && f["note"].is_string(),
             "{f}"

@@ -209,3 +209,56 @@ print(n)
         "the standard reader decoded {n} of {ours} messages"
     );
 }
+
+/// One simulator process serves three runs at once and one controller process serves all
+/// three (`--runs 3` on both): every run completes with no missing step, and the runs see
+/// different noise (their final fidelities differ).
+#[test]
+fn one_process_each_serves_several_runs() {
+    let endpoint = transport::loopback_endpoint(transport::free_loopback_port().unwrap());
+    let sim = qloop()
+        .args([
+            "sim", "--listen", &endpoint, "--run", "multi", "--runs", "3", "--steps", "40",
+            "--json",
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut sim = Guard(sim);
+    let mut ctrl = Guard(
+        qloop()
+            .args([
+                "control",
+                "--connect",
+                &endpoint,
+                "--run",
+                "multi",
+                "--runs",
+                "3",
+                "--episodes",
+                "1",
+                "--policy",
+                "paqs",
+            ])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_with_timeout(&mut ctrl.0, Duration::from_secs(30)).success());
+    assert!(wait_with_timeout(&mut sim.0, Duration::from_secs(30)).success());
+    let mut out = String::new();
+    std::io::Read::read_to_string(sim.0.stdout.as_mut().unwrap(), &mut out).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    let names: Vec<&str> = runs.iter().map(|r| r["run"].as_str().unwrap()).collect();
+    assert_eq!(names, ["multi-0", "multi-1", "multi-2"]);
+    for r in runs {
+        assert_eq!(r["missing"], 0, "{r}");
+        assert_eq!(r["episodes"], 1, "{r}");
+    }
+    let f: Vec<f64> = runs
+        .iter()
+        .map(|r| r["mean_final_fidelity"].as_f64().unwrap())
+        .collect();
+    assert!(f[0] != f[1] && f[1] != f[2], "{f:?}");
+}

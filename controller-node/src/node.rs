@@ -563,3 +563,30 @@ pub fn serve(
     let report = state.lock().map(|s| s.report.clone()).unwrap_or_default();
     Ok(report)
 }
+
+/// Serves several runs at once on one session, one thread and one policy per run: run `i` is
+/// configured by `runs[i]` and served by `policies[i]`. Returns each run's report, in order.
+pub fn serve_runs(
+    session: &Session,
+    runs: &[ControllerConfig],
+    policies: Vec<Box<dyn Policy>>,
+    log: Option<SharedLog>,
+) -> Vec<Result<NodeReport, NodeError>> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = runs
+            .iter()
+            .zip(policies)
+            .map(|(cfg, policy)| {
+                let log = log.clone();
+                scope.spawn(move || serve(session, cfg, policy, log))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(NodeError::Zenoh("a run's thread panicked".into())))
+            })
+            .collect()
+    })
+}

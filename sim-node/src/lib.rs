@@ -8,7 +8,7 @@ mod control_check;
 mod node;
 
 pub use control_check::{ControlCheck, Rejection};
-pub use node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve};
+pub use node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve, serve_runs};
 
 /// Errors of the simulator node.
 #[derive(Debug, thiserror::Error)]

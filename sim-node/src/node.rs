@@ -72,6 +72,9 @@ pub struct EpisodeReport {
     pub applied: Vec<f64>,
     /// Record increments of each interval.
     pub dr: Vec<Vec<f64>>,
+    /// Round-trip times of the answered steps (measurement published -> control received),
+    /// in microseconds, in step order.
+    pub latencies_us: Vec<f64>,
 }
 
 enum Inbound {
@@ -343,6 +346,7 @@ pub fn serve(
                 })
                 .collect(),
         };
+        let latencies_us = tally.latencies_us.clone();
         let stats = loop_stats(spec.episode, &mut tally.latencies_us);
         for (key, schema, payload, p) in [
             (
@@ -375,9 +379,37 @@ pub fn serve(
             fidelity: report.0,
             applied: report.1,
             dr: report.2,
+            latencies_us,
         });
     }
     Ok(reports)
+}
+
+/// Serves several runs at once on one session, one thread per run: run `i` is configured by
+/// `runs[i]` and serves `specs[i]`. Returns each run's result, in order.
+pub fn serve_runs(
+    session: &Session,
+    runs: &[SimConfig],
+    specs: &[Vec<EpisodeSpec>],
+    log: Option<SharedLog>,
+) -> Vec<Result<Vec<EpisodeReport>>> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = runs
+            .iter()
+            .zip(specs)
+            .map(|(cfg, specs)| {
+                let log = log.clone();
+                scope.spawn(move || serve(session, cfg, specs, log))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(SimError::Zenoh("a run's thread panicked".into())))
+            })
+            .collect()
+    })
 }
 
 type Trace = (Vec<f64>, Vec<f64>, Vec<Vec<f64>>);

@@ -4,7 +4,7 @@ use crate::args::{DefaultEndpoint, ZenohArgs};
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use controller_node::node::{ControllerConfig, serve};
+use controller_node::node::{ControllerConfig, NodeReport, serve};
 use recordings::McapLog;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -42,6 +42,10 @@ pub struct ControlArgs {
     /// Stop after this many seconds without traffic [default: never].
     #[arg(long = "idle-s")]
     pub idle_s: Option<f64>,
+    /// Serve this many runs at once, `<run>-0` .. `<run>-<N-1>` (as `qloop sim --runs N`),
+    /// one policy instance per run [default: 1, the run `--run` itself].
+    #[arg(long)]
+    pub runs: Option<usize>,
     /// Record this node's own traffic to an MCAP file.
     #[arg(long)]
     pub record: Option<PathBuf>,
@@ -84,6 +88,56 @@ pub fn run(args: ControlArgs) -> Result<()> {
         ),
         None => None,
     };
+    let runs = args.runs.unwrap_or(1);
+    if runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    if runs > 1 {
+        let base = cfg.keys.run().to_string();
+        let cfgs: Vec<ControllerConfig> = (0..runs)
+            .map(|i| {
+                Ok(ControllerConfig {
+                    keys: messages::keys::RunKeys::new(cfg.keys.prefix(), &format!("{base}-{i}"))?,
+                    ..cfg.clone()
+                })
+            })
+            .collect::<Result<_>>()?;
+        let mut policies = vec![policy];
+        for _ in 1..runs {
+            policies.push(crate::policies::policy_by_name(
+                &policy_str,
+                args.weights.as_deref(),
+            )?);
+        }
+        tracing::info!(%id, policy = %policy_str, runs, "controller serving runs {base}-0..{base}-{}", runs - 1);
+        let reports = controller_node::node::serve_runs(&session, &cfgs, policies, log.clone());
+        if let Some(log) = log {
+            log.finish()?;
+        }
+        let mut total = NodeReport::default();
+        for (c, r) in cfgs.iter().zip(reports) {
+            let r = r.with_context(|| format!("run {}", c.keys.run()))?;
+            total.episodes += r.episodes;
+            total.controls += r.controls;
+            total.ignored += r.ignored;
+            total.policy_errors += r.policy_errors;
+        }
+        if args.json {
+            println!(
+                "{}",
+                serde_json::to_string(
+                    &json!({"id": id, "runs": runs, "episodes": total.episodes, "controls": total.controls,
+                    "ignored": total.ignored, "policy_errors": total.policy_errors})
+                )?
+            );
+        } else {
+            println!(
+                "{id}: {runs} runs, {} episodes, {} controls, {} ignored measurements, {} policy errors",
+                total.episodes, total.controls, total.ignored, total.policy_errors
+            );
+        }
+        return Ok(());
+    }
     tracing::info!(%id, policy = %policy_str, run = cfg.keys.run(), "controller serving");
     let report = serve(&session, &cfg, policy, log.clone());
     if let Some(log) = log {

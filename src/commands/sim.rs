@@ -44,6 +44,10 @@ pub struct SimArgs {
     /// How long to wait for a ready controller per episode, in seconds [default: 30].
     #[arg(long = "start-timeout-s")]
     pub start_timeout_s: Option<f64>,
+    /// Serve this many runs at once, named `<run>-0` .. `<run>-<N-1>`; run `i` adds `i` to
+    /// the seed, so the runs see different noise [default: 1, the run `--run` itself].
+    #[arg(long)]
+    pub runs: Option<usize>,
     /// Record this node's own traffic to an MCAP file.
     #[arg(long)]
     pub record: Option<PathBuf>,
@@ -98,6 +102,17 @@ pub fn run(args: SimArgs) -> Result<()> {
         .as_deref()
         .map(|p| open_log(p, &specs, cfg.keys.run()))
         .transpose()?;
+    let runs = args.runs.unwrap_or(1);
+    if runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    if runs > 1 {
+        let result = serve_many(&session, &cfg, &specs, runs, log.clone(), args.json);
+        if let Some(log) = log {
+            crate::recording::finish_log(log)?;
+        }
+        return result;
+    }
     let reports = serve(&session, &cfg, &specs, log.clone());
     if let Some(log) = log {
         crate::recording::finish_log(log)?;
@@ -129,6 +144,81 @@ pub fn run(args: SimArgs) -> Result<()> {
                 r.stats.latency_p99_us
             );
         }
+    }
+    Ok(())
+}
+
+/// `qloop sim --runs N`: the runs `<run>-<i>` at once, run `i` with seed + `i`; a summary per
+/// run (episodes, mean final fidelity, missing, rejected, loop latency).
+fn serve_many(
+    session: &zenoh::Session,
+    cfg: &SimConfig,
+    specs: &[physics::EpisodeSpec],
+    runs: usize,
+    log: Option<recordings::SharedLog>,
+    json_out: bool,
+) -> Result<()> {
+    let base = cfg.keys.run().to_string();
+    let cfgs: Vec<SimConfig> = (0..runs)
+        .map(|i| {
+            Ok(SimConfig {
+                keys: messages::keys::RunKeys::new(cfg.keys.prefix(), &format!("{base}-{i}"))?,
+                ..cfg.clone()
+            })
+        })
+        .collect::<Result<_>>()?;
+    let per_run: Vec<Vec<physics::EpisodeSpec>> = (0..runs as u64)
+        .map(|i| {
+            specs
+                .iter()
+                .map(|s| physics::EpisodeSpec {
+                    seed: s.seed.wrapping_add(i),
+                    ..s.clone()
+                })
+                .collect()
+        })
+        .collect();
+    let results = sim_node::serve_runs(session, &cfgs, &per_run, log);
+    let mut rows = Vec::new();
+    let mut failed = 0;
+    for (c, r) in cfgs.iter().zip(results) {
+        match r {
+            Ok(reports) => {
+                let n = reports.len().max(1) as f64;
+                let mut lat: Vec<f64> = reports
+                    .iter()
+                    .flat_map(|r| r.latencies_us.clone())
+                    .collect();
+                lat.sort_by(f64::total_cmp);
+                let q = |p: f64| {
+                    lat.get(((lat.len().max(1) - 1) as f64 * p).round() as usize)
+                        .copied()
+                        .unwrap_or(0.0)
+                };
+                rows.push(json!({
+                    "run": c.keys.run(), "episodes": reports.len(),
+                    "mean_final_fidelity": reports.iter().map(|r| r.outcome.final_fidelity).sum::<f64>() / n,
+                    "missing": reports.iter().map(|r| r.outcome.missing).sum::<u32>(),
+                    "rejected": reports.iter().map(|r| r.outcome.rejected).sum::<u32>(),
+                    "latency_p50_us": q(0.5), "latency_p99_us": q(0.99),
+                }));
+            }
+            Err(e) => {
+                failed += 1;
+                tracing::error!(run = c.keys.run(), error = %e, "run failed");
+                rows.push(json!({"run": c.keys.run(), "error": e.to_string()}));
+            }
+        }
+    }
+    if json_out {
+        println!("{}", serde_json::to_string(&json!({ "runs": rows }))?);
+    } else {
+        for r in &rows {
+            println!("{r}");
+        }
+    }
+    if failed > 0 {
+        bail!("{failed} of {runs} runs failed");
     }
     Ok(())
 }
