@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, control, dataset, demo, ensemble, eval, ground, inspect, record, replay, resim, sim,
-    swap, train,
+    bench, control, dataset, demo, ensemble, eval, ground, inspect, record, replay, resim, router,
+    sim, swap, train,
 };
 use std::process::ExitCode;
 
@@ -41,6 +41,8 @@ enum Command {
     Dataset(dataset::DatasetArgs),
     /// Train a policy (the transformer) on a teacher dataset.
     Train(train::TrainArgs),
+    /// A Zenoh router for nodes on several machines (they connect with --mode client).
+    Router(router::RouterArgs),
     /// Evaluate the transformer against its teacher and baselines in the paper's scenarios.
     Eval(eval::EvalArgs),
     /// Performance figures (ns per trajectory step, ensemble throughput).
@@ -77,6 +79,7 @@ fn main() -> ExitCode {
         Command::Dataset(a) => dataset::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Router(a) => router::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

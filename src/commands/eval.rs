@@ -220,7 +220,8 @@ struct ScenarioEval {
     eta: f64,
     eps: f64,
     target: [f64; 3],
-    transformer_weights: String,
+    /// The transformer's weights (`null`: no shipped model for this scenario; not evaluated).
+    transformer_weights: Option<String>,
     trajectories: u64,
     t: Vec<f64>,
     thresholds: Vec<f64>,
@@ -272,14 +273,30 @@ fn evaluate(
     bar: &indicatif::ProgressBar,
 ) -> Result<ScenarioEval> {
     let start = Instant::now();
-    let weights = args.weights.clone().unwrap_or_else(|| sc.model.to_string());
+    // Without --weights the scenario's shipped model, if one is shipped (the network does not
+    // see the target, so a model serves only the target it was trained for).
+    let weights = match &args.weights {
+        Some(w) => Some(w.clone()),
+        None => crate::shipped::shipped(sc.model).map(|m| m.name.to_string()),
+    };
     let first = sc.spec(args.seed, 0)?;
     let dt = first.dt;
     let t: Vec<f64> = (0..=first.steps).map(|k| k as f64 * dt).collect();
     let mut out = Vec::new();
     let mut curves = Vec::new();
     for name in policies {
-        let make = factory(name, &weights)?;
+        let make = match (name.as_str(), &weights) {
+            ("transformer", None) => {
+                tracing::warn!(
+                    scenario = sc.name,
+                    model = sc.model,
+                    "no shipped transformer for this scenario (train it with scripts/train-models.sh, or give --weights); skipped"
+                );
+                bar.inc(1);
+                continue;
+            }
+            (_, w) => factory(name, w.as_deref().unwrap_or_default())?,
+        };
         // Every policy sees the same noise streams and initial states (common random numbers).
         let spec_for = |k: u64| sc.spec(args.seed, k).expect("validated by the first spec");
         let summary: EnsembleSummary =
@@ -344,9 +361,10 @@ fn evaluate(
 fn inference_times(args: &EvalArgs, policies: &[String]) -> Result<Vec<Timing>> {
     let sc = scenarios()[0];
     let weights = args.weights.clone().unwrap_or_else(|| sc.model.to_string());
+    let weights = weights.as_str();
     let mut out = Vec::new();
     for name in policies {
-        let make = factory(name, &weights)?;
+        let make = factory(name, weights)?;
         let mut timed = Timed {
             inner: make(),
             micros: Vec::new(),
@@ -372,7 +390,12 @@ fn print_tables(report: &Report) {
     for sc in &report.scenarios {
         println!(
             "\n{} — {} ({} trajectories per policy, transformer weights {})",
-            sc.name, sc.about, sc.trajectories, sc.transformer_weights
+            sc.name,
+            sc.about,
+            sc.trajectories,
+            sc.transformer_weights
+                .as_deref()
+                .unwrap_or("none shipped: not evaluated")
         );
         let thr: String = sc
             .thresholds

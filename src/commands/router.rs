@@ -1,0 +1,67 @@
+//! `qloop router`: a Zenoh router for nodes on several machines to meet at (each node runs with
+//! `--mode client --connect tcp/<router-host>:<port>`); it forwards every key and keeps
+//! nothing.
+
+use crate::args::{DefaultEndpoint, ZenohArgs};
+use anyhow::{Result, bail};
+use clap::Args;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use transport::Mode;
+use zenoh::Wait;
+
+/// Options of `qloop router`.
+#[derive(Args, Clone, Debug)]
+pub struct RouterArgs {
+    /// Endpoints, JSON5 config (`--mode` is always router here).
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    /// Stop after this many seconds [default: until Ctrl-C].
+    #[arg(long = "duration-s")]
+    pub duration_s: Option<f64>,
+}
+
+/// Entry point of `qloop router`.
+pub fn run(args: RouterArgs) -> Result<()> {
+    if args.zenoh.mode.is_some_and(|m| m != Mode::Router) {
+        bail!("qloop router always runs in router mode; drop --mode");
+    }
+    if let Some(d) = args.duration_s
+        && !(d.is_finite() && d > 0.0)
+    {
+        bail!("--duration-s must be positive, got {d}");
+    }
+    let mut options = args.zenoh.options(DefaultEndpoint::Listen);
+    options.mode = Some(Mode::Router);
+    let session = options.open()?;
+    eprintln!(
+        "zenoh router {} listening on {:?} (Ctrl-C to stop)",
+        session.zid(),
+        options.listen
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    std::thread::spawn(move || {
+        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            rt.block_on(async {
+                if tokio::signal::ctrl_c().await.is_ok() {
+                    flag.store(true, Ordering::SeqCst);
+                }
+            });
+        }
+    });
+    let start = Instant::now();
+    let limit = args.duration_s.map(Duration::from_secs_f64);
+    while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    session
+        .close()
+        .wait()
+        .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+    Ok(())
+}
