@@ -105,6 +105,9 @@ pub struct FastState {
     dec: Vec<Cache>,
     n_enc: usize,
     n_dec: usize,
+    /// The record increment and decoder token of the step being taken.
+    in_dr: f32,
+    in_tok: usize,
     x: Vec<f32>,
     h: Vec<f32>,
     q: Vec<f32>,
@@ -115,6 +118,122 @@ pub struct FastState {
     hidden: Vec<f32>,
     scores: Vec<f32>,
     logits: Vec<f32>,
+}
+
+/// A scratch vector of [`FastState`], named for the linear layers that read and write it.
+#[derive(Clone, Copy, Debug)]
+enum Buf {
+    H,
+    Q,
+    K,
+    V,
+    Att,
+    Tmp,
+    Hidden,
+    Logits,
+}
+
+impl FastState {
+    /// The scratch vector `b`.
+    #[inline(always)]
+    fn buf(&mut self, b: Buf) -> &mut Vec<f32> {
+        match b {
+            Buf::H => &mut self.h,
+            Buf::Q => &mut self.q,
+            Buf::K => &mut self.k,
+            Buf::V => &mut self.v,
+            Buf::Att => &mut self.att,
+            Buf::Tmp => &mut self.tmp,
+            Buf::Hidden => &mut self.hidden,
+            Buf::Logits => &mut self.logits,
+        }
+    }
+}
+
+/// The tokens of one incremental step: one episode's ([`One`]) or several episodes' at once
+/// ([`Many`], whose linear layers read each weight once for four episodes). The step is
+/// written once, over this trait.
+trait Tokens {
+    /// `dst = lin(src)` in every state.
+    fn lin<const FMA: bool>(&mut self, lin: &Lin, src: Buf, dst: Buf);
+    /// Number of states.
+    fn len(&self) -> usize;
+    /// State `i`.
+    fn state(&mut self, i: usize) -> &mut FastState;
+}
+
+/// Runs the block on every state of `$t` as `$s` (a loop in the caller's body, so that it is
+/// compiled with the caller's instruction set; a closure might not be inlined into it).
+macro_rules! each {
+    ($t:ident, $s:ident, $body:expr) => {
+        for i in 0..$t.len() {
+            let $s = $t.state(i);
+            $body;
+        }
+    };
+}
+
+/// One episode's state.
+struct One<'a>(&'a mut FastState);
+
+impl Tokens for One<'_> {
+    #[inline(always)]
+    fn lin<const FMA: bool>(&mut self, lin: &Lin, src: Buf, dst: Buf) {
+        // Moving the source out (a pointer swap, no allocation) frees the destination's borrow.
+        let x = std::mem::take(self.0.buf(src));
+        lin.apply::<FMA>(&x, self.0.buf(dst));
+        *self.0.buf(src) = x;
+    }
+
+    #[inline(always)]
+    fn len(&self) -> usize {
+        1
+    }
+
+    #[inline(always)]
+    fn state(&mut self, _: usize) -> &mut FastState {
+        self.0
+    }
+}
+
+/// Several episodes' states and the stacked inputs and outputs of their linear layers.
+struct Many<'a, 'b> {
+    states: &'a mut [&'b mut FastState],
+    xs: &'a mut Vec<f32>,
+    ys: &'a mut Vec<f32>,
+}
+
+impl Tokens for Many<'_, '_> {
+    #[inline(always)]
+    fn lin<const FMA: bool>(&mut self, lin: &Lin, src: Buf, dst: Buf) {
+        self.xs.clear();
+        for s in self.states.iter_mut() {
+            self.xs.extend_from_slice(s.buf(src));
+        }
+        let n_out = lin.n_out();
+        self.ys.resize(self.states.len() * n_out, 0.0);
+        lin.apply_batch::<FMA>(self.xs, self.ys);
+        for (s, y) in self.states.iter_mut().zip(self.ys.chunks_exact(n_out)) {
+            s.buf(dst).copy_from_slice(y);
+        }
+    }
+
+    #[inline(always)]
+    fn len(&self) -> usize {
+        self.states.len()
+    }
+
+    #[inline(always)]
+    fn state(&mut self, i: usize) -> &mut FastState {
+        self.states[i]
+    }
+}
+
+/// Reusable stacked inputs and outputs of [`FastNet::step_batch`] (no allocation once warm).
+#[derive(Clone, Debug, Default)]
+pub struct BatchScratch {
+    xs: Vec<f32>,
+    ys: Vec<f32>,
 }
 
 fn weights(map: &HashMap<String, Tensor>, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
@@ -375,6 +494,8 @@ impl FastNet {
             dec: caches(c.decoder_layers, c.context),
             n_enc: 0,
             n_dec: 0,
+            in_dr: 0.0,
+            in_tok: 0,
             x: vec![0.0; d],
             h: vec![0.0; d],
             q: vec![0.0; d],
@@ -390,82 +511,102 @@ impl FastNet {
 
     /// `x += FF(LN(x))`.
     #[inline(always)]
-    fn feed_forward<const FMA: bool>(ln: &Ln, ff: &Ff, s: &mut FastState) {
-        ln.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h);
-        ff.fc1.apply::<FMA>(&s.h, &mut s.hidden);
-        for v in s.hidden.iter_mut() {
-            *v = gelu::<FMA>(*v);
-        }
-        ff.fc2.apply::<FMA>(&s.hidden, &mut s.tmp);
-        add(&mut s.x, &s.tmp);
+    fn feed_forward<const FMA: bool, T: Tokens>(ln: &Ln, ff: &Ff, t: &mut T) {
+        each!(t, s, ln.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h));
+        t.lin::<FMA>(&ff.fc1, Buf::H, Buf::Hidden);
+        each!(t, s, {
+            for v in s.hidden.iter_mut() {
+                *v = gelu::<FMA>(*v);
+            }
+        });
+        t.lin::<FMA>(&ff.fc2, Buf::Hidden, Buf::Tmp);
+        each!(t, s, add(&mut s.x, &s.tmp));
     }
 
-    /// Runs the embedded encoder token in `s.x` (position `s.n_enc`) through the encoder and
-    /// appends its cross-attention keys and values.
+    /// Runs the embedded encoder token in `s.x` (position `s.n_enc`) of every state through
+    /// the encoder and appends its cross-attention keys and values.
     #[inline(always)]
-    fn encode<const FMA: bool>(&self, s: &mut FastState) {
+    fn encode<const FMA: bool, T: Tokens>(&self, t: &mut T) {
         let d = self.config.d_model;
         let heads = self.config.heads;
-        let p = s.n_enc;
-        add(&mut s.x, &self.enc_pos[p * d..(p + 1) * d]);
+        each!(t, s, {
+            let p = s.n_enc;
+            add(&mut s.x, &self.enc_pos[p * d..(p + 1) * d]);
+        });
         for (l, blk) in self.enc.iter().enumerate() {
-            blk.ln1.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h);
-            blk.attn.q.apply::<FMA>(&s.h, &mut s.q);
-            blk.attn.k.apply::<FMA>(&s.h, &mut s.k);
-            blk.attn.v.apply::<FMA>(&s.h, &mut s.v);
-            s.enc[l].put(p, &s.k, &s.v);
-            attend::<FMA>(&s.q, &s.enc[l], p + 1, heads, &mut s.scores, &mut s.att);
-            blk.attn.o.apply::<FMA>(&s.att, &mut s.tmp);
-            add(&mut s.x, &s.tmp);
-            Self::feed_forward::<FMA>(&blk.ln2, &blk.ff, s);
+            each!(t, s, blk.ln1.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h));
+            t.lin::<FMA>(&blk.attn.q, Buf::H, Buf::Q);
+            t.lin::<FMA>(&blk.attn.k, Buf::H, Buf::K);
+            t.lin::<FMA>(&blk.attn.v, Buf::H, Buf::V);
+            each!(t, s, {
+                let p = s.n_enc;
+                s.enc[l].put(p, &s.k, &s.v);
+                attend::<FMA>(&s.q, &s.enc[l], p + 1, heads, &mut s.scores, &mut s.att);
+            });
+            t.lin::<FMA>(&blk.attn.o, Buf::Att, Buf::Tmp);
+            each!(t, s, add(&mut s.x, &s.tmp));
+            Self::feed_forward::<FMA, T>(&blk.ln2, &blk.ff, t);
         }
-        self.enc_ln.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h);
+        each!(t, s, self.enc_ln.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h));
         for (l, blk) in self.dec.iter().enumerate() {
-            blk.cross_attn.k.apply::<FMA>(&s.h, &mut s.k);
-            blk.cross_attn.v.apply::<FMA>(&s.h, &mut s.v);
-            s.cross[l].put(p, &s.k, &s.v);
+            t.lin::<FMA>(&blk.cross_attn.k, Buf::H, Buf::K);
+            t.lin::<FMA>(&blk.cross_attn.v, Buf::H, Buf::V);
+            each!(t, s, {
+                let p = s.n_enc;
+                s.cross[l].put(p, &s.k, &s.v);
+            });
         }
-        s.n_enc += 1;
+        each!(t, s, s.n_enc += 1);
     }
 
     /// The body of [`FastNet::start`].
     #[inline(always)]
     fn start_body<const FMA: bool>(&self, s: &mut FastState, rho0: &[f32; 8]) {
         self.enc_init.apply::<FMA>(rho0, &mut s.x);
-        self.encode::<FMA>(s);
+        self.encode::<FMA, _>(&mut One(s));
     }
 
-    /// The body of [`FastNet::step`] after its checks.
+    /// One step of every state (its `in_dr` and `in_tok` set, its checks passed).
     #[inline(always)]
-    fn step_body<const FMA: bool>(&self, s: &mut FastState, dr: f32, p: usize) {
+    fn step_body<const FMA: bool, T: Tokens>(&self, t: &mut T) {
         let c = &self.config;
         let d = c.d_model;
-        let t = s.n_dec;
-        self.enc_dr
-            .apply::<FMA>(&[dr * c.dr_scale as f32], &mut s.x);
-        self.encode::<FMA>(s);
-        for i in 0..d {
-            s.x[i] = self.tok[p * d + i] + self.dec_pos[t * d + i];
-        }
+        let scale = c.dr_scale as f32;
+        each!(t, s, self.enc_dr.apply::<FMA>(&[s.in_dr * scale], &mut s.x));
+        self.encode::<FMA, T>(t);
+        each!(t, s, {
+            let (p, k) = (s.in_tok, s.n_dec);
+            for i in 0..d {
+                s.x[i] = self.tok[p * d + i] + self.dec_pos[k * d + i];
+            }
+        });
         for (l, blk) in self.dec.iter().enumerate() {
-            blk.ln1.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h);
-            blk.self_attn.q.apply::<FMA>(&s.h, &mut s.q);
-            blk.self_attn.k.apply::<FMA>(&s.h, &mut s.k);
-            blk.self_attn.v.apply::<FMA>(&s.h, &mut s.v);
-            s.dec[l].put(t, &s.k, &s.v);
-            attend::<FMA>(&s.q, &s.dec[l], t + 1, c.heads, &mut s.scores, &mut s.att);
-            blk.self_attn.o.apply::<FMA>(&s.att, &mut s.tmp);
-            add(&mut s.x, &s.tmp);
-            blk.ln2.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h);
-            blk.cross_attn.q.apply::<FMA>(&s.h, &mut s.q);
-            attend::<FMA>(&s.q, &s.cross[l], t + 2, c.heads, &mut s.scores, &mut s.att);
-            blk.cross_attn.o.apply::<FMA>(&s.att, &mut s.tmp);
-            add(&mut s.x, &s.tmp);
-            Self::feed_forward::<FMA>(&blk.ln3, &blk.ff, s);
+            each!(t, s, blk.ln1.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h));
+            t.lin::<FMA>(&blk.self_attn.q, Buf::H, Buf::Q);
+            t.lin::<FMA>(&blk.self_attn.k, Buf::H, Buf::K);
+            t.lin::<FMA>(&blk.self_attn.v, Buf::H, Buf::V);
+            each!(t, s, {
+                let k = s.n_dec;
+                s.dec[l].put(k, &s.k, &s.v);
+                attend::<FMA>(&s.q, &s.dec[l], k + 1, c.heads, &mut s.scores, &mut s.att);
+            });
+            t.lin::<FMA>(&blk.self_attn.o, Buf::Att, Buf::Tmp);
+            each!(t, s, {
+                add(&mut s.x, &s.tmp);
+                blk.ln2.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h);
+            });
+            t.lin::<FMA>(&blk.cross_attn.q, Buf::H, Buf::Q);
+            each!(t, s, {
+                let k = s.n_dec;
+                attend::<FMA>(&s.q, &s.cross[l], k + 2, c.heads, &mut s.scores, &mut s.att);
+            });
+            t.lin::<FMA>(&blk.cross_attn.o, Buf::Att, Buf::Tmp);
+            each!(t, s, add(&mut s.x, &s.tmp));
+            Self::feed_forward::<FMA, T>(&blk.ln3, &blk.ff, t);
         }
-        self.dec_ln.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h);
-        self.head.apply::<FMA>(&s.h, &mut s.logits);
-        s.n_dec += 1;
+        each!(t, s, self.dec_ln.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h));
+        t.lin::<FMA>(&self.head, Buf::H, Buf::Logits);
+        each!(t, s, s.n_dec += 1);
     }
 
     /// [`FastNet::start_body`] compiled for AVX2 + FMA.
@@ -478,8 +619,66 @@ impl FastNet {
     /// [`FastNet::step_body`] compiled for AVX2 + FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    fn step_avx2(&self, s: &mut FastState, dr: f32, p: usize) {
-        self.step_body::<true>(s, dr, p)
+    fn step_avx2<T: Tokens>(&self, t: &mut T) {
+        self.step_body::<true, T>(t)
+    }
+
+    /// Runs [`FastNet::step_body`] on this network's instruction set.
+    fn run_step<T: Tokens>(&self, t: &mut T) {
+        #[cfg(target_arch = "x86_64")]
+        if self.simd == Simd::Avx2Fma {
+            // SAFETY: `simd` is `Avx2Fma` only when the CPU reported avx2 and fma
+            // (`Simd::detect`, checked again by `with_simd`).
+            unsafe { self.step_avx2(t) };
+            return;
+        }
+        self.step_body::<false, T>(t);
+    }
+
+    /// Checks that state `s` can take a step with decoder token `prev`.
+    fn check_step(&self, s: &FastState, prev: u32) -> Result<()> {
+        let c = &self.config;
+        let t = s.n_dec;
+        if t >= c.context || s.n_enc != t + 1 {
+            return Err(LearningError::Config(format!(
+                "step {t} is past the context of {} (or the episode was not started)",
+                c.context
+            )));
+        }
+        if prev as usize > c.bins.count {
+            return Err(LearningError::Config(format!("token {prev} out of range")));
+        }
+        Ok(())
+    }
+
+    /// [`FastNet::step`] for several episodes at once: state `states[i]` takes the step of
+    /// `inputs[i] = (dr, prev)`. Every weight is read once per group of four episodes instead of
+    /// once per episode; the logits are bit-identical to stepping each state alone. Checks every
+    /// state before changing any.
+    pub fn step_batch(
+        &self,
+        states: &mut [&mut FastState],
+        inputs: &[(f32, u32)],
+        scratch: &mut BatchScratch,
+    ) -> Result<()> {
+        if states.len() != inputs.len() {
+            return Err(LearningError::Config(format!(
+                "{} states for {} inputs",
+                states.len(),
+                inputs.len()
+            )));
+        }
+        for (s, &(dr, prev)) in states.iter_mut().zip(inputs) {
+            self.check_step(s, prev)?;
+            s.in_dr = dr;
+            s.in_tok = prev as usize;
+        }
+        self.run_step(&mut Many {
+            states,
+            xs: &mut scratch.xs,
+            ys: &mut scratch.ys,
+        });
+        Ok(())
     }
 
     /// Starts an episode from the initial-state features ([`crate::dataset::rho_features`]).
@@ -504,24 +703,10 @@ impl FastNet {
     /// Step `t = steps()`: appends `dr_t`, decodes token `prev` (the bin held over interval
     /// `t`; `bins` at `t = 0`) and returns the logits of control `t`. An error past the context.
     pub fn step<'s>(&self, s: &'s mut FastState, dr: f32, prev: u32) -> Result<&'s [f32]> {
-        let c = &self.config;
-        let t = s.n_dec;
-        if t >= c.context || s.n_enc != t + 1 {
-            return Err(LearningError::Config(format!(
-                "step {t} is past the context of {} (or the episode was not started)",
-                c.context
-            )));
-        }
-        if prev as usize > c.bins.count {
-            return Err(LearningError::Config(format!("token {prev} out of range")));
-        }
-        #[cfg(target_arch = "x86_64")]
-        if self.simd == Simd::Avx2Fma {
-            // SAFETY: as in `start`.
-            unsafe { self.step_avx2(s, dr, prev as usize) };
-            return Ok(&s.logits);
-        }
-        self.step_body::<false>(s, dr, prev as usize);
+        self.check_step(s, prev)?;
+        s.in_dr = dr;
+        s.in_tok = prev as usize;
+        self.run_step(&mut One(s));
         Ok(&s.logits)
     }
 
@@ -591,6 +776,76 @@ mod tests {
                 // Past the context is an error, not a panic.
                 assert!(fast.step(&mut s, 0.0, 0).is_err());
             }
+        }
+    }
+
+    /// Seven episodes at different positions stepped together give the logits of stepping
+    /// each alone, bit for bit, on every instruction set this CPU has; a bad input is refused
+    /// before any state changes.
+    #[test]
+    fn batched_steps_equal_single_steps_bit_for_bit() {
+        let cfg = ModelConfig {
+            context: 30,
+            ..ModelConfig::default()
+        };
+        let vm = VarMap::new();
+        PolicyNet::new(&cfg, VarBuilder::from_varmap(&vm, DTYPE, &Device::Cpu)).unwrap();
+        let mut sets = vec![Simd::Portable];
+        if Simd::detect() == Simd::Avx2Fma {
+            sets.push(Simd::Avx2Fma);
+        }
+        let f = |k: usize| (((k as f64) * 0.618_034).fract() - 0.5) as f32;
+        for simd in sets {
+            let net = FastNet::from_varmap(&cfg, &vm)
+                .unwrap()
+                .with_simd(simd)
+                .unwrap();
+            let n = 7;
+            let mut alone: Vec<FastState> = (0..n).map(|_| net.new_state()).collect();
+            let mut together: Vec<FastState> = (0..n).map(|_| net.new_state()).collect();
+            for e in 0..n {
+                let rho0: [f32; 8] = std::array::from_fn(|k| f(k + 10 * e));
+                net.start(&mut alone[e], &rho0);
+                net.start(&mut together[e], &rho0);
+                // Episode e is e steps ahead.
+                for k in 0..e {
+                    let tok = if k == 0 { 51 } else { (k * 7 % 51) as u32 };
+                    net.step(&mut alone[e], f(k + 100 * e), tok).unwrap();
+                    net.step(&mut together[e], f(k + 100 * e), tok).unwrap();
+                }
+            }
+            let mut scratch = BatchScratch::default();
+            for round in 0..5 {
+                let inputs: Vec<(f32, u32)> = (0..n)
+                    .map(|e| {
+                        let k = e + round;
+                        (
+                            f(k + 100 * e),
+                            if k == 0 { 51 } else { (k * 7 % 51) as u32 },
+                        )
+                    })
+                    .collect();
+                for e in 0..n {
+                    net.step(&mut alone[e], inputs[e].0, inputs[e].1).unwrap();
+                }
+                let mut refs: Vec<&mut FastState> = together.iter_mut().collect();
+                net.step_batch(&mut refs, &inputs, &mut scratch).unwrap();
+                for e in 0..n {
+                    assert_eq!(
+                        net.logits(&alone[e]),
+                        net.logits(&together[e]),
+                        "{simd:?} episode {e} round {round}"
+                    );
+                }
+            }
+            let mut refs: Vec<&mut FastState> = together.iter_mut().collect();
+            let before: Vec<usize> = refs.iter().map(|s| net.steps(s)).collect();
+            let bad: Vec<(f32, u32)> = (0..n)
+                .map(|e| (0.0, if e == 3 { 999 } else { 0 }))
+                .collect();
+            assert!(net.step_batch(&mut refs, &bad, &mut scratch).is_err());
+            let after: Vec<usize> = refs.iter().map(|s| net.steps(s)).collect();
+            assert_eq!(before, after);
         }
     }
 }

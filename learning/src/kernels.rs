@@ -180,6 +180,81 @@ impl Lin {
     }
 }
 
+impl Lin {
+    /// Inputs.
+    pub(crate) fn n_in(&self) -> usize {
+        self.wt.len() / self.b.len().max(1)
+    }
+
+    /// Outputs.
+    pub(crate) fn n_out(&self) -> usize {
+        self.b.len()
+    }
+
+    /// Outputs `o..o + B` of `W x_s + b` for the `S` inputs `x_s = xs[s n_in..][..n_in]`, into
+    /// `ys[s n_out..]`: each weight is loaded once for all `S` inputs. Each output is summed in
+    /// the order of [`Lin::apply`], so the results are bit-identical to it.
+    #[inline(always)]
+    fn block_multi<const FMA: bool, const B: usize, const S: usize>(
+        &self,
+        xs: &[f32],
+        o: usize,
+        ys: &mut [f32],
+    ) {
+        let (n_in, n_out) = (self.n_in(), self.n_out());
+        let mut acc = [[0.0f32; B]; S];
+        for a in acc.iter_mut() {
+            a.copy_from_slice(&self.b[o..o + B]);
+        }
+        for (i, col) in self.wt.chunks_exact(n_out).enumerate() {
+            let c = &col[o..o + B];
+            for (s, a) in acc.iter_mut().enumerate() {
+                let xi = xs[s * n_in + i];
+                for k in 0..B {
+                    a[k] = madd::<FMA>(c[k], xi, a[k]);
+                }
+            }
+        }
+        for (s, a) in acc.iter().enumerate() {
+            ys[s * n_out + o..s * n_out + o + B].copy_from_slice(a);
+        }
+    }
+
+    /// [`Lin::apply`] for `S` inputs at once.
+    #[inline(always)]
+    fn apply_multi<const FMA: bool, const S: usize>(&self, xs: &[f32], ys: &mut [f32]) {
+        let n_out = self.n_out();
+        let mut o = 0;
+        while o + 16 <= n_out {
+            self.block_multi::<FMA, 16, S>(xs, o, ys);
+            o += 16;
+        }
+        while o + 8 <= n_out {
+            self.block_multi::<FMA, 8, S>(xs, o, ys);
+            o += 8;
+        }
+        while o < n_out {
+            self.block_multi::<FMA, 1, S>(xs, o, ys);
+            o += 1;
+        }
+    }
+
+    /// `y_s = W x_s + b` for the inputs stacked in `xs` (`[batch][n_in]`) into `ys`
+    /// (`[batch][n_out]`), four at a time; bit-identical to [`Lin::apply`] on each.
+    #[inline(always)]
+    pub(crate) fn apply_batch<const FMA: bool>(&self, xs: &[f32], ys: &mut [f32]) {
+        let (n_in, n_out) = (self.n_in(), self.n_out());
+        for (x, y) in xs.chunks(4 * n_in).zip(ys.chunks_mut(4 * n_out)) {
+            match x.len() / n_in {
+                4 => self.apply_multi::<FMA, 4>(x, y),
+                3 => self.apply_multi::<FMA, 3>(x, y),
+                2 => self.apply_multi::<FMA, 2>(x, y),
+                _ => self.apply::<FMA>(x, y),
+            }
+        }
+    }
+}
+
 /// Layer norm over the last dimension, with weight and bias.
 #[derive(Clone, Debug)]
 pub(crate) struct Ln {
@@ -241,6 +316,37 @@ mod tests {
                         .map(|i| w[o * n_in + i] as f64 * x[i] as f64)
                         .sum::<f64>();
                 assert!((y[o] as f64 - want).abs() < 1e-5, "n_out {n_out}, o {o}");
+            }
+        }
+    }
+
+    #[test]
+    fn batched_linear_layer_is_bit_identical_to_one_at_a_time() {
+        for (n_in, n_out, batch) in [
+            (13, 51, 7),
+            (64, 64, 4),
+            (8, 19, 2),
+            (64, 128, 9),
+            (1, 64, 3),
+        ] {
+            let w: Vec<f32> = (0..n_out * n_in)
+                .map(|k| ((k * 37 % 101) as f32 - 50.0) / 50.0)
+                .collect();
+            let b: Vec<f32> = (0..n_out).map(|k| k as f32 * 0.1).collect();
+            let xs: Vec<f32> = (0..batch * n_in)
+                .map(|k| ((k * 13 % 29) as f32 - 14.0) / 7.0)
+                .collect();
+            let lin = Lin::from_row_major(&w, b, n_in);
+            let mut ys = vec![0.0f32; batch * n_out];
+            lin.apply_batch::<false>(&xs, &mut ys);
+            for s in 0..batch {
+                let mut y = vec![0.0f32; n_out];
+                lin.apply::<false>(&xs[s * n_in..(s + 1) * n_in], &mut y);
+                assert_eq!(
+                    y,
+                    ys[s * n_out..(s + 1) * n_out],
+                    "n_in {n_in} n_out {n_out} input {s}"
+                );
             }
         }
     }

@@ -11,6 +11,7 @@
 //!   run by [`fastnet`]'s incremental O(context) step ([`FastNet`], with the f32 kernels of
 //!   [`kernels`] on AVX2 + FMA where available).
 
+pub mod batch;
 pub mod bins;
 pub mod config;
 pub mod dataset;
@@ -23,11 +24,12 @@ pub mod policy;
 pub mod train;
 pub mod transformer;
 
+pub use batch::BatchServer;
 pub use bins::Bins;
 pub use config::{ModelConfig, Positions};
 pub use dataset::{Dataset, DatasetConfig};
 pub use error::{LearningError, Result};
-pub use fastnet::{FastNet, FastState};
+pub use fastnet::{BatchScratch, FastNet, FastState};
 pub use kernels::Simd;
 pub use policy::TransformerPolicy;
 pub use train::{TrainConfig, TrainReport, Trained};

@@ -1,0 +1,108 @@
+//! [`BatchServer`]: one thread that steps the transformer for many episodes at once. Episodes
+//! served by one process (e.g. `qloop control --runs 100 --policy transformer`) hand their
+//! [`FastState`] to the server with the step's input; the server takes every job waiting and
+//! runs them as one [`FastNet::step_batch`] (each weight read once per four episodes), then
+//! hands the states back. No job waits for others to arrive: a lone job runs alone, so the
+//! batching costs a thread hand-over and gains when many runs step at the same time.
+
+use crate::error::{LearningError, Result};
+use crate::fastnet::{BatchScratch, FastNet, FastState};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+
+/// Most jobs stepped together.
+const MAX_BATCH: usize = 64;
+
+/// One episode's step: its state, the step's input, and where to return the state.
+struct Job {
+    state: Box<FastState>,
+    dr: f32,
+    prev: u32,
+    reply: SyncSender<(Box<FastState>, Result<()>)>,
+}
+
+/// A thread stepping one network for many episodes (see the module documentation). Dropping
+/// the last handle stops the thread.
+#[derive(Clone, Debug)]
+pub struct BatchServer {
+    net: FastNet,
+    /// Jobs, boxed so that the channel moves a pointer.
+    jobs: SyncSender<Box<Job>>,
+}
+
+impl BatchServer {
+    /// Starts the thread for `net`.
+    pub fn start(net: FastNet) -> Result<Self> {
+        let (jobs, rx) = sync_channel::<Box<Job>>(4 * MAX_BATCH);
+        let worker = net.clone();
+        std::thread::Builder::new()
+            .name("transformer-batch".into())
+            .spawn(move || serve(&worker, &rx))
+            .map_err(|e| LearningError::Config(format!("cannot start the batch thread: {e}")))?;
+        Ok(Self { net, jobs })
+    }
+
+    /// The network.
+    pub fn net(&self) -> &FastNet {
+        &self.net
+    }
+
+    /// Steps `state` with `(dr, prev)` on the server thread (together with whatever other
+    /// episodes are waiting) and returns it; the logits are in the returned state.
+    pub fn step(&self, state: Box<FastState>, dr: f32, prev: u32) -> Result<Box<FastState>> {
+        let (reply, back) = sync_channel(1);
+        self.jobs
+            .send(Box::new(Job {
+                state,
+                dr,
+                prev,
+                reply,
+            }))
+            .map_err(|_| LearningError::Config("the batch thread has stopped".into()))?;
+        let (state, result) = back
+            .recv()
+            .map_err(|_| LearningError::Config("the batch thread has stopped".into()))?;
+        result.map(|()| state)
+    }
+}
+
+/// The server loop: block for one job, take every other job already waiting, step them all.
+fn serve(net: &FastNet, rx: &Receiver<Box<Job>>) {
+    let mut scratch = BatchScratch::default();
+    let mut batch: Vec<Box<Job>> = Vec::with_capacity(MAX_BATCH);
+    while let Ok(first) = rx.recv() {
+        batch.push(first);
+        while batch.len() < MAX_BATCH {
+            match rx.try_recv() {
+                Ok(job) => batch.push(job),
+                Err(_) => break,
+            }
+        }
+        let inputs: Vec<(f32, u32)> = batch.iter().map(|j| (j.dr, j.prev)).collect();
+        let result = {
+            let mut states: Vec<&mut FastState> = batch.iter_mut().map(|j| &mut *j.state).collect();
+            net.step_batch(&mut states, &inputs, &mut scratch)
+        };
+        match result {
+            Ok(()) => {
+                for job in batch.drain(..) {
+                    let Job { state, reply, .. } = *job;
+                    let _ = reply.send((state, Ok(())));
+                }
+            }
+            Err(_) => {
+                // One bad input refuses the whole batch before any state changes: step each
+                // alone so that only the bad one fails.
+                for job in batch.drain(..) {
+                    let Job {
+                        mut state,
+                        dr,
+                        prev,
+                        reply,
+                    } = *job;
+                    let r = net.step(&mut state, dr, prev).map(|_| ());
+                    let _ = reply.send((state, r));
+                }
+            }
+        }
+    }
+}
