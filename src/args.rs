@@ -189,14 +189,14 @@ pub enum DefaultEndpoint {
     Connect,
 }
 
-/// Zenoh session and key options shared by every networked command.
+/// Zenoh session options shared by every networked command.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
-pub struct ZenohArgs {
+pub struct SessionArgs {
     /// Zenoh mode: peer, client or router [default: peer].
     #[arg(long)]
     pub mode: Option<Mode>,
-    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable) [default for the simulator:
-    /// tcp/127.0.0.1:7447 when no endpoint or config is given].
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable) [default for the simulator and
+    /// play: tcp/127.0.0.1:7447 when no endpoint or config is given].
     #[arg(long)]
     #[serde(default)]
     pub listen: Vec<String>,
@@ -212,15 +212,9 @@ pub struct ZenohArgs {
     #[arg(long)]
     #[serde(default)]
     pub multicast: bool,
-    /// Key prefix of every message [default: qloop].
-    #[arg(long)]
-    pub prefix: Option<String>,
-    /// Run id: the key chunk that separates concurrent runs [default: r0].
-    #[arg(long)]
-    pub run: Option<String>,
 }
 
-impl ZenohArgs {
+impl SessionArgs {
     /// The session options, with the default endpoint when none is configured.
     pub fn options(&self, default: DefaultEndpoint) -> ZenohOptions {
         let mut o = ZenohOptions {
@@ -237,6 +231,28 @@ impl ZenohArgs {
             }
         }
         o
+    }
+}
+
+/// Zenoh session and key options shared by the commands that take part in a run.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ZenohArgs {
+    /// The session.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub session: SessionArgs,
+    /// Key prefix of every message [default: qloop].
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Run id: the key chunk that separates concurrent runs [default: r0].
+    #[arg(long)]
+    pub run: Option<String>,
+}
+
+impl ZenohArgs {
+    /// The session options, with the default endpoint when none is configured.
+    pub fn options(&self, default: DefaultEndpoint) -> ZenohOptions {
+        self.session.options(default)
     }
 
     /// The run's keys.

@@ -7,6 +7,7 @@ pub mod args;
 pub mod bench;
 pub mod commands;
 pub mod config;
+pub mod interrupt;
 pub mod plot;
 pub mod policies;
 pub mod progress;

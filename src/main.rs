@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, control, dataset, demo, ensemble, eval, ground, inspect, record, replay, resim, sim,
-    swap, train,
+    bench, control, dataset, demo, ensemble, eval, ground, inspect, play, record, replay, resim,
+    sim, swap, train,
 };
 use std::process::ExitCode;
 
@@ -27,8 +27,10 @@ enum Command {
     Swap(swap::SwapArgs),
     /// Zenoh -> MCAP recorder.
     Record(record::RecordArgs),
-    /// Summary of a recording: channels, counts, episodes, outcomes.
+    /// Summary of a recording: channels, counts, episodes, outcomes; or, with --recover, a repaired copy of a damaged one.
     Inspect(inspect::InspectArgs),
+    /// Republish a recording's messages on their recorded keys, with the recorded timing (listens on tcp/127.0.0.1:7447 by default, in the simulator's place).
+    Play(play::PlayArgs),
     /// Re-feed a recording's measurements to a policy and compare its controls (exit 1 at the first divergence).
     Replay(replay::ReplayArgs),
     /// Re-simulate a recording from its spec, seed and controls and compare every measurement bit for bit.
@@ -69,6 +71,7 @@ fn main() -> ExitCode {
         Command::Swap(a) => swap::run(a),
         Command::Record(a) => record::run(a),
         Command::Inspect(a) => inspect::run(a),
+        Command::Play(a) => play::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Resim(a) => resim::run(a),
         Command::Ensemble(a) => ensemble::run(a),

@@ -5,13 +5,20 @@
 //! readers decode every message. Log time is receive (or write) time, publish time the
 //! sender's, from the put's timing attachment. Metadata records carry the spec, seed and code
 //! version.
+//!
+//! [`recover`] writes a properly finished copy of what is readable in a damaged or truncated
+//! file; [`play`] publishes a recording's messages back onto Zenoh on their recorded keys.
 
+mod player;
 mod reader;
 mod recorder;
+mod recover;
 mod writer;
 
+pub use player::{Pace, PlayOptions, PlayReport, play};
 pub use reader::{RecordedMessage, Recording, read_bytes, read_recording};
 pub use recorder::Recorder;
+pub use recover::{Damage, RecoveryReport, recover};
 pub use writer::{McapLog, SharedLog};
 
 /// Errors of recordings.

@@ -1,11 +1,12 @@
-//! `qloop inspect F.mcap`: a summary of a recording.
+//! `qloop inspect F.mcap`: a summary of a recording; `--recover` writes a repaired copy of a
+//! damaged one instead.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use messages::{Wire, v1};
-use recordings::read_recording;
+use recordings::{RecoveryReport, read_recording, recover};
 use serde_json::json;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Options of `qloop inspect`.
 #[derive(Args, Clone, Debug)]
@@ -15,10 +16,105 @@ pub struct InspectArgs {
     /// Print one JSON object on stdout instead of tables.
     #[arg(long)]
     pub json: bool,
+    /// Write a repaired copy of a damaged or truncated file: everything readable (schemas,
+    /// channels, metadata, messages up to the damage), with a new summary and footer.
+    #[arg(long)]
+    pub recover: bool,
+    /// With --recover: the repaired copy [default: F.recovered.mcap beside F].
+    #[arg(long, short, requires = "recover")]
+    pub output: Option<PathBuf>,
+}
+
+/// The default name of the repaired copy of `file`: `F.recovered.mcap` for `F.mcap`.
+pub fn recovered_path(file: &Path) -> PathBuf {
+    let name = file
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let stem = name.strip_suffix(".mcap").unwrap_or(&name);
+    file.with_file_name(format!("{stem}.recovered.mcap"))
+}
+
+fn print_recovery(input: &Path, output: &Path, r: &RecoveryReport) {
+    println!(
+        "{} -> {} ({} of {} bytes read, {} written)",
+        input.display(),
+        output.display(),
+        r.damage.as_ref().map_or(r.input_bytes, |d| d.offset),
+        r.input_bytes,
+        r.output_bytes
+    );
+    println!(
+        "copied: {} messages on {} channels, {} schemas, {} metadata records, {} attachments",
+        r.messages, r.channels, r.schemas, r.metadata, r.attachments
+    );
+    let first = r.log_time.map(|[first, _]| first);
+    // Log times as milliseconds after the first copied message (or since the Unix epoch).
+    let at = |ns: u64| match first {
+        Some(f) if ns >= f => format!("+{:.3} ms", (ns - f) as f64 / 1e6),
+        _ => format!("{:.3} s since the Unix epoch", ns as f64 / 1e9),
+    };
+    if let Some([a, b]) = r.log_time {
+        println!("log times copied: {} .. {}", at(a), at(b));
+    }
+    print!("read: {} complete chunks", r.chunks);
+    if r.partial_chunk_messages > 0 {
+        print!(
+            ", and {} messages from the chunk where reading stopped, up to its damage (its CRC cannot be checked)",
+            r.partial_chunk_messages
+        );
+    }
+    println!();
+    match &r.damage {
+        None => println!("lost: nothing (the file was complete)"),
+        Some(d) if d.in_summary => println!(
+            "lost: only the summary section from byte {}: {}; every data record was copied",
+            d.offset, d.reason
+        ),
+        Some(d) => {
+            println!(
+                "lost: {} bytes from byte {}: {}; any records after it, and the summary",
+                d.lost_bytes, d.offset, d.reason
+            );
+            if let Some([a, b]) = d.chunk_log_time {
+                println!(
+                    "      the damaged chunk held messages logged {} .. {}; those not copied are lost",
+                    at(a),
+                    at(b)
+                );
+            }
+        }
+    }
+    if !r.topics.is_empty() {
+        println!("\n{:<48} {:>8}", "channel", "copied");
+        for (t, n) in &r.topics {
+            println!("{t:<48} {n:>8}");
+        }
+    }
+}
+
+fn run_recover(args: &InspectArgs) -> Result<()> {
+    let output = args
+        .output
+        .clone()
+        .unwrap_or_else(|| recovered_path(&args.file));
+    let report = recover(&args.file, &output)
+        .with_context(|| format!("cannot recover {}", args.file.display()))?;
+    if args.json {
+        let mut v = serde_json::to_value(&report)?;
+        v["file"] = json!(args.file.display().to_string());
+        v["output"] = json!(output.display().to_string());
+        println!("{}", serde_json::to_string(&v)?);
+    } else {
+        print_recovery(&args.file, &output, &report);
+    }
+    Ok(())
 }
 
 /// Entry point of `qloop inspect`.
 pub fn run(args: InspectArgs) -> Result<()> {
+    if args.recover {
+        return run_recover(&args);
+    }
     let rec = read_recording(&args.file)?;
     let channels = rec.channels();
     let outcomes = rec.decode_leaf::<v1::Outcome>("outcome")?;
@@ -116,4 +212,25 @@ pub fn run(args: InspectArgs) -> Result<()> {
         println!("\n{undecodable} control messages do not decode (recorded bad input)");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_repaired_copy_is_named_after_its_input() {
+        assert_eq!(
+            recovered_path(Path::new("runs/lab.mcap")),
+            Path::new("runs/lab.recovered.mcap")
+        );
+        assert_eq!(
+            recovered_path(Path::new("a.b.mcap")),
+            Path::new("a.b.recovered.mcap")
+        );
+        assert_eq!(
+            recovered_path(Path::new("/tmp/log")),
+            Path::new("/tmp/log.recovered.mcap")
+        );
+    }
 }

@@ -8,6 +8,7 @@ pub mod ensemble;
 pub mod eval;
 pub mod ground;
 pub mod inspect;
+pub mod play;
 pub mod record;
 pub mod replay;
 pub mod resim;

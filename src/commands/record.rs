@@ -8,8 +8,7 @@ use recordings::{CODE_VERSION, McapLog, Recorder};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 /// Options of `qloop record`.
@@ -60,20 +59,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
     log.metadata("qloop", meta)?;
     let log = log.shared();
     let recorder = Recorder::start(&session, &subscriptions, log.clone())?;
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    std::thread::spawn(move || {
-        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        {
-            rt.block_on(async {
-                if tokio::signal::ctrl_c().await.is_ok() {
-                    flag.store(true, Ordering::SeqCst);
-                }
-            });
-        }
-    });
+    let stop = crate::interrupt::ctrl_c_flag();
     eprintln!(
         "recording {subscriptions:?} to {} (Ctrl-C to stop)",
         output.display()
