@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, control, dataset, demo, ensemble, eval, ground, inspect, record, replay, resim, sim,
-    swap, train,
+    bench, control, dataset, demo, ensemble, eval, ground, inspect, record, replay, resim, schema,
+    sim, swap, train,
 };
 use std::process::ExitCode;
 
@@ -33,6 +33,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Re-simulate a recording from its spec, seed and controls and compare every measurement bit for bit.
     Resim(resim::ResimArgs),
+    /// Write the protocol's FileDescriptorSet (for building message classes in other languages without protoc).
+    Schema(schema::SchemaArgs),
     /// In-process ensemble of one model under constant control: per-step means and s.e.
     Ensemble(ensemble::EnsembleArgs),
     /// Exact ground energies and gaps of a model's H(lambda).
@@ -71,6 +73,7 @@ fn main() -> ExitCode {
         Command::Inspect(a) => inspect::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Resim(a) => resim::run(a),
+        Command::Schema(a) => schema::run(a),
         Command::Ensemble(a) => ensemble::run(a),
         Command::Ground(a) => ground::run(a),
         Command::Bench(a) => bench::run(a),

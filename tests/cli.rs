@@ -1,5 +1,5 @@
-//! The `qloop ensemble`, `ground` and `bench` commands as a user runs them: the binary, its
-//! JSON reports, configs and error messages.
+//! The `qloop ensemble`, `ground`, `bench` and `schema` commands as a user runs them: the
+//! binary, its JSON reports, configs and error messages.
 
 use std::process::Command;
 
@@ -299,4 +299,24 @@ fn help_explains_every_subcommand() {
     ] {
         assert!(out.contains(flag), "ensemble --help lacks {flag}");
     }
+}
+
+#[test]
+fn schema_writes_the_file_descriptor_set() {
+    let dir = std::env::temp_dir().join(format!("qloop-schema-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("qloop.pb");
+    let (code, _, stderr) = qloop(&["schema", "-o", path.to_str().unwrap()]);
+    assert_eq!(code, 0, "{stderr}");
+    assert_eq!(std::fs::read(&path).unwrap(), messages::FILE_DESCRIPTOR_SET);
+    let out = Command::new(env!("CARGO_BIN_EXE_qloop"))
+        .args(["schema", "-o", "-"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    assert_eq!(out.stdout, messages::FILE_DESCRIPTOR_SET);
+    let (code, _, stderr) = qloop(&["schema", "-o", "/nonexistent-dir/qloop.pb"]);
+    assert_ne!(code, 0);
+    assert!(stderr.contains("/nonexistent-dir/qloop.pb"), "{stderr}");
+    std::fs::remove_dir_all(&dir).ok();
 }

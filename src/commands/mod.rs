@@ -11,6 +11,7 @@ pub mod inspect;
 pub mod record;
 pub mod replay;
 pub mod resim;
+pub mod schema;
 pub mod sim;
 pub mod swap;
 pub mod train;

@@ -1,0 +1,115 @@
+#!/usr/bin/env python3
+"""A controller that sends every kind of bad control, to check a bridge's validation.
+
+For each measurement (episode e, step k) it answers, in this order on the run's control key:
+garbage bytes (malformed), a control from another controller id (inactive-controller), episode
+e + 1 (wrong-episode), step k + 1 (future-step), no value (arity), NaN (non-finite), a value
+above the bound (out-of-bounds), then the valid control, then the valid control again (seen at
+the next step: repeated-step). Every --skip-every-th step it sends nothing (missing).
+
+Run it in place of `qloop control` against `qloop sim` and against a bridge: their Outcome
+rejection counts must agree (docs/protocol.md, "Validation").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import qloop_bridge as qb  # noqa: E402
+
+
+def main(argv=None):
+    here = os.path.dirname(os.path.abspath(__file__))
+    p = argparse.ArgumentParser(description="A qloop controller that sends one control of each bad kind per step.")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to [default: tcp/127.0.0.1:7447]")
+    p.add_argument("--prefix", default="qloop", help="key prefix [default: qloop]")
+    p.add_argument("--run", default="r0", help="run id [default: r0]")
+    p.add_argument("--id", default="bad", help="this controller's id [default: bad]")
+    p.add_argument("--schema", default=os.path.join(here, "qloop.pb"), metavar="F", help="FileDescriptorSet from `qloop schema -o F`")
+    p.add_argument("--episodes", type=qb.positive(int), default=1, help="stop after this many episodes [default: 1]")
+    p.add_argument("--skip-every", type=int, default=0, metavar="N", help="send nothing at steps k with k %% N == N - 1 [default: 0, never]")
+    p.add_argument("--idle-s", type=qb.positive(float), default=30.0, help="give up after this long without a measurement [default: 30]")
+    a = p.parse_args(sys.argv[1:] if argv is None else argv)
+    for what, s in (("prefix", a.prefix), ("run", a.run), ("id", a.id)):
+        if not qb.valid_chunk(s):
+            p.error(f"--{what} {s!r} must be one key chunk")
+    try:
+        msgs = qb.Messages(a.schema)
+        import zenoh
+    except qb.BridgeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except ImportError as e:
+        print(f"error: {e}; pip install eclipse-zenoh==1.10.2", file=sys.stderr)
+        return 1
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps(a.connect or ["tcp/127.0.0.1:7447"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    base = f"{a.prefix}/run/{a.run}"
+    inbound: queue.Queue = queue.Queue()
+    session = zenoh.open(conf)
+    try:
+        cc = zenoh.CongestionControl.BLOCK
+        control = session.declare_publisher(f"{base}/control", congestion_control=cc, express=True)
+        status = session.declare_publisher(f"{a.prefix}/controller/{a.id}", congestion_control=cc, express=True)
+        subscribers = [  # kept for the session's lifetime
+            session.declare_subscriber(f"{base}/spec", lambda s: inbound.put(("spec", s.payload.to_bytes()))),
+            session.declare_subscriber(f"{base}/measurement", lambda s: inbound.put(("measurement", s.payload.to_bytes()))),
+        ]
+        episode, steps, bound, done = None, 0, 0.0, 0
+        while done < a.episodes:
+            try:
+                kind, payload = inbound.get(timeout=a.idle_s)
+            except queue.Empty:
+                print(f"error: no measurement for {a.idle_s} s; {done} episodes done", file=sys.stderr)
+                return 1
+            if kind == "spec":
+                spec = msgs.decode(msgs.EpisodeSpec, payload)
+                if spec is None or spec.run != a.run or spec.episode == episode:
+                    continue
+                episode, steps, bound = spec.episode, spec.steps, spec.lambda_max
+                st = msgs.ControllerStatus(id=a.id, policy="misbehaving", run=a.run, active=True, episode=episode, step=0)
+                status.put(st.SerializeToString())
+                continue
+            m = msgs.decode(msgs.Measurement, payload)
+            if m is None or m.episode != episode:
+                continue
+            k = m.step
+            if m.step == steps - 1:
+                done += 1
+            if a.skip_every > 0 and k % a.skip_every == a.skip_every - 1:
+                continue
+
+            def put(ep=episode, step=k, values=(0.5 if k % 2 else -0.5,), who=a.id):
+                c = msgs.Control(episode=ep, step=step, controller=who)
+                getattr(c, "lambda").extend(values)
+                control.put(c.SerializeToString())
+
+            control.put(b"\xff\xff\xff")
+            put(who=a.id + "-intruder")
+            put(ep=episode + 1)
+            put(step=k + 1)
+            put(values=())
+            put(values=(math.nan,))
+            put(values=(bound + 1.0,))
+            put()
+            put()
+        time.sleep(0.2)  # let the last puts leave before the session closes
+        del subscribers
+        print(json.dumps({"id": a.id, "episodes": done}))
+        return 0
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
