@@ -3,7 +3,7 @@
 use clap::{Parser, Subcommand};
 use qloop::commands::{
     bench, control, dataset, demo, ensemble, eval, ground, inspect, play, record, replay, resim,
-    router, sim, swap, train,
+    router, schema, sim, swap, train,
 };
 use std::process::ExitCode;
 
@@ -35,6 +35,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Re-simulate a recording from its spec, seed and controls and compare every measurement bit for bit.
     Resim(resim::ResimArgs),
+    /// Write the protocol's FileDescriptorSet (for building message classes in other languages without protoc).
+    Schema(schema::SchemaArgs),
     /// In-process ensemble of one model under constant control: per-step means and s.e.
     Ensemble(ensemble::EnsembleArgs),
     /// Exact ground energies and gaps of a model's H(lambda).
@@ -76,6 +78,7 @@ fn main() -> ExitCode {
         Command::Play(a) => play::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Resim(a) => resim::run(a),
+        Command::Schema(a) => schema::run(a),
         Command::Ensemble(a) => ensemble::run(a),
         Command::Ground(a) => ground::run(a),
         Command::Bench(a) => bench::run(a),

@@ -13,6 +13,7 @@ pub mod record;
 pub mod replay;
 pub mod resim;
 pub mod router;
+pub mod schema;
 pub mod sim;
 pub mod swap;
 pub mod train;

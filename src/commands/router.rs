@@ -2,7 +2,7 @@
 //! `--mode client --connect tcp/<router-host>:<port>`); it forwards every key and keeps
 //! nothing.
 
-use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::args::{DefaultEndpoint, SessionArgs};
 use anyhow::{Result, bail};
 use clap::Args;
 use std::sync::Arc;
@@ -16,7 +16,7 @@ use zenoh::Wait;
 pub struct RouterArgs {
     /// Endpoints, JSON5 config (`--mode` is always router here).
     #[command(flatten)]
-    pub zenoh: ZenohArgs,
+    pub zenoh: SessionArgs,
     /// Stop after this many seconds [default: until Ctrl-C].
     #[arg(long = "duration-s")]
     pub duration_s: Option<f64>,
