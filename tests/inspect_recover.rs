@@ -103,7 +103,7 @@ fn inspect_recover_repairs_a_truncated_recording_and_reports_the_loss() {
     assert!(out.contains("lost: nothing"), "{out}");
     let rec = read_recording(&whole).unwrap();
     assert_eq!(rec.messages, read_recording(&golden()).unwrap().messages);
-    let c = replay(&rec, None, 0.0).unwrap();
+    let c = replay(&rec, None, None, 0.0).unwrap();
     assert!(
         c.divergence.is_none() && c.compared > 0,
         "{:?}",

@@ -82,6 +82,7 @@ class Messages:
         "Active",
         "ControllerStatus",
         "Timing",
+        "History",
     )
 
     def __init__(self, path: str):
@@ -310,7 +311,7 @@ class Bridge:
         self.args = args
         self.m = msgs
         base = f"{args.prefix}/run/{args.run}"
-        self.keys = {leaf: f"{base}/{leaf}" for leaf in ("spec", "measurement", "control", "truth", "outcome", "stats", "active")}
+        self.keys = {leaf: f"{base}/{leaf}" for leaf in ("spec", "measurement", "control", "truth", "outcome", "stats", "active", "history")}
         self.inbound: queue.Queue = queue.Queue()
         self.lock = threading.Lock()
         self.active = args.controller
@@ -338,6 +339,11 @@ class Bridge:
             self.session.declare_subscriber(self.keys["active"], self._on_active),
         ]
         self.queryable = self.session.declare_queryable(self.keys["spec"], self._on_spec_query)
+        # The episode's measurements so far, for controllers that join mid-episode.
+        self.history = self.m.History()
+        self.history_queryable = self.session.declare_queryable(
+            self.keys["history"], self._on_history_query
+        )
         log.info("bridge serving run %s (listen %s, connect %s)", args.run, listen, args.connect)
 
     # Callbacks run on Zenoh's threads: they only decode and enqueue.
@@ -371,6 +377,14 @@ class Bridge:
                 query.reply(self.keys["spec"], spec)
             except Exception as e:  # a query that went away
                 log.warning("cannot answer spec query: %s", e)
+
+    def _on_history_query(self, query):
+        with self.lock:
+            payload = self.history.SerializeToString()
+        try:
+            query.reply(self.keys["history"], payload)
+        except Exception as e:  # a query that went away
+            log.warning("cannot answer history query: %s", e)
 
     def _active(self):
         with self.lock:
@@ -450,6 +464,8 @@ class Bridge:
         energy = float("nan")
         lam = spec.initial_control
         last_answered = None
+        with self.lock:
+            self.history = self.m.History(episode=spec.episode)
         start = time.monotonic()
         for k in range(spec.steps):
             dr = source.advance(lam)
@@ -457,6 +473,8 @@ class Bridge:
             if realtime:
                 time.sleep(max(0.0, start + period * (k + 1) - time.monotonic()))
             meas = self.m.Measurement(episode=spec.episode, step=k, t=t, dr=[dr], applied=lam)
+            with self.lock:
+                self.history.measurements.append(meas)
             sent = time.monotonic()
             self.pubs["measurement"].put(meas.SerializeToString(), attachment=self._timing())
             if writer is not None:
