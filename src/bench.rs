@@ -567,13 +567,24 @@ fn pingpong(
     Ok((lat, lost))
 }
 
-/// The load test: 100 lockstep runs at once, served by one simulator session (one thread per
-/// run) and one controller session (one PaQS policy per run), two sessions of this process
-/// over TCP loopback; steps lost (missing or rejected controls) and the round-trip percentiles
-/// over every step of every run.
-fn load_figures(scale: f64) -> Result<Vec<Figure>> {
-    let runs = 100usize;
-    let steps = ((1000.0 * scale) as usize).max(50);
+/// What one load run measured.
+struct Load {
+    lost: u64,
+    latencies_us: Vec<f64>,
+    steps: usize,
+    seconds: f64,
+}
+
+/// `policies.len()` lockstep runs at once, `episodes` of `steps` steps of the paper's qubit
+/// each, served by one simulator session (one thread per run) and one controller session (one
+/// policy per run), two sessions of this process over TCP loopback.
+fn load_run(
+    policies: Vec<Box<dyn Policy>>,
+    id: &str,
+    episodes: usize,
+    steps: usize,
+) -> Result<Load> {
+    let runs = policies.len();
     let endpoint = transport::loopback_endpoint(transport::free_loopback_port()?);
     let sim_session = transport::ZenohOptions::listening(&endpoint)
         .open()
@@ -593,25 +604,26 @@ fn load_figures(scale: f64) -> Result<Vec<Figure>> {
             },
             fallback: Fallback::Hold,
             start_timeout: Duration::from_secs(30),
-            controller: Some("paqs".into()),
+            controller: Some(id.into()),
         })
         .collect();
     let ctrls: Vec<ControllerConfig> = keys
         .iter()
         .map(|k| ControllerConfig {
             keys: k.clone(),
-            id: "paqs".into(),
+            id: id.into(),
             shadow: false,
-            episodes: Some(1),
+            episodes: Some(episodes as u64),
             idle: Some(Duration::from_secs(60)),
         })
         .collect();
     let specs: Vec<Vec<EpisodeSpec>> = (0..runs as u64)
-        .map(|i| paper_qubit_spec(steps, 100 + i, 0).map(|s| vec![s]))
+        .map(|i| {
+            (0..episodes as u64)
+                .map(|e| paper_qubit_spec(steps, 100 + i, e))
+                .collect::<Result<Vec<_>>>()
+        })
         .collect::<Result<_>>()?;
-    let policies: Vec<Box<dyn Policy>> = (0..runs)
-        .map(|_| build(&PolicyConfig::Paqs(PaqsConfig::default())))
-        .collect();
     let start = Instant::now();
     let (reports, served) = std::thread::scope(|scope| {
         let ctrl = scope
@@ -619,51 +631,123 @@ fn load_figures(scale: f64) -> Result<Vec<Figure>> {
         let reports = sim_node::serve_runs(&sim_session, &sims, &specs, None);
         (reports, ctrl.join())
     });
-    let wall = start.elapsed().as_secs_f64();
+    let seconds = start.elapsed().as_secs_f64();
     let _ = ctrl_session.close().wait();
     let _ = sim_session.close().wait();
     let served = served.map_err(|_| anyhow!("controller threads panicked"))?;
     for r in served {
         r.map_err(zerr)?;
     }
-    let (mut lost, mut lat, mut done) = (0u64, Vec::new(), 0usize);
+    let mut load = Load {
+        lost: 0,
+        latencies_us: Vec::new(),
+        steps: 0,
+        seconds,
+    };
     for r in reports {
         for e in r.map_err(zerr)? {
-            lost += (e.outcome.missing + e.outcome.rejected) as u64;
-            done += e.applied.len();
-            lat.extend(e.latencies_us);
+            load.lost += (e.outcome.missing + e.outcome.rejected) as u64;
+            load.steps += e.applied.len();
+            load.latencies_us.extend(e.latencies_us);
         }
     }
-    lat.sort_by(f64::total_cmp);
+    load.latencies_us.sort_by(f64::total_cmp);
+    Ok(load)
+}
+
+/// The load test: 100 lockstep runs x 1000 steps at once under PaQS (steps lost, round-trip
+/// percentiles over every step of every run); and 100 runs of the shipped transformer with and
+/// without the batching thread (aggregate steps per second).
+fn load_figures(scale: f64) -> Result<Vec<Figure>> {
+    let runs = 100usize;
+    let steps = ((1000.0 * scale) as usize).max(50);
+    let paqs: Vec<Box<dyn Policy>> = (0..runs)
+        .map(|_| build(&PolicyConfig::Paqs(PaqsConfig::default())))
+        .collect();
+    let l = load_run(paqs, "paqs", 1, steps)?;
     let note = format!(
-        "{runs} lockstep runs x {steps} steps at once (one sim session, one thread per run; one controller session, one PaQS per run; TCP loopback); {done} steps in {wall:.1} s"
+        "{runs} lockstep runs x {steps} steps at once (one sim session, one thread per run; one controller session, one PaQS per run; TCP loopback); {} steps in {:.1} s",
+        l.steps, l.seconds
     );
-    Ok(vec![
+    let mut out = vec![
         figure(
             "load_lost_steps",
-            lost as f64,
+            l.lost as f64,
             "steps",
             &format!("{note}: missing + rejected controls; goal 0"),
         ),
         figure(
             "load_p50_us",
-            percentile(&lat, 0.5),
+            percentile(&l.latencies_us, 0.5),
             "us",
             "same, round trip over every step of every run, median",
         ),
         figure(
             "load_p99_us",
-            percentile(&lat, 0.99),
+            percentile(&l.latencies_us, 0.99),
             "us",
             "same, 99th percentile",
         ),
         figure(
             "load_steps_per_s",
-            done as f64 / wall,
+            l.steps as f64 / l.seconds,
             "steps/s",
             "same, aggregate loop steps per second",
         ),
-    ])
+    ];
+    let net = crate::policies::load_transformer(None)?;
+    let t_steps = 100.min(net.net().config().context);
+    let episodes = ((5.0 * scale).round() as usize).max(1);
+    let mut rates = Vec::new();
+    for batched in [true, false] {
+        let server = if batched {
+            Some(learning::BatchServer::start(net.net().clone())?)
+        } else {
+            None
+        };
+        let policies: Vec<Box<dyn Policy>> = (0..runs)
+            .map(|_| {
+                let p = net.clone();
+                Box::new(match &server {
+                    Some(s) => p.with_server(s.clone()),
+                    None => p,
+                }) as Box<dyn Policy>
+            })
+            .collect();
+        let l = load_run(policies, "transformer", episodes, t_steps)?;
+        if l.lost > 0 {
+            bail!("the transformer load run lost {} steps", l.lost);
+        }
+        rates.push(l.steps as f64 / l.seconds);
+        let (name, how) = if batched {
+            (
+                "load_transformer_batched_steps_per_s",
+                "one batching thread steps every run's network",
+            )
+        } else {
+            (
+                "load_transformer_unbatched_steps_per_s",
+                "each run steps its own network in its subscriber callback",
+            )
+        };
+        out.push(figure(
+            name,
+            rates[rates.len() - 1],
+            "steps/s",
+            &format!(
+                "{runs} lockstep runs x {episodes} episodes x {t_steps} steps of the shipped transformer at once; {how}; p50 {:.0} us, p99 {:.0} us; 0 lost",
+                percentile(&l.latencies_us, 0.5),
+                percentile(&l.latencies_us, 0.99)
+            ),
+        ));
+    }
+    out.push(figure(
+        "load_transformer_batched_over_unbatched",
+        rates[0] / rates[1],
+        "x",
+        "aggregate steps per second, batched / unbatched, same run",
+    ));
+    Ok(out)
 }
 
 /// Loop round trip over Zenoh against a raw ping-pong of the same payloads, on two sessions of

@@ -262,6 +262,8 @@ fn bench_json_lists_every_figure() {
         "load_lost_steps",
         "load_p50_us",
         "load_p99_us",
+        "load_transformer_batched_steps_per_s",
+        "load_transformer_unbatched_steps_per_s",
     ] {
         assert!(names.contains(&want), "missing {want} in {names:?}");
     }

@@ -106,3 +106,67 @@ fn serve(net: &FastNet, rx: &Receiver<Box<Job>>) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::transformer::{DTYPE, PolicyNet};
+    use crate::{ModelConfig, TransformerPolicy};
+    use candle_core::Device;
+    use candle_nn::{VarBuilder, VarMap};
+    use controller_node::episode::run_episode;
+    use physics::models::{ModelSpec, QubitParams};
+    use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+
+    fn spec(episode: u64) -> EpisodeSpec {
+        EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams::default()),
+            scheme: Scheme::Rouchon,
+            dt: 0.03,
+            steps: 40,
+            seed: 3,
+            episode,
+            initial: StateData::from_state(&State::from_bloch([0.3, 0.1, 0.5]).unwrap()),
+            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+            lambda_min: -4.0,
+            lambda_max: 4.0,
+            initial_control: 0.0,
+        }
+    }
+
+    /// Eight episodes run at once on eight threads through one server give, bit for bit, the
+    /// controls of the same episodes run alone without it.
+    #[test]
+    fn episodes_through_one_server_equal_episodes_alone() {
+        let cfg = ModelConfig {
+            context: 40,
+            ..ModelConfig::tiny()
+        };
+        let vm = VarMap::new();
+        PolicyNet::new(&cfg, VarBuilder::from_varmap(&vm, DTYPE, &Device::Cpu)).unwrap();
+        let net = FastNet::from_varmap(&cfg, &vm).unwrap();
+        let server = BatchServer::start(net.clone()).unwrap();
+        let alone: Vec<Vec<f64>> = (0..8)
+            .map(|e| {
+                let mut p = TransformerPolicy::new(net.clone());
+                run_episode(&spec(e), &mut p).unwrap().controls
+            })
+            .collect();
+        let together: Vec<Vec<f64>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..8)
+                .map(|e| {
+                    let mut p = TransformerPolicy::new(net.clone()).with_server(server.clone());
+                    scope.spawn(move || run_episode(&spec(e), &mut p).unwrap().controls)
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (a, b) in alone.iter().zip(&together) {
+            let (a, b): (Vec<u64>, Vec<u64>) = (
+                a.iter().map(|v| v.to_bits()).collect(),
+                b.iter().map(|v| v.to_bits()).collect(),
+            );
+            assert_eq!(a, b);
+        }
+    }
+}

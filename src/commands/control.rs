@@ -46,6 +46,10 @@ pub struct ControlArgs {
     /// one policy instance per run [default: 1, the run `--run` itself].
     #[arg(long)]
     pub runs: Option<usize>,
+    /// With --runs and the transformer: step each run's network on its own (no batching thread).
+    #[arg(long = "no-batch")]
+    #[serde(default)]
+    pub no_batch: bool,
     /// Record this node's own traffic to an MCAP file.
     #[arg(long)]
     pub record: Option<PathBuf>,
@@ -102,13 +106,27 @@ pub fn run(args: ControlArgs) -> Result<()> {
                 })
             })
             .collect::<Result<_>>()?;
-        let mut policies = vec![policy];
-        for _ in 1..runs {
-            policies.push(crate::policies::policy_by_name(
-                &policy_str,
-                args.weights.as_deref(),
-            )?);
-        }
+        let policies: Vec<Box<dyn controller_node::Policy>> =
+            if policy_str == "transformer" && !args.no_batch {
+                // One thread steps every run's transformer, batching the runs that step together.
+                let net = crate::policies::load_transformer(args.weights.as_deref())?;
+                let server = learning::BatchServer::start(net.net().clone())?;
+                (0..runs)
+                    .map(|_| {
+                        Box::new(net.clone().with_server(server.clone()))
+                            as Box<dyn controller_node::Policy>
+                    })
+                    .collect()
+            } else {
+                let mut policies = vec![policy];
+                for _ in 1..runs {
+                    policies.push(crate::policies::policy_by_name(
+                        &policy_str,
+                        args.weights.as_deref(),
+                    )?);
+                }
+                policies
+            };
         tracing::info!(%id, policy = %policy_str, runs, "controller serving runs {base}-0..{base}-{}", runs - 1);
         let reports = controller_node::node::serve_runs(&session, &cfgs, policies, log.clone());
         if let Some(log) = log {
