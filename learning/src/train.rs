@@ -195,6 +195,52 @@ pub enum OptimizerKind {
     RAdam,
 }
 
+/// Where training runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainDevice {
+    /// The CPU (the default, and what the tests use).
+    #[default]
+    Cpu,
+    /// CUDA GPU number `n`: needs a build with the `cuda` feature and an NVIDIA GPU.
+    Cuda(usize),
+}
+
+impl TrainDevice {
+    /// The candle device; an error naming what is missing when CUDA is not available.
+    pub fn device(self) -> Result<Device> {
+        match self {
+            TrainDevice::Cpu => Ok(Device::Cpu),
+            TrainDevice::Cuda(n) => Device::new_cuda(n).map_err(|e| {
+                LearningError::Config(format!(
+                    "CUDA device {n} is not available ({e}); build with `--features cuda` on a machine with the CUDA toolkit and an NVIDIA GPU"
+                ))
+            }),
+        }
+    }
+}
+
+impl std::str::FromStr for TrainDevice {
+    type Err = LearningError;
+
+    /// `cpu`, `cuda` (GPU 0) or `cuda:N`.
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "cpu" => Ok(TrainDevice::Cpu),
+            "cuda" => Ok(TrainDevice::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(TrainDevice::Cuda)
+                .ok_or_else(|| {
+                    LearningError::Config(format!(
+                        "unknown device {s:?} (expected cpu, cuda or cuda:N)"
+                    ))
+                }),
+        }
+    }
+}
+
 /// Training hyper-parameters (defaults after the source paper: RAdam, lr 1e-3, 100 epochs,
 /// early stopping on validation loss, clipping at norm 1).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -234,6 +280,9 @@ pub struct TrainConfig {
     pub eval_every: usize,
     /// Show a progress bar on stderr. Default false.
     pub progress: bool,
+    /// Where to train. Default the CPU.
+    #[serde(default)]
+    pub device: TrainDevice,
 }
 
 impl Default for TrainConfig {
@@ -254,6 +303,7 @@ impl Default for TrainConfig {
             max_steps: None,
             eval_every: 0,
             progress: false,
+            device: TrainDevice::Cpu,
         }
     }
 }
@@ -371,7 +421,7 @@ pub fn batch(data: &Dataset, idx: &[usize], device: &Device) -> Result<[Tensor; 
 
 /// Mean cross-entropy per control of `net` on the trajectories `idx` of `data`.
 pub fn loss_on(net: &PolicyNet, data: &Dataset, idx: &[usize]) -> Result<Tensor> {
-    objective(net, data, idx, 0.0)
+    objective(net, data, idx, 0.0, &Device::Cpu)
 }
 
 /// The training objective on the trajectories `idx` of `data`: the mean cross-entropy plus
@@ -381,9 +431,9 @@ pub fn objective(
     data: &Dataset,
     idx: &[usize],
     fidelity_weight: f64,
+    dev: &Device,
 ) -> Result<Tensor> {
-    let dev = Device::Cpu;
-    let [rho0, dr, prev, target] = batch(data, idx, &dev)?;
+    let [rho0, dr, prev, target] = batch(data, idx, dev)?;
     let logits = net.forward(&rho0, &dr, &prev)?;
     let (b, t, n) = logits.dims3()?;
     let ce = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &target)?;
@@ -391,16 +441,16 @@ pub fn objective(
         return Ok(ce);
     }
     let table = next_fidelities(data, idx)?;
-    let fl = expected_fidelity_loss(&logits, &table, &dev)?;
+    let fl = expected_fidelity_loss(&logits, &table, dev)?;
     Ok((ce + fl.affine(fidelity_weight, 0.0)?)?)
 }
 
-fn evaluate(net: &PolicyNet, data: &Dataset, batch_size: usize) -> Result<f64> {
+fn evaluate(net: &PolicyNet, data: &Dataset, batch_size: usize, dev: &Device) -> Result<f64> {
     let n = data.len();
     let mut sum = 0.0;
     let idx: Vec<usize> = (0..n).collect();
     for chunk in idx.chunks(batch_size.max(1)) {
-        let l = loss_on(net, data, chunk)?.to_scalar::<f32>()? as f64;
+        let l = objective(net, data, chunk, 0.0, dev)?.to_scalar::<f32>()? as f64;
         sum += l * chunk.len() as f64;
     }
     Ok(sum / n.max(1) as f64)
@@ -487,7 +537,7 @@ fn train_in_pool(
             data.len()
         )));
     }
-    let device = Device::Cpu;
+    let device = cfg.device.device()?;
     let mut varmap = VarMap::new();
     let net = PolicyNet::new(
         &config,
@@ -524,7 +574,7 @@ fn train_in_pool(
         )?),
     };
     let start = Instant::now();
-    let initial_val_loss = evaluate(&net, &val_set, cfg.batch_size)?;
+    let initial_val_loss = evaluate(&net, &val_set, cfg.batch_size, &device)?;
     let mut report = TrainReport {
         initial_val_loss,
         curve: Vec::new(),
@@ -559,7 +609,7 @@ fn train_in_pool(
         order.shuffle(&mut rng);
         for (j, chunk) in order.chunks(cfg.batch_size).enumerate() {
             let t0 = Instant::now();
-            let loss = objective(&net, &train_set, chunk, cfg.fidelity_weight)?;
+            let loss = objective(&net, &train_set, chunk, cfg.fidelity_weight, &device)?;
             let mut grads = loss.backward()?;
             clip_grad_norm(&mut grads, &vars, cfg.clip_norm)?;
             opt.step(&grads)?;
@@ -577,7 +627,7 @@ fn train_in_pool(
             let timed_out = out_of_time || out_of_steps;
             let periodic = cfg.eval_every > 0 && report.steps.is_multiple_of(cfg.eval_every as u64);
             if last || periodic || timed_out {
-                let val_loss = evaluate(&net, &val_set, cfg.batch_size)?;
+                let val_loss = evaluate(&net, &val_set, cfg.batch_size, &device)?;
                 report.curve.push(EvalPoint {
                     step: report.steps,
                     epoch,
@@ -777,5 +827,21 @@ mod tests {
             trained.config
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn devices_parse_and_cuda_without_the_feature_is_a_clear_error() {
+        assert_eq!("cpu".parse::<TrainDevice>().unwrap(), TrainDevice::Cpu);
+        assert_eq!("cuda".parse::<TrainDevice>().unwrap(), TrainDevice::Cuda(0));
+        assert_eq!(
+            "cuda:2".parse::<TrainDevice>().unwrap(),
+            TrainDevice::Cuda(2)
+        );
+        assert!("gpu".parse::<TrainDevice>().is_err());
+        assert!("cuda:x".parse::<TrainDevice>().is_err());
+        if !candle_core::utils::cuda_is_available() {
+            let e = TrainDevice::Cuda(0).device().unwrap_err().to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
     }
 }

@@ -48,6 +48,9 @@ pub struct TrainArgs {
     /// Stop after this many seconds.
     #[arg(long = "max-seconds")]
     pub max_seconds: Option<f64>,
+    /// Where to train: cpu, cuda or cuda:N (GPU N; needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// Threads (one is faster than two for small models on this machine).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -91,6 +94,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         max_seconds: args.max_seconds,
         max_steps: args.max_steps,
         progress: !args.json,
+        device: args.device.parse()?,
         ..TrainConfig::default()
     };
     let init_from = args.init_from.map(|p| {
