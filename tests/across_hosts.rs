@@ -2,24 +2,11 @@
 //! client of it), and on two network namespaces joined by a veth pair with explicit endpoints
 //! (`tests/scripts/netns.sh`, skipped with a message where namespaces cannot be made).
 
+mod common;
+use common::{Guard, qloop};
+
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn qloop() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_qloop"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-/// Kills a child process when dropped.
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 fn finish(child: &mut Child, limit: Duration) -> String {
     let start = Instant::now();

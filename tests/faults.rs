@@ -3,6 +3,9 @@
 //! killed mid-episode makes the simulator apply (and count) its fallback, and a restarted one
 //! resumes at the current step; a recorder whose simulator is killed closes a readable file.
 
+mod common;
+use common::{Guard, qloop};
+
 use controller_node::node::{ControllerConfig, serve as serve_controller};
 use controller_node::policies::{PolicyConfig, build};
 use controller_node::{Observation, Policy};
@@ -13,7 +16,7 @@ use qloop::args::EpisodeArgs;
 use qloop::replay::episodes;
 use recordings::{McapLog, Recorder, read_recording};
 use sim_node::{ClockMode, Fallback, SimConfig, serve as serve_sim};
-use std::process::{Child, Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint, wait_until_reachable};
 use zenoh::Wait;
@@ -179,22 +182,6 @@ fn a_standby_started_mid_episode_catches_up_and_takes_over() {
     let last = ep.accepted_control(spec.steps as u64 - 1).unwrap();
     assert_eq!(last.controller, "b");
     std::fs::remove_dir_all(&dir).ok();
-}
-
-fn qloop() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_qloop"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-/// Kills a child process when dropped (a failed assertion must not leave nodes running).
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 fn control_process(endpoint: &str, run: &str) -> Guard {

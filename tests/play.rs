@@ -3,6 +3,9 @@
 //! recorded controls bit for bit; played spec keys answer queries; the command reports in JSON,
 //! loops until Ctrl-C and fails clearly on bad input. Zenoh peers on 127.0.0.1 only.
 
+mod common;
+use common::{Guard, qloop};
+
 use controller_node::node::{ControllerConfig, serve as serve_controller};
 use controller_node::policies::{PolicyConfig, build};
 use messages::keys::RunKeys;
@@ -10,7 +13,7 @@ use qloop::commands::play::{select, topic_filter};
 use recordings::{Pace, PlayOptions, RecordedMessage, Recording, play, read_recording};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::Stdio;
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -233,22 +236,6 @@ fn played_spec_keys_answer_queries_with_the_last_spec_published() {
     }
     let report = playing.join().unwrap().unwrap();
     assert_eq!(report.spec_queries, 2);
-}
-
-fn qloop() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_qloop"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-/// Kills a child process when dropped (a failed assertion must not leave it running).
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 /// Waits for the child with a deadline; returns its stdout.

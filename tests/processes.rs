@@ -2,46 +2,12 @@
 //! `qloop record` on a loopback port; then `inspect`, `replay` and `resim` on the recording,
 //! and an official MCAP reader (Python `mcap` + `mcap-protobuf-support`) where installed.
 
+mod common;
+use common::{Guard, interrupt, qloop, wait_with_timeout};
+
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
-
-fn qloop() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_qloop"));
-    c.env("RUST_LOG", "warn");
-    c
-}
-
-/// Kills a child process when dropped (a failed assertion must not leave nodes running).
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn wait_with_timeout(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
-    let start = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        assert!(
-            start.elapsed() < limit,
-            "process did not finish within {limit:?}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-fn interrupt(child: &Child) {
-    // SAFETY: sending SIGINT to our own child process.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGINT);
-    }
-}
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
 #[test]
 fn sim_control_and_recorder_as_separate_processes() {

@@ -4,19 +4,16 @@
 //! validation of bad controls against `qloop sim`'s. The network tests skip themselves (with a
 //! message) when `python3` lacks the `eclipse-zenoh` or `protobuf` packages.
 
+mod common;
+use common::{Guard, qloop};
+
 use physics::models::QubitParams;
 use physics::{EpisodeSpec, ModelSpec, Scheme, Simulator, State, StateData, TargetSpec};
 use serde_json::Value;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn qloop() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_qloop"));
-    c.env("RUST_LOG", "warn");
-    c
-}
 
 fn example(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -46,16 +43,6 @@ fn skip_without_packages(test: &str) -> bool {
         "SKIP {test}: python3 with eclipse-zenoh and protobuf is not installed (pip install eclipse-zenoh==1.10.2 protobuf)"
     );
     true
-}
-
-/// Kills a child process when dropped (a failed assertion must not leave nodes running).
-struct Guard(Child);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 fn spawn(c: &mut Command) -> Guard {

@@ -5,8 +5,7 @@
 use crate::args::{DefaultEndpoint, SessionArgs};
 use anyhow::{Result, bail};
 use clap::Args;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use transport::Mode;
 use zenoh::Wait;
@@ -40,20 +39,7 @@ pub fn run(args: RouterArgs) -> Result<()> {
         session.zid(),
         options.listen
     );
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    std::thread::spawn(move || {
-        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-        {
-            rt.block_on(async {
-                if tokio::signal::ctrl_c().await.is_ok() {
-                    flag.store(true, Ordering::SeqCst);
-                }
-            });
-        }
-    });
+    let stop = crate::interrupt::ctrl_c_flag();
     let start = Instant::now();
     let limit = args.duration_s.map(Duration::from_secs_f64);
     while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
