@@ -47,3 +47,16 @@ pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Polic
     let cfg: PolicyConfig = name.parse()?;
     Ok(build(&cfg))
 }
+
+/// The policies `qloop demo` and `qloop eval` compare unless told otherwise: the shipped
+/// transformer, its teacher, PaQS, and the random and zero baselines.
+pub const COMPARED: [&str; 5] = ["transformer", "greedy", "paqs", "random", "zero"];
+
+/// `names`, or [`COMPARED`] when empty.
+pub fn or_compared(names: &[String]) -> Vec<String> {
+    if names.is_empty() {
+        COMPARED.map(String::from).to_vec()
+    } else {
+        names.to_vec()
+    }
+}

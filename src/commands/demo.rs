@@ -59,13 +59,7 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 /// Runs the demo and returns each policy's reports (also used by tests).
 pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<Vec<PolicyResult>> {
     let specs = args.episode.specs(200)?;
-    let policies: Vec<String> = if args.policy.is_empty() {
-        ["transformer", "greedy", "paqs", "random", "zero"]
-            .map(String::from)
-            .to_vec()
-    } else {
-        args.policy.clone()
-    };
+    let policies = crate::policies::or_compared(&args.policy);
     // Every policy is built (and its weights loaded) before any node starts.
     let built: Vec<Box<dyn controller_node::Policy>> = policies
         .iter()

@@ -466,13 +466,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             })
             .collect::<Result<_>>()?
     };
-    let policies: Vec<String> = if args.policy.is_empty() {
-        ["transformer", "greedy", "paqs", "random", "zero"]
-            .map(String::from)
-            .to_vec()
-    } else {
-        args.policy.clone()
-    };
+    let policies = crate::policies::or_compared(&args.policy);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let bar = crate::progress::progress_bar(
