@@ -48,10 +48,20 @@ macro_rules! shipped {
 }
 
 /// Every shipped model; the first is the default of `--policy transformer`.
-pub const SHIPPED: &[ShippedModel] = &[shipped!(
-    "qubit-fig2",
-    "the paper's Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2, greedy teacher"
-)];
+pub const SHIPPED: &[ShippedModel] = &[
+    shipped!(
+        "qubit-fig2",
+        "the paper's Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2, greedy teacher"
+    ),
+    shipped!(
+        "qubit-fig4a",
+        "the paper's Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>, fine-tuned from qubit-fig2"
+    ),
+    shipped!(
+        "qubit-fig4b",
+        "the paper's Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>, fine-tuned from qubit-fig2"
+    ),
+];
 
 /// The default model (the paper's Fig. 2 scenario).
 pub const DEFAULT_MODEL: &str = "qubit-fig2";

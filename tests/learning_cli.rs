@@ -157,3 +157,45 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown scenario"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Every shipped model loads from the binary, records the data it was trained on, serves an
+/// episode of its own target, and refuses an episode of another target.
+#[test]
+fn shipped_models_serve_their_target_only() {
+    use controller_node::episode::run_episode;
+    use physics::TargetSpec;
+    let base: EpisodeSpec = qloop::args::EpisodeArgs {
+        steps: Some(10),
+        ..Default::default()
+    }
+    .specs(1)
+    .unwrap()
+    .remove(0);
+    for m in qloop::shipped::SHIPPED {
+        let mut p = m.policy().unwrap();
+        let data = p
+            .trained_on()
+            .expect("a shipped model records its data")
+            .clone();
+        let own = EpisodeSpec {
+            target: TargetSpec::Bloch(data.target),
+            ..base.clone()
+        };
+        assert_eq!(
+            run_episode(&own, &mut p).unwrap().controls.len(),
+            10,
+            "{}",
+            m.name
+        );
+        let other = EpisodeSpec {
+            target: TargetSpec::Bloch([0.0, 0.0, 1.0]),
+            ..base.clone()
+        };
+        assert!(
+            run_episode(&other, &mut p).is_err(),
+            "{} served another target",
+            m.name
+        );
+    }
+    assert_eq!(qloop::shipped::SHIPPED.len(), 3);
+}
