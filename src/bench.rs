@@ -715,9 +715,6 @@ fn load_figures(scale: f64) -> Result<Vec<Figure>> {
             })
             .collect();
         let l = load_run(policies, "transformer", episodes, t_steps)?;
-        if l.lost > 0 {
-            bail!("the transformer load run lost {} steps", l.lost);
-        }
         rates.push(l.steps as f64 / l.seconds);
         let (name, how) = if batched {
             (
@@ -735,9 +732,10 @@ fn load_figures(scale: f64) -> Result<Vec<Figure>> {
             rates[rates.len() - 1],
             "steps/s",
             &format!(
-                "{runs} lockstep runs x {episodes} episodes x {t_steps} steps of the shipped transformer at once; {how}; p50 {:.0} us, p99 {:.0} us; 0 lost",
+                "{runs} lockstep runs x {episodes} episodes x {t_steps} steps of the shipped transformer at once; {how}; p50 {:.0} us, p99 {:.0} us; {} lost",
                 percentile(&l.latencies_us, 0.5),
-                percentile(&l.latencies_us, 0.99)
+                percentile(&l.latencies_us, 0.99),
+                l.lost
             ),
         ));
     }

@@ -328,11 +328,6 @@ pub fn serve(
         let on_spec = on_spec.clone();
         move |s: zenoh::sample::Sample| on_spec(&s.payload().to_bytes(), s.key_expr().as_str())
     };
-    let _spec_sub = session
-        .declare_subscriber(keys.spec())
-        .callback(spec_cb)
-        .wait()
-        .map_err(zerr)?;
 
     let ctx = Arc::new(StepContext {
         pubs: pubs.clone(),
@@ -457,6 +452,14 @@ pub fn serve(
     let _active_sub = session
         .declare_subscriber(keys.active())
         .callback(active_cb)
+        .wait()
+        .map_err(zerr)?;
+    // The spec subscription comes last: a spec makes this node announce itself ready, and the
+    // simulator then publishes at once, so the measurement and active subscriptions must be
+    // declared (and, on the same link, reach the simulator) before that announcement.
+    let _spec_sub = session
+        .declare_subscriber(keys.spec())
+        .callback(spec_cb)
         .wait()
         .map_err(zerr)?;
 
