@@ -48,6 +48,23 @@ pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Polic
     Ok(build(&cfg))
 }
 
+/// A factory of fresh copies of policy `name` whose weights (learned policies) are loaded
+/// once; see [`policy_by_name`] for the names.
+pub fn policy_factory(
+    name: &str,
+    weights: Option<&str>,
+) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
+    if name == "transformer" {
+        let p = load_transformer(weights)?;
+        return Ok(Box::new(move || Box::new(p.clone())));
+    }
+    if weights.is_some() {
+        bail!("weights apply to learned policies (transformer), not {name:?}");
+    }
+    let cfg: PolicyConfig = name.parse()?;
+    Ok(Box::new(move || build(&cfg)))
+}
+
 /// The policies `qloop demo` and `qloop eval` compare unless told otherwise: the shipped
 /// transformer, its teacher, PaQS, and the random and zero baselines.
 pub const COMPARED: [&str; 5] = ["transformer", "greedy", "paqs", "random", "zero"];

@@ -45,6 +45,11 @@ pub struct ModelConfig {
     pub positions: Positions,
     /// Epsilon of the layer norms. Default 1e-5.
     pub layer_norm_eps: f64,
+    /// Record increments per token. With a stride `s > 1` one encoder token carries the sum
+    /// of `s` consecutive increments, and the policy decides once per token: at step
+    /// `(j + 1) s - 1` from `dr_0..dr_{(j+1)s-1}`, holding the decision over the next `s`
+    /// intervals (long episodes in a context that attention can afford). Default 1.
+    pub stride: usize,
 }
 
 impl Default for ModelConfig {
@@ -60,6 +65,7 @@ impl Default for ModelConfig {
             dr_scale: 1.0 / 0.03f64.sqrt(),
             positions: Positions::Learned,
             layer_norm_eps: 1e-5,
+            stride: 1,
         }
     }
 }
@@ -101,8 +107,8 @@ impl ModelConfig {
                 self.heads, self.d_model
             ));
         }
-        if self.ff == 0 || self.context == 0 || self.decoder_layers == 0 {
-            return bad("ff, context and decoder_layers must be positive".into());
+        if self.ff == 0 || self.context == 0 || self.decoder_layers == 0 || self.stride == 0 {
+            return bad("ff, context, decoder_layers and stride must be positive".into());
         }
         if self.positions == Positions::Sinusoidal && !self.d_model.is_multiple_of(2) {
             return bad("sinusoidal positions need an even d_model".into());
@@ -112,6 +118,11 @@ impl ModelConfig {
             return bad("dr_scale and layer_norm_eps must be finite and positive".into());
         }
         Ok(())
+    }
+
+    /// Tokens of an episode of `steps` steps (a last partial stride makes no token).
+    pub fn tokens(&self, steps: usize) -> usize {
+        steps / self.stride.max(1)
     }
 
     /// Width of one attention head.

@@ -1,4 +1,6 @@
-//! Teacher trajectories on the qubit for supervised training (PHYSICS.md "Learning").
+//! Teacher trajectories for supervised training (PHYSICS.md "Learning"), on the qubit or on the
+//! qubit coupled to a damped cavity mode ([`DatasetConfig::cavity`]; the mode starts in vacuum,
+//! the record is the cavity output's, and the initial-state token is still the qubit's).
 //!
 //! Trajectory `i` of a [`DatasetConfig`] with seed `s`:
 //! - its initial state is drawn from ChaCha8 stream `i` of `splitmix64(s ^ DOMAIN)`: with
@@ -32,7 +34,7 @@ use crate::error::{LearningError, Result};
 use controller_node::episode::run_episode;
 use controller_node::policies::{GreedyConfig, PolicyConfig, build};
 use indicatif::{ProgressBar, ProgressStyle};
-use physics::models::{ModelSpec, QubitParams};
+use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -47,8 +49,32 @@ pub const FORMAT: &str = "qloop-teacher-v1";
 /// Name of the metadata file in a dataset folder.
 pub const METADATA_FILE: &str = "metadata.json";
 
-/// Configuration of a teacher dataset on the qubit (defaults: the source paper's training
-/// scenario, PHYSICS.md "Systems" 1, with its code's dt = 0.03 and 100 steps).
+/// The cavity mode of a dataset on the qubit + cavity model (PHYSICS.md, system 2). The mode
+/// starts in vacuum; the dataset's `kappa` is then the cavity's decay rate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CavityMode {
+    /// Mode frequency `Omega`. Default 1.
+    pub omega: f64,
+    /// Qubit-mode coupling `g` of `g sz (a + a^dag)`. Default 0.5.
+    pub g: f64,
+    /// Fock-space truncation. Default 6.
+    pub d: usize,
+}
+
+impl Default for CavityMode {
+    fn default() -> Self {
+        let p = QubitCavityParams::default();
+        Self {
+            omega: p.omega,
+            g: p.g,
+            d: p.d,
+        }
+    }
+}
+
+/// Configuration of a teacher dataset (defaults: the source paper's training scenario on the
+/// qubit, PHYSICS.md "Systems" 1, with its code's dt = 0.03 and 100 steps).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DatasetConfig {
@@ -78,6 +104,8 @@ pub struct DatasetConfig {
     pub bins: Bins,
     /// Trajectories per shard file. Default 4096.
     pub shard_size: usize,
+    /// The cavity mode the qubit is coupled to; `None` (the default) is the bare qubit.
+    pub cavity: Option<CavityMode>,
 }
 
 impl Default for DatasetConfig {
@@ -97,6 +125,7 @@ impl Default for DatasetConfig {
             seed: 0,
             bins: Bins::default(),
             shard_size: 4096,
+            cavity: None,
         }
     }
 }
@@ -127,21 +156,43 @@ impl DatasetConfig {
         Ok(())
     }
 
-    /// The episode spec of trajectory `i` from initial Bloch vector `r`.
-    pub fn spec(&self, i: u64, r: [f64; 3]) -> Result<EpisodeSpec> {
-        Ok(EpisodeSpec {
-            model: ModelSpec::Qubit(QubitParams {
+    /// The model of the trajectories.
+    pub fn model(&self) -> ModelSpec {
+        match &self.cavity {
+            None => ModelSpec::Qubit(QubitParams {
                 eps: self.eps,
                 kappa: self.kappa,
                 eta: self.eta,
                 ..QubitParams::default()
             }),
+            Some(mode) => ModelSpec::QubitCavity(QubitCavityParams {
+                eps: self.eps,
+                kappa: self.kappa,
+                eta: self.eta,
+                omega: mode.omega,
+                g: mode.g,
+                d: mode.d,
+                ..QubitCavityParams::default()
+            }),
+        }
+    }
+
+    /// The episode spec of trajectory `i` from the qubit's initial Bloch vector `r` (times the
+    /// mode's vacuum on the cavity model).
+    pub fn spec(&self, i: u64, r: [f64; 3]) -> Result<EpisodeSpec> {
+        let qubit = State::from_bloch(r)?;
+        let initial = match &self.cavity {
+            None => qubit,
+            Some(mode) => qubit.tensor(&State::basis(mode.d, 0)?),
+        };
+        Ok(EpisodeSpec {
+            model: self.model(),
             scheme: Scheme::Rouchon,
             dt: self.dt,
             steps: self.steps,
             seed: self.seed,
             episode: i,
-            initial: StateData::from_state(&State::from_bloch(r)?),
+            initial: StateData::from_state(&initial),
             target: TargetSpec::Bloch(self.target),
             lambda_min: -self.lambda_max,
             lambda_max: self.lambda_max,
@@ -457,7 +508,7 @@ struct Trajectory {
 fn trajectory(cfg: &DatasetConfig, i: usize) -> Result<Trajectory> {
     let r = cfg.initial_bloch(i as u64);
     let spec = cfg.spec(i as u64, r)?;
-    let rho0 = rho_features(&spec.initial.to_state()?)?;
+    let rho0 = rho_features(&State::from_bloch(r)?)?;
     let mut teacher = build(&cfg.teacher);
     let run = run_episode(&spec, teacher.as_mut())?;
     Ok(Trajectory {

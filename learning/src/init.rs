@@ -126,6 +126,64 @@ pub fn seeded_var_builder(
     VarBuilder::from_backend(backend, dtype, dev.clone())
 }
 
+/// Sets every variable of `varmap` from the safetensors file `path` (fine-tuning). A learned
+/// position table (`*.pos.weight`) stored with fewer or more rows than the model's context
+/// needs is resized: the stored rows are kept, and positions beyond them start as a copy of the
+/// last stored row (a model trained on short episodes has learned nothing about later times;
+/// its latest position is the best guess). Returns the names of the resized tables. Every other
+/// variable must be stored with the model's shape.
+pub fn load_resizing_positions(
+    varmap: &VarMap,
+    path: &std::path::Path,
+) -> crate::Result<Vec<String>> {
+    use crate::LearningError;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| LearningError::Config("the VarMap lock is poisoned".into()))?;
+    let device = match data.values().next() {
+        Some(v) => v.device().clone(),
+        None => return Ok(Vec::new()),
+    };
+    let stored = candle_core::safetensors::load(path, &device)?;
+    let mut resized = Vec::new();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let value = stored.get(name).ok_or_else(|| {
+            LearningError::Config(format!(
+                "{}: no weight {name} (the model's sizes differ from the stored ones)",
+                path.display()
+            ))
+        })?;
+        let (want, got) = (var.dims().to_vec(), value.dims().to_vec());
+        if want == got {
+            var.set(&value.to_dtype(var.dtype())?)?;
+        } else if name.ends_with(".pos.weight")
+            && want.len() == 2
+            && got.len() == 2
+            && want[1] == got[1]
+            && got[0] > 0
+        {
+            let keep = want[0].min(got[0]);
+            let mut parts = vec![value.narrow(0, 0, keep)?];
+            if want[0] > keep {
+                let last = value.narrow(0, got[0] - 1, 1)?;
+                parts.push(last.broadcast_as((want[0] - keep, want[1]))?.contiguous()?);
+            }
+            var.set(&Tensor::cat(&parts, 0)?.to_dtype(var.dtype())?)?;
+            resized.push(name.clone());
+        } else {
+            return Err(LearningError::Config(format!(
+                "{}: weight {name} is stored as {got:?}, the model needs {want:?}",
+                path.display()
+            )));
+        }
+    }
+    Ok(resized)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,6 +210,66 @@ mod tests {
             .collect();
         all.sort_by(|a, b| a.0.cmp(&b.0));
         all
+    }
+
+    #[test]
+    fn loading_resizes_position_tables_and_keeps_everything_else() {
+        let short = ModelConfig {
+            context: 8,
+            ..ModelConfig::tiny()
+        };
+        let long = ModelConfig {
+            context: 20,
+            ..ModelConfig::tiny()
+        };
+        let vm_short = VarMap::new();
+        PolicyNet::new(
+            &short,
+            seeded_var_builder(&vm_short, 1, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let path = std::env::temp_dir().join(format!("qloop-resize-{}.st", std::process::id()));
+        vm_short.save(&path).unwrap();
+        let vm_long = VarMap::new();
+        PolicyNet::new(
+            &long,
+            seeded_var_builder(&vm_long, 2, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let resized = load_resizing_positions(&vm_long, &path).unwrap();
+        assert_eq!(resized, vec!["dec.pos.weight", "enc.pos.weight"]);
+        let get = |vm: &VarMap, name: &str| -> Vec<Vec<f32>> {
+            let t = vm.data().lock().unwrap()[name].as_tensor().clone();
+            if t.rank() == 2 {
+                t.to_vec2().unwrap()
+            } else {
+                vec![t.flatten_all().unwrap().to_vec1().unwrap()]
+            }
+        };
+        // enc.pos has context + 1 rows: 9 stored, 21 needed.
+        let (a, b) = (
+            get(&vm_short, "enc.pos.weight"),
+            get(&vm_long, "enc.pos.weight"),
+        );
+        assert_eq!((a.len(), b.len()), (9, 21));
+        assert_eq!(&b[..9], &a[..]);
+        assert!(b[9..].iter().all(|row| row == &a[8]));
+        let name = "enc.layers.0.attn.q.weight";
+        assert_eq!(get(&vm_short, name), get(&vm_long, name));
+        // Any other shape mismatch is an error naming the weight.
+        let wide = ModelConfig {
+            d_model: 32,
+            ..long
+        };
+        let vm_wide = VarMap::new();
+        PolicyNet::new(
+            &wide,
+            seeded_var_builder(&vm_wide, 2, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let err = load_resizing_positions(&vm_wide, &path).unwrap_err();
+        std::fs::remove_file(&path).unwrap();
+        assert!(err.to_string().contains("weight"), "{err}");
     }
 
     #[test]

@@ -8,6 +8,13 @@
 //! bin of the control `applied` held over interval `t`, or the start token at `t = 0`) and
 //! returns the centre of the argmax bin, clipped to the episode's bounds. This is the same
 //! computation as [`crate::PolicyNet::forward`] (the tests compare the logits).
+//!
+//! With a stride `s > 1` ([`ModelConfig::stride`]) the policy sums `s` increments into one
+//! token and decides at steps `s - 1, 2 s - 1, ...`; in between it returns the decision it
+//! holds (the episode's initial control before the first one), and the decoder token of a
+//! decision is the bin of the control held over the last stride.
+//!
+//! On the qubit + cavity model the initial-state token is the qubit's reduced initial state.
 
 use crate::batch::BatchServer;
 use crate::config::ModelConfig;
@@ -16,7 +23,7 @@ use crate::error::{LearningError, Result};
 use crate::fastnet::{FastNet, FastState};
 use crate::train::{CONFIG_FILE, REPORT_FILE, TrainReport, WEIGHTS_FILE};
 use controller_node::{Observation, Policy, PolicyError};
-use physics::{EpisodeSpec, ModelSpec, TargetSpec};
+use physics::{EpisodeSpec, Keep, ModelSpec, State, TargetSpec, partial_trace};
 use std::path::Path;
 
 /// The transformer feedback policy (name `transformer`): see the module documentation.
@@ -28,6 +35,12 @@ pub struct TransformerPolicy {
     bounds: Option<(f64, f64)>,
     trained_on: Option<DatasetConfig>,
     server: Option<BatchServer>,
+    /// The next step expected.
+    step: u64,
+    /// Increments summed since the last token.
+    acc: f32,
+    /// The decision held until the next token.
+    held: f64,
 }
 
 impl TransformerPolicy {
@@ -41,6 +54,9 @@ impl TransformerPolicy {
             bounds: None,
             trained_on: None,
             server: None,
+            step: 0,
+            acc: 0.0,
+            held: 0.0,
         }
     }
 
@@ -139,6 +155,14 @@ impl TransformerPolicy {
                 data.target
             )));
         }
+        let trained_model = data.model();
+        if trained_model.name() != spec.model.name() {
+            return Err(unsupported(format!(
+                "trained for the {} model, not {}",
+                trained_model.name(),
+                spec.model.name()
+            )));
+        }
         if (spec.dt - data.dt).abs() > 1e-9 * data.dt {
             return Err(unsupported(format!(
                 "trained at dt = {}, the episode has dt = {}",
@@ -164,22 +188,34 @@ impl Policy for TransformerPolicy {
     fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
         self.bounds = None;
         spec.validate()?;
-        if !matches!(spec.model, ModelSpec::Qubit(_)) {
+        let initial = spec.initial.to_state()?;
+        let qubit = match &spec.model {
+            ModelSpec::Qubit(_) => initial,
+            ModelSpec::QubitCavity(p) => {
+                State::Density(partial_trace(&initial.to_density(), 2, p.d, Keep::First)?)
+            }
+            other => {
+                return Err(unsupported(format!(
+                    "trained for a qubit, not {}",
+                    other.name()
+                )));
+            }
+        };
+        let cfg = self.net.config();
+        if cfg.tokens(spec.steps) > cfg.context {
             return Err(unsupported(format!(
-                "trained for the qubit, not {}",
-                spec.model.name()
-            )));
-        }
-        if spec.steps > self.net.config().context {
-            return Err(unsupported(format!(
-                "{} steps exceed the context of {}",
+                "{} steps ({} tokens at stride {}) exceed the context of {}",
                 spec.steps,
-                self.net.config().context
+                cfg.tokens(spec.steps),
+                cfg.stride,
+                cfg.context
             )));
         }
         self.check_training_match(spec)?;
-        let rho0 =
-            rho_features(&spec.initial.to_state()?).map_err(|e| unsupported(e.to_string()))?;
+        let rho0 = rho_features(&qubit).map_err(|e| unsupported(e.to_string()))?;
+        self.step = 0;
+        self.acc = 0.0;
+        self.held = spec.clip(spec.initial_control);
         let state = self
             .state
             .get_or_insert_with(|| Box::new(self.net.new_state()));
@@ -193,25 +229,30 @@ impl Policy for TransformerPolicy {
             .bounds
             .ok_or_else(|| PolicyError::NotReset("transformer".into()))?;
         let bins = self.net.config().bins;
-        let state = self
-            .state
-            .take()
-            .ok_or_else(|| PolicyError::NotReset("transformer".into()))?;
-        let t = self.net.steps(&state);
-        if obs.step != t as u64 || obs.dr.len() != 1 {
-            self.state = Some(state);
+        if obs.step != self.step || obs.dr.len() != 1 {
             return Err(unsupported(format!(
-                "expected step {t} with one record increment, got step {} with {}",
+                "expected step {} with one record increment, got step {} with {}",
+                self.step,
                 obs.step,
                 obs.dr.len()
             )));
         }
-        let prev = if t == 0 {
+        self.step += 1;
+        self.acc += obs.dr[0] as f32;
+        let stride = self.net.config().stride as u64;
+        if !self.step.is_multiple_of(stride) {
+            return Ok(self.held);
+        }
+        let dr = std::mem::take(&mut self.acc);
+        let state = self
+            .state
+            .take()
+            .ok_or_else(|| PolicyError::NotReset("transformer".into()))?;
+        let prev = if self.net.steps(&state) == 0 {
             bins.count as u32
         } else {
             bins.index(obs.applied) as u32
         };
-        let dr = obs.dr[0] as f32;
         let state = match &self.server {
             Some(server) => server
                 .step(state, dr, prev)
@@ -234,6 +275,7 @@ impl Policy for TransformerPolicy {
             }
         }
         self.state = Some(state);
-        Ok(bins.centre(best).clamp(lo, hi))
+        self.held = bins.centre(best).clamp(lo, hi);
+        Ok(self.held)
     }
 }

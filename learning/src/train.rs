@@ -388,34 +388,63 @@ pub struct TrainIo {
     pub checkpoint_dir: Option<PathBuf>,
 }
 
-/// The model config for `data`: `base` with the data's bins and `dr_scale = 1 / sqrt(dt)`;
-/// an error if the trajectories are longer than the context.
+/// The model config for `data`: `base` with the data's bins and `dr_scale = 1 / sqrt(dt s)`
+/// for the stride `s` (a token's noise has unit variance); an error if the trajectories are
+/// longer than the context or not a whole number of strides.
 pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
     let cfg = ModelConfig {
         bins: data.config.bins,
-        dr_scale: 1.0 / data.config.dt.sqrt(),
+        dr_scale: 1.0 / (data.config.dt * base.stride.max(1) as f64).sqrt(),
         ..base.clone()
     };
     cfg.validate()?;
-    if data.steps > cfg.context {
+    if !data.steps.is_multiple_of(cfg.stride) {
         return Err(LearningError::Config(format!(
-            "trajectories of {} steps exceed the context of {}",
-            data.steps, cfg.context
+            "trajectories of {} steps are not a whole number of strides of {}",
+            data.steps, cfg.stride
+        )));
+    }
+    if cfg.tokens(data.steps) > cfg.context {
+        return Err(LearningError::Config(format!(
+            "trajectories of {} steps ({} tokens at stride {}) exceed the context of {}",
+            data.steps,
+            cfg.tokens(data.steps),
+            cfg.stride,
+            cfg.context
         )));
     }
     Ok(cfg)
 }
 
-/// One batch as tensors: `rho0 [B, 8]`, `dr [B, T]`, decoder tokens `[B, T]`, targets `[B T]`.
-pub fn batch(data: &Dataset, idx: &[usize], device: &Device) -> Result<[Tensor; 4]> {
+/// One batch as tensors for a network of stride `stride`: `rho0 [B, 8]`, record tokens
+/// `dr [B, T]`, decoder tokens `[B, T]`, targets `[B T]` with `T = steps / stride`. Token `j`
+/// carries the sum of increments `j s .. (j + 1) s - 1`, and its target is the teacher's bin at
+/// step `(j + 1) s - 1`, the step the policy decides at.
+pub fn batch(data: &Dataset, idx: &[usize], stride: usize, device: &Device) -> Result<[Tensor; 4]> {
     let sub = data.select(idx);
-    let (b, t) = (idx.len(), data.steps);
-    let prev = shift_right(&sub.bin, t, data.config.bins.count);
+    let s = stride.max(1);
+    let (b, t) = (idx.len(), data.steps / s);
+    let (dr, bins) = if s == 1 {
+        (sub.dr, sub.bin)
+    } else {
+        let dr = sub
+            .dr
+            .chunks_exact(data.steps)
+            .flat_map(|row| row.chunks_exact(s).take(t).map(|c| c.iter().sum::<f32>()))
+            .collect();
+        let bins = sub
+            .bin
+            .chunks_exact(data.steps)
+            .flat_map(|row| (0..t).map(move |j| row[(j + 1) * s - 1]))
+            .collect();
+        (dr, bins)
+    };
+    let prev = shift_right(&bins, t, data.config.bins.count);
     Ok([
         Tensor::from_vec(sub.rho0, (b, 8), device)?,
-        Tensor::from_vec(sub.dr, (b, t), device)?,
+        Tensor::from_vec(dr, (b, t), device)?,
         Tensor::from_vec(prev, (b, t), device)?,
-        Tensor::from_vec(sub.bin, b * t, device)?,
+        Tensor::from_vec(bins, b * t, device)?,
     ])
 }
 
@@ -433,7 +462,13 @@ pub fn objective(
     fidelity_weight: f64,
     dev: &Device,
 ) -> Result<Tensor> {
-    let [rho0, dr, prev, target] = batch(data, idx, dev)?;
+    let stride = net.config().stride;
+    if fidelity_weight != 0.0 && stride != 1 {
+        return Err(LearningError::Config(
+            "the fidelity loss is built for stride 1".into(),
+        ));
+    }
+    let [rho0, dr, prev, target] = batch(data, idx, stride, dev)?;
     let logits = net.forward(&rho0, &dr, &prev)?;
     let (b, t, n) = logits.dims3()?;
     let ce = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &target)?;
@@ -538,13 +573,20 @@ fn train_in_pool(
         )));
     }
     let device = cfg.device.device()?;
-    let mut varmap = VarMap::new();
+    let varmap = VarMap::new();
     let net = PolicyNet::new(
         &config,
         seeded_var_builder(&varmap, cfg.seed, DTYPE, &device),
     )?;
     if let Some(path) = &io.init_from {
-        varmap.load(path)?;
+        let resized = crate::init::load_resizing_positions(&varmap, path)?;
+        if !resized.is_empty() {
+            tracing::info!(
+                ?resized,
+                context = config.context,
+                "position tables resized to the context"
+            );
+        }
     }
     let mut named: Vec<(String, Var)> = varmap
         .data()

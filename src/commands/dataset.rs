@@ -1,10 +1,13 @@
-//! `qloop dataset`: teacher trajectories on the qubit for training (safetensors shards + JSON).
+//! `qloop dataset`: teacher trajectories on the qubit or the qubit + cavity model for training
+//! (safetensors shards + JSON).
 
 use crate::args::parse_bloch;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use controller_node::policies::PolicyConfig;
+use learning::dataset::CavityMode;
 use learning::{Bins, DatasetConfig, dataset};
+use physics::models::QubitCavityParams;
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -15,15 +18,20 @@ pub struct DatasetArgs {
     /// Output folder (metadata.json + shard-*.safetensors).
     #[arg(long, short)]
     pub out: PathBuf,
-    /// Teacher policy: greedy or paqs [default: greedy].
+    /// System: qubit, or qubit-cavity (the qubit coupled to a damped cavity mode that starts
+    /// in vacuum; the record is the cavity output's).
+    #[arg(long, default_value = "qubit")]
+    pub model: String,
+    /// Teacher policy: greedy (maximises the qubit's reduced fidelity), greedy=joint (the
+    /// overlap with target (x) vacuum, qubit-cavity only) or paqs (qubit only).
     #[arg(long, default_value = "greedy")]
     pub teacher: String,
     /// Number of trajectories.
     #[arg(long, default_value_t = 1000)]
     pub trajectories: usize,
-    /// Steps per trajectory.
-    #[arg(long, default_value_t = 100)]
-    pub steps: usize,
+    /// Steps per trajectory [default: qubit 100, qubit-cavity 2000].
+    #[arg(long)]
+    pub steps: Option<usize>,
     /// Time step.
     #[arg(long, default_value_t = 0.03)]
     pub dt: f64,
@@ -33,9 +41,19 @@ pub struct DatasetArgs {
     /// Qubit detuning.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub eps: f64,
-    /// Decay rate.
-    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
-    pub kappa: f64,
+    /// Decay rate of the measured channel (the qubit's, or the cavity's) [default: qubit 1,
+    /// qubit-cavity 0.2].
+    #[arg(long, allow_negative_numbers = true)]
+    pub kappa: Option<f64>,
+    /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
+    #[arg(long, allow_negative_numbers = true)]
+    pub omega: Option<f64>,
+    /// Qubit-mode coupling g (qubit-cavity) [default: 0.5].
+    #[arg(long, allow_negative_numbers = true)]
+    pub g: Option<f64>,
+    /// Cavity Fock-space truncation (qubit-cavity) [default: 6].
+    #[arg(long)]
+    pub d: Option<usize>,
     /// Control bound L (controls in [-L, L]).
     #[arg(long = "lambda-max", default_value_t = 4.0)]
     pub lambda_max: f64,
@@ -62,13 +80,47 @@ pub fn run(args: DatasetArgs) -> Result<()> {
     if !matches!(teacher, PolicyConfig::Greedy(_) | PolicyConfig::Paqs(_)) {
         bail!("the teacher must be greedy or paqs, got {}", args.teacher);
     }
+    let cavity = match args.model.as_str() {
+        "qubit" => {
+            for (flag, set) in [
+                ("omega", args.omega.is_some()),
+                ("g", args.g.is_some()),
+                ("d", args.d.is_some()),
+            ] {
+                if set {
+                    bail!("--{flag} applies to --model qubit-cavity only");
+                }
+            }
+            if matches!(teacher, PolicyConfig::Greedy(ref g) if !g.reduced) {
+                bail!("--teacher greedy=joint needs --model qubit-cavity");
+            }
+            None
+        }
+        "qubit-cavity" => {
+            if matches!(teacher, PolicyConfig::Paqs(_)) {
+                bail!("PaQS is derived for a bare qubit; use --teacher greedy or greedy=joint");
+            }
+            let mode = CavityMode::default();
+            Some(CavityMode {
+                omega: args.omega.unwrap_or(mode.omega),
+                g: args.g.unwrap_or(mode.g),
+                d: args.d.unwrap_or(mode.d),
+            })
+        }
+        other => bail!("unknown --model {other:?} (expected qubit or qubit-cavity)"),
+    };
+    let (default_kappa, default_steps) = match cavity {
+        None => (1.0, 100),
+        Some(_) => (QubitCavityParams::default().kappa, 2000),
+    };
     let cfg = DatasetConfig {
         teacher,
         eta: args.eta,
         eps: args.eps,
-        kappa: args.kappa,
+        kappa: args.kappa.unwrap_or(default_kappa),
+        cavity,
         dt: args.dt,
-        steps: args.steps,
+        steps: args.steps.unwrap_or(default_steps),
         lambda_max: args.lambda_max,
         trajectories: args.trajectories,
         mixed_fraction: args.mixed_fraction,

@@ -2,7 +2,9 @@
 //! initial states, in the source paper's scenarios (Fig. 2 at eps = 0 and the unseen
 //! eps = 0.5, both Fig. 4 examples, and random initial states); mean fidelity vs time with
 //! s.e., final fidelity, times to thresholds, the inference time per step of each policy; a
-//! table, a JSON report and one PNG plot per scenario.
+//! table, a JSON report and one PNG plot per scenario. The `cavity` scenario (asked for by
+//! name, as its episodes are 2000 steps long) puts the qubit + cavity model's transformer
+//! against the recurrent baselines and the greedy teacher.
 
 use crate::plot::{Curve, curves_png};
 use crate::states::paper_initial_bloch;
@@ -11,7 +13,7 @@ use clap::Args;
 use controller_node::episode::{EnsembleSummary, run_ensemble, run_episode};
 use controller_node::{Observation, Policy};
 use learning::DatasetConfig;
-use physics::models::{ModelSpec, QubitParams};
+use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -20,20 +22,29 @@ use std::time::Instant;
 /// Options of `qloop eval`.
 #[derive(Args, Clone, Debug)]
 pub struct EvalArgs {
-    /// Scenarios, comma-separated: fig2, fig2-eps0.5, fig4a, fig4b, random-init
-    /// [default: all of them].
+    /// Scenarios, comma-separated: fig2, fig2-eps0.5, fig4a, fig4b, random-init (the qubit,
+    /// 100 steps) and cavity (the qubit + cavity model, 2000 steps) [default: the qubit ones].
     #[arg(long, value_delimiter = ',')]
     pub scenario: Vec<String>,
-    /// Policies, comma-separated [default: transformer,greedy,paqs,random,zero].
+    /// Policies, comma-separated [default: transformer,greedy,paqs,random,zero on the qubit;
+    /// transformer,gru,rnn,greedy,random,zero on the cavity].
     #[arg(long, value_delimiter = ',')]
     pub policy: Vec<String>,
     /// Transformer weights for every scenario (a `qloop train` folder or a shipped model)
     /// [default: the shipped model of each scenario].
     #[arg(long)]
     pub weights: Option<String>,
-    /// Trajectories per policy and scenario.
-    #[arg(long, default_value_t = 1000)]
-    pub trajectories: u64,
+    /// GRU weights (a `qloop train --policy gru` folder or a shipped model) [default: the
+    /// scenario's shipped one, e.g. cavity-gru].
+    #[arg(long = "gru-weights")]
+    pub gru_weights: Option<String>,
+    /// RNN weights (a `qloop train --policy rnn` folder or a shipped model) [default: the
+    /// scenario's shipped one, e.g. cavity-rnn].
+    #[arg(long = "rnn-weights")]
+    pub rnn_weights: Option<String>,
+    /// Trajectories per policy and scenario [default: 1000 on the qubit, 200 on the cavity].
+    #[arg(long)]
+    pub trajectories: Option<u64>,
     /// Noise seed (and seed of the random initial states); the default lies outside the
     /// seeds that `scripts/train-models.sh` trains on (1, 2, 3).
     #[arg(long, default_value_t = 1_000_003)]
@@ -74,8 +85,19 @@ struct Scenario {
     eps: f64,
     initial: Initial,
     target: [f64; 3],
+    /// The shipped transformer trained for it (the recurrent ones are `<model>-gru`, ...).
     model: &'static str,
+    /// The qubit coupled to the cavity mode (PHYSICS.md system 2) rather than the bare qubit.
+    cavity: bool,
+    steps: usize,
+    /// Its trajectories per policy unless told.
+    trajectories: u64,
+    /// Its policies unless told.
+    policies: &'static [&'static str],
 }
+
+/// The policies of the cavity scenario.
+const CAVITY_COMPARED: &[&str] = &["transformer", "gru", "rnn", "greedy", "random", "zero"];
 
 const SQRT_HALF: f64 = std::f64::consts::FRAC_1_SQRT_2;
 
@@ -91,6 +113,7 @@ fn scenarios() -> Vec<Scenario> {
             initial: Initial::Fixed(paper_initial_bloch()),
             target: fig2_target,
             model: "qubit-fig2",
+            ..QUBIT
         },
         Scenario {
             name: "fig2-eps0.5",
@@ -100,6 +123,7 @@ fn scenarios() -> Vec<Scenario> {
             initial: Initial::Fixed(paper_initial_bloch()),
             target: fig2_target,
             model: "qubit-fig2",
+            ..QUBIT
         },
         Scenario {
             name: "fig4a",
@@ -109,6 +133,7 @@ fn scenarios() -> Vec<Scenario> {
             initial: Initial::Fixed([0.0, 0.0, 0.4]),
             target: [0.0, 2.0 * 0.21f64.sqrt(), -0.4],
             model: "qubit-fig4a",
+            ..QUBIT
         },
         Scenario {
             name: "fig4b",
@@ -118,6 +143,7 @@ fn scenarios() -> Vec<Scenario> {
             initial: Initial::Fixed([0.4, -0.2, 0.2]),
             target: [SQRT_HALF, SQRT_HALF, 0.0],
             model: "qubit-fig4b",
+            ..QUBIT
         },
         Scenario {
             name: "random-init",
@@ -127,9 +153,39 @@ fn scenarios() -> Vec<Scenario> {
             initial: Initial::Random,
             target: fig2_target,
             model: "qubit-fig2",
+            ..QUBIT
+        },
+        Scenario {
+            name: "cavity",
+            about: "qubit + cavity mode (g 0.5, d 6, Omega 1, kappa 0.2, eta 0.7), held-out initial \
+                    states (cavity in vacuum) to (|0> + i|1>)/sqrt2, 2000 steps",
+            eta: 0.7,
+            eps: 0.0,
+            initial: Initial::Random,
+            target: fig2_target,
+            model: "cavity",
+            cavity: true,
+            steps: 2000,
+            trajectories: 200,
+            policies: CAVITY_COMPARED,
         },
     ]
 }
+
+/// The fields every qubit scenario shares.
+const QUBIT: Scenario = Scenario {
+    name: "",
+    about: "",
+    eta: 0.7,
+    eps: 0.0,
+    initial: Initial::Random,
+    target: [0.0, 1.0, 0.0],
+    model: "",
+    cavity: false,
+    steps: 100,
+    trajectories: 1000,
+    policies: &crate::policies::COMPARED,
+};
 
 impl Scenario {
     /// The spec of episode `k`.
@@ -143,20 +199,32 @@ impl Scenario {
             .initial_bloch(k),
         };
         let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-        let state = if (len - 1.0).abs() < 1e-9 {
+        let qubit = if (len - 1.0).abs() < 1e-9 {
             State::pure_from_bloch(r)?
         } else {
             State::from_bloch(r)?
         };
-        Ok(EpisodeSpec {
-            model: ModelSpec::Qubit(QubitParams {
+        let (model, state) = if self.cavity {
+            let p = QubitCavityParams {
+                eta: self.eta,
+                eps: self.eps,
+                ..QubitCavityParams::default()
+            };
+            let vacuum = State::basis(p.d, 0)?;
+            (ModelSpec::QubitCavity(p), qubit.tensor(&vacuum))
+        } else {
+            let p = QubitParams {
                 eta: self.eta,
                 eps: self.eps,
                 ..QubitParams::default()
-            }),
+            };
+            (ModelSpec::Qubit(p), qubit)
+        };
+        Ok(EpisodeSpec {
+            model,
             scheme: Scheme::Rouchon,
             dt: 0.03,
-            steps: 100,
+            steps: self.steps,
             seed,
             episode: k,
             initial: StateData::from_state(&state),
@@ -222,6 +290,8 @@ struct ScenarioEval {
     target: [f64; 3],
     /// The transformer's weights (`null`: no shipped model for this scenario; not evaluated).
     transformer_weights: Option<String>,
+    /// The weights of every learned policy evaluated (transformer, gru, rnn).
+    weights: std::collections::BTreeMap<String, String>,
     trajectories: u64,
     t: Vec<f64>,
     thresholds: Vec<f64>,
@@ -233,6 +303,8 @@ struct ScenarioEval {
 /// Inference time of one policy.
 #[derive(Debug, Serialize)]
 struct Timing {
+    /// The scenario whose episodes were timed.
+    scenario: String,
     policy: String,
     steps: usize,
     p50_us: f64,
@@ -257,13 +329,24 @@ fn quantile(sorted: &[f64], p: f64) -> f64 {
 }
 
 /// A factory of fresh copies of policy `name` (weights loaded once).
-fn factory(name: &str, weights: &str) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
-    if name == "transformer" {
-        let p = crate::policies::load_transformer(Some(weights))?;
-        return Ok(Box::new(move || Box::new(p.clone())));
-    }
-    let cfg: controller_node::policies::PolicyConfig = name.parse()?;
-    Ok(Box::new(move || controller_node::policies::build(&cfg)))
+fn factory(name: &str, weights: Option<&str>) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
+    crate::policies::policy_factory(name, weights)
+}
+
+/// The weights of learned policy `name` in scenario `sc`: the command line's, else the
+/// scenario's shipped model (`None`: none shipped). Analytic policies need none.
+fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<String>> {
+    let (given, shipped) = match name {
+        "transformer" => (&args.weights, sc.model.to_string()),
+        "gru" => (&args.gru_weights, format!("{}-gru", sc.model)),
+        "rnn" => (&args.rnn_weights, format!("{}-rnn", sc.model)),
+        _ => return None,
+    };
+    Some(match given {
+        Some(w) => Some(w.clone()),
+        // The network does not see the target, so a model serves only what it was trained for.
+        None => crate::shipped::shipped(&shipped).map(|m| m.name.to_string()),
+    })
 }
 
 fn evaluate(
@@ -273,35 +356,35 @@ fn evaluate(
     bar: &indicatif::ProgressBar,
 ) -> Result<ScenarioEval> {
     let start = Instant::now();
-    // Without --weights the scenario's shipped model, if one is shipped (the network does not
-    // see the target, so a model serves only the target it was trained for).
-    let weights = match &args.weights {
-        Some(w) => Some(w.clone()),
-        None => crate::shipped::shipped(sc.model).map(|m| m.name.to_string()),
-    };
+    let trajectories = args.trajectories.unwrap_or(sc.trajectories);
+    let mut weights = std::collections::BTreeMap::new();
     let first = sc.spec(args.seed, 0)?;
     let dt = first.dt;
     let t: Vec<f64> = (0..=first.steps).map(|k| k as f64 * dt).collect();
     let mut out = Vec::new();
     let mut curves = Vec::new();
     for name in policies {
-        let make = match (name.as_str(), &weights) {
-            ("transformer", None) => {
+        let make = match weights_for(args, sc, name) {
+            Some(None) => {
                 tracing::warn!(
                     scenario = sc.name,
-                    model = sc.model,
-                    "no shipped transformer for this scenario (train it with scripts/train-models.sh, or give --weights); skipped"
+                    policy = name.as_str(),
+                    "no shipped {name} model for this scenario (train it with scripts/train-models.sh, or give its weights); skipped"
                 );
                 bar.inc(1);
                 continue;
             }
-            (_, w) => factory(name, w.as_deref().unwrap_or_default())?,
+            Some(Some(w)) => {
+                let make = factory(name, Some(&w))?;
+                weights.insert(name.clone(), w);
+                make
+            }
+            None => factory(name, None)?,
         };
         // Every policy sees the same noise streams and initial states (common random numbers).
         let spec_for = |k: u64| sc.spec(args.seed, k).expect("validated by the first spec");
-        let summary: EnsembleSummary =
-            run_ensemble(spec_for, args.trajectories, &*make, args.threads)
-                .with_context(|| format!("{}: policy {name}", sc.name))?;
+        let summary: EnsembleSummary = run_ensemble(spec_for, trajectories, &*make, args.threads)
+            .with_context(|| format!("{}: policy {name}", sc.name))?;
         let f = &summary.fidelity;
         let half = f.mean.len() / 2;
         let late = f.mean[half..].iter().sum::<f64>() / (f.mean.len() - half) as f64;
@@ -335,9 +418,13 @@ fn evaluate(
         &plot,
         &format!(
             "{}: mean fidelity, {} trajectories per policy",
-            sc.name, args.trajectories
+            sc.name, trajectories
         ),
-        "t (1/kappa)",
+        if sc.cavity {
+            "t (1/Omega)"
+        } else {
+            "t (1/kappa)"
+        },
         "fidelity",
         &curves,
     )?;
@@ -347,8 +434,9 @@ fn evaluate(
         eta: sc.eta,
         eps: sc.eps,
         target: sc.target,
-        transformer_weights: weights,
-        trajectories: args.trajectories,
+        transformer_weights: weights.get("transformer").cloned(),
+        weights,
+        trajectories,
         t,
         thresholds: args.thresholds.clone(),
         policies: out,
@@ -357,25 +445,33 @@ fn evaluate(
     })
 }
 
-/// Per-step inference time of each policy on the Fig. 2 scenario, one thread, one run.
-fn inference_times(args: &EvalArgs, policies: &[String]) -> Result<Vec<Timing>> {
-    let sc = scenarios()[0];
-    let weights = args.weights.clone().unwrap_or_else(|| sc.model.to_string());
-    let weights = weights.as_str();
+/// Per-step inference time of each policy over `episodes` episodes of `sc`, one thread, one
+/// run (learned policies without weights are skipped).
+fn inference_times(
+    args: &EvalArgs,
+    sc: &Scenario,
+    policies: &[String],
+    episodes: usize,
+) -> Result<Vec<Timing>> {
     let mut out = Vec::new();
     for name in policies {
-        let make = factory(name, weights)?;
+        let w = match weights_for(args, sc, name) {
+            Some(None) => continue,
+            w => w.flatten(),
+        };
+        let make = factory(name, w.as_deref())?;
         let mut timed = Timed {
             inner: make(),
             micros: Vec::new(),
         };
-        for k in 0..args.timing_episodes as u64 {
+        for k in 0..episodes as u64 {
             run_episode(&sc.spec(args.seed, k)?, &mut timed)?;
         }
         let mut v = timed.micros;
         let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
         v.sort_by(f64::total_cmp);
         out.push(Timing {
+            scenario: sc.name.to_string(),
             policy: name.clone(),
             steps: v.len(),
             p50_us: quantile(&v, 0.5),
@@ -389,13 +485,19 @@ fn inference_times(args: &EvalArgs, policies: &[String]) -> Result<Vec<Timing>> 
 fn print_tables(report: &Report) {
     for sc in &report.scenarios {
         println!(
-            "\n{} — {} ({} trajectories per policy, transformer weights {})",
+            "\n{} — {} ({} trajectories per policy, weights: {})",
             sc.name,
             sc.about,
             sc.trajectories,
-            sc.transformer_weights
-                .as_deref()
-                .unwrap_or("none shipped: not evaluated")
+            if sc.weights.is_empty() {
+                "none".to_string()
+            } else {
+                sc.weights
+                    .iter()
+                    .map(|(p, w)| format!("{p} {w}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            }
         );
         let thr: String = sc
             .thresholds
@@ -423,15 +525,15 @@ fn print_tables(report: &Report) {
         println!("plot: {}", sc.plot);
     }
     if !report.inference.is_empty() {
-        println!("\ninference time per step (act, one thread, fig2 scenario, same run)");
+        println!("\ninference time per step (act, one thread, same run)");
         println!(
-            "{:<12} {:>8} {:>10} {:>10} {:>10}",
-            "policy", "steps", "p50 [us]", "p99 [us]", "mean [us]"
+            "{:<12} {:<12} {:>8} {:>10} {:>10} {:>10}",
+            "scenario", "policy", "steps", "p50 [us]", "p99 [us]", "mean [us]"
         );
         for t in &report.inference {
             println!(
-                "{:<12} {:>8} {:>10.3} {:>10.3} {:>10.3}",
-                t.policy, t.steps, t.p50_us, t.p99_us, t.mean_us
+                "{:<12} {:<12} {:>8} {:>10.3} {:>10.3} {:>10.3}",
+                t.scenario, t.policy, t.steps, t.p50_us, t.p99_us, t.mean_us
             );
         }
     }
@@ -444,7 +546,7 @@ fn print_tables(report: &Report) {
 /// Entry point of `qloop eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
     let start = Instant::now();
-    if args.trajectories == 0 {
+    if args.trajectories == Some(0) {
         bail!("--trajectories must be positive");
     }
     if let Some(bad) = args.thresholds.iter().find(|t| !t.is_finite()) {
@@ -452,7 +554,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     let all = scenarios();
     let chosen: Vec<Scenario> = if args.scenario.is_empty() {
-        all.clone()
+        all.iter().copied().filter(|s| !s.cavity).collect()
     } else {
         args.scenario
             .iter()
@@ -466,24 +568,41 @@ pub fn run(args: EvalArgs) -> Result<()> {
             })
             .collect::<Result<_>>()?
     };
-    let policies = crate::policies::or_compared(&args.policy);
+    let policies_of = |sc: &Scenario| -> Vec<String> {
+        if args.policy.is_empty() {
+            sc.policies.iter().map(|p| p.to_string()).collect()
+        } else {
+            args.policy.clone()
+        }
+    };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let bar = crate::progress::progress_bar(
-        (chosen.len() * policies.len()) as u64,
+        chosen.iter().map(|sc| policies_of(sc).len() as u64).sum(),
         "ensembles (scenario x policy)",
         !args.json && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     );
     let mut results = Vec::new();
     for sc in &chosen {
-        results.push(evaluate(&args, sc, &policies, &bar)?);
+        results.push(evaluate(&args, sc, &policies_of(sc), &bar)?);
     }
     bar.finish_and_clear();
-    let inference = if args.timing_episodes > 0 {
-        inference_times(&args, &policies)?
-    } else {
-        Vec::new()
-    };
+    let mut inference = Vec::new();
+    if args.timing_episodes > 0 {
+        // One timing per system: on fig2 for the qubit, on the scenario itself for the cavity.
+        if let Some(sc) = chosen.iter().find(|s| !s.cavity) {
+            inference.extend(inference_times(
+                &args,
+                &all[0],
+                &policies_of(sc),
+                args.timing_episodes,
+            )?);
+        }
+        if let Some(sc) = chosen.iter().find(|s| s.cavity) {
+            let episodes = args.timing_episodes.div_ceil(20);
+            inference.extend(inference_times(&args, sc, &policies_of(sc), episodes)?);
+        }
+    }
     let report = Report {
         seed: args.seed,
         scenarios: results,

@@ -122,7 +122,7 @@ pub fn run(args: SimArgs) -> Result<()> {
         let outcomes: Vec<_> = reports
             .iter()
             .map(|r| {
-                json!({"episode": r.outcome.episode, "final_fidelity": r.outcome.final_fidelity, "final_energy": r.outcome.final_energy,
+                json!({"episode": r.outcome.episode, "steps": r.outcome.steps, "final_fidelity": r.outcome.final_fidelity, "final_energy": r.outcome.final_energy,
                        "missing": r.outcome.missing, "late": r.outcome.late, "rejected": r.outcome.rejected,
                        "latency_p50_us": r.stats.latency_p50_us, "latency_p99_us": r.stats.latency_p99_us})
             })

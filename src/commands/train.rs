@@ -22,6 +22,15 @@ pub struct TrainArgs {
     /// Model size preset: default (2+2 layers, d 64), tiny or paper (6+6, d 512).
     #[arg(long, default_value = "default")]
     pub preset: String,
+    /// Most steps per episode the network takes [default: the preset's (128 for default and
+    /// tiny), or the dataset's steps where those are more]. Fine-tuning a model with a shorter
+    /// context extends its learned position tables (new positions start as its last one).
+    #[arg(long)]
+    pub context: Option<usize>,
+    /// Record increments per token: the policy decides once per stride and holds (long
+    /// episodes, e.g. 10 for the 2000-step cavity episodes) [default: 1].
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
     /// Start from these weights (a checkpoint folder or its model.safetensors) to fine-tune.
     #[arg(long = "init-from")]
     pub init_from: Option<PathBuf>,
@@ -70,7 +79,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.policy
         );
     }
-    let model = match args.preset.as_str() {
+    let mut model = match args.preset.as_str() {
         "default" => ModelConfig::default(),
         "tiny" => ModelConfig::tiny(),
         "paper" => ModelConfig::paper(),
@@ -83,6 +92,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     };
     let data = Dataset::load(&args.data)
         .with_context(|| format!("reading dataset {}", args.data.display()))?;
+    model.stride = args.stride;
+    model.context = args
+        .context
+        .unwrap_or(model.context.max(model.tokens(data.steps)));
     let cfg = TrainConfig {
         optimizer,
         lr: args.lr,

@@ -103,9 +103,14 @@ enum Solver {
 impl Greedy {
     /// A greedy policy with `config`.
     pub fn new(config: GreedyConfig) -> Self {
+        let name = if config.reduced {
+            "greedy"
+        } else {
+            "greedy=joint"
+        };
         Self {
             config,
-            name: "greedy".to_string(),
+            name: name.to_string(),
             prepared: None,
             ready: false,
         }

@@ -1,7 +1,7 @@
 //! Every feedback policy, one file each, and [`PolicyConfig`], their serde / command-line form.
 //!
 //! Names ([`NAMES`]): `zero`, `constant=<lambda>`, `random` / `random=<seed>`, `linear` /
-//! `linear=<gain>`, `greedy`, `paqs` / `paqs=<epsilon>`; [`build`] turns a config into a boxed
+//! `linear=<gain>`, `greedy` / `greedy=joint`, `paqs` / `paqs=<epsilon>`; [`build`] turns a config into a boxed
 //! [`Policy`].
 
 mod common;
@@ -86,6 +86,7 @@ impl fmt::Display for PolicyConfig {
             PolicyConfig::Linear(c) if c.gain != LinearConfig::default().gain => {
                 write!(f, "linear={}", c.gain)
             }
+            PolicyConfig::Greedy(c) if !c.reduced => f.write_str("greedy=joint"),
             PolicyConfig::Paqs(c) if c.epsilon != PaqsConfig::default().epsilon => {
                 write!(f, "paqs={}", c.epsilon)
             }
@@ -97,8 +98,8 @@ impl fmt::Display for PolicyConfig {
 impl FromStr for PolicyConfig {
     type Err = PolicyError;
 
-    /// Parses `zero`, `constant=<lambda>`, `random[=<seed>]`, `linear[=<gain>]`, `greedy` and
-    /// `paqs[=<epsilon>]`.
+    /// Parses `zero`, `constant=<lambda>`, `random[=<seed>]`, `linear[=<gain>]`,
+    /// `greedy[=reduced|joint]` and `paqs[=<epsilon>]`.
     fn from_str(s: &str) -> Result<Self, PolicyError> {
         let text = s.trim();
         let (name, value) = match text.split_once('=') {
@@ -118,7 +119,18 @@ impl FromStr for PolicyConfig {
         };
         match name {
             "zero" => none(PolicyConfig::Zero),
-            "greedy" => none(PolicyConfig::Greedy(GreedyConfig::default())),
+            "greedy" => Ok(PolicyConfig::Greedy(GreedyConfig {
+                reduced: match value {
+                    None | Some("reduced") => true,
+                    Some("joint") => false,
+                    Some(v) => {
+                        return Err(bad(format!(
+                            "greedy takes reduced (the qubit's reduced fidelity, the default) or joint (the overlap with the target times the mode's vacuum), got {v:?}"
+                        )));
+                    }
+                },
+                ..GreedyConfig::default()
+            })),
             "constant" => match value {
                 Some(v) => Ok(PolicyConfig::Constant(ConstantConfig {
                     lambda: real("the constant control", v)?,
@@ -180,6 +192,13 @@ mod tests {
                 PolicyConfig::Linear(LinearConfig { gain: -2.5 }),
             ),
             ("greedy", PolicyConfig::Greedy(GreedyConfig::default())),
+            (
+                "greedy=joint",
+                PolicyConfig::Greedy(GreedyConfig {
+                    reduced: false,
+                    ..Default::default()
+                }),
+            ),
             ("paqs", PolicyConfig::Paqs(PaqsConfig::default())),
             (
                 "paqs=0.01",
