@@ -417,25 +417,38 @@ pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
 }
 
 /// One batch as tensors for a network of stride `stride`: `rho0 [B, 8]`, record tokens
-/// `dr [B, T]`, decoder tokens `[B, T]`, targets `[B T]` with `T = steps / stride`. Token `j`
-/// carries the sum of increments `j s .. (j + 1) s - 1`, and its target is the teacher's bin at
-/// step `(j + 1) s - 1`, the step the policy decides at.
+/// `dr [B, T]`, decoder tokens `[B, T]`, targets `[B T]` with `T = steps / stride`.
+///
+/// At stride 1 the target of step `k` is the teacher's bin. At stride `s > 1` token `j` carries
+/// the sum of increments `j s .. (j + 1) s - 1`; its decision, made at step `k = (j + 1) s - 1`,
+/// is held over the next `s` intervals, where the teacher applied its controls `k .. k + s - 1`
+/// (fewer at the end of the episode). The target is the bin of their mean: the same total
+/// rotation. (The teacher's control at step `k` alone would be a one-step rotation, which held
+/// for `s` steps overshoots.) The decoder's tokens are the previous targets, shifted right.
 pub fn batch(data: &Dataset, idx: &[usize], stride: usize, device: &Device) -> Result<[Tensor; 4]> {
     let sub = data.select(idx);
     let s = stride.max(1);
-    let (b, t) = (idx.len(), data.steps / s);
+    let steps = data.steps;
+    let (b, t) = (idx.len(), steps / s);
     let (dr, bins) = if s == 1 {
         (sub.dr, sub.bin)
     } else {
         let dr = sub
             .dr
-            .chunks_exact(data.steps)
+            .chunks_exact(steps)
             .flat_map(|row| row.chunks_exact(s).take(t).map(|c| c.iter().sum::<f32>()))
             .collect();
+        let grid = data.config.bins;
         let bins = sub
-            .bin
-            .chunks_exact(data.steps)
-            .flat_map(|row| (0..t).map(move |j| row[(j + 1) * s - 1]))
+            .control
+            .chunks_exact(steps)
+            .flat_map(|row| {
+                (0..t).map(move |j| {
+                    let held = &row[(j + 1) * s - 1..((j + 2) * s - 1).min(steps)];
+                    let mean = held.iter().map(|&c| c as f64).sum::<f64>() / held.len() as f64;
+                    grid.index(mean) as u32
+                })
+            })
             .collect();
         (dr, bins)
     };

@@ -2,7 +2,8 @@
 //! increments (their sum), one decision per token at steps `s - 1, 2 s - 1, ...`, held in
 //! between. The policy's decisions and logits equal the full candle forward pass on the
 //! summed tokens, with the decoder fed the bins of the held decisions; the training batch
-//! builds the same tokens and targets from a dataset.
+//! builds the same tokens from a dataset, with the mean of the teacher's controls over each
+//! held stride as the target.
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -118,7 +119,7 @@ fn strided_policy_equals_the_forward_pass_on_summed_tokens() {
 }
 
 #[test]
-fn strided_batches_sum_the_record_and_target_the_decision_steps() {
+fn strided_batches_sum_the_record_and_target_the_mean_held_control() {
     let data = generate(
         &DatasetConfig {
             trajectories: 3,
@@ -139,7 +140,12 @@ fn strided_batches_sum_the_record_and_target_the_decision_steps() {
                 .iter()
                 .sum();
             assert!((dr[row][j] - sum).abs() < 1e-6);
-            assert_eq!(target[row * 4 + j], data.bin[i * 12 + (j + 1) * STRIDE - 1]);
+            // The decision at step k = 3 j + 2 is held where the teacher applied its controls
+            // k .. k + 2 (k .. 11 for the last token): the target is their mean's bin.
+            let k = (j + 1) * STRIDE - 1;
+            let held = &data.control[i * 12 + k..i * 12 + (k + STRIDE).min(12)];
+            let mean = held.iter().map(|&c| c as f64).sum::<f64>() / held.len() as f64;
+            assert_eq!(target[row * 4 + j], data.config.bins.index(mean) as u32);
             let want_prev = if j == 0 {
                 data.config.bins.count as u32
             } else {
