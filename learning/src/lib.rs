@@ -1,4 +1,5 @@
-//! Transformer feedback policies for the continuously measured qubit (PHYSICS.md "Learning").
+//! Transformer feedback policies for the continuously measured qubit (PHYSICS.md "Learning"),
+//! and the paper's recurrent baselines.
 //!
 //! - [`dataset`]: teacher trajectories (greedy or PaQS) as safetensors shards plus JSON
 //!   metadata ([`Dataset`], [`DatasetConfig`], [`dataset::generate`]).
@@ -10,6 +11,10 @@
 //! - [`policy`]: [`TransformerPolicy`], the trained network as a `controller_node::Policy`,
 //!   run by [`fastnet`]'s incremental O(context) step ([`FastNet`], with the f32 kernels of
 //!   [`kernels`] on AVX2 + FMA where available).
+//! - [`recurrent`]: the vanilla RNN and GRU baselines over a window of the last record
+//!   increments ([`RecurrentConfig`], [`RecurrentNet`], trained by [`train::train_net`]);
+//!   [`recurrent_policy`]: [`RecurrentPolicy`], run by [`fastrnn`]'s allocation-free window
+//!   ([`FastRecurrent`]).
 
 pub mod batch;
 pub mod bins;
@@ -17,10 +22,13 @@ pub mod config;
 pub mod dataset;
 mod error;
 pub mod fastnet;
+pub mod fastrnn;
 pub mod fidelity_loss;
 pub mod init;
 pub mod kernels;
 pub mod policy;
+pub mod recurrent;
+pub mod recurrent_policy;
 pub mod train;
 pub mod transformer;
 
@@ -30,7 +38,10 @@ pub use config::{ModelConfig, Positions};
 pub use dataset::{Dataset, DatasetConfig};
 pub use error::{LearningError, Result};
 pub use fastnet::{BatchScratch, FastNet, FastState};
+pub use fastrnn::{FastRecurrent, RecurrentState};
 pub use kernels::Simd;
 pub use policy::TransformerPolicy;
-pub use train::{TrainConfig, TrainReport, Trained};
+pub use recurrent::{RecurrentConfig, RecurrentKind, RecurrentNet};
+pub use recurrent_policy::RecurrentPolicy;
+pub use train::{TrainConfig, TrainNet, TrainReport, Trained, TrainedNet};
 pub use transformer::PolicyNet;

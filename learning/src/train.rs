@@ -1,13 +1,14 @@
-//! Supervised training of [`PolicyNet`] on teacher data: cross-entropy to the teacher's bin,
-//! AdamW (candle-nn) or RAdam ([`RAdam`], Liu et al., ICLR 2020), gradient clipping at a global
-//! norm, a validation split with early stopping, safetensors checkpoints.
+//! Supervised training of [`PolicyNet`] (or any [`TrainNet`], e.g. the recurrent baselines of
+//! [`crate::recurrent`]) on teacher data: cross-entropy to the teacher's bin, AdamW (candle-nn)
+//! or RAdam ([`RAdam`], Liu et al., ICLR 2020), gradient clipping at a global norm, a
+//! validation split with early stopping, safetensors checkpoints.
 //!
 //! Training runs inside a rayon pool of [`TrainConfig::threads`] threads (default 1: on the
 //! 2-core development machine one thread is faster, STACK.md); candle's matrix products run on
 //! the pool they are called from.
 //!
 //! A checkpoint folder holds [`WEIGHTS_FILE`] (`VarMap::save`), [`CONFIG_FILE`] (the
-//! [`ModelConfig`]) and [`REPORT_FILE`] (the [`TrainReport`]).
+//! network's config, e.g. the [`ModelConfig`]) and [`REPORT_FILE`] (the [`TrainReport`]).
 
 use crate::config::ModelConfig;
 use crate::dataset::{Dataset, DatasetConfig};
@@ -17,7 +18,7 @@ use crate::init::seeded_var_builder;
 use crate::transformer::{DTYPE, PolicyNet, shift_right};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -357,19 +358,76 @@ impl TrainReport {
     }
 }
 
+/// A network that [`train_net`] trains: built from a [`VarBuilder`], adapted to the data, with
+/// an objective over numbered samples of a dataset (a trajectory for the transformer, a
+/// (trajectory, step) pair for the recurrent networks).
+pub trait TrainNet: Sized + Send {
+    /// Its configuration, written as [`CONFIG_FILE`].
+    type Config: Clone + std::fmt::Debug + Serialize + Send + Sync;
+    /// `base` adapted to `data` (its bins and input scales), checked.
+    fn config_for(base: &Self::Config, data: &Dataset) -> Result<Self::Config>;
+    /// The network of `config` with weights from `vb`.
+    fn build(config: &Self::Config, vb: VarBuilder) -> Result<Self>;
+    /// Number of samples in `data`: batches are drawn from `0..samples(data)`.
+    fn samples(data: &Dataset) -> usize;
+    /// The samples whose mean objective is the validation loss (all of them by default).
+    fn validation_samples(data: &Dataset) -> Vec<usize> {
+        (0..Self::samples(data)).collect()
+    }
+    /// The training objective on the samples `idx` of `data`: a mean cross-entropy per
+    /// control, plus `fidelity_weight` times the fidelity loss where the network has one.
+    fn objective(
+        &self,
+        data: &Dataset,
+        idx: &[usize],
+        fidelity_weight: f64,
+        dev: &Device,
+    ) -> Result<Tensor>;
+}
+
+impl TrainNet for PolicyNet {
+    type Config = ModelConfig;
+
+    fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
+        config_for(base, data)
+    }
+
+    fn build(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        PolicyNet::new(config, vb)
+    }
+
+    /// One sample per trajectory.
+    fn samples(data: &Dataset) -> usize {
+        data.len()
+    }
+
+    fn objective(
+        &self,
+        data: &Dataset,
+        idx: &[usize],
+        fidelity_weight: f64,
+        dev: &Device,
+    ) -> Result<Tensor> {
+        objective(self, data, idx, fidelity_weight, dev)
+    }
+}
+
 /// A trained network with its weights.
-pub struct Trained {
+pub struct TrainedNet<N: TrainNet> {
     /// The weights (the best on validation).
     pub varmap: VarMap,
     /// The network over `varmap`.
-    pub net: PolicyNet,
+    pub net: N,
     /// Its configuration.
-    pub config: ModelConfig,
+    pub config: N::Config,
     /// How training went.
     pub report: TrainReport,
 }
 
-impl std::fmt::Debug for Trained {
+/// A trained transformer.
+pub type Trained = TrainedNet<PolicyNet>;
+
+impl<N: TrainNet> std::fmt::Debug for TrainedNet<N> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Trained")
             .field("config", &self.config)
@@ -445,12 +503,12 @@ pub fn objective(
     Ok((ce + fl.affine(fidelity_weight, 0.0)?)?)
 }
 
-fn evaluate(net: &PolicyNet, data: &Dataset, batch_size: usize, dev: &Device) -> Result<f64> {
-    let n = data.len();
+fn evaluate<N: TrainNet>(net: &N, data: &Dataset, batch_size: usize, dev: &Device) -> Result<f64> {
+    let idx = N::validation_samples(data);
+    let n = idx.len();
     let mut sum = 0.0;
-    let idx: Vec<usize> = (0..n).collect();
     for chunk in idx.chunks(batch_size.max(1)) {
-        let l = objective(net, data, chunk, 0.0, dev)?.to_scalar::<f32>()? as f64;
+        let l = net.objective(data, chunk, 0.0, dev)?.to_scalar::<f32>()? as f64;
         sum += l * chunk.len() as f64;
     }
     Ok(sum / n.max(1) as f64)
@@ -477,43 +535,57 @@ fn snapshot(vars: &[(String, Var)]) -> Result<Vec<Tensor>> {
         .collect::<candle_core::Result<_>>()?)
 }
 
-/// Writes a checkpoint (weights, config, report) into `dir`.
-pub fn save_checkpoint(
+/// Writes a checkpoint (weights, config as pretty JSON, report) into `dir`.
+pub fn save_checkpoint<C: Serialize>(
     dir: &Path,
     varmap: &VarMap,
-    config: &ModelConfig,
+    config: &C,
     report: &TrainReport,
 ) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| LearningError::io(dir, e))?;
     varmap.save(dir.join(WEIGHTS_FILE))?;
-    config.save(dir.join(CONFIG_FILE))?;
+    let path = dir.join(CONFIG_FILE);
+    let text = serde_json::to_string_pretty(config).map_err(|e| LearningError::json(&path, e))?;
+    std::fs::write(&path, text).map_err(|e| LearningError::io(&path, e))?;
     let path = dir.join(REPORT_FILE);
     let text = serde_json::to_string_pretty(report).map_err(|e| LearningError::json(&path, e))?;
     std::fs::write(&path, text).map_err(|e| LearningError::io(&path, e))
 }
 
-/// Trains a network of `base` (adapted to the data by [`config_for`]) on `data` under `cfg`.
-/// The returned weights are those of the best validation loss.
+/// Trains a transformer of `base` (adapted to the data by [`config_for`]) on `data` under
+/// `cfg`. The returned weights are those of the best validation loss.
 pub fn train(
     data: &Dataset,
     base: &ModelConfig,
     cfg: &TrainConfig,
     io: &TrainIo,
 ) -> Result<Trained> {
+    train_net::<PolicyNet>(data, base, cfg, io)
+}
+
+/// Trains a network `N` of `base` (adapted to the data by [`TrainNet::config_for`]) on `data`
+/// under `cfg`: batches of [`TrainConfig::batch_size`] samples, an epoch over every training
+/// sample. The returned weights are those of the best validation loss.
+pub fn train_net<N: TrainNet>(
+    data: &Dataset,
+    base: &N::Config,
+    cfg: &TrainConfig,
+    io: &TrainIo,
+) -> Result<TrainedNet<N>> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(cfg.threads.max(1))
         .build()
         .map_err(|e| LearningError::Config(format!("cannot build a training pool: {e}")))?;
-    pool.install(|| train_in_pool(data, base, cfg, io))
+    pool.install(|| train_in_pool::<N>(data, base, cfg, io))
 }
 
-fn train_in_pool(
+fn train_in_pool<N: TrainNet>(
     data: &Dataset,
-    base: &ModelConfig,
+    base: &N::Config,
     cfg: &TrainConfig,
     io: &TrainIo,
-) -> Result<Trained> {
-    let config = config_for(base, data)?;
+) -> Result<TrainedNet<N>> {
+    let config = N::config_for(base, data)?;
     if cfg.batch_size == 0
         || cfg.lr.is_nan()
         || cfg.lr <= 0.0
@@ -539,7 +611,7 @@ fn train_in_pool(
     }
     let device = cfg.device.device()?;
     let mut varmap = VarMap::new();
-    let net = PolicyNet::new(
+    let net = N::build(
         &config,
         seeded_var_builder(&varmap, cfg.seed, DTYPE, &device),
     )?;
@@ -590,7 +662,8 @@ fn train_in_pool(
     let mut since_best = 0usize;
     let mut step_time = 0.0f64;
     let (mut acc, mut acc_n) = (0.0f64, 0usize);
-    let batches_per_epoch = train_set.len().div_ceil(cfg.batch_size);
+    let n_train = N::samples(&train_set);
+    let batches_per_epoch = n_train.div_ceil(cfg.batch_size);
     let bar = if cfg.progress {
         let bar = ProgressBar::new((cfg.epochs * batches_per_epoch) as u64);
         if let Ok(style) =
@@ -602,14 +675,14 @@ fn train_in_pool(
     } else {
         ProgressBar::hidden()
     };
-    let mut order: Vec<usize> = (0..train_set.len()).collect();
+    let mut order: Vec<usize> = (0..n_train).collect();
     'epochs: for epoch in 1..=cfg.epochs {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         rng.set_stream(epoch as u64);
         order.shuffle(&mut rng);
         for (j, chunk) in order.chunks(cfg.batch_size).enumerate() {
             let t0 = Instant::now();
-            let loss = objective(&net, &train_set, chunk, cfg.fidelity_weight, &device)?;
+            let loss = net.objective(&train_set, chunk, cfg.fidelity_weight, &device)?;
             let mut grads = loss.backward()?;
             clip_grad_norm(&mut grads, &vars, cfg.clip_norm)?;
             opt.step(&grads)?;
@@ -670,7 +743,7 @@ fn train_in_pool(
     if let Some(dir) = &io.checkpoint_dir {
         save_checkpoint(dir, &varmap, &config, &report)?;
     }
-    Ok(Trained {
+    Ok(TrainedNet {
         varmap,
         net,
         config,
