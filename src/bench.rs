@@ -12,7 +12,9 @@ use controller_node::episode::run_episode;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
 use controller_node::policies::{GreedyConfig, PaqsConfig, PolicyConfig, build};
 use controller_node::{Observation, Policy};
-use learning::{Simd, TransformerPolicy};
+use learning::{
+    FastRecurrent, RecurrentConfig, RecurrentKind, RecurrentNet, Simd, TransformerPolicy,
+};
 use messages::keys::RunKeys;
 use messages::{Wire, v1};
 use physics::models::{
@@ -347,6 +349,75 @@ fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
             ns / paqs_ns,
             "x",
             "transformer act / PaQS act, same run (the paper's laptop: PaQS with a gradient solver 19.05 s vs transformer 0.23 s per 100 steps)",
+        ));
+    }
+    out.extend(recurrent_figures(scale)?);
+    Ok(out)
+}
+
+/// `rnn_us_per_step` and `gru_us_per_step`: one step of [`FastRecurrent`] (the paper's sizes,
+/// hidden 128, window 60, seeded random weights: none are shipped) with a full window, best of
+/// three runs of a long episode; and the candle forward pass of the same window (batch 1).
+fn recurrent_figures(scale: f64) -> Result<Vec<Figure>> {
+    let steps = ((2e4 * scale) as usize).max(100);
+    let mut out = Vec::new();
+    for kind in [RecurrentKind::Rnn, RecurrentKind::Gru] {
+        let cfg = RecurrentConfig::of(kind);
+        let (vm, net) = RecurrentNet::seeded(&cfg, 1)?;
+        let fast = FastRecurrent::from_varmap(&cfg, &vm)?;
+        let w = cfg.window;
+        let mut noise = WienerNoise::new(3, 0, 0.03);
+        let mut dr = vec![0.0; 3 * steps + w];
+        noise.fill(&mut dr);
+        let dr: Vec<f32> = dr.iter().map(|&d| d as f32).collect();
+        let mut state = fast.new_state();
+        fast.start(&mut state, &[0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0]);
+        // Fill the window first; each timed run continues the episode with full windows.
+        for &d in &dr[..w] {
+            fast.step(&mut state, d, 0.0);
+        }
+        let mut run = 0;
+        let ns = best_ns_per_call(steps, || {
+            for &d in &dr[w + run * steps..w + (run + 1) * steps] {
+                std::hint::black_box(fast.step(&mut state, d, 1.0));
+            }
+            run += 1;
+        });
+        let name = kind.name();
+        out.push(figure(
+            &format!("{name}_us_per_step"),
+            ns / 1e3,
+            "us",
+            &format!(
+                "one act of the {name} fast path (hidden {}, window {w}, re-run each step; {:?} kernels), random weights",
+                cfg.hidden,
+                fast.simd()
+            ),
+        ));
+        let rho0 = [0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0];
+        let applied = vec![1.0f32; w];
+        let calls = (steps / 20).max(10);
+        let mut failed = None;
+        let candle_ns = best_ns_per_call(calls, || {
+            for _ in 0..calls {
+                match net.window_logits(&rho0, &dr[..w], &applied) {
+                    Ok(l) => {
+                        std::hint::black_box(l);
+                    }
+                    Err(e) => failed = Some(e),
+                }
+            }
+        });
+        if let Some(e) = failed {
+            return Err(e.into());
+        }
+        out.push(figure(
+            &format!("{name}_candle_us_per_step"),
+            candle_ns / 1e3,
+            "us",
+            &format!(
+                "the same window through the candle forward pass (batch 1), against {name}_us_per_step"
+            ),
         ));
     }
     Ok(out)

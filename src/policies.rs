@@ -1,12 +1,13 @@
 //! Policies by name for the commands: every analytic policy of `controller-node` plus the
 //! trained transformer (`transformer`: the shipped default model, another shipped model, or a
-//! checkpoint folder written by `qloop train`).
+//! checkpoint folder written by `qloop train`) and the recurrent baselines (`rnn`, `gru`: a
+//! checkpoint folder written by `qloop train --policy rnn|gru`; none is shipped).
 
 use crate::shipped::{DEFAULT_MODEL, SHIPPED, shipped};
 use anyhow::{Context, Result, bail};
 use controller_node::Policy;
 use controller_node::policies::{PolicyConfig, build};
-use learning::TransformerPolicy;
+use learning::{RecurrentKind, RecurrentPolicy, TransformerPolicy};
 use std::path::Path;
 
 /// The transformer of `weights`: a checkpoint folder (or its `model.safetensors`'s folder), or
@@ -36,13 +37,49 @@ pub fn load_transformer(weights: Option<&str>) -> Result<TransformerPolicy> {
     }
 }
 
-/// Builds the policy named `name`; `transformer` loads `weights` ([`load_transformer`]).
+/// The cell of a recurrent policy name (`rnn`, `gru`), `None` for any other name.
+pub fn recurrent_kind(name: &str) -> Option<RecurrentKind> {
+    name.parse().ok()
+}
+
+/// The recurrent policy `kind` from `weights`, a checkpoint folder written by `qloop train
+/// --policy rnn|gru` (or its `model.safetensors`); an error without one (no recurrent weights
+/// are shipped) or when the checkpoint holds another cell.
+pub fn load_recurrent(kind: RecurrentKind, weights: Option<&str>) -> Result<RecurrentPolicy> {
+    let Some(name) = weights else {
+        bail!(
+            "--policy {kind} needs --weights DIR, a checkpoint folder written by `qloop train --policy {kind}` (no {kind} weights are shipped)"
+        );
+    };
+    let path = Path::new(name);
+    if !path.exists() {
+        bail!("no {kind} checkpoint folder {name:?}");
+    }
+    let dir = if path.is_file() {
+        path.parent().unwrap_or(Path::new("."))
+    } else {
+        path
+    };
+    let p = RecurrentPolicy::load(dir)
+        .with_context(|| format!("loading {kind} weights from {}", dir.display()))?;
+    let held = p.net().config().kind;
+    if held != kind {
+        bail!("{} holds a {held} checkpoint, not {kind}", dir.display());
+    }
+    Ok(p)
+}
+
+/// Builds the policy named `name`; `transformer` loads `weights` ([`load_transformer`]), `rnn`
+/// and `gru` load them too ([`load_recurrent`]).
 pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Policy>> {
     if name == "transformer" {
         return Ok(Box::new(load_transformer(weights)?));
     }
+    if let Some(kind) = recurrent_kind(name) {
+        return Ok(Box::new(load_recurrent(kind, weights)?));
+    }
     if weights.is_some() {
-        bail!("--weights applies to --policy transformer only, not {name:?}");
+        bail!("--weights applies to --policy transformer, rnn and gru only, not {name:?}");
     }
     let cfg: PolicyConfig = name.parse()?;
     Ok(build(&cfg))

@@ -96,6 +96,89 @@ fn dataset_then_train_then_serve_the_transformer() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `qloop train --policy gru` on a tiny dataset writes a checkpoint that loads as the `gru`
+/// policy (the loader `qloop control`, `demo` and `eval` use) and serves the paper's episode;
+/// the loader refuses it as an `rnn`, and `rnn`/`gru` without weights is a clear error.
+#[test]
+fn dataset_then_train_then_serve_a_gru() {
+    let dir = std::env::temp_dir().join(format!("qloop-learn-gru-{}", std::process::id()));
+    let (data, model) = (dir.join("data"), dir.join("model"));
+    qloop(&[
+        "dataset",
+        "--out",
+        data.to_str().unwrap(),
+        "--trajectories",
+        "40",
+        "--steps",
+        "20",
+        "--seed",
+        "4",
+        "--json",
+    ]);
+    let t = qloop(&[
+        "train",
+        "--policy",
+        "gru",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+        "--hidden",
+        "16",
+        "--window",
+        "8",
+        "--max-steps",
+        "40",
+        "--batch",
+        "16",
+        "--lr",
+        "1e-2",
+        "--json",
+    ]);
+    assert_eq!(t["steps"], 40);
+    let (first, best) = (
+        t["initial_val_loss"].as_f64().unwrap(),
+        t["best_val_loss"].as_f64().unwrap(),
+    );
+    assert!(
+        best < first,
+        "validation loss did not fall: {first} -> {best}"
+    );
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model.join("model.json")).unwrap()).unwrap();
+    assert_eq!(cfg["kind"], "gru");
+    assert_eq!(cfg["hidden"], 16);
+    assert_eq!(cfg["window"], 8);
+    assert!(model.join("model.safetensors").exists() && model.join("train.json").exists());
+    let spec: EpisodeSpec = qloop::args::EpisodeArgs {
+        steps: Some(20),
+        ..Default::default()
+    }
+    .specs(1)
+    .unwrap()
+    .remove(0);
+    let mut p = qloop::policies::policy_by_name("gru", Some(model.to_str().unwrap())).unwrap();
+    assert_eq!(p.name(), "gru");
+    let run = controller_node::episode::run_episode(&spec, p.as_mut()).unwrap();
+    assert_eq!(run.controls.len(), 20);
+    assert!(run.controls.iter().all(|&l| spec.in_bounds(l)));
+    let wrong = qloop::policies::policy_by_name("rnn", Some(model.to_str().unwrap()))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(wrong.contains("not rnn"), "{wrong}");
+    for kind in ["rnn", "gru"] {
+        let e = qloop::policies::policy_by_name(kind, None)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("--weights"), "{e}");
+    }
+    // The transformer loader does not take a recurrent checkpoint.
+    assert!(qloop::policies::policy_by_name("transformer", Some(model.to_str().unwrap())).is_err());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `qloop eval` on the paper's Fig. 2 scenario with the shipped weights: the JSON report has
 /// every policy with a curve from t = 0 to T, the teacher and the transformer are far above
 /// the random and zero policies (beyond 5 combined standard errors), the plot and the report

@@ -30,9 +30,11 @@
 use crate::bins::Bins;
 use crate::dataset::Dataset;
 use crate::error::{LearningError, Result};
+use crate::init::seeded_var_builder;
 use crate::train::TrainNet;
+use crate::transformer::DTYPE;
 use candle_core::{D, Device, Module, Tensor};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, Linear, VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -209,9 +211,38 @@ impl RecurrentNet {
         })
     }
 
+    /// A network of `cfg` on the CPU with fresh weights drawn from `seed`
+    /// ([`crate::init::seeded_var_builder`]), and the [`VarMap`] that holds them.
+    pub fn seeded(cfg: &RecurrentConfig, seed: u64) -> Result<(VarMap, Self)> {
+        let vm = VarMap::new();
+        let net = Self::new(cfg, seeded_var_builder(&vm, seed, DTYPE, &Device::Cpu))?;
+        Ok((vm, net))
+    }
+
     /// The configuration.
     pub fn config(&self) -> &RecurrentConfig {
         &self.config
+    }
+
+    /// The logits of one window on the CPU (a batch of one, every step unmasked): the record
+    /// increments `dr` and the controls `applied` held over the same intervals.
+    pub fn window_logits(&self, rho0: &[f32; 8], dr: &[f32], applied: &[f32]) -> Result<Vec<f32>> {
+        let (dev, w) = (Device::Cpu, dr.len());
+        if applied.len() != w {
+            return Err(LearningError::Config(format!(
+                "{w} record increments but {} controls",
+                applied.len()
+            )));
+        }
+        Ok(self
+            .forward(
+                &Tensor::from_vec(rho0.to_vec(), (1, 8), &dev)?,
+                &Tensor::from_vec(dr.to_vec(), (1, w), &dev)?,
+                &Tensor::from_vec(applied.to_vec(), (1, w), &dev)?,
+                &Tensor::ones((1, w), DTYPE, &dev)?,
+            )?
+            .squeeze(0)?
+            .to_vec1()?)
     }
 
     /// Logits `[B, bins]` of the control after the last step of each window, from `rho0`
@@ -376,17 +407,9 @@ impl TrainNet for RecurrentNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::transformer::DTYPE;
-    use candle_nn::VarMap;
 
     fn net(cfg: &RecurrentConfig) -> (VarMap, RecurrentNet) {
-        let vm = VarMap::new();
-        let net = RecurrentNet::new(
-            cfg,
-            crate::init::seeded_var_builder(&vm, 5, DTYPE, &Device::Cpu),
-        )
-        .unwrap();
-        (vm, net)
+        RecurrentNet::seeded(cfg, 5).unwrap()
     }
 
     /// Deterministic pseudo-random numbers in [-0.5, 0.5) (a Weyl sequence).

@@ -31,6 +31,9 @@ fn scenario(episode: u64) -> EpisodeSpec {
     }
 }
 
+/// A GRU of hidden 32 over a window of 10 steps: the loss stays near the teacher's marginal
+/// distribution of bins (always -4) for the first ~600 steps, then falls; 1500 steps (~5 s
+/// here) give a final fidelity of ~0.67 against random's ~0.48.
 #[test]
 fn trained_gru_beats_random_on_the_paper_scenario() {
     let data = generate(
@@ -47,18 +50,18 @@ fn trained_gru_beats_random_on_the_paper_scenario() {
         &RecurrentConfig {
             kind: RecurrentKind::Gru,
             hidden: 32,
-            window: 20,
+            window: 10,
             ..RecurrentConfig::default()
         },
         &TrainConfig {
-            lr: 3e-3,
-            batch_size: 64,
+            lr: 1e-2,
+            batch_size: 32,
             epochs: 1000,
             patience: 1000,
             val_fraction: 0.1,
-            max_steps: Some(150),
+            max_steps: Some(1500),
             max_seconds: Some(60.0),
-            eval_every: 50,
+            eval_every: 250,
             ..TrainConfig::default()
         },
         &TrainIo::default(),

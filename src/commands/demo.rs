@@ -28,7 +28,8 @@ pub struct DemoArgs {
     #[arg(long, value_delimiter = ',')]
     pub policy: Vec<String>,
     /// Weights of the transformer: a folder written by `qloop train` or a shipped model
-    /// [default: qubit-fig2, the shipped model of this scenario].
+    /// [default: qubit-fig2, the shipped model of this scenario]; of rnn or gru: a folder
+    /// written by `qloop train --policy rnn|gru`.
     #[arg(long)]
     pub weights: Option<String>,
     /// Folder for the recording and the plot.
@@ -64,7 +65,7 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
     let built: Vec<Box<dyn controller_node::Policy>> = policies
         .iter()
         .map(|p| {
-            let weights = if p == "transformer" {
+            let weights = if p == "transformer" || crate::policies::recurrent_kind(p).is_some() {
                 args.weights.as_deref()
             } else {
                 None

@@ -262,6 +262,10 @@ fn factory(name: &str, weights: &str) -> Result<Box<dyn Fn() -> Box<dyn Policy> 
         let p = crate::policies::load_transformer(Some(weights))?;
         return Ok(Box::new(move || Box::new(p.clone())));
     }
+    if let Some(kind) = crate::policies::recurrent_kind(name) {
+        let p = crate::policies::load_recurrent(kind, Some(weights))?;
+        return Ok(Box::new(move || Box::new(p.clone())));
+    }
     let cfg: controller_node::policies::PolicyConfig = name.parse()?;
     Ok(Box::new(move || controller_node::policies::build(&cfg)))
 }

@@ -1,16 +1,17 @@
-//! `qloop train --policy transformer`: train a feedback policy on a teacher dataset.
+//! `qloop train --policy transformer|rnn|gru`: train a feedback policy on a teacher dataset.
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use learning::train::{OptimizerKind, TrainIo, train};
-use learning::{Dataset, ModelConfig, TrainConfig};
+use learning::train::{OptimizerKind, TrainIo, train, train_net};
+use learning::{Dataset, ModelConfig, RecurrentConfig, RecurrentKind, RecurrentNet, TrainConfig};
 use serde_json::json;
 use std::path::PathBuf;
 
 /// Options of `qloop train`.
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
-    /// Which policy to train (transformer; rnn, gru and decision-transformer are not built yet).
+    /// Which policy to train: transformer, or the recurrent baselines rnn and gru
+    /// (decision-transformer is not built yet).
     #[arg(long, default_value = "transformer")]
     pub policy: String,
     /// Dataset folder written by `qloop dataset`.
@@ -19,9 +20,15 @@ pub struct TrainArgs {
     /// Checkpoint folder (model.safetensors + model.json + train.json).
     #[arg(long, short)]
     pub out: PathBuf,
-    /// Model size preset: default (2+2 layers, d 64), tiny or paper (6+6, d 512).
+    /// Transformer size preset: default (2+2 layers, d 64), tiny or paper (6+6, d 512).
     #[arg(long, default_value = "default")]
     pub preset: String,
+    /// Hidden width of rnn and gru.
+    #[arg(long, default_value_t = 128)]
+    pub hidden: usize,
+    /// Window of rnn and gru: the most record increments a control sees.
+    #[arg(long, default_value_t = 60)]
+    pub window: usize,
     /// Start from these weights (a checkpoint folder or its model.safetensors) to fine-tune.
     #[arg(long = "init-from")]
     pub init_from: Option<PathBuf>,
@@ -64,12 +71,14 @@ pub struct TrainArgs {
 
 /// Entry point of `qloop train`.
 pub fn run(args: TrainArgs) -> Result<()> {
-    if args.policy != "transformer" {
-        bail!(
-            "training {:?} is not built yet (only --policy transformer)",
-            args.policy
-        );
-    }
+    let recurrent = match args.policy.as_str() {
+        "transformer" => None,
+        "rnn" => Some(RecurrentKind::Rnn),
+        "gru" => Some(RecurrentKind::Gru),
+        other => {
+            bail!("training {other:?} is not built (expected --policy transformer, rnn or gru)")
+        }
+    };
     let model = match args.preset.as_str() {
         "default" => ModelConfig::default(),
         "tiny" => ModelConfig::tiny(),
@@ -108,8 +117,19 @@ pub fn run(args: TrainArgs) -> Result<()> {
         init_from,
         checkpoint_dir: Some(args.out.clone()),
     };
-    let trained = train(&data, &model, &cfg, &io)?;
-    let r = &trained.report;
+    let report = match recurrent {
+        None => train(&data, &model, &cfg, &io)?.report,
+        Some(kind) => {
+            let base = RecurrentConfig {
+                kind,
+                hidden: args.hidden,
+                window: args.window,
+                ..RecurrentConfig::default()
+            };
+            train_net::<RecurrentNet>(&data, &base, &cfg, &io)?.report
+        }
+    };
+    let r = &report;
     let best = r.best.and_then(|i| r.curve.get(i));
     if args.json {
         println!(
