@@ -1,11 +1,13 @@
 //! [`FastRecurrent`]: a trained [`crate::RecurrentNet`] as plain f32 arrays, for one control at
 //! a time without allocation.
 //!
-//! A [`RecurrentState`] keeps the episode's initial-state features and the scaled inputs of its
-//! last `window` steps (a ring). Each [`FastRecurrent::step`] appends step `t`'s input and
-//! re-runs the window exactly as [`crate::RecurrentNet::forward`] does (from
-//! `h_0 = tanh(W_init rho0 + b)` over steps `max(0, t + 1 - window)..=t`), so a step costs
-//! `window` cell updates. The arithmetic is [`crate::kernels`]' (`Lin` with transposed weights,
+//! Control `t` is the head of the window of steps `max(0, t + 1 - window)..=t` run from
+//! `h_0 = tanh(W_init rho0 + b)`, as in [`crate::RecurrentNet::forward`]. Rather than re-running
+//! that window at every step, a [`RecurrentState`] keeps every window that is still open (the
+//! one of each start step `s > t - window`) and advances them all by the new input: the same
+//! `window` cell updates per step, and the same arithmetic for each window as running it alone,
+//! but the recurrent matrix product is batched over the windows, each weight read once for four
+//! of them. The arithmetic is [`crate::kernels`]' (`Lin` with transposed weights,
 //! on AVX2 + FMA where the CPU has it, [`Simd`]), with a branch-free `tanh` and `sigmoid` built
 //! on its `exp`; the logits match candle's within 1e-5 (tested).
 
@@ -41,16 +43,22 @@ pub struct FastRecurrent {
     head: Lin,
 }
 
-/// One episode of a [`FastRecurrent`]: its inputs so far (the last `window`) and scratch.
+/// One episode of a [`FastRecurrent`]: the hidden states of its open windows and scratch.
+///
+/// Window `s` (the steps `s..` from `h_0`) opens at step `s` and closes at step
+/// `s + window - 1`, when its head gives that step's control; until then it is advanced one
+/// step per call, together with the other open windows (at most `window`), in a ring of slots
+/// `s % window`.
 #[derive(Clone, Debug)]
 pub struct RecurrentState {
-    rho0: [f32; 8],
-    /// Scaled inputs `(dr_k dr_scale, u_k control_scale)` of the last `window` steps, a ring
-    /// indexed by `k % window`.
-    inputs: Vec<[f32; 2]>,
+    /// `h_0 = tanh(W_init rho0 + b)` of the episode.
+    h0: Vec<f32>,
     steps: usize,
-    h: Vec<f32>,
+    /// `[window][hidden]`: the hidden state of window `s` in slot `s % window`.
+    hs: Vec<f32>,
+    /// `[gates hidden]`: the input projection of the current step (the same for every window).
     gx: Vec<f32>,
+    /// `[window][gates hidden]`: each slot's recurrent projection, then its gates.
     gh: Vec<f32>,
     logits: Vec<f32>,
 }
@@ -138,20 +146,26 @@ impl FastRecurrent {
         let c = &self.config;
         let g = c.kind.gates() * c.hidden;
         RecurrentState {
-            rho0: [0.0; 8],
-            inputs: vec![[0.0; 2]; c.window],
+            h0: vec![0.0; c.hidden],
             steps: 0,
-            h: vec![0.0; c.hidden],
+            hs: vec![0.0; c.window * c.hidden],
             gx: vec![0.0; g],
-            gh: vec![0.0; g],
+            gh: vec![0.0; c.window * g],
             logits: vec![0.0; c.bins.count],
         }
     }
 
     /// Starts an episode from the initial-state features ([`crate::dataset::rho_features`]).
     pub fn start(&self, s: &mut RecurrentState, rho0: &[f32; 8]) {
-        s.rho0 = *rho0;
         s.steps = 0;
+        #[cfg(target_arch = "x86_64")]
+        if self.simd == Simd::Avx2Fma {
+            // SAFETY: `simd` is `Avx2Fma` only when the CPU reported avx2 and fma
+            // (`Simd::detect`, checked again by `with_simd`).
+            unsafe { self.start_avx2(s, rho0) };
+            return;
+        }
+        self.start_body::<false>(s, rho0);
     }
 
     /// Steps taken since [`FastRecurrent::start`].
@@ -159,23 +173,22 @@ impl FastRecurrent {
         s.steps
     }
 
-    /// Step `t = steps()`: appends the record increment `dr_t` and the control `applied` held
-    /// over interval `t`, runs the window and returns the logits of control `t`.
+    /// Step `t = steps()`: feeds the record increment `dr_t` and the control `applied` held
+    /// over interval `t` to every open window, and returns the logits of control `t` (from the
+    /// window of steps `max(0, t + 1 - window)..=t`).
     pub fn step<'s>(&self, s: &'s mut RecurrentState, dr: f32, applied: f32) -> &'s [f32] {
-        let w = self.config.window;
-        s.inputs[s.steps % w] = [
+        let x = [
             dr * self.config.dr_scale as f32,
             applied * self.config.control_scale as f32,
         ];
-        s.steps += 1;
         #[cfg(target_arch = "x86_64")]
         if self.simd == Simd::Avx2Fma {
             // SAFETY: `simd` is `Avx2Fma` only when the CPU reported avx2 and fma
             // (`Simd::detect`, checked again by `with_simd`).
-            unsafe { self.window_avx2(s) };
+            unsafe { self.step_avx2(s, &x) };
             return &s.logits;
         }
-        self.window_body::<false>(s);
+        self.step_body::<false>(s, &x);
         &s.logits
     }
 
@@ -184,55 +197,87 @@ impl FastRecurrent {
         &s.logits
     }
 
-    /// [`FastRecurrent::window_body`] compiled for AVX2 + FMA.
+    /// [`FastRecurrent::start_body`] compiled for AVX2 + FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    fn window_avx2(&self, s: &mut RecurrentState) {
-        self.window_body::<true>(s)
+    fn start_avx2(&self, s: &mut RecurrentState, rho0: &[f32; 8]) {
+        self.start_body::<true>(s, rho0)
     }
 
-    /// Runs the window ending at the last step from `h_0` and writes the logits.
+    /// [`FastRecurrent::step_body`] compiled for AVX2 + FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn step_avx2(&self, s: &mut RecurrentState, x: &[f32; 2]) {
+        self.step_body::<true>(s, x)
+    }
+
+    /// `h_0 = tanh(W_init rho0 + b)`.
     #[inline(always)]
-    fn window_body<const FMA: bool>(&self, s: &mut RecurrentState) {
-        let c = &self.config;
-        let (w, hd) = (c.window, c.hidden);
-        self.init.apply::<FMA>(&s.rho0, &mut s.h);
-        for v in s.h.iter_mut() {
+    fn start_body<const FMA: bool>(&self, s: &mut RecurrentState, rho0: &[f32; 8]) {
+        self.init.apply::<FMA>(rho0, &mut s.h0);
+        for v in s.h0.iter_mut() {
             *v = tanh::<FMA>(*v);
         }
-        let len = s.steps.min(w);
-        for k in s.steps - len..s.steps {
-            let x = s.inputs[k % w];
-            self.ih.apply::<FMA>(&x, &mut s.gx);
-            self.hh.apply::<FMA>(&s.h, &mut s.gh);
+    }
+
+    /// Opens window `t`, advances every open window by input `x`, writes the logits of the
+    /// oldest and closes it once it spans `window` steps. Each window's arithmetic is that of
+    /// running it alone from `h_0` ([`Lin::apply_batch`] is bit-identical to [`Lin::apply`]).
+    #[inline(always)]
+    fn step_body<const FMA: bool>(&self, s: &mut RecurrentState, x: &[f32; 2]) {
+        let c = &self.config;
+        let (w, hd) = (c.window, c.hidden);
+        let g = c.kind.gates() * hd;
+        let t = s.steps;
+        let lo = (t + 1).saturating_sub(w);
+        let open = t + 1 - lo;
+        let slot = t % w;
+        s.hs[slot * hd..(slot + 1) * hd].copy_from_slice(&s.h0);
+        self.ih.apply::<FMA>(x, &mut s.gx);
+        // The open slots are lo % w, lo % w + 1, ... (mod w): at most two contiguous runs.
+        let first = lo % w;
+        let end = (first + open).min(w);
+        self.hh
+            .apply_batch::<FMA>(&s.hs[first * hd..end * hd], &mut s.gh[first * g..end * g]);
+        let wrapped = first + open - end;
+        if wrapped > 0 {
+            self.hh
+                .apply_batch::<FMA>(&s.hs[..wrapped * hd], &mut s.gh[..wrapped * g]);
+        }
+        for k in 0..open {
+            let j = (first + k) % w;
+            let h = &mut s.hs[j * hd..(j + 1) * hd];
+            let gh = &mut s.gh[j * g..(j + 1) * g];
             match c.kind {
                 RecurrentKind::Rnn => {
-                    for ((h, gx), gh) in s.h.iter_mut().zip(&s.gx).zip(&s.gh) {
+                    for ((h, gx), gh) in h.iter_mut().zip(&s.gx).zip(gh.iter()) {
                         *h = tanh::<FMA>(gx + gh);
                     }
                 }
                 RecurrentKind::Gru => {
-                    let (xr, rest) = s.gx.split_at_mut(hd);
-                    let (xz, xn) = rest.split_at_mut(hd);
-                    let (hr, rest) = s.gh.split_at(hd);
-                    let (hz, hn) = rest.split_at(hd);
-                    // r into xr, z into xz, n into xn; then h = n + z (h - n).
-                    for (x, h) in xr.iter_mut().zip(hr) {
-                        *x = sigmoid::<FMA>(*x + h);
+                    let (xr, rest) = s.gx.split_at(hd);
+                    let (xz, xn) = rest.split_at(hd);
+                    let (hr, rest) = gh.split_at_mut(hd);
+                    let (hz, hn) = rest.split_at_mut(hd);
+                    // r into hr, z into hz, n into hn; then h = n + z (h - n).
+                    for (r, x) in hr.iter_mut().zip(xr) {
+                        *r = sigmoid::<FMA>(x + *r);
                     }
-                    for (x, h) in xz.iter_mut().zip(hz) {
-                        *x = sigmoid::<FMA>(*x + h);
+                    for (z, x) in hz.iter_mut().zip(xz) {
+                        *z = sigmoid::<FMA>(x + *z);
                     }
-                    for ((x, r), h) in xn.iter_mut().zip(xr.iter()).zip(hn) {
-                        *x = tanh::<FMA>(*x + r * h);
+                    for ((n, x), r) in hn.iter_mut().zip(xn).zip(hr.iter()) {
+                        *n = tanh::<FMA>(x + r * *n);
                     }
-                    for ((h, z), n) in s.h.iter_mut().zip(xz.iter()).zip(xn.iter()) {
+                    for ((h, z), n) in h.iter_mut().zip(hz.iter()).zip(hn.iter()) {
                         *h = n + z * (*h - n);
                     }
                 }
             }
         }
-        self.head.apply::<FMA>(&s.h, &mut s.logits);
+        self.head
+            .apply::<FMA>(&s.hs[first * hd..(first + 1) * hd], &mut s.logits);
+        s.steps += 1;
     }
 }
 
