@@ -389,7 +389,7 @@ fn recurrent_figures(scale: f64) -> Result<Vec<Figure>> {
             ns / 1e3,
             "us",
             &format!(
-                "one act of the {name} fast path (hidden {}, window {w}, re-run each step; {:?} kernels), random weights",
+                "one act of the {name} fast path (hidden {}, window {w}: every open window advanced each step; {:?} kernels), random weights",
                 cfg.hidden,
                 fast.simd()
             ),
