@@ -150,6 +150,27 @@ fn dataset_then_train_then_serve_a_gru() {
     assert_eq!(cfg["hidden"], 16);
     assert_eq!(cfg["window"], 8);
     assert!(model.join("model.safetensors").exists() && model.join("train.json").exists());
+    // Fine-tuning from the checkpoint starts at its best validation loss.
+    let again = qloop(&[
+        "train",
+        "--policy",
+        "gru",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        dir.join("again").to_str().unwrap(),
+        "--hidden",
+        "16",
+        "--window",
+        "8",
+        "--max-steps",
+        "1",
+        "--init-from",
+        model.to_str().unwrap(),
+        "--json",
+    ]);
+    let start = again["initial_val_loss"].as_f64().unwrap();
+    assert!((start - best).abs() < 1e-5, "{start} vs {best}");
     let spec: EpisodeSpec = qloop::args::EpisodeArgs {
         steps: Some(20),
         ..Default::default()
