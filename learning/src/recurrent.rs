@@ -33,7 +33,7 @@ use crate::error::{LearningError, Result};
 use crate::init::seeded_var_builder;
 use crate::train::TrainNet;
 use crate::transformer::DTYPE;
-use candle_core::{D, Device, Module, Tensor};
+use candle_core::{Device, Module, Tensor};
 use candle_nn::{Init, Linear, VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -256,8 +256,11 @@ impl RecurrentNet {
         applied: &Tensor,
         mask: &Tensor,
     ) -> Result<Tensor> {
-        let (b, w) = dr.dims2()?;
         let hd = self.config.hidden;
+        let w = dr.dim(1)?;
+        // The inputs and the mask are constants (no gradient), so slicing them per step is
+        // cheap; slicing a projection of every step would give each step's backward pass a
+        // gradient the size of the whole sequence.
         let x = Tensor::stack(
             &[
                 (dr * self.config.dr_scale)?,
@@ -265,24 +268,41 @@ impl RecurrentNet {
             ],
             2,
         )?;
-        // Input projections of every step at once: [B, W, gH].
-        let gx = x
-            .reshape((b * w, 2))?
-            .matmul(&self.weight_ih.t()?)?
-            .broadcast_add(&self.bias_ih)?
-            .reshape((b, w, self.config.kind.gates() * hd))?;
-        let u_t = self.weight_hh.t()?;
+        // Per gate `i`: input weights `[H, 2]`, recurrent weights `[H, H]` (transposed for the
+        // product) and biases.
+        let gate = |i: usize| -> Result<[Tensor; 4]> {
+            Ok([
+                self.weight_ih.narrow(0, i * hd, hd)?.t()?,
+                self.weight_hh.narrow(0, i * hd, hd)?.t()?,
+                self.bias_ih.narrow(0, i * hd, hd)?,
+                self.bias_hh.narrow(0, i * hd, hd)?,
+            ])
+        };
+        let gates = (0..self.config.kind.gates())
+            .map(gate)
+            .collect::<Result<Vec<_>>>()?;
         let mut h = self.init.forward(rho0)?.tanh()?;
         for k in 0..w {
-            let xk = gx.narrow(1, k, 1)?.squeeze(1)?;
-            let gh = h.matmul(&u_t)?.broadcast_add(&self.bias_hh)?;
+            let xk = x.narrow(1, k, 1)?.squeeze(1)?;
+            // (W_i x + b_i, U_i h + b_h) of gate i.
+            let pre = |g: &[Tensor; 4]| -> candle_core::Result<(Tensor, Tensor)> {
+                Ok((
+                    xk.matmul(&g[0])?.broadcast_add(&g[2])?,
+                    h.matmul(&g[1])?.broadcast_add(&g[3])?,
+                ))
+            };
             let h_new = match self.config.kind {
-                RecurrentKind::Rnn => (xk + gh)?.tanh()?,
+                RecurrentKind::Rnn => {
+                    let (a, b) = pre(&gates[0])?;
+                    (a + b)?.tanh()?
+                }
                 RecurrentKind::Gru => {
-                    let part = |t: &Tensor, i: usize| t.narrow(D::Minus1, i * hd, hd);
-                    let r = sigmoid(&(part(&xk, 0)? + part(&gh, 0)?)?)?;
-                    let z = sigmoid(&(part(&xk, 1)? + part(&gh, 1)?)?)?;
-                    let n = (part(&xk, 2)? + (r * part(&gh, 2)?)?)?.tanh()?;
+                    let (xr, hr) = pre(&gates[0])?;
+                    let (xz, hz) = pre(&gates[1])?;
+                    let (xn, hn) = pre(&gates[2])?;
+                    let r = sigmoid(&(xr + hr)?)?;
+                    let z = sigmoid(&(xz + hz)?)?;
+                    let n = (xn + (r * hn)?)?.tanh()?;
                     (&n + (z * (&h - &n)?)?)?
                 }
             };
