@@ -2,8 +2,9 @@
 //! as a [`controller_node::Policy`], run by [`FastRecurrent`].
 //!
 //! `reset` takes the initial-state features; `act(step t, dr_t, applied)` appends `dr_t` and
-//! the control held over interval `t` to the policy's own history (no filter), re-runs the
-//! window of the last `window` steps and returns the centre of the argmax bin, clipped to the
+//! the control held over interval `t` to the policy's own state (no filter), computes control
+//! `t` from the window of the last `window` steps (every open window is advanced by the new
+//! step, see [`crate::fastrnn`]) and returns the centre of the argmax bin, clipped to the
 //! episode's bounds.
 
 use crate::dataset::{DatasetConfig, rho_features};
