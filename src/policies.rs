@@ -37,6 +37,9 @@ pub fn load_transformer(weights: Option<&str>) -> Result<TransformerPolicy> {
     }
 }
 
+/// The shipped recurrent models are `<this>-gru` and `<this>-rnn` (the cavity scenario's).
+pub const DEFAULT_RECURRENT: &str = "cavity";
+
 /// The cell of a recurrent policy name (`rnn`, `gru`), `None` for any other name.
 pub fn recurrent_kind(name: &str) -> Option<RecurrentKind> {
     name.parse().ok()
@@ -46,14 +49,22 @@ pub fn recurrent_kind(name: &str) -> Option<RecurrentKind> {
 /// --policy rnn|gru` (or its `model.safetensors`); an error without one (no recurrent weights
 /// are shipped) or when the checkpoint holds another cell.
 pub fn load_recurrent(kind: RecurrentKind, weights: Option<&str>) -> Result<RecurrentPolicy> {
-    let Some(name) = weights else {
-        bail!(
-            "--policy {kind} needs --weights DIR, a checkpoint folder written by `qloop train --policy {kind}` (no {kind} weights are shipped)"
-        );
-    };
+    let default = format!("{DEFAULT_RECURRENT}-{kind}");
+    let name = weights.unwrap_or(&default);
     let path = Path::new(name);
     if !path.exists() {
-        bail!("no {kind} checkpoint folder {name:?}");
+        return match shipped(name) {
+            Some(m) if m.policy == kind.name() => m.recurrent(),
+            _ => bail!(
+                "no {kind} checkpoint folder {name:?} and no shipped {kind} model of that name (shipped: {})",
+                SHIPPED
+                    .iter()
+                    .filter(|m| m.policy == kind.name())
+                    .map(|m| m.name)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        };
     }
     let dir = if path.is_file() {
         path.parent().unwrap_or(Path::new("."))
@@ -95,8 +106,12 @@ pub fn policy_factory(
         let p = load_transformer(weights)?;
         return Ok(Box::new(move || Box::new(p.clone())));
     }
+    if let Some(kind) = recurrent_kind(name) {
+        let p = load_recurrent(kind, weights)?;
+        return Ok(Box::new(move || Box::new(p.clone())));
+    }
     if weights.is_some() {
-        bail!("weights apply to learned policies (transformer), not {name:?}");
+        bail!("weights apply to learned policies (transformer, rnn, gru), not {name:?}");
     }
     let cfg: PolicyConfig = name.parse()?;
     Ok(Box::new(move || build(&cfg)))

@@ -226,6 +226,68 @@ fn splitmix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The initial-state token's 8 numbers of an episode: its qubit's initial state (on the qubit
+/// + cavity model the qubit's reduced state). An error for models without a qubit.
+pub fn episode_features(spec: &EpisodeSpec) -> Result<[f32; 8]> {
+    let initial = spec.initial.to_state()?;
+    let qubit = match &spec.model {
+        ModelSpec::Qubit(_) => initial,
+        ModelSpec::QubitCavity(p) => State::Density(physics::partial_trace(
+            &initial.to_density(),
+            2,
+            p.d,
+            physics::Keep::First,
+        )?),
+        other => {
+            return Err(LearningError::Config(format!(
+                "trained for a qubit, not the {} model",
+                other.name()
+            )));
+        }
+    };
+    rho_features(&qubit)
+}
+
+impl DatasetConfig {
+    /// Why a network trained on these data cannot serve `spec`, if it cannot: another model
+    /// (qubit vs qubit + cavity), another target (the network never sees the target) or
+    /// another time step. The efficiency, detuning and decay may differ: that is how
+    /// robustness is tested.
+    pub fn mismatch(&self, spec: &EpisodeSpec) -> Option<String> {
+        let trained = self.model();
+        if trained.name() != spec.model.name() {
+            return Some(format!(
+                "trained for the {} model, not {}",
+                trained.name(),
+                spec.model.name()
+            ));
+        }
+        let TargetSpec::Bloch(t) = &spec.target else {
+            return Some(format!(
+                "trained for the target Bloch vector {:?}, the episode's target is not a qubit \
+                 Bloch vector",
+                self.target
+            ));
+        };
+        let off = (0..3)
+            .map(|i| (t[i] - self.target[i]).abs())
+            .fold(0.0, f64::max);
+        if off > 1e-6 {
+            return Some(format!(
+                "trained for the target Bloch vector {:?}, the episode asks for {t:?}",
+                self.target
+            ));
+        }
+        if (spec.dt - self.dt).abs() > 1e-9 * self.dt {
+            return Some(format!(
+                "trained at dt = {}, the episode has dt = {}",
+                self.dt, spec.dt
+            ));
+        }
+        None
+    }
+}
+
 /// The 8 input numbers of a qubit state: `Re rho` row-major, then `Im rho` row-major.
 pub fn rho_features(state: &State) -> Result<[f32; 8]> {
     if state.dim() != 2 {

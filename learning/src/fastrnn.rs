@@ -119,6 +119,12 @@ impl FastRecurrent {
         Self::from_tensors(config, &map)
     }
 
+    /// The network of safetensors weights held in memory.
+    pub fn load_bytes(config: &RecurrentConfig, bytes: &[u8]) -> Result<Self> {
+        let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)?;
+        Self::from_tensors(config, &map)
+    }
+
     /// Its configuration.
     pub fn config(&self) -> &RecurrentConfig {
         &self.config

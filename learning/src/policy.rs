@@ -18,12 +18,12 @@
 
 use crate::batch::BatchServer;
 use crate::config::ModelConfig;
-use crate::dataset::{DatasetConfig, rho_features};
+use crate::dataset::{DatasetConfig, episode_features};
 use crate::error::{LearningError, Result};
 use crate::fastnet::{FastNet, FastState};
 use crate::train::{CONFIG_FILE, REPORT_FILE, TrainReport, WEIGHTS_FILE};
 use controller_node::{Observation, Policy, PolicyError};
-use physics::{EpisodeSpec, Keep, ModelSpec, State, TargetSpec, partial_trace};
+use physics::EpisodeSpec;
 use std::path::Path;
 
 /// The transformer feedback policy (name `transformer`): see the module documentation.
@@ -133,43 +133,12 @@ impl TransformerPolicy {
         self.state.as_deref().map_or(&[], |s| self.net.logits(s))
     }
 
-    /// Refuses an episode whose target or time step differ from the training data's.
+    /// Refuses an episode that the training data do not cover ([`DatasetConfig::mismatch`]).
     fn check_training_match(&self, spec: &EpisodeSpec) -> controller_node::Result<()> {
-        let Some(data) = &self.trained_on else {
-            return Ok(());
-        };
-        if let TargetSpec::Bloch(t) = &spec.target {
-            let off = (0..3)
-                .map(|i| (t[i] - data.target[i]).abs())
-                .fold(0.0, f64::max);
-            if off > 1e-6 {
-                return Err(unsupported(format!(
-                    "trained for the target Bloch vector {:?}, the episode asks for {t:?}",
-                    data.target
-                )));
-            }
-        } else {
-            return Err(unsupported(format!(
-                "trained for the target Bloch vector {:?}, the episode's target is not a qubit \
-                 Bloch vector",
-                data.target
-            )));
+        match self.trained_on.as_ref().and_then(|d| d.mismatch(spec)) {
+            Some(why) => Err(unsupported(why)),
+            None => Ok(()),
         }
-        let trained_model = data.model();
-        if trained_model.name() != spec.model.name() {
-            return Err(unsupported(format!(
-                "trained for the {} model, not {}",
-                trained_model.name(),
-                spec.model.name()
-            )));
-        }
-        if (spec.dt - data.dt).abs() > 1e-9 * data.dt {
-            return Err(unsupported(format!(
-                "trained at dt = {}, the episode has dt = {}",
-                data.dt, spec.dt
-            )));
-        }
-        Ok(())
     }
 }
 
@@ -188,19 +157,8 @@ impl Policy for TransformerPolicy {
     fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
         self.bounds = None;
         spec.validate()?;
-        let initial = spec.initial.to_state()?;
-        let qubit = match &spec.model {
-            ModelSpec::Qubit(_) => initial,
-            ModelSpec::QubitCavity(p) => {
-                State::Density(partial_trace(&initial.to_density(), 2, p.d, Keep::First)?)
-            }
-            other => {
-                return Err(unsupported(format!(
-                    "trained for a qubit, not {}",
-                    other.name()
-                )));
-            }
-        };
+        self.check_training_match(spec)?;
+        let rho0 = episode_features(spec).map_err(|e| unsupported(e.to_string()))?;
         let cfg = self.net.config();
         if cfg.tokens(spec.steps) > cfg.context {
             return Err(unsupported(format!(
@@ -211,8 +169,6 @@ impl Policy for TransformerPolicy {
                 cfg.context
             )));
         }
-        self.check_training_match(spec)?;
-        let rho0 = rho_features(&qubit).map_err(|e| unsupported(e.to_string()))?;
         self.step = 0;
         self.acc = 0.0;
         self.held = spec.clip(spec.initial_control);

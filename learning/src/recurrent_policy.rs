@@ -7,13 +7,13 @@
 //! step, see [`crate::fastrnn`]) and returns the centre of the argmax bin, clipped to the
 //! episode's bounds.
 
-use crate::dataset::{DatasetConfig, rho_features};
+use crate::dataset::{DatasetConfig, episode_features};
 use crate::error::{LearningError, Result};
 use crate::fastrnn::{FastRecurrent, RecurrentState};
 use crate::recurrent::RecurrentConfig;
 use crate::train::{CONFIG_FILE, REPORT_FILE, TrainReport, WEIGHTS_FILE};
 use controller_node::{Observation, Policy, PolicyError};
-use physics::{EpisodeSpec, ModelSpec, TargetSpec};
+use physics::EpisodeSpec;
 use std::path::Path;
 
 /// The recurrent feedback policy (name `rnn` or `gru`, after its cell): see the module
@@ -66,6 +66,29 @@ impl RecurrentPolicy {
         Ok(Self::new(net).with_training_data(data))
     }
 
+    /// The policy of a checkpoint held in memory (the three files' contents), e.g. weights
+    /// embedded in a binary.
+    pub fn from_bytes(
+        config_json: &str,
+        weights: &[u8],
+        report_json: Option<&str>,
+    ) -> Result<Self> {
+        let where_ = Path::new("<embedded>");
+        let cfg: RecurrentConfig =
+            serde_json::from_str(config_json).map_err(|e| LearningError::json(where_, e))?;
+        cfg.validate()?;
+        let net = FastRecurrent::load_bytes(&cfg, weights)?;
+        let data = match report_json {
+            Some(text) => {
+                serde_json::from_str::<TrainReport>(text)
+                    .map_err(|e| LearningError::json(where_, e))?
+                    .data
+            }
+            None => None,
+        };
+        Ok(Self::new(net).with_training_data(data))
+    }
+
     /// The network.
     pub fn net(&self) -> &FastRecurrent {
         &self.net
@@ -88,34 +111,12 @@ impl RecurrentPolicy {
         }
     }
 
-    /// Refuses an episode whose target or time step differ from the training data's.
+    /// Refuses an episode that the training data do not cover ([`DatasetConfig::mismatch`]).
     fn check_training_match(&self, spec: &EpisodeSpec) -> controller_node::Result<()> {
-        let Some(data) = &self.trained_on else {
-            return Ok(());
-        };
-        let TargetSpec::Bloch(t) = &spec.target else {
-            return Err(self.unsupported(format!(
-                "trained for the target Bloch vector {:?}, the episode's target is not a qubit \
-                 Bloch vector",
-                data.target
-            )));
-        };
-        let off = (0..3)
-            .map(|i| (t[i] - data.target[i]).abs())
-            .fold(0.0, f64::max);
-        if off > 1e-6 {
-            return Err(self.unsupported(format!(
-                "trained for the target Bloch vector {:?}, the episode asks for {t:?}",
-                data.target
-            )));
+        match self.trained_on.as_ref().and_then(|d| d.mismatch(spec)) {
+            Some(why) => Err(self.unsupported(why)),
+            None => Ok(()),
         }
-        if (spec.dt - data.dt).abs() > 1e-9 * data.dt {
-            return Err(self.unsupported(format!(
-                "trained at dt = {}, the episode has dt = {}",
-                data.dt, spec.dt
-            )));
-        }
-        Ok(())
     }
 }
 
@@ -127,14 +128,8 @@ impl Policy for RecurrentPolicy {
     fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
         self.bounds = None;
         spec.validate()?;
-        if !matches!(spec.model, ModelSpec::Qubit(_)) {
-            return Err(
-                self.unsupported(format!("trained for the qubit, not {}", spec.model.name()))
-            );
-        }
         self.check_training_match(spec)?;
-        let rho0 =
-            rho_features(&spec.initial.to_state()?).map_err(|e| self.unsupported(e.to_string()))?;
+        let rho0 = episode_features(spec).map_err(|e| self.unsupported(e.to_string()))?;
         self.net.start(&mut self.state, &rho0);
         self.bounds = Some((spec.lambda_min, spec.lambda_max));
         Ok(())

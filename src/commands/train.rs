@@ -61,6 +61,10 @@ pub struct TrainArgs {
     /// Stop after this many optimiser steps.
     #[arg(long = "max-steps")]
     pub max_steps: Option<u64>,
+    /// Also evaluate on the validation set (and checkpoint a new best) every this many steps
+    /// (0: after each epoch only; an rnn/gru epoch is every (trajectory, step) pair).
+    #[arg(long = "eval-every", default_value_t = 0)]
+    pub eval_every: usize,
     /// Stop after this many seconds.
     #[arg(long = "max-seconds")]
     pub max_seconds: Option<f64>,
@@ -115,6 +119,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         threads: args.threads,
         max_seconds: args.max_seconds,
         max_steps: args.max_steps,
+        eval_every: args.eval_every,
         progress: !args.json,
         device: args.device.parse()?,
         ..TrainConfig::default()
