@@ -10,17 +10,23 @@
 //! - [`policy`]: [`TransformerPolicy`], the trained network as a `controller_node::Policy`,
 //!   run by [`fastnet`]'s incremental O(context) step ([`FastNet`], with the f32 kernels of
 //!   [`kernels`] on AVX2 + FMA where available).
+//! - [`decision`] and [`refine`]: the decision transformer for ground-state preparation on the
+//!   Ising chain ([`DecisionTransformerPolicy`]) and its iterative refinement
+//!   ([`refine::refine`]: pre-training on random control strings, then rollout, relabel,
+//!   fine-tune).
 
 pub mod batch;
 pub mod bins;
 pub mod config;
 pub mod dataset;
+pub mod decision;
 mod error;
 pub mod fastnet;
 pub mod fidelity_loss;
 pub mod init;
 pub mod kernels;
 pub mod policy;
+pub mod refine;
 pub mod train;
 pub mod transformer;
 
@@ -28,6 +34,7 @@ pub use batch::BatchServer;
 pub use bins::Bins;
 pub use config::{ModelConfig, Positions};
 pub use dataset::{Dataset, DatasetConfig};
+pub use decision::{DecisionTransformerPolicy, DtConfig, DtNet};
 pub use error::{LearningError, Result};
 pub use fastnet::{BatchScratch, FastNet, FastState};
 pub use kernels::Simd;

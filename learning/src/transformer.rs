@@ -75,13 +75,17 @@ pub struct Attention {
 impl Attention {
     /// Projections `q`, `k`, `v`, `o` (each `d -> d`) under `vb`.
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        let d = cfg.d_model;
+        Self::sized(cfg.d_model, cfg.heads, vb)
+    }
+
+    /// Projections of width `d` with `heads` heads (which must divide `d`) under `vb`.
+    pub fn sized(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             q: candle_nn::linear(d, d, vb.pp("q"))?,
             k: candle_nn::linear(d, d, vb.pp("k"))?,
             v: candle_nn::linear(d, d, vb.pp("v"))?,
             o: candle_nn::linear(d, d, vb.pp("o"))?,
-            heads: cfg.heads,
+            heads,
         })
     }
 
@@ -117,9 +121,14 @@ pub struct FeedForward {
 impl FeedForward {
     /// Layers `fc1` (`d -> ff`) and `fc2` (`ff -> d`) under `vb`.
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        Self::sized(cfg.d_model, cfg.ff, vb)
+    }
+
+    /// Layers `fc1` (`d -> ff`) and `fc2` (`ff -> d`) under `vb`.
+    pub fn sized(d: usize, ff: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            fc1: candle_nn::linear(cfg.d_model, cfg.ff, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(cfg.ff, cfg.d_model, vb.pp("fc2"))?,
+            fc1: candle_nn::linear(d, ff, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(ff, d, vb.pp("fc2"))?,
         })
     }
 }
@@ -157,7 +166,7 @@ impl PositionTable {
 }
 
 /// `[l, s]` mask: position `i` may attend to `j` iff `j <= i + shift`.
-fn causal_mask(l: usize, s: usize, shift: usize, device: &Device) -> Result<Tensor> {
+pub(crate) fn causal_mask(l: usize, s: usize, shift: usize, device: &Device) -> Result<Tensor> {
     let v: Vec<f32> = (0..l)
         .flat_map(|i| (0..s).map(move |j| if j <= i + shift { 0.0 } else { MASKED }))
         .collect();

@@ -1,0 +1,864 @@
+//! Iterative refinement of the [`crate::decision`] transformer on the Ising chain (PHYSICS.md
+//! "Learning"): pre-train on random knot strings labelled with the final energies they reach;
+//! then repeat: roll out the current policy, relabel each rollout with the energy it reached,
+//! add it to the buffer, fine-tune.
+//!
+//! - Rollouts run in process ([`rollouts`]): one `physics::Simulator` per episode (pure-state
+//!   SSE at eta = 1), the same [`DtEpisode`] bookkeeping as the served
+//!   [`crate::decision::DecisionTransformerPolicy`], batched network calls at each decision,
+//!   the physics of the episodes on a rayon pool. Episode `e` of noise seed `s` uses the
+//!   simulator's ChaCha stream `e` of `s`; sampled bins use [`decode_rng`]: deterministic.
+//! - The buffer ([`Buffer`]) keeps the `capacity` rollouts of lowest final energy (ties: the
+//!   older first), so its mean energy never rises.
+//! - Returns are `R = -E_T / g`; the network sees `(R - shift) / scale` with the mean and
+//!   deviation of the pre-training returns. Refinement rollouts are conditioned on the best
+//!   return in the buffer and sample their bins at [`RefineConfig::temperature`]; the saved
+//!   config's `target_return` is the best return of the final buffer.
+
+use crate::decision::{
+    DT_CONFIG_FILE, DT_WEIGHTS_FILE, Decode, DtBatch, DtConfig, DtEpisode, DtNet, choose,
+    decode_rng,
+};
+use crate::error::{LearningError, Result};
+use crate::init::seeded_var_builder;
+use crate::train::{ParamsRAdam, RAdam, clip_grad_norm};
+use crate::transformer::DTYPE;
+use candle_core::{Device, Var};
+use candle_nn::{Optimizer, VarMap};
+use physics::models::IsingParams;
+use physics::{EpisodeSpec, ModelSpec, Scheme, Simulator, State, StateData, TargetSpec, spectrum};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+
+/// Training report file of a decision-transformer folder.
+pub const DT_REPORT_FILE: &str = "train.json";
+
+/// The episodes of the ground-state preparation task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IsingTask {
+    /// The chain (the paper's Table II parameters by default).
+    pub params: IsingParams,
+    /// SSE steps per episode over the duration `T`. Default 2000.
+    pub steps: usize,
+    /// The control bounds are `[-L, L]` with `L = max(|lambda_0|, |lambda_T|) + margin`.
+    /// Default 6.
+    pub margin: f64,
+}
+
+impl Default for IsingTask {
+    fn default() -> Self {
+        Self {
+            params: IsingParams::default(),
+            steps: 2000,
+            margin: 6.0,
+        }
+    }
+}
+
+impl IsingTask {
+    /// A small task for tests: `n` spins, the paper's parameters, 80 steps.
+    pub fn tiny(n: usize) -> Self {
+        Self {
+            params: IsingParams {
+                n,
+                ..IsingParams::default()
+            },
+            steps: 80,
+            margin: 6.0,
+        }
+    }
+
+    /// The spec of episode `episode` of noise seed `seed` (diagonalises twice; use
+    /// [`IsingTask::episodes`] for many).
+    pub fn spec(&self, seed: u64, episode: u64) -> Result<EpisodeSpec> {
+        Ok(self.episodes()?.spec(seed, episode))
+    }
+
+    /// Prepares the episodes: the initial state (ground state of `H(lambda_0)`), the target
+    /// (ground state of `H(lambda_T)`) and its energy.
+    pub fn episodes(&self) -> Result<IsingEpisodes> {
+        let model = ModelSpec::Ising(self.params.clone());
+        let chain = model.build()?;
+        let p = &self.params;
+        let initial = spectrum::ground_state(chain.as_ref(), p.lambda_0)?;
+        let ground = spectrum::ground_state(chain.as_ref(), p.lambda_t)?;
+        let l = p.lambda_0.abs().max(p.lambda_t.abs()) + self.margin;
+        if self.steps == 0 || !(l.is_finite() && self.margin >= 0.0) {
+            return Err(LearningError::Config(
+                "the task needs steps > 0 and a finite margin >= 0".into(),
+            ));
+        }
+        let v = &ground.ground_state;
+        let base = EpisodeSpec {
+            model,
+            scheme: Scheme::Sse,
+            dt: p.duration / self.steps as f64,
+            steps: self.steps,
+            seed: 0,
+            episode: 0,
+            initial: StateData::from_state(&State::Pure(initial.ground_state)),
+            target: TargetSpec::Pure {
+                re: v.iter().map(|z| z.re).collect(),
+                im: v.iter().map(|z| z.im).collect(),
+            },
+            lambda_min: -l,
+            lambda_max: l,
+            initial_control: p.lambda_0,
+        };
+        base.validate()?;
+        Ok(IsingEpisodes {
+            base,
+            ground_energy: ground.ground_energy,
+            g: p.g,
+        })
+    }
+}
+
+/// The prepared episodes of an [`IsingTask`].
+#[derive(Clone, Debug)]
+pub struct IsingEpisodes {
+    base: EpisodeSpec,
+    /// Exact ground energy of `H(lambda_T)`.
+    pub ground_energy: f64,
+    /// The chain coupling `g`, the energy unit of returns.
+    pub g: f64,
+}
+
+impl IsingEpisodes {
+    /// The spec of episode `episode` of noise seed `seed`.
+    pub fn spec(&self, seed: u64, episode: u64) -> EpisodeSpec {
+        EpisodeSpec {
+            seed,
+            episode,
+            ..self.base.clone()
+        }
+    }
+}
+
+/// Who picks the bins of a batch of rollouts.
+#[derive(Clone, Copy, Debug)]
+pub enum Actor<'a> {
+    /// The network, conditioned on `target_return`, decoding by `decode` (sampling from
+    /// [`decode_rng`] streams of `seed`).
+    Net {
+        /// The network.
+        net: &'a DtNet,
+        /// The return-to-go of every token.
+        target_return: f64,
+        /// Greedy or sampled bins.
+        decode: Decode,
+        /// Seed of the sampling streams.
+        seed: u64,
+    },
+    /// Fixed strings: rollout `b` plays `strings[b]` (open loop).
+    Fixed(&'a [Vec<u32>]),
+}
+
+/// One episode's tokens and the energy it reached.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Rollout {
+    /// Noise seed.
+    pub seed: u64,
+    /// Episode index (noise stream).
+    pub episode: u64,
+    /// Scaled segment records, one per decision.
+    pub records: Vec<f32>,
+    /// The bins played.
+    pub actions: Vec<u32>,
+    /// Final energy `<H(lambda_T)>`.
+    pub energy: f64,
+}
+
+struct Worker {
+    sim: Simulator,
+    ep: DtEpisode,
+    rng: ChaCha8Rng,
+    next: usize,
+}
+
+impl Worker {
+    /// Integrates up to the next decision; returns whether one is due.
+    fn run_to_decision(&mut self) -> Result<bool> {
+        let steps = self.sim.spec().steps;
+        while self.next < steps {
+            let j = self.next;
+            let dr = self
+                .sim
+                .advance(self.ep.control(j))?
+                .and_then(|d| d.first().copied())
+                .ok_or_else(|| LearningError::Config(format!("simulator ended at step {j}")))?;
+            self.next += 1;
+            if self.ep.observe(j, dr) {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+}
+
+/// Runs episodes `first..first + count` of noise seed `seed` under `actor` on `threads`
+/// threads (the result does not depend on `threads`).
+pub fn rollouts(
+    eps: &IsingEpisodes,
+    cfg: &DtConfig,
+    actor: Actor<'_>,
+    seed: u64,
+    first: u64,
+    count: usize,
+    threads: usize,
+) -> Result<Vec<Rollout>> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| LearningError::Config(format!("cannot build a rollout pool: {e}")))?;
+    pool.install(|| rollouts_in_pool(eps, cfg, actor, seed, first, count))
+}
+
+fn rollouts_in_pool(
+    eps: &IsingEpisodes,
+    cfg: &DtConfig,
+    actor: Actor<'_>,
+    seed: u64,
+    first: u64,
+    count: usize,
+) -> Result<Vec<Rollout>> {
+    if let Actor::Fixed(s) = actor
+        && (s.len() != count || s.iter().any(|a| a.len() != cfg.decisions()))
+    {
+        return Err(LearningError::Config(format!(
+            "{count} fixed strings of {} bins needed",
+            cfg.decisions()
+        )));
+    }
+    let policy_seed = match actor {
+        Actor::Net { seed, .. } => seed,
+        Actor::Fixed(_) => 0,
+    };
+    let mut workers: Vec<Worker> = (0..count as u64)
+        .map(|b| {
+            let spec = eps.spec(seed, first + b);
+            Ok(Worker {
+                ep: DtEpisode::new(&spec, cfg)?,
+                rng: decode_rng(policy_seed, seed, first + b),
+                sim: Simulator::new(spec)?,
+                next: 0,
+            })
+        })
+        .collect::<Result<_>>()?;
+    loop {
+        let due: Vec<bool> = workers
+            .par_iter_mut()
+            .map(Worker::run_to_decision)
+            .collect::<Result<_>>()?;
+        if !due.iter().any(|&d| d) {
+            break;
+        }
+        if due.iter().any(|&d| !d) {
+            return Err(LearningError::Config(
+                "episodes of one batch reached different decisions".into(),
+            ));
+        }
+        let k = workers[0].ep.actions.len();
+        match actor {
+            Actor::Fixed(strings) => {
+                for (w, s) in workers.iter_mut().zip(strings) {
+                    w.ep.decide(s[k]);
+                }
+            }
+            Actor::Net {
+                net,
+                target_return,
+                decode,
+                ..
+            } => {
+                let r = ((target_return - cfg.rtg_shift) / cfg.rtg_scale) as f32;
+                let rtg = vec![vec![r; k + 1]; count];
+                let rec: Vec<Vec<f32>> = workers.iter().map(|w| w.ep.records.clone()).collect();
+                let prev: Vec<Vec<u32>> = workers
+                    .iter()
+                    .map(|w| {
+                        std::iter::once(cfg.bins.count as u32)
+                            .chain(w.ep.actions.iter().copied())
+                            .collect()
+                    })
+                    .collect();
+                let logits = net.last_logits(&rtg, &rec, &prev)?;
+                for (w, l) in workers.iter_mut().zip(&logits) {
+                    let bin = choose(l, decode, &mut w.rng);
+                    w.ep.decide(bin);
+                }
+            }
+        }
+    }
+    Ok(workers
+        .into_iter()
+        .map(|w| Rollout {
+            seed,
+            episode: w.sim.spec().episode,
+            energy: w.sim.truth().energy,
+            records: w.ep.records,
+            actions: w.ep.actions,
+        })
+        .collect())
+}
+
+/// `count` random knot strings: string `i` draws an amplitude `a ~ U(0, 1)` and then each
+/// offset uniformly on `[-a max, a max]` (mapped to its nearest bin), from ChaCha8 stream `i`
+/// of `seed`, so the strings range from the linear sweep to the widest detours.
+pub fn random_strings(cfg: &DtConfig, seed: u64, count: usize) -> Vec<Vec<u32>> {
+    (0..count as u64)
+        .map(|i| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7273_7472_696e_6773);
+            rng.set_stream(i);
+            let a: f64 = rng.random();
+            (0..cfg.decisions())
+                .map(|_| {
+                    let u = 2.0 * rng.random::<f64>() - 1.0;
+                    cfg.bins.index(a * u * cfg.bins.max) as u32
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The rollouts of lowest final energy, at most `capacity` of them.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Buffer {
+    /// Most rollouts kept.
+    pub capacity: usize,
+    /// Kept rollouts, lowest energy first.
+    pub items: Vec<Rollout>,
+}
+
+impl Buffer {
+    /// An empty buffer.
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity,
+            items: Vec::new(),
+        }
+    }
+
+    /// Adds `new` and keeps the `capacity` lowest energies (a stable sort: among equal
+    /// energies the older rollout stays).
+    pub fn add(&mut self, new: Vec<Rollout>) {
+        self.items.extend(new);
+        self.items.sort_by(|a, b| a.energy.total_cmp(&b.energy));
+        self.items.truncate(self.capacity);
+    }
+
+    /// Mean final energy of the kept rollouts.
+    pub fn mean_energy(&self) -> f64 {
+        mean_sem(self.items.iter().map(|r| r.energy)).0
+    }
+}
+
+/// Mean and standard error of `xs` (s.e. 0 for fewer than two).
+pub fn mean_sem(xs: impl IntoIterator<Item = f64>) -> (f64, f64) {
+    let v: Vec<f64> = xs.into_iter().collect();
+    let n = v.len() as f64;
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = v.iter().sum::<f64>() / n;
+    if v.len() < 2 {
+        return (mean, 0.0);
+    }
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, (var / n).sqrt())
+}
+
+/// Hyper-parameters of [`refine`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RefineConfig {
+    /// The task.
+    pub task: IsingTask,
+    /// The network and its action grid.
+    pub model: DtConfig,
+    /// Random strings of the pre-training set. Default 256.
+    pub pretrain: usize,
+    /// Refinement iterations. Default 5.
+    pub iterations: usize,
+    /// Rollouts per iteration (M). Default 64.
+    pub rollouts: usize,
+    /// Buffer size (best rollouts kept). Default 256.
+    pub buffer: usize,
+    /// Optimiser steps of pre-training. Default 600.
+    pub pretrain_steps: usize,
+    /// Optimiser steps of each fine-tuning. Default 150.
+    pub finetune_steps: usize,
+    /// Episodes per optimiser step. Default 32.
+    pub batch: usize,
+    /// RAdam learning rate. Default 1e-3.
+    pub lr: f64,
+    /// Gradient clipping norm. Default 1.
+    pub clip_norm: f64,
+    /// Sampling temperature of the refinement rollouts. Default 1.
+    pub temperature: f64,
+    /// Seed of the weights, the strings, the noise and the sampling. Default 0.
+    pub seed: u64,
+    /// Threads of the rollouts and the training. Default 1.
+    pub threads: usize,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self {
+            task: IsingTask::default(),
+            model: DtConfig::default(),
+            pretrain: 256,
+            iterations: 5,
+            rollouts: 64,
+            buffer: 256,
+            pretrain_steps: 600,
+            finetune_steps: 150,
+            batch: 32,
+            lr: 1e-3,
+            clip_norm: 1.0,
+            temperature: 1.0,
+            seed: 0,
+            threads: 1,
+        }
+    }
+}
+
+/// One refinement iteration (iteration 0 is the pre-training on random strings).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IterationReport {
+    /// Iteration, 0 for pre-training.
+    pub iteration: usize,
+    /// Mean final energy of this iteration's new rollouts (the random strings at 0).
+    pub mean_energy: f64,
+    /// Its standard error.
+    pub sem_energy: f64,
+    /// Lowest final energy in the buffer.
+    pub best_energy: f64,
+    /// Mean final energy of the buffer after adding them.
+    pub buffer_mean_energy: f64,
+    /// The return the rollouts were conditioned on (`null` at 0).
+    pub target_return: Option<f64>,
+    /// Mean training loss of the (pre- or fine-) training that followed.
+    pub loss: f64,
+    /// Seconds since the start.
+    pub seconds: f64,
+}
+
+/// The report of [`refine`] ([`DT_REPORT_FILE`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RefineReport {
+    /// The configuration.
+    pub config: RefineConfig,
+    /// Exact ground energy of `H(lambda_T)`.
+    pub ground_energy: f64,
+    /// The energy unit `g`.
+    pub g: f64,
+    /// One entry per iteration, pre-training first.
+    pub iterations: Vec<IterationReport>,
+    /// Wall time in seconds.
+    pub seconds: f64,
+}
+
+/// A trained decision transformer with its buffer and report.
+pub struct Refined {
+    /// The variables (save with [`save_refined`]).
+    pub varmap: VarMap,
+    /// The network, its config's return normalisation and target return set.
+    pub net: DtNet,
+    /// The final buffer.
+    pub buffer: Buffer,
+    /// What happened.
+    pub report: RefineReport,
+    /// The prepared episodes.
+    pub episodes: IsingEpisodes,
+}
+
+impl std::fmt::Debug for Refined {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Refined")
+            .field("report", &self.report)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The batch of buffer rows `idx`: every token carries its episode's normalised return.
+pub fn batch_of(buf: &[Rollout], idx: &[usize], cfg: &DtConfig, g: f64) -> DtBatch {
+    let l = cfg.decisions();
+    let mut b = DtBatch {
+        rows: idx.len(),
+        len: l,
+        ..DtBatch::default()
+    };
+    for &i in idx {
+        let r = &buf[i];
+        let ret = ((-r.energy / g - cfg.rtg_shift) / cfg.rtg_scale) as f32;
+        b.rtg.extend(std::iter::repeat_n(ret, l));
+        b.rec.extend_from_slice(&r.records);
+        b.prev.push(cfg.bins.count as u32);
+        b.prev.extend_from_slice(&r.actions[..l - 1]);
+        b.target.extend_from_slice(&r.actions);
+    }
+    b
+}
+
+/// The optimiser state of a training run over a buffer.
+pub struct Trainer {
+    opt: RAdam,
+    vars: Vec<Var>,
+    rng: ChaCha8Rng,
+    clip_norm: f64,
+    batch: usize,
+}
+
+impl Trainer {
+    /// RAdam at `lr` over the variables of `varmap` (in name order), batches drawn from
+    /// ChaCha8 of `seed`.
+    pub fn new(varmap: &VarMap, lr: f64, clip_norm: f64, batch: usize, seed: u64) -> Result<Self> {
+        let mut named: Vec<(String, Var)> = varmap
+            .data()
+            .lock()
+            .map_err(|_| LearningError::Config("the VarMap lock is poisoned".into()))?
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        let vars: Vec<Var> = named.into_iter().map(|(_, v)| v).collect();
+        if !(lr > 0.0 && clip_norm > 0.0 && batch > 0) {
+            return Err(LearningError::Config(
+                "lr, clip_norm and batch must be positive".into(),
+            ));
+        }
+        Ok(Self {
+            opt: RAdam::new(
+                vars.clone(),
+                ParamsRAdam {
+                    lr,
+                    ..ParamsRAdam::default()
+                },
+            )?,
+            vars,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6474_7472_6169_6e21),
+            clip_norm,
+            batch,
+        })
+    }
+
+    /// `steps` optimiser steps on batches drawn with replacement from `buf`; the mean loss.
+    pub fn train(&mut self, net: &DtNet, buf: &[Rollout], g: f64, steps: usize) -> Result<f64> {
+        if buf.is_empty() {
+            return Err(LearningError::Dataset("an empty buffer".into()));
+        }
+        let mut total = 0.0;
+        for _ in 0..steps {
+            let idx: Vec<usize> = (0..self.batch)
+                .map(|_| self.rng.random_range(0..buf.len()))
+                .collect();
+            let b = batch_of(buf, &idx, net.config(), g);
+            let loss = net.loss(&b, &Device::Cpu)?;
+            let mut grads = loss.backward()?;
+            clip_grad_norm(&mut grads, &self.vars, self.clip_norm)?;
+            self.opt.step(&grads)?;
+            total += loss.to_scalar::<f32>()? as f64;
+        }
+        Ok(total / steps.max(1) as f64)
+    }
+}
+
+/// Pre-trains on random strings and refines (see the module documentation); `on_iteration`
+/// sees each iteration's report as it finishes.
+pub fn refine(
+    cfg: &RefineConfig,
+    on_iteration: &(dyn Fn(&IterationReport) + Sync),
+) -> Result<Refined> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(cfg.threads.max(1))
+        .build()
+        .map_err(|e| LearningError::Config(format!("cannot build a training pool: {e}")))?;
+    pool.install(|| refine_in_pool(cfg, on_iteration))
+}
+
+fn refine_in_pool(
+    cfg: &RefineConfig,
+    on_iteration: &(dyn Fn(&IterationReport) + Sync),
+) -> Result<Refined> {
+    let start = Instant::now();
+    cfg.model.validate()?;
+    if cfg.pretrain == 0 || cfg.buffer == 0 {
+        return Err(LearningError::Config(
+            "pretrain and buffer must be positive".into(),
+        ));
+    }
+    let eps = cfg.task.episodes()?;
+    let g = eps.g;
+    let strings = random_strings(&cfg.model, cfg.seed, cfg.pretrain);
+    let first = rollouts_in_pool(
+        &eps,
+        &cfg.model,
+        Actor::Fixed(&strings),
+        cfg.seed,
+        0,
+        cfg.pretrain,
+    )?;
+    let (r_mean, _) = mean_sem(first.iter().map(|r| -r.energy / g));
+    let r_sd = (first
+        .iter()
+        .map(|r| (-r.energy / g - r_mean).powi(2))
+        .sum::<f64>()
+        / first.len() as f64)
+        .sqrt();
+    let mut model = cfg.model.clone();
+    model.rtg_shift = r_mean;
+    model.rtg_scale = r_sd.max(1e-3);
+    let (e_mean, e_sem) = mean_sem(first.iter().map(|r| r.energy));
+    let mut buffer = Buffer::new(cfg.buffer);
+    buffer.add(first);
+    let varmap = VarMap::new();
+    let mut net = DtNet::new(
+        &model,
+        seeded_var_builder(&varmap, cfg.seed, DTYPE, &Device::Cpu),
+    )?;
+    let mut trainer = Trainer::new(&varmap, cfg.lr, cfg.clip_norm, cfg.batch, cfg.seed)?;
+    let loss = trainer.train(&net, &buffer.items, g, cfg.pretrain_steps)?;
+    let mut iterations = vec![IterationReport {
+        iteration: 0,
+        mean_energy: e_mean,
+        sem_energy: e_sem,
+        best_energy: buffer.items[0].energy,
+        buffer_mean_energy: buffer.mean_energy(),
+        target_return: None,
+        loss,
+        seconds: start.elapsed().as_secs_f64(),
+    }];
+    on_iteration(&iterations[0]);
+    let mut next_episode = cfg.pretrain as u64;
+    for it in 1..=cfg.iterations {
+        let target = -buffer.items[0].energy / g;
+        let new = rollouts_in_pool(
+            &eps,
+            net.config(),
+            Actor::Net {
+                net: &net,
+                target_return: target,
+                decode: Decode::Sample {
+                    temperature: cfg.temperature,
+                },
+                seed: cfg.seed.wrapping_add(it as u64),
+            },
+            cfg.seed,
+            next_episode,
+            cfg.rollouts,
+        )?;
+        next_episode += cfg.rollouts as u64;
+        let (mean, sem) = mean_sem(new.iter().map(|r| r.energy));
+        buffer.add(new);
+        let loss = trainer.train(&net, &buffer.items, g, cfg.finetune_steps)?;
+        let rep = IterationReport {
+            iteration: it,
+            mean_energy: mean,
+            sem_energy: sem,
+            best_energy: buffer.items[0].energy,
+            buffer_mean_energy: buffer.mean_energy(),
+            target_return: Some(target),
+            loss,
+            seconds: start.elapsed().as_secs_f64(),
+        };
+        on_iteration(&rep);
+        iterations.push(rep);
+    }
+    model.target_return = -buffer.items[0].energy / g;
+    net = DtNet::new(
+        &model,
+        candle_nn::VarBuilder::from_varmap(&varmap, DTYPE, &Device::Cpu),
+    )?;
+    Ok(Refined {
+        varmap,
+        net,
+        buffer,
+        report: RefineReport {
+            config: cfg.clone(),
+            ground_energy: eps.ground_energy,
+            g,
+            iterations,
+            seconds: start.elapsed().as_secs_f64(),
+        },
+        episodes: eps,
+    })
+}
+
+/// Writes the weights ([`DT_WEIGHTS_FILE`]), the config ([`DT_CONFIG_FILE`]) and the report
+/// ([`DT_REPORT_FILE`]) into `dir`.
+pub fn save_refined(dir: &Path, refined: &Refined) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| LearningError::io(dir, e))?;
+    refined.varmap.save(dir.join(DT_WEIGHTS_FILE))?;
+    refined.net.config().save(dir.join(DT_CONFIG_FILE))?;
+    let path = dir.join(DT_REPORT_FILE);
+    let text =
+        serde_json::to_string_pretty(&refined.report).map_err(|e| LearningError::json(&path, e))?;
+    std::fs::write(&path, text).map_err(|e| LearningError::io(&path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decision::DecisionTransformerPolicy;
+    use controller_node::episode::run_episode;
+
+    #[test]
+    fn conditioning_on_the_return_selects_the_actions_of_that_return() {
+        // Synthetic data on a tiny chain's token layout: episodes labelled with a high
+        // return played bin 4 everywhere, those with a low return bin 0; records are noise on [-4, 4] (the scaled records of the chain lie mostly within).
+        let cfg = DtConfig {
+            rtg_shift: 0.0,
+            rtg_scale: 1.0,
+            ..DtConfig::tiny()
+        };
+        let l = cfg.decisions();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let buf: Vec<Rollout> = (0..64)
+            .map(|i| {
+                let high = i % 2 == 0;
+                Rollout {
+                    seed: 0,
+                    episode: i,
+                    records: (0..l).map(|_| 8.0 * rng.random::<f32>() - 4.0).collect(),
+                    actions: vec![if high { 4 } else { 0 }; l],
+                    energy: if high { -1.0 } else { 1.0 },
+                }
+            })
+            .collect();
+        let vm = VarMap::new();
+        let net = DtNet::new(&cfg, seeded_var_builder(&vm, 2, DTYPE, &Device::Cpu)).unwrap();
+        let mut tr = Trainer::new(&vm, 3e-3, 1.0, 16, 0).unwrap();
+        tr.train(&net, &buf, 1.0, 400).unwrap();
+        let loss = tr.train(&net, &buf, 1.0, 10).unwrap();
+        assert!(loss < 0.1, "loss {loss}");
+        let eps = IsingTask::tiny(2).episodes().unwrap();
+        for (ret, want) in [(1.0, 4u32), (-1.0, 0u32)] {
+            let out = rollouts(
+                &eps,
+                &cfg,
+                Actor::Net {
+                    net: &net,
+                    target_return: ret,
+                    decode: Decode::Greedy,
+                    seed: 0,
+                },
+                9,
+                0,
+                3,
+                1,
+            )
+            .unwrap();
+            for r in &out {
+                assert_eq!(r.actions, vec![want; l], "return {ret}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_relabelling_loop_labels_with_the_reached_energy_and_improves_on_random_strings() {
+        let cfg = RefineConfig {
+            task: IsingTask::tiny(2),
+            model: DtConfig::tiny(),
+            pretrain: 64,
+            iterations: 3,
+            rollouts: 16,
+            buffer: 48,
+            pretrain_steps: 150,
+            finetune_steps: 60,
+            batch: 16,
+            ..RefineConfig::default()
+        };
+        let seen = std::sync::Mutex::new(Vec::new());
+        let out = refine(&cfg, &|r| seen.lock().unwrap().push(r.iteration)).unwrap();
+        assert_eq!(*seen.lock().unwrap(), vec![0, 1, 2, 3]);
+        let its = &out.report.iterations;
+        assert_eq!(its.len(), 4);
+        assert!(out.buffer.items.len() <= cfg.buffer);
+        assert!(
+            out.buffer
+                .items
+                .windows(2)
+                .all(|w| w[0].energy <= w[1].energy)
+        );
+        for w in its.windows(2) {
+            assert!(w[1].buffer_mean_energy <= w[0].buffer_mean_energy + 1e-12);
+        }
+        // Every label is the energy its actions reach on its noise stream, replayed through
+        // the served policy's code path (an independent loop: controller-node's run_episode).
+        let eps = &out.episodes;
+        for r in out.buffer.items.iter().step_by(7) {
+            let spec = eps.spec(r.seed, r.episode);
+            let mut replay = Replay {
+                ep: None,
+                actions: r.actions.clone(),
+                cfg: out.net.config().clone(),
+            };
+            let run = run_episode(&spec, &mut replay).unwrap();
+            assert!(
+                (run.final_energy() - r.energy).abs() < 1e-9,
+                "{} vs {}",
+                run.final_energy(),
+                r.energy
+            );
+        }
+        // Conditioned greedy rollouts on fresh noise beat the random strings' mean.
+        let greedy = rollouts(
+            eps,
+            out.net.config(),
+            Actor::Net {
+                net: &out.net,
+                target_return: out.net.config().target_return,
+                decode: Decode::Greedy,
+                seed: 0,
+            },
+            77,
+            0,
+            32,
+            1,
+        )
+        .unwrap();
+        let (m, _) = mean_sem(greedy.iter().map(|r| r.energy));
+        assert!(
+            m < its[0].mean_energy,
+            "{m} vs random {}",
+            its[0].mean_energy
+        );
+        // The served policy acts as the in-process rollout.
+        let mut p = DecisionTransformerPolicy::new(out.net.clone());
+        let run = run_episode(&eps.spec(77, 3), &mut p).unwrap();
+        assert_eq!(p.actions(), greedy[3].actions.as_slice());
+        assert!((run.final_energy() - greedy[3].energy).abs() < 1e-9);
+    }
+
+    /// Plays fixed bins through the `Policy` interface.
+    struct Replay {
+        ep: Option<DtEpisode>,
+        actions: Vec<u32>,
+        cfg: DtConfig,
+    }
+
+    impl controller_node::Policy for Replay {
+        fn name(&self) -> &str {
+            "replay"
+        }
+        fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+            self.ep = Some(DtEpisode::new(spec, &self.cfg)?);
+            Ok(())
+        }
+        fn act(&mut self, obs: &controller_node::Observation<'_>) -> controller_node::Result<f64> {
+            let ep = self.ep.as_mut().expect("reset");
+            let step = obs.step as usize;
+            if ep.observe(step, obs.dr[0]) {
+                let k = ep.actions.len();
+                ep.decide(self.actions[k]);
+            }
+            Ok(ep.control(step + 1))
+        }
+    }
+}
