@@ -1,7 +1,8 @@
 //! Every feedback policy, one file each, and [`PolicyConfig`], their serde / command-line form.
 //!
 //! Names ([`NAMES`]): `zero`, `constant=<lambda>`, `random` / `random=<seed>`, `linear` /
-//! `linear=<gain>`, `greedy`, `paqs` / `paqs=<epsilon>`; [`build`] turns a config into a boxed
+//! `linear=<gain>`, `greedy`, `paqs` / `paqs=<epsilon>`, `sweep` (the Ising chain's linear
+//! sweep); [`build`] turns a config into a boxed
 //! [`Policy`].
 
 mod common;
@@ -10,6 +11,7 @@ pub mod greedy;
 pub mod linear;
 pub mod paqs;
 pub mod random;
+pub mod sweep;
 pub mod zero;
 
 pub use constant::{Constant, ConstantConfig};
@@ -17,6 +19,7 @@ pub use greedy::{Greedy, GreedyConfig};
 pub use linear::{Linear, LinearConfig};
 pub use paqs::{Paqs, PaqsConfig, PaqsTerms};
 pub use random::{Random, RandomConfig};
+pub use sweep::Sweep;
 pub use zero::Zero;
 
 use crate::{Policy, PolicyError};
@@ -25,7 +28,9 @@ use std::fmt;
 use std::str::FromStr;
 
 /// The policy names [`PolicyConfig::from_str`] accepts (before any `=<value>`).
-pub const NAMES: &[&str] = &["zero", "constant", "random", "linear", "greedy", "paqs"];
+pub const NAMES: &[&str] = &[
+    "zero", "constant", "random", "linear", "greedy", "paqs", "sweep",
+];
 
 /// A policy chosen by name with its options (the serde form: `policy = "greedy"` plus the
 /// variant's fields).
@@ -46,6 +51,8 @@ pub enum PolicyConfig {
     Greedy(GreedyConfig),
     /// PaQS, `theta = A0 + A1 dW + A2 dt`.
     Paqs(PaqsConfig),
+    /// The Ising chain's linear sweep `lambda_0 -> lambda_T`.
+    Sweep,
 }
 
 /// Builds the policy of `cfg` (options are validated by [`Policy::reset`]).
@@ -57,6 +64,7 @@ pub fn build(cfg: &PolicyConfig) -> Box<dyn Policy> {
         PolicyConfig::Linear(c) => Box::new(Linear::new(c.clone())),
         PolicyConfig::Greedy(c) => Box::new(Greedy::new(c.clone())),
         PolicyConfig::Paqs(c) => Box::new(Paqs::new(c.clone())),
+        PolicyConfig::Sweep => Box::new(Sweep::new()),
     }
 }
 
@@ -70,6 +78,7 @@ impl PolicyConfig {
             PolicyConfig::Linear(_) => "linear",
             PolicyConfig::Greedy(_) => "greedy",
             PolicyConfig::Paqs(_) => "paqs",
+            PolicyConfig::Sweep => "sweep",
         }
     }
 }
@@ -97,8 +106,8 @@ impl fmt::Display for PolicyConfig {
 impl FromStr for PolicyConfig {
     type Err = PolicyError;
 
-    /// Parses `zero`, `constant=<lambda>`, `random[=<seed>]`, `linear[=<gain>]`, `greedy` and
-    /// `paqs[=<epsilon>]`.
+    /// Parses `zero`, `constant=<lambda>`, `random[=<seed>]`, `linear[=<gain>]`, `greedy`,
+    /// `paqs[=<epsilon>]` and `sweep`.
     fn from_str(s: &str) -> Result<Self, PolicyError> {
         let text = s.trim();
         let (name, value) = match text.split_once('=') {
@@ -118,6 +127,7 @@ impl FromStr for PolicyConfig {
         };
         match name {
             "zero" => none(PolicyConfig::Zero),
+            "sweep" => none(PolicyConfig::Sweep),
             "greedy" => none(PolicyConfig::Greedy(GreedyConfig::default())),
             "constant" => match value {
                 Some(v) => Ok(PolicyConfig::Constant(ConstantConfig {
@@ -180,6 +190,7 @@ mod tests {
                 PolicyConfig::Linear(LinearConfig { gain: -2.5 }),
             ),
             ("greedy", PolicyConfig::Greedy(GreedyConfig::default())),
+            ("sweep", PolicyConfig::Sweep),
             ("paqs", PolicyConfig::Paqs(PaqsConfig::default())),
             (
                 "paqs=0.01",
