@@ -23,7 +23,8 @@ pub enum ModelKind {
     Ising,
 }
 
-fn parse_norm(s: &str) -> Result<MeasurementNorm, String> {
+/// Parses a measurement normalisation: collective, per-spin or mean.
+pub fn parse_norm(s: &str) -> Result<MeasurementNorm, String> {
     match s {
         "collective" => Ok(MeasurementNorm::Collective),
         "per-spin" => Ok(MeasurementNorm::PerSpin),
@@ -294,10 +295,11 @@ pub struct EpisodeArgs {
     /// Fidelity target: unit Bloch x,y,z or ground [default: 0,1,0; ising ground of H(lambda_T)].
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<String>,
-    /// Control bound L: controls lie in [-L, L] [default: 4, the paper's code].
+    /// Control bound L: controls lie in [-L, L] [default: 4, the paper's code; ising
+    /// max(|lambda_0|, |lambda_T|) + 6].
     #[arg(long = "lambda-max", allow_negative_numbers = true)]
     pub lambda_max: Option<f64>,
-    /// Control held over the first interval [default: 0].
+    /// Control held over the first interval [default: 0; ising lambda_0].
     #[arg(long = "initial-control", allow_negative_numbers = true)]
     pub initial_control: Option<f64>,
 }
@@ -329,11 +331,21 @@ impl EpisodeArgs {
         let model = model_spec.build()?;
         let (steps, dt) = steps_and_dt(&model_spec, self.steps, self.dt);
         let scheme = self.scheme.unwrap_or(default_scheme(&model_spec));
-        let l = self.lambda_max.unwrap_or(4.0);
+        // The chain's protocol runs from lambda_0 to lambda_T: its default bound covers both
+        // with the decision transformer's margin, and interval 0 holds lambda_0.
+        let (default_l, default_initial) = match &model_spec {
+            ModelSpec::Ising(p) => (
+                p.lambda_0.abs().max(p.lambda_t.abs())
+                    + learning::refine::IsingTask::default().margin,
+                p.lambda_0,
+            ),
+            _ => (4.0, 0.0),
+        };
+        let l = self.lambda_max.unwrap_or(default_l);
         if !(l.is_finite() && l >= 0.0) {
             bail!("--lambda-max must be finite and non-negative, got {l}");
         }
-        let initial_control = self.initial_control.unwrap_or(0.0);
+        let initial_control = self.initial_control.unwrap_or(default_initial);
         let init = crate::states::initial_state(
             &model_spec,
             model.as_ref(),

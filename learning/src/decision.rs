@@ -55,11 +55,12 @@ pub const DT_CONFIG_FILE: &str = "decision-transformer.json";
 pub struct DtConfig {
     /// Self-attention blocks. Default 2.
     pub layers: usize,
-    /// Token width. Default 64.
+    /// Token width. Default 32 (a training step at d 64 took 4-5x longer on the shared
+    /// 2-core development machine).
     pub d_model: usize,
     /// Attention heads (must divide `d_model`). Default 4.
     pub heads: usize,
-    /// Hidden width of the feed-forward layers. Default 128.
+    /// Hidden width of the feed-forward layers. Default 64.
     pub ff: usize,
     /// Segments of an episode (`segments - 1` decisions); must divide the episode's steps.
     /// Default 40.
@@ -83,9 +84,9 @@ impl Default for DtConfig {
     fn default() -> Self {
         Self {
             layers: 2,
-            d_model: 64,
+            d_model: 32,
             heads: 4,
-            ff: 128,
+            ff: 64,
             segments: 40,
             bins: Bins {
                 count: 17,

@@ -307,19 +307,35 @@ fn rollouts_in_pool(
         .collect())
 }
 
-/// `count` random knot strings: string `i` draws an amplitude `a ~ U(0, 1)` and then each
-/// offset uniformly on `[-a max, a max]` (mapped to its nearest bin), from ChaCha8 stream `i`
-/// of `seed`, so the strings range from the linear sweep to the widest detours.
+/// Sine modes of the random strings.
+const STRING_MODES: usize = 3;
+
+/// `count` random knot strings, smooth detours from the linear sweep: string `i` draws an
+/// amplitude `a ~ U(0, 1)` and mode weights `w_q ~ U(-1, 1)`, and knot `k` (of `segments`)
+/// gets the offset `a max sum_q w_q sin(pi q k / segments) / 3` (q = 1..=3; zero at both
+/// pinned ends), mapped to its nearest bin; drawn from ChaCha8 stream `i` of `seed`. The
+/// strings range from the linear sweep to detours of the full range.
 pub fn random_strings(cfg: &DtConfig, seed: u64, count: usize) -> Vec<Vec<u32>> {
     (0..count as u64)
         .map(|i| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7273_7472_696e_6773);
             rng.set_stream(i);
             let a: f64 = rng.random();
-            (0..cfg.decisions())
-                .map(|_| {
-                    let u = 2.0 * rng.random::<f64>() - 1.0;
-                    cfg.bins.index(a * u * cfg.bins.max) as u32
+            let w: Vec<f64> = (0..STRING_MODES)
+                .map(|_| 2.0 * rng.random::<f64>() - 1.0)
+                .collect();
+            let k_total = cfg.segments as f64;
+            (1..=cfg.decisions())
+                .map(|k| {
+                    let shape: f64 = w
+                        .iter()
+                        .enumerate()
+                        .map(|(q, wq)| {
+                            wq * (std::f64::consts::PI * (q + 1) as f64 * k as f64 / k_total).sin()
+                        })
+                        .sum::<f64>()
+                        / STRING_MODES as f64;
+                    cfg.bins.index(a * shape * cfg.bins.max) as u32
                 })
                 .collect()
         })
@@ -383,15 +399,15 @@ pub struct RefineConfig {
     pub model: DtConfig,
     /// Random strings of the pre-training set. Default 256.
     pub pretrain: usize,
-    /// Refinement iterations. Default 5.
+    /// Refinement iterations. Default 3.
     pub iterations: usize,
-    /// Rollouts per iteration (M). Default 64.
+    /// Rollouts per iteration (M). Default 48.
     pub rollouts: usize,
     /// Buffer size (best rollouts kept). Default 256.
     pub buffer: usize,
-    /// Optimiser steps of pre-training. Default 600.
+    /// Optimiser steps of pre-training. Default 150.
     pub pretrain_steps: usize,
-    /// Optimiser steps of each fine-tuning. Default 150.
+    /// Optimiser steps of each fine-tuning. Default 40.
     pub finetune_steps: usize,
     /// Episodes per optimiser step. Default 32.
     pub batch: usize,
@@ -413,11 +429,11 @@ impl Default for RefineConfig {
             task: IsingTask::default(),
             model: DtConfig::default(),
             pretrain: 256,
-            iterations: 5,
-            rollouts: 64,
+            iterations: 3,
+            rollouts: 48,
             buffer: 256,
-            pretrain_steps: 600,
-            finetune_steps: 150,
+            pretrain_steps: 150,
+            finetune_steps: 40,
             batch: 32,
             lr: 1e-3,
             clip_norm: 1.0,

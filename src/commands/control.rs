@@ -22,11 +22,12 @@ pub struct ControlArgs {
     #[command(flatten)]
     #[serde(flatten)]
     pub zenoh: ZenohArgs,
-    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>], transformer (the shipped model, or --weights) [default: greedy].
+    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>], sweep (ising), transformer (the shipped model, or --weights), decision-transformer (ising; --weights DIR from `qloop train --policy decision-transformer`) [default: greedy].
     #[arg(long)]
     pub policy: Option<String>,
     /// Weights for --policy transformer: a folder written by `qloop train`, or a shipped model
-    /// (qubit-fig2, qubit-fig4a, qubit-fig4b) [default: qubit-fig2].
+    /// (qubit-fig2, qubit-fig4a, qubit-fig4b) [default: qubit-fig2]; for --policy
+    /// decision-transformer the folder written by its training.
     #[arg(long)]
     pub weights: Option<String>,
     /// Controller id (its name on the wire) [default: the policy string].

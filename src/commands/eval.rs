@@ -53,6 +53,9 @@ pub struct EvalArgs {
     /// Print the JSON report on stdout instead of the tables.
     #[arg(long)]
     pub json: bool,
+    /// `--model ising`: the Ising chain's Table II instead (see [`super::eval_ising`]).
+    #[command(flatten)]
+    pub ising: super::eval_ising::IsingEvalArgs,
 }
 
 /// Initial states of a scenario.
@@ -443,6 +446,9 @@ fn print_tables(report: &Report) {
 
 /// Entry point of `qloop eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
+    if args.ising.model == Some(crate::args::ModelKind::Ising) {
+        return super::eval_ising::run(&args);
+    }
     let start = Instant::now();
     if args.trajectories == 0 {
         bail!("--trajectories must be positive");

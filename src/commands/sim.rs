@@ -134,9 +134,10 @@ pub fn run(args: SimArgs) -> Result<()> {
     } else {
         for r in &reports {
             println!(
-                "episode {:>4}: final fidelity {:.4}, missing {}, late {}, rejected {}, loop p50 {:.0} us, p99 {:.0} us",
+                "episode {:>4}: final fidelity {:.4}, final energy {:.4}, missing {}, late {}, rejected {}, loop p50 {:.0} us, p99 {:.0} us",
                 r.outcome.episode,
                 r.outcome.final_fidelity,
+                r.outcome.final_energy,
                 r.outcome.missing,
                 r.outcome.late,
                 r.outcome.rejected,

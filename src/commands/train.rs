@@ -1,4 +1,6 @@
-//! `qloop train --policy transformer`: train a feedback policy on a teacher dataset.
+//! `qloop train --policy transformer`: train a feedback policy on a teacher dataset;
+//! `--policy decision-transformer --model ising` trains the chain's decision transformer
+//! ([`super::train_dt`]).
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -10,12 +12,19 @@ use std::path::PathBuf;
 /// Options of `qloop train`.
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
-    /// Which policy to train (transformer; rnn, gru and decision-transformer are not built yet).
+    /// Which policy to train (transformer, or decision-transformer with --model ising; rnn and
+    /// gru are not built yet).
     #[arg(long, default_value = "transformer")]
     pub policy: String,
-    /// Dataset folder written by `qloop dataset`.
+    /// Dataset folder written by `qloop dataset` (transformer).
     #[arg(long)]
-    pub data: PathBuf,
+    pub data: Option<PathBuf>,
+    /// The chain of the decision transformer (--model ising --n N --norm ...).
+    #[command(flatten)]
+    pub model: crate::args::ModelArgs,
+    /// Sizes of the decision transformer's refinement.
+    #[command(flatten)]
+    pub dt: super::train_dt::DtTrainArgs,
     /// Checkpoint folder (model.safetensors + model.json + train.json).
     #[arg(long, short)]
     pub out: PathBuf,
@@ -64,6 +73,9 @@ pub struct TrainArgs {
 
 /// Entry point of `qloop train`.
 pub fn run(args: TrainArgs) -> Result<()> {
+    if args.policy == "decision-transformer" {
+        return super::train_dt::run(&args);
+    }
     if args.policy != "transformer" {
         bail!(
             "training {:?} is not built yet (only --policy transformer)",
@@ -81,8 +93,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "adamw" => OptimizerKind::AdamW,
         other => bail!("unknown optimizer {other:?} (expected radam or adamw)"),
     };
-    let data = Dataset::load(&args.data)
-        .with_context(|| format!("reading dataset {}", args.data.display()))?;
+    let Some(data_dir) = &args.data else {
+        bail!("--policy transformer needs --data DIR (from `qloop dataset`)");
+    };
+    let data = Dataset::load(data_dir)
+        .with_context(|| format!("reading dataset {}", data_dir.display()))?;
     let cfg = TrainConfig {
         optimizer,
         lr: args.lr,
