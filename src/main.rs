@@ -43,11 +43,11 @@ enum Command {
     Ground(ground::GroundArgs),
     /// Teacher trajectories (greedy or PaQS) for training, as safetensors shards.
     Dataset(dataset::DatasetArgs),
-    /// Train a policy (the transformer) on a teacher dataset.
+    /// Train a policy: the transformer on a teacher dataset, or the Ising chain's decision transformer (--policy decision-transformer --model ising).
     Train(train::TrainArgs),
     /// A Zenoh router for nodes on several machines (they connect with --mode client).
     Router(router::RouterArgs),
-    /// Evaluate the transformer against its teacher and baselines in the paper's scenarios.
+    /// Evaluate the transformer against its teacher and baselines in the paper's scenarios; --model ising: the chain's Table II.
     Eval(eval::EvalArgs),
     /// Performance figures (ns per trajectory step, ensemble throughput).
     Bench(bench::BenchArgs),
