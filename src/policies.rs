@@ -1,13 +1,15 @@
 //! Policies by name for the commands: every analytic policy of `controller-node` plus the
 //! trained transformer (`transformer`: the shipped default model, another shipped model, or a
-//! checkpoint folder written by `qloop train`) and the recurrent baselines (`rnn`, `gru`: a
-//! checkpoint folder written by `qloop train --policy rnn|gru`; none is shipped).
+//! checkpoint folder written by `qloop train`), the recurrent baselines (`rnn`, `gru`: a
+//! checkpoint folder written by `qloop train --policy rnn|gru`, or the shipped cavity models)
+//! and the Ising chain's decision transformer (`decision-transformer`, a folder written by
+//! `qloop train --policy decision-transformer`).
 
 use crate::shipped::{DEFAULT_MODEL, SHIPPED, shipped};
 use anyhow::{Context, Result, bail};
 use controller_node::Policy;
 use controller_node::policies::{PolicyConfig, build};
-use learning::{RecurrentKind, RecurrentPolicy, TransformerPolicy};
+use learning::{DecisionTransformerPolicy, RecurrentKind, RecurrentPolicy, TransformerPolicy};
 use std::path::Path;
 
 /// The transformer of `weights`: a checkpoint folder (or its `model.safetensors`'s folder), or
@@ -80,8 +82,21 @@ pub fn load_recurrent(kind: RecurrentKind, weights: Option<&str>) -> Result<Recu
     Ok(p)
 }
 
+/// The decision transformer of `weights`, a folder written by
+/// `qloop train --policy decision-transformer`, conditioned on its saved target return.
+pub fn load_decision_transformer(weights: Option<&str>) -> Result<DecisionTransformerPolicy> {
+    let Some(dir) = weights else {
+        bail!(
+            "--policy decision-transformer needs --weights DIR (from `qloop train --policy decision-transformer`)"
+        );
+    };
+    DecisionTransformerPolicy::load(dir)
+        .with_context(|| format!("loading decision-transformer weights from {dir}"))
+}
+
 /// Builds the policy named `name`; `transformer` loads `weights` ([`load_transformer`]), `rnn`
-/// and `gru` load them too ([`load_recurrent`]).
+/// and `gru` load them too ([`load_recurrent`]), and `decision-transformer`
+/// ([`load_decision_transformer`]).
 pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Policy>> {
     if name == "transformer" {
         return Ok(Box::new(load_transformer(weights)?));
@@ -89,8 +104,13 @@ pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Polic
     if let Some(kind) = recurrent_kind(name) {
         return Ok(Box::new(load_recurrent(kind, weights)?));
     }
+    if name == "decision-transformer" {
+        return Ok(Box::new(load_decision_transformer(weights)?));
+    }
     if weights.is_some() {
-        bail!("--weights applies to --policy transformer, rnn and gru only, not {name:?}");
+        bail!(
+            "--weights applies to --policy transformer, rnn, gru and decision-transformer only, not {name:?}"
+        );
     }
     let cfg: PolicyConfig = name.parse()?;
     Ok(build(&cfg))

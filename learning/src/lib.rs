@@ -15,11 +15,16 @@
 //!   increments ([`RecurrentConfig`], [`RecurrentNet`], trained by [`train::train_net`]);
 //!   [`recurrent_policy`]: [`RecurrentPolicy`], run by [`fastrnn`]'s allocation-free window
 //!   ([`FastRecurrent`]).
+//! - [`decision`] and [`refine`]: the decision transformer for ground-state preparation on the
+//!   Ising chain ([`DecisionTransformerPolicy`]) and its iterative refinement
+//!   ([`refine::refine`]: pre-training on random control strings, then rollout, relabel,
+//!   fine-tune).
 
 pub mod batch;
 pub mod bins;
 pub mod config;
 pub mod dataset;
+pub mod decision;
 mod error;
 pub mod fastnet;
 pub mod fastrnn;
@@ -29,6 +34,7 @@ pub mod kernels;
 pub mod policy;
 pub mod recurrent;
 pub mod recurrent_policy;
+pub mod refine;
 pub mod train;
 pub mod transformer;
 
@@ -36,6 +42,7 @@ pub use batch::BatchServer;
 pub use bins::Bins;
 pub use config::{ModelConfig, Positions};
 pub use dataset::{Dataset, DatasetConfig};
+pub use decision::{DecisionTransformerPolicy, DtConfig, DtNet};
 pub use error::{LearningError, Result};
 pub use fastnet::{BatchScratch, FastNet, FastState};
 pub use fastrnn::{FastRecurrent, RecurrentState};

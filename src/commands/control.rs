@@ -22,12 +22,14 @@ pub struct ControlArgs {
     #[command(flatten)]
     #[serde(flatten)]
     pub zenoh: ZenohArgs,
-    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy, paqs[=<epsilon>], transformer (the shipped model, or --weights), rnn, gru (--weights needed) [default: greedy].
+    /// Policy: zero, constant=<lambda>, random[=<seed>], linear[=<gain>], greedy[=joint], paqs[=<epsilon>], sweep (ising), transformer (the shipped model, or --weights), rnn, gru (the shipped cavity models, or --weights), decision-transformer (ising; --weights DIR from `qloop train --policy decision-transformer`) [default: greedy].
     #[arg(long)]
     pub policy: Option<String>,
     /// Weights for --policy transformer: a folder written by `qloop train`, or a shipped model
-    /// (qubit-fig2, qubit-fig4a, qubit-fig4b) [default: qubit-fig2]; for rnn and gru a folder
-    /// written by `qloop train --policy rnn|gru` (required: none is shipped).
+    /// (qubit-fig2, qubit-fig4a, qubit-fig4b, cavity) [default: qubit-fig2]; for rnn and gru a
+    /// folder written by `qloop train --policy rnn|gru` or a shipped model [default:
+    /// cavity-rnn, cavity-gru]; for --policy decision-transformer the folder written by its
+    /// training.
     #[arg(long)]
     pub weights: Option<String>,
     /// Controller id (its name on the wire) [default: the policy string].

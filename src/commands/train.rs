@@ -1,4 +1,6 @@
-//! `qloop train --policy transformer|rnn|gru`: train a feedback policy on a teacher dataset.
+//! `qloop train --policy transformer|rnn|gru`: train a feedback policy on a teacher dataset;
+//! `--policy decision-transformer --model ising` trains the chain's decision transformer
+//! ([`super::train_dt`]).
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -10,13 +12,19 @@ use std::path::PathBuf;
 /// Options of `qloop train`.
 #[derive(Args, Clone, Debug)]
 pub struct TrainArgs {
-    /// Which policy to train: transformer, or the recurrent baselines rnn and gru
-    /// (decision-transformer is not built yet).
+    /// Which policy to train: transformer, the recurrent baselines rnn and gru (on a teacher
+    /// dataset), or decision-transformer (with --model ising, no dataset).
     #[arg(long, default_value = "transformer")]
     pub policy: String,
-    /// Dataset folder written by `qloop dataset`.
+    /// Dataset folder written by `qloop dataset` (transformer).
     #[arg(long)]
-    pub data: PathBuf,
+    pub data: Option<PathBuf>,
+    /// The chain of the decision transformer (--model ising --n N --norm ...).
+    #[command(flatten)]
+    pub model: crate::args::ModelArgs,
+    /// Sizes of the decision transformer's refinement.
+    #[command(flatten)]
+    pub dt: super::train_dt::DtTrainArgs,
     /// Checkpoint folder (model.safetensors + model.json + train.json).
     #[arg(long, short)]
     pub out: PathBuf,
@@ -84,13 +92,16 @@ pub struct TrainArgs {
 
 /// Entry point of `qloop train`.
 pub fn run(args: TrainArgs) -> Result<()> {
+    if args.policy == "decision-transformer" {
+        return super::train_dt::run(&args);
+    }
     let recurrent = match args.policy.as_str() {
         "transformer" => None,
         "rnn" => Some(RecurrentKind::Rnn),
         "gru" => Some(RecurrentKind::Gru),
-        other => {
-            bail!("training {other:?} is not built (expected --policy transformer, rnn or gru)")
-        }
+        other => bail!(
+            "training {other:?} is not built (expected --policy transformer, rnn, gru or decision-transformer)"
+        ),
     };
     let mut model = match args.preset.as_str() {
         "default" => ModelConfig::default(),
@@ -103,8 +114,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "adamw" => OptimizerKind::AdamW,
         other => bail!("unknown optimizer {other:?} (expected radam or adamw)"),
     };
-    let data = Dataset::load(&args.data)
-        .with_context(|| format!("reading dataset {}", args.data.display()))?;
+    let Some(data_dir) = &args.data else {
+        bail!("--policy {} needs --data DIR (from `qloop dataset`)", args.policy);
+    };
+    let data = Dataset::load(data_dir)
+        .with_context(|| format!("reading dataset {}", data_dir.display()))?;
     model.stride = args.stride;
     model.context = args
         .context
