@@ -3,8 +3,8 @@
 //! `rnn` on the cavity) work from any directory without flags.
 
 use anyhow::{Context, Result, bail};
-use learning::recurrent_policy::RecurrentPolicy;
 use learning::TransformerPolicy;
+use learning::recurrent_policy::RecurrentPolicy;
 
 /// One shipped checkpoint: the three files `qloop train` writes.
 #[derive(Clone, Copy, Debug)]
@@ -82,7 +82,11 @@ impl ShippedModel {
     /// Its transformer policy; an error for a recurrent model.
     pub fn policy(&self) -> Result<TransformerPolicy> {
         if self.policy != "transformer" {
-            bail!("the shipped model {} is a {}, not a transformer", self.name, self.policy);
+            bail!(
+                "the shipped model {} is a {}, not a transformer",
+                self.name,
+                self.policy
+            );
         }
         TransformerPolicy::from_bytes(self.config, self.weights, Some(self.report))
             .with_context(|| format!("loading the shipped model {}", self.name))
@@ -91,7 +95,10 @@ impl ShippedModel {
     /// Its recurrent policy; an error for a transformer.
     pub fn recurrent(&self) -> Result<RecurrentPolicy> {
         if self.policy == "transformer" {
-            bail!("the shipped model {} is a transformer, not rnn or gru", self.name);
+            bail!(
+                "the shipped model {} is a transformer, not rnn or gru",
+                self.name
+            );
         }
         RecurrentPolicy::from_bytes(self.config, self.weights, Some(self.report))
             .with_context(|| format!("loading the shipped model {}", self.name))

@@ -115,7 +115,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
         other => bail!("unknown optimizer {other:?} (expected radam or adamw)"),
     };
     let Some(data_dir) = &args.data else {
-        bail!("--policy {} needs --data DIR (from `qloop dataset`)", args.policy);
+        bail!(
+            "--policy {} needs --data DIR (from `qloop dataset`)",
+            args.policy
+        );
     };
     let data = Dataset::load(data_dir)
         .with_context(|| format!("reading dataset {}", data_dir.display()))?;
