@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Regenerates the shipped transformer weights under models/ (see models/README.md).
+# Regenerates the shipped weights under models/ (see models/README.md).
 # Deterministic: fixed seeds, fixed step counts, one training thread.
-#   scripts/train-models.sh            # all three models
-#   scripts/train-models.sh fig2       # one of fig2, fig4a, fig4b
+#   scripts/train-models.sh            # every model
+#   scripts/train-models.sh fig2       # one of fig2, fig4a, fig4b, cavity, cavity-gru, cavity-rnn
 # QLOOP overrides the command (default: cargo run --release --quiet --).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,3 +29,25 @@ if pick fig2; then model fig2 3000 - --seed 1; fi
 if pick fig4a; then model fig4a 600 models/qubit-fig2 --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
 # Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>.
 if pick fig4b; then model fig4b 600 models/qubit-fig2 --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi
+# The qubit + cavity mode (PHYSICS.md system 2; g 0.5, d 6, Omega 1, kappa 0.2, eta 0.7),
+# 2000-step episodes: one dataset of 2000 greedy (reduced-fidelity) trajectories for all three.
+# The transformer takes one token per 10 steps (--stride 10) and fine-tunes qubit-fig2 (its
+# position tables are extended to the 200 tokens); the GRU and the RNN (hidden 128, window 60)
+# start from scratch. Step counts are those the shipped runs reached (they were stopped by time).
+CAVITY_TRANSFORMER_STEPS=547 CAVITY_GRU_STEPS=4110 CAVITY_RNN_STEPS=12014
+cavity_data() {
+  [[ -f $DATA/cavity/metadata.json ]] || $QLOOP dataset --model qubit-cavity -o "$DATA/cavity" --trajectories 2000 --seed 1
+}
+if pick cavity; then
+  cavity_data
+  $QLOOP train --data "$DATA/cavity" -o models/cavity --stride 10 --batch 8 --seed 1 \
+    --init-from models/qubit-fig2 --max-steps "$CAVITY_TRANSFORMER_STEPS"
+fi
+for cell in gru rnn; do
+  if pick "cavity-$cell"; then
+    cavity_data
+    steps=CAVITY_${cell^^}_STEPS
+    $QLOOP train --policy "$cell" --data "$DATA/cavity" -o "models/cavity-$cell" --batch 64 --seed 1 \
+      --max-steps "${!steps}"
+  fi
+done

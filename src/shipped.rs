@@ -68,6 +68,21 @@ pub const SHIPPED: &[ShippedModel] = &[
         "transformer",
         "the paper's Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>, fine-tuned from qubit-fig2"
     ),
+    shipped!(
+        "cavity",
+        "transformer",
+        "the qubit + cavity mode (g 0.5, d 6, kappa 0.2, eta 0.7), 2000-step episodes, one token per 10 steps, fine-tuned from qubit-fig2"
+    ),
+    shipped!(
+        "cavity-gru",
+        "gru",
+        "the qubit + cavity mode, GRU (hidden 128, window 60), greedy teacher"
+    ),
+    shipped!(
+        "cavity-rnn",
+        "rnn",
+        "the qubit + cavity mode, vanilla RNN (hidden 128, window 60), greedy teacher"
+    ),
 ];
 
 /// The default model (the paper's Fig. 2 scenario).

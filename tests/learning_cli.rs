@@ -188,13 +188,17 @@ fn dataset_then_train_then_serve_a_gru() {
         .unwrap()
         .to_string();
     assert!(wrong.contains("not rnn"), "{wrong}");
+    // Without weights rnn and gru are the shipped cavity models, which refuse the bare qubit.
     for kind in ["rnn", "gru"] {
-        let e = qloop::policies::policy_by_name(kind, None)
-            .err()
-            .unwrap()
-            .to_string();
-        assert!(e.contains("--weights"), "{e}");
+        let mut p = qloop::policies::policy_by_name(kind, None).unwrap();
+        let e = p.reset(&spec).err().unwrap().to_string();
+        assert!(e.contains("qubit-cavity"), "{e}");
     }
+    let e = qloop::policies::policy_by_name("gru", Some("cavity-rnn"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("no shipped gru model"), "{e}");
     // The transformer loader does not take a recurrent checkpoint.
     assert!(qloop::policies::policy_by_name("transformer", Some(model.to_str().unwrap())).is_err());
     std::fs::remove_dir_all(&dir).ok();
@@ -268,38 +272,37 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
 fn shipped_models_serve_their_target_only() {
     use controller_node::episode::run_episode;
     use physics::TargetSpec;
-    let base: EpisodeSpec = qloop::args::EpisodeArgs {
-        steps: Some(10),
-        ..Default::default()
-    }
-    .specs(1)
-    .unwrap()
-    .remove(0);
     for m in qloop::shipped::SHIPPED {
-        let mut p = m.policy().unwrap();
-        let data = p
-            .trained_on()
-            .expect("a shipped model records its data")
-            .clone();
+        let (mut p, data): (Box<dyn controller_node::Policy>, _) = if m.policy == "transformer" {
+            let p = m.policy().unwrap();
+            let data = p.trained_on().cloned();
+            (Box::new(p), data)
+        } else {
+            let p = m.recurrent().unwrap();
+            let data = p.trained_on().cloned();
+            (Box::new(p), data)
+        };
+        let data = data.expect("a shipped model records its data");
+        // An episode of its training distribution, shortened.
         let own = EpisodeSpec {
-            target: TargetSpec::Bloch(data.target),
-            ..base.clone()
+            steps: 10,
+            ..data.spec(0, [0.0, 0.0, 1.0]).unwrap()
         };
         assert_eq!(
-            run_episode(&own, &mut p).unwrap().controls.len(),
+            run_episode(&own, p.as_mut()).unwrap().controls.len(),
             10,
             "{}",
             m.name
         );
         let other = EpisodeSpec {
             target: TargetSpec::Bloch([0.0, 0.0, 1.0]),
-            ..base.clone()
+            ..own.clone()
         };
         assert!(
-            run_episode(&other, &mut p).is_err(),
+            run_episode(&other, p.as_mut()).is_err(),
             "{} served another target",
             m.name
         );
     }
-    assert_eq!(qloop::shipped::SHIPPED.len(), 3);
+    assert_eq!(qloop::shipped::SHIPPED.len(), 6);
 }

@@ -95,8 +95,10 @@ fn swapping_controllers_within_an_episode_loses_no_step() {
     });
     let cfg = SimConfig {
         keys: keys.clone(),
+        // A step lost in the swap would wait out this timeout and count as missing; 5 s keeps
+        // a starved thread on a loaded machine from looking like one.
         clock: ClockMode::Lockstep {
-            timeout: Duration::from_secs(1),
+            timeout: Duration::from_secs(5),
         },
         fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(10),

@@ -157,18 +157,14 @@ impl DtConfig {
 
     /// Reads a JSON config.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| LearningError::io(path, e))?;
-        let cfg: Self = serde_json::from_str(&text).map_err(|e| LearningError::json(path, e))?;
+        let cfg: Self = crate::json_file::read(path.as_ref())?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     /// Writes the config as JSON.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        let path = path.as_ref();
-        let text = serde_json::to_string_pretty(self).map_err(|e| LearningError::json(path, e))?;
-        std::fs::write(path, text).map_err(|e| LearningError::io(path, e))
+        crate::json_file::write(path.as_ref(), self)
     }
 }
 

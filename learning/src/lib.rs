@@ -30,6 +30,7 @@ pub mod fastnet;
 pub mod fastrnn;
 pub mod fidelity_loss;
 pub mod init;
+pub mod json_file;
 pub mod kernels;
 pub mod policy;
 pub mod recurrent;

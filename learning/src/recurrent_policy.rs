@@ -8,10 +8,10 @@
 //! episode's bounds.
 
 use crate::dataset::{DatasetConfig, episode_features};
-use crate::error::{LearningError, Result};
+use crate::error::Result;
 use crate::fastrnn::{FastRecurrent, RecurrentState};
 use crate::recurrent::RecurrentConfig;
-use crate::train::{CONFIG_FILE, REPORT_FILE, TrainReport, WEIGHTS_FILE};
+use crate::train::{CONFIG_FILE, WEIGHTS_FILE};
 use controller_node::{Observation, Policy, PolicyError};
 use physics::EpisodeSpec;
 use std::path::Path;
@@ -47,22 +47,13 @@ impl RecurrentPolicy {
     }
 
     /// Loads a checkpoint folder written by `train_net::<RecurrentNet>` ([`CONFIG_FILE`],
-    /// [`WEIGHTS_FILE`], and [`REPORT_FILE`] for the training data's configuration when
+    /// [`WEIGHTS_FILE`], and [`crate::train::REPORT_FILE`] for the training data's configuration when
     /// present).
     pub fn load(dir: impl AsRef<Path>) -> Result<Self> {
         let dir = dir.as_ref();
         let cfg = RecurrentConfig::load(dir.join(CONFIG_FILE))?;
         let net = FastRecurrent::load(&cfg, dir.join(WEIGHTS_FILE))?;
-        let report = dir.join(REPORT_FILE);
-        let data = if report.exists() {
-            let text =
-                std::fs::read_to_string(&report).map_err(|e| LearningError::io(&report, e))?;
-            let r: TrainReport =
-                serde_json::from_str(&text).map_err(|e| LearningError::json(&report, e))?;
-            r.data
-        } else {
-            None
-        };
+        let data = crate::json_file::training_data_in(dir)?;
         Ok(Self::new(net).with_training_data(data))
     }
 
@@ -73,19 +64,10 @@ impl RecurrentPolicy {
         weights: &[u8],
         report_json: Option<&str>,
     ) -> Result<Self> {
-        let where_ = Path::new("<embedded>");
-        let cfg: RecurrentConfig =
-            serde_json::from_str(config_json).map_err(|e| LearningError::json(where_, e))?;
+        let cfg: RecurrentConfig = crate::json_file::parse(config_json, "<embedded>")?;
         cfg.validate()?;
         let net = FastRecurrent::load_bytes(&cfg, weights)?;
-        let data = match report_json {
-            Some(text) => {
-                serde_json::from_str::<TrainReport>(text)
-                    .map_err(|e| LearningError::json(where_, e))?
-                    .data
-            }
-            None => None,
-        };
+        let data = crate::json_file::training_data_of(report_json)?;
         Ok(Self::new(net).with_training_data(data))
     }
 
