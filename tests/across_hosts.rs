@@ -49,14 +49,19 @@ fn simulator_and_controller_as_clients_of_a_router() {
             .spawn()
             .unwrap(),
     );
-    // A client session fails to open when its router is not up yet: wait until it listens.
+    // A client session fails to open when its router is not up yet: wait until a client
+    // session opens (an open TCP port alone can precede the router's readiness under load).
     let start = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+    let probe = transport::ZenohOptions {
+        mode: Some(transport::Mode::Client),
+        ..transport::ZenohOptions::connecting(&endpoint)
+    };
+    while probe.open().is_err() {
         assert!(
             start.elapsed() < Duration::from_secs(20),
-            "the router never listened"
+            "the router never accepted a client"
         );
-        std::thread::sleep(Duration::from_millis(20));
+        std::thread::sleep(Duration::from_millis(50));
     }
     let client = |args: &[&str]| {
         let mut c = qloop();
