@@ -7,6 +7,7 @@
 //! against the recurrent baselines and the greedy teacher.
 
 use crate::plot::{Curve, curves_png};
+use crate::policies::policy_factory;
 use crate::states::paper_initial_bloch;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -331,11 +332,6 @@ fn quantile(sorted: &[f64], p: f64) -> f64 {
     sorted[((p * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)]
 }
 
-/// A factory of fresh copies of policy `name` (weights loaded once).
-fn factory(name: &str, weights: Option<&str>) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
-    crate::policies::policy_factory(name, weights)
-}
-
 /// The weights of learned policy `name` in scenario `sc`: the command line's, else the
 /// scenario's shipped model (`None`: none shipped). Analytic policies need none.
 fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<String>> {
@@ -378,11 +374,11 @@ fn evaluate(
                 continue;
             }
             Some(Some(w)) => {
-                let make = factory(name, Some(&w))?;
+                let make = policy_factory(name, Some(&w))?;
                 weights.insert(name.clone(), w);
                 make
             }
-            None => factory(name, None)?,
+            None => policy_factory(name, None)?,
         };
         // Every policy sees the same noise streams and initial states (common random numbers).
         let spec_for = |k: u64| sc.spec(args.seed, k).expect("validated by the first spec");
@@ -462,7 +458,7 @@ fn inference_times(
             Some(None) => continue,
             w => w.flatten(),
         };
-        let make = factory(name, w.as_deref())?;
+        let make = policy_factory(name, w.as_deref())?;
         let mut timed = Timed {
             inner: make(),
             micros: Vec::new(),
