@@ -33,14 +33,16 @@ if pick fig4b; then model fig4b 600 models/qubit-fig2 --seed 3 --eta 0.65 --targ
 # 2000-step episodes: one dataset of 2000 greedy (reduced-fidelity) trajectories for all three.
 # The transformer takes one token per 10 steps (--stride 10) and fine-tunes qubit-fig2 (its
 # position tables are extended to the 200 tokens); the GRU and the RNN (hidden 128, window 60)
-# start from scratch. Step counts are those the shipped runs reached (they were stopped by time).
-CAVITY_TRANSFORMER_STEPS=547 CAVITY_GRU_STEPS=4110 CAVITY_RNN_STEPS=12014
+# start from scratch. All three see the record only (--record-only: no applied controls in
+# their inputs; fed the controls, each learned to copy its previous one and drifted in closed
+# loop). Step counts are those the shipped runs reached (they were stopped by time).
+CAVITY_TRANSFORMER_STEPS=1703 CAVITY_GRU_STEPS=4110 CAVITY_RNN_STEPS=9046
 cavity_data() {
   [[ -f $DATA/cavity/metadata.json ]] || $QLOOP dataset --model qubit-cavity -o "$DATA/cavity" --trajectories 2000 --seed 1
 }
 if pick cavity; then
   cavity_data
-  $QLOOP train --data "$DATA/cavity" -o models/cavity --stride 10 --batch 8 --seed 1 \
+  $QLOOP train --data "$DATA/cavity" -o models/cavity --stride 10 --batch 8 --seed 1 --record-only \
     --init-from models/qubit-fig2 --max-steps "$CAVITY_TRANSFORMER_STEPS"
 fi
 for cell in gru rnn; do
@@ -48,6 +50,6 @@ for cell in gru rnn; do
     cavity_data
     steps=CAVITY_${cell^^}_STEPS
     $QLOOP train --policy "$cell" --data "$DATA/cavity" -o "models/cavity-$cell" --batch 64 --seed 1 \
-      --max-steps "${!steps}"
+      --record-only --max-steps "${!steps}"
   fi
 done

@@ -3,12 +3,15 @@
 //! checkpoint folder written by `qloop train`), the recurrent baselines (`rnn`, `gru`: a
 //! checkpoint folder written by `qloop train --policy rnn|gru`, or the shipped cavity models)
 //! and the Ising chain's decision transformer (`decision-transformer`, a folder written by
-//! `qloop train --policy decision-transformer`).
+//! `qloop train --policy decision-transformer`). A learned policy's name may end in `=mean` or
+//! `=argmax` to read its controls that way ([`learning::bins::Readout`]) instead of as its
+//! config says: `transformer=mean`, `gru=mean`.
 
 use crate::shipped::{DEFAULT_MODEL, SHIPPED, shipped};
 use anyhow::{Context, Result, bail};
 use controller_node::Policy;
 use controller_node::policies::{PolicyConfig, build};
+use learning::bins::Readout;
 use learning::{DecisionTransformerPolicy, RecurrentKind, RecurrentPolicy, TransformerPolicy};
 use std::path::Path;
 
@@ -94,15 +97,33 @@ pub fn load_decision_transformer(weights: Option<&str>) -> Result<DecisionTransf
         .with_context(|| format!("loading decision-transformer weights from {dir}"))
 }
 
+/// Splits a readout suffix off a learned policy's name: `transformer=mean` is
+/// (`transformer`, mean). Other names come back whole (`greedy=joint` is a teacher's name).
+pub fn split_readout(name: &str) -> Result<(&str, Option<Readout>)> {
+    match name.split_once('=') {
+        Some((base, r)) if base == "transformer" || recurrent_kind(base).is_some() => {
+            Ok((base, Some(r.parse()?)))
+        }
+        _ => Ok((name, None)),
+    }
+}
+
 /// Builds the policy named `name`; `transformer` loads `weights` ([`load_transformer`]), `rnn`
 /// and `gru` load them too ([`load_recurrent`]), and `decision-transformer`
 /// ([`load_decision_transformer`]).
 pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Policy>> {
+    let (name, readout) = split_readout(name)?;
     if name == "transformer" {
-        return Ok(Box::new(load_transformer(weights)?));
+        return Ok(Box::new(with_readout_t(
+            load_transformer(weights)?,
+            readout,
+        )));
     }
     if let Some(kind) = recurrent_kind(name) {
-        return Ok(Box::new(load_recurrent(kind, weights)?));
+        return Ok(Box::new(with_readout_r(
+            load_recurrent(kind, weights)?,
+            readout,
+        )));
     }
     if name == "decision-transformer" {
         return Ok(Box::new(load_decision_transformer(weights)?));
@@ -122,12 +143,13 @@ pub fn policy_factory(
     name: &str,
     weights: Option<&str>,
 ) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
+    let (name, readout) = split_readout(name)?;
     if name == "transformer" {
-        let p = load_transformer(weights)?;
+        let p = with_readout_t(load_transformer(weights)?, readout);
         return Ok(Box::new(move || Box::new(p.clone())));
     }
     if let Some(kind) = recurrent_kind(name) {
-        let p = load_recurrent(kind, weights)?;
+        let p = with_readout_r(load_recurrent(kind, weights)?, readout);
         return Ok(Box::new(move || Box::new(p.clone())));
     }
     if weights.is_some() {
@@ -135,6 +157,20 @@ pub fn policy_factory(
     }
     let cfg: PolicyConfig = name.parse()?;
     Ok(Box::new(move || build(&cfg)))
+}
+
+fn with_readout_t(p: TransformerPolicy, readout: Option<Readout>) -> TransformerPolicy {
+    match readout {
+        Some(r) => p.with_readout(r),
+        None => p,
+    }
+}
+
+fn with_readout_r(p: RecurrentPolicy, readout: Option<Readout>) -> RecurrentPolicy {
+    match readout {
+        Some(r) => p.with_readout(r),
+        None => p,
+    }
 }
 
 /// The policies `qloop demo` and `qloop eval` compare unless told otherwise: the shipped
@@ -147,5 +183,52 @@ pub fn or_compared(names: &[String]) -> Vec<String> {
         COMPARED.map(String::from).to_vec()
     } else {
         names.to_vec()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use controller_node::episode::run_episode;
+    use learning::DatasetConfig;
+
+    #[test]
+    fn readout_suffixes_split_off_learned_names_only() {
+        assert_eq!(
+            split_readout("transformer=mean").unwrap(),
+            ("transformer", Some(Readout::Mean))
+        );
+        assert_eq!(
+            split_readout("gru=argmax").unwrap(),
+            ("gru", Some(Readout::Argmax))
+        );
+        assert_eq!(
+            split_readout("greedy=joint").unwrap(),
+            ("greedy=joint", None)
+        );
+        assert_eq!(split_readout("transformer").unwrap(), ("transformer", None));
+        assert!(split_readout("rnn=median").is_err());
+    }
+
+    #[test]
+    fn the_mean_readout_applies_controls_between_the_bin_centres() {
+        // The shipped default model on an episode of its own training distribution.
+        let data = DatasetConfig {
+            steps: 40,
+            ..DatasetConfig::default()
+        };
+        let spec = data.spec(3, data.initial_bloch(3)).unwrap();
+        let bins = data.bins;
+        let on_grid = |u: f64| (0..bins.count).any(|k| (bins.centre(k) - u).abs() < 1e-9);
+        let mut argmax = policy_by_name("transformer", None).unwrap();
+        let a = run_episode(&spec, argmax.as_mut()).unwrap();
+        assert!(
+            a.controls
+                .iter()
+                .all(|&u| on_grid(u.clamp(bins.min, bins.max)))
+        );
+        let mut mean = policy_by_name("transformer=mean", None).unwrap();
+        let m = run_episode(&spec, mean.as_mut()).unwrap();
+        assert!(m.controls.iter().any(|&u| !on_grid(u)), "{:?}", m.controls);
     }
 }

@@ -71,17 +71,17 @@ pub const SHIPPED: &[ShippedModel] = &[
     shipped!(
         "cavity",
         "transformer",
-        "the qubit + cavity mode (g 0.5, d 6, kappa 0.2, eta 0.7), 2000-step episodes, one token per 10 steps, fine-tuned from qubit-fig2"
+        "the qubit + cavity mode (g 0.5, d 6, kappa 0.2, eta 0.7), 2000-step episodes, one token per 10 steps, record only, fine-tuned from qubit-fig2"
     ),
     shipped!(
         "cavity-gru",
         "gru",
-        "the qubit + cavity mode, GRU (hidden 128, window 60), greedy teacher"
+        "the qubit + cavity mode, GRU (hidden 128, window 60), record only, greedy teacher"
     ),
     shipped!(
         "cavity-rnn",
         "rnn",
-        "the qubit + cavity mode, vanilla RNN (hidden 128, window 60), greedy teacher"
+        "the qubit + cavity mode, vanilla RNN (hidden 128, window 60), record only, greedy teacher"
     ),
 ];
 

@@ -7,6 +7,33 @@
 use crate::error::{LearningError, Result};
 use serde::{Deserialize, Serialize};
 
+/// How a policy turns its logits over the bins into a control.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Readout {
+    /// The centre of the most likely bin (the source paper's choice).
+    #[default]
+    Argmax,
+    /// The mean centre under the softmax of the logits. Where the teacher's control is
+    /// bimodal (bang-bang at +-L) and the network cannot tell the modes apart, this applies the
+    /// expected control instead of committing to one extreme.
+    Mean,
+}
+
+impl std::str::FromStr for Readout {
+    type Err = LearningError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "argmax" => Ok(Readout::Argmax),
+            "mean" => Ok(Readout::Mean),
+            other => Err(LearningError::Config(format!(
+                "unknown readout {other:?} (expected argmax or mean)"
+            ))),
+        }
+    }
+}
+
 /// `count` equally spaced bin centres from `min` to `max` (both included).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -42,6 +69,31 @@ impl Bins {
         Ok(())
     }
 
+    /// The control `logits` (one per bin) stand for under `how`.
+    pub fn read(&self, logits: &[f32], how: Readout) -> f64 {
+        match how {
+            Readout::Argmax => {
+                let mut best = 0;
+                for (k, &v) in logits.iter().enumerate() {
+                    if v > logits[best] {
+                        best = k;
+                    }
+                }
+                self.centre(best)
+            }
+            Readout::Mean => {
+                let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+                let (mut z, mut m) = (0.0, 0.0);
+                for (k, &v) in logits.iter().enumerate() {
+                    let w = (v as f64 - top).exp();
+                    z += w;
+                    m += w * self.centre(k);
+                }
+                m / z
+            }
+        }
+    }
+
     /// Spacing of the centres.
     pub fn width(&self) -> f64 {
         (self.max - self.min) / (self.count - 1) as f64
@@ -71,6 +123,25 @@ impl Bins {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn readouts_pick_the_argmax_centre_or_the_softmax_mean() {
+        let b = Bins {
+            count: 5,
+            min: -2.0,
+            max: 2.0,
+        };
+        let logits = [0.0f32, 0.0, -30.0, 0.0, 1.0f32.ln() + 0.5];
+        assert_eq!(b.read(&logits, Readout::Argmax), 2.0);
+        // Softmax weights 1, 1, ~0, 1, e^0.5 on centres -2, -1, 0, 1, 2.
+        let w = [1.0, 1.0, (-30.0f64).exp(), 1.0, 0.5f64.exp()];
+        let want = (-2.0 * w[0] - w[1] + w[3] + 2.0 * w[4]) / w.iter().sum::<f64>();
+        assert!((b.read(&logits, Readout::Mean) - want).abs() < 1e-6);
+        // A symmetric bimodal distribution reads as its mean, 0, not an extreme.
+        let bimodal = [3.0f32, -5.0, -5.0, -5.0, 3.0];
+        assert!(b.read(&bimodal, Readout::Mean).abs() < 1e-9);
+        assert_eq!(b.read(&bimodal, Readout::Argmax), -2.0);
+    }
 
     #[test]
     fn default_bins_map_to_nearest_centres() {

@@ -1,6 +1,6 @@
 //! The configuration of the transformer policy's network ([`ModelConfig`]).
 
-use crate::bins::Bins;
+use crate::bins::{Bins, Readout};
 use crate::error::{LearningError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -50,6 +50,13 @@ pub struct ModelConfig {
     /// `(j + 1) s - 1` from `dr_0..dr_{(j+1)s-1}`, holding the decision over the next `s`
     /// intervals (long episodes in a context that attention can afford). Default 1.
     pub stride: usize,
+    /// How the served policy reads a control off its logits. Default argmax.
+    pub readout: Readout,
+    /// Whether the decoder's tokens carry the controls held. Without them every decoder token
+    /// is the start token (positions still differ), so the network cannot learn to copy its
+    /// previous control, which drifts in closed loop; it then acts on the record alone.
+    /// Default true.
+    pub control_input: bool,
 }
 
 impl Default for ModelConfig {
@@ -66,6 +73,8 @@ impl Default for ModelConfig {
             positions: Positions::Learned,
             layer_norm_eps: 1e-5,
             stride: 1,
+            readout: Readout::Argmax,
+            control_input: true,
         }
     }
 }

@@ -635,6 +635,16 @@ impl FastNet {
         self.step_body::<false, T>(t);
     }
 
+    /// The decoder token of input `prev`: itself, or the start token without the control
+    /// input ([`ModelConfig::control_input`]).
+    fn token(&self, prev: u32) -> usize {
+        if self.config.control_input {
+            prev as usize
+        } else {
+            self.config.bins.count
+        }
+    }
+
     /// Checks that state `s` can take a step with decoder token `prev`.
     fn check_step(&self, s: &FastState, prev: u32) -> Result<()> {
         let c = &self.config;
@@ -671,7 +681,7 @@ impl FastNet {
         for (s, &(dr, prev)) in states.iter_mut().zip(inputs) {
             self.check_step(s, prev)?;
             s.in_dr = dr;
-            s.in_tok = prev as usize;
+            s.in_tok = self.token(prev);
         }
         self.run_step(&mut Many {
             states,
@@ -705,7 +715,7 @@ impl FastNet {
     pub fn step<'s>(&self, s: &'s mut FastState, dr: f32, prev: u32) -> Result<&'s [f32]> {
         self.check_step(s, prev)?;
         s.in_dr = dr;
-        s.in_tok = prev as usize;
+        s.in_tok = self.token(prev);
         self.run_step(&mut One(s));
         Ok(&s.logits)
     }
@@ -730,10 +740,15 @@ mod tests {
         } else {
             eprintln!("this CPU has no AVX2 + FMA: only the portable path is checked");
         }
-        for positions in [Positions::Learned, Positions::Sinusoidal] {
+        for (positions, control_input) in [
+            (Positions::Learned, true),
+            (Positions::Sinusoidal, true),
+            (Positions::Learned, false),
+        ] {
             let cfg = ModelConfig {
                 context: 40,
                 positions,
+                control_input,
                 ..ModelConfig::default()
             };
             let vm = VarMap::new();
@@ -755,6 +770,20 @@ mod tests {
                 )
                 .unwrap();
             let full: Vec<Vec<f32>> = full.squeeze(0).unwrap().to_vec2().unwrap();
+            // Other decoder tokens change the logits only with the control input.
+            let other: Vec<u32> = prev.iter().map(|&p| (p + 7) % 51).collect();
+            let full_other: Vec<Vec<f32>> = net
+                .forward(
+                    &Tensor::from_vec(rho0.to_vec(), (1, 8), &dev).unwrap(),
+                    &Tensor::from_vec(dr.clone(), (1, t), &dev).unwrap(),
+                    &Tensor::from_vec(other, (1, t), &dev).unwrap(),
+                )
+                .unwrap()
+                .squeeze(0)
+                .unwrap()
+                .to_vec2()
+                .unwrap();
+            assert_eq!(full == full_other, !control_input);
             for &simd in &sets {
                 let fast = FastNet::from_varmap(&cfg, &vm)
                     .unwrap()
@@ -771,7 +800,7 @@ mod tests {
                 }
                 assert!(
                     worst <= 1e-5,
-                    "{positions:?} {simd:?}: max |logit difference| = {worst}"
+                    "{positions:?} {simd:?} control input {control_input}: max |logit difference| = {worst}"
                 );
                 // Past the context is an error, not a panic.
                 assert!(fast.step(&mut s, 0.0, 0).is_err());

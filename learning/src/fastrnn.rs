@@ -185,7 +185,7 @@ impl FastRecurrent {
     pub fn step<'s>(&self, s: &'s mut RecurrentState, dr: f32, applied: f32) -> &'s [f32] {
         let x = [
             dr * self.config.dr_scale as f32,
-            applied * self.config.control_scale as f32,
+            applied * self.config.control_factor() as f32,
         ];
         #[cfg(target_arch = "x86_64")]
         if self.simd == Simd::Avx2Fma {

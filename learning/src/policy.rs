@@ -6,7 +6,8 @@
 //! encoder token of `dr_t` (its keys and values in every encoder layer, and the cross-attention
 //! keys and values of its encoder output in every decoder layer), then decodes token `t` (the
 //! bin of the control `applied` held over interval `t`, or the start token at `t = 0`) and
-//! returns the centre of the argmax bin, clipped to the episode's bounds. This is the same
+//! returns the control its logits stand for ([`ModelConfig::readout`]: the centre of the argmax
+//! bin by default), clipped to the episode's bounds. This is the same
 //! computation as [`crate::PolicyNet::forward`] (the tests compare the logits).
 //!
 //! With a stride `s > 1` ([`ModelConfig::stride`]) the policy sums `s` increments into one
@@ -17,6 +18,7 @@
 //! On the qubit + cavity model the initial-state token is the qubit's reduced initial state.
 
 use crate::batch::BatchServer;
+use crate::bins::Readout;
 use crate::config::ModelConfig;
 use crate::dataset::{DatasetConfig, episode_features};
 use crate::error::Result;
@@ -41,6 +43,8 @@ pub struct TransformerPolicy {
     acc: f32,
     /// The decision held until the next token.
     held: f64,
+    /// How controls are read off the logits.
+    readout: Readout,
 }
 
 impl TransformerPolicy {
@@ -48,6 +52,7 @@ impl TransformerPolicy {
     /// check an episode's target and time step against it).
     pub fn new(net: FastNet) -> Self {
         let state = Some(Box::new(net.new_state()));
+        let net_readout = net.config().readout;
         Self {
             net,
             state,
@@ -57,7 +62,14 @@ impl TransformerPolicy {
             step: 0,
             acc: 0.0,
             held: 0.0,
+            readout: net_readout,
         }
+    }
+
+    /// The same policy reading its controls by `readout` instead of its config's.
+    pub fn with_readout(mut self, readout: Readout) -> Self {
+        self.readout = readout;
+        self
     }
 
     /// The same policy stepping on `server`'s thread, batched with the other episodes that
@@ -205,15 +217,9 @@ impl Policy for TransformerPolicy {
                     .ok_or_else(|| PolicyError::NotReset("transformer".into()))?
             }
         };
-        let logits = self.net.logits(&state);
-        let mut best = 0;
-        for (k, &v) in logits.iter().enumerate() {
-            if v > logits[best] {
-                best = k;
-            }
-        }
+        let control = bins.read(self.net.logits(&state), self.readout);
         self.state = Some(state);
-        self.held = bins.centre(best).clamp(lo, hi);
+        self.held = control.clamp(lo, hi);
         Ok(self.held)
     }
 }

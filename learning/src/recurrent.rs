@@ -27,7 +27,7 @@
 //! bias_ih [gH], bias_hh [gH]}` (`g` = 1 for the RNN, 3 for the GRU), `head.{weight,bias}`
 //! `[bins, H]`.
 
-use crate::bins::Bins;
+use crate::bins::{Bins, Readout};
 use crate::dataset::Dataset;
 use crate::error::{LearningError, Result};
 use crate::init::seeded_var_builder;
@@ -116,6 +116,13 @@ pub struct RecurrentConfig {
     /// Factor applied to the previous control; training sets it to `1 / lambda_max` of the
     /// data, so that it lies in `[-1, 1]`. Default `1 / 4`.
     pub control_scale: f64,
+    /// Whether the window carries the applied controls besides the record. Without them a
+    /// network cannot learn to copy its previous control (the teacher's controls are strongly
+    /// correlated in time, and a copying network drifts in closed loop); it then sees the
+    /// record only (its control input is zero). Default true.
+    pub control_input: bool,
+    /// How the served policy reads a control off its logits. Default argmax.
+    pub readout: Readout,
 }
 
 impl Default for RecurrentConfig {
@@ -127,6 +134,8 @@ impl Default for RecurrentConfig {
             bins: Bins::default(),
             dr_scale: 1.0 / 0.03f64.sqrt(),
             control_scale: 0.25,
+            control_input: true,
+            readout: Readout::Argmax,
         }
     }
 }
@@ -137,6 +146,16 @@ impl RecurrentConfig {
         Self {
             kind,
             ..Self::default()
+        }
+    }
+
+    /// The factor the applied controls enter with: `control_scale`, or 0 without the control
+    /// input.
+    pub fn control_factor(&self) -> f64 {
+        if self.control_input {
+            self.control_scale
+        } else {
+            0.0
         }
     }
 
@@ -260,7 +279,7 @@ impl RecurrentNet {
         let x = Tensor::stack(
             &[
                 (dr * self.config.dr_scale)?,
-                (applied * self.config.control_scale)?,
+                (applied * self.config.control_factor())?,
             ],
             2,
         )?;
@@ -503,6 +522,35 @@ mod tests {
             let a: Vec<f32> = logits.get(0).unwrap().to_vec1().unwrap();
             let b: Vec<f32> = padded.squeeze(0).unwrap().to_vec1().unwrap();
             assert_eq!(a, b, "{kind}");
+        }
+    }
+
+    #[test]
+    fn record_only_networks_ignore_the_applied_controls() {
+        for kind in [RecurrentKind::Rnn, RecurrentKind::Gru] {
+            let mut cfg = tiny(kind);
+            let rho0: Vec<f32> = (0..8).map(|k| f(k + 3)).collect();
+            let dr: Vec<f32> = (0..10).map(|k| 0.3 * f(k + 40)).collect();
+            let u: Vec<f32> = (0..10).map(|k| 4.0 * f(k + 80)).collect();
+            let u2: Vec<f32> = u.iter().map(|x| -x + 1.0).collect();
+            let (_vm, with) = net(&cfg);
+            assert_ne!(
+                control_logits(&with, &rho0, &dr, &u, 5),
+                control_logits(&with, &rho0, &dr, &u2, 5),
+                "{kind}: the controls enter by default"
+            );
+            cfg.control_input = false;
+            let (_vm, without) = net(&cfg);
+            assert_eq!(
+                control_logits(&without, &rho0, &dr, &u, 5),
+                control_logits(&without, &rho0, &dr, &u2, 5),
+                "{kind}"
+            );
+            assert_ne!(
+                control_logits(&without, &rho0, &dr, &u, 5),
+                control_logits(&without, &rho0, &u, &u, 5),
+                "{kind}: the record still enters"
+            );
         }
     }
 

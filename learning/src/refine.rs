@@ -3,13 +3,24 @@
 //! then repeat: roll out the current policy, relabel each rollout with the energy it reached,
 //! add it to the buffer, fine-tune.
 //!
+//! - Labels. The energy one noise realisation reaches varies between realisations by far more
+//!   than the actions change it (about 3 g at the collective normalisation, 1 g at 1/N, against
+//!   differences of a few tenths between strings): single-trajectory labels rank lucky noise,
+//!   not good actions, and the refined policy fell back to the sweep. So by default a rollout's
+//!   label is the *mean* final energy of its action string played open loop on
+//!   [`RefineConfig::label_episodes`] fixed label episodes ([`label_open_loop`]): common random
+//!   numbers, so every string meets the same noise and the ranking reflects the actions.
+//!   `label_episodes = 0` restores the single-trajectory labels. The energy each rollout
+//!   reached itself is kept in [`Rollout::reached`].
+//!
 //! - Rollouts run in process ([`rollouts`]): one `physics::Simulator` per episode (pure-state
 //!   SSE at eta = 1), the same [`DtEpisode`] bookkeeping as the served
 //!   [`crate::decision::DecisionTransformerPolicy`], batched network calls at each decision,
 //!   the physics of the episodes on a rayon pool. Episode `e` of noise seed `s` uses the
 //!   simulator's ChaCha stream `e` of `s`; sampled bins use [`decode_rng`]: deterministic.
-//! - The buffer ([`Buffer`]) keeps the `capacity` rollouts of lowest final energy (ties: the
-//!   older first), so its mean energy never rises.
+//! - The buffer ([`Buffer`]) keeps the `capacity` rollouts of lowest label (ties: the older
+//!   first), so its mean label never rises; with open-loop labels it keeps one rollout per
+//!   action string (the label is a function of the string).
 //! - Returns are `R = -E_T / g`; the network sees `(R - shift) / scale` with the mean and
 //!   deviation of the pre-training returns. Refinement rollouts are conditioned on the best
 //!   return in the buffer and sample their bins at [`RefineConfig::temperature`]; the saved
@@ -170,8 +181,12 @@ pub struct Rollout {
     pub records: Vec<f32>,
     /// The bins played.
     pub actions: Vec<u32>,
-    /// Final energy `<H(lambda_T)>`.
+    /// The label: the final energy `<H(lambda_T)>` reached, or, after [`label_open_loop`],
+    /// the mean final energy of `actions` over the label episodes.
     pub energy: f64,
+    /// The final energy this rollout reached on its own noise stream.
+    #[serde(default)]
+    pub reached: f64,
 }
 
 struct Worker {
@@ -297,14 +312,90 @@ fn rollouts_in_pool(
     }
     Ok(workers
         .into_iter()
-        .map(|w| Rollout {
-            seed,
-            episode: w.sim.spec().episode,
-            energy: w.sim.truth().energy,
-            records: w.ep.records,
-            actions: w.ep.actions,
+        .map(|w| {
+            let energy = w.sim.truth().energy;
+            Rollout {
+                seed,
+                episode: w.sim.spec().episode,
+                energy,
+                reached: energy,
+                records: w.ep.records,
+                actions: w.ep.actions,
+            }
         })
         .collect())
+}
+
+/// Salt of the label episodes' noise seed ([`label_seed`]).
+const LABEL_SALT: u64 = 0x6c61_6265_6c73_2121;
+
+/// The noise seed of the label episodes of training seed `seed`: distinct from the seed of
+/// the rollouts' own noise and from any evaluation seed a user picks by hand.
+pub fn label_seed(seed: u64) -> u64 {
+    seed ^ LABEL_SALT
+}
+
+/// The mean final energy of each of `strings` played open loop on episodes `0..episodes` of
+/// noise seed `seed` (the same episodes for every string: common random numbers), on the
+/// current rayon pool.
+fn open_loop_energies(
+    eps: &IsingEpisodes,
+    cfg: &DtConfig,
+    strings: &[Vec<u32>],
+    seed: u64,
+    episodes: usize,
+) -> Result<Vec<f64>> {
+    if episodes == 0 {
+        return Err(LearningError::Config(
+            "open-loop energies need at least one episode".into(),
+        ));
+    }
+    strings
+        .iter()
+        .map(|s| {
+            let copies = vec![s.clone(); episodes];
+            let runs = rollouts_in_pool(eps, cfg, Actor::Fixed(&copies), seed, 0, episodes)?;
+            Ok(runs.iter().map(|r| r.energy).sum::<f64>() / episodes as f64)
+        })
+        .collect()
+}
+
+/// Relabels `rs`: each label ([`Rollout::energy`]) becomes the mean final energy of its action
+/// string over `episodes` label episodes of noise seed `seed` (common random numbers);
+/// rollouts with equal strings share one evaluation. Runs on `threads` threads (the result
+/// does not depend on them).
+pub fn label_open_loop(
+    eps: &IsingEpisodes,
+    cfg: &DtConfig,
+    rs: &mut [Rollout],
+    seed: u64,
+    episodes: usize,
+    threads: usize,
+) -> Result<()> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| LearningError::Config(format!("cannot build a labelling pool: {e}")))?;
+    pool.install(|| label_in_pool(eps, cfg, rs, seed, episodes))
+}
+
+fn label_in_pool(
+    eps: &IsingEpisodes,
+    cfg: &DtConfig,
+    rs: &mut [Rollout],
+    seed: u64,
+    episodes: usize,
+) -> Result<()> {
+    let mut distinct: Vec<Vec<u32>> = rs.iter().map(|r| r.actions.clone()).collect();
+    distinct.sort();
+    distinct.dedup();
+    let energies = open_loop_energies(eps, cfg, &distinct, seed, episodes)?;
+    for r in rs.iter_mut() {
+        if let Ok(i) = distinct.binary_search(&r.actions) {
+            r.energy = energies[i];
+        }
+    }
+    Ok(())
 }
 
 /// Sine modes of the random strings.
@@ -342,12 +433,16 @@ pub fn random_strings(cfg: &DtConfig, seed: u64, count: usize) -> Vec<Vec<u32>> 
         .collect()
 }
 
-/// The rollouts of lowest final energy, at most `capacity` of them.
+/// The rollouts of lowest label, at most `capacity` of them.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Buffer {
     /// Most rollouts kept.
     pub capacity: usize,
-    /// Kept rollouts, lowest energy first.
+    /// Keep one rollout per action string (for open-loop labels, which depend on the string
+    /// only).
+    #[serde(default)]
+    pub distinct: bool,
+    /// Kept rollouts, lowest label first.
     pub items: Vec<Rollout>,
 }
 
@@ -356,19 +451,35 @@ impl Buffer {
     pub fn new(capacity: usize) -> Self {
         Self {
             capacity,
+            distinct: false,
             items: Vec::new(),
         }
     }
 
-    /// Adds `new` and keeps the `capacity` lowest energies (a stable sort: among equal
-    /// energies the older rollout stays).
+    /// An empty buffer that keeps one rollout per action string (the oldest).
+    pub fn distinct(capacity: usize) -> Self {
+        Self {
+            distinct: true,
+            ..Self::new(capacity)
+        }
+    }
+
+    /// Adds `new` and keeps the `capacity` lowest labels (a stable sort: among equal labels
+    /// the older rollout stays; a distinct buffer drops the newer copies of a string).
     pub fn add(&mut self, new: Vec<Rollout>) {
-        self.items.extend(new);
+        if self.distinct {
+            let mut seen: std::collections::HashSet<Vec<u32>> =
+                self.items.iter().map(|r| r.actions.clone()).collect();
+            self.items
+                .extend(new.into_iter().filter(|r| seen.insert(r.actions.clone())));
+        } else {
+            self.items.extend(new);
+        }
         self.items.sort_by(|a, b| a.energy.total_cmp(&b.energy));
         self.items.truncate(self.capacity);
     }
 
-    /// Mean final energy of the kept rollouts.
+    /// Mean label of the kept rollouts.
     pub fn mean_energy(&self) -> f64 {
         mean_sem(self.items.iter().map(|r| r.energy)).0
     }
@@ -399,15 +510,16 @@ pub struct RefineConfig {
     pub model: DtConfig,
     /// Random strings of the pre-training set. Default 256.
     pub pretrain: usize,
-    /// Refinement iterations. Default 3.
+    /// Refinement iterations. Default 10.
     pub iterations: usize,
     /// Rollouts per iteration (M). Default 48.
     pub rollouts: usize,
     /// Buffer size (best rollouts kept). Default 256.
     pub buffer: usize,
-    /// Optimiser steps of pre-training. Default 150.
+    /// Optimiser steps of pre-training. Default 600.
     pub pretrain_steps: usize,
-    /// Optimiser steps of each fine-tuning. Default 40.
+    /// Optimiser steps of each fine-tuning. Default 200 (at 40 the network did not reproduce
+    /// its best strings, and the refined policy came out worse than the best random string).
     pub finetune_steps: usize,
     /// Episodes per optimiser step. Default 32.
     pub batch: usize,
@@ -415,8 +527,13 @@ pub struct RefineConfig {
     pub lr: f64,
     /// Gradient clipping norm. Default 1.
     pub clip_norm: f64,
-    /// Sampling temperature of the refinement rollouts. Default 1.
+    /// Sampling temperature of the refinement rollouts. Default 0.2 (at 1 the knots, drawn one
+    /// by one, jitter: the rollouts came out worse than the random strings, measured on N = 4).
     pub temperature: f64,
+    /// Label episodes: each string is labelled with its mean final energy over this many fixed
+    /// noise episodes (module documentation); 0 labels each rollout with the energy it
+    /// reached. Default 16.
+    pub label_episodes: usize,
     /// Seed of the weights, the strings, the noise and the sampling. Default 0.
     pub seed: u64,
     /// Threads of the rollouts and the training. Default 1.
@@ -429,15 +546,16 @@ impl Default for RefineConfig {
             task: IsingTask::default(),
             model: DtConfig::default(),
             pretrain: 256,
-            iterations: 3,
+            iterations: 10,
             rollouts: 48,
             buffer: 256,
-            pretrain_steps: 150,
-            finetune_steps: 40,
+            pretrain_steps: 600,
+            finetune_steps: 200,
             batch: 32,
             lr: 1e-3,
             clip_norm: 1.0,
-            temperature: 1.0,
+            temperature: 0.2,
+            label_episodes: 16,
             seed: 0,
             threads: 1,
         }
@@ -449,13 +567,14 @@ impl Default for RefineConfig {
 pub struct IterationReport {
     /// Iteration, 0 for pre-training.
     pub iteration: usize,
-    /// Mean final energy of this iteration's new rollouts (the random strings at 0).
+    /// Mean final energy this iteration's new rollouts reached on their own noise (the random
+    /// strings at 0).
     pub mean_energy: f64,
     /// Its standard error.
     pub sem_energy: f64,
-    /// Lowest final energy in the buffer.
+    /// Lowest label in the buffer.
     pub best_energy: f64,
-    /// Mean final energy of the buffer after adding them.
+    /// Mean label of the buffer after adding them.
     pub buffer_mean_energy: f64,
     /// The return the rollouts were conditioned on (`null` at 0).
     pub target_return: Option<f64>,
@@ -611,8 +730,14 @@ fn refine_in_pool(
     }
     let eps = cfg.task.episodes()?;
     let g = eps.g;
+    let label = |rs: &mut [Rollout], dcfg: &DtConfig| -> Result<()> {
+        if cfg.label_episodes > 0 {
+            label_in_pool(&eps, dcfg, rs, label_seed(cfg.seed), cfg.label_episodes)?;
+        }
+        Ok(())
+    };
     let strings = random_strings(&cfg.model, cfg.seed, cfg.pretrain);
-    let first = rollouts_in_pool(
+    let mut first = rollouts_in_pool(
         &eps,
         &cfg.model,
         Actor::Fixed(&strings),
@@ -620,6 +745,8 @@ fn refine_in_pool(
         0,
         cfg.pretrain,
     )?;
+    let (e_mean, e_sem) = mean_sem(first.iter().map(|r| r.reached));
+    label(&mut first, &cfg.model)?;
     let (r_mean, _) = mean_sem(first.iter().map(|r| -r.energy / g));
     let r_sd = (first
         .iter()
@@ -630,8 +757,11 @@ fn refine_in_pool(
     let mut model = cfg.model.clone();
     model.rtg_shift = r_mean;
     model.rtg_scale = r_sd.max(1e-3);
-    let (e_mean, e_sem) = mean_sem(first.iter().map(|r| r.energy));
-    let mut buffer = Buffer::new(cfg.buffer);
+    let mut buffer = if cfg.label_episodes > 0 {
+        Buffer::distinct(cfg.buffer)
+    } else {
+        Buffer::new(cfg.buffer)
+    };
     buffer.add(first);
     let varmap = VarMap::new();
     let mut net = DtNet::new(
@@ -654,7 +784,7 @@ fn refine_in_pool(
     let mut next_episode = cfg.pretrain as u64;
     for it in 1..=cfg.iterations {
         let target = -buffer.items[0].energy / g;
-        let new = rollouts_in_pool(
+        let mut new = rollouts_in_pool(
             &eps,
             net.config(),
             Actor::Net {
@@ -670,7 +800,8 @@ fn refine_in_pool(
             cfg.rollouts,
         )?;
         next_episode += cfg.rollouts as u64;
-        let (mean, sem) = mean_sem(new.iter().map(|r| r.energy));
+        let (mean, sem) = mean_sem(new.iter().map(|r| r.reached));
+        label(&mut new, net.config())?;
         buffer.add(new);
         let loss = trainer.train(&net, &buffer.items, g, cfg.finetune_steps)?;
         let rep = IterationReport {
@@ -744,6 +875,7 @@ mod tests {
                     records: (0..l).map(|_| 8.0 * rng.random::<f32>() - 4.0).collect(),
                     actions: vec![if high { 4 } else { 0 }; l],
                     energy: if high { -1.0 } else { 1.0 },
+                    reached: 0.0,
                 }
             })
             .collect();
@@ -776,9 +908,66 @@ mod tests {
         }
     }
 
+    /// The energy `actions` reach on episode `episode` of noise seed `seed`, replayed through
+    /// the served policy's code path (an independent loop: controller-node's `run_episode`).
+    fn replayed(
+        eps: &IsingEpisodes,
+        cfg: &DtConfig,
+        actions: &[u32],
+        seed: u64,
+        episode: u64,
+    ) -> f64 {
+        let mut replay = Replay {
+            ep: None,
+            actions: actions.to_vec(),
+            cfg: cfg.clone(),
+        };
+        run_episode(&eps.spec(seed, episode), &mut replay)
+            .unwrap()
+            .final_energy()
+    }
+
+    #[test]
+    fn open_loop_labels_are_the_mean_energy_of_the_string_on_the_label_episodes() {
+        let cfg = RefineConfig {
+            task: IsingTask::tiny(2),
+            model: DtConfig::tiny(),
+            pretrain: 32,
+            iterations: 2,
+            rollouts: 16,
+            buffer: 24,
+            pretrain_steps: 60,
+            finetune_steps: 30,
+            batch: 16,
+            label_episodes: 4,
+            ..RefineConfig::default()
+        };
+        let out = refine(&cfg, &|_| {}).unwrap();
+        let eps = &out.episodes;
+        let items = &out.buffer.items;
+        assert!(items.windows(2).all(|w| w[0].energy <= w[1].energy));
+        let mut strings: Vec<&Vec<u32>> = items.iter().map(|r| &r.actions).collect();
+        strings.sort();
+        strings.dedup();
+        assert_eq!(strings.len(), items.len(), "one rollout per action string");
+        let ls = label_seed(cfg.seed);
+        for r in items.iter().step_by(5) {
+            let mean = (0..4)
+                .map(|e| replayed(eps, out.net.config(), &r.actions, ls, e))
+                .sum::<f64>()
+                / 4.0;
+            assert!((mean - r.energy).abs() < 1e-9, "{mean} vs {}", r.energy);
+            let own = replayed(eps, out.net.config(), &r.actions, r.seed, r.episode);
+            assert!((own - r.reached).abs() < 1e-9, "{own} vs {}", r.reached);
+        }
+        // Distinct strings get distinct labels: the noise does not wash out the actions.
+        assert!(items[0].energy < items[items.len() - 1].energy);
+    }
+
     #[test]
     fn the_relabelling_loop_labels_with_the_reached_energy_and_improves_on_random_strings() {
         let cfg = RefineConfig {
+            label_episodes: 0,
             task: IsingTask::tiny(2),
             model: DtConfig::tiny(),
             pretrain: 64,
@@ -805,23 +994,12 @@ mod tests {
         for w in its.windows(2) {
             assert!(w[1].buffer_mean_energy <= w[0].buffer_mean_energy + 1e-12);
         }
-        // Every label is the energy its actions reach on its noise stream, replayed through
-        // the served policy's code path (an independent loop: controller-node's run_episode).
+        // Every label is the energy its actions reach on its noise stream.
         let eps = &out.episodes;
         for r in out.buffer.items.iter().step_by(7) {
-            let spec = eps.spec(r.seed, r.episode);
-            let mut replay = Replay {
-                ep: None,
-                actions: r.actions.clone(),
-                cfg: out.net.config().clone(),
-            };
-            let run = run_episode(&spec, &mut replay).unwrap();
-            assert!(
-                (run.final_energy() - r.energy).abs() < 1e-9,
-                "{} vs {}",
-                run.final_energy(),
-                r.energy
-            );
+            let e = replayed(eps, out.net.config(), &r.actions, r.seed, r.episode);
+            assert!((e - r.energy).abs() < 1e-9, "{e} vs {}", r.energy);
+            assert_eq!(r.energy, r.reached);
         }
         // Conditioned greedy rollouts on fresh noise beat the random strings' mean.
         let greedy = rollouts(

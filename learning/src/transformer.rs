@@ -338,10 +338,16 @@ impl PolicyNet {
     }
 
     /// Logits `[B, T, bins]` of controls `0..T` from `rho0` `[B, 8]`, `dr` `[B, T]` (f32) and
-    /// the decoder tokens `prev` `[B, T]` (u32, see [`QuantumDecoder::forward`]).
+    /// the decoder tokens `prev` `[B, T]` (u32, see [`QuantumDecoder::forward`]; all start
+    /// tokens without [`ModelConfig::control_input`]).
     pub fn forward(&self, rho0: &Tensor, dr: &Tensor, prev: &Tensor) -> Result<Tensor> {
         let memory = self.encoder.forward(rho0, dr)?;
-        self.decoder.forward(prev, &memory)
+        if self.config.control_input {
+            self.decoder.forward(prev, &memory)
+        } else {
+            let start = Tensor::full(self.config.bins.count as u32, prev.shape(), prev.device())?;
+            self.decoder.forward(&start, &memory)
+        }
     }
 }
 

@@ -335,7 +335,8 @@ fn quantile(sorted: &[f64], p: f64) -> f64 {
 /// The weights of learned policy `name` in scenario `sc`: the command line's, else the
 /// scenario's shipped model (`None`: none shipped). Analytic policies need none.
 fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<String>> {
-    let (given, shipped) = match name {
+    let base = crate::policies::split_readout(name).map_or(name, |(b, _)| b);
+    let (given, shipped) = match base {
         "transformer" => (&args.weights, sc.model.to_string()),
         "gru" => (&args.gru_weights, format!("{}-gru", sc.model)),
         "rnn" => (&args.rnn_weights, format!("{}-rnn", sc.model)),

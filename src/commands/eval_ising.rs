@@ -12,7 +12,9 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::DtNet;
 use learning::decision::Decode;
-use learning::refine::{Actor, mean_sem, random_strings, rollouts, save_refined};
+use learning::refine::{
+    Actor, label_open_loop, label_seed, mean_sem, random_strings, rollouts, save_refined,
+};
 use physics::models::MeasurementNorm;
 use serde::Serialize;
 use serde_json::json;
@@ -35,7 +37,8 @@ pub struct IsingEvalArgs {
     #[arg(long = "eval-episodes")]
     pub eval_episodes: Option<u64>,
     /// Ising: K of the best-of-K random strings (the first K pre-training strings, selected
-    /// on their pre-training energies) [default: 64].
+    /// on their training labels: the mean energy over the label episodes, or the energy of
+    /// one noise realisation with --label-episodes 0) [default: 64].
     #[arg(long = "best-of")]
     pub best_of: Option<usize>,
     /// Ising: seed of the training (weights, strings, training noise) [default: 0].
@@ -63,6 +66,8 @@ struct Row {
     sweep: MeanSem,
     best_random: MeanSem,
     decision_transformer: MeanSem,
+    /// E_DT - E_sweep episode by episode (the same noise streams): mean ± s.e.
+    dt_minus_sweep: MeanSem,
     /// (E_DT - E_0) / |E_0|.
     dt_gap_to_ground: f64,
     /// The return the decision transformer was conditioned on (-E/g).
@@ -167,7 +172,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 threads,
             )?;
             let strings = random_strings(&dcfg, train_seed, best_of);
-            let labelled = rollouts(
+            let mut labelled = rollouts(
                 &eps,
                 &dcfg,
                 Actor::Fixed(&strings),
@@ -176,6 +181,16 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 best_of,
                 threads,
             )?;
+            if cfg.label_episodes > 0 {
+                label_open_loop(
+                    &eps,
+                    &dcfg,
+                    &mut labelled,
+                    label_seed(train_seed),
+                    cfg.label_episodes,
+                    threads,
+                )?;
+            }
             let best = labelled
                 .iter()
                 .min_by(|a, b| a.energy.total_cmp(&b.energy))
@@ -208,6 +223,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             let energies =
                 |v: &[learning::refine::Rollout]| v.iter().map(|r| r.energy).collect::<Vec<_>>();
             let dt_stats = stats(&energies(&dt), g);
+            let paired: Vec<f64> = dt
+                .iter()
+                .zip(&sweep)
+                .map(|(d, s)| d.energy - s.energy)
+                .collect();
             let ground = eps.ground_energy / g;
             let row = Row {
                 n,
@@ -216,6 +236,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 sweep: stats(&energies(&sweep), g),
                 best_random: stats(&energies(&random), g),
                 decision_transformer: dt_stats,
+                dt_minus_sweep: stats(&paired, g),
                 dt_gap_to_ground: (dt_stats.mean - ground) / ground.abs(),
                 target_return: dcfg.target_return,
                 weights,
@@ -252,7 +273,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 "policies": [
                     {"policy": "sweep", "final_energy": e(&r.sweep)},
                     {"policy": format!("best-of-{best_of}-random"), "final_energy": e(&r.best_random)},
-                    {"policy": "decision-transformer", "final_energy": e(&r.decision_transformer)},
+                    {"policy": "decision-transformer", "final_energy": e(&r.decision_transformer),
+                     "minus_sweep": e(&r.dt_minus_sweep)},
                 ],
             })
         })
@@ -280,13 +302,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         args.seed
     );
     println!(
-        "{:<11} {:>2} {:>9} {:>18} {:>18} {:>18} {:>8} {:>8} {:>8}",
+        "{:<11} {:>2} {:>9} {:>18} {:>18} {:>18} {:>18} {:>8} {:>8} {:>8}",
         "norm",
         "N",
         "ground",
         "linear sweep",
         format!("best of {best_of}"),
         "decision tr.",
+        "DT - sweep",
         "DT gap",
         "train s",
         "total s"
@@ -294,13 +317,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     for r in &rows {
         let f = |m: &MeanSem| format!("{:.4} ± {:.4}", m.mean, m.sem);
         println!(
-            "{:<11} {:>2} {:>9.4} {:>18} {:>18} {:>18} {:>7.1}% {:>8.1} {:>8.1}",
+            "{:<11} {:>2} {:>9.4} {:>18} {:>18} {:>18} {:>18} {:>7.1}% {:>8.1} {:>8.1}",
             norm_name(r.norm),
             r.n,
             r.ground,
             f(&r.sweep),
             f(&r.best_random),
             f(&r.decision_transformer),
+            f(&r.dt_minus_sweep),
             100.0 * r.dt_gap_to_ground,
             r.train_seconds,
             r.seconds

@@ -46,6 +46,11 @@ pub struct TrainArgs {
     /// Window of rnn and gru: the most record increments a control sees.
     #[arg(long, default_value_t = 60)]
     pub window: usize,
+    /// Feed the record only, not the applied controls (the transformer's decoder tokens all
+    /// become the start token): a network that sees its previous control learns to copy it,
+    /// which drifts in closed loop.
+    #[arg(long = "record-only")]
+    pub record_only: bool,
     /// Start from these weights (a checkpoint folder or its model.safetensors) to fine-tune.
     #[arg(long = "init-from")]
     pub init_from: Option<PathBuf>,
@@ -123,6 +128,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let data = Dataset::load(data_dir)
         .with_context(|| format!("reading dataset {}", data_dir.display()))?;
     model.stride = args.stride;
+    model.control_input = !args.record_only;
     model.context = args
         .context
         .unwrap_or(model.context.max(model.tokens(data.steps)));
@@ -159,6 +165,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 kind,
                 hidden: args.hidden,
                 window: args.window,
+                control_input: !args.record_only,
                 ..RecurrentConfig::default()
             };
             train_net::<RecurrentNet>(&data, &base, &cfg, &io)?.report

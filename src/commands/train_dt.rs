@@ -20,7 +20,7 @@ pub struct DtTrainArgs {
     /// Decision transformer: random strings of the pre-training set [default: 256].
     #[arg(long)]
     pub pretrain: Option<usize>,
-    /// Decision transformer: refinement iterations [default: 3].
+    /// Decision transformer: refinement iterations [default: 10].
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Decision transformer: rollouts per iteration, M [default: 48].
@@ -29,10 +29,10 @@ pub struct DtTrainArgs {
     /// Decision transformer: buffer size (the lowest energies are kept) [default: 256].
     #[arg(long)]
     pub buffer: Option<usize>,
-    /// Decision transformer: optimiser steps of the pre-training [default: 150].
+    /// Decision transformer: optimiser steps of the pre-training [default: 600].
     #[arg(long = "pretrain-steps")]
     pub pretrain_steps: Option<usize>,
-    /// Decision transformer: optimiser steps of each fine-tuning [default: 40].
+    /// Decision transformer: optimiser steps of each fine-tuning [default: 200].
     #[arg(long = "finetune-steps")]
     pub finetune_steps: Option<usize>,
     /// Decision transformer: decision segments per episode (must divide --steps) [default: 40].
@@ -47,9 +47,14 @@ pub struct DtTrainArgs {
     /// SSE steps per episode of the chain [default: 2000].
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Decision transformer: sampling temperature of the refinement rollouts [default: 1].
+    /// Decision transformer: sampling temperature of the refinement rollouts [default: 0.2].
     #[arg(long)]
     pub temperature: Option<f64>,
+    /// Decision transformer: label each control string with its mean final energy over this
+    /// many fixed noise episodes (common random numbers); 0 labels each rollout with the
+    /// energy it reached on its own noise, which the measurement noise swamps [default: 16].
+    #[arg(long = "label-episodes")]
+    pub label_episodes: Option<usize>,
 }
 
 impl DtTrainArgs {
@@ -92,6 +97,7 @@ impl DtTrainArgs {
             batch,
             lr,
             temperature: self.temperature.unwrap_or(d.temperature),
+            label_episodes: self.label_episodes.unwrap_or(d.label_episodes),
             seed,
             threads,
             ..d
@@ -126,7 +132,7 @@ pub fn train_with_progress(cfg: &RefineConfig, label: &str, show: bool) -> Resul
     let g = cfg.task.params.g;
     let on = |r: &IterationReport| {
         bar.set_message(format!(
-            "iteration {}: mean E/g {:.4}, best {:.4}, buffer {:.4}",
+            "iteration {}: reached E/g {:.4}, best label {:.4}, buffer {:.4}",
             r.iteration,
             r.mean_energy / g,
             r.best_energy / g,
@@ -177,7 +183,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             }))?
         );
     } else {
-        println!("iteration  mean E/g (s.e.)        best E/g   buffer mean E/g   loss");
+        println!("iteration  reached E/g (s.e.)     best label  buffer mean label  loss");
         for it in &r.iterations {
             println!(
                 "{:>9}  {:>9.4} ± {:<8.4} {:>10.4} {:>17.4} {:>6.3}",
