@@ -35,21 +35,40 @@ if pick fig4b; then model fig4b 600 models/qubit-fig2 --seed 3 --eta 0.65 --targ
 # position tables are extended to the 200 tokens); the GRU and the RNN (hidden 128, window 60)
 # start from scratch. All three see the record only (--record-only: no applied controls in
 # their inputs; fed the controls, each learned to copy its previous one and drifted in closed
-# loop). Step counts are those the shipped runs reached (they were stopped by time).
-CAVITY_TRANSFORMER_STEPS=1703 CAVITY_GRU_STEPS=4110 CAVITY_RNN_STEPS=9046
+# loop). Each was trained in stages (one `qloop train` per stage, each resuming the previous
+# stage's best checkpoint with a fresh optimiser and its own batch-order seed); the step
+# counts are those the shipped runs reached (they were stopped by time or by patience). They
+# read their controls as the softmax mean (--readout mean), which gave a higher late-half
+# fidelity than the argmax bin for all three in both rounds of training measured.
+CAVITY_TRANSFORMER_STAGES="1:1703 2:806 4:1350"
+CAVITY_GRU_STAGES="1:4110 4:5474"
+CAVITY_RNN_STAGES="1:9046 4:8074"
 cavity_data() {
   [[ -f $DATA/cavity/metadata.json ]] || $QLOOP dataset --model qubit-cavity -o "$DATA/cavity" --trajectories 2000 --seed 1
 }
+# stages STAGES OUT INIT FLAGS...: trains OUT through STAGES ("seed:steps ..."), from INIT
+# (a checkpoint, or "" for a fresh initialisation), passing FLAGS to every stage.
+stages() {
+  local list=$1 out=$2 init=$3
+  shift 3
+  local k=0 seed steps from=$init dest
+  for stage in $list; do
+    seed=${stage%%:*} steps=${stage##*:} k=$((k + 1))
+    dest="$DATA/stages/$(basename "$out")-$k"
+    $QLOOP train --data "$DATA/cavity" -o "$dest" --seed "$seed" --max-steps "$steps" --record-only \
+      --readout mean ${from:+--init-from "$from"} "$@"
+    from=$dest
+  done
+  rm -rf "$out" && cp -r "$from" "$out"
+}
 if pick cavity; then
   cavity_data
-  $QLOOP train --data "$DATA/cavity" -o models/cavity --stride 10 --batch 8 --seed 1 --record-only \
-    --init-from models/qubit-fig2 --max-steps "$CAVITY_TRANSFORMER_STEPS"
+  stages "$CAVITY_TRANSFORMER_STAGES" models/cavity models/qubit-fig2 --stride 10 --batch 8
 fi
 for cell in gru rnn; do
   if pick "cavity-$cell"; then
     cavity_data
-    steps=CAVITY_${cell^^}_STEPS
-    $QLOOP train --policy "$cell" --data "$DATA/cavity" -o "models/cavity-$cell" --batch 64 --seed 1 \
-      --record-only --max-steps "${!steps}"
+    list=CAVITY_${cell^^}_STAGES
+    stages "${!list}" "models/cavity-$cell" "" --policy "$cell" --batch 64
   fi
 done

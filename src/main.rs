@@ -44,7 +44,7 @@ enum Command {
     /// Teacher trajectories (greedy or PaQS) for training, as safetensors shards.
     Dataset(dataset::DatasetArgs),
     /// Train a policy: the transformer on a teacher dataset, or the Ising chain's decision transformer (--policy decision-transformer --model ising).
-    Train(train::TrainArgs),
+    Train(Box<train::TrainArgs>),
     /// A Zenoh router for nodes on several machines (they connect with --mode client).
     Router(router::RouterArgs),
     /// Evaluate the transformer against its teacher and baselines in the paper's scenarios; --model ising: the chain's Table II.
@@ -83,7 +83,7 @@ fn main() -> ExitCode {
         Command::Ground(a) => ground::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Dataset(a) => dataset::run(a),
-        Command::Train(a) => train::run(a),
+        Command::Train(a) => train::run(*a),
         Command::Eval(a) => eval::run(a),
         Command::Router(a) => router::run(a),
     };

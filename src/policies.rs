@@ -112,18 +112,9 @@ pub fn split_readout(name: &str) -> Result<(&str, Option<Readout>)> {
 /// and `gru` load them too ([`load_recurrent`]), and `decision-transformer`
 /// ([`load_decision_transformer`]).
 pub fn policy_by_name(name: &str, weights: Option<&str>) -> Result<Box<dyn Policy>> {
-    let (name, readout) = split_readout(name)?;
-    if name == "transformer" {
-        return Ok(Box::new(with_readout_t(
-            load_transformer(weights)?,
-            readout,
-        )));
-    }
-    if let Some(kind) = recurrent_kind(name) {
-        return Ok(Box::new(with_readout_r(
-            load_recurrent(kind, weights)?,
-            readout,
-        )));
+    let (base, _) = split_readout(name)?;
+    if base == "transformer" || recurrent_kind(base).is_some() {
+        return Ok(policy_factory(name, weights)?());
     }
     if name == "decision-transformer" {
         return Ok(Box::new(load_decision_transformer(weights)?));
@@ -145,11 +136,19 @@ pub fn policy_factory(
 ) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
     let (name, readout) = split_readout(name)?;
     if name == "transformer" {
-        let p = with_readout_t(load_transformer(weights)?, readout);
+        let p = load_transformer(weights)?;
+        let p = match readout {
+            Some(r) => p.with_readout(r),
+            None => p,
+        };
         return Ok(Box::new(move || Box::new(p.clone())));
     }
     if let Some(kind) = recurrent_kind(name) {
-        let p = with_readout_r(load_recurrent(kind, weights)?, readout);
+        let p = load_recurrent(kind, weights)?;
+        let p = match readout {
+            Some(r) => p.with_readout(r),
+            None => p,
+        };
         return Ok(Box::new(move || Box::new(p.clone())));
     }
     if weights.is_some() {
@@ -157,20 +156,6 @@ pub fn policy_factory(
     }
     let cfg: PolicyConfig = name.parse()?;
     Ok(Box::new(move || build(&cfg)))
-}
-
-fn with_readout_t(p: TransformerPolicy, readout: Option<Readout>) -> TransformerPolicy {
-    match readout {
-        Some(r) => p.with_readout(r),
-        None => p,
-    }
-}
-
-fn with_readout_r(p: RecurrentPolicy, readout: Option<Readout>) -> RecurrentPolicy {
-    match readout {
-        Some(r) => p.with_readout(r),
-        None => p,
-    }
 }
 
 /// The policies `qloop demo` and `qloop eval` compare unless told otherwise: the shipped

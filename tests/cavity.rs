@@ -66,10 +66,7 @@ fn cavity_dataset_strided_training_and_serving_over_zenoh() {
         "3",
         "--json",
     ]);
-    assert_ne!(
-        d["teacher_mean_final_fidelity"],
-        j["teacher_mean_final_fidelity"]
-    );
+    assert_ne!(d["mean_final_fidelity"], j["mean_final_fidelity"]);
     let t = json(&[
         "train",
         "--data",

@@ -41,7 +41,7 @@ fn dataset_then_train_then_serve_the_transformer() {
         "--json",
     ]);
     assert_eq!(d["trajectories"], 48);
-    assert!(d["teacher_mean_final_fidelity"].as_f64().unwrap() > 0.5);
+    assert!(d["mean_final_fidelity"].as_f64().unwrap() > 0.5);
     assert!(data.join("metadata.json").exists());
     let t = qloop(&[
         "train",
@@ -171,6 +171,101 @@ fn dataset_then_train_then_serve_a_gru() {
     ]);
     let start = again["initial_val_loss"].as_f64().unwrap();
     assert!((start - best).abs() < 1e-5, "{start} vs {best}");
+    // DAgger: the GRU drives, the teacher labels; the network trains on both datasets joined.
+    let driven = dir.join("driven");
+    let d = qloop(&[
+        "dataset",
+        "--out",
+        driven.to_str().unwrap(),
+        "--trajectories",
+        "16",
+        "--steps",
+        "20",
+        "--seed",
+        "5",
+        "--driver",
+        "gru",
+        "--driver-weights",
+        model.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(d["driver"], "gru");
+    let loaded = learning::Dataset::load(&driven).unwrap();
+    assert_eq!(loaded.config.driver.as_ref().unwrap().policy, "gru");
+    assert_ne!(
+        loaded.applied, loaded.control,
+        "the driver's controls are not the labels"
+    );
+    let joined = qloop(&[
+        "train",
+        "--policy",
+        "gru",
+        "--data",
+        data.to_str().unwrap(),
+        "--data",
+        driven.to_str().unwrap(),
+        "--out",
+        dir.join("dagger").to_str().unwrap(),
+        "--hidden",
+        "16",
+        "--window",
+        "8",
+        "--max-steps",
+        "2",
+        "--init-from",
+        model.to_str().unwrap(),
+        "--readout",
+        "mean",
+        "--json",
+    ]);
+    assert_eq!(joined["steps"], 2);
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("dagger").join("model.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cfg["readout"], "mean");
+    let refused = Command::new(env!("CARGO_BIN_EXE_qloop"))
+        .args(["train", "--preset", "tiny", "--max-steps", "1", "--data"])
+        .arg(&driven)
+        .arg("--out")
+        .arg(dir.join("refused"))
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let why = String::from_utf8_lossy(&refused.stderr);
+    assert!(why.contains("--record-only"), "{why}");
+    // Size flags of the other kind of network are refused, not ignored.
+    for (policy, flag, value, message) in [
+        (
+            "gru",
+            "--preset",
+            "tiny",
+            "--preset applies to --policy transformer only",
+        ),
+        (
+            "transformer",
+            "--hidden",
+            "16",
+            "--hidden applies to --policy rnn and gru only",
+        ),
+        (
+            "rnn",
+            "--stride",
+            "10",
+            "--stride applies to --policy transformer only",
+        ),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_qloop"))
+            .args(["train", "--policy", policy, flag, value, "--data"])
+            .arg(&data)
+            .arg("--out")
+            .arg(dir.join("refused"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{policy} {flag}");
+        let why = String::from_utf8_lossy(&out.stderr);
+        assert!(why.contains(message), "{why}");
+    }
     let spec: EpisodeSpec = qloop::args::EpisodeArgs {
         steps: Some(20),
         ..Default::default()

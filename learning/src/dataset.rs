@@ -13,6 +13,16 @@
 //!
 //! Every trajectory has its own seeds, so the data do not depend on the number of threads.
 //!
+//! # Driven datasets (DAgger)
+//!
+//! With a driver ([`generate_driven`], [`DatasetConfig::driver`]) another policy (a trained
+//! network) drives the episode while the teacher, fed the same record and the controls
+//! actually applied, labels every step: the data then cover the states the driver visits,
+//! not only the teacher's, which is what a network needs to correct its own drift in closed
+//! loop (DAgger; Ross, Gordon and Bagnell 2011). Such a dataset has an extra tensor `applied`
+//! (the driver's controls); `control` and `bin` stay the teacher's labels and
+//! `final_fidelity` is the driver's.
+//!
 //! # Files
 //!
 //! A dataset folder holds `metadata.json` and shards `shard-00000.safetensors`, ... . The
@@ -28,11 +38,13 @@
 //! | `control` | F32 | `[n, steps]` | the teacher's control `k` (from `dr_0..dr_k`) |
 //! | `bin` | U32 | `[n, steps]` | the bin of control `k` ([`Bins::index`]) |
 //! | `final_fidelity` | F32 | `[n]` | fidelity of the true state after the last interval |
+//! | `applied` | F32 | `[n, steps]` | driven datasets only: the driver's control `k` |
 
 use crate::bins::Bins;
 use crate::error::{LearningError, Result};
 use controller_node::episode::run_episode;
 use controller_node::policies::{GreedyConfig, PolicyConfig, build};
+use controller_node::{Observation, Policy, PolicyError};
 use indicatif::{ProgressBar, ProgressStyle};
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
@@ -106,7 +118,24 @@ pub struct DatasetConfig {
     pub shard_size: usize,
     /// The cavity mode the qubit is coupled to; `None` (the default) is the bare qubit.
     pub cavity: Option<CavityMode>,
+    /// The policy that drove the episodes while the teacher labelled them; `None` (the
+    /// default): the teacher drove them itself.
+    pub driver: Option<Driver>,
 }
+
+/// Which policy drove a driven dataset ([`DatasetConfig::driver`]), as given on the command
+/// line; a record of provenance (the policy itself is passed to [`generate_driven`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Driver {
+    /// Policy name (e.g. `transformer`, `gru=mean`).
+    pub policy: String,
+    /// Its weights (a checkpoint folder), or `None` for the shipped ones.
+    pub weights: Option<String>,
+}
+
+/// Makes a fresh driver policy per trajectory (shared by rayon's threads).
+pub type DriverFactory<'a> = dyn Fn() -> Box<dyn Policy> + Sync + 'a;
 
 impl Default for DatasetConfig {
     fn default() -> Self {
@@ -126,6 +155,7 @@ impl Default for DatasetConfig {
             bins: Bins::default(),
             shard_size: 4096,
             cavity: None,
+            driver: None,
         }
     }
 }
@@ -346,8 +376,11 @@ pub struct Dataset {
     pub control: Vec<f32>,
     /// `[n * steps]`: the teacher's bins.
     pub bin: Vec<u32>,
-    /// `[n]`: final fidelity of each trajectory under the teacher.
+    /// `[n]`: final fidelity of each trajectory under the policy that drove it.
     pub final_fidelity: Vec<f32>,
+    /// `[n * steps]`: the controls applied; the teacher's (equal to `control`) unless a
+    /// driver drove the episodes.
+    pub applied: Vec<f32>,
 }
 
 impl Dataset {
@@ -372,6 +405,7 @@ impl Dataset {
             control: Vec::with_capacity(idx.len() * t),
             bin: Vec::with_capacity(idx.len() * t),
             final_fidelity: Vec::with_capacity(idx.len()),
+            applied: Vec::with_capacity(idx.len() * t),
         };
         for &i in idx {
             out.rho0.extend_from_slice(&self.rho0[i * 8..(i + 1) * 8]);
@@ -380,8 +414,51 @@ impl Dataset {
                 .extend_from_slice(&self.control[i * t..(i + 1) * t]);
             out.bin.extend_from_slice(&self.bin[i * t..(i + 1) * t]);
             out.final_fidelity.push(self.final_fidelity[i]);
+            out.applied
+                .extend_from_slice(&self.applied[i * t..(i + 1) * t]);
         }
         out
+    }
+
+    /// The trajectories of `parts` one after another, as one dataset with the first part's
+    /// configuration (its `trajectories` the total, its `driver` the first driver among the
+    /// parts). An error unless every part has the same system, teacher, time step, steps,
+    /// bounds, target and bins: their labels must mean the same thing.
+    pub fn concat(parts: &[Dataset]) -> Result<Dataset> {
+        let Some(first) = parts.first() else {
+            return Err(LearningError::Dataset("no datasets to join".into()));
+        };
+        let same = |c: &DatasetConfig| DatasetConfig {
+            trajectories: 0,
+            seed: 0,
+            mixed_fraction: 0.0,
+            shard_size: 0,
+            driver: None,
+            ..c.clone()
+        };
+        let mut out = first.clone();
+        for (k, part) in parts.iter().enumerate().skip(1) {
+            if part.steps != first.steps || same(&part.config) != same(&first.config) {
+                return Err(LearningError::Dataset(format!(
+                    "dataset {} does not match the first one: every part needs the same system, \
+                     teacher, dt, steps, bounds, target and bins (first {:?}, this one {:?})",
+                    k + 1,
+                    first.config,
+                    part.config
+                )));
+            }
+            out.rho0.extend_from_slice(&part.rho0);
+            out.dr.extend_from_slice(&part.dr);
+            out.control.extend_from_slice(&part.control);
+            out.bin.extend_from_slice(&part.bin);
+            out.final_fidelity.extend_from_slice(&part.final_fidelity);
+            out.applied.extend_from_slice(&part.applied);
+            if out.config.driver.is_none() {
+                out.config.driver = part.config.driver.clone();
+            }
+        }
+        out.config.trajectories = out.len();
+        Ok(out)
     }
 
     /// Splits off the last `ceil(fraction * n)` trajectories (at least one when `fraction > 0`
@@ -421,11 +498,12 @@ impl Dataset {
                 .flat_map(|b| b.to_le_bytes())
                 .collect();
             let fid = f32_bytes(&self.final_fidelity[start..end]);
+            let applied = f32_bytes(&self.applied[start * t..end * t]);
             let st = |e: safetensors::SafeTensorError| LearningError::Safetensors {
                 path: path.display().to_string(),
                 reason: e.to_string(),
             };
-            let views = vec![
+            let mut views = vec![
                 (
                     "rho0",
                     TensorView::new(Dtype::F32, vec![m, 8], &rho0).map_err(st)?,
@@ -447,6 +525,12 @@ impl Dataset {
                     TensorView::new(Dtype::F32, vec![m], &fid).map_err(st)?,
                 ),
             ];
+            if self.config.driver.is_some() {
+                views.push((
+                    "applied",
+                    TensorView::new(Dtype::F32, vec![m, t], &applied).map_err(st)?,
+                ));
+            }
             safetensors::tensor::serialize_to_file(views, None, &path).map_err(st)?;
             shards.push(ShardInfo {
                 file,
@@ -490,6 +574,7 @@ impl Dataset {
             control: Vec::new(),
             bin: Vec::new(),
             final_fidelity: Vec::new(),
+            applied: Vec::new(),
         };
         for shard in &meta.shards {
             let path = dir.join(&shard.file);
@@ -526,6 +611,13 @@ impl Dataset {
             );
             out.final_fidelity
                 .extend(f32_from(get("final_fidelity", Dtype::F32, vec![m])?));
+            if meta.config.driver.is_some() {
+                out.applied
+                    .extend(f32_from(get("applied", Dtype::F32, vec![m, t])?));
+            } else {
+                let start = out.control.len() - m * t;
+                out.applied.extend_from_slice(&out.control[start..]);
+            }
         }
         if out.len() != meta.trajectories {
             return Err(LearningError::Dataset(format!(
@@ -565,24 +657,67 @@ struct Trajectory {
     control: Vec<f32>,
     bin: Vec<u32>,
     final_fidelity: f32,
+    applied: Vec<f32>,
 }
 
-fn trajectory(cfg: &DatasetConfig, i: usize) -> Result<Trajectory> {
+/// A driven episode's policy: the driver's controls are applied, the teacher (fed the same
+/// record and the applied controls, so its filter tracks the driven state) labels each step.
+struct Labelled {
+    driver: Box<dyn Policy>,
+    teacher: Box<dyn Policy>,
+    labels: Vec<f64>,
+}
+
+impl Policy for Labelled {
+    fn name(&self) -> &str {
+        self.driver.name()
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) -> std::result::Result<(), PolicyError> {
+        self.labels.clear();
+        self.teacher.reset(spec)?;
+        self.driver.reset(spec)
+    }
+
+    fn act(&mut self, obs: &Observation<'_>) -> std::result::Result<f64, PolicyError> {
+        self.labels.push(self.teacher.act(obs)?);
+        self.driver.act(obs)
+    }
+}
+
+fn trajectory(
+    cfg: &DatasetConfig,
+    driver: Option<&DriverFactory<'_>>,
+    i: usize,
+) -> Result<Trajectory> {
     let r = cfg.initial_bloch(i as u64);
     let spec = cfg.spec(i as u64, r)?;
     let rho0 = rho_features(&State::from_bloch(r)?)?;
-    let mut teacher = build(&cfg.teacher);
-    let run = run_episode(&spec, teacher.as_mut())?;
+    let teacher = build(&cfg.teacher);
+    let (run, labels) = match driver {
+        None => {
+            let mut teacher = teacher;
+            let run = run_episode(&spec, teacher.as_mut())?;
+            let labels = run.controls.clone();
+            (run, labels)
+        }
+        Some(make) => {
+            let mut both = Labelled {
+                driver: make(),
+                teacher,
+                labels: Vec::with_capacity(cfg.steps),
+            };
+            let run = run_episode(&spec, &mut both)?;
+            (run, both.labels)
+        }
+    };
     Ok(Trajectory {
         rho0,
         dr: run.dr.iter().map(|d| d[0] as f32).collect(),
-        control: run.controls.iter().map(|&c| c as f32).collect(),
-        bin: run
-            .controls
-            .iter()
-            .map(|&c| cfg.bins.index(c) as u32)
-            .collect(),
+        control: labels.iter().map(|&c| c as f32).collect(),
+        bin: labels.iter().map(|&c| cfg.bins.index(c) as u32).collect(),
         final_fidelity: run.final_fidelity() as f32,
+        applied: run.controls.iter().map(|&c| c as f32).collect(),
     })
 }
 
@@ -590,7 +725,23 @@ fn trajectory(cfg: &DatasetConfig, i: usize) -> Result<Trajectory> {
 /// with a progress bar on stderr when `progress` is set. The result does not depend on the
 /// number of threads.
 pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
+    generate_driven(cfg, None, progress)
+}
+
+/// [`generate`], with the episodes driven by a policy from `driver` (one per trajectory)
+/// while the teacher labels them (the module documentation's driven datasets). `driver` must
+/// be given exactly when `cfg.driver` names one. Deterministic when the driver is.
+pub fn generate_driven(
+    cfg: &DatasetConfig,
+    driver: Option<&DriverFactory<'_>>,
+    progress: bool,
+) -> Result<Dataset> {
     cfg.validate()?;
+    if driver.is_some() != cfg.driver.is_some() {
+        return Err(LearningError::Config(
+            "a driven dataset needs both the driver policy and its name in the config".into(),
+        ));
+    }
     let n = cfg.trajectories;
     let bar = if progress {
         let bar = ProgressBar::new(n as u64);
@@ -599,7 +750,10 @@ pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
         ) {
             bar.set_style(style);
         }
-        bar.set_message(format!("teacher {}", cfg.teacher));
+        bar.set_message(match &cfg.driver {
+            None => format!("teacher {}", cfg.teacher),
+            Some(d) => format!("driver {}, teacher {}", d.policy, cfg.teacher),
+        });
         bar
     } else {
         ProgressBar::hidden()
@@ -607,7 +761,7 @@ pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
     let trajs: Vec<Trajectory> = (0..n)
         .into_par_iter()
         .map(|i| {
-            let t = trajectory(cfg, i);
+            let t = trajectory(cfg, driver, i);
             bar.inc(1);
             t
         })
@@ -622,6 +776,7 @@ pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
         control: Vec::with_capacity(n * t),
         bin: Vec::with_capacity(n * t),
         final_fidelity: Vec::with_capacity(n),
+        applied: Vec::with_capacity(n * t),
     };
     for tr in trajs {
         out.rho0.extend_from_slice(&tr.rho0);
@@ -629,6 +784,7 @@ pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
         out.control.extend(tr.control);
         out.bin.extend(tr.bin);
         out.final_fidelity.push(tr.final_fidelity);
+        out.applied.extend(tr.applied);
     }
     Ok(out)
 }
@@ -681,6 +837,92 @@ mod tests {
         }
         // The greedy teacher acts: not all controls are zero.
         assert!(one.control.iter().any(|&c| c.abs() > 0.1));
+    }
+
+    /// A driven dataset applies the driver's controls and labels each step with what the
+    /// teacher computes from the same record and those controls: replaying the driver alone
+    /// (same seed, so the same record) and feeding a fresh teacher its observations gives the
+    /// stored labels. It round-trips with `applied`, joins a teacher dataset of the same
+    /// system, refuses one of another, and cannot train a transformer that reads controls.
+    #[test]
+    fn driven_datasets_label_the_drivers_path_with_the_teacher() {
+        let driver =
+            PolicyConfig::Constant(controller_node::policies::ConstantConfig { lambda: 1.5 });
+        let cfg = DatasetConfig {
+            driver: Some(Driver {
+                policy: driver.to_string(),
+                weights: None,
+            }),
+            ..small()
+        };
+        let make = || build(&driver);
+        let data = generate_driven(&cfg, Some(&make), false).unwrap();
+        assert!(generate_driven(&cfg, None, false).is_err());
+        assert!(generate_driven(&small(), Some(&make), false).is_err());
+        let t = cfg.steps;
+        for i in [0usize, 7, 23] {
+            let spec = cfg.spec(i as u64, cfg.initial_bloch(i as u64)).unwrap();
+            let mut alone = build(&driver);
+            let run = run_episode(&spec, alone.as_mut()).unwrap();
+            let mut teacher = build(&cfg.teacher);
+            teacher.reset(&spec).unwrap();
+            let mut lambda = spec.initial_control;
+            for k in 0..t {
+                assert_eq!(data.dr[i * t + k], run.dr[k][0] as f32);
+                assert_eq!(data.applied[i * t + k], run.controls[k] as f32);
+                let label = teacher
+                    .act(&Observation {
+                        step: k as u64,
+                        dr: &run.dr[k],
+                        applied: lambda,
+                    })
+                    .unwrap();
+                assert_eq!(
+                    data.control[i * t + k],
+                    label as f32,
+                    "trajectory {i} step {k}"
+                );
+                assert_eq!(data.bin[i * t + k], cfg.bins.index(label) as u32);
+                lambda = run.controls[k];
+            }
+            assert_eq!(data.final_fidelity[i], run.final_fidelity() as f32);
+        }
+        // The constant driver applies 1.5 throughout; the greedy labels vary.
+        assert!(data.applied.iter().all(|&c| c == 1.5));
+        assert!(data.control.iter().any(|&c| (c - 1.5).abs() > 0.1));
+        let dir = std::env::temp_dir().join(format!("qloop-driven-test-{}", std::process::id()));
+        data.save(&dir).unwrap();
+        let back = Dataset::load(&dir).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(back, data);
+        let taught = generate(&small(), false).unwrap();
+        assert_eq!(taught.applied, taught.control);
+        let joined = Dataset::concat(&[taught.clone(), data.clone()]).unwrap();
+        assert_eq!(joined.len(), 48);
+        assert_eq!(joined.config.trajectories, 48);
+        assert_eq!(joined.config.driver, cfg.driver);
+        let mut first_driven = data.select(&[0]);
+        first_driven.config = joined.config.clone();
+        assert_eq!(joined.select(&[24]), first_driven);
+        let other = generate(
+            &DatasetConfig {
+                eta: 0.5,
+                trajectories: 2,
+                ..small()
+            },
+            false,
+        )
+        .unwrap();
+        assert!(Dataset::concat(&[taught, other]).is_err());
+        let reads_controls = crate::ModelConfig::tiny();
+        let e = crate::train::config_for(&reads_controls, &data).unwrap_err();
+        assert!(e.to_string().contains("--record-only"), "{e}");
+        let record_only = crate::ModelConfig {
+            control_input: false,
+            context: 64,
+            ..crate::ModelConfig::tiny()
+        };
+        assert!(crate::train::config_for(&record_only, &data).is_ok());
     }
 
     #[test]

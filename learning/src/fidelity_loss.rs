@@ -2,7 +2,7 @@
 //! second loss beside cross-entropy).
 //!
 //! For control `t` of a teacher trajectory the filter state `rho_{t+1}` (after `dr_0..dr_t`,
-//! with the teacher's controls applied, from the stored initial state) is propagated one
+//! with the controls applied (the teacher's, or a driver's in a driven dataset), from the stored initial state) is propagated one
 //! noise-free step (`dW = 0`, so `dr` is its mean; the same Rouchon map the simulator uses)
 //! under each bin's control `lambda_b`, giving the next-state fidelities `F_{t,b}`. The loss is
 //! `1 - mean_t sum_b p_{t,b} F_{t,b}`, `p = softmax(logits)`: one minus the fidelity the
@@ -64,7 +64,7 @@ pub fn next_fidelities(data: &Dataset, idx: &[usize]) -> Result<Vec<f32>> {
             let applied = if t == 0 {
                 0.0
             } else {
-                data.control[i * t_len + t - 1] as f64
+                data.applied[i * t_len + t - 1] as f64
             };
             filter.update(applied, &[data.dr[i * t_len + t] as f64])?;
             for b in 0..bins {

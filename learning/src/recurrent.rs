@@ -329,7 +329,7 @@ impl RecurrentNet {
 }
 
 /// The windows of the training samples `samples` of `data`: sample `p` is control `t = p %
-/// steps` of trajectory `p / steps`. Returns `rho0 [B, 8]`, `dr [B, W]`, `applied [B, W]`,
+/// steps` of trajectory `p / steps`. Returns `rho0 [B, 8]`, `dr [B, W]`, `applied [B, W]` (the data's `applied` controls: the driver's in a driven dataset),
 /// `mask [B, W]` and the teacher's bins `[B]` (u32), left-padded to the longest window of the
 /// batch `W <= window`. The control applied over interval 0 is 0 (the data's initial control).
 pub fn windows(
@@ -367,7 +367,7 @@ pub fn windows(
             applied[col] = if k == 0 {
                 0.0
             } else {
-                data.control[i * t_max + k - 1]
+                data.applied[i * t_max + k - 1]
             };
             mask[col] = 1.0;
         }
@@ -604,6 +604,7 @@ mod tests {
                 control: u[1..].iter().copied().chain([0.0]).collect(),
                 bin: vec![3; n],
                 final_fidelity: vec![0.5],
+                applied: u[1..].iter().copied().chain([0.0]).collect(),
             };
             for t in [2usize, 10] {
                 let [r, d, a, m, _] = windows(&data, &[t], w, &Device::Cpu).unwrap();

@@ -449,8 +449,18 @@ pub struct TrainIo {
 
 /// The model config for `data`: `base` with the data's bins and `dr_scale = 1 / sqrt(dt s)`
 /// for the stride `s` (a token's noise has unit variance); an error if the trajectories are
-/// longer than the context or not a whole number of strides.
+/// longer than the context or not a whole number of strides, or if the data are driven
+/// ([`crate::dataset::Driver`]) and the network would read its applied controls (its decoder
+/// tokens are teacher labels, which a driver did not apply).
 pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
+    if base.control_input && data.config.driver.is_some() {
+        return Err(LearningError::Config(
+            "driven data label the teacher's controls along another policy's path, so a \
+             transformer's decoder tokens (the previous labels) are not the controls applied: \
+             train it record only (--record-only)"
+                .into(),
+        ));
+    }
     let cfg = ModelConfig {
         bins: data.config.bins,
         dr_scale: 1.0 / (data.config.dt * base.stride.max(1) as f64).sqrt(),

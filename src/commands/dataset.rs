@@ -1,11 +1,12 @@
 //! `qloop dataset`: teacher trajectories on the qubit or the qubit + cavity model for training
-//! (safetensors shards + JSON).
+//! (safetensors shards + JSON); with `--driver` a trained policy drives the episodes and the
+//! teacher labels them (DAgger data, [`learning::dataset`]).
 
 use crate::args::parse_bloch;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use controller_node::policies::PolicyConfig;
-use learning::dataset::CavityMode;
+use learning::dataset::{CavityMode, Driver};
 use learning::{Bins, DatasetConfig, dataset};
 use physics::models::QubitCavityParams;
 use serde_json::json;
@@ -26,6 +27,18 @@ pub struct DatasetArgs {
     /// overlap with target (x) vacuum, qubit-cavity only) or paqs (qubit only).
     #[arg(long, default_value = "greedy")]
     pub teacher: String,
+    /// Policy that drives the episodes while the teacher labels every step (DAgger): a
+    /// trained network (transformer, gru, rnn, with an optional =mean readout) or any
+    /// `qloop control` policy. The data then cover the states the driver visits; train on
+    /// them together with teacher-driven data (`qloop train --data A --data B`, record only
+    /// for the transformer) [default: the teacher drives].
+    #[arg(long)]
+    pub driver: Option<String>,
+    /// Weights of the driver (a checkpoint folder from `qloop train`, or a shipped model's
+    /// name) [default: the shipped ones for the system: on qubit-cavity `cavity`,
+    /// `cavity-gru`, `cavity-rnn`].
+    #[arg(long = "driver-weights")]
+    pub driver_weights: Option<PathBuf>,
     /// Number of trajectories.
     #[arg(long, default_value_t = 1000)]
     pub trajectories: usize,
@@ -133,26 +146,55 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         },
         ..DatasetConfig::default()
     };
+    if args.driver_weights.is_some() && args.driver.is_none() {
+        bail!("--driver-weights needs --driver");
+    }
+    let weights = match (&args.driver_weights, &args.driver) {
+        (Some(p), _) => Some(p.display().to_string()),
+        (None, Some(name)) if cfg.cavity.is_some() => {
+            let base = crate::policies::split_readout(name).map_or(name.as_str(), |(b, _)| b);
+            match base {
+                "transformer" => Some("cavity".to_string()),
+                "gru" | "rnn" => Some(format!("cavity-{base}")),
+                _ => None,
+            }
+        }
+        _ => None,
+    };
+    let driver = match &args.driver {
+        None => None,
+        Some(name) => Some(
+            crate::policies::policy_factory(name, weights.as_deref())
+                .with_context(|| format!("loading the driver {name:?}"))?,
+        ),
+    };
+    let cfg = DatasetConfig {
+        driver: args.driver.clone().map(|policy| Driver { policy, weights }),
+        ..cfg
+    };
     let start = Instant::now();
-    let data = dataset::generate(&cfg, !args.json)?;
+    let data = dataset::generate_driven(&cfg, driver.as_deref(), !args.json)?;
     let generated = start.elapsed().as_secs_f64();
     data.save(&args.out)
         .with_context(|| format!("writing {}", args.out.display()))?;
     let fidelity = data.mean_final_fidelity();
+    let who = match &args.driver {
+        None => format!("{} teacher", args.teacher),
+        Some(d) => format!("driver {d}, labels by the {} teacher", args.teacher),
+    };
     if args.json {
         println!(
             "{}",
             serde_json::to_string(
                 &json!({"out": args.out.display().to_string(), "trajectories": data.len(), "steps": data.steps,
-                "teacher_mean_final_fidelity": fidelity, "seconds": generated})
+                "driver": args.driver, "mean_final_fidelity": fidelity, "seconds": generated})
             )?
         );
     } else {
         println!(
-            "{} trajectories x {} steps ({} teacher, mean final fidelity {fidelity:.4}) in {generated:.1} s -> {}",
+            "{} trajectories x {} steps ({who}, mean final fidelity {fidelity:.4}) in {generated:.1} s -> {}",
             data.len(),
             data.steps,
-            args.teacher,
             args.out.display()
         );
     }

@@ -47,7 +47,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub trajectories: Option<u64>,
     /// Noise seed (and seed of the random initial states); the default lies outside the
-    /// seeds that `scripts/train-models.sh` trains on (1, 2, 3).
+    /// seeds that `scripts/train-models.sh` trains on (1, 2, 3, 11).
     #[arg(long, default_value_t = 1_000_003)]
     pub seed: u64,
     /// Fidelity thresholds whose first-passage time of the mean curve is reported.

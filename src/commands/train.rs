@@ -16,9 +16,12 @@ pub struct TrainArgs {
     /// dataset), or decision-transformer (with --model ising, no dataset).
     #[arg(long, default_value = "transformer")]
     pub policy: String,
-    /// Dataset folder written by `qloop dataset` (transformer).
+    /// Dataset folder written by `qloop dataset` (transformer, rnn, gru). Repeat to train on
+    /// several, joined in the order given (same system, teacher, dt, steps and bins; e.g.
+    /// teacher-driven data and DAgger data from `qloop dataset --driver`); the validation
+    /// set is the tail of the joined trajectories, so from the last folder.
     #[arg(long)]
-    pub data: Option<PathBuf>,
+    pub data: Vec<PathBuf>,
     /// The chain of the decision transformer (--model ising --n N --norm ...).
     #[command(flatten)]
     pub model: crate::args::ModelArgs,
@@ -28,9 +31,10 @@ pub struct TrainArgs {
     /// Checkpoint folder (model.safetensors + model.json + train.json).
     #[arg(long, short)]
     pub out: PathBuf,
-    /// Transformer size preset: default (2+2 layers, d 64), tiny or paper (6+6, d 512).
-    #[arg(long, default_value = "default")]
-    pub preset: String,
+    /// Transformer size preset: default (2+2 layers, d 64), tiny or paper (6+6, d 512)
+    /// [default: default].
+    #[arg(long)]
+    pub preset: Option<String>,
     /// Most steps per episode the network takes [default: the preset's (128 for default and
     /// tiny), or the dataset's steps where those are more]. Fine-tuning a model with a shorter
     /// context extends its learned position tables (new positions start as its last one).
@@ -38,19 +42,24 @@ pub struct TrainArgs {
     pub context: Option<usize>,
     /// Record increments per token: the policy decides once per stride and holds (long
     /// episodes, e.g. 10 for the 2000-step cavity episodes) [default: 1].
-    #[arg(long, default_value_t = 1)]
-    pub stride: usize,
-    /// Hidden width of rnn and gru.
-    #[arg(long, default_value_t = 128)]
-    pub hidden: usize,
-    /// Window of rnn and gru: the most record increments a control sees.
-    #[arg(long, default_value_t = 60)]
-    pub window: usize,
+    #[arg(long)]
+    pub stride: Option<usize>,
+    /// Hidden width of rnn and gru [default: 128].
+    #[arg(long)]
+    pub hidden: Option<usize>,
+    /// Window of rnn and gru: the most record increments a control sees [default: 60].
+    #[arg(long)]
+    pub window: Option<usize>,
     /// Feed the record only, not the applied controls (the transformer's decoder tokens all
     /// become the start token): a network that sees its previous control learns to copy it,
     /// which drifts in closed loop.
     #[arg(long = "record-only")]
     pub record_only: bool,
+    /// How the served policy reads its control off the logits, stored in model.json:
+    /// argmax (the centre of the most likely bin) or mean (the softmax-mean control; a
+    /// policy name's `=argmax` / `=mean` suffix overrides it) [default: argmax].
+    #[arg(long, default_value = "argmax")]
+    pub readout: String,
     /// Start from these weights (a checkpoint folder or its model.safetensors) to fine-tune.
     #[arg(long = "init-from")]
     pub init_from: Option<PathBuf>,
@@ -108,7 +117,26 @@ pub fn run(args: TrainArgs) -> Result<()> {
             "training {other:?} is not built (expected --policy transformer, rnn, gru or decision-transformer)"
         ),
     };
-    let mut model = match args.preset.as_str() {
+    let transformer_only = [
+        ("preset", args.preset.is_some()),
+        ("stride", args.stride.is_some()),
+        ("context", args.context.is_some()),
+    ];
+    let recurrent_only = [
+        ("hidden", args.hidden.is_some()),
+        ("window", args.window.is_some()),
+    ];
+    let (misplaced, owner) = match recurrent {
+        None => (&recurrent_only[..], "--policy rnn and gru"),
+        Some(_) => (&transformer_only[..], "--policy transformer"),
+    };
+    if let Some((flag, _)) = misplaced.iter().find(|(_, set)| *set) {
+        bail!(
+            "--{flag} applies to {owner} only, not --policy {}",
+            args.policy
+        );
+    }
+    let mut model = match args.preset.as_deref().unwrap_or("default") {
         "default" => ModelConfig::default(),
         "tiny" => ModelConfig::tiny(),
         "paper" => ModelConfig::paper(),
@@ -119,15 +147,22 @@ pub fn run(args: TrainArgs) -> Result<()> {
         "adamw" => OptimizerKind::AdamW,
         other => bail!("unknown optimizer {other:?} (expected radam or adamw)"),
     };
-    let Some(data_dir) = &args.data else {
+    if args.data.is_empty() {
         bail!(
             "--policy {} needs --data DIR (from `qloop dataset`)",
             args.policy
         );
-    };
-    let data = Dataset::load(data_dir)
-        .with_context(|| format!("reading dataset {}", data_dir.display()))?;
-    model.stride = args.stride;
+    }
+    let parts = args
+        .data
+        .iter()
+        .map(|dir| Dataset::load(dir).with_context(|| format!("reading dataset {}", dir.display())))
+        .collect::<Result<Vec<_>>>()?;
+    let data = Dataset::concat(&parts).context("joining the --data folders")?;
+    drop(parts);
+    let readout: learning::bins::Readout = args.readout.parse()?;
+    model.stride = args.stride.unwrap_or(1);
+    model.readout = readout;
     model.control_input = !args.record_only;
     model.context = args
         .context
@@ -161,10 +196,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let report = match recurrent {
         None => train(&data, &model, &cfg, &io)?.report,
         Some(kind) => {
+            let defaults = RecurrentConfig::default();
             let base = RecurrentConfig {
                 kind,
-                hidden: args.hidden,
-                window: args.window,
+                hidden: args.hidden.unwrap_or(defaults.hidden),
+                window: args.window.unwrap_or(defaults.window),
+                readout,
                 control_input: !args.record_only,
                 ..RecurrentConfig::default()
             };
