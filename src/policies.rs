@@ -108,6 +108,21 @@ pub fn split_readout(name: &str) -> Result<(&str, Option<Readout>)> {
     }
 }
 
+/// The shipped weights of learned policy `name` (a readout suffix allowed) for the system
+/// whose shipped transformer is `model` (e.g. `cavity`): `model` itself for the transformer,
+/// `<model>-gru` and `<model>-rnn` for the recurrent networks; `None` where none is shipped
+/// or `name` is not a learned policy. A network does not see the target, so a model serves
+/// only the system it was trained for.
+pub fn shipped_weights(name: &str, model: &str) -> Option<String> {
+    let base = split_readout(name).map_or(name, |(b, _)| b);
+    let shipped = match base {
+        "transformer" => model.to_string(),
+        "gru" | "rnn" => format!("{model}-{base}"),
+        _ => return None,
+    };
+    crate::shipped::shipped(&shipped).map(|m| m.name.to_string())
+}
+
 /// Builds the policy named `name`; `transformer` loads `weights` ([`load_transformer`]), `rnn`
 /// and `gru` load them too ([`load_recurrent`]), and `decision-transformer`
 /// ([`load_decision_transformer`]).
@@ -136,19 +151,17 @@ pub fn policy_factory(
 ) -> Result<Box<dyn Fn() -> Box<dyn Policy> + Sync>> {
     let (name, readout) = split_readout(name)?;
     if name == "transformer" {
-        let p = load_transformer(weights)?;
-        let p = match readout {
-            Some(r) => p.with_readout(r),
-            None => p,
-        };
+        let mut p = load_transformer(weights)?;
+        if let Some(r) = readout {
+            p = p.with_readout(r);
+        }
         return Ok(Box::new(move || Box::new(p.clone())));
     }
     if let Some(kind) = recurrent_kind(name) {
-        let p = load_recurrent(kind, weights)?;
-        let p = match readout {
-            Some(r) => p.with_readout(r),
-            None => p,
-        };
+        let mut p = load_recurrent(kind, weights)?;
+        if let Some(r) = readout {
+            p = p.with_readout(r);
+        }
         return Ok(Box::new(move || Box::new(p.clone())));
     }
     if weights.is_some() {

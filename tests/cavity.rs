@@ -3,27 +3,10 @@
 //! served by `qloop control` against `qloop sim --model qubit-cavity` over loopback Zenoh.
 
 mod common;
-use common::{Guard, qloop, wait_with_timeout};
+use common::{Guard, fails_with, json, qloop, wait_with_timeout};
 
 use std::process::Stdio;
 use std::time::Duration;
-
-fn json(args: &[&str]) -> serde_json::Value {
-    let out = qloop().args(args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "qloop {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
-
-fn fails_with(args: &[&str], needle: &str) {
-    let out = qloop().args(args).output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "qloop {args:?} succeeded");
-    assert!(err.contains(needle), "qloop {args:?}: {err}");
-}
 
 #[test]
 fn cavity_dataset_strided_training_and_serving_over_zenoh() {

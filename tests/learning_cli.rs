@@ -3,32 +3,14 @@
 //! `transformer` policy that `qloop control` serves.
 
 use physics::episode::EpisodeSpec;
-use std::process::Command;
-
-fn qloop(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_qloop"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "qloop {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "qloop {args:?} did not print JSON ({e}): {}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
-}
+mod common;
+use common::{fails_with, json};
 
 #[test]
 fn dataset_then_train_then_serve_the_transformer() {
     let dir = std::env::temp_dir().join(format!("qloop-learn-{}", std::process::id()));
     let (data, model) = (dir.join("data"), dir.join("model"));
-    let d = qloop(&[
+    let d = json(&[
         "dataset",
         "--out",
         data.to_str().unwrap(),
@@ -43,7 +25,7 @@ fn dataset_then_train_then_serve_the_transformer() {
     assert_eq!(d["trajectories"], 48);
     assert!(d["mean_final_fidelity"].as_f64().unwrap() > 0.5);
     assert!(data.join("metadata.json").exists());
-    let t = qloop(&[
+    let t = json(&[
         "train",
         "--data",
         data.to_str().unwrap(),
@@ -103,7 +85,7 @@ fn dataset_then_train_then_serve_the_transformer() {
 fn dataset_then_train_then_serve_a_gru() {
     let dir = std::env::temp_dir().join(format!("qloop-learn-gru-{}", std::process::id()));
     let (data, model) = (dir.join("data"), dir.join("model"));
-    qloop(&[
+    json(&[
         "dataset",
         "--out",
         data.to_str().unwrap(),
@@ -115,7 +97,7 @@ fn dataset_then_train_then_serve_a_gru() {
         "4",
         "--json",
     ]);
-    let t = qloop(&[
+    let t = json(&[
         "train",
         "--policy",
         "gru",
@@ -151,7 +133,7 @@ fn dataset_then_train_then_serve_a_gru() {
     assert_eq!(cfg["window"], 8);
     assert!(model.join("model.safetensors").exists() && model.join("train.json").exists());
     // Fine-tuning from the checkpoint starts at its best validation loss.
-    let again = qloop(&[
+    let again = json(&[
         "train",
         "--policy",
         "gru",
@@ -173,7 +155,7 @@ fn dataset_then_train_then_serve_a_gru() {
     assert!((start - best).abs() < 1e-5, "{start} vs {best}");
     // DAgger: the GRU drives, the teacher labels; the network trains on both datasets joined.
     let driven = dir.join("driven");
-    let d = qloop(&[
+    let d = json(&[
         "dataset",
         "--out",
         driven.to_str().unwrap(),
@@ -196,7 +178,7 @@ fn dataset_then_train_then_serve_a_gru() {
         loaded.applied, loaded.control,
         "the driver's controls are not the labels"
     );
-    let joined = qloop(&[
+    let joined = json(&[
         "train",
         "--policy",
         "gru",
@@ -224,16 +206,22 @@ fn dataset_then_train_then_serve_a_gru() {
     )
     .unwrap();
     assert_eq!(cfg["readout"], "mean");
-    let refused = Command::new(env!("CARGO_BIN_EXE_qloop"))
-        .args(["train", "--preset", "tiny", "--max-steps", "1", "--data"])
-        .arg(&driven)
-        .arg("--out")
-        .arg(dir.join("refused"))
-        .output()
-        .unwrap();
-    assert!(!refused.status.success());
-    let why = String::from_utf8_lossy(&refused.stderr);
-    assert!(why.contains("--record-only"), "{why}");
+    let (driven_dir, refused_dir) = (driven.to_str().unwrap(), dir.join("refused"));
+    let refused_dir = refused_dir.to_str().unwrap();
+    fails_with(
+        &[
+            "train",
+            "--preset",
+            "tiny",
+            "--max-steps",
+            "1",
+            "--data",
+            driven_dir,
+            "--out",
+            refused_dir,
+        ],
+        "--record-only",
+    );
     // Size flags of the other kind of network are refused, not ignored.
     for (policy, flag, value, message) in [
         (
@@ -255,16 +243,21 @@ fn dataset_then_train_then_serve_a_gru() {
             "--stride applies to --policy transformer only",
         ),
     ] {
-        let out = Command::new(env!("CARGO_BIN_EXE_qloop"))
-            .args(["train", "--policy", policy, flag, value, "--data"])
-            .arg(&data)
-            .arg("--out")
-            .arg(dir.join("refused"))
-            .output()
-            .unwrap();
-        assert!(!out.status.success(), "{policy} {flag}");
-        let why = String::from_utf8_lossy(&out.stderr);
-        assert!(why.contains(message), "{why}");
+        let data_dir = data.to_str().unwrap();
+        fails_with(
+            &[
+                "train",
+                "--policy",
+                policy,
+                flag,
+                value,
+                "--data",
+                data_dir,
+                "--out",
+                refused_dir,
+            ],
+            message,
+        );
     }
     let spec: EpisodeSpec = qloop::args::EpisodeArgs {
         steps: Some(20),
@@ -306,7 +299,7 @@ fn dataset_then_train_then_serve_a_gru() {
 #[test]
 fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
     let dir = std::env::temp_dir().join(format!("qloop-eval-{}", std::process::id()));
-    let r = qloop(&[
+    let r = json(&[
         "eval",
         "--scenario",
         "fig2",
@@ -352,12 +345,10 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
         .map(|t| t["policy"].as_str().unwrap())
         .collect();
     assert_eq!(timed, ["transformer", "greedy", "paqs", "random", "zero"]);
-    let bad = Command::new(env!("CARGO_BIN_EXE_qloop"))
-        .args(["eval", "--scenario", "fig9", "--out", dir.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown scenario"));
+    fails_with(
+        &["eval", "--scenario", "fig9", "--out", dir.to_str().unwrap()],
+        "unknown scenario",
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -498,7 +498,6 @@ impl Dataset {
                 .flat_map(|b| b.to_le_bytes())
                 .collect();
             let fid = f32_bytes(&self.final_fidelity[start..end]);
-            let applied = f32_bytes(&self.applied[start * t..end * t]);
             let st = |e: safetensors::SafeTensorError| LearningError::Safetensors {
                 path: path.display().to_string(),
                 reason: e.to_string(),
@@ -525,7 +524,9 @@ impl Dataset {
                     TensorView::new(Dtype::F32, vec![m], &fid).map_err(st)?,
                 ),
             ];
+            let applied;
             if self.config.driver.is_some() {
+                applied = f32_bytes(&self.applied[start * t..end * t]);
                 views.push((
                     "applied",
                     TensorView::new(Dtype::F32, vec![m, t], &applied).map_err(st)?,
@@ -693,10 +694,9 @@ fn trajectory(
     let r = cfg.initial_bloch(i as u64);
     let spec = cfg.spec(i as u64, r)?;
     let rho0 = rho_features(&State::from_bloch(r)?)?;
-    let teacher = build(&cfg.teacher);
+    let mut teacher = build(&cfg.teacher);
     let (run, labels) = match driver {
         None => {
-            let mut teacher = teacher;
             let run = run_episode(&spec, teacher.as_mut())?;
             let labels = run.controls.clone();
             (run, labels)

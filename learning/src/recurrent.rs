@@ -329,8 +329,9 @@ impl RecurrentNet {
 }
 
 /// The windows of the training samples `samples` of `data`: sample `p` is control `t = p %
-/// steps` of trajectory `p / steps`. Returns `rho0 [B, 8]`, `dr [B, W]`, `applied [B, W]` (the data's `applied` controls: the driver's in a driven dataset),
-/// `mask [B, W]` and the teacher's bins `[B]` (u32), left-padded to the longest window of the
+/// steps` of trajectory `p / steps`. Returns `rho0 [B, 8]`, `dr [B, W]`, `applied [B, W]`
+/// (the data's `applied` controls: the driver's in a driven dataset), `mask [B, W]` and the
+/// teacher's bins `[B]` (u32), left-padded to the longest window of the
 /// batch `W <= window`. The control applied over interval 0 is 0 (the data's initial control).
 pub fn windows(
     data: &Dataset,

@@ -152,12 +152,7 @@ pub fn run(args: DatasetArgs) -> Result<()> {
     let weights = match (&args.driver_weights, &args.driver) {
         (Some(p), _) => Some(p.display().to_string()),
         (None, Some(name)) if cfg.cavity.is_some() => {
-            let base = crate::policies::split_readout(name).map_or(name.as_str(), |(b, _)| b);
-            match base {
-                "transformer" => Some("cavity".to_string()),
-                "gru" | "rnn" => Some(format!("cavity-{base}")),
-                _ => None,
-            }
+            crate::policies::shipped_weights(name, "cavity")
         }
         _ => None,
     };

@@ -336,17 +336,17 @@ fn quantile(sorted: &[f64], p: f64) -> f64 {
 /// scenario's shipped model (`None`: none shipped). Analytic policies need none.
 fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<String>> {
     let base = crate::policies::split_readout(name).map_or(name, |(b, _)| b);
-    let (given, shipped) = match base {
-        "transformer" => (&args.weights, sc.model.to_string()),
-        "gru" => (&args.gru_weights, format!("{}-gru", sc.model)),
-        "rnn" => (&args.rnn_weights, format!("{}-rnn", sc.model)),
+    let given = match base {
+        "transformer" => &args.weights,
+        "gru" => &args.gru_weights,
+        "rnn" => &args.rnn_weights,
         _ => return None,
     };
-    Some(match given {
-        Some(w) => Some(w.clone()),
-        // The network does not see the target, so a model serves only what it was trained for.
-        None => crate::shipped::shipped(&shipped).map(|m| m.name.to_string()),
-    })
+    Some(
+        given
+            .clone()
+            .or_else(|| crate::policies::shipped_weights(name, sc.model)),
+    )
 }
 
 fn evaluate(

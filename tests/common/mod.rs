@@ -11,6 +11,30 @@ pub(crate) fn qloop() -> Command {
     c
 }
 
+/// Runs `qloop args`, which must succeed, and parses its stdout as JSON.
+pub(crate) fn json(args: &[&str]) -> serde_json::Value {
+    let out = qloop().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "qloop {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "qloop {args:?} did not print JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+/// Runs `qloop args`, which must fail with `needle` in its stderr.
+pub(crate) fn fails_with(args: &[&str], needle: &str) {
+    let out = qloop().args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "qloop {args:?} succeeded");
+    assert!(err.contains(needle), "qloop {args:?}: {err}");
+}
+
 /// Kills a child process when dropped (a failed assertion must not leave nodes running).
 pub(crate) struct Guard(pub(crate) Child);
 
