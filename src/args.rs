@@ -193,7 +193,9 @@ pub enum DefaultEndpoint {
 /// Zenoh session options shared by every networked command.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
 pub struct SessionArgs {
-    /// Zenoh mode: peer, client or router [default: peer].
+    /// Zenoh mode: peer, client or router [default: peer for the simulator and play, which
+    /// listen; client for every node that connects, so that the simulator's session routes
+    /// between them; the mode of --zenoh-config when given].
     #[arg(long)]
     pub mode: Option<Mode>,
     /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable) [default for the simulator and
@@ -218,8 +220,11 @@ pub struct SessionArgs {
 impl SessionArgs {
     /// The session options, with the default endpoint when none is configured.
     pub fn options(&self, default: DefaultEndpoint) -> ZenohOptions {
+        let connects = default == DefaultEndpoint::Connect
+            && self.zenoh_config.is_none()
+            && self.listen.is_empty();
         let mut o = ZenohOptions {
-            mode: self.mode,
+            mode: self.mode.or(connects.then_some(Mode::Client)),
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             config: self.zenoh_config.clone(),

@@ -104,10 +104,6 @@ fn a_standby_started_mid_episode_catches_up_and_takes_over() {
     let a = controller(&ctrl_session, &keys, "a", false, true);
     let (op_keys, op_ctrl, join_at, swap_at) = (keys.clone(), ctrl_session.clone(), 100, 350);
     let operator = std::thread::spawn(move || {
-        let active = op_session
-            .declare_publisher(op_keys.active())
-            .wait()
-            .unwrap();
         let meas = op_session
             .declare_subscriber(op_keys.measurement())
             .wait()
@@ -122,10 +118,11 @@ fn a_standby_started_mid_episode_catches_up_and_takes_over() {
                 b = Some(controller(&op_ctrl, &op_keys, "b", true, false));
             }
             if m.step == swap_at {
-                let msg = v1::Active {
-                    controller: "b".into(),
-                };
-                active.put(msg.encode_to_vec()).wait().unwrap();
+                let reply =
+                    sim_node::request_swap(&op_session, &op_keys, "b", Duration::from_secs(5))
+                        .unwrap();
+                assert!(reply.accepted, "{reply:?}");
+                assert!(reply.step > swap_at, "{reply:?}");
                 return b.expect("b started");
             }
         }

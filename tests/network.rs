@@ -172,12 +172,15 @@ fn recordings_of_the_same_seed_carry_identical_payloads() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// Waits for the simulator's spec announcement: after it, the simulator listens for statuses.
-fn wait_for_spec(session: &Session, keys: &RunKeys) {
+/// Waits for the simulator's spec announcement (after it, the simulator listens for statuses)
+/// and returns its digest.
+fn wait_for_spec(session: &Session, keys: &RunKeys) -> u64 {
     let sub = session.declare_subscriber(keys.spec()).wait().unwrap();
-    sub.recv_timeout(Duration::from_secs(10))
+    let sample = sub
+        .recv_timeout(Duration::from_secs(10))
         .unwrap()
         .expect("no spec announced");
+    protocol::spec_digest(&sample.payload().to_bytes())
 }
 
 /// A controller that runs greedy itself and surrounds its valid control of `bad_step` with
@@ -198,7 +201,7 @@ fn adversarial_controller(
             .declare_subscriber(keys.measurement())
             .wait()
             .unwrap();
-        wait_for_spec(&session, &keys);
+        let digest = wait_for_spec(&session, &keys);
         let mut policy = build(&"greedy".parse::<PolicyConfig>().unwrap());
         policy.reset(&spec).unwrap();
         let ready = v1::ControllerStatus {
@@ -208,6 +211,7 @@ fn adversarial_controller(
             active: true,
             episode: spec.episode,
             step: 0,
+            spec_digest: digest,
         };
         status.put(ready.encode_to_vec()).wait().unwrap();
         let mut applied = spec.initial_control;
@@ -263,7 +267,11 @@ fn adversarial_controller(
                 control
                     .put(ctrl(m.step, -lambda, "greedy", spec.episode))
                     .wait()
-                    .unwrap(); // repeated step
+                    .unwrap(); // a second, different control for the step: conflicting
+                control
+                    .put(ctrl(m.step, lambda, "greedy", spec.episode))
+                    .wait()
+                    .unwrap(); // the same control again: repeated step
             }
         }
     })
@@ -317,6 +325,7 @@ fn bad_control_input_is_rejected_counted_recorded_and_leaves_the_physics_unchang
         ("wrong-episode", 1),
         ("arity", 1),
         ("repeated-step", 1),
+        ("conflicting", 1),
     ] {
         assert_eq!(counts.get(reason).copied(), Some(n), "{reason}: {counts:?}");
     }
@@ -372,13 +381,14 @@ fn a_missing_controller_makes_the_fallback_apply_and_count() {
             .declare_subscriber(k2.measurement())
             .wait()
             .unwrap();
-        wait_for_spec(&ctrl_session, &k2);
+        let digest = wait_for_spec(&ctrl_session, &k2);
         status
             .put(
                 v1::ControllerStatus {
                     id: "c".into(),
                     run: k2.run().into(),
                     episode: s2.episode,
+                    spec_digest: digest,
                     ..Default::default()
                 }
                 .encode_to_vec(),
@@ -440,13 +450,14 @@ fn realtime_clock_applies_slow_controls_late_and_counts_them() {
             .declare_subscriber(k2.measurement())
             .wait()
             .unwrap();
-        wait_for_spec(&ctrl_session, &k2);
+        let digest = wait_for_spec(&ctrl_session, &k2);
         status
             .put(
                 v1::ControllerStatus {
                     id: "c".into(),
                     run: k2.run().into(),
                     episode: s2.episode,
+                    spec_digest: digest,
                     ..Default::default()
                 }
                 .encode_to_vec(),

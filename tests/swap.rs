@@ -1,5 +1,5 @@
 //! Hot swap and shadow mode: a standby controller follows the run, publishes on its shadow key
-//! and takes over when the `active` key names it; swaps within one episode lose and double no
+//! and takes over from the step the simulator names in its reply to a swap request; swaps within one episode lose and double no
 //! step, and both controllers' controls are recorded.
 
 use controller_node::node::{ControllerConfig, serve as serve_controller};
@@ -10,7 +10,7 @@ use prost::Message;
 use qloop::args::EpisodeArgs;
 use qloop::replay::{episodes, shadow_disagreement};
 use recordings::{McapLog, Recorder, read_recording};
-use sim_node::{ClockMode, Fallback, SimConfig, serve as serve_sim};
+use sim_node::{ClockMode, Fallback, SimConfig, request_swap, serve as serve_sim};
 use std::time::Duration;
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint, wait_until_reachable};
 use zenoh::Wait;
@@ -65,33 +65,24 @@ fn swapping_controllers_within_an_episode_loses_no_step() {
         [(15u64, "linear"), (35, "greedy"), (55, "linear")],
     );
     let operator = std::thread::spawn(move || {
-        let active = op_session
-            .declare_publisher(op_keys.active())
-            .wait()
-            .unwrap();
         let meas = op_session
             .declare_subscriber(op_keys.measurement())
             .wait()
             .unwrap();
-        let mut next = 0;
-        while next < swaps.len() {
+        let mut replies = Vec::new();
+        while replies.len() < swaps.len() {
             let Ok(Some(sample)) = meas.recv_timeout(Duration::from_secs(10)) else {
                 panic!("no measurement")
             };
             let m = v1::Measurement::decode(sample.payload().to_bytes().as_ref()).unwrap();
-            if m.step == swaps[next].0 {
-                active
-                    .put(
-                        v1::Active {
-                            controller: swaps[next].1.into(),
-                        }
-                        .encode_to_vec(),
-                    )
-                    .wait()
-                    .unwrap();
-                next += 1;
+            let (at, to) = swaps[replies.len()];
+            if m.step == at {
+                let reply = request_swap(&op_session, &op_keys, to, Duration::from_secs(5)).unwrap();
+                assert!(reply.accepted, "{reply:?}");
+                replies.push(reply);
             }
         }
+        replies
     });
     let cfg = SimConfig {
         keys: keys.clone(),
@@ -105,7 +96,7 @@ fn swapping_controllers_within_an_episode_loses_no_step() {
         controller: Some("greedy".into()),
     };
     let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();
-    operator.join().unwrap();
+    let replies = operator.join().unwrap();
     let (ra, rb) = (a.join().unwrap().unwrap(), b.join().unwrap().unwrap());
     std::thread::sleep(Duration::from_millis(200));
     recorder.stop().unwrap();
@@ -118,6 +109,15 @@ fn swapping_controllers_within_an_episode_loses_no_step() {
         spec.steps,
         "one applied control per interval"
     );
+    // Each swap lands exactly where the simulator said: the measurements name the old
+    // controller before the reply's step and the new one from it on.
+    for (i, reply) in replies.iter().enumerate() {
+        let until = replies.get(i + 1).map_or(spec.steps as u64, |r| r.step);
+        for k in reply.step..until {
+            assert_eq!(r.active[k as usize], reply.active, "step {k}");
+        }
+        assert_ne!(r.active[reply.step as usize - 1], reply.active);
+    }
     assert_eq!(ra.role_changes, 3);
     assert_eq!(rb.role_changes, 3);
     assert!(ra.shadow_controls > 0 && rb.shadow_controls > 0 && ra.controls > 0 && rb.controls > 0);

@@ -1,25 +1,26 @@
-//! The controller node: a thin Zenoh adapter around one [`Policy`].
+//! The controller node: a thin Zenoh adapter around one [`Policy`] and a
+//! [`protocol::ControllerSession`].
 //!
-//! Receive -> decode -> act -> encode -> publish, in the subscriber callback (the fastest path
-//! measured on this stack). On each new episode spec the policy is reset and the node announces
-//! itself ready on `<prefix>/controller/<id>`; the simulator starts the episode when the active
-//! controller is ready.
+//! Receive -> check (the session) -> act -> encode -> publish, in the subscriber callback (the
+//! fastest path measured on this stack). A spec is a candidate until the simulator's
+//! measurements name it by digest; on a candidate the policy is reset and the node announces
+//! itself ready on `<prefix>/controller/<id>` with the spec's digest, and the simulator starts
+//! the episode when the active controller is ready for its own spec.
 //!
-//! Roles: the active controller publishes on `<prefix>/run/<run>/control`; a standby controller
-//! runs the same loop but publishes on `<prefix>/run/<run>/shadow/<id>`, for live comparison.
-//! Both feed their filters the control the simulator actually applied (`Measurement.applied`),
-//! so a standby follows the active controller's actions. An `Active` message on
-//! `<prefix>/run/<run>/active` naming this id makes it active (it re-sends its control for the
-//! step in progress, so the swap loses no step); naming another id makes it standby.
+//! Roles come from the simulator: each Measurement names the controller whose control it
+//! accepts. This node publishes on `<prefix>/run/<run>/control` when it is named and on
+//! `<prefix>/run/<run>/shadow/<id>` otherwise, so a swap (a request to the simulator) takes
+//! effect exactly at the step the simulator says. Both roles feed the filter the control the
+//! simulator applied (`Measurement.applied`).
 
 use crate::{Observation, Policy};
-use messages::convert::episode_from_wire;
 use messages::keys::{RunKeys, controller_status};
 use messages::{Wire, v1};
-use physics::EpisodeSpec;
 use prost::Message;
+use protocol::{ControllerSession, MeasurementEvent, Role, SpecEvent, StepToServe};
 use recordings::SharedLog;
-use std::sync::mpsc::channel;
+use std::collections::BTreeMap;
+use std::sync::mpsc::{Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
@@ -30,13 +31,15 @@ use zenoh::{Session, Wait};
 pub struct ControllerConfig {
     /// The run's keys.
     pub keys: RunKeys,
-    /// This controller's id (its name in `Control.controller` and `Active`).
+    /// This controller's id (its name in `Control.controller` and in swap requests).
     pub id: String,
-    /// Start as a standby (shadow) controller instead of the active one.
+    /// Standby for measurements that name no active controller (bridges that predate
+    /// `Measurement.active`); otherwise the simulator's measurements decide the role.
     pub shadow: bool,
     /// Stop after this many episodes (`None`: serve until the process ends or `idle` passes).
     pub episodes: Option<u64>,
-    /// Stop when no message arrived for this long.
+    /// Give up when no message from a simulator arrived for this long: an error when an
+    /// episode was in progress, none was served yet, or fewer than `episodes` were done.
     pub idle: Option<Duration>,
 }
 
@@ -46,6 +49,20 @@ pub enum NodeError {
     /// Zenoh failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// No simulator traffic for the idle time while one was still expected.
+    #[error(
+        "no simulator traffic for {seconds} s on run {run} ({done} episodes done{expected}); is the simulator running and reachable?"
+    )]
+    Idle {
+        /// The run.
+        run: String,
+        /// The idle time.
+        seconds: f64,
+        /// Episodes completed.
+        done: u64,
+        /// ", of N expected" or ", one in progress" or empty.
+        expected: String,
+    },
 }
 
 fn zerr(e: impl std::fmt::Display) -> NodeError {
@@ -61,11 +78,15 @@ pub struct NodeReport {
     pub controls: u64,
     /// Controls published on the shadow key (as a standby).
     pub shadow_controls: u64,
-    /// Measurements ignored (unknown episode, out of order, malformed).
+    /// Measurements not fed to the policy (refused, stale, ahead of the expected step, or of
+    /// an episode not yet known).
     pub ignored: u64,
+    /// Input refused by the session, by reason (specs and measurements; see
+    /// `protocol::InputRejection`).
+    pub refused: BTreeMap<String, u64>,
     /// Policy errors (the simulator applies its fallback).
     pub policy_errors: u64,
-    /// Role changes received on the active key.
+    /// Role changes, as the simulator's measurements stated them.
     pub role_changes: u64,
     /// Steps fed to the policy from the simulator's history (joining or restarting
     /// mid-episode), without publishing their controls.
@@ -74,25 +95,15 @@ pub struct NodeReport {
     pub compute_ns: Vec<u64>,
 }
 
-struct Episode {
-    spec: EpisodeSpec,
-    episode: u64,
-    next_step: u64,
-    applied: f64,
-    /// The encoded control of the last step answered, re-sent on becoming active.
-    last_control: Option<Vec<u8>>,
-}
-
 struct State {
     policy: Box<dyn Policy>,
-    episode: Option<Episode>,
+    session: ControllerSession,
     report: NodeReport,
     last_activity: Instant,
-    active: bool,
-    /// A measurement named an episode other than the one being served.
-    unknown_episode: bool,
-    /// A measurement skipped steps of the episode being served: fetch the history.
+    /// A measurement skipped steps: fetch the history.
     behind: bool,
+    /// A measurement named an episode or spec this node has not seen: fetch the spec.
+    need_spec: bool,
 }
 
 struct Publishers<'a> {
@@ -104,44 +115,6 @@ struct Publishers<'a> {
     status_key: String,
 }
 
-fn record(
-    log: &Option<SharedLog>,
-    topic: &str,
-    schema: &'static str,
-    payload: &[u8],
-    log_ns: u64,
-    publish_ns: u64,
-) {
-    if let Some(log) = log {
-        log.write_or_log(topic, schema, payload, log_ns, publish_ns);
-    }
-}
-
-fn announce(st: &State, id: &str, run: &str, pubs: &Publishers<'_>, log: &Option<SharedLog>) {
-    let Some(ep) = &st.episode else { return };
-    let status = v1::ControllerStatus {
-        id: id.to_string(),
-        policy: st.policy.name().to_string(),
-        run: run.to_string(),
-        active: st.active,
-        episode: ep.episode,
-        step: ep.next_step,
-    }
-    .encode_to_vec();
-    if let Err(e) = pubs.status.put(status.clone()).wait() {
-        tracing::error!(error = %e, "cannot publish status");
-    }
-    let now = transport::unix_ns();
-    record(
-        log,
-        &pubs.status_key,
-        v1::ControllerStatus::FULL_NAME,
-        &status,
-        now,
-        now,
-    );
-}
-
 /// Why the node's main loop wakes up.
 enum Wake {
     /// The episodes asked for are done.
@@ -150,79 +123,171 @@ enum Wake {
     Behind,
 }
 
-/// What [`step`] needs besides the state.
-struct StepContext<'a> {
-    pubs: Arc<Publishers<'a>>,
+/// What the callbacks share besides the state.
+struct Context<'a> {
+    pubs: Publishers<'a>,
     id: String,
     log: Option<SharedLog>,
     target: Option<u64>,
-    tx: std::sync::mpsc::Sender<Wake>,
+    tx: Sender<Wake>,
 }
 
-/// Feeds `m`, the next measurement of the episode in progress, to the policy and publishes the
-/// control (on the control or the shadow key, by role) when `publish`; counts a finished
-/// episode.
-fn step(st: &mut State, m: &v1::Measurement, publish: bool, ctx: &StepContext<'_>) {
-    let Some(ep) = st.episode.as_mut() else {
-        return;
-    };
-    let applied = m.applied.unwrap_or(ep.applied);
-    let started = Instant::now();
-    let result = st.policy.act(&Observation {
-        step: m.step,
-        dr: &m.dr,
-        applied,
-    });
-    let compute_ns = started.elapsed().as_nanos() as u64;
-    ep.next_step += 1;
-    let last = ep.next_step as usize >= ep.spec.steps;
-    match result {
-        Ok(lambda) => {
-            ep.applied = lambda;
-            let control = v1::Control {
-                episode: m.episode,
-                step: m.step,
-                lambda: vec![lambda],
-                controller: ctx.id.clone(),
-            }
-            .encode_to_vec();
-            if publish {
-                let pubs = &ctx.pubs;
-                let (publisher, key) = if st.active {
-                    (&pubs.control, &pubs.control_key)
-                } else {
-                    (&pubs.shadow, &pubs.shadow_key)
-                };
-                let sent = transport::unix_ns();
-                if let Err(e) = publisher
-                    .put(control.clone())
-                    .attachment(transport::timing_attachment(compute_ns))
-                    .wait()
-                {
-                    tracing::error!(error = %e, "cannot publish control");
-                }
-                record(&ctx.log, key, v1::Control::FULL_NAME, &control, sent, sent);
-                if st.active {
-                    st.report.controls += 1;
-                } else {
-                    st.report.shadow_controls += 1;
-                }
-                st.report.compute_ns.push(compute_ns);
-            } else {
-                st.report.caught_up += 1;
-            }
-            ep.last_control = Some(control);
-        }
-        Err(e) => {
-            tracing::error!(error = %e, step = m.step, "policy failed; the simulator will apply its fallback");
-            st.report.policy_errors += 1;
+impl Context<'_> {
+    fn record(&self, topic: &str, schema: &'static str, payload: &[u8], log_ns: u64, pub_ns: u64) {
+        if let Some(log) = &self.log {
+            log.write_or_log(topic, schema, payload, log_ns, pub_ns);
         }
     }
-    if last {
-        st.report.episodes += 1;
-        if ctx.target.is_some_and(|t| st.report.episodes >= t) {
-            let _ = ctx.tx.send(Wake::Done);
+
+    fn announce(&self, st: &State) {
+        let Some(status) = st.session.status(st.policy.name()) else {
+            return;
+        };
+        let status = status.encode_to_vec();
+        if let Err(e) = self.pubs.status.put(status.clone()).wait() {
+            tracing::error!(error = %e, "cannot publish status");
         }
+        let now = transport::unix_ns();
+        self.record(&self.pubs.status_key, v1::ControllerStatus::FULL_NAME, &status, now, now);
+    }
+
+    /// Handles a spec payload (a put or a query reply).
+    fn on_spec(&self, st: &mut State, payload: &[u8], topic: &str) {
+        let now = transport::unix_ns();
+        self.record(topic, v1::EpisodeSpec::FULL_NAME, payload, now, now);
+        match st.session.on_spec(payload) {
+            SpecEvent::Prepare(p) => {
+                st.last_activity = Instant::now();
+                match st.policy.reset(&p.spec) {
+                    Ok(()) => {
+                        st.session.prepared(p.digest);
+                        tracing::debug!(episode = p.spec.episode, policy = st.policy.name(), "ready for episode");
+                        self.announce(st);
+                    }
+                    Err(e) => {
+                        tracing::error!(error = %e, episode = p.spec.episode, "policy cannot serve this episode");
+                        st.session.unservable(p.digest);
+                        st.report.policy_errors += 1;
+                    }
+                }
+            }
+            SpecEvent::Refused(why, detail) => {
+                tracing::warn!(reason = why.name(), %detail, "spec refused");
+                *st.report.refused.entry(why.name().into()).or_default() += 1;
+            }
+            SpecEvent::Kept => st.last_activity = Instant::now(),
+            SpecEvent::Ignored => {}
+        }
+    }
+
+    /// Handles a measurement; `publish` is false for the history's older steps.
+    fn on_measurement(&self, st: &mut State, m: &v1::Measurement, publish: bool) -> bool {
+        match st.session.on_decoded(m) {
+            MeasurementEvent::Serve(s) => {
+                st.last_activity = Instant::now();
+                self.serve(st, s, publish);
+                true
+            }
+            MeasurementEvent::Refused(why) => {
+                tracing::warn!(reason = why.name(), episode = m.episode, step = m.step, "measurement refused");
+                *st.report.refused.entry(why.name().into()).or_default() += 1;
+                st.report.ignored += 1;
+                false
+            }
+            MeasurementEvent::Behind => {
+                tracing::debug!(step = m.step, "behind; fetching history");
+                st.behind = true;
+                st.report.ignored += 1;
+                let _ = self.tx.send(Wake::Behind);
+                false
+            }
+            MeasurementEvent::NeedSpec => {
+                tracing::debug!(episode = m.episode, "measurement of an unknown spec; fetching the spec");
+                st.need_spec = true;
+                st.report.ignored += 1;
+                false
+            }
+        }
+    }
+
+    fn serve(&self, st: &mut State, s: StepToServe, publish: bool) {
+        if let Some(p) = &s.reset {
+            match st.policy.reset(&p.spec) {
+                Ok(()) => st.session.prepared(p.digest),
+                Err(e) => {
+                    tracing::error!(error = %e, "policy cannot serve the simulator's spec");
+                    st.report.policy_errors += 1;
+                    st.session.acted(None);
+                    return;
+                }
+            }
+        }
+        if s.role_changed {
+            st.report.role_changes += 1;
+            tracing::info!(id = %self.id, active = s.role == Role::Active, step = s.step, "role changed");
+        }
+        let started = Instant::now();
+        let result = st.policy.act(&Observation {
+            step: s.step,
+            dr: &s.dr,
+            applied: s.applied,
+        });
+        let compute_ns = started.elapsed().as_nanos() as u64;
+        match result {
+            Ok(lambda) => {
+                st.session.acted(Some(lambda));
+                if publish {
+                    self.publish(st, &s, lambda, compute_ns);
+                } else {
+                    st.report.caught_up += 1;
+                }
+            }
+            Err(e) => {
+                st.session.acted(None);
+                tracing::error!(error = %e, step = s.step, "policy failed; the simulator will apply its fallback");
+                st.report.policy_errors += 1;
+            }
+        }
+        if s.role_changed {
+            self.announce(st);
+        }
+        if s.last {
+            st.report.episodes += 1;
+            if self.target.is_some_and(|t| st.report.episodes >= t) {
+                let _ = self.tx.send(Wake::Done);
+            }
+        }
+    }
+
+    fn publish(&self, st: &mut State, s: &StepToServe, lambda: f64, compute_ns: u64) {
+        let control = v1::Control {
+            episode: s.episode,
+            step: s.step,
+            lambda: vec![lambda],
+            controller: self.id.clone(),
+        }
+        .encode_to_vec();
+        let active = s.role == Role::Active;
+        let (publisher, key) = if active {
+            (&self.pubs.control, &self.pubs.control_key)
+        } else {
+            (&self.pubs.shadow, &self.pubs.shadow_key)
+        };
+        let sent = transport::unix_ns();
+        if let Err(e) = publisher
+            .put(control.clone())
+            .attachment(transport::timing_attachment(compute_ns))
+            .wait()
+        {
+            tracing::error!(error = %e, "cannot publish control");
+        }
+        self.record(key, v1::Control::FULL_NAME, &control, sent, sent);
+        if active {
+            st.report.controls += 1;
+        } else {
+            st.report.shadow_controls += 1;
+        }
+        st.report.compute_ns.push(compute_ns);
     }
 }
 
@@ -248,149 +313,49 @@ pub fn serve(
         keys.shadow(&cfg.id),
         controller_status(keys.prefix(), &cfg.id),
     );
-    let pubs = Arc::new(Publishers {
-        control: publisher(&control_key)?,
-        shadow: publisher(&shadow_key)?,
-        status: publisher(&status_key)?,
-        control_key,
-        shadow_key,
-        status_key,
+    let (tx, rx) = channel::<Wake>();
+    let ctx = Arc::new(Context {
+        pubs: Publishers {
+            control: publisher(&control_key)?,
+            shadow: publisher(&shadow_key)?,
+            status: publisher(&status_key)?,
+            control_key,
+            shadow_key,
+            status_key,
+        },
+        id: cfg.id.clone(),
+        log,
+        target: cfg.episodes,
+        tx,
     });
+    let default_role = if cfg.shadow { Role::Standby } else { Role::Active };
     let state = Arc::new(Mutex::new(State {
         policy,
-        episode: None,
+        session: ControllerSession::new(&cfg.id, keys.run(), default_role),
         report: NodeReport::default(),
         last_activity: Instant::now(),
-        active: !cfg.shadow,
-        unknown_episode: false,
         behind: false,
+        need_spec: false,
     }));
-    let (tx, rx) = channel::<Wake>();
-    let (id, run) = (cfg.id.clone(), keys.run().to_string());
 
-    let on_spec = {
-        let (state, log, pubs, id, run) = (
-            state.clone(),
-            log.clone(),
-            pubs.clone(),
-            id.clone(),
-            run.clone(),
-        );
-        move |payload: &[u8], topic: &str| {
-            let now = transport::unix_ns();
-            let wire = match v1::EpisodeSpec::decode_bytes(payload) {
-                Ok(w) => w,
-                Err(e) => {
-                    tracing::warn!(error = %e, "malformed spec ignored");
-                    return;
-                }
-            };
-            let Ok(mut st) = state.lock() else { return };
-            st.last_activity = Instant::now();
-            if wire.run != run
-                || st
-                    .episode
-                    .as_ref()
-                    .is_some_and(|e| e.episode == wire.episode)
-            {
-                return;
-            }
-            record(&log, topic, v1::EpisodeSpec::FULL_NAME, payload, now, now);
-            let spec = match episode_from_wire(&wire) {
-                Ok(s) => s,
-                Err(e) => {
-                    tracing::error!(error = %e, "invalid episode spec; not serving it");
-                    return;
-                }
-            };
-            if let Err(e) = st.policy.reset(&spec) {
-                tracing::error!(error = %e, episode = wire.episode, "policy cannot serve this episode");
-                st.report.policy_errors += 1;
-                return;
-            }
-            tracing::debug!(
-                episode = wire.episode,
-                policy = st.policy.name(),
-                "ready for episode"
-            );
-            st.episode = Some(Episode {
-                applied: spec.initial_control,
-                spec,
-                episode: wire.episode,
-                next_step: 0,
-                last_control: None,
-            });
-            announce(&st, &id, &run, &pubs, &log);
-        }
-    };
-    let on_spec = Arc::new(on_spec);
-    let spec_cb = {
-        let on_spec = on_spec.clone();
-        move |s: zenoh::sample::Sample| on_spec(&s.payload().to_bytes(), s.key_expr().as_str())
-    };
-
-    let ctx = Arc::new(StepContext {
-        pubs: pubs.clone(),
-        id: id.clone(),
-        log: log.clone(),
-        target: cfg.episodes,
-        tx: tx.clone(),
-    });
     let meas_cb = {
-        let (state, log, ctx) = (state.clone(), log.clone(), ctx.clone());
+        let (state, ctx) = (state.clone(), ctx.clone());
         move |s: zenoh::sample::Sample| {
             let received_ns = transport::unix_ns();
             let payload = s.payload().to_bytes();
             let sent_ns = transport::read_timing(&s).map_or(received_ns, |t| t.sent_unix_ns);
-            record(
-                &log,
-                s.key_expr().as_str(),
-                v1::Measurement::FULL_NAME,
-                &payload,
-                received_ns,
-                sent_ns,
-            );
-            let Ok(mut guard) = state.lock() else { return };
-            let st = &mut *guard;
-            st.last_activity = Instant::now();
-            let m = match v1::Measurement::decode_bytes(&payload) {
-                Ok(m) => m,
-                Err(e) => {
-                    tracing::warn!(error = %e, "malformed measurement ignored");
-                    st.report.ignored += 1;
-                    return;
+            ctx.record(s.key_expr().as_str(), v1::Measurement::FULL_NAME, &payload, received_ns, sent_ns);
+            let Ok(mut st) = state.lock() else { return };
+            match v1::Measurement::decode_bytes(&payload) {
+                Ok(m) => {
+                    ctx.on_measurement(&mut st, &m, true);
                 }
-            };
-            if let Some(ep) = &st.episode
-                && ep.episode == m.episode
-                && m.step > ep.next_step
-            {
-                // Joined (or restarted) mid-episode: catch up from the simulator's history.
-                tracing::debug!(
-                    step = m.step,
-                    next = ep.next_step,
-                    "behind; fetching history"
-                );
-                st.behind = true;
-                st.report.ignored += 1;
-                let _ = ctx.tx.send(Wake::Behind);
-                return;
+                Err(e) => {
+                    tracing::warn!(error = %e, "malformed measurement refused");
+                    *st.report.refused.entry("malformed".into()).or_default() += 1;
+                    st.report.ignored += 1;
+                }
             }
-            if !st
-                .episode
-                .as_ref()
-                .is_some_and(|e| e.episode == m.episode && e.next_step == m.step)
-            {
-                tracing::debug!(
-                    episode = m.episode,
-                    step = m.step,
-                    "measurement for no episode in progress ignored"
-                );
-                st.unknown_episode |= st.episode.as_ref().is_none_or(|e| e.episode != m.episode);
-                st.report.ignored += 1;
-                return;
-            }
-            step(st, &m, true, &ctx);
         }
     };
     let _meas_sub = session
@@ -398,65 +363,17 @@ pub fn serve(
         .callback(meas_cb)
         .wait()
         .map_err(zerr)?;
-
-    let active_cb = {
-        let (state, log, pubs, id, run) = (
-            state.clone(),
-            log.clone(),
-            pubs.clone(),
-            id.clone(),
-            run.clone(),
-        );
+    // The spec subscription comes last: a spec makes this node announce itself ready, and the
+    // simulator then publishes at once, so the measurement subscription must be declared (and,
+    // on the same link, reach the simulator) before that announcement.
+    let spec_cb = {
+        let (state, ctx) = (state.clone(), ctx.clone());
         move |s: zenoh::sample::Sample| {
-            let payload = s.payload().to_bytes();
-            let Ok(a) = v1::Active::decode_bytes(&payload) else {
-                tracing::warn!("malformed active message ignored");
-                return;
-            };
-            let now = transport::unix_ns();
-            record(
-                &log,
-                s.key_expr().as_str(),
-                v1::Active::FULL_NAME,
-                &payload,
-                now,
-                now,
-            );
-            let Ok(mut st) = state.lock() else { return };
-            let active = a.controller == id;
-            if active == st.active {
-                return;
+            if let Ok(mut st) = state.lock() {
+                ctx.on_spec(&mut st, &s.payload().to_bytes(), s.key_expr().as_str());
             }
-            st.active = active;
-            st.report.role_changes += 1;
-            tracing::info!(%id, active, "role changed");
-            if active
-                && let Some(control) = st.episode.as_ref().and_then(|e| e.last_control.clone())
-            {
-                // The simulator may be waiting for this step's control from us now.
-                if let Err(e) = pubs.control.put(control.clone()).wait() {
-                    tracing::error!(error = %e, "cannot re-send control");
-                }
-                record(
-                    &log,
-                    &pubs.control_key,
-                    v1::Control::FULL_NAME,
-                    &control,
-                    now,
-                    now,
-                );
-            }
-            announce(&st, &id, &run, &pubs, &log);
         }
     };
-    let _active_sub = session
-        .declare_subscriber(keys.active())
-        .callback(active_cb)
-        .wait()
-        .map_err(zerr)?;
-    // The spec subscription comes last: a spec makes this node announce itself ready, and the
-    // simulator then publishes at once, so the measurement and active subscriptions must be
-    // declared (and, on the same link, reach the simulator) before that announcement.
     let _spec_sub = session
         .declare_subscriber(keys.spec())
         .callback(spec_cb)
@@ -464,8 +381,8 @@ pub fn serve(
         .map_err(zerr)?;
 
     // A spec published before this node started (or missed while its subscriptions were
-    // propagating) is fetched from the simulator's queryable, polled while no episode is known
-    // or a measurement named an episode this node has not seen.
+    // propagating) is fetched from the simulator's queryable, polled while no spec is known or
+    // a measurement named one this node has not seen.
     let fetch_spec = || {
         if let Ok(replies) = session
             .get(keys.spec())
@@ -473,8 +390,10 @@ pub fn serve(
             .wait()
         {
             while let Ok(reply) = replies.recv() {
-                if let Ok(sample) = reply.result() {
-                    on_spec(&sample.payload().to_bytes(), sample.key_expr().as_str());
+                if let Ok(sample) = reply.result()
+                    && let Ok(mut st) = state.lock()
+                {
+                    ctx.on_spec(&mut st, &sample.payload().to_bytes(), sample.key_expr().as_str());
                 }
             }
         }
@@ -494,44 +413,25 @@ pub fn serve(
             let history = match v1::History::decode_bytes(&sample.payload().to_bytes()) {
                 Ok(h) => h,
                 Err(e) => {
-                    tracing::warn!(error = %e, "malformed history ignored");
+                    tracing::warn!(error = %e, "malformed history refused");
                     continue;
                 }
             };
-            let Ok(mut guard) = state.lock() else { return };
-            let st = &mut *guard;
-            if st
-                .episode
-                .as_ref()
-                .is_none_or(|e| e.episode != history.episode)
-            {
-                continue;
-            }
+            let Ok(mut st) = state.lock() else { return };
             let newest = history.measurements.last().map(|m| m.step);
             let mut fed = 0;
-            for m in &history.measurements {
-                let Some(next) = st.episode.as_ref().map(|e| e.next_step) else {
-                    break;
-                };
-                if m.step < next {
+            for m in history.measurements.iter().filter(|m| m.episode == history.episode) {
+                let before = st.session.position();
+                if before.is_some_and(|(e, next)| e == m.episode && m.step < next) {
                     continue;
                 }
-                if m.step > next {
-                    tracing::warn!(
-                        step = m.step,
-                        next,
-                        "history has a gap; waiting for the next measurement"
-                    );
+                if !ctx.on_measurement(&mut st, m, Some(m.step) == newest) {
                     break;
                 }
-                step(st, m, Some(m.step) == newest, &ctx);
                 fed += 1;
             }
-            tracing::info!(
-                steps = fed,
-                episode = history.episode,
-                "caught up from the simulator's history"
-            );
+            st.behind = false;
+            tracing::info!(steps = fed, episode = history.episode, "caught up from the simulator's history");
         }
     };
     loop {
@@ -539,7 +439,7 @@ pub fn serve(
             .lock()
             .map(|mut s| {
                 (
-                    s.episode.is_none() || std::mem::take(&mut s.unknown_episode),
+                    s.session.knows_no_spec() || std::mem::take(&mut s.need_spec),
                     std::mem::take(&mut s.behind),
                     s.last_activity.elapsed(),
                 )
@@ -556,9 +456,30 @@ pub fn serve(
             Ok(Wake::Done) => break,
             Ok(Wake::Behind) => continue,
             Err(_) => {
-                if cfg.idle.is_some_and(|idle| idle_for > idle) {
-                    tracing::info!(seconds = idle_for.as_secs_f64(), "idle; stopping");
-                    break;
+                if let Some(idle) = cfg.idle
+                    && idle_for > idle
+                {
+                    let st = state.lock().map_err(|_| zerr("state lock poisoned"))?;
+                    let done = st.report.episodes;
+                    let expected = if st.session.in_progress() {
+                        ", one in progress".to_string()
+                    } else {
+                        match cfg.episodes {
+                            Some(n) if done < n => format!(", of {n} expected"),
+                            _ if done == 0 => ", none served".to_string(),
+                            _ => String::new(),
+                        }
+                    };
+                    if expected.is_empty() {
+                        tracing::info!(seconds = idle_for.as_secs_f64(), "idle; stopping");
+                        break;
+                    }
+                    return Err(NodeError::Idle {
+                        run: keys.run().to_string(),
+                        seconds: idle.as_secs_f64(),
+                        done,
+                        expected,
+                    });
                 }
             }
         }

@@ -6,7 +6,8 @@
 //! | `<prefix>/run/<run>/measurement` | sim or lab bridge | `Measurement` |
 //! | `<prefix>/run/<run>/control` | the active controller | `Control` |
 //! | `<prefix>/run/<run>/shadow/<controller>` | standby controllers | `Control` |
-//! | `<prefix>/run/<run>/active` | operator / CLI | `Active` |
+//! | `<prefix>/run/<run>/active` | sim (who is active from which step) | `Active` |
+//! | `<prefix>/run/<run>/swap` | sim's queryable; operators query it | `SwapRequest` -> `SwapReply` |
 //! | `<prefix>/run/<run>/truth` | sim only | `Truth` |
 //! | `<prefix>/run/<run>/outcome` | sim | `Outcome` |
 //! | `<prefix>/run/<run>/stats` | sim | `LoopStats` |
@@ -84,6 +85,10 @@ impl RunKeys {
     pub fn active(&self) -> String {
         self.key("active")
     }
+    /// `<prefix>/run/<run>/swap`: the simulator's queryable that takes swap requests.
+    pub fn swap(&self) -> String {
+        self.key("swap")
+    }
     /// `<prefix>/run/<run>/history`: the simulator's queryable of the episode in progress.
     pub fn history(&self) -> String {
         self.key("history")
@@ -125,6 +130,7 @@ pub fn schema_for_key(key: &str) -> Option<&'static str> {
         (_, "outcome") => "qloop.v1.Outcome",
         (_, "stats") => "qloop.v1.LoopStats",
         (_, "history") => "qloop.v1.History",
+        (_, "swap") => "qloop.v1.SwapRequest",
         ("controller", _) => "qloop.v1.ControllerStatus",
         _ => return None,
     })

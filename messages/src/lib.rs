@@ -75,7 +75,9 @@ wire!(
     Active,
     ControllerStatus,
     Timing,
-    History
+    History,
+    SwapRequest,
+    SwapReply
 );
 
 #[cfg(test)]
@@ -92,6 +94,8 @@ mod tests {
             t: 0.24,
             dr: vec![0.01, -0.2],
             applied: Some(1.5),
+            active: "greedy".into(),
+            spec_digest: 0xfeed_beef,
         };
         assert_eq!(
             v1::Measurement::decode_bytes(&m.encode_to_vec()).unwrap(),

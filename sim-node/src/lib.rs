@@ -1,14 +1,15 @@
-//! The simulator node: integrates the true state of each episode and speaks the protocol of
-//! DESIGN.md over Zenoh. Per episode it publishes the spec (also answered by a queryable),
+//! The simulator node: integrates the true state of each episode and speaks the qloop protocol
+//! over Zenoh (its rules are `protocol::SimSession`). Per episode it publishes the spec (also answered by a queryable),
 //! waits for a controller to announce it is ready, then per step publishes the measurement and
 //! the truth, takes the control back (rejecting and counting bad ones), and at the end
 //! publishes the outcome and the loop statistics.
 
-mod control_check;
 mod node;
+mod swap;
 
-pub use control_check::{ControlCheck, Rejection};
+pub use protocol::Rejection;
 pub use node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve, serve_runs};
+pub use swap::request_swap;
 
 /// Errors of the simulator node.
 #[derive(Debug, thiserror::Error)]
@@ -22,6 +23,14 @@ pub enum SimError {
     /// Zenoh failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// Nobody answered a request to the simulator's queryable.
+    #[error("no simulator answered on {key} within {seconds} s (is the simulator of this run running and reachable?)")]
+    NoSimulator {
+        /// The queried key.
+        key: String,
+        /// How long the request waited.
+        seconds: f64,
+    },
     /// No controller announced itself ready in time.
     #[error(
         "no controller ready for run {run} episode {episode} within {seconds} s (is `qloop control` running and connected?)"

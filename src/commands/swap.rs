@@ -1,13 +1,13 @@
-//! `qloop swap --to C`: make controller C drive a run (a put on the run's `active` key).
+//! `qloop swap --to C`: ask the simulator of a run to make controller C active from the next
+//! step boundary. The simulator is the run's authority: it answers with the step from which
+//! its measurements name C (or why it refuses), and the controllers follow the measurements.
 
 use crate::args::{DefaultEndpoint, ZenohArgs};
-use anyhow::{Result, bail};
+use anyhow::{Result, anyhow, bail};
 use clap::Args;
-use messages::v1;
-use prost::Message;
-use std::time::{Duration, Instant};
+use serde_json::json;
+use std::time::Duration;
 use zenoh::Wait;
-use zenoh::qos::CongestionControl;
 
 /// Options of `qloop swap`.
 #[derive(Args, Clone, Debug)]
@@ -15,15 +15,19 @@ pub struct SwapArgs {
     /// Zenoh session and keys (`--run` names the run).
     #[command(flatten)]
     pub zenoh: ZenohArgs,
-    /// The controller id that takes over at the next step boundary.
+    /// The controller id that takes over at the next step boundary; it must be running and
+    /// ready for the current episode (the simulator refuses a swap to anyone else).
     #[arg(long)]
     pub to: String,
-    /// How long to wait for the simulator to be reachable, in seconds.
+    /// How long to wait for the simulator's answer, in seconds.
     #[arg(long = "timeout-s", default_value_t = 5.0)]
     pub timeout_s: f64,
+    /// Print the simulator's reply as one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
-/// Entry point of `qloop swap`.
+/// Entry point of `qloop swap`: exits non-zero when the simulator refuses or does not answer.
 pub fn run(args: SwapArgs) -> Result<()> {
     if !messages::keys::valid_chunk(&args.to) {
         bail!(
@@ -31,43 +35,36 @@ pub fn run(args: SwapArgs) -> Result<()> {
             args.to
         );
     }
+    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
+        bail!("--timeout-s must be a positive number of seconds, got {}", args.timeout_s);
+    }
     let keys = args.zenoh.keys()?;
     let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
-    let publisher = session
-        .declare_publisher(keys.active())
-        .congestion_control(CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    // Wait until a subscriber (the simulator, controllers) is known: a put before that is lost.
-    let deadline = Instant::now() + Duration::from_secs_f64(args.timeout_s.max(0.0));
-    while !publisher
-        .matching_status()
-        .wait()
-        .map(|m| m.matching())
-        .unwrap_or(false)
-    {
-        if Instant::now() > deadline {
-            bail!(
-                "nobody subscribes to {} (is the simulator of run {} running and reachable?)",
-                keys.active(),
-                keys.run()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(20));
+    let reply = sim_node::request_swap(
+        &session,
+        &keys,
+        &args.to,
+        Duration::from_secs_f64(args.timeout_s),
+    )?;
+    session.close().wait().map_err(|e| anyhow!("zenoh: {e}"))?;
+    if args.json {
+        println!(
+            "{}",
+            json!({"run": keys.run(), "accepted": reply.accepted, "active": reply.active,
+                   "episode": reply.episode, "step": reply.step, "reason": reply.reason})
+        );
     }
-    publisher
-        .put(
-            v1::Active {
-                controller: args.to.clone(),
-            }
-            .encode_to_vec(),
-        )
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    session
-        .close()
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    println!("run {}: active controller -> {}", keys.run(), args.to);
+    if !reply.accepted {
+        bail!("run {}: swap to {} refused: {}", keys.run(), args.to, reply.reason);
+    }
+    if !args.json {
+        println!(
+            "run {}: active controller -> {} from episode {} step {}",
+            keys.run(),
+            reply.active,
+            reply.episode,
+            reply.step
+        );
+    }
     Ok(())
 }

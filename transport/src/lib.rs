@@ -1,9 +1,12 @@
 //! Zenoh sessions for qloop nodes.
 //!
-//! Defaults keep everything on this machine: peer mode, multicast scouting off, explicit TCP
-//! endpoints on 127.0.0.1 (a simulator listens, controllers and recorders connect). Other
-//! machines or a `zenohd` router are reached with `connect`/`listen` endpoints or a JSON5
-//! config file, whose settings the explicit options then override.
+//! Defaults keep everything on this machine and on the links the user configured: the
+//! simulator is a peer that listens on 127.0.0.1; controllers, recorders and operators are
+//! Zenoh *clients* of it (a peer routes between its clients, while peers do not route between
+//! other peers); a session listens only on the endpoints it is given (none for a node that
+//! connects), and multicast scouting and gossip are off, so no session opens a link nobody
+//! configured. Other machines or a `zenohd` router are reached with `connect`/`listen`
+//! endpoints or a JSON5 config file, whose settings the explicit options then override.
 
 use messages::v1::Timing;
 use prost::Message;
@@ -99,9 +102,10 @@ impl ZenohOptions {
         }
     }
 
-    /// A peer connecting to `endpoint`.
+    /// A client connecting to `endpoint` (a simulator's peer session or a router).
     pub fn connecting(endpoint: &str) -> Self {
         Self {
+            mode: Some(Mode::Client),
             connect: vec![endpoint.into()],
             ..Default::default()
         }
@@ -125,7 +129,9 @@ impl ZenohOptions {
                 )
                 .map_err(zerr)?;
         }
-        if !self.listen.is_empty() {
+        // Without a config file, a session listens only where told: zenoh's own default would
+        // listen on every interface on a random port and advertise it.
+        if !self.listen.is_empty() || self.config.is_none() {
             config
                 .insert_json5("listen/endpoints", &json(&self.listen)?)
                 .map_err(zerr)?;
@@ -141,6 +147,12 @@ impl ZenohOptions {
                     "scouting/multicast/enabled",
                     if self.multicast { "true" } else { "false" },
                 )
+                .map_err(zerr)?;
+        }
+        if self.config.is_none() {
+            // Gossip would make peers open direct links to the addresses others advertise.
+            config
+                .insert_json5("scouting/gossip/enabled", "false")
                 .map_err(zerr)?;
         }
         Ok(config)
