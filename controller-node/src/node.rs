@@ -84,6 +84,9 @@ pub struct NodeReport {
     /// Input refused by the session, by reason (specs and measurements; see
     /// `protocol::InputRejection`).
     pub refused: BTreeMap<String, u64>,
+    /// Specs the policy was reset for (the simulator's, one per episode; more when another
+    /// sender's spec reached this node before the simulator's measurements named its own).
+    pub prepared: u64,
     /// Policy errors (the simulator applies its fallback).
     pub policy_errors: u64,
     /// Role changes, as the simulator's measurements stated them.
@@ -161,6 +164,7 @@ impl Context<'_> {
                 match st.policy.reset(&p.spec) {
                     Ok(()) => {
                         st.session.prepared(p.digest);
+                        st.report.prepared += 1;
                         tracing::debug!(episode = p.spec.episode, policy = st.policy.name(), "ready for episode");
                         self.announce(st);
                     }
@@ -213,7 +217,10 @@ impl Context<'_> {
     fn serve(&self, st: &mut State, s: StepToServe, publish: bool) {
         if let Some(p) = &s.reset {
             match st.policy.reset(&p.spec) {
-                Ok(()) => st.session.prepared(p.digest),
+                Ok(()) => {
+                    st.session.prepared(p.digest);
+                    st.report.prepared += 1;
+                }
                 Err(e) => {
                     tracing::error!(error = %e, "policy cannot serve the simulator's spec");
                     st.report.policy_errors += 1;
