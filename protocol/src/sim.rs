@@ -71,6 +71,9 @@ struct Episode {
     digest: u64,
     /// Controllers ready for this spec, in the order they said so.
     ready: Vec<String>,
+    /// Controllers that were ready for the previous episode (they are alive and will be ready
+    /// for this one in a moment).
+    previous: Vec<String>,
     started: bool,
     finished: bool,
     /// Measurements published (the next step's index).
@@ -138,7 +141,9 @@ impl SimSession {
         if let Some(next) = self.pending.take() {
             self.active = Some(next);
         }
+        let previous = self.episode.take().map(|e| e.ready).unwrap_or_default();
         self.episode = Some(Episode {
+            previous,
             held: spec.initial_control,
             digest: spec_digest(&wire),
             spec,
@@ -389,8 +394,9 @@ impl SimSession {
     }
 
     /// Handles a `SwapRequest` payload and returns the reply. A swap is accepted only to a
-    /// controller ready for the current episode's spec; it takes effect at the next
-    /// measurement (or at step 0 when the episode has not started).
+    /// controller ready for the current episode's spec (or, before the episode starts, one that
+    /// was ready for the previous episode); it takes effect at the next measurement (or at step
+    /// 0 when the episode has not started).
     pub fn on_swap(&mut self, payload: &[u8]) -> v1::SwapReply {
         let refuse = |reason: String, active: Option<&String>| v1::SwapReply {
             accepted: false,
@@ -410,7 +416,12 @@ impl SimSession {
         let Some(ep) = self.episode.as_ref() else {
             return refuse("no episode is being served yet".into(), self.active.as_ref());
         };
-        if !ep.ready.contains(&req.controller) {
+        let ready = ep.ready.contains(&req.controller);
+        // Between the announcement of a spec and its start, a controller that served the
+        // previous episode is taken at its word: the episode starts when it is ready (or, if it
+        // never is, the run is handed to a ready one).
+        let about_to_be = !ep.started && ep.previous.contains(&req.controller);
+        if !ready && !about_to_be {
             return refuse(
                 format!(
                     "controller {:?} is not ready for episode {} of run {} (it must be running and have announced itself ready for this spec)",

@@ -42,7 +42,9 @@ pub struct ControlArgs {
     /// Stop after this many episodes [default: serve until interrupted or idle].
     #[arg(long)]
     pub episodes: Option<u64>,
-    /// Stop after this many seconds without traffic [default: never].
+    /// Give up after this many seconds without traffic from a simulator: an error (exit 1) when
+    /// an episode was in progress, none was served yet, or fewer than --episodes were done; a
+    /// normal stop otherwise [default: 60].
     #[arg(long = "idle-s")]
     pub idle_s: Option<f64>,
     /// Serve this many runs at once, `<run>-0` .. `<run>-<N-1>` (as `qloop sim --runs N`),
@@ -62,6 +64,9 @@ pub struct ControlArgs {
     pub json: bool,
 }
 
+/// How long a controller waits for simulator traffic before it gives up.
+const DEFAULT_IDLE: Duration = Duration::from_secs(60);
+
 /// Entry point of `qloop control`.
 pub fn run(args: ControlArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
@@ -77,7 +82,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
     let idle = match args.idle_s {
         Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
         Some(s) => bail!("--idle-s must be positive, got {s}"),
-        None => None,
+        None => Some(DEFAULT_IDLE),
     };
     let cfg = ControllerConfig {
         keys: args.zenoh.keys()?,
@@ -172,8 +177,10 @@ pub fn run(args: ControlArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string(
-                &json!({"id": id, "episodes": report.episodes, "controls": report.controls, "ignored": report.ignored,
-                                           "policy_errors": report.policy_errors, "compute_p50_ns": p50})
+                &json!({"id": id, "episodes": report.episodes, "controls": report.controls,
+                        "shadow_controls": report.shadow_controls, "ignored": report.ignored,
+                        "refused": report.refused, "role_changes": report.role_changes,
+                        "policy_errors": report.policy_errors, "compute_p50_ns": p50})
             )?
         );
     } else {

@@ -18,6 +18,9 @@ use zenoh::{Session, Wait};
 /// The default endpoint: the simulator listens here, other nodes connect here.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
+/// How long a connecting session keeps trying its endpoints before `open` fails, in ms.
+pub const CONNECT_TIMEOUT_MS: u64 = 10_000;
+
 /// Errors opening or using a session.
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
@@ -140,6 +143,13 @@ impl ZenohOptions {
             config
                 .insert_json5("connect/endpoints", &json(&self.connect)?)
                 .map_err(zerr)?;
+            if self.config.is_none() {
+                // A node started a moment before the simulator waits for it (zenoh's client
+                // default is to fail at once), then fails with a clear error.
+                config
+                    .insert_json5("connect/timeout_ms", &CONNECT_TIMEOUT_MS.to_string())
+                    .map_err(zerr)?;
+            }
         }
         if self.config.is_none() || self.multicast {
             config
