@@ -58,9 +58,8 @@ fn run_under_attack(
         episodes: Some(specs.len() as u64),
         idle: Some(Duration::from_secs(20)),
     };
-    let controller = std::thread::spawn(move || {
-        serve_controller(&ctrl_session, &ccfg, build(&greedy()), None)
-    });
+    let controller =
+        std::thread::spawn(move || serve_controller(&ctrl_session, &ccfg, build(&greedy()), None));
     let evil_keys = keys.clone();
     let evil = std::thread::spawn(move || intruder(evil_session, evil_keys));
     let cfg = SimConfig {
@@ -90,7 +89,11 @@ fn assert_clean_physics(specs: &[EpisodeSpec], attacked: &Attacked) {
     for (spec, report) in specs.iter().zip(&attacked.reports) {
         let mut p = build(&greedy());
         let clean = run_episode(spec, p.as_mut()).unwrap();
-        assert_eq!(report.dr, clean.dr, "episode {}: records differ", spec.episode);
+        assert_eq!(
+            report.dr, clean.dr,
+            "episode {}: records differ",
+            spec.episode
+        );
         for k in 0..spec.steps - 1 {
             assert_eq!(
                 report.applied[k + 1].to_bits(),
@@ -102,7 +105,11 @@ fn assert_clean_physics(specs: &[EpisodeSpec], attacked: &Attacked) {
         assert_eq!(report.outcome.missing, 0, "episode {}", spec.episode);
     }
     assert_eq!(attacked.controller.episodes, specs.len() as u64);
-    assert!(attacked.took < Duration::from_secs(30), "took {:?}", attacked.took);
+    assert!(
+        attacked.took < Duration::from_secs(30),
+        "took {:?}",
+        attacked.took
+    );
 }
 
 fn refused(r: &NodeReport, reason: &str) -> u64 {
@@ -124,7 +131,10 @@ fn watch_measurements(
     limit: Duration,
     mut on: impl FnMut(&v1::Measurement) -> bool,
 ) {
-    let sub = session.declare_subscriber(keys.measurement()).wait().unwrap();
+    let sub = session
+        .declare_subscriber(keys.measurement())
+        .wait()
+        .unwrap();
     let deadline = Instant::now() + limit;
     while Instant::now() < deadline {
         let Ok(Some(s)) = sub.recv_timeout(Duration::from_millis(200)) else {
@@ -227,7 +237,11 @@ fn a_spoofed_spec_for_the_next_episode_is_never_served() {
     });
     // The spoof reached the controller (its policy was prepared for it too), yet episode 1 ran
     // on the simulator's own spec: its physics equals the clean run's.
-    assert!(attacked.controller.prepared >= 3, "{:?}", attacked.controller);
+    assert!(
+        attacked.controller.prepared >= 3,
+        "{:?}",
+        attacked.controller
+    );
     assert_clean_physics(&specs, &attacked);
 }
 
@@ -318,7 +332,11 @@ fn puts_on_the_active_key_and_swaps_to_nobody_take_over_nothing() {
     assert_clean_physics(&specs, &attacked);
     for r in &attacked.reports {
         assert!(
-            rejections(r).get("inactive-controller").copied().unwrap_or(0) >= STEPS as u32 - 2,
+            rejections(r)
+                .get("inactive-controller")
+                .copied()
+                .unwrap_or(0)
+                >= STEPS as u32 - 2,
             "{:?}",
             r.outcome
         );
@@ -359,7 +377,12 @@ fn a_second_sender_under_the_controllers_id_is_detected_at_every_step() {
 fn garbage_on_every_key_changes_nothing_and_stalls_nobody() {
     let specs = specs(36);
     let attacked = run_under_attack("h-garbage", &specs, |s, keys| {
-        let garbage = [vec![], vec![0xff; 7], b"not a protobuf".to_vec(), vec![0x08; 300]];
+        let garbage = [
+            vec![],
+            vec![0xff; 7],
+            b"not a protobuf".to_vec(),
+            vec![0x08; 300],
+        ];
         let leaves = [
             keys.spec(),
             keys.measurement(),
@@ -385,9 +408,8 @@ fn garbage_on_every_key_changes_nothing_and_stalls_nobody() {
                     && let Ok(reply) = replies.recv()
                     && let Ok(sample) = reply.into_result()
                 {
-                    swap_replies.push(
-                        v1::SwapReply::decode_bytes(&sample.payload().to_bytes()).unwrap(),
-                    );
+                    swap_replies
+                        .push(v1::SwapReply::decode_bytes(&sample.payload().to_bytes()).unwrap());
                 }
             }
             !(m.episode == 1 && m.step + 1 == STEPS as u64)
@@ -403,7 +425,11 @@ fn garbage_on_every_key_changes_nothing_and_stalls_nobody() {
     assert_clean_physics(&specs, &attacked);
     assert!(refused(&attacked.controller, "malformed") > 0);
     for r in &attacked.reports {
-        assert!(rejections(r).get("malformed").copied().unwrap_or(0) > 0, "{:?}", r.outcome);
+        assert!(
+            rejections(r).get("malformed").copied().unwrap_or(0) > 0,
+            "{:?}",
+            r.outcome
+        );
     }
 }
 

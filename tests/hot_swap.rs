@@ -42,7 +42,12 @@ fn router_topology(endpoint: &str) -> Topology {
             .unwrap(),
     );
     Topology {
-        sim: vec!["--mode".into(), "client".into(), "--connect".into(), endpoint.into()],
+        sim: vec![
+            "--mode".into(),
+            "client".into(),
+            "--connect".into(),
+            endpoint.into(),
+        ],
         node: vec!["--connect".into(), endpoint.into()],
         _router: Some(router),
     }
@@ -69,8 +74,21 @@ fn swap_twenty_times(topology: &Topology, dir: &Path, run: &str) -> Vec<serde_js
     let recording = dir.join("run.mcap");
     let episodes = EPISODES.to_string();
     let mut sim = spawn(
-        &["sim", "--run", run, "--episodes", &episodes, "--steps", "100", "--timeout-ms", "200",
-          "--controller", "a", "--seed", "5"],
+        &[
+            "sim",
+            "--run",
+            run,
+            "--episodes",
+            &episodes,
+            "--steps",
+            "100",
+            "--timeout-ms",
+            "200",
+            "--controller",
+            "a",
+            "--seed",
+            "5",
+        ],
         &topology.sim,
     );
     let rec_args = ["record", "--run", run, "--idle-s", "3", "-o"];
@@ -85,8 +103,19 @@ fn swap_twenty_times(topology: &Topology, dir: &Path, run: &str) -> Vec<serde_js
     );
     std::thread::sleep(Duration::from_millis(500));
     let control = |id: &str, shadow: bool| {
-        let mut args = vec!["control", "--run", run, "--policy", "greedy", "--id", id,
-                            "--episodes", &episodes, "--idle-s", "20"];
+        let mut args = vec![
+            "control",
+            "--run",
+            run,
+            "--policy",
+            "greedy",
+            "--id",
+            id,
+            "--episodes",
+            &episodes,
+            "--idle-s",
+            "20",
+        ];
         if shadow {
             args.push("--shadow");
         }
@@ -145,10 +174,19 @@ fn check_recording(path: &Path, replies: &[serde_json::Value]) {
             outcomes.push(v1::Outcome::decode_bytes(&m.data).unwrap());
         }
     }
-    assert_eq!(named.len() as u64, EPISODES * STEPS, "measurements recorded");
+    assert_eq!(
+        named.len() as u64,
+        EPISODES * STEPS,
+        "measurements recorded"
+    );
     assert_eq!(outcomes.len() as u64, EPISODES);
     for o in &outcomes {
-        assert_eq!((o.missing, o.rejected), (0, 0), "episode {}: {o:?}", o.episode);
+        assert_eq!(
+            (o.missing, o.rejected),
+            (0, 0),
+            "episode {}: {o:?}",
+            o.episode
+        );
     }
     // One control per step on the control key, from the controller its measurement named,
     // and it is the control the simulator applied over the next interval.
@@ -157,7 +195,11 @@ fn check_recording(path: &Path, replies: &[serde_json::Value]) {
         assert_eq!(cs.len(), 1, "episode {e} step {k}: {cs:?}");
         assert_eq!(&cs[0].controller, active, "episode {e} step {k}");
         if let Some((_, Some(applied))) = named.get(&(e, k + 1)) {
-            assert_eq!(applied.to_bits(), cs[0].lambda[0].to_bits(), "episode {e} step {k}");
+            assert_eq!(
+                applied.to_bits(),
+                cs[0].lambda[0].to_bits(),
+                "episode {e} step {k}"
+            );
         }
     }
     // Each swap lands where the reply said: that step names the new controller, the step
@@ -165,7 +207,9 @@ fn check_recording(path: &Path, replies: &[serde_json::Value]) {
     let order: Vec<(u64, u64)> = named.keys().copied().collect();
     for r in replies {
         let at = (r["episode"].as_u64().unwrap(), r["step"].as_u64().unwrap());
-        let i = order.binary_search(&at).unwrap_or_else(|_| panic!("{r}: no such step"));
+        let i = order
+            .binary_search(&at)
+            .unwrap_or_else(|_| panic!("{r}: no such step"));
         assert_eq!(named[&at].0, r["active"].as_str().unwrap(), "{r}");
         assert_ne!(named[&order[i - 1]].0, r["active"].as_str().unwrap(), "{r}");
     }
@@ -173,7 +217,11 @@ fn check_recording(path: &Path, replies: &[serde_json::Value]) {
         .windows(2)
         .filter(|w| named[&w[0]].0 != named[&w[1]].0)
         .count();
-    assert_eq!(changes, replies.len(), "every change of the active controller is a swap");
+    assert_eq!(
+        changes,
+        replies.len(),
+        "every change of the active controller is a swap"
+    );
 }
 
 #[test]

@@ -80,7 +80,7 @@ pub enum SpecEvent {
     Refused(InputRejection, String),
     /// Nothing is being served: reset the policy with it and announce readiness
     /// ([`ControllerSession::status`]).
-    Prepare(Prepared),
+    Prepare(Box<Prepared>),
     /// Kept for later: an episode is in progress.
     Kept,
 }
@@ -116,7 +116,7 @@ pub enum MeasurementEvent {
     /// It names an episode or spec this controller has not seen: fetch the spec.
     NeedSpec,
     /// Feed it to the policy.
-    Serve(StepToServe),
+    Serve(Box<StepToServe>),
 }
 
 #[derive(Clone, Debug)]
@@ -242,7 +242,7 @@ impl ControllerSession {
         if self.in_progress() {
             SpecEvent::Kept
         } else {
-            SpecEvent::Prepare(Prepared { spec, digest })
+            SpecEvent::Prepare(Box::new(Prepared { spec, digest }))
         }
     }
 
@@ -328,10 +328,7 @@ impl ControllerSession {
         }
         let mut reset = None;
         if !current {
-            let c = self
-                .candidate_for(m)
-                .cloned()
-                .expect("found above");
+            let c = self.candidate_for(m).cloned().expect("found above");
             self.candidates.retain(|k| k.digest != c.digest);
             if self.prepared != Some(c.digest) {
                 reset = Some(Prepared {
@@ -380,24 +377,19 @@ impl ControllerSession {
 
     /// The episode in progress and its next step, if any.
     pub fn position(&self) -> Option<(u64, u64)> {
-        self.served
-            .as_ref()
-            .map(|s| (s.spec.episode, s.next_step))
+        self.served.as_ref().map(|s| (s.spec.episode, s.next_step))
     }
 
     fn candidate_for(&self, m: &v1::Measurement) -> Option<&Candidate> {
-        self.candidates
-            .iter()
-            .rev()
-            .find(|c| {
-                c.spec.episode == m.episode && (m.spec_digest == 0 || c.digest == m.spec_digest)
-            })
+        self.candidates.iter().rev().find(|c| {
+            c.spec.episode == m.episode && (m.spec_digest == 0 || c.digest == m.spec_digest)
+        })
     }
 }
 
 impl From<StepToServe> for MeasurementEvent {
     fn from(s: StepToServe) -> Self {
-        MeasurementEvent::Serve(s)
+        MeasurementEvent::Serve(Box::new(s))
     }
 }
 

@@ -414,7 +414,10 @@ impl SimSession {
             );
         }
         let Some(ep) = self.episode.as_ref() else {
-            return refuse("no episode is being served yet".into(), self.active.as_ref());
+            return refuse(
+                "no episode is being served yet".into(),
+                self.active.as_ref(),
+            );
         };
         let ready = ep.ready.contains(&req.controller);
         // Between the announcement of a spec and its start, a controller that served the

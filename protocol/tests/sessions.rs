@@ -138,10 +138,18 @@ fn every_kind_of_bad_control_is_named_and_counted() {
         (control("a", 2, 1, &[4.5]), Rejection::OutOfBounds),
     ];
     for (payload, want) in &cases {
-        assert_eq!(s.on_control(payload), ControlEvent::Rejected(*want), "{want:?}");
+        assert_eq!(
+            s.on_control(payload),
+            ControlEvent::Rejected(*want),
+            "{want:?}"
+        );
     }
     assert!(!s.answered());
-    assert_eq!(s.held(), 1.0, "a rejected control never changes the held one");
+    assert_eq!(
+        s.held(),
+        1.0,
+        "a rejected control never changes the held one"
+    );
     assert!(matches!(
         s.on_control(&control("a", 2, 1, &[-1.0])),
         ControlEvent::Accepted { .. }
@@ -154,7 +162,11 @@ fn every_kind_of_bad_control_is_named_and_counted() {
     assert_eq!(s.held(), -1.0);
     let outcome = s.finish(0.5, 0.0);
     assert_eq!(outcome.rejected, cases.len() as u32 + 1);
-    let names: Vec<&str> = outcome.rejections.iter().map(|r| r.reason.as_str()).collect();
+    let names: Vec<&str> = outcome
+        .rejections
+        .iter()
+        .map(|r| r.reason.as_str())
+        .collect();
     assert_eq!(
         names,
         [
@@ -193,7 +205,10 @@ fn a_swap_lands_at_the_step_the_simulator_names_and_only_to_a_ready_controller()
         let reply = s.on_swap(&payload);
         assert_eq!(reply.accepted, accepted, "{reply:?}");
         if accepted {
-            assert_eq!((reply.episode, reply.step, reply.active.as_str()), (2, 1, "b"));
+            assert_eq!(
+                (reply.episode, reply.step, reply.active.as_str()),
+                (2, 1, "b")
+            );
         } else {
             assert!(!reply.reason.is_empty());
         }
@@ -347,12 +362,21 @@ fn the_controller_refuses_bad_specs_and_measurements_whole() {
         ..measurement(0, 0, d, "a", &[0.1])
     };
     let cases = [
-        (measurement(0, 0, d, "a", &[f64::NAN]), InputRejection::NonFinite),
-        (measurement(0, 0, d, "a", &[0.1, 0.2]), InputRejection::Arity),
+        (
+            measurement(0, 0, d, "a", &[f64::NAN]),
+            InputRejection::NonFinite,
+        ),
+        (
+            measurement(0, 0, d, "a", &[0.1, 0.2]),
+            InputRejection::Arity,
+        ),
         (measurement(0, 0, d, "a", &[]), InputRejection::Arity),
         (nan_applied, InputRejection::NonFinite),
         (high_applied, InputRejection::OutOfBounds),
-        (measurement(0, 0, d, "a*", &[0.1]), InputRejection::InvalidActive),
+        (
+            measurement(0, 0, d, "a*", &[0.1]),
+            InputRejection::InvalidActive,
+        ),
     ];
     for (m, want) in cases {
         assert_eq!(c.on_decoded(&m), MeasurementEvent::Refused(want), "{m:?}");
@@ -374,6 +398,9 @@ fn the_controller_refuses_bad_specs_and_measurements_whole() {
         panic!()
     };
     assert!(s.role_changed && s.role == Role::Active);
-    assert_eq!(c.on_decoded(&measurement(7, 0, 1, "a", &[0.1])), MeasurementEvent::NeedSpec);
+    assert_eq!(
+        c.on_decoded(&measurement(7, 0, 1, "a", &[0.1])),
+        MeasurementEvent::NeedSpec
+    );
     assert_eq!(c.refused().values().sum::<u64>(), 3 + 6 + 1);
 }

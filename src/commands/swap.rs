@@ -36,7 +36,10 @@ pub fn run(args: SwapArgs) -> Result<()> {
         );
     }
     if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
-        bail!("--timeout-s must be a positive number of seconds, got {}", args.timeout_s);
+        bail!(
+            "--timeout-s must be a positive number of seconds, got {}",
+            args.timeout_s
+        );
     }
     let keys = args.zenoh.keys()?;
     let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
@@ -55,7 +58,12 @@ pub fn run(args: SwapArgs) -> Result<()> {
         );
     }
     if !reply.accepted {
-        bail!("run {}: swap to {} refused: {}", keys.run(), args.to, reply.reason);
+        bail!(
+            "run {}: swap to {} refused: {}",
+            keys.run(),
+            args.to,
+            reply.reason
+        );
     }
     if !args.json {
         println!(
