@@ -345,3 +345,62 @@ fn a_recorder_closes_a_readable_file_when_the_simulator_is_killed() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A controller process stopped (SIGSTOP) at step 40 of a 300-step lockstep episode and
+/// continued (SIGCONT) 1 s later: the simulator covers the steps without a control by its
+/// fallback and counts them, the stale controls the controller sends for its backlog are
+/// rejected as repeated steps, and the episode completes on the controller's controls again;
+/// nobody stalls.
+#[test]
+fn a_stopped_controller_is_covered_by_the_fallback_and_resumes_when_continued() {
+    let spec = spec(300, 29);
+    let endpoint = loopback_endpoint(free_loopback_port().unwrap());
+    let sim_session = ZenohOptions::listening(&endpoint).open().unwrap();
+    let op_session = ZenohOptions::connecting(&endpoint).open().unwrap();
+    let keys = RunKeys::new("qloop", "t-stop").unwrap();
+    let controller = control_process(&endpoint, keys.run());
+    let pid = controller.0.id() as i32;
+    let op_keys = keys.clone();
+    let operator = std::thread::spawn(move || {
+        let meas = op_session
+            .declare_subscriber(op_keys.measurement())
+            .wait()
+            .unwrap();
+        loop {
+            let Ok(Some(sample)) = meas.recv_timeout(Duration::from_secs(20)) else {
+                panic!("no measurement")
+            };
+            let m = v1::Measurement::decode(sample.payload().to_bytes().as_ref()).unwrap();
+            if m.step == 40 {
+                // SAFETY: stopping and continuing our own child process.
+                unsafe { libc::kill(pid, libc::SIGSTOP) };
+                std::thread::sleep(Duration::from_secs(1));
+                unsafe { libc::kill(pid, libc::SIGCONT) };
+                return;
+            }
+        }
+    });
+    let cfg = SimConfig {
+        keys,
+        clock: ClockMode::Lockstep {
+            timeout: Duration::from_millis(50),
+        },
+        fallback: Fallback::Hold,
+        start_timeout: Duration::from_secs(20),
+        controller: Some("greedy".into()),
+    };
+    let started = Instant::now();
+    let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();
+    operator.join().unwrap();
+    let r = &reports[0];
+    let took = started.elapsed();
+    // About 1 s / 50 ms = 20 steps ran on the fallback; far fewer than the 260 that remain.
+    assert!(
+        (5..=100).contains(&r.outcome.missing),
+        "missing {} (episode took {took:?})",
+        r.outcome.missing
+    );
+    assert!(took < Duration::from_secs(15), "took {took:?}");
+    assert!(r.outcome.final_fidelity > 0.6, "{:?}", r.outcome);
+    drop(controller);
+}

@@ -207,10 +207,20 @@ impl ControllerSession {
             return SpecEvent::Ignored;
         }
         let digest = spec_digest(payload);
-        let known = self.served.as_ref().is_some_and(|s| s.digest == digest)
-            || self.candidates.iter().any(|c| c.digest == digest);
-        if known {
+        if self.served.as_ref().is_some_and(|s| s.digest == digest) {
             return SpecEvent::Ignored;
+        }
+        if let Some(c) = self.candidates.iter().find(|c| c.digest == digest) {
+            // A repeat of a kept spec: prepare it now if nothing is being served and the policy
+            // is prepared for another one (the simulator re-announces until it is ready).
+            return if self.in_progress() || self.prepared == Some(digest) {
+                SpecEvent::Ignored
+            } else {
+                SpecEvent::Prepare(Box::new(Prepared {
+                    spec: c.spec.clone(),
+                    digest,
+                }))
+            };
         }
         let (spec, channels) = match validate(&wire) {
             Ok(v) => v,

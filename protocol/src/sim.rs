@@ -425,13 +425,16 @@ impl SimSession {
         // never is, the run is handed to a ready one).
         let about_to_be = !ep.started && ep.previous.contains(&req.controller);
         if !ready && !about_to_be {
-            return refuse(
-                format!(
-                    "controller {:?} is not ready for episode {} of run {} (it must be running and have announced itself ready for this spec)",
-                    req.controller, ep.spec.episode, self.run
-                ),
-                self.active.as_ref(),
-            );
+            return v1::SwapReply {
+                not_ready: true,
+                ..refuse(
+                    format!(
+                        "controller {:?} is not ready for episode {} of run {} (it must be running and have announced itself ready for this spec)",
+                        req.controller, ep.spec.episode, self.run
+                    ),
+                    self.active.as_ref(),
+                )
+            };
         }
         let (episode, step) = if !ep.started {
             self.active = Some(req.controller.clone());
@@ -448,6 +451,7 @@ impl SimSession {
         v1::SwapReply {
             accepted: true,
             reason: String::new(),
+            not_ready: false,
             active: req.controller,
             episode,
             step,

@@ -313,8 +313,17 @@ fn the_controller_serves_only_the_spec_the_measurements_name() {
         c.on_decoded(&measurement(1, 1, df, "a", &[0.1])),
         MeasurementEvent::Refused(InputRejection::WrongSpec)
     );
-    // A spec for the next episode waits.
-    assert_eq!(c.on_spec(&wire(&spec(2))), SpecEvent::Kept);
+    // A spec for the next episode waits; repeated once the episode is over, it is prepared.
+    let next = wire(&spec(2));
+    assert_eq!(c.on_spec(&next), SpecEvent::Kept);
+    for k in 1..10 {
+        assert!(matches!(
+            c.on_decoded(&measurement(1, k, dr, "a", &[0.1])),
+            MeasurementEvent::Serve(_)
+        ));
+    }
+    assert!(!c.in_progress());
+    assert!(matches!(c.on_spec(&next), SpecEvent::Prepare(_)));
 }
 
 #[test]

@@ -93,7 +93,8 @@ enum Inbound {
         received: Instant,
         received_ns: u64,
     },
-    Status(Vec<u8>),
+    /// A controller status was applied to the session (readiness may have changed).
+    StatusSeen,
 }
 
 fn zerr(e: impl std::fmt::Display) -> SimError {
@@ -167,17 +168,22 @@ impl<'a> Wiring<'a> {
                 .wait()
                 .map_err(zerr)?,
         ));
-        let status_log = log.clone();
+        let (status_log, status_session) = (log.clone(), session.clone());
         handles.push(Box::new(
             z.declare_subscriber(format!("{}/controller/*", keys.prefix()))
                 .callback(move |s| {
-                    let payload = s.payload().to_bytes().into_owned();
+                    let payload = s.payload().to_bytes();
                     status_log.now(
                         s.key_expr().as_str(),
                         v1::ControllerStatus::FULL_NAME,
                         &payload,
                     );
-                    let _ = tx.send(Inbound::Status(payload));
+                    // Applied at once (a swap request may follow right after), then the loop
+                    // is woken to check whether the episode can start.
+                    if let Ok(mut session) = status_session.lock() {
+                        report_status(session.on_status(&payload));
+                    }
+                    let _ = tx.send(Inbound::StatusSeen);
                 })
                 .wait()
                 .map_err(zerr)?,
@@ -349,6 +355,24 @@ fn wire_spec(spec: &EpisodeSpec, cfg: &SimConfig, episodes: usize) -> v1::Episod
     wire
 }
 
+/// Logs what a controller status meant.
+fn report_status(event: StatusEvent) {
+    match event {
+        StatusEvent::Ready {
+            id,
+            became_active: true,
+        } => {
+            tracing::info!(controller = %id, "first ready controller becomes active");
+        }
+        StatusEvent::WrongSpec { id } => tracing::warn!(
+            controller = %id,
+            "controller is ready for another spec of this episode (a second sender of specs?)"
+        ),
+        StatusEvent::Malformed => tracing::warn!("malformed controller status ignored"),
+        StatusEvent::Ready { .. } | StatusEvent::Ignored => {}
+    }
+}
+
 /// Announces the spec (every 200 ms) until the active controller is ready for it; hands the
 /// run over to another ready controller when the active one stays away.
 fn wait_until_ready(
@@ -372,23 +396,8 @@ fn wait_until_ready(
                 .min(deadline)
                 .saturating_duration_since(Instant::now());
             match rx.recv_timeout(wait) {
-                Ok(Inbound::Status(payload)) => {
+                Ok(Inbound::StatusSeen) => {
                     let mut s = lock(session)?;
-                    match s.on_status(&payload) {
-                        StatusEvent::Ready { id, became_active } => {
-                            if became_active {
-                                tracing::info!(controller = %id, "first ready controller becomes active");
-                            }
-                        }
-                        StatusEvent::WrongSpec { id } => tracing::warn!(
-                            controller = %id,
-                            "controller is ready for another spec of this episode (a second sender of specs?)"
-                        ),
-                        StatusEvent::Malformed => {
-                            tracing::warn!("malformed controller status ignored")
-                        }
-                        StatusEvent::Ignored => {}
-                    }
                     if Instant::now() >= hand_over_at
                         && let Some(id) = s.hand_over()
                     {
@@ -538,13 +547,7 @@ fn run_episode(
                     received,
                     received_ns,
                 } => (payload, sent_ns, received, received_ns),
-                Inbound::Status(status) => {
-                    // A controller that joins mid-episode becomes ready (a swap target).
-                    if let StatusEvent::Ready { id, .. } = lock(session)?.on_status(&status) {
-                        tracing::debug!(controller = %id, "controller ready mid-episode");
-                    }
-                    continue;
-                }
+                Inbound::StatusSeen => continue,
             };
             log.write(
                 &control_key,

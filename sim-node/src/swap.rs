@@ -9,7 +9,8 @@ use zenoh::{Session, Wait};
 
 /// Asks the simulator of `keys` to make `controller` active at the next step boundary and
 /// returns its reply (accepted with the step where the change takes effect, or refused with a
-/// reason). Retries until `timeout` while nobody answers (the link may still be coming up).
+/// reason). Retries until `timeout` while nobody answers (the link may still be coming up) and
+/// while the simulator says the controller is not ready yet (it may be a moment behind).
 pub fn request_swap(
     session: &Session,
     keys: &RunKeys,
@@ -29,10 +30,12 @@ pub fn request_swap(
             .wait()
             .map_err(|e| SimError::Zenoh(e.to_string()))?;
         if let Some(sample) = replies.recv().ok().and_then(|r| r.into_result().ok()) {
-            return v1::SwapReply::decode_bytes(&sample.payload().to_bytes())
-                .map_err(|e| SimError::Zenoh(format!("the simulator's swap reply: {e}")));
-        }
-        if Instant::now() > deadline {
+            let reply = v1::SwapReply::decode_bytes(&sample.payload().to_bytes())
+                .map_err(|e| SimError::Zenoh(format!("the simulator's swap reply: {e}")))?;
+            if !reply.not_ready || Instant::now() > deadline {
+                return Ok(reply);
+            }
+        } else if Instant::now() > deadline {
             return Err(SimError::NoSimulator {
                 key: keys.swap(),
                 seconds: timeout.as_secs_f64(),
