@@ -55,14 +55,21 @@ impl StateData {
         }
     }
 
-    /// The validated state.
-    pub fn to_state(&self) -> Result<State> {
+    /// Checks the shape (`dim` or `dim * dim` finite real and imaginary parts) without
+    /// building the state; [`StateData::to_state`] also checks that it is a quantum state.
+    pub fn validate(&self) -> Result<()> {
         let len = if self.pure {
-            self.dim
+            Some(self.dim)
         } else {
-            self.dim * self.dim
+            self.dim.checked_mul(self.dim)
         };
-        if self.dim == 0 || self.re.len() != len || self.im.len() != len {
+        let Some(len) = len.filter(|&l| l > 0) else {
+            return Err(PhysicsError::InvalidState(format!(
+                "state data of dimension {} is empty or too large",
+                self.dim
+            )));
+        };
+        if self.re.len() != len || self.im.len() != len {
             return Err(PhysicsError::InvalidState(format!(
                 "state data of dimension {} needs {len} real and imaginary parts, got {} and {}",
                 self.dim,
@@ -70,6 +77,17 @@ impl StateData {
                 self.im.len()
             )));
         }
+        if self.re.iter().chain(&self.im).any(|v| !v.is_finite()) {
+            return Err(PhysicsError::InvalidState(
+                "state data has non-finite entries".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The validated state.
+    pub fn to_state(&self) -> Result<State> {
+        self.validate()?;
         let z: Vec<Complex64> = self
             .re
             .iter()
@@ -100,12 +118,36 @@ pub enum TargetSpec {
 }
 
 impl TargetSpec {
-    /// The probe target.
+    /// Checks that the target is a pure state: a finite unit Bloch vector, or finite
+    /// amplitudes (as many imaginary as real parts) of norm 1, both within 1e-6.
+    pub fn validate(&self) -> Result<()> {
+        let norm = match self {
+            TargetSpec::Bloch(n) => n.iter().map(|v| v * v).sum::<f64>().sqrt(),
+            TargetSpec::Pure { re, im } => {
+                if re.is_empty() || re.len() != im.len() {
+                    return Err(PhysicsError::InvalidState(format!(
+                        "target needs as many imaginary as real parts (at least one), got {} and {}",
+                        re.len(),
+                        im.len()
+                    )));
+                }
+                re.iter().chain(im).map(|v| v * v).sum::<f64>().sqrt()
+            }
+        };
+        if !norm.is_finite() || (norm - 1.0).abs() > 1e-6 {
+            return Err(PhysicsError::InvalidState(format!(
+                "the target must be a unit vector, its norm is {norm}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// The probe target (of a validated spec: extra real or imaginary parts are dropped).
     pub fn to_target(&self) -> Target {
         match self {
             TargetSpec::Bloch(n) => Target::Bloch(*n),
             TargetSpec::Pure { re, im } => Target::Pure(DVector::from_iterator(
-                re.len(),
+                re.len().min(im.len()),
                 re.iter().zip(im).map(|(&r, &i)| Complex64::new(r, i)),
             )),
         }
@@ -180,36 +222,57 @@ pub struct EpisodeSpec {
     pub initial_control: f64,
 }
 
+/// The most steps an episode may have: the protocol carries step counts as `uint32`.
+pub const MAX_STEPS: usize = u32::MAX as usize;
+
 impl EpisodeSpec {
-    /// Checks the numbers that the model does not check itself.
+    /// Checks everything a simulator or controller needs before it allocates or steps: the
+    /// model's parameters, `dt > 0`, `1 <= steps <= `[`MAX_STEPS`], a finite duration
+    /// `steps * dt`, finite ordered control bounds holding `initial_control`, and the shapes
+    /// of the initial state (of the model's dimension) and the target. Never panics.
     pub fn validate(&self) -> Result<()> {
+        self.model.validate()?;
         check(
             "dt",
             self.dt,
             self.dt > 0.0,
             "time step must be finite and positive",
         )?;
+        if self.steps == 0 || self.steps > MAX_STEPS {
+            return Err(PhysicsError::InvalidParameter {
+                name: "steps",
+                value: self.steps as f64,
+                reason: "an episode needs 1..=4294967295 steps (a uint32 on the wire)",
+            });
+        }
+        check(
+            "duration",
+            self.dt * self.steps as f64,
+            true,
+            "steps * dt must be finite",
+        )?;
+        check("lambda_max", self.lambda_max, true, "must be finite")?;
         check(
             "lambda_min",
             self.lambda_min,
             self.lambda_min <= self.lambda_max,
             "must not exceed lambda_max",
         )?;
-        check("lambda_max", self.lambda_max, true, "must be finite")?;
         check(
             "initial_control",
             self.initial_control,
             self.initial_control >= self.lambda_min && self.initial_control <= self.lambda_max,
             "must lie within [lambda_min, lambda_max]",
         )?;
-        if self.steps == 0 {
-            return Err(PhysicsError::InvalidParameter {
-                name: "steps",
-                value: 0.0,
-                reason: "an episode needs at least one step",
+        self.initial.validate()?;
+        let dim = self.model.dim();
+        if self.initial.dim != dim {
+            return Err(PhysicsError::DimensionMismatch {
+                expected: dim,
+                got: self.initial.dim,
             });
         }
-        Ok(())
+        self.target.validate()
     }
 
     /// Clips a control to the episode's bounds.
@@ -408,5 +471,49 @@ mod tests {
         let mut s = spec();
         s.steps = 0;
         assert!(Simulator::new(s).is_err());
+    }
+
+    #[test]
+    fn validate_refuses_every_bad_number_without_panicking() {
+        let reason = |s: EpisodeSpec| s.validate().unwrap_err().to_string();
+        assert!(spec().validate().is_ok());
+        let mut s = spec();
+        s.steps = MAX_STEPS + 1;
+        assert!(reason(s).contains("uint32"));
+        let mut s = spec();
+        s.dt = 1e308;
+        s.steps = 10;
+        assert!(reason(s).contains("duration"));
+        let mut s = spec();
+        s.dt = f64::NAN;
+        assert!(reason(s).contains("dt"));
+        let mut s = spec();
+        s.model = ModelSpec::Qubit(QubitParams {
+            eta: f64::NAN,
+            ..QubitParams::default()
+        });
+        assert!(reason(s).contains("eta"));
+        let mut s = spec();
+        s.lambda_min = f64::NEG_INFINITY;
+        assert!(reason(s).contains("lambda_min"));
+        let mut s = spec();
+        s.initial.dim = usize::MAX;
+        assert!(reason(s).contains("too large"));
+        let mut s = spec();
+        s.initial.re[0] = f64::INFINITY;
+        assert!(reason(s).contains("non-finite"));
+        let mut s = spec();
+        s.initial = StateData::from_state(&State::basis(4, 0).unwrap());
+        assert!(reason(s).contains("dimension mismatch"));
+        let mut s = spec();
+        s.target = TargetSpec::Pure {
+            re: vec![1.0, 0.0],
+            im: vec![0.0],
+        };
+        assert!(reason(s.clone()).contains("imaginary"));
+        assert!(matches!(s.target.to_target(), Target::Pure(v) if v.len() == 1));
+        let mut s = spec();
+        s.target = TargetSpec::Bloch([f64::NAN, 0.0, 1.0]);
+        assert!(reason(s).contains("unit vector"));
     }
 }

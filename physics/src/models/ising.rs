@@ -86,6 +86,28 @@ impl Default for IsingParams {
     }
 }
 
+impl IsingParams {
+    /// Checks every parameter: `n` in `1..=`[`MAX_SPINS`], finite couplings, fields and
+    /// controls, `kappa >= 0`, `eta` in (0, 1], `duration >= 0`.
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=MAX_SPINS).contains(&self.n) {
+            return Err(PhysicsError::InvalidParameter {
+                name: "n",
+                value: self.n as f64,
+                reason: "chain length must lie in 1..=12",
+            });
+        }
+        check_finite("g", self.g)?;
+        check_finite("h", self.h)?;
+        check_rate("kappa", self.kappa)?;
+        check_eta(self.eta)?;
+        check_finite("phi", self.phi)?;
+        check_finite("lambda_0", self.lambda_0)?;
+        check_finite("lambda_t", self.lambda_t)?;
+        check_rate("duration", self.duration)
+    }
+}
+
 /// The Ising chain with its operators built.
 #[derive(Clone, Debug)]
 pub struct IsingChain {
@@ -110,21 +132,7 @@ fn total_sz(n: usize) -> Vec<Complex64> {
 impl IsingChain {
     /// Validates `params` and builds the operators directly in sparse form.
     pub fn new(params: IsingParams) -> Result<Self> {
-        if !(1..=MAX_SPINS).contains(&params.n) {
-            return Err(PhysicsError::InvalidParameter {
-                name: "n",
-                value: params.n as f64,
-                reason: "chain length must lie in 1..=12",
-            });
-        }
-        check_finite("g", params.g)?;
-        check_finite("h", params.h)?;
-        check_rate("kappa", params.kappa)?;
-        check_eta(params.eta)?;
-        check_finite("phi", params.phi)?;
-        check_finite("lambda_0", params.lambda_0)?;
-        check_finite("lambda_t", params.lambda_t)?;
-        check_rate("duration", params.duration)?;
+        params.validate()?;
         let n = params.n;
         let dim = 1usize << n;
         let bit = |i: usize| 1usize << (n - 1 - i);

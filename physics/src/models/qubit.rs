@@ -34,6 +34,16 @@ impl Default for QubitParams {
     }
 }
 
+impl QubitParams {
+    /// Checks every parameter: finite, `kappa >= 0`, `eta` in (0, 1].
+    pub fn validate(&self) -> Result<()> {
+        check_finite("eps", self.eps)?;
+        check_rate("kappa", self.kappa)?;
+        check_eta(self.eta)?;
+        check_finite("phi", self.phi)
+    }
+}
+
 /// The qubit model with its operators built.
 #[derive(Clone, Debug)]
 pub struct Qubit {
@@ -47,10 +57,7 @@ pub struct Qubit {
 impl Qubit {
     /// Validates `params` and builds the operators.
     pub fn new(params: QubitParams) -> Result<Self> {
-        check_finite("eps", params.eps)?;
-        check_rate("kappa", params.kappa)?;
-        check_eta(params.eta)?;
-        check_finite("phi", params.phi)?;
+        params.validate()?;
         let half = Complex64::new(0.5, 0.0);
         Ok(Self {
             h_drift: sigma_z().scaled(half * params.eps),

@@ -49,6 +49,27 @@ impl Default for QubitCavityParams {
     }
 }
 
+impl QubitCavityParams {
+    /// Checks every parameter: finite, `kappa >= 0`, `eta` in (0, 1], `d` in
+    /// `2..=`[`MAX_MODE_DIM`].
+    pub fn validate(&self) -> Result<()> {
+        check_finite("eps", self.eps)?;
+        check_rate("kappa", self.kappa)?;
+        check_eta(self.eta)?;
+        check_finite("phi", self.phi)?;
+        check_finite("omega", self.omega)?;
+        check_finite("g", self.g)?;
+        if !(2..=MAX_MODE_DIM).contains(&self.d) {
+            return Err(PhysicsError::InvalidParameter {
+                name: "d",
+                value: self.d as f64,
+                reason: "mode truncation must lie in 2..=64",
+            });
+        }
+        Ok(())
+    }
+}
+
 /// The qubit + cavity model with its operators built.
 #[derive(Clone, Debug)]
 pub struct QubitCavity {
@@ -62,19 +83,7 @@ pub struct QubitCavity {
 impl QubitCavity {
     /// Validates `params` and builds the operators.
     pub fn new(params: QubitCavityParams) -> Result<Self> {
-        check_finite("eps", params.eps)?;
-        check_rate("kappa", params.kappa)?;
-        check_eta(params.eta)?;
-        check_finite("phi", params.phi)?;
-        check_finite("omega", params.omega)?;
-        check_finite("g", params.g)?;
-        if !(2..=MAX_MODE_DIM).contains(&params.d) {
-            return Err(PhysicsError::InvalidParameter {
-                name: "d",
-                value: params.d as f64,
-                reason: "mode truncation must lie in 2..=64",
-            });
-        }
+        params.validate()?;
         let d = params.d;
         let iq = SparseOp::identity(2);
         let im = SparseOp::identity(d);
