@@ -1,11 +1,12 @@
 //! Argument groups shared by every subcommand that takes a model (zenoh examples'
 //! `CommonArgs` pattern): one clap struct for the model and its parameters.
 
-use anyhow::{Result, bail};
+use crate::flags;
+use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, ValueEnum};
 use messages::keys::RunKeys;
 use physics::models::{IsingParams, MeasurementNorm, QubitCavityParams, QubitParams};
-use physics::{EpisodeSpec, ModelSpec, Scheme, StateData, TargetSpec};
+use physics::{EpisodeSpec, MAX_STEPS, ModelSpec, PhysicsError, Scheme, StateData, TargetSpec};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use transport::{DEFAULT_ENDPOINT, Mode, ZenohOptions};
@@ -44,41 +45,41 @@ pub struct ModelArgs {
     #[arg(long, value_enum)]
     pub model: Option<ModelKind>,
     /// Detection efficiency in (0, 1] [default: 0.7; ising 1].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub eta: Option<f64>,
-    /// Measured decay rate [default: qubit 1, qubit-cavity 0.2, ising 0.148 g].
-    #[arg(long, allow_negative_numbers = true)]
+    /// Measured decay rate, >= 0 [default: qubit 1, qubit-cavity 0.2, ising 0.148 g].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub kappa: Option<f64>,
     /// Qubit detuning eps of eps/2 sz [default: 0].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub eps: Option<f64>,
     /// Local-oscillator phase in radians (0: x quadrature, 1.5708: y quadrature) [default: 0].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub phi: Option<f64>,
     /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub omega: Option<f64>,
     /// Coupling: qubit-mode g (qubit-cavity, default 0.5) or sx sx coupling (ising, default 6.07).
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub g: Option<f64>,
-    /// Cavity Fock-space truncation (qubit-cavity) [default: 6].
-    #[arg(long)]
+    /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub d: Option<usize>,
     /// Chain length(s) in 1..=12 (ising), comma-separated where a command takes several [default: 4].
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = flags::whole::<usize>)]
     #[serde(default)]
     pub n: Vec<usize>,
     /// Longitudinal field h (ising) [default: 1.19 g].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub h: Option<f64>,
     /// Measurement normalisation (ising): collective, per-spin (1/sqrt N) or mean (1/N) [default: collective].
     #[arg(long, value_parser = parse_norm)]
     pub norm: Option<MeasurementNorm>,
     /// Initial control lambda_0 (ising) [default: -0.097 g].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub lambda0: Option<f64>,
     /// Final control lambda_T (ising) [default: 1.27 g].
-    #[arg(long = "lambda-t", allow_negative_numbers = true)]
+    #[arg(long = "lambda-t", allow_negative_numbers = true, value_parser = flags::finite)]
     pub lambda_t: Option<f64>,
 }
 
@@ -106,8 +107,15 @@ impl ModelArgs {
         Ok(())
     }
 
-    /// The validated-on-build model spec, with chain length `n` for the Ising chain.
+    /// The model spec, with chain length `n` for the Ising chain, every parameter checked
+    /// (an error names the flag).
     pub fn spec(&self, n: usize) -> Result<ModelSpec> {
+        let spec = self.unchecked_spec(n)?;
+        spec.validate().map_err(flag_error)?;
+        Ok(spec)
+    }
+
+    fn unchecked_spec(&self, n: usize) -> Result<ModelSpec> {
         Ok(match self.kind() {
             ModelKind::Qubit => {
                 self.reject(
@@ -177,6 +185,33 @@ impl ModelArgs {
                 })
             }
         })
+    }
+}
+
+/// The flag of a physics parameter (`lambda_0` is `--lambda0`).
+fn flag_of(name: &str) -> &str {
+    match name {
+        "lambda_0" => "lambda0",
+        "lambda_t" => "lambda-t",
+        "lambda_max" => "lambda-max",
+        "initial_control" => "initial-control",
+        other => other,
+    }
+}
+
+/// A physics error as a flag error: an invalid parameter names its flag, value and range.
+pub fn flag_error(e: PhysicsError) -> anyhow::Error {
+    match e {
+        PhysicsError::InvalidParameter {
+            name,
+            value,
+            reason,
+        } => anyhow!(
+            "invalid value {} for --{}: {reason}",
+            flags::show(value),
+            flag_of(name)
+        ),
+        other => other.into(),
     }
 }
 
@@ -274,17 +309,17 @@ pub struct EpisodeArgs {
     #[command(flatten)]
     #[serde(flatten)]
     pub model: ModelArgs,
-    /// Number of episodes (episode k uses noise stream k of the seed).
-    #[arg(long)]
+    /// Number of episodes, 1..=4294967295 (episode k uses noise stream k of the seed).
+    #[arg(long, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
-    /// Steps per episode [default: 100; ising 2000].
-    #[arg(long)]
+    /// Steps per episode, 1..=4294967295 [default: 100; ising 2000].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
-    /// Time step [default: 0.03; ising T/steps].
-    #[arg(long, allow_negative_numbers = true)]
+    /// Time step, > 0 [default: 0.03; ising T/steps].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
     /// Seed of the noise [default: 0].
-    #[arg(long)]
+    #[arg(long, value_parser = flags::whole::<u64>)]
     pub seed: Option<u64>,
     /// Integrator of the true state [default: rouchon; ising sse at eta = 1].
     #[arg(long)]
@@ -295,12 +330,12 @@ pub struct EpisodeArgs {
     /// Fidelity target: unit Bloch x,y,z or ground [default: 0,1,0; ising ground of H(lambda_T)].
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<String>,
-    /// Control bound L: controls lie in [-L, L] [default: 4, the paper's code; ising
+    /// Control bound L >= 0: controls lie in [-L, L] [default: 4, the paper's code; ising
     /// max(|lambda_0|, |lambda_T|) + 6].
-    #[arg(long = "lambda-max", allow_negative_numbers = true)]
+    #[arg(long = "lambda-max", allow_negative_numbers = true, value_parser = flags::finite)]
     pub lambda_max: Option<f64>,
-    /// Control held over the first interval [default: 0; ising lambda_0].
-    #[arg(long = "initial-control", allow_negative_numbers = true)]
+    /// Control held over the first interval, in [-L, L] [default: 0; ising lambda_0].
+    #[arg(long = "initial-control", allow_negative_numbers = true, value_parser = flags::finite)]
     pub initial_control: Option<f64>,
 }
 
@@ -324,12 +359,83 @@ pub fn default_scheme(spec: &ModelSpec) -> Scheme {
     }
 }
 
+/// The episodes of [`EpisodeArgs`]: episode 0's spec (the others differ only in their
+/// index, i.e. their noise stream) and how many there are, every flag checked.
+#[derive(Clone, Debug)]
+pub struct Episodes {
+    /// Episode 0.
+    pub first: EpisodeSpec,
+    /// Number of episodes.
+    pub count: u64,
+    /// Record channels of the model (numbers per measurement).
+    pub channels: usize,
+}
+
+impl Episodes {
+    /// Every episode's spec.
+    pub fn specs(&self) -> Vec<EpisodeSpec> {
+        (0..self.count)
+            .map(|episode| EpisodeSpec {
+                episode,
+                ..self.first.clone()
+            })
+            .collect()
+    }
+}
+
+impl Episodes {
+    /// The memory `runs` simulators (or demo policies) serving these episodes keep: the
+    /// specs (one more copy per run when there are several) and, per run, a report of
+    /// every episode and the history of the one in progress.
+    pub fn memory(&self, runs: u64) -> u128 {
+        use crate::footprint;
+        let spec_copies = if runs > 1 { runs + 1 } else { 1 };
+        let per_run = footprint::episode_reports(&self.first, self.channels, self.count)
+            .saturating_add(footprint::history(&self.first, self.channels));
+        footprint::specs(&self.first, self.count)
+            .saturating_mul(u128::from(spec_copies))
+            .saturating_add(per_run.saturating_mul(u128::from(runs)))
+    }
+
+    /// Refuses episodes whose [`Episodes::memory`] for `runs` exceeds the machine's.
+    pub fn check_memory(&self, runs: u64, what: &str) -> Result<()> {
+        crate::limits::check_memory(
+            self.memory(runs),
+            &format!(
+                "{what}: {} episode(s) x {} steps{}",
+                self.count,
+                self.first.steps,
+                if runs > 1 {
+                    format!(" x {runs} runs")
+                } else {
+                    String::new()
+                }
+            ),
+            "--episodes or --steps",
+        )
+    }
+}
+
+/// Why step and episode counts stop at `u32::MAX`.
+const UINT32_WIRE: &str = "the protocol carries it as a uint32";
+
 impl EpisodeArgs {
-    /// The episode specs, `default_episodes` of them unless `--episodes` says otherwise.
-    pub fn specs(&self, default_episodes: u64) -> Result<Vec<EpisodeSpec>> {
+    /// The episodes, `default_episodes` of them unless `--episodes` says otherwise; every
+    /// number is checked (an error names the flag) before anything is built.
+    pub fn episodes(&self, default_episodes: u64) -> Result<Episodes> {
+        let count = self.episodes.unwrap_or(default_episodes);
+        flags::count("episodes", count, 1, u64::from(u32::MAX), UINT32_WIRE)?;
         let model_spec = self.model.spec(self.model.single_n()?)?;
-        let model = model_spec.build()?;
         let (steps, dt) = steps_and_dt(&model_spec, self.steps, self.dt);
+        flags::count("steps", steps as u64, 1, MAX_STEPS as u64, UINT32_WIRE)?;
+        flags::positive("dt", dt)?;
+        flags::float(
+            "dt",
+            dt,
+            (dt * steps as f64).is_finite(),
+            "the episode's duration steps x dt must be finite",
+        )?;
+        let model = model_spec.build()?;
         let scheme = self.scheme.unwrap_or(default_scheme(&model_spec));
         // The chain's protocol runs from lambda_0 to lambda_T: its default bound covers both
         // with the decision transformer's margin, and interval 0 holds lambda_0.
@@ -342,46 +448,70 @@ impl EpisodeArgs {
             _ => (4.0, 0.0),
         };
         let l = self.lambda_max.unwrap_or(default_l);
-        if !(l.is_finite() && l >= 0.0) {
-            bail!("--lambda-max must be finite and non-negative, got {l}");
-        }
+        flags::non_negative("lambda-max", l)?;
         let initial_control = self.initial_control.unwrap_or(default_initial);
+        flags::float(
+            "initial-control",
+            initial_control,
+            initial_control.abs() <= l,
+            &format!(
+                "must lie within [-L, L] = [{}, {l}] (L from --lambda-max)",
+                -l
+            ),
+        )?;
         let init = crate::states::initial_state(
             &model_spec,
             model.as_ref(),
             self.init.as_deref(),
             initial_control,
             scheme,
-        )?;
+        )
+        .with_context(|| state_flag("init", self.init.as_deref()))?;
         let target =
-            match crate::states::target(&model_spec, model.as_ref(), self.target.as_deref())? {
+            match crate::states::target(&model_spec, model.as_ref(), self.target.as_deref())
+                .with_context(|| state_flag("target", self.target.as_deref()))?
+            {
                 physics::ensemble::Target::Bloch(n) => TargetSpec::Bloch(n),
                 physics::ensemble::Target::Pure(v) => TargetSpec::Pure {
                     re: v.iter().map(|z| z.re).collect(),
                     im: v.iter().map(|z| z.im).collect(),
                 },
             };
-        let episodes = self.episodes.unwrap_or(default_episodes);
-        if episodes == 0 {
-            bail!("--episodes must be positive");
-        }
-        let specs: Vec<EpisodeSpec> = (0..episodes)
-            .map(|episode| EpisodeSpec {
-                model: model_spec.clone(),
-                scheme,
-                dt,
-                steps,
-                seed: self.seed.unwrap_or(0),
-                episode,
-                initial: StateData::from_state(&init),
-                target: target.clone(),
-                lambda_min: -l,
-                lambda_max: l,
-                initial_control,
-            })
-            .collect();
-        specs[0].validate()?;
-        Ok(specs)
+        let first = EpisodeSpec {
+            model: model_spec,
+            scheme,
+            dt,
+            steps,
+            seed: self.seed.unwrap_or(0),
+            episode: 0,
+            initial: StateData::from_state(&init),
+            target,
+            lambda_min: -l,
+            lambda_max: l,
+            initial_control,
+        };
+        first.validate().map_err(flag_error)?;
+        Ok(Episodes {
+            first,
+            count,
+            channels: model.channels().len(),
+        })
+    }
+
+    /// Every episode's spec (see [`EpisodeArgs::episodes`]), once they and one simulator's
+    /// reports of them are known to fit in memory.
+    pub fn specs(&self, default_episodes: u64) -> Result<Vec<EpisodeSpec>> {
+        let episodes = self.episodes(default_episodes)?;
+        episodes.check_memory(1, "the episodes")?;
+        Ok(episodes.specs())
+    }
+}
+
+/// The context of an error about state flag `--flag` (given `value`, or its default).
+pub fn state_flag(flag: &str, value: Option<&str>) -> String {
+    match value {
+        Some(v) => format!("invalid value {v:?} for --{flag}"),
+        None => format!("the default --{flag}"),
     }
 }
 
@@ -391,9 +521,10 @@ pub fn parse_bloch(s: &str) -> Result<[f64; 3]> {
     let [x, y, z] = parts.as_slice() else {
         bail!("expected a Bloch vector x,y,z, got {s:?}");
     };
-    let p = |v: &str| {
-        v.parse::<f64>()
-            .map_err(|e| anyhow::anyhow!("bad number {v:?} in {s:?}: {e}"))
+    let p = |v: &str| match v.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        Ok(_) => bail!("{v:?} in {s:?} is not a finite number"),
+        Err(e) => bail!("bad number {v:?} in {s:?}: {e}"),
     };
     Ok([p(x)?, p(y)?, p(z)?])
 }

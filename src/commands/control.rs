@@ -2,6 +2,7 @@
 
 use crate::args::{DefaultEndpoint, ZenohArgs};
 use crate::config::merge_with_file;
+use crate::flags;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use controller_node::node::{ControllerConfig, NodeReport, serve};
@@ -9,7 +10,6 @@ use recordings::McapLog;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::PathBuf;
-use std::time::Duration;
 
 /// Options of `qloop control`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
@@ -39,15 +39,16 @@ pub struct ControlArgs {
     #[arg(long)]
     #[serde(default)]
     pub shadow: bool,
-    /// Stop after this many episodes [default: serve until interrupted or idle].
-    #[arg(long)]
+    /// Stop after this many episodes, >= 1 [default: serve until interrupted or idle].
+    #[arg(long, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
-    /// Stop after this many seconds without traffic [default: never].
-    #[arg(long = "idle-s")]
+    /// Stop after this many seconds without traffic, > 0 [default: never].
+    #[arg(long = "idle-s", value_parser = flags::finite)]
     pub idle_s: Option<f64>,
-    /// Serve this many runs at once, `<run>-0` .. `<run>-<N-1>` (as `qloop sim --runs N`),
-    /// one policy instance per run [default: 1, the run `--run` itself].
-    #[arg(long)]
+    /// Serve this many runs at once (1..=1024, a thread each), `<run>-0` .. `<run>-<N-1>`
+    /// (as `qloop sim --runs N`), one policy instance per run [default: 1, the run `--run`
+    /// itself].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub runs: Option<usize>,
     /// With --runs and the transformer: step each run's network on its own (no batching thread).
     #[arg(long = "no-batch")]
@@ -65,6 +66,11 @@ pub struct ControlArgs {
 /// Entry point of `qloop control`.
 pub fn run(args: ControlArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
+    if let Some(n) = args.episodes {
+        flags::count("episodes", n, 1, u64::MAX, "")?;
+    }
+    let runs = args.runs.unwrap_or(1);
+    crate::limits::runs(runs)?;
     let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
     let policy = crate::policies::policy_by_name(&policy_str, args.weights.as_deref())?;
     let id = args
@@ -74,11 +80,10 @@ pub fn run(args: ControlArgs) -> Result<()> {
     if !messages::keys::valid_chunk(&id) {
         bail!("controller id {id:?} must be one key chunk (no '/', '*', spaces)");
     }
-    let idle = match args.idle_s {
-        Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
-        Some(s) => bail!("--idle-s must be positive, got {s}"),
-        None => None,
-    };
+    let idle = args
+        .idle_s
+        .map(|s| flags::seconds("idle-s", s, false))
+        .transpose()?;
     let cfg = ControllerConfig {
         keys: args.zenoh.keys()?,
         id: id.clone(),
@@ -95,10 +100,6 @@ pub fn run(args: ControlArgs) -> Result<()> {
         ),
         None => None,
     };
-    let runs = args.runs.unwrap_or(1);
-    if runs == 0 {
-        bail!("--runs must be at least 1");
-    }
     if runs > 1 {
         let base = cfg.keys.run().to_string();
         let cfgs: Vec<ControllerConfig> = (0..runs)

@@ -2,12 +2,14 @@
 //! (safetensors shards + JSON); with `--driver` a trained policy drives the episodes and the
 //! teacher labels them (DAgger data, [`learning::dataset`]).
 
-use crate::args::parse_bloch;
+use crate::args::{flag_error, parse_bloch};
+use crate::{flags, footprint};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use controller_node::policies::PolicyConfig;
 use learning::dataset::{CavityMode, Driver};
 use learning::{Bins, DatasetConfig, dataset};
+use physics::MAX_STEPS;
 use physics::models::QubitCavityParams;
 use serde_json::json;
 use std::path::PathBuf;
@@ -39,52 +41,105 @@ pub struct DatasetArgs {
     /// `cavity-gru`, `cavity-rnn`].
     #[arg(long = "driver-weights")]
     pub driver_weights: Option<PathBuf>,
-    /// Number of trajectories.
-    #[arg(long, default_value_t = 1000)]
+    /// Number of trajectories, >= 1 (all held in memory until written: about 32 bytes per
+    /// trajectory step).
+    #[arg(long, default_value_t = 1000, value_parser = flags::whole::<usize>)]
     pub trajectories: usize,
-    /// Steps per trajectory [default: qubit 100, qubit-cavity 2000].
-    #[arg(long)]
+    /// Steps per trajectory, 1..=4294967295 [default: qubit 100, qubit-cavity 2000].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
-    /// Time step.
-    #[arg(long, default_value_t = 0.03)]
+    /// Time step, > 0.
+    #[arg(long, default_value_t = 0.03, allow_negative_numbers = true, value_parser = flags::finite)]
     pub dt: f64,
-    /// Detection efficiency.
-    #[arg(long, default_value_t = 0.7, allow_negative_numbers = true)]
+    /// Detection efficiency in (0, 1].
+    #[arg(long, default_value_t = 0.7, allow_negative_numbers = true, value_parser = flags::finite)]
     pub eta: f64,
     /// Qubit detuning.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_parser = flags::finite)]
     pub eps: f64,
-    /// Decay rate of the measured channel (the qubit's, or the cavity's) [default: qubit 1,
-    /// qubit-cavity 0.2].
-    #[arg(long, allow_negative_numbers = true)]
+    /// Decay rate of the measured channel (the qubit's, or the cavity's), >= 0 [default:
+    /// qubit 1, qubit-cavity 0.2].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub kappa: Option<f64>,
     /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub omega: Option<f64>,
     /// Qubit-mode coupling g (qubit-cavity) [default: 0.5].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub g: Option<f64>,
-    /// Cavity Fock-space truncation (qubit-cavity) [default: 6].
-    #[arg(long)]
+    /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub d: Option<usize>,
-    /// Control bound L (controls in [-L, L]).
-    #[arg(long = "lambda-max", default_value_t = 4.0)]
+    /// Control bound L > 0 (controls in [-L, L]).
+    #[arg(long = "lambda-max", default_value_t = 4.0, allow_negative_numbers = true, value_parser = flags::finite)]
     pub lambda_max: f64,
-    /// Number of control bins over [-L, L].
-    #[arg(long, default_value_t = 51)]
+    /// Number of control bins over [-L, L], >= 2.
+    #[arg(long, default_value_t = 51, value_parser = flags::whole::<usize>)]
     pub bins: usize,
-    /// Fraction of mixed initial states (the rest are pure, uniform on the Bloch sphere).
-    #[arg(long = "mixed-fraction", default_value_t = 0.5)]
+    /// Fraction of mixed initial states in [0, 1] (the rest are pure, uniform on the Bloch
+    /// sphere).
+    #[arg(long = "mixed-fraction", default_value_t = 0.5, allow_negative_numbers = true, value_parser = flags::finite)]
     pub mixed_fraction: f64,
     /// Target state as a unit Bloch vector `x,y,z` [default: 0,1,0, i.e. (|0> + i|1>)/sqrt2].
     #[arg(long, default_value = "0,1,0", allow_hyphen_values = true)]
     pub target: String,
     /// Seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = flags::whole::<u64>)]
     pub seed: u64,
     /// Print one JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Checks every number of `cfg` (from the flags) with the flag's name, and that the data fit
+/// in memory, before anything is generated.
+fn check(cfg: &DatasetConfig) -> Result<()> {
+    let steps = cfg.steps as u64;
+    flags::count("trajectories", cfg.trajectories as u64, 1, u64::MAX, "")?;
+    flags::count(
+        "steps",
+        steps,
+        1,
+        MAX_STEPS as u64,
+        "an episode's steps are a uint32 on the wire",
+    )?;
+    flags::positive("dt", cfg.dt)?;
+    flags::float(
+        "dt",
+        cfg.dt,
+        (cfg.dt * cfg.steps as f64).is_finite(),
+        "the duration steps x dt must be finite",
+    )?;
+    cfg.model().validate().map_err(flag_error)?;
+    flags::positive("lambda-max", cfg.lambda_max)?;
+    flags::count(
+        "bins",
+        cfg.bins.count as u64,
+        2,
+        u64::from(u32::MAX),
+        "bins are stored as uint32",
+    )?;
+    flags::float(
+        "mixed-fraction",
+        cfg.mixed_fraction,
+        (0.0..=1.0).contains(&cfg.mixed_fraction),
+        "must lie in [0, 1]",
+    )?;
+    let t = cfg.target;
+    let norm = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
+    if (norm - 1.0).abs() > 1e-6 {
+        bail!(
+            "invalid value {t:?} for --target: a pure target needs a unit Bloch vector, this one has length {norm}"
+        );
+    }
+    crate::limits::check_memory(
+        footprint::dataset(cfg.trajectories as u128, steps.into()),
+        &format!(
+            "qloop dataset of {} trajectories x {steps} steps",
+            cfg.trajectories
+        ),
+        "--trajectories or --steps",
+    )
 }
 
 /// Entry point of `qloop dataset`.
@@ -138,7 +193,7 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         trajectories: args.trajectories,
         mixed_fraction: args.mixed_fraction,
         seed: args.seed,
-        target: parse_bloch(&args.target)?,
+        target: parse_bloch(&args.target).context("--target")?,
         bins: Bins {
             count: args.bins,
             min: -args.lambda_max,
@@ -146,6 +201,7 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         },
         ..DatasetConfig::default()
     };
+    check(&cfg)?;
     if args.driver_weights.is_some() && args.driver.is_none() {
         bail!("--driver-weights needs --driver");
     }

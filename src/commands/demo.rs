@@ -59,8 +59,10 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 /// Runs the demo and returns each policy's reports (also used by tests).
 pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<Vec<PolicyResult>> {
-    let specs = args.episode.specs(200)?;
     let policies = crate::policies::or_compared(&args.policy);
+    let episodes = args.episode.episodes(200)?;
+    episodes.check_memory(policies.len() as u64, "qloop demo")?;
+    let specs = episodes.specs();
     // Every policy is built (and its weights loaded) before any node starts.
     let built: Vec<Box<dyn controller_node::Policy>> = policies
         .iter()
@@ -155,14 +157,14 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
 /// Entry point of `qloop demo`.
 pub fn run(args: DemoArgs) -> Result<()> {
     let start = Instant::now();
+    let episodes = args.episode.episodes(200)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mcap = args.out.join("demo.mcap");
     let png = args.out.join("demo-fidelity.png");
     let results = run_demo(&args, Some(&mcap))?;
-    let specs = args.episode.specs(200)?;
-    let f0 = Simulator::new(specs[0].clone())?.truth().fidelity;
-    let dt = specs[0].dt;
+    let dt = episodes.first.dt;
+    let f0 = Simulator::new(episodes.first.clone())?.truth().fidelity;
     let mut curves = Vec::new();
     let mut rows = Vec::new();
     for r in &results {
@@ -208,7 +210,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         &png,
         &format!(
             "mean fidelity to the target, {} episodes per policy",
-            specs.len()
+            episodes.count
         ),
         "t (1/kappa)",
         "fidelity",
@@ -217,8 +219,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let seconds = start.elapsed().as_secs_f64();
     if args.json {
         let v = json!({
-            "episodes": specs.len(),
-            "seed": specs[0].seed,
+            "episodes": episodes.count,
+            "seed": episodes.first.seed,
             "policies": rows.iter().map(|(p, fm, fs, lm, l99, miss, rej)| json!({"policy": p, "final_fidelity": {"mean": fm, "sem": fs},
                 "latency_us": {"mean": lm, "p99_median_over_episodes": l99}, "missing": miss, "rejected": rej})).collect::<Vec<_>>(),
             "recording": mcap.display().to_string(),
@@ -230,9 +232,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     }
     println!(
         "qloop demo: {} episodes x {} steps per policy (dt = {dt}), seed {}, simulator and controllers over Zenoh on loopback (lockstep)",
-        specs.len(),
-        specs[0].steps,
-        specs[0].seed
+        episodes.count, episodes.first.steps, episodes.first.seed
     );
     println!(
         "\n{:<12} {:>22} {:>16} {:>16} {:>8} {:>9}",

@@ -1,11 +1,12 @@
 //! `qloop ensemble`: an in-process ensemble of one model under open-loop (constant) control,
 //! with per-step means and standard errors of the qubit observables, fidelity and energy.
 
-use crate::args::{ModelArgs, default_scheme, steps_and_dt};
+use crate::args::{ModelArgs, default_scheme, state_flag, steps_and_dt};
 use crate::config::merge_with_file;
 use crate::progress::progress_bar;
 use crate::states::{initial_state, target};
-use anyhow::{Result, bail};
+use crate::{flags, footprint, limits};
+use anyhow::{Context, Result};
 use clap::Args;
 use physics::ensemble::{Probe, open_loop_trajectory, run_parallel};
 use physics::{ModelSpec, Scheme, Stepper, WienerNoise};
@@ -25,19 +26,20 @@ pub struct EnsembleArgs {
     #[serde(flatten)]
     pub model: ModelArgs,
     /// Constant control lambda held over the whole run [default: 0].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub lambda: Option<f64>,
-    /// Time step [default: 0.03; ising T/2000].
-    #[arg(long, allow_negative_numbers = true)]
+    /// Time step, > 0 [default: 0.03; ising T/2000].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
-    /// Number of steps [default: 100; ising 2000, i.e. the paper's g T = 5.56].
-    #[arg(long)]
+    /// Number of steps, >= 1 [default: 100; ising 2000, i.e. the paper's g T = 5.56].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
-    /// Number of trajectories [default: 1000].
-    #[arg(long)]
+    /// Number of trajectories, >= 1 (with --steps, as many as fit in the available memory:
+    /// about 2.5 bytes per trajectory step are held until the end) [default: 1000].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub traj: Option<usize>,
     /// Seed of the noise (trajectory k uses ChaCha8 stream k) [default: 0].
-    #[arg(long)]
+    #[arg(long, value_parser = flags::whole::<u64>)]
     pub seed: Option<u64>,
     /// Integrator: euler, rouchon or sse (pure states, eta = 1) [default: rouchon; ising sse at eta = 1].
     #[arg(long)]
@@ -49,8 +51,9 @@ pub struct EnsembleArgs {
     /// Fidelity target: unit Bloch vector x,y,z or ground (ising: of H(lambda_T)) [default: 0,1,0; ising ground].
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<String>,
-    /// Worker threads, 0 for all cores [default: 0]. Results do not depend on it.
-    #[arg(long)]
+    /// Worker threads, 0 for all cores, at most 4 x the cores [default: 0]. Results do not
+    /// depend on it.
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub threads: Option<usize>,
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
@@ -100,6 +103,26 @@ impl EnsembleReport {
     }
 }
 
+/// Refuses an ensemble of `traj` trajectories x `steps` steps of `columns` numbers on
+/// `threads` threads whose records (the ensemble's accumulators and the report) do not fit
+/// in the available memory.
+fn check_memory(traj: usize, steps: usize, columns: usize, threads: usize) -> Result<()> {
+    let rows = (steps as u128).saturating_add(1);
+    let numbers = rows.saturating_mul(columns as u128);
+    let accumulators = footprint::parallel_ensemble(traj as u128, numbers, threads as u128);
+    // The report: means and standard errors (one row per time) and the times; its JSON form
+    // holds each number again as a value.
+    let per_number = 2 * (8 + std::mem::size_of::<Value>() as u128);
+    let report = numbers
+        .saturating_mul(per_number)
+        .saturating_add(rows.saturating_mul(8));
+    limits::check_memory(
+        accumulators.saturating_add(report),
+        &format!("qloop ensemble of {traj} trajectories x {steps} steps"),
+        "--traj or --steps",
+    )
+}
+
 /// Runs the ensemble described by `args` (already merged with its config file).
 pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleReport> {
     let n = args.model.single_n()?;
@@ -109,23 +132,30 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let (steps, dt) = steps_and_dt(&spec, args.steps, args.dt);
     let scheme = args.scheme.unwrap_or(default_scheme(&spec));
     let traj = args.traj.unwrap_or(1000);
-    if traj == 0 || steps == 0 {
-        bail!("--traj and --steps must be positive");
-    }
+    flags::count("traj", traj as u64, 1, u64::MAX, "")?;
+    flags::count("steps", steps as u64, 1, u64::MAX, "")?;
+    flags::positive("dt", dt)?;
+    flags::float(
+        "dt",
+        dt,
+        (dt * steps as f64).is_finite(),
+        "the duration steps x dt must be finite",
+    )?;
+    let threads = crate::limits::threads("threads", args.threads.unwrap_or(0))?;
+    check_memory(traj, steps, model.observables().len() + 2, threads)?;
     let seed = args.seed.unwrap_or(0);
     let stepper = Stepper::new(model.as_ref(), scheme, dt)?;
-    let init = initial_state(&spec, model.as_ref(), args.init.as_deref(), lambda, scheme)?;
-    let probe = Probe::new(
-        model.as_ref(),
-        Some(target(&spec, model.as_ref(), args.target.as_deref())?),
-        lambda,
-    )?;
+    let init = initial_state(&spec, model.as_ref(), args.init.as_deref(), lambda, scheme)
+        .with_context(|| state_flag("init", args.init.as_deref()))?;
+    let target = target(&spec, model.as_ref(), args.target.as_deref())
+        .with_context(|| state_flag("target", args.target.as_deref()))?;
+    let probe = Probe::new(model.as_ref(), Some(target), lambda)?;
     let k = probe.names().len();
     let bar = progress_bar(traj as u64, "trajectories", show_progress);
     let acc = run_parallel(
         traj,
         (steps + 1) * k,
-        args.threads.unwrap_or(0),
+        threads,
         || stepper.clone(),
         |stepper, idx, row| {
             let mut noise = WienerNoise::new(seed, idx as u64, dt);

@@ -2,6 +2,7 @@
 
 use crate::args::{DefaultEndpoint, EpisodeArgs, ZenohArgs};
 use crate::config::merge_with_file;
+use crate::flags;
 use crate::recording::open_log;
 use anyhow::{Result, bail};
 use clap::Args;
@@ -29,11 +30,11 @@ pub struct SimArgs {
     /// Clock: lockstep (wait for each control) or realtime (fixed period) [default: lockstep].
     #[arg(long)]
     pub clock: Option<String>,
-    /// Lockstep: how long to wait for one control, in ms [default: 1000].
-    #[arg(long = "timeout-ms")]
+    /// Lockstep: how long to wait for one control, in ms, >= 1 [default: 1000].
+    #[arg(long = "timeout-ms", value_parser = flags::whole::<u64>)]
     pub timeout_ms: Option<u64>,
-    /// Realtime: the step period in microseconds [default: 1000].
-    #[arg(long = "period-us")]
+    /// Realtime: the step period in microseconds, >= 1 [default: 1000].
+    #[arg(long = "period-us", value_parser = flags::whole::<u64>)]
     pub period_us: Option<u64>,
     /// What a missing control becomes: hold (the last one) or zero [default: hold].
     #[arg(long)]
@@ -41,12 +42,13 @@ pub struct SimArgs {
     /// The active controller's id at start [default: the first controller that announces itself].
     #[arg(long)]
     pub controller: Option<String>,
-    /// How long to wait for a ready controller per episode, in seconds [default: 30].
-    #[arg(long = "start-timeout-s")]
+    /// How long to wait for a ready controller per episode, in seconds, > 0 [default: 30].
+    #[arg(long = "start-timeout-s", value_parser = flags::finite)]
     pub start_timeout_s: Option<f64>,
-    /// Serve this many runs at once, named `<run>-0` .. `<run>-<N-1>`; run `i` adds `i` to
-    /// the seed, so the runs see different noise [default: 1, the run `--run` itself].
-    #[arg(long)]
+    /// Serve this many runs at once (1..=1024, a thread each), named `<run>-0` ..
+    /// `<run>-<N-1>`; run `i` adds `i` to the seed, so the runs see different noise
+    /// [default: 1, the run `--run` itself].
+    #[arg(long, value_parser = flags::whole::<usize>)]
     pub runs: Option<usize>,
     /// Record this node's own traffic to an MCAP file.
     #[arg(long)]
@@ -59,12 +61,20 @@ pub struct SimArgs {
 
 /// The simulator configuration of these options.
 pub fn sim_config(args: &SimArgs) -> Result<SimConfig> {
+    // The spec carries both in microseconds, as uint64.
+    let (timeout_ms, period_us) = (
+        args.timeout_ms.unwrap_or(1000),
+        args.period_us.unwrap_or(1000),
+    );
+    let in_us = "the spec carries it in microseconds as a uint64";
+    flags::count("timeout-ms", timeout_ms, 1, u64::MAX / 1000, in_us)?;
+    flags::count("period-us", period_us, 1, u64::MAX, in_us)?;
     let clock = match args.clock.as_deref().unwrap_or("lockstep") {
         "lockstep" => ClockMode::Lockstep {
-            timeout: Duration::from_millis(args.timeout_ms.unwrap_or(1000)),
+            timeout: Duration::from_millis(timeout_ms),
         },
         "realtime" => ClockMode::Realtime {
-            period: Duration::from_micros(args.period_us.unwrap_or(1000)),
+            period: Duration::from_micros(period_us),
         },
         other => bail!("unknown clock {other:?} (expected lockstep or realtime)"),
     };
@@ -73,15 +83,16 @@ pub fn sim_config(args: &SimArgs) -> Result<SimConfig> {
         "zero" => Fallback::Zero,
         other => bail!("unknown fallback {other:?} (expected hold or zero)"),
     };
-    let start = args.start_timeout_s.unwrap_or(30.0);
-    if !(start.is_finite() && start > 0.0) {
-        bail!("--start-timeout-s must be positive");
-    }
+    let start_timeout = flags::seconds(
+        "start-timeout-s",
+        args.start_timeout_s.unwrap_or(30.0),
+        false,
+    )?;
     Ok(SimConfig {
         keys: args.zenoh.keys()?,
         clock,
         fallback,
-        start_timeout: Duration::from_secs_f64(start),
+        start_timeout,
         controller: args.controller.clone(),
     })
 }
@@ -90,7 +101,11 @@ pub fn sim_config(args: &SimArgs) -> Result<SimConfig> {
 pub fn run(args: SimArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
     let cfg = sim_config(&args)?;
-    let specs = args.episode.specs(1)?;
+    let runs = args.runs.unwrap_or(1);
+    crate::limits::runs(runs)?;
+    let episodes = args.episode.episodes(1)?;
+    episodes.check_memory(runs as u64, "qloop sim")?;
+    let specs = episodes.specs();
     let session = args.zenoh.options(DefaultEndpoint::Listen).open()?;
     tracing::info!(
         run = cfg.keys.run(),
@@ -102,10 +117,6 @@ pub fn run(args: SimArgs) -> Result<()> {
         .as_deref()
         .map(|p| open_log(p, &specs, cfg.keys.run()))
         .transpose()?;
-    let runs = args.runs.unwrap_or(1);
-    if runs == 0 {
-        bail!("--runs must be at least 1");
-    }
     if runs > 1 {
         let result = serve_many(&session, &cfg, &specs, runs, log.clone(), args.json);
         if let Some(log) = log {
