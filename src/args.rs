@@ -63,10 +63,10 @@ pub struct ModelArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub g: Option<f64>,
     /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub d: Option<usize>,
     /// Chain length(s) in 1..=12 (ising), comma-separated where a command takes several [default: 4].
-    #[arg(long, value_delimiter = ',', value_parser = flags::whole::<usize>)]
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     #[serde(default)]
     pub n: Vec<usize>,
     /// Longitudinal field h (ising) [default: 1.19 g].
@@ -310,16 +310,16 @@ pub struct EpisodeArgs {
     #[serde(flatten)]
     pub model: ModelArgs,
     /// Number of episodes, 1..=4294967295 (episode k uses noise stream k of the seed).
-    #[arg(long, value_parser = flags::whole::<u64>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
     /// Steps per episode, 1..=4294967295 [default: 100; ising 2000].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Time step, > 0 [default: 0.03; ising T/steps].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
     /// Seed of the noise [default: 0].
-    #[arg(long, value_parser = flags::whole::<u64>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: Option<u64>,
     /// Integrator of the true state [default: rouchon; ising sse at eta = 1].
     #[arg(long)]

@@ -217,6 +217,34 @@ pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
     Ok(out)
 }
 
+/// Trajectories (of 1000 steps) of the dataset figure at `scale`.
+fn dataset_trajectories(scale: f64) -> usize {
+    ((1000.0 * scale) as usize).max(20)
+}
+
+/// Messages of the MCAP figure at `scale` (all encoded before the timing).
+fn mcap_messages(scale: f64) -> usize {
+    ((5e5 * scale) as usize).max(1000)
+}
+
+/// The memory the largest workloads of the groups in `only` (all when empty) hold at
+/// `scale`: the dataset figure's trajectories or the MCAP figure's encoded messages.
+pub fn memory(scale: f64, only: &[String]) -> u128 {
+    let want = |g: &str| only.is_empty() || only.iter().any(|o| o == g);
+    let dataset = match want("dataset") {
+        true => crate::footprint::dataset(dataset_trajectories(scale) as u128, 1000),
+        false => 0,
+    };
+    let mcap = match want("mcap") {
+        true => crate::footprint::byte_buffers(
+            mcap_messages(scale) as u128,
+            measurement_bytes(0, 0.0).len(),
+        ),
+        false => 0,
+    };
+    dataset.max(mcap)
+}
+
 /// The paper's qubit scenario: default qubit, dt = 0.03, initial Bloch vector
 /// `(2 sqrt(35) / 12, 0, 1 / 6)`, target `+y`, bounds `[-4, 4]`.
 fn paper_qubit_spec(steps: usize, seed: u64, episode: u64) -> Result<EpisodeSpec> {
@@ -426,7 +454,7 @@ fn recurrent_figures(scale: f64) -> Result<Vec<Figure>> {
 /// Seconds to generate (all cores) and write a teacher dataset of the paper's scale, 200
 /// initial states x 1000 trajectories x 1000 steps, extrapolated from a measured slice.
 fn dataset_figure(scale: f64) -> Result<Figure> {
-    let n = ((1000.0 * scale) as usize).max(20);
+    let n = dataset_trajectories(scale);
     let cfg = learning::DatasetConfig {
         trajectories: n,
         steps: 1000,
@@ -951,7 +979,7 @@ impl Drop for RemoveOnDrop {
 
 /// `mcap_write_msgs_per_s`: `McapLog` create, `n` Measurement messages on one topic, finish.
 fn mcap_figure(scale: f64) -> Result<Figure> {
-    let n = ((5e5 * scale) as usize).max(1000);
+    let n = mcap_messages(scale);
     let mut noise = WienerNoise::new(9, 0, 0.03);
     let payloads: Vec<Vec<u8>> = (0..n as u64)
         .map(|k| measurement_bytes(k, noise.standard_normal() * 0.03f64.sqrt()))

@@ -98,8 +98,15 @@ pub fn count(flag: &str, value: u64, min: u64, max: u64, why: &str) -> Result<()
     Ok(())
 }
 
-/// A duration flag in seconds: finite, `> 0` (or `>= 0` with `zero_ok`) and within what a
-/// [`Duration`] holds.
+/// The longest duration a flag may give, in seconds (about 31.7 years): deadlines are
+/// `now + duration`, which overflows the clock for durations near [`Duration::MAX`].
+pub const MAX_SECONDS: u64 = 1_000_000_000;
+
+/// Why durations stop at [`MAX_SECONDS`].
+const MAX_SECONDS_WHY: &str = "about 31.7 years; deadlines beyond overflow the clock";
+
+/// A duration flag in seconds: finite, `> 0` (or `>= 0` with `zero_ok`), at most
+/// [`MAX_SECONDS`].
 pub fn seconds(flag: &str, value: f64, zero_ok: bool) -> Result<Duration> {
     let allowed = if zero_ok {
         "must be a finite number of seconds >= 0"
@@ -112,13 +119,19 @@ pub fn seconds(flag: &str, value: f64, zero_ok: bool) -> Result<Duration> {
         value > 0.0 || (zero_ok && value == 0.0),
         allowed,
     )?;
-    Duration::try_from_secs_f64(value).map_err(|_| {
-        anyhow::anyhow!(
-            "invalid value {} for --{flag}: at most {} seconds",
-            show(value),
-            Duration::MAX.as_secs()
-        )
-    })
+    if value > MAX_SECONDS as f64 {
+        bail!(
+            "invalid value {} for --{flag}: at most {MAX_SECONDS} seconds ({MAX_SECONDS_WHY})",
+            show(value)
+        );
+    }
+    Ok(Duration::from_secs_f64(value))
+}
+
+/// A duration flag in whole ticks, `per_second` of them a second (1000 for milliseconds):
+/// `1..=`[`MAX_SECONDS`] seconds' worth.
+pub fn ticks(flag: &str, value: u64, per_second: u64) -> Result<()> {
+    count(flag, value, 1, MAX_SECONDS * per_second, MAX_SECONDS_WHY)
 }
 
 #[cfg(test)]
@@ -194,7 +207,14 @@ mod tests {
         assert!(seconds("idle-s", 0.0, false).is_err());
         assert_eq!(seconds("wait-s", 0.0, true).unwrap(), Duration::ZERO);
         let e = seconds("duration-s", 1e300, false).unwrap_err().to_string();
-        assert!(e.contains("--duration-s") && e.contains("at most"), "{e}");
+        assert!(
+            e.contains("--duration-s") && e.contains("at most 1000000000"),
+            "{e}"
+        );
+        assert!(seconds("duration-s", 1e9, false).is_ok());
+        assert!(ticks("timeout-ms", 0, 1000).is_err());
+        assert!(ticks("timeout-ms", 1_000_000_000_000, 1000).is_ok());
+        assert!(ticks("timeout-ms", 1_000_000_000_001, 1000).is_err());
         assert!(seconds("wait-s", -1.0, true).is_err());
     }
 }

@@ -86,6 +86,11 @@ pub fn dataset(trajectories: u128, steps: u128) -> u128 {
     product(&[trajectories, trajectory.saturating_add(in_dataset)])
 }
 
+/// `count` byte buffers of `each` bytes (e.g. encoded messages held in memory).
+pub fn byte_buffers(count: u128, each: usize) -> u128 {
+    product(&[count, size::<Vec<u8>>() + heap(1, each)])
+}
+
 /// Bytes of the files directly in `dirs` (a dataset's shards): `qloop train` holds each
 /// loaded dataset and the joined copy, twice this. Unreadable folders count 0 (loading them
 /// reports the error).

@@ -95,3 +95,53 @@ fn main() -> ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+    use clap::error::ErrorKind;
+    use std::any::TypeId;
+
+    /// Every float flag of every subcommand refuses NaN, and every integer flag `1e12`, with
+    /// the shared parsers' messages (a flag added without them fails here).
+    #[test]
+    fn every_numeric_flag_goes_through_the_checked_parsers() {
+        let (mut floats, mut integers) = (0, 0);
+        for sub in Cli::command().get_subcommands() {
+            for arg in sub.get_arguments() {
+                let Some(long) = arg.get_long() else {
+                    continue;
+                };
+                let ty = arg.get_value_parser().type_id();
+                let (bad, needle) = if ty == TypeId::of::<f64>() {
+                    floats += 1;
+                    ("nan", "finite")
+                } else if ty == TypeId::of::<u64>() || ty == TypeId::of::<usize>() {
+                    integers += 1;
+                    ("1e12", "digits")
+                } else {
+                    continue;
+                };
+                let flag = format!("--{long}");
+                let args = ["qloop", sub.get_name(), flag.as_str(), bad];
+                let Err(e) = Cli::try_parse_from(args) else {
+                    panic!("{args:?} was accepted");
+                };
+                assert_eq!(e.kind(), ErrorKind::ValueValidation, "{args:?}: {e}");
+                assert!(e.to_string().contains(needle), "{args:?}: {e}");
+                if ty != TypeId::of::<f64>() {
+                    let args = ["qloop", sub.get_name(), flag.as_str(), "-1"];
+                    let Err(e) = Cli::try_parse_from(args) else {
+                        panic!("{args:?} was accepted");
+                    };
+                    assert!(e.to_string().contains("negative"), "{args:?}: {e}");
+                }
+            }
+        }
+        assert!(
+            floats >= 40 && integers >= 40,
+            "{floats} float, {integers} integer flags"
+        );
+    }
+}

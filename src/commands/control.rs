@@ -40,7 +40,7 @@ pub struct ControlArgs {
     #[serde(default)]
     pub shadow: bool,
     /// Stop after this many episodes, >= 1 [default: serve until interrupted or idle].
-    #[arg(long, value_parser = flags::whole::<u64>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
     /// Stop after this many seconds without traffic, > 0 [default: never].
     #[arg(long = "idle-s", value_parser = flags::finite)]
@@ -48,7 +48,7 @@ pub struct ControlArgs {
     /// Serve this many runs at once (1..=1024, a thread each), `<run>-0` .. `<run>-<N-1>`
     /// (as `qloop sim --runs N`), one policy instance per run [default: 1, the run `--run`
     /// itself].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub runs: Option<usize>,
     /// With --runs and the transformer: step each run's network on its own (no batching thread).
     #[arg(long = "no-batch")]

@@ -43,10 +43,10 @@ pub struct DatasetArgs {
     pub driver_weights: Option<PathBuf>,
     /// Number of trajectories, >= 1 (all held in memory until written: about 32 bytes per
     /// trajectory step).
-    #[arg(long, default_value_t = 1000, value_parser = flags::whole::<usize>)]
+    #[arg(long, default_value_t = 1000, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub trajectories: usize,
     /// Steps per trajectory, 1..=4294967295 [default: qubit 100, qubit-cavity 2000].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Time step, > 0.
     #[arg(long, default_value_t = 0.03, allow_negative_numbers = true, value_parser = flags::finite)]
@@ -68,13 +68,13 @@ pub struct DatasetArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub g: Option<f64>,
     /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub d: Option<usize>,
     /// Control bound L > 0 (controls in [-L, L]).
     #[arg(long = "lambda-max", default_value_t = 4.0, allow_negative_numbers = true, value_parser = flags::finite)]
     pub lambda_max: f64,
     /// Number of control bins over [-L, L], >= 2.
-    #[arg(long, default_value_t = 51, value_parser = flags::whole::<usize>)]
+    #[arg(long, default_value_t = 51, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub bins: usize,
     /// Fraction of mixed initial states in [0, 1] (the rest are pure, uniform on the Bloch
     /// sphere).
@@ -84,7 +84,7 @@ pub struct DatasetArgs {
     #[arg(long, default_value = "0,1,0", allow_hyphen_values = true)]
     pub target: String,
     /// Seed.
-    #[arg(long, default_value_t = 0, value_parser = flags::whole::<u64>)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
     /// Print one JSON summary on stdout.
     #[arg(long)]

@@ -32,14 +32,14 @@ pub struct EnsembleArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
     /// Number of steps, >= 1 [default: 100; ising 2000, i.e. the paper's g T = 5.56].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Number of trajectories, >= 1 (with --steps, as many as fit in the available memory:
     /// about 2.5 bytes per trajectory step are held until the end) [default: 1000].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub traj: Option<usize>,
     /// Seed of the noise (trajectory k uses ChaCha8 stream k) [default: 0].
-    #[arg(long, value_parser = flags::whole::<u64>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: Option<u64>,
     /// Integrator: euler, rouchon or sse (pure states, eta = 1) [default: rouchon; ising sse at eta = 1].
     #[arg(long)]
@@ -53,7 +53,7 @@ pub struct EnsembleArgs {
     pub target: Option<String>,
     /// Worker threads, 0 for all cores, at most 4 x the cores [default: 0]. Results do not
     /// depend on it.
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub threads: Option<usize>,
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]

@@ -9,7 +9,8 @@
 use crate::plot::{Curve, curves_png};
 use crate::policies::policy_factory;
 use crate::states::paper_initial_bloch;
-use anyhow::{Context, Result, bail};
+use crate::{flags, footprint};
+use anyhow::{Context, Result};
 use clap::Args;
 use controller_node::episode::{EnsembleSummary, run_ensemble, run_episode};
 use controller_node::{Observation, Policy};
@@ -43,21 +44,22 @@ pub struct EvalArgs {
     /// scenario's shipped one, e.g. cavity-rnn].
     #[arg(long = "rnn-weights")]
     pub rnn_weights: Option<String>,
-    /// Trajectories per policy and scenario [default: 1000 on the qubit, 200 on the cavity].
-    #[arg(long)]
+    /// Trajectories per policy and scenario, >= 1 (as many as fit in the available memory)
+    /// [default: 1000 on the qubit, 200 on the cavity].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub trajectories: Option<u64>,
     /// Noise seed (and seed of the random initial states); the default lies outside the
     /// seeds that `scripts/train-models.sh` trains on (1, 2, 3, 11).
-    #[arg(long, default_value_t = 1_000_003)]
+    #[arg(long, default_value_t = 1_000_003, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
-    /// Fidelity thresholds whose first-passage time of the mean curve is reported.
-    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.75")]
+    /// Fidelity thresholds in [0, 1] whose first-passage time of the mean curve is reported.
+    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.75", allow_negative_numbers = true, value_parser = flags::finite)]
     pub thresholds: Vec<f64>,
     /// Episodes of the single-threaded inference-time measurement (0: skip it).
-    #[arg(long = "timing-episodes", default_value_t = 50)]
+    #[arg(long = "timing-episodes", default_value_t = 50, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub timing_episodes: usize,
-    /// Threads of the ensembles (0: all cores).
-    #[arg(long, default_value_t = 0)]
+    /// Threads of the ensembles (0: all cores; at most 4 x the cores).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub threads: usize,
     /// Folder for `eval.json` and the plots.
     #[arg(long, default_value = "runs/eval")]
@@ -549,12 +551,18 @@ pub fn run(args: EvalArgs) -> Result<()> {
         return super::eval_ising::run(&args);
     }
     let start = Instant::now();
-    if args.trajectories == Some(0) {
-        bail!("--trajectories must be positive");
+    if let Some(n) = args.trajectories {
+        flags::count("trajectories", n, 1, u64::MAX, "")?;
     }
-    if let Some(bad) = args.thresholds.iter().find(|t| !t.is_finite()) {
-        bail!("threshold {bad} is not finite");
+    for &t in &args.thresholds {
+        flags::float(
+            "thresholds",
+            t,
+            (0.0..=1.0).contains(&t),
+            "a fidelity threshold lies in [0, 1]",
+        )?;
     }
+    let threads = crate::limits::threads("threads", args.threads)?;
     let all = scenarios();
     let chosen: Vec<Scenario> = if args.scenario.is_empty() {
         all.iter().copied().filter(|s| !s.cavity).collect()
@@ -578,6 +586,18 @@ pub fn run(args: EvalArgs) -> Result<()> {
             args.policy.clone()
         }
     };
+    for sc in &chosen {
+        let trajectories = args.trajectories.unwrap_or(sc.trajectories);
+        let row = 3 * sc.steps as u128 + 2;
+        crate::limits::check_memory(
+            footprint::parallel_ensemble(trajectories.into(), row, threads as u128),
+            &format!(
+                "qloop eval of {trajectories} trajectories x {} steps ({})",
+                sc.steps, sc.name
+            ),
+            "--trajectories",
+        )?;
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let bar = crate::progress::progress_bar(

@@ -26,23 +26,23 @@ pub struct IsingEvalArgs {
     /// System: the qubit scenarios (default) or ising (Table II).
     #[arg(long, value_enum)]
     pub model: Option<ModelKind>,
-    /// Ising: chain lengths [default: 4,6,8].
-    #[arg(long, value_delimiter = ',')]
+    /// Ising: chain lengths in 1..=12 [default: 4,6,8].
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub n: Vec<usize>,
     /// Ising: measurement normalisations, comma-separated: collective (the paper's), per-spin
     /// (1/sqrt N), mean (1/N) [default: collective,per-spin,mean].
     #[arg(long, value_delimiter = ',', value_parser = parse_norm)]
     pub norm: Vec<MeasurementNorm>,
-    /// Ising: held-out episodes per policy and row [default: 64].
-    #[arg(long = "eval-episodes")]
+    /// Ising: held-out episodes per policy and row, >= 1 [default: 64].
+    #[arg(long = "eval-episodes", allow_negative_numbers = true, value_parser = crate::flags::whole::<u64>)]
     pub eval_episodes: Option<u64>,
     /// Ising: K of the best-of-K random strings (the first K pre-training strings, selected
     /// on their training labels: the mean energy over the label episodes, or the energy of
-    /// one noise realisation with --label-episodes 0) [default: 64].
-    #[arg(long = "best-of")]
+    /// one noise realisation with --label-episodes 0), >= 1 [default: 64].
+    #[arg(long = "best-of", allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub best_of: Option<usize>,
     /// Ising: seed of the training (weights, strings, training noise) [default: 0].
-    #[arg(long = "train-seed")]
+    #[arg(long = "train-seed", allow_negative_numbers = true, value_parser = crate::flags::whole::<u64>)]
     pub train_seed: Option<u64>,
     /// Ising: the decision transformer's training sizes.
     #[command(flatten)]
@@ -111,8 +111,16 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     };
     let episodes = ia.eval_episodes.unwrap_or(64);
     let best_of = ia.best_of.unwrap_or(64);
-    if episodes == 0 || best_of == 0 {
-        bail!("--eval-episodes and --best-of must be positive");
+    crate::flags::count("eval-episodes", episodes, 1, u64::MAX, "")?;
+    crate::flags::count("best-of", best_of as u64, 1, u64::MAX, "")?;
+    crate::limits::threads("threads", args.threads)?;
+    for &n in &ns {
+        ModelArgs {
+            model: Some(ModelKind::Ising),
+            n: vec![n],
+            ..ModelArgs::default()
+        }
+        .spec(n)?;
     }
     let train_seed = ia.train_seed.unwrap_or(0);
     if args.seed == train_seed {

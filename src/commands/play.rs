@@ -28,7 +28,7 @@ pub struct PlayArgs {
     pub zenoh: SessionArgs,
     /// Speed: the recorded gaps between messages are divided by R (2: twice as fast); 0 plays
     /// as fast as possible [default: 1, the recorded timing].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::finite)]
     pub rate: Option<f64>,
     /// Play the recording again and again until Ctrl-C.
     #[arg(long = "loop")]
@@ -40,7 +40,7 @@ pub struct PlayArgs {
     pub topics: Option<String>,
     /// Wait up to this many seconds for a subscriber on one of the played keys before the
     /// first message (0: start at once) [default: 10].
-    #[arg(long = "wait-s", allow_negative_numbers = true)]
+    #[arg(long = "wait-s", allow_negative_numbers = true, value_parser = crate::flags::finite)]
     pub wait_s: Option<f64>,
     /// Print one JSON summary on stdout when done.
     #[arg(long)]
@@ -89,7 +89,10 @@ fn pace(rate: Option<f64>) -> Result<Pace> {
         None => Ok(Pace::Recorded(1.0)),
         Some(0.0) => Ok(Pace::AsFastAsPossible),
         Some(r) if r.is_finite() && r > 0.0 => Ok(Pace::Recorded(r)),
-        Some(r) => bail!("--rate must be positive (or 0 for as fast as possible), got {r}"),
+        Some(r) => bail!(
+            "invalid value {} for --rate: must be a finite number > 0 (or 0 for as fast as possible)",
+            crate::flags::show(r)
+        ),
     }
 }
 
@@ -112,8 +115,7 @@ pub fn run(args: PlayArgs) -> Result<()> {
     let pace = pace(args.rate)?;
     let wait = match args.wait_s {
         None => Duration::from_secs(10),
-        Some(s) if s.is_finite() && s >= 0.0 => Duration::from_secs_f64(s),
-        Some(s) => bail!("--wait-s must be a non-negative number of seconds, got {s}"),
+        Some(s) => crate::flags::seconds("wait-s", s, true)?,
     };
     let filter = args.topics.as_deref().map(topic_filter).transpose()?;
     let rec = read(&args.file)?;

@@ -29,12 +29,12 @@ pub struct RecordArgs {
     #[arg(long)]
     #[serde(default)]
     pub all: bool,
-    /// Stop after this many seconds [default: until Ctrl-C].
-    #[arg(long = "duration-s")]
+    /// Stop after this many seconds, > 0 [default: until Ctrl-C].
+    #[arg(long = "duration-s", value_parser = crate::flags::finite)]
     pub duration_s: Option<f64>,
-    /// Stop (and close the file) once this many seconds pass without a new message, after the
-    /// first one: e.g. when the simulator exits or dies [default: never].
-    #[arg(long = "idle-s")]
+    /// Stop (and close the file) once this many seconds (> 0) pass without a new message,
+    /// after the first one: e.g. when the simulator exits or dies [default: never].
+    #[arg(long = "idle-s", value_parser = crate::flags::finite)]
     pub idle_s: Option<f64>,
 }
 
@@ -44,6 +44,10 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let Some(output) = args.output.clone() else {
         bail!("--output F.mcap is required")
     };
+    let seconds =
+        |flag, v: Option<f64>| v.map(|s| crate::flags::seconds(flag, s, false)).transpose();
+    let limit = seconds("duration-s", args.duration_s)?;
+    let idle = seconds("idle-s", args.idle_s)?;
     let keys = args.zenoh.keys()?;
     let subscriptions = if args.all {
         vec![
@@ -68,16 +72,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
         "recording {subscriptions:?} to {} (Ctrl-C to stop)",
         output.display()
     );
-    for (name, v) in [("--duration-s", args.duration_s), ("--idle-s", args.idle_s)] {
-        if let Some(v) = v
-            && !(v.is_finite() && v > 0.0)
-        {
-            bail!("{name} must be positive, got {v}");
-        }
-    }
     let start = Instant::now();
-    let limit = args.duration_s.map(Duration::from_secs_f64);
-    let idle = args.idle_s.map(Duration::from_secs_f64);
     let (mut seen, mut last_change) = (0u64, Instant::now());
     while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
         std::thread::sleep(Duration::from_millis(50));

@@ -18,8 +18,8 @@ pub struct ReplayArgs {
     /// [default: qubit-fig2].
     #[arg(long)]
     pub weights: Option<String>,
-    /// Allowed |difference| per control [default: 0, bit-exact].
-    #[arg(long, default_value_t = 0.0)]
+    /// Allowed |difference| per control, >= 0 [default: 0, bit-exact].
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_parser = crate::flags::finite)]
     pub tolerance: f64,
     /// Print one JSON object on stdout.
     #[arg(long)]
@@ -28,10 +28,8 @@ pub struct ReplayArgs {
 
 /// Entry point of `qloop replay`; fails (exit 1) at the first divergence.
 pub fn run(args: ReplayArgs) -> Result<()> {
+    crate::flags::non_negative("tolerance", args.tolerance)?;
     let rec = read_recording(&args.file)?;
-    if args.tolerance.is_nan() || args.tolerance < 0.0 {
-        bail!("--tolerance must be non-negative");
-    }
     let c = replay(
         &rec,
         args.policy.as_deref(),

@@ -16,8 +16,8 @@ pub struct RouterArgs {
     /// Endpoints, JSON5 config (`--mode` is always router here).
     #[command(flatten)]
     pub zenoh: SessionArgs,
-    /// Stop after this many seconds [default: until Ctrl-C].
-    #[arg(long = "duration-s")]
+    /// Stop after this many seconds, > 0 [default: until Ctrl-C].
+    #[arg(long = "duration-s", value_parser = crate::flags::finite)]
     pub duration_s: Option<f64>,
 }
 
@@ -26,11 +26,10 @@ pub fn run(args: RouterArgs) -> Result<()> {
     if args.zenoh.mode.is_some_and(|m| m != Mode::Router) {
         bail!("qloop router always runs in router mode; drop --mode");
     }
-    if let Some(d) = args.duration_s
-        && !(d.is_finite() && d > 0.0)
-    {
-        bail!("--duration-s must be positive, got {d}");
-    }
+    let limit = args
+        .duration_s
+        .map(|d| crate::flags::seconds("duration-s", d, false))
+        .transpose()?;
     let mut options = args.zenoh.options(DefaultEndpoint::Listen);
     options.mode = Some(Mode::Router);
     let session = options.open()?;
@@ -41,7 +40,6 @@ pub fn run(args: RouterArgs) -> Result<()> {
     );
     let stop = crate::interrupt::ctrl_c_flag();
     let start = Instant::now();
-    let limit = args.duration_s.map(Duration::from_secs_f64);
     while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
         std::thread::sleep(Duration::from_millis(50));
     }

@@ -31,10 +31,10 @@ pub struct SimArgs {
     #[arg(long)]
     pub clock: Option<String>,
     /// Lockstep: how long to wait for one control, in ms, >= 1 [default: 1000].
-    #[arg(long = "timeout-ms", value_parser = flags::whole::<u64>)]
+    #[arg(long = "timeout-ms", allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub timeout_ms: Option<u64>,
     /// Realtime: the step period in microseconds, >= 1 [default: 1000].
-    #[arg(long = "period-us", value_parser = flags::whole::<u64>)]
+    #[arg(long = "period-us", allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub period_us: Option<u64>,
     /// What a missing control becomes: hold (the last one) or zero [default: hold].
     #[arg(long)]
@@ -48,7 +48,7 @@ pub struct SimArgs {
     /// Serve this many runs at once (1..=1024, a thread each), named `<run>-0` ..
     /// `<run>-<N-1>`; run `i` adds `i` to the seed, so the runs see different noise
     /// [default: 1, the run `--run` itself].
-    #[arg(long, value_parser = flags::whole::<usize>)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub runs: Option<usize>,
     /// Record this node's own traffic to an MCAP file.
     #[arg(long)]
@@ -61,14 +61,12 @@ pub struct SimArgs {
 
 /// The simulator configuration of these options.
 pub fn sim_config(args: &SimArgs) -> Result<SimConfig> {
-    // The spec carries both in microseconds, as uint64.
     let (timeout_ms, period_us) = (
         args.timeout_ms.unwrap_or(1000),
         args.period_us.unwrap_or(1000),
     );
-    let in_us = "the spec carries it in microseconds as a uint64";
-    flags::count("timeout-ms", timeout_ms, 1, u64::MAX / 1000, in_us)?;
-    flags::count("period-us", period_us, 1, u64::MAX, in_us)?;
+    flags::ticks("timeout-ms", timeout_ms, 1000)?;
+    flags::ticks("period-us", period_us, 1_000_000)?;
     let clock = match args.clock.as_deref().unwrap_or("lockstep") {
         "lockstep" => ClockMode::Lockstep {
             timeout: Duration::from_millis(timeout_ms),

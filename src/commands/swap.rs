@@ -19,12 +19,13 @@ pub struct SwapArgs {
     #[arg(long)]
     pub to: String,
     /// How long to wait for the simulator to be reachable, in seconds.
-    #[arg(long = "timeout-s", default_value_t = 5.0)]
+    #[arg(long = "timeout-s", default_value_t = 5.0, value_parser = crate::flags::finite)]
     pub timeout_s: f64,
 }
 
 /// Entry point of `qloop swap`.
 pub fn run(args: SwapArgs) -> Result<()> {
+    let timeout = crate::flags::seconds("timeout-s", args.timeout_s, true)?;
     if !messages::keys::valid_chunk(&args.to) {
         bail!(
             "controller id {:?} must be one key chunk (no '/', '*', spaces)",
@@ -39,7 +40,7 @@ pub fn run(args: SwapArgs) -> Result<()> {
         .wait()
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     // Wait until a subscriber (the simulator, controllers) is known: a put before that is lost.
-    let deadline = Instant::now() + Duration::from_secs_f64(args.timeout_s.max(0.0));
+    let deadline = Instant::now() + timeout;
     while !publisher
         .matching_status()
         .wait()

@@ -2,6 +2,7 @@
 //! `--policy decision-transformer --model ising` trains the chain's decision transformer
 //! ([`super::train_dt`]).
 
+use crate::{flags, footprint};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::train::{OptimizerKind, TrainIo, train, train_net};
@@ -38,17 +39,17 @@ pub struct TrainArgs {
     /// Most steps per episode the network takes [default: the preset's (128 for default and
     /// tiny), or the dataset's steps where those are more]. Fine-tuning a model with a shorter
     /// context extends its learned position tables (new positions start as its last one).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub context: Option<usize>,
     /// Record increments per token: the policy decides once per stride and holds (long
-    /// episodes, e.g. 10 for the 2000-step cavity episodes) [default: 1].
-    #[arg(long)]
+    /// episodes, e.g. 10 for the 2000-step cavity episodes), >= 1 [default: 1].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub stride: Option<usize>,
-    /// Hidden width of rnn and gru [default: 128].
-    #[arg(long)]
+    /// Hidden width of rnn and gru, >= 1 [default: 128].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub hidden: Option<usize>,
-    /// Window of rnn and gru: the most record increments a control sees [default: 60].
-    #[arg(long)]
+    /// Window of rnn and gru: the most record increments a control sees, >= 1 [default: 60].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub window: Option<usize>,
     /// Feed the record only, not the applied controls (the transformer's decoder tokens all
     /// become the start token): a network that sees its previous control learns to copy it,
@@ -66,46 +67,74 @@ pub struct TrainArgs {
     /// Optimiser: radam or adamw.
     #[arg(long, default_value = "radam")]
     pub optimizer: String,
-    /// Learning rate.
-    #[arg(long, default_value_t = 1e-3)]
+    /// Learning rate, > 0.
+    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true, value_parser = flags::finite)]
     pub lr: f64,
     /// Weight of the fidelity loss through the simulated next state, added to the
     /// cross-entropy (0: cross-entropy only). Validation and early stopping use the
-    /// cross-entropy.
-    #[arg(long = "fidelity-weight", default_value_t = 0.0)]
+    /// cross-entropy; >= 0.
+    #[arg(long = "fidelity-weight", default_value_t = 0.0, allow_negative_numbers = true, value_parser = flags::finite)]
     pub fidelity_weight: f64,
-    /// Batch size.
-    #[arg(long, default_value_t = 32)]
+    /// Batch size, >= 1.
+    #[arg(long, default_value_t = 32, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub batch: usize,
-    /// Maximum epochs (early stopping on the validation loss may stop sooner).
-    #[arg(long, default_value_t = 100)]
+    /// Maximum epochs, >= 1 (early stopping on the validation loss may stop sooner).
+    #[arg(long, default_value_t = 100, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub epochs: usize,
-    /// Stop after this many optimiser steps.
-    #[arg(long = "max-steps")]
+    /// Stop after this many optimiser steps, >= 1.
+    #[arg(long = "max-steps", allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub max_steps: Option<u64>,
     /// Also evaluate on the validation set (and checkpoint a new best) every this many steps
     /// (0: after each epoch only; an rnn/gru epoch is every (trajectory, step) pair).
-    #[arg(long = "eval-every", default_value_t = 0)]
+    #[arg(long = "eval-every", default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub eval_every: usize,
-    /// Stop after this many seconds.
-    #[arg(long = "max-seconds")]
+    /// Stop after this many seconds, > 0.
+    #[arg(long = "max-seconds", value_parser = flags::finite)]
     pub max_seconds: Option<f64>,
     /// Where to train: cpu, cuda or cuda:N (GPU N; needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Threads (one is faster than two for small models on this machine).
-    #[arg(long, default_value_t = 1)]
+    /// Threads, 1 to 4 x the cores (one is faster than two for small models on this machine).
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub threads: usize,
     /// Seed of the initialisation and the batch order.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
     /// Print one JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
 }
 
+/// Checks every number of the options (with the flag's name) before anything is loaded.
+fn check(args: &TrainArgs) -> Result<()> {
+    flags::positive("lr", args.lr)?;
+    flags::non_negative("fidelity-weight", args.fidelity_weight)?;
+    flags::count("batch", args.batch as u64, 1, u64::MAX, "")?;
+    flags::count("epochs", args.epochs as u64, 1, u64::MAX, "")?;
+    if let Some(n) = args.max_steps {
+        flags::count("max-steps", n, 1, u64::MAX, "")?;
+    }
+    if let Some(s) = args.max_seconds {
+        flags::seconds("max-seconds", s, false)?;
+    }
+    flags::count("threads", args.threads as u64, 1, u64::MAX, "")?;
+    crate::limits::threads("threads", args.threads)?;
+    for (flag, v) in [
+        ("context", args.context),
+        ("stride", args.stride),
+        ("hidden", args.hidden),
+        ("window", args.window),
+    ] {
+        if let Some(v) = v {
+            flags::count(flag, v as u64, 1, u64::MAX, "")?;
+        }
+    }
+    Ok(())
+}
+
 /// Entry point of `qloop train`.
 pub fn run(args: TrainArgs) -> Result<()> {
+    check(&args)?;
     if args.policy == "decision-transformer" {
         return super::train_dt::run(&args);
     }
@@ -153,6 +182,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.policy
         );
     }
+    crate::limits::check_memory(
+        footprint::files_in(&args.data).saturating_mul(2),
+        "loading and joining the --data folders",
+        "the --data folders (or train on fewer at once)",
+    )?;
     let parts = args
         .data
         .iter()

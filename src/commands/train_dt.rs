@@ -17,47 +17,84 @@ use serde_json::json;
 /// `qloop eval --model ising`).
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
 pub struct DtTrainArgs {
-    /// Decision transformer: random strings of the pre-training set [default: 256].
-    #[arg(long)]
+    /// Decision transformer: random strings of the pre-training set, >= 1 [default: 256].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub pretrain: Option<usize>,
     /// Decision transformer: refinement iterations [default: 10].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub iterations: Option<usize>,
-    /// Decision transformer: rollouts per iteration, M [default: 48].
-    #[arg(long)]
+    /// Decision transformer: rollouts per iteration, M >= 1 [default: 48].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub rollouts: Option<usize>,
-    /// Decision transformer: buffer size (the lowest energies are kept) [default: 256].
-    #[arg(long)]
+    /// Decision transformer: buffer size (the lowest energies are kept), >= 1 [default: 256].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub buffer: Option<usize>,
     /// Decision transformer: optimiser steps of the pre-training [default: 600].
-    #[arg(long = "pretrain-steps")]
+    #[arg(long = "pretrain-steps", allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub pretrain_steps: Option<usize>,
     /// Decision transformer: optimiser steps of each fine-tuning [default: 200].
-    #[arg(long = "finetune-steps")]
+    #[arg(long = "finetune-steps", allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub finetune_steps: Option<usize>,
-    /// Decision transformer: decision segments per episode (must divide --steps) [default: 40].
-    #[arg(long)]
+    /// Decision transformer: decision segments per episode, >= 2 (must divide --steps)
+    /// [default: 40].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub segments: Option<usize>,
-    /// Decision transformer: action bins, offsets from the linear sweep (odd) [default: 17].
-    #[arg(long)]
+    /// Decision transformer: action bins, offsets from the linear sweep (odd, >= 3) [default: 17].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub bins: Option<usize>,
-    /// Decision transformer: largest offset from the linear sweep [default: 4].
-    #[arg(long = "max-offset")]
+    /// Decision transformer: largest offset from the linear sweep, > 0 [default: 4].
+    #[arg(long = "max-offset", allow_negative_numbers = true, value_parser = crate::flags::finite)]
     pub max_offset: Option<f64>,
-    /// SSE steps per episode of the chain [default: 2000].
-    #[arg(long)]
+    /// SSE steps per episode of the chain, 1..=4294967295 [default: 2000].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub steps: Option<usize>,
-    /// Decision transformer: sampling temperature of the refinement rollouts [default: 0.2].
-    #[arg(long)]
+    /// Decision transformer: sampling temperature of the refinement rollouts, >= 0 [default: 0.2].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::finite)]
     pub temperature: Option<f64>,
     /// Decision transformer: label each control string with its mean final energy over this
     /// many fixed noise episodes (common random numbers); 0 labels each rollout with the
     /// energy it reached on its own noise, which the measurement noise swamps [default: 16].
-    #[arg(long = "label-episodes")]
+    #[arg(long = "label-episodes", allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub label_episodes: Option<usize>,
 }
 
 impl DtTrainArgs {
+    /// Checks every number given (with the flag's name).
+    fn check(&self) -> Result<()> {
+        use crate::flags;
+        let at_least = |flag: &str, v: Option<usize>, min: u64| {
+            v.map_or(Ok(()), |v| flags::count(flag, v as u64, min, u64::MAX, ""))
+        };
+        at_least("pretrain", self.pretrain, 1)?;
+        at_least("rollouts", self.rollouts, 1)?;
+        at_least("buffer", self.buffer, 1)?;
+        at_least("segments", self.segments, 2)?;
+        at_least("bins", self.bins, 3)?;
+        if let Some(b) = self.bins
+            && b % 2 == 0
+        {
+            bail!(
+                "invalid value {b} for --bins: must be odd (offset 0, the sweep itself, is the middle bin)"
+            );
+        }
+        if let Some(steps) = self.steps {
+            flags::count(
+                "steps",
+                steps as u64,
+                1,
+                physics::MAX_STEPS as u64,
+                "an episode's steps are a uint32 on the wire",
+            )?;
+        }
+        if let Some(m) = self.max_offset {
+            flags::positive("max-offset", m)?;
+        }
+        if let Some(t) = self.temperature {
+            flags::non_negative("temperature", t)?;
+        }
+        Ok(())
+    }
+
     /// The refinement config of chain `model` with training `seed`, `threads`, `lr`, `batch`.
     pub fn config(
         &self,
@@ -73,6 +110,7 @@ impl DtTrainArgs {
         let d = RefineConfig::default();
         let dm = DtConfig::default();
         let max = self.max_offset.unwrap_or(dm.bins.max);
+        self.check()?;
         let cfg = RefineConfig {
             task: IsingTask {
                 params,
