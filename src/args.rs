@@ -45,22 +45,22 @@ pub struct ModelArgs {
     #[arg(long, value_enum)]
     pub model: Option<ModelKind>,
     /// Detection efficiency in (0, 1] [default: 0.7; ising 1].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub eta: Option<f64>,
     /// Measured decay rate, >= 0 [default: qubit 1, qubit-cavity 0.2, ising 0.148 g].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub kappa: Option<f64>,
     /// Qubit detuning eps of eps/2 sz [default: 0].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub eps: Option<f64>,
     /// Local-oscillator phase in radians (0: x quadrature, 1.5708: y quadrature) [default: 0].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub phi: Option<f64>,
     /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub omega: Option<f64>,
     /// Coupling: qubit-mode g (qubit-cavity, default 0.5) or sx sx coupling (ising, default 6.07).
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub g: Option<f64>,
     /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
@@ -70,16 +70,16 @@ pub struct ModelArgs {
     #[serde(default)]
     pub n: Vec<usize>,
     /// Longitudinal field h (ising) [default: 1.19 g].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub h: Option<f64>,
     /// Measurement normalisation (ising): collective, per-spin (1/sqrt N) or mean (1/N) [default: collective].
     #[arg(long, value_parser = parse_norm)]
     pub norm: Option<MeasurementNorm>,
     /// Initial control lambda_0 (ising) [default: -0.097 g].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda0: Option<f64>,
     /// Final control lambda_T (ising) [default: 1.27 g].
-    #[arg(long = "lambda-t", allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long = "lambda-t", allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_t: Option<f64>,
 }
 
@@ -316,7 +316,7 @@ pub struct EpisodeArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Time step, > 0 [default: 0.03; ising T/steps].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
     /// Seed of the noise [default: 0].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
@@ -332,10 +332,10 @@ pub struct EpisodeArgs {
     pub target: Option<String>,
     /// Control bound L >= 0: controls lie in [-L, L] [default: 4, the paper's code; ising
     /// max(|lambda_0|, |lambda_T|) + 6].
-    #[arg(long = "lambda-max", allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long = "lambda-max", allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_max: Option<f64>,
     /// Control held over the first interval, in [-L, L] [default: 0; ising lambda_0].
-    #[arg(long = "initial-control", allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long = "initial-control", allow_hyphen_values = true, value_parser = flags::finite)]
     pub initial_control: Option<f64>,
 }
 

@@ -10,7 +10,7 @@ use serde_json::json;
 pub struct BenchArgs {
     /// Workload scale, > 0: 1 for the reported figures, e.g. 0.05 for a quick look (larger
     /// scales are refused where their workloads do not fit in the available memory).
-    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = crate::flags::finite)]
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub scale: f64,
     /// Only these groups of figures, comma-separated: physics, policy, dataset, loop, load,
     /// mcap [default: all].

@@ -43,7 +43,7 @@ pub struct ControlArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
     /// Stop after this many seconds without traffic, > 0 [default: never].
-    #[arg(long = "idle-s", value_parser = flags::finite)]
+    #[arg(long = "idle-s", allow_hyphen_values = true, value_parser = flags::finite)]
     pub idle_s: Option<f64>,
     /// Serve this many runs at once (1..=1024, a thread each), `<run>-0` .. `<run>-<N-1>`
     /// (as `qloop sim --runs N`), one policy instance per run [default: 1, the run `--run`

@@ -49,36 +49,36 @@ pub struct DatasetArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Time step, > 0.
-    #[arg(long, default_value_t = 0.03, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, default_value_t = 0.03, allow_hyphen_values = true, value_parser = flags::finite)]
     pub dt: f64,
     /// Detection efficiency in (0, 1].
-    #[arg(long, default_value_t = 0.7, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, default_value_t = 0.7, allow_hyphen_values = true, value_parser = flags::finite)]
     pub eta: f64,
     /// Qubit detuning.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
     pub eps: f64,
     /// Decay rate of the measured channel (the qubit's, or the cavity's), >= 0 [default:
     /// qubit 1, qubit-cavity 0.2].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub kappa: Option<f64>,
     /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub omega: Option<f64>,
     /// Qubit-mode coupling g (qubit-cavity) [default: 0.5].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub g: Option<f64>,
     /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub d: Option<usize>,
     /// Control bound L > 0 (controls in [-L, L]).
-    #[arg(long = "lambda-max", default_value_t = 4.0, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long = "lambda-max", default_value_t = 4.0, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_max: f64,
     /// Number of control bins over [-L, L], >= 2.
     #[arg(long, default_value_t = 51, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub bins: usize,
     /// Fraction of mixed initial states in [0, 1] (the rest are pure, uniform on the Bloch
     /// sphere).
-    #[arg(long = "mixed-fraction", default_value_t = 0.5, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long = "mixed-fraction", default_value_t = 0.5, allow_hyphen_values = true, value_parser = flags::finite)]
     pub mixed_fraction: f64,
     /// Target state as a unit Bloch vector `x,y,z` [default: 0,1,0, i.e. (|0> + i|1>)/sqrt2].
     #[arg(long, default_value = "0,1,0", allow_hyphen_values = true)]

@@ -158,6 +158,8 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
 pub fn run(args: DemoArgs) -> Result<()> {
     let start = Instant::now();
     let episodes = args.episode.episodes(200)?;
+    let policies = crate::policies::or_compared(&args.policy).len() as u64;
+    episodes.check_memory(policies, "qloop demo")?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mcap = args.out.join("demo.mcap");

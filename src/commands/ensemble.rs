@@ -26,10 +26,10 @@ pub struct EnsembleArgs {
     #[serde(flatten)]
     pub model: ModelArgs,
     /// Constant control lambda held over the whole run [default: 0].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda: Option<f64>,
     /// Time step, > 0 [default: 0.03; ising T/2000].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
     /// Number of steps, >= 1 [default: 100; ising 2000, i.e. the paper's g T = 5.56].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]

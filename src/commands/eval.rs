@@ -53,7 +53,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1_000_003, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
     /// Fidelity thresholds in [0, 1] whose first-passage time of the mean curve is reported.
-    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.75", allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.75", allow_hyphen_values = true, value_parser = flags::finite)]
     pub thresholds: Vec<f64>,
     /// Episodes of the single-threaded inference-time measurement (0: skip it).
     #[arg(long = "timing-episodes", default_value_t = 50, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]

@@ -22,7 +22,7 @@ pub struct GroundArgs {
     #[serde(flatten)]
     pub model: ModelArgs,
     /// Control of H(lambda) [default: lambda_T for ising, 0 otherwise].
-    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub lambda: Option<f64>,
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]

@@ -28,7 +28,7 @@ pub struct PlayArgs {
     pub zenoh: SessionArgs,
     /// Speed: the recorded gaps between messages are divided by R (2: twice as fast); 0 plays
     /// as fast as possible [default: 1, the recorded timing].
-    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub rate: Option<f64>,
     /// Play the recording again and again until Ctrl-C.
     #[arg(long = "loop")]
@@ -40,7 +40,7 @@ pub struct PlayArgs {
     pub topics: Option<String>,
     /// Wait up to this many seconds for a subscriber on one of the played keys before the
     /// first message (0: start at once) [default: 10].
-    #[arg(long = "wait-s", allow_negative_numbers = true, value_parser = crate::flags::finite)]
+    #[arg(long = "wait-s", allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub wait_s: Option<f64>,
     /// Print one JSON summary on stdout when done.
     #[arg(long)]

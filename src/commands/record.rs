@@ -30,11 +30,11 @@ pub struct RecordArgs {
     #[serde(default)]
     pub all: bool,
     /// Stop after this many seconds, > 0 [default: until Ctrl-C].
-    #[arg(long = "duration-s", value_parser = crate::flags::finite)]
+    #[arg(long = "duration-s", allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub duration_s: Option<f64>,
     /// Stop (and close the file) once this many seconds (> 0) pass without a new message,
     /// after the first one: e.g. when the simulator exits or dies [default: never].
-    #[arg(long = "idle-s", value_parser = crate::flags::finite)]
+    #[arg(long = "idle-s", allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub idle_s: Option<f64>,
 }
 

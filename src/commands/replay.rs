@@ -19,7 +19,7 @@ pub struct ReplayArgs {
     #[arg(long)]
     pub weights: Option<String>,
     /// Allowed |difference| per control, >= 0 [default: 0, bit-exact].
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_parser = crate::flags::finite)]
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub tolerance: f64,
     /// Print one JSON object on stdout.
     #[arg(long)]

@@ -17,7 +17,7 @@ pub struct RouterArgs {
     #[command(flatten)]
     pub zenoh: SessionArgs,
     /// Stop after this many seconds, > 0 [default: until Ctrl-C].
-    #[arg(long = "duration-s", value_parser = crate::flags::finite)]
+    #[arg(long = "duration-s", allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub duration_s: Option<f64>,
 }
 

@@ -43,7 +43,7 @@ pub struct SimArgs {
     #[arg(long)]
     pub controller: Option<String>,
     /// How long to wait for a ready controller per episode, in seconds, > 0 [default: 30].
-    #[arg(long = "start-timeout-s", value_parser = flags::finite)]
+    #[arg(long = "start-timeout-s", allow_hyphen_values = true, value_parser = flags::finite)]
     pub start_timeout_s: Option<f64>,
     /// Serve this many runs at once (1..=1024, a thread each), named `<run>-0` ..
     /// `<run>-<N-1>`; run `i` adds `i` to the seed, so the runs see different noise

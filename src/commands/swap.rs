@@ -19,7 +19,7 @@ pub struct SwapArgs {
     #[arg(long)]
     pub to: String,
     /// How long to wait for the simulator to be reachable, in seconds.
-    #[arg(long = "timeout-s", default_value_t = 5.0, value_parser = crate::flags::finite)]
+    #[arg(long = "timeout-s", default_value_t = 5.0, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub timeout_s: f64,
 }
 

@@ -68,12 +68,12 @@ pub struct TrainArgs {
     #[arg(long, default_value = "radam")]
     pub optimizer: String,
     /// Learning rate, > 0.
-    #[arg(long, default_value_t = 1e-3, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long, default_value_t = 1e-3, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lr: f64,
     /// Weight of the fidelity loss through the simulated next state, added to the
     /// cross-entropy (0: cross-entropy only). Validation and early stopping use the
     /// cross-entropy; >= 0.
-    #[arg(long = "fidelity-weight", default_value_t = 0.0, allow_negative_numbers = true, value_parser = flags::finite)]
+    #[arg(long = "fidelity-weight", default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
     pub fidelity_weight: f64,
     /// Batch size, >= 1.
     #[arg(long, default_value_t = 32, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
@@ -89,7 +89,7 @@ pub struct TrainArgs {
     #[arg(long = "eval-every", default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub eval_every: usize,
     /// Stop after this many seconds, > 0.
-    #[arg(long = "max-seconds", value_parser = flags::finite)]
+    #[arg(long = "max-seconds", allow_hyphen_values = true, value_parser = flags::finite)]
     pub max_seconds: Option<f64>,
     /// Where to train: cpu, cuda or cuda:N (GPU N; needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]

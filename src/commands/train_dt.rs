@@ -43,13 +43,13 @@ pub struct DtTrainArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub bins: Option<usize>,
     /// Decision transformer: largest offset from the linear sweep, > 0 [default: 4].
-    #[arg(long = "max-offset", allow_negative_numbers = true, value_parser = crate::flags::finite)]
+    #[arg(long = "max-offset", allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub max_offset: Option<f64>,
     /// SSE steps per episode of the chain, 1..=4294967295 [default: 2000].
     #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Decision transformer: sampling temperature of the refinement rollouts, >= 0 [default: 0.2].
-    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub temperature: Option<f64>,
     /// Decision transformer: label each control string with its mean final energy over this
     /// many fixed noise episodes (common random numbers); 0 labels each rollout with the
