@@ -377,8 +377,8 @@ fn qloop_play_fails_clearly_on_bad_input() {
             "is not a valid regular expression",
         ),
         (&[file, "--topics", "^nothing$"], "no channel matches"),
-        (&[file, "--rate", "-1"], "--rate must be positive"),
-        (&[file, "--wait-s", "-2"], "--wait-s must be"),
+        (&[file, "--rate", "-1"], "-1 for --rate: must be"),
+        (&[file, "--wait-s", "-2"], "-2 for --wait-s: must be"),
     ];
     for (args, want) in cases {
         let out = qloop().arg("play").args(args).output().unwrap();
