@@ -87,6 +87,11 @@ pub fn non_negative(flag: &str, value: f64) -> Result<()> {
     float(flag, value, value >= 0.0, "must be a finite number >= 0")
 }
 
+/// Refuses `value` of `--flag` below `min`.
+pub fn at_least(flag: &str, value: u64, min: u64) -> Result<()> {
+    count(flag, value, min, u64::MAX, "")
+}
+
 /// Refuses `value` of `--flag` outside `min..=max`; `why` explains the upper bound.
 pub fn count(flag: &str, value: u64, min: u64, max: u64, why: &str) -> Result<()> {
     if value < min {

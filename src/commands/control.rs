@@ -67,7 +67,7 @@ pub struct ControlArgs {
 pub fn run(args: ControlArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
     if let Some(n) = args.episodes {
-        flags::count("episodes", n, 1, u64::MAX, "")?;
+        flags::at_least("episodes", n, 1)?;
     }
     let runs = args.runs.unwrap_or(1);
     crate::limits::runs(runs)?;

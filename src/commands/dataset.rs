@@ -95,7 +95,7 @@ pub struct DatasetArgs {
 /// in memory, before anything is generated.
 fn check(cfg: &DatasetConfig) -> Result<()> {
     let steps = cfg.steps as u64;
-    flags::count("trajectories", cfg.trajectories as u64, 1, u64::MAX, "")?;
+    flags::at_least("trajectories", cfg.trajectories as u64, 1)?;
     flags::count(
         "steps",
         steps,

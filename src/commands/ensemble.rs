@@ -132,8 +132,8 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let (steps, dt) = steps_and_dt(&spec, args.steps, args.dt);
     let scheme = args.scheme.unwrap_or(default_scheme(&spec));
     let traj = args.traj.unwrap_or(1000);
-    flags::count("traj", traj as u64, 1, u64::MAX, "")?;
-    flags::count("steps", steps as u64, 1, u64::MAX, "")?;
+    flags::at_least("traj", traj as u64, 1)?;
+    flags::at_least("steps", steps as u64, 1)?;
     flags::positive("dt", dt)?;
     flags::float(
         "dt",

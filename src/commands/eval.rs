@@ -552,7 +552,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     let start = Instant::now();
     if let Some(n) = args.trajectories {
-        flags::count("trajectories", n, 1, u64::MAX, "")?;
+        flags::at_least("trajectories", n, 1)?;
     }
     for &t in &args.thresholds {
         flags::float(

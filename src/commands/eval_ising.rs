@@ -111,8 +111,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     };
     let episodes = ia.eval_episodes.unwrap_or(64);
     let best_of = ia.best_of.unwrap_or(64);
-    crate::flags::count("eval-episodes", episodes, 1, u64::MAX, "")?;
-    crate::flags::count("best-of", best_of as u64, 1, u64::MAX, "")?;
+    crate::flags::at_least("eval-episodes", episodes, 1)?;
+    crate::flags::at_least("best-of", best_of as u64, 1)?;
     crate::limits::threads("threads", args.threads)?;
     for &n in &ns {
         ModelArgs {

@@ -109,15 +109,15 @@ pub struct TrainArgs {
 fn check(args: &TrainArgs) -> Result<()> {
     flags::positive("lr", args.lr)?;
     flags::non_negative("fidelity-weight", args.fidelity_weight)?;
-    flags::count("batch", args.batch as u64, 1, u64::MAX, "")?;
-    flags::count("epochs", args.epochs as u64, 1, u64::MAX, "")?;
+    flags::at_least("batch", args.batch as u64, 1)?;
+    flags::at_least("epochs", args.epochs as u64, 1)?;
     if let Some(n) = args.max_steps {
-        flags::count("max-steps", n, 1, u64::MAX, "")?;
+        flags::at_least("max-steps", n, 1)?;
     }
     if let Some(s) = args.max_seconds {
         flags::seconds("max-seconds", s, false)?;
     }
-    flags::count("threads", args.threads as u64, 1, u64::MAX, "")?;
+    flags::at_least("threads", args.threads as u64, 1)?;
     crate::limits::threads("threads", args.threads)?;
     for (flag, v) in [
         ("context", args.context),
@@ -126,7 +126,7 @@ fn check(args: &TrainArgs) -> Result<()> {
         ("window", args.window),
     ] {
         if let Some(v) = v {
-            flags::count(flag, v as u64, 1, u64::MAX, "")?;
+            flags::at_least(flag, v as u64, 1)?;
         }
     }
     Ok(())

@@ -63,7 +63,7 @@ impl DtTrainArgs {
     fn check(&self) -> Result<()> {
         use crate::flags;
         let at_least = |flag: &str, v: Option<usize>, min: u64| {
-            v.map_or(Ok(()), |v| flags::count(flag, v as u64, min, u64::MAX, ""))
+            v.map_or(Ok(()), |v| flags::at_least(flag, v as u64, min))
         };
         at_least("pretrain", self.pretrain, 1)?;
         at_least("rollouts", self.rollouts, 1)?;
