@@ -86,6 +86,13 @@ pub fn dataset(trajectories: u128, steps: u128) -> u128 {
     product(&[trajectories, trajectory.saturating_add(in_dataset)])
 }
 
+/// `count` control strings of the decision transformer's training (pre-training set,
+/// buffer, rollouts), each with its record and action per segment.
+pub fn rollouts(count: u128, segments: u128) -> u128 {
+    let each = size::<learning::refine::Rollout>() + heap(segments, 4) + heap(segments, 4);
+    product(&[count, each])
+}
+
 /// `count` byte buffers of `each` bytes (e.g. encoded messages held in memory).
 pub fn byte_buffers(count: u128, each: usize) -> u128 {
     product(&[count, size::<Vec<u8>>() + heap(1, each)])
@@ -143,6 +150,8 @@ mod tests {
         assert_eq!(dataset(0, 100), 0);
         assert!(dataset(1000, 100) >= 1000 * 100 * 32);
         assert!(history(&s, 1) >= 100 * size::<v1::Measurement>());
+        assert!(rollouts(10, 40) >= 10 * 2 * 40 * 4);
+        assert_eq!(rollouts(10, 40), 10 * rollouts(1, 40));
     }
 
     #[test]

@@ -194,6 +194,20 @@ fn sizes_beyond_the_machine_are_refused_before_allocating() {
         &["memory", "--trajectories"],
     );
     refused(&["bench", "--scale", "1e12"], &["memory", "--scale"]);
+    refused(
+        &[
+            "train",
+            "--policy",
+            "decision-transformer",
+            "--model",
+            "ising",
+            "-o",
+            "never",
+            "--pretrain",
+            "100000000000000",
+        ],
+        &["memory", "--pretrain"],
+    );
 }
 
 #[test]

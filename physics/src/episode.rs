@@ -229,7 +229,8 @@ impl EpisodeSpec {
     /// Checks everything a simulator or controller needs before it allocates or steps: the
     /// model's parameters, `dt > 0`, `1 <= steps <= `[`MAX_STEPS`], a finite duration
     /// `steps * dt`, finite ordered control bounds holding `initial_control`, and the shapes
-    /// of the initial state (of the model's dimension) and the target. Never panics.
+    /// of the initial state and the target (their dimensions against the model's are checked
+    /// by [`Simulator::new`]). Never panics.
     pub fn validate(&self) -> Result<()> {
         self.model.validate()?;
         check(
@@ -265,13 +266,6 @@ impl EpisodeSpec {
             "must lie within [lambda_min, lambda_max]",
         )?;
         self.initial.validate()?;
-        let dim = self.model.dim();
-        if self.initial.dim != dim {
-            return Err(PhysicsError::DimensionMismatch {
-                expected: dim,
-                got: self.initial.dim,
-            });
-        }
         self.target.validate()
     }
 
@@ -504,7 +498,12 @@ mod tests {
         assert!(reason(s).contains("non-finite"));
         let mut s = spec();
         s.initial = StateData::from_state(&State::basis(4, 0).unwrap());
-        assert!(reason(s).contains("dimension mismatch"));
+        assert!(
+            Simulator::new(s)
+                .unwrap_err()
+                .to_string()
+                .contains("dimension mismatch")
+        );
         let mut s = spec();
         s.target = TargetSpec::Pure {
             re: vec![1.0, 0.0],

@@ -71,6 +71,10 @@ pub fn run(args: ControlArgs) -> Result<()> {
     }
     let runs = args.runs.unwrap_or(1);
     crate::limits::runs(runs)?;
+    let idle = args
+        .idle_s
+        .map(|s| flags::seconds("idle-s", s, false))
+        .transpose()?;
     let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
     let policy = crate::policies::policy_by_name(&policy_str, args.weights.as_deref())?;
     let id = args
@@ -80,10 +84,6 @@ pub fn run(args: ControlArgs) -> Result<()> {
     if !messages::keys::valid_chunk(&id) {
         bail!("controller id {id:?} must be one key chunk (no '/', '*', spaces)");
     }
-    let idle = args
-        .idle_s
-        .map(|s| flags::seconds("idle-s", s, false))
-        .transpose()?;
     let cfg = ControllerConfig {
         keys: args.zenoh.keys()?,
         id: id.clone(),

@@ -140,6 +140,15 @@ impl DtTrainArgs {
             threads,
             ..d
         };
+        let strings = cfg.pretrain as u128 + cfg.buffer as u128 + cfg.rollouts as u128;
+        crate::limits::check_memory(
+            crate::footprint::rollouts(strings, cfg.model.segments as u128),
+            &format!(
+                "the decision transformer's {strings} control strings x {} segments",
+                cfg.model.segments
+            ),
+            "--pretrain, --buffer, --rollouts or --segments",
+        )?;
         cfg.model.validate()?;
         if !cfg.task.steps.is_multiple_of(cfg.model.segments) {
             bail!(

@@ -89,15 +89,6 @@ impl ModelSpec {
         }
     }
 
-    /// Hilbert-space dimension of the model: 2, `2 d` or `2^n` (of a validated spec).
-    pub fn dim(&self) -> usize {
-        match self {
-            ModelSpec::Qubit(_) => 2,
-            ModelSpec::QubitCavity(p) => p.d.saturating_mul(2),
-            ModelSpec::Ising(p) => 1usize << p.n.min(MAX_SPINS),
-        }
-    }
-
     /// Validates the parameters and builds the model's operators.
     pub fn build(&self) -> Result<Box<dyn Model>> {
         Ok(match self {
