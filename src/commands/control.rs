@@ -2,6 +2,7 @@
 
 use crate::args::{DefaultEndpoint, ZenohArgs};
 use crate::config::merge_with_file;
+use crate::flags;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use controller_node::node::{ControllerConfig, NodeReport, serve};
@@ -9,7 +10,6 @@ use recordings::McapLog;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::PathBuf;
-use std::time::Duration;
 
 /// Options of `qloop control`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
@@ -39,17 +39,18 @@ pub struct ControlArgs {
     #[arg(long)]
     #[serde(default)]
     pub shadow: bool,
-    /// Stop after this many episodes [default: serve until interrupted or idle].
-    #[arg(long)]
+    /// Stop after this many episodes, >= 1 [default: serve until interrupted or idle].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
-    /// Give up after this many seconds without traffic from a simulator: an error (exit 1) when
-    /// an episode was in progress, none was served yet, or fewer than --episodes were done; a
-    /// normal stop otherwise [default: 60].
-    #[arg(long = "idle-s")]
+    /// Give up after this many seconds (> 0) without traffic from a simulator: an error (exit
+    /// 1) when an episode was in progress, none was served yet, or fewer than --episodes were
+    /// done; a normal stop otherwise [default: 60].
+    #[arg(long = "idle-s", allow_hyphen_values = true, value_parser = flags::finite)]
     pub idle_s: Option<f64>,
-    /// Serve this many runs at once, `<run>-0` .. `<run>-<N-1>` (as `qloop sim --runs N`),
-    /// one policy instance per run [default: 1, the run `--run` itself].
-    #[arg(long)]
+    /// Serve this many runs at once (1..=1024, a thread each), `<run>-0` .. `<run>-<N-1>`
+    /// (as `qloop sim --runs N`), one policy instance per run [default: 1, the run `--run`
+    /// itself].
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub runs: Option<usize>,
     /// With --runs and the transformer: step each run's network on its own (no batching thread).
     #[arg(long = "no-batch")]
@@ -65,11 +66,22 @@ pub struct ControlArgs {
 }
 
 /// How long a controller waits for simulator traffic before it gives up.
-const DEFAULT_IDLE: Duration = Duration::from_secs(60);
+const DEFAULT_IDLE: std::time::Duration = std::time::Duration::from_secs(60);
 
 /// Entry point of `qloop control`.
 pub fn run(args: ControlArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
+    if let Some(n) = args.episodes {
+        flags::at_least("episodes", n, 1)?;
+    }
+    let runs = args.runs.unwrap_or(1);
+    crate::limits::runs(runs)?;
+    let idle = Some(
+        args.idle_s
+            .map(|s| flags::seconds("idle-s", s, false))
+            .transpose()?
+            .unwrap_or(DEFAULT_IDLE),
+    );
     let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
     let policy = crate::policies::policy_by_name(&policy_str, args.weights.as_deref())?;
     let id = args
@@ -79,11 +91,6 @@ pub fn run(args: ControlArgs) -> Result<()> {
     if !messages::keys::valid_chunk(&id) {
         bail!("controller id {id:?} must be one key chunk (no '/', '*', spaces)");
     }
-    let idle = match args.idle_s {
-        Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
-        Some(s) => bail!("--idle-s must be positive, got {s}"),
-        None => Some(DEFAULT_IDLE),
-    };
     let cfg = ControllerConfig {
         keys: args.zenoh.keys()?,
         id: id.clone(),
@@ -100,10 +107,6 @@ pub fn run(args: ControlArgs) -> Result<()> {
         ),
         None => None,
     };
-    let runs = args.runs.unwrap_or(1);
-    if runs == 0 {
-        bail!("--runs must be at least 1");
-    }
     if runs > 1 {
         let base = cfg.keys.run().to_string();
         let cfgs: Vec<ControllerConfig> = (0..runs)

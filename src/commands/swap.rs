@@ -6,7 +6,6 @@ use crate::args::{DefaultEndpoint, ZenohArgs};
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use serde_json::json;
-use std::time::Duration;
 use zenoh::Wait;
 
 /// Options of `qloop swap`.
@@ -19,8 +18,8 @@ pub struct SwapArgs {
     /// ready for the current episode (the simulator refuses a swap to anyone else).
     #[arg(long)]
     pub to: String,
-    /// How long to wait for the simulator's answer, in seconds.
-    #[arg(long = "timeout-s", default_value_t = 5.0)]
+    /// How long to wait for the simulator's answer, in seconds (> 0).
+    #[arg(long = "timeout-s", default_value_t = 5.0, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub timeout_s: f64,
     /// Print the simulator's reply as one JSON object.
     #[arg(long)]
@@ -29,26 +28,16 @@ pub struct SwapArgs {
 
 /// Entry point of `qloop swap`: exits non-zero when the simulator refuses or does not answer.
 pub fn run(args: SwapArgs) -> Result<()> {
+    let timeout = crate::flags::seconds("timeout-s", args.timeout_s, false)?;
     if !messages::keys::valid_chunk(&args.to) {
         bail!(
             "controller id {:?} must be one key chunk (no '/', '*', spaces)",
             args.to
         );
     }
-    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
-        bail!(
-            "--timeout-s must be a positive number of seconds, got {}",
-            args.timeout_s
-        );
-    }
     let keys = args.zenoh.keys()?;
     let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
-    let reply = sim_node::request_swap(
-        &session,
-        &keys,
-        &args.to,
-        Duration::from_secs_f64(args.timeout_s),
-    )?;
+    let reply = sim_node::request_swap(&session, &keys, &args.to, timeout)?;
     session.close().wait().map_err(|e| anyhow!("zenoh: {e}"))?;
     if args.json {
         println!(

@@ -80,6 +80,15 @@ impl ModelSpec {
         }
     }
 
+    /// Checks the parameters without building anything (see each model's `validate`).
+    pub fn validate(&self) -> Result<()> {
+        match self {
+            ModelSpec::Qubit(p) => p.validate(),
+            ModelSpec::QubitCavity(p) => p.validate(),
+            ModelSpec::Ising(p) => p.validate(),
+        }
+    }
+
     /// Validates the parameters and builds the model's operators.
     pub fn build(&self) -> Result<Box<dyn Model>> {
         Ok(match self {
