@@ -1,8 +1,12 @@
-//! Opening and closing a node's own MCAP recording with its metadata.
+//! MCAP recordings in the commands: opening and closing a node's own recording with its
+//! metadata, and reading one for `inspect`, `replay`, `resim` and `play`, which refuse a
+//! damaged or truncated file unless given `--allow-damaged`.
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, anyhow};
+use clap::Args;
 use physics::EpisodeSpec;
-use recordings::{CODE_VERSION, McapLog, SharedLog};
+use recordings::{CODE_VERSION, Damage, McapLog, Recording, SharedLog, read_recording};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -32,4 +36,50 @@ pub fn open_log(path: &Path, specs: &[EpisodeSpec], run: &str) -> Result<SharedL
 pub fn finish_log(log: SharedLog) -> Result<()> {
     log.finish()?;
     Ok(())
+}
+
+/// `--allow-damaged`, the same on every command that reads a recording.
+#[derive(Args, Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct DamageArgs {
+    /// Use a damaged or truncated recording up to its first damage: the messages of the
+    /// chunks before the first chunk that fails its CRC, the first record that does not
+    /// parse, or the cut (a damaged summary loses no message). The damage is still reported.
+    /// Without this flag such a file is an error that names the damage. Input that is not MCAP
+    /// is an error either way.
+    #[arg(long = "allow-damaged")]
+    #[serde(default)]
+    pub allow_damaged: bool,
+}
+
+/// Reads `file` and refuses it if it is damaged, unless `allow.allow_damaged`: then the
+/// messages before the damage are used and the damage is logged as a warning.
+pub fn read_checked(file: &Path, allow: DamageArgs) -> Result<Recording> {
+    let rec = read_recording(file)?;
+    match &rec.damage {
+        Some(d) if !allow.allow_damaged => Err(damaged(file, d, rec.messages.len())),
+        Some(d) => {
+            tracing::warn!(
+                file = %file.display(),
+                used = rec.messages.len(),
+                damage = %d,
+                "damaged recording: using the messages before the damage (--allow-damaged)"
+            );
+            Ok(rec)
+        }
+        None => Ok(rec),
+    }
+}
+
+/// The error for a damaged `file` whose first `readable` messages precede `damage`.
+pub fn damaged(file: &Path, damage: &Damage, readable: usize) -> anyhow::Error {
+    let what = if damage.in_summary {
+        format!("its {readable} messages are intact")
+    } else {
+        format!("{readable} messages precede the damage")
+    };
+    anyhow!(
+        "{}: damaged recording, {damage}; {what}: --allow-damaged uses them, `qloop inspect --recover {}` writes a repaired copy",
+        file.display(),
+        file.display()
+    )
 }

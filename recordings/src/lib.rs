@@ -6,20 +6,29 @@
 //! sender's, from the put's timing attachment. Metadata records carry the spec, seed and code
 //! version.
 //!
-//! [`recover`] writes a properly finished copy of what is readable in a damaged or truncated
-//! file; [`play`] publishes a recording's messages back onto Zenoh on their recorded keys.
+//! Every read checks the file's integrity (chunk, data section and summary CRCs, the framing
+//! of every record, the footer and end magic) and reports the first [`Damage`] with what
+//! precedes it; [`recover`] writes a properly finished copy of what passes those checks in a
+//! damaged or truncated file; [`play`] publishes a recording's messages back onto Zenoh on
+//! their recorded keys. The writer closes a chunk at least once a second, so a killed writer
+//! loses at most its last second.
 
+mod damage;
+mod logtime;
 mod player;
 mod reader;
 mod recorder;
 mod recover;
+mod scan;
 mod writer;
 
+pub use damage::{ChunkInfo, Damage, DamageKind};
+pub use logtime::{describe_log_range, describe_log_time, is_calendar_time};
 pub use player::{Pace, PlayOptions, PlayReport, play};
 pub use reader::{RecordedMessage, Recording, read_bytes, read_recording};
 pub use recorder::Recorder;
-pub use recover::{Damage, RecoveryReport, recover};
-pub use writer::{McapLog, SharedLog};
+pub use recover::{RecoveryReport, recover};
+pub use writer::{CHUNK_INTERVAL, McapLog, SharedLog};
 
 /// Errors of recordings.
 #[derive(Debug, thiserror::Error)]
@@ -41,6 +50,20 @@ pub enum RecordingError {
     /// Zenoh failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The input is not an MCAP file at all (empty, text, another format).
+    #[error("{path}: not an MCAP file: {reason}")]
+    NotMcap {
+        /// The file.
+        path: String,
+        /// What it is instead.
+        reason: String,
+    },
+    /// A write to a recording that was already finished (e.g. by a signal handler).
+    #[error("recording {path} is already finished")]
+    Finished {
+        /// The file.
+        path: String,
+    },
     /// The file has no usable content.
     #[error("{0}")]
     Invalid(String),

@@ -1,6 +1,9 @@
-//! Reading MCAP files back, message by message, as far as they are readable.
+//! Reading MCAP files back, message by message, up to their first damage.
 
+use crate::damage::Damage;
+use crate::scan::{Flow, Mode, Visitor, not_mcap, scan};
 use crate::{RecordingError, Result};
+use mcap::records::Record;
 use messages::Wire;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -27,8 +30,9 @@ pub struct Recording {
     pub messages: Vec<RecordedMessage>,
     /// Metadata records: name and entries.
     pub metadata: Vec<(String, BTreeMap<String, String>)>,
-    /// Why reading stopped early (a truncated or damaged file), if it did.
-    pub damage: Option<String>,
+    /// Where and why reading stopped early (a truncated or damaged file), if it did: the
+    /// messages and metadata are those before it.
+    pub damage: Option<Damage>,
 }
 
 impl Recording {
@@ -71,48 +75,60 @@ impl Recording {
     }
 }
 
-/// Reads every message and metadata record of `path`. A damaged or truncated file yields what
-/// precedes the damage, with [`Recording::damage`] saying what stopped the reading.
+/// Reads every message and metadata record of `path`, checking every CRC the file carries. A
+/// damaged or truncated file yields what precedes its first damage, with
+/// [`Recording::damage`] saying what and where it is; input that is not MCAP at all (empty,
+/// text, another format) is an error naming the file.
 pub fn read_recording(path: &Path) -> Result<Recording> {
+    let name = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|source| RecordingError::Io {
-        path: path.display().to_string(),
+        path: name.clone(),
         source,
     })?;
-    read_bytes(&bytes)
+    read_named(&bytes, &name)
 }
 
 /// [`read_recording`] on bytes in memory.
 pub fn read_bytes(bytes: &[u8]) -> Result<Recording> {
-    use mcap::records::Record;
-    let mut schemas: HashMap<u16, String> = HashMap::new();
-    let mut channels: HashMap<u16, (String, String)> = HashMap::new();
-    let mut out = Recording::default();
-    let reader = match mcap::read::ChunkFlattener::new(bytes) {
-        Ok(r) => r,
-        Err(e) => return Err(RecordingError::Invalid(format!("not an MCAP file: {e}"))),
-    };
-    for record in reader {
-        let record = match record {
-            Ok(r) => r,
-            Err(e) => {
-                out.damage = Some(e.to_string());
-                break;
-            }
-        };
+    read_named(bytes, "the bytes given")
+}
+
+fn read_named(bytes: &[u8], name: &str) -> Result<Recording> {
+    if let Some(e) = not_mcap(name, bytes) {
+        return Err(e);
+    }
+    let mut collect = Collect::default();
+    let scanned = scan(bytes, Mode::StopAtDamage, &mut collect)?;
+    collect.out.damage = scanned.stopped;
+    Ok(collect.out)
+}
+
+/// Gathers the messages and metadata of the records a scan hands over.
+#[derive(Default)]
+struct Collect {
+    schemas: HashMap<u16, String>,
+    channels: HashMap<u16, (String, String)>,
+    out: Recording,
+}
+
+impl Visitor for Collect {
+    fn record(&mut self, record: Record<'_>) -> Result<Flow> {
         match record {
             Record::Schema { header, .. } => {
-                schemas.insert(header.id, header.name);
+                self.schemas.insert(header.id, header.name);
             }
             Record::Channel(c) => {
-                let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                channels.insert(c.id, (c.topic, schema));
+                let schema = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                self.channels.insert(c.id, (c.topic, schema));
             }
             Record::Message { header, data } => {
-                let Some((topic, schema)) = channels.get(&header.channel_id) else {
-                    out.damage = Some(format!("message on unknown channel {}", header.channel_id));
-                    break;
+                let Some((topic, schema)) = self.channels.get(&header.channel_id) else {
+                    return Ok(Flow::Stop(format!(
+                        "message on channel {}, which no channel record before it defines",
+                        header.channel_id
+                    )));
                 };
-                out.messages.push(RecordedMessage {
+                self.out.messages.push(RecordedMessage {
                     topic: topic.clone(),
                     schema: schema.clone(),
                     log_time: header.log_time,
@@ -120,9 +136,9 @@ pub fn read_bytes(bytes: &[u8]) -> Result<Recording> {
                     data: data.into_owned(),
                 });
             }
-            Record::Metadata(m) => out.metadata.push((m.name, m.metadata)),
+            Record::Metadata(m) => self.out.metadata.push((m.name, m.metadata)),
             _ => {}
         }
+        Ok(Flow::Continue)
     }
-    Ok(out)
 }

@@ -1,43 +1,32 @@
 //! Repairing a damaged or truncated MCAP file: a new, properly finished copy (chunks, summary,
-//! footer) of everything readable in it.
+//! footer) of everything in it that passes the integrity checks.
 //!
-//! "Readable" means what [`crate::read_recording`] reads: the records in file order up to the
-//! first damage, chunks flattened as the MCAP reader streams them. A chunk cut off by a
-//! truncation therefore still gives the complete records that decompress from its present bytes
-//! (counted apart in [`RecoveryReport::partial_chunk_messages`]; that chunk's CRC cannot be
-//! checked). Chunk CRCs are not checked, as by the reader. Schema, channel and message ids,
-//! sequence numbers, times and payloads are copied unchanged; a `qloop-recovery` metadata
-//! record at the end names the source and the damage.
+//! Records are read in file order with every check of [`crate::read_recording`], with one
+//! difference: a chunk that fails (its CRC is wrong, it does not decompress, a record in it
+//! does not parse) is dropped whole and reading goes on after it, as long as the chunk's
+//! record is framed consistently (its length agrees with its header), so the next record is
+//! where the chunk says. Reading stops at damage that breaks the framing, at a truncation
+//! (the cut-off chunk is dropped: its CRC cannot be checked), and at an unfinished chunk. A
+//! message whose channel was defined only in a dropped chunk takes the definition from the
+//! input's summary section when that passes its CRC, and is otherwise not copied (counted in
+//! [`RecoveryReport::orphaned_messages`]). Schema, channel and message ids, sequence numbers,
+//! times and payloads are copied unchanged; a `qloop-recovery` metadata record at the end
+//! names the source and the damage.
 
+use crate::damage::Damage;
+use crate::scan::{Flow, Mode, Visitor, not_mcap, scan};
 use crate::{RecordingError, Result};
 use mcap::records::{self, Record, op};
-use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs::File;
 use std::io::{BufWriter, Seek, Write};
 use std::path::Path;
 
-/// Where reading stopped and what could not be copied.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
-pub struct Damage {
-    /// Byte offset of the first record that could not be read whole.
-    pub offset: u64,
-    /// What is wrong there.
-    pub reason: String,
-    /// Bytes from `offset` to the end of the input, not copied as such.
-    pub lost_bytes: u64,
-    /// Log-time range `[start, end]` (ns) of the damaged chunk's messages, when its header was
-    /// readable: the messages of that range not recovered are lost.
-    pub chunk_log_time: Option<[u64; 2]>,
-    /// Whether the damage lies after the data section (only the summary and footer are lost).
-    pub in_summary: bool,
-}
-
 /// What [`recover`] read from its input and wrote to the copy.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct RecoveryReport {
-    /// Size of the input in bytes.
+    /// Size of the input in bytes (from the file system).
     pub input_bytes: u64,
     /// Size of the repaired copy in bytes.
     pub output_bytes: u64,
@@ -45,11 +34,11 @@ pub struct RecoveryReport {
     pub schemas: usize,
     /// Channels copied.
     pub channels: usize,
+    /// Of those, channels whose definition came from the input's summary section (their own
+    /// record was in a dropped chunk).
+    pub channels_from_summary: usize,
     /// Messages copied.
     pub messages: u64,
-    /// Of those, messages decoded from the chunk where reading stopped (the present part of a
-    /// truncated chunk, or a damaged chunk up to its damage; its CRC cannot be relied on).
-    pub partial_chunk_messages: u64,
     /// Messages copied per channel topic.
     pub topics: BTreeMap<String, u64>,
     /// Log-time range `[first, last]` (ns) of the copied messages.
@@ -58,17 +47,23 @@ pub struct RecoveryReport {
     pub metadata: usize,
     /// Attachments copied.
     pub attachments: usize,
-    /// Complete chunks read.
+    /// Chunks that passed their checks and were copied.
     pub chunks: usize,
+    /// Damage that copying went past: chunks dropped whole (with their log-time range and
+    /// message count where known), and a data section CRC mismatch no dropped chunk explains.
+    pub skipped: Vec<Damage>,
+    /// Messages in intact chunks not copied because their channel was defined only in a
+    /// dropped chunk and the input has no intact summary to take it from.
+    pub orphaned_messages: u64,
     /// The input was whole (footer and end magic read, no damage): nothing was lost.
     pub complete: bool,
-    /// Where reading stopped, if it stopped early.
+    /// Where reading stopped, if it stopped early: nothing after it was copied.
     pub damage: Option<Damage>,
 }
 
-/// Writes to `output` a repaired copy of the MCAP file `input`: every record readable before
-/// the first damage, then a new summary and footer. The copy is written beside `output` and
-/// renamed onto it when finished; `output` must not be `input`.
+/// Writes to `output` a repaired copy of the MCAP file `input`: every record that passes the
+/// integrity checks (see the module documentation), then a new summary and footer. The copy
+/// is written beside `output` and renamed onto it when finished; `output` must not be `input`.
 pub fn recover(input: &Path, output: &Path) -> Result<RecoveryReport> {
     let io = |path: &Path| {
         let path = path.display().to_string();
@@ -80,7 +75,12 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoveryReport> {
             output.display()
         )));
     }
+    let input_bytes = std::fs::metadata(input).map_err(io(input))?.len();
     let bytes = std::fs::read(input).map_err(io(input))?;
+    let source = input.display().to_string();
+    if let Some(e) = not_mcap(&source, &bytes) {
+        return Err(e);
+    }
     if let Some(parent) = output.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(io(parent))?;
     }
@@ -92,9 +92,8 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoveryReport> {
     let result = File::create(&partial)
         .map_err(io(&partial))
         .and_then(|file| {
-            let source = input.display().to_string();
             let mut out = BufWriter::new(file);
-            let report = copy_readable(&bytes, &source, &mut out)?;
+            let report = copy_verified(&bytes, &source, &mut out)?;
             out.into_inner()
                 .map_err(|e| io(&partial)(e.into_error()))?
                 .sync_all()
@@ -109,6 +108,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoveryReport> {
         }
     };
     std::fs::rename(&partial, output).map_err(io(output))?;
+    report.input_bytes = input_bytes;
     report.output_bytes = std::fs::metadata(output).map_err(io(output))?.len();
     Ok(report)
 }
@@ -120,25 +120,25 @@ fn same_file(a: &Path, b: &Path) -> bool {
     }
 }
 
-/// [`recover`] from bytes in memory into any seekable writer (`source` names the input in the
-/// recovery metadata).
-fn copy_readable<W: Write + Seek>(bytes: &[u8], source: &str, out: W) -> Result<RecoveryReport> {
-    if !bytes.starts_with(mcap::MAGIC) {
-        return Err(RecordingError::Invalid(format!(
-            "{source}: not an MCAP file (no MCAP magic at the start)"
-        )));
-    }
+/// [`recover`] from the bytes of an MCAP file (starting with the magic) into any seekable
+/// writer (`source` names the input in the recovery metadata).
+fn copy_verified<W: Write + Seek>(bytes: &[u8], source: &str, out: W) -> Result<RecoveryReport> {
     let mut copier = Copier {
         out: Some(out),
         writer: None,
         schema_ids: HashSet::new(),
         topics: HashMap::new(),
+        summary: summary_definitions(bytes),
         report: RecoveryReport {
             input_bytes: bytes.len() as u64,
             ..Default::default()
         },
     };
-    walk(bytes, &mut copier)?;
+    let scanned = scan(bytes, Mode::SkipBadChunks, &mut copier)?;
+    copier.report.chunks = scanned.chunks;
+    copier.report.complete = scanned.complete;
+    copier.report.skipped = scanned.skipped;
+    copier.report.damage = scanned.stopped;
     let mut provenance = BTreeMap::new();
     provenance.insert("source".to_string(), source.to_string());
     provenance.insert("source_bytes".to_string(), bytes.len().to_string());
@@ -148,11 +148,21 @@ fn copy_readable<W: Write + Seek>(bytes: &[u8], source: &str, out: W) -> Result<
     );
     provenance.insert(
         "damage".to_string(),
-        copier.report.damage.as_ref().map_or_else(
-            || "none".to_string(),
-            |d| format!("at byte {}: {}", d.offset, d.reason),
-        ),
+        copier
+            .report
+            .damage
+            .as_ref()
+            .map_or_else(|| "none".to_string(), ToString::to_string),
     );
+    if !copier.report.skipped.is_empty() {
+        let skipped: Vec<String> = copier
+            .report
+            .skipped
+            .iter()
+            .map(|d| d.to_string())
+            .collect();
+        provenance.insert("skipped".to_string(), skipped.join("; "));
+    }
     let writer = copier.writer()?;
     writer.write_metadata(&records::Metadata {
         name: "qloop-recovery".into(),
@@ -162,147 +172,65 @@ fn copy_readable<W: Write + Seek>(bytes: &[u8], source: &str, out: W) -> Result<
     Ok(copier.report)
 }
 
-/// Walks the top-level records of `bytes` (after the magic), handing each readable record to
-/// `copier` in file order, and notes in its report where and why reading stopped.
-fn walk<W: Write + Seek>(bytes: &[u8], copier: &mut Copier<W>) -> Result<()> {
-    const OPCODE_AND_LENGTH: usize = 9;
+/// Schema and channel records of the input's summary section, by id, when the file ends with
+/// a footer and end magic and the summary passes its CRC (empty otherwise).
+#[derive(Default)]
+struct Definitions {
+    schemas: HashMap<u16, (records::SchemaHeader, Vec<u8>)>,
+    channels: HashMap<u16, records::Channel>,
+}
+
+fn summary_definitions(bytes: &[u8]) -> Definitions {
+    const FOOTER: usize = 9 + 20;
+    let mut defs = Definitions::default();
     let len = bytes.len();
-    let mut pos = mcap::MAGIC.len();
-    let mut data_end = false;
-    let damage = |offset: usize, reason: String, chunk_log_time, in_summary| Damage {
-        offset: offset as u64,
-        reason,
-        lost_bytes: (len - offset) as u64,
-        chunk_log_time,
-        in_summary,
+    let Some(footer_at) = len.checked_sub(FOOTER + mcap::MAGIC.len()) else {
+        return defs;
     };
-    loop {
-        let Some(head) = bytes.get(pos..pos + OPCODE_AND_LENGTH) else {
-            let reason = if pos == len {
-                "the file ends without a footer".to_string()
-            } else {
-                format!("the file ends inside a record header ({} bytes)", len - pos)
-            };
-            copier.report.damage = Some(damage(pos, reason, None, data_end));
-            return Ok(());
+    let footer = &bytes[footer_at..footer_at + FOOTER];
+    if !bytes[footer_at + FOOTER..].starts_with(mcap::MAGIC) || footer[0] != op::FOOTER {
+        return defs;
+    }
+    let field = |at: usize| {
+        let mut b = [0; 8];
+        b.copy_from_slice(&footer[at..at + 8]);
+        u64::from_le_bytes(b)
+    };
+    let Ok(start) = usize::try_from(field(9)) else {
+        return defs;
+    };
+    let saved = u32::from_le_bytes([footer[25], footer[26], footer[27], footer[28]]);
+    if start == 0 || start < mcap::MAGIC.len() || start > footer_at {
+        return defs;
+    }
+    if saved != 0 && crc32fast::hash(&bytes[start..footer_at + 9 + 16]) != saved {
+        return defs;
+    }
+    let mut pos = start;
+    while pos + 9 <= footer_at {
+        let opcode = bytes[pos];
+        let mut b = [0; 8];
+        b.copy_from_slice(&bytes[pos + 1..pos + 9]);
+        let Some(end) = usize::try_from(u64::from_le_bytes(b))
+            .ok()
+            .and_then(|l| (pos + 9).checked_add(l))
+            .filter(|&e| e <= footer_at)
+        else {
+            break;
         };
-        let opcode = head[0];
-        let body_len = u64::from_le_bytes(le8(&head[1..]));
-        let body = &bytes[pos + OPCODE_AND_LENGTH..];
-        let whole = body_len <= body.len() as u64;
-        let end = if whole {
-            pos + OPCODE_AND_LENGTH + body_len as usize
-        } else {
-            len
-        };
-        let before = copier.report.messages;
-        // A cut-off chunk still yields the records that decompress from its present bytes.
-        let stopped = if whole || opcode == op::CHUNK {
-            flatten(&bytes[pos..end], copier)?
-        } else {
-            None
-        };
-        if !whole || stopped.is_some() {
-            let reason = if whole {
-                format!(
-                    "{} record: {}",
-                    opcode_name(opcode),
-                    stopped.unwrap_or_default()
-                )
-            } else {
-                format!(
-                    "{} record truncated: {} of its {body_len} bytes present",
-                    opcode_name(opcode),
-                    body.len()
-                )
-            };
-            let chunk_log_time = (opcode == op::CHUNK)
-                .then(|| body.get(..16))
-                .flatten()
-                .map(|b| [u64::from_le_bytes(le8(b)), u64::from_le_bytes(le8(&b[8..]))]);
-            if opcode == op::CHUNK {
-                copier.report.partial_chunk_messages = copier.report.messages - before;
+        match mcap::parse_record(opcode, &bytes[pos + 9..end]) {
+            Ok(Record::Schema { header, data }) => {
+                defs.schemas.insert(header.id, (header, data.into_owned()));
             }
-            copier.report.damage = Some(damage(pos, reason, chunk_log_time, data_end));
-            return Ok(());
-        }
-        match opcode {
-            op::CHUNK => copier.report.chunks += 1,
-            op::DATA_END => data_end = true,
-            op::FOOTER => {
-                if bytes[end..].starts_with(mcap::MAGIC) {
-                    copier.report.complete = true;
-                } else {
-                    let reason = "the footer is not followed by the MCAP magic".to_string();
-                    copier.report.damage = Some(damage(end, reason, None, true));
-                }
-                return Ok(());
+            Ok(Record::Channel(c)) => {
+                defs.channels.insert(c.id, c);
             }
-            _ => {}
+            Ok(_) => {}
+            Err(_) => break,
         }
         pos = end;
     }
-}
-
-/// The first 8 bytes of `b` (callers pass at least 8).
-fn le8(b: &[u8]) -> [u8; 8] {
-    let mut out = [0; 8];
-    out.copy_from_slice(&b[..8]);
-    out
-}
-
-fn opcode_name(opcode: u8) -> String {
-    match opcode {
-        op::HEADER => "header".into(),
-        op::FOOTER => "footer".into(),
-        op::SCHEMA => "schema".into(),
-        op::CHANNEL => "channel".into(),
-        op::MESSAGE => "message".into(),
-        op::CHUNK => "chunk".into(),
-        op::MESSAGE_INDEX => "message index".into(),
-        op::CHUNK_INDEX => "chunk index".into(),
-        op::ATTACHMENT => "attachment".into(),
-        op::ATTACHMENT_INDEX => "attachment index".into(),
-        op::STATISTICS => "statistics".into(),
-        op::METADATA => "metadata".into(),
-        op::METADATA_INDEX => "metadata index".into(),
-        op::SUMMARY_OFFSET => "summary offset".into(),
-        op::DATA_END => "data end".into(),
-        other => format!("opcode 0x{other:02x}"),
-    }
-}
-
-/// Reads one top-level record (`slice` starts at its opcode) as the MCAP reader streams it, a
-/// chunk flattened into its records, and copies each. Returns why reading stopped early, if it
-/// did; the records before that point are copied.
-fn flatten<W: Write + Seek>(slice: &[u8], copier: &mut Copier<W>) -> Result<Option<String>> {
-    let mut reader = LinearReader::new_with_options(
-        LinearReaderOptions::default()
-            .with_skip_start_magic(true)
-            .with_skip_end_magic(true),
-    );
-    let mut rest = slice;
-    while let Some(event) = reader.next_event() {
-        match event {
-            Ok(LinearReadEvent::ReadRequest(need)) => {
-                let n = need.min(rest.len());
-                reader.insert(n).copy_from_slice(&rest[..n]);
-                reader.notify_read(n);
-                rest = &rest[n..];
-            }
-            Ok(LinearReadEvent::Record { opcode, data }) => {
-                let record = match mcap::parse_record(opcode, data) {
-                    Ok(r) => r,
-                    Err(e) => return Ok(Some(e.to_string())),
-                };
-                if let Some(reason) = copier.copy(record)? {
-                    return Ok(Some(reason));
-                }
-            }
-            Err(e) => return Ok(Some(e.to_string())),
-        }
-    }
-    Ok(None)
+    defs
 }
 
 /// Copies records into a new MCAP file, creating it at the first record (with the input's
@@ -314,11 +242,13 @@ struct Copier<W: Write + Seek> {
     schema_ids: HashSet<u16>,
     /// Topics of the channels copied, by id.
     topics: HashMap<u16, String>,
+    /// The input summary's definitions, for channels whose own record was dropped.
+    summary: Definitions,
     report: RecoveryReport,
 }
 
 impl<W: Write + Seek> Copier<W> {
-    fn start(&mut self, profile: &str) -> Result<()> {
+    fn start(&mut self, profile: &str) -> mcap::McapResult<()> {
         if self.writer.is_none()
             && let Some(out) = self.out.take()
         {
@@ -332,57 +262,86 @@ impl<W: Write + Seek> Copier<W> {
         Ok(())
     }
 
-    fn writer(&mut self) -> Result<&mut mcap::Writer<W>> {
+    /// The copy's writer, created with no profile if no header came first.
+    fn writer(&mut self) -> mcap::McapResult<&mut mcap::Writer<W>> {
         self.start("")?;
+        // Only a failed creation leaves no writer.
         self.writer
             .as_mut()
-            .ok_or_else(|| RecordingError::Invalid("recovery writer missing".into()))
+            .ok_or(mcap::McapError::AttemptedWriteAfterFailure)
     }
 
-    /// Copies one record. `Ok(Some(reason))`: the record contradicts what came before (the
-    /// input is damaged there); `Err`: writing failed.
-    fn copy(&mut self, record: Record<'_>) -> Result<Option<String>> {
+    fn add_schema(&mut self, header: &records::SchemaHeader, data: &[u8]) -> mcap::McapResult<()> {
+        let writer = self.writer()?;
+        let id = writer.add_schema_with_id(header.id, &header.name, &header.encoding, data)?;
+        self.schema_ids.insert(id);
+        self.report.schemas = self.schema_ids.len();
+        Ok(())
+    }
+
+    /// Copies a channel record; false (nothing written) when its schema is unknown here and in
+    /// the summary.
+    fn add_channel(&mut self, c: &records::Channel) -> mcap::McapResult<bool> {
+        if c.schema_id != 0 && !self.schema_ids.contains(&c.schema_id) {
+            let Some((header, data)) = self.summary.schemas.get(&c.schema_id).cloned() else {
+                return Ok(false);
+            };
+            self.add_schema(&header, &data)?;
+        }
+        let writer = self.writer()?;
+        let id = writer.add_channel_with_id(
+            c.id,
+            c.schema_id,
+            &c.topic,
+            &c.message_encoding,
+            &c.metadata,
+        )?;
+        self.topics.insert(id, c.topic.clone());
+        self.report.channels = self.topics.len();
+        Ok(true)
+    }
+
+    fn add_message(
+        &mut self,
+        header: &records::MessageHeader,
+        data: &[u8],
+    ) -> mcap::McapResult<()> {
+        if !self.topics.contains_key(&header.channel_id) {
+            let known = match self.summary.channels.get(&header.channel_id).cloned() {
+                Some(c) => self.add_channel(&c)?,
+                None => false,
+            };
+            if !known {
+                self.report.orphaned_messages += 1;
+                return Ok(());
+            }
+            self.report.channels_from_summary += 1;
+        }
+        let writer = self.writer()?;
+        writer.write_to_known_channel(header, data)?;
+        self.report.messages += 1;
+        if let Some(topic) = self.topics.get(&header.channel_id) {
+            *self.report.topics.entry(topic.clone()).or_default() += 1;
+        }
+        let t = header.log_time;
+        self.report.log_time = Some(
+            self.report
+                .log_time
+                .map_or([t, t], |[a, b]| [a.min(t), b.max(t)]),
+        );
+        Ok(())
+    }
+}
+
+impl<W: Write + Seek> Visitor for Copier<W> {
+    fn record(&mut self, record: Record<'_>) -> Result<Flow> {
         let outcome = match record {
-            Record::Header(h) => {
-                self.start(&h.profile)?;
-                return Ok(None);
-            }
-            Record::Schema { header, data } => self
-                .writer()?
-                .add_schema_with_id(header.id, &header.name, &header.encoding, &data)
-                .map(|id| {
-                    self.schema_ids.insert(id);
-                    self.report.schemas = self.schema_ids.len();
-                }),
-            Record::Channel(c) => self
-                .writer()?
-                .add_channel_with_id(
-                    c.id,
-                    c.schema_id,
-                    &c.topic,
-                    &c.message_encoding,
-                    &c.metadata,
-                )
-                .map(|id| {
-                    self.topics.insert(id, c.topic.clone());
-                    self.report.channels = self.topics.len();
-                }),
-            Record::Message { header, data } => {
-                let written = self.writer()?.write_to_known_channel(&header, &data);
-                if written.is_ok() {
-                    self.report.messages += 1;
-                    if let Some(topic) = self.topics.get(&header.channel_id) {
-                        *self.report.topics.entry(topic.clone()).or_default() += 1;
-                    }
-                    let t = header.log_time;
-                    self.report.log_time = Some(
-                        self.report
-                            .log_time
-                            .map_or([t, t], |[a, b]| [a.min(t), b.max(t)]),
-                    );
-                }
-                written
-            }
+            Record::Header(h) => self.start(&h.profile),
+            Record::Schema { header, data } => self.add_schema(&header, &data),
+            // A channel whose schema was in a dropped chunk (and not in the summary) is not
+            // copied; its messages count as orphaned.
+            Record::Channel(c) => self.add_channel(&c).map(|_| ()),
+            Record::Message { header, data } => self.add_message(&header, &data),
             Record::Metadata(m) => self
                 .writer()?
                 .write_metadata(&m)
@@ -402,9 +361,9 @@ impl<W: Write + Seek> Copier<W> {
             _ => Ok(()),
         };
         match outcome {
-            Ok(()) => Ok(None),
+            Ok(()) => Ok(Flow::Continue),
             Err(mcap::McapError::Io(e)) => Err(RecordingError::Mcap(mcap::McapError::Io(e))),
-            Err(e) => Ok(Some(e.to_string())),
+            Err(e) => Ok(Flow::Stop(e.to_string())),
         }
     }
 }

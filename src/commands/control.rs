@@ -53,7 +53,8 @@ pub struct ControlArgs {
     #[arg(long = "no-batch")]
     #[serde(default)]
     pub no_batch: bool,
-    /// Record this node's own traffic to an MCAP file.
+    /// Record this node's own traffic to an MCAP file (on SIGINT or SIGTERM the file is
+    /// finished and the node exits 130 or 143; a killed node loses about its last second).
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// Print one JSON summary on stdout when done.
@@ -95,6 +96,10 @@ pub fn run(args: ControlArgs) -> Result<()> {
         ),
         None => None,
     };
+    // SIGINT / SIGTERM: finish the recording (summary, footer) and exit 130 / 143.
+    if let Some(log) = &log {
+        crate::interrupt::finish_on_signal(log.clone())?;
+    }
     let runs = args.runs.unwrap_or(1);
     if runs == 0 {
         bail!("--runs must be at least 1");

@@ -1,10 +1,13 @@
 //! `qloop inspect F.mcap`: a summary of a recording; `--recover` writes a repaired copy of a
 //! damaged one instead.
 
+use crate::recording::{DamageArgs, damaged};
 use anyhow::{Context, Result};
 use clap::Args;
 use messages::{Wire, v1};
-use recordings::{RecoveryReport, read_recording, recover};
+use recordings::{
+    Recording, RecoveryReport, describe_log_range, describe_log_time, read_recording, recover,
+};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
@@ -16,13 +19,19 @@ pub struct InspectArgs {
     /// Print one JSON object on stdout instead of tables.
     #[arg(long)]
     pub json: bool,
-    /// Write a repaired copy of a damaged or truncated file: everything readable (schemas,
-    /// channels, metadata, messages up to the damage), with a new summary and footer.
+    /// Write a repaired copy of a damaged or truncated file: every record that passes the
+    /// integrity checks, with a new summary and footer. A chunk that fails its CRC is dropped
+    /// whole (and named); the intact chunks after it are copied. Reading stops at a cut or at
+    /// damage that breaks the record framing.
     #[arg(long)]
     pub recover: bool,
     /// With --recover: the repaired copy [default: F.recovered.mcap beside F].
     #[arg(long, short, requires = "recover")]
     pub output: Option<PathBuf>,
+    /// Damaged input: without it, the summary of what precedes the damage is printed and the
+    /// command exits 1.
+    #[command(flatten)]
+    pub damage: DamageArgs,
 }
 
 /// The default name of the repaired copy of `file`: `F.recovered.mcap` for `F.mcap`.
@@ -35,11 +44,11 @@ pub fn recovered_path(file: &Path) -> PathBuf {
 }
 
 fn print_recovery(input: &Path, output: &Path, r: &RecoveryReport) {
+    let read = r.damage.as_ref().map_or(r.input_bytes, |d| d.offset);
     println!(
-        "{} -> {} ({} of {} bytes read, {} written)",
+        "{} -> {} ({read} of its {} bytes read, {} written)",
         input.display(),
         output.display(),
-        r.damage.as_ref().map_or(r.input_bytes, |d| d.offset),
         r.input_bytes,
         r.output_bytes
     );
@@ -47,39 +56,47 @@ fn print_recovery(input: &Path, output: &Path, r: &RecoveryReport) {
         "copied: {} messages on {} channels, {} schemas, {} metadata records, {} attachments",
         r.messages, r.channels, r.schemas, r.metadata, r.attachments
     );
-    let first = r.log_time.map(|[first, _]| first);
-    // Log times as milliseconds after the first copied message (or since the Unix epoch).
-    let at = |ns: u64| match first {
-        Some(f) if ns >= f => format!("+{:.3} ms", (ns - f) as f64 / 1e6),
-        _ => format!("{:.3} s since the Unix epoch", ns as f64 / 1e9),
-    };
-    if let Some([a, b]) = r.log_time {
-        println!("log times copied: {} .. {}", at(a), at(b));
+    match r.log_time {
+        Some(range) => println!("log times copied: {}", describe_log_range(range)),
+        None => println!("log times copied: none (no message copied)"),
     }
-    print!("read: {} complete chunks", r.chunks);
-    if r.partial_chunk_messages > 0 {
-        print!(
-            ", and {} messages from the chunk where reading stopped, up to its damage (its CRC cannot be checked)",
-            r.partial_chunk_messages
+    println!("chunks that pass their CRC: {}", r.chunks);
+    if r.channels_from_summary > 0 {
+        println!(
+            "      {} channel definitions taken from the input's summary (their own records were in a dropped chunk)",
+            r.channels_from_summary
         );
     }
-    println!();
+    for d in &r.skipped {
+        println!("dropped: {d}");
+    }
+    if r.orphaned_messages > 0 {
+        println!(
+            "dropped: {} messages of intact chunks whose channel was defined only in a dropped chunk",
+            r.orphaned_messages
+        );
+    }
     match &r.damage {
-        None => println!("lost: nothing (the file was complete)"),
+        None if r.complete => println!("lost: nothing (the file was complete)"),
+        None => println!("lost: only what is listed as dropped above"),
         Some(d) if d.in_summary => println!(
-            "lost: only the summary section from byte {}: {}; every data record was copied",
-            d.offset, d.reason
+            "lost: only the summary section ({d}); every data record was checked and copied"
         ),
         Some(d) => {
             println!(
                 "lost: {} bytes from byte {}: {}; any records after it, and the summary",
                 d.lost_bytes, d.offset, d.reason
             );
-            if let Some([a, b]) = d.chunk_log_time {
+            if let Some(c) = &d.chunk {
+                let times = c
+                    .log_time
+                    .map_or_else(|| "an unknown log-time range".into(), describe_log_range);
+                let after = r.log_time.map_or_else(String::new, |[_, last]| {
+                    format!(", messages after {}", describe_log_time(last))
+                });
                 println!(
-                    "      the damaged chunk held messages logged {} .. {}; those not copied are lost",
-                    at(a),
-                    at(b)
+                    "      chunk {} ({} bytes present) held {times}{after}: not copied",
+                    c.index, c.bytes
                 );
             }
         }
@@ -152,16 +169,15 @@ pub fn run(args: InspectArgs) -> Result<()> {
             "metadata": rec.metadata.iter().map(|(n, m)| json!({"name": n, "entries": m})).collect::<Vec<_>>(),
         });
         println!("{}", serde_json::to_string(&v)?);
-        return Ok(());
+        return refuse_damage(&args, &rec);
     }
-    println!(
-        "{}: {} messages{}",
-        args.file.display(),
-        rec.messages.len(),
-        rec.damage
-            .as_ref()
-            .map_or(String::new(), |d| format!(" (reading stopped early: {d})"))
-    );
+    println!("{}: {} messages", args.file.display(), rec.messages.len());
+    if let Some(d) = &rec.damage {
+        println!(
+            "DAMAGED ({}) {d}\n  everything below covers only what precedes the damage",
+            d.kind.name()
+        );
+    }
     println!("\n{:<48} {:<28} {:>8}", "channel", "schema", "messages");
     for (t, (s, n)) in &channels {
         println!("{t:<48} {s:<28} {n:>8}");
@@ -211,7 +227,15 @@ pub fn run(args: InspectArgs) -> Result<()> {
     if undecodable > 0 {
         println!("\n{undecodable} control messages do not decode (recorded bad input)");
     }
-    Ok(())
+    refuse_damage(&args, &rec)
+}
+
+/// Exit 1 for a damaged file unless `--allow-damaged` (the summary is printed either way).
+fn refuse_damage(args: &InspectArgs, rec: &Recording) -> Result<()> {
+    match &rec.damage {
+        Some(d) if !args.damage.allow_damaged => Err(damaged(&args.file, d, rec.messages.len())),
+        _ => Ok(()),
+    }
 }
 
 #[cfg(test)]

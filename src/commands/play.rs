@@ -3,13 +3,14 @@
 
 use crate::args::{DefaultEndpoint, SessionArgs};
 use crate::config::merge_with_file;
+use crate::recording::{DamageArgs, read_checked};
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use recordings::{Pace, PlayOptions, RecordedMessage, Recording, play, read_recording};
+use recordings::{Pace, PlayOptions, RecordedMessage, Recording, play};
 use regex::Regex;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 use zenoh::Wait;
 
@@ -30,7 +31,7 @@ pub struct PlayArgs {
     /// as fast as possible [default: 1, the recorded timing].
     #[arg(long, allow_negative_numbers = true)]
     pub rate: Option<f64>,
-    /// Play the recording again and again until Ctrl-C.
+    /// Play the recording again and again until Ctrl-C (or SIGTERM).
     #[arg(long = "loop")]
     #[serde(default, rename = "loop")]
     pub repeat: bool,
@@ -46,6 +47,10 @@ pub struct PlayArgs {
     #[arg(long)]
     #[serde(default)]
     pub json: bool,
+    /// Damaged input.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub damage: DamageArgs,
 }
 
 /// The regular expression of `--topics`, with a clear error when it is not one.
@@ -93,19 +98,6 @@ fn pace(rate: Option<f64>) -> Result<Pace> {
     }
 }
 
-fn read(file: &Path) -> Result<Recording> {
-    let rec = read_recording(file).context("cannot read the recording")?;
-    if let Some(damage) = &rec.damage {
-        tracing::warn!(
-            file = %file.display(),
-            readable = rec.messages.len(),
-            %damage,
-            "damaged recording: playing the messages before the damage"
-        );
-    }
-    Ok(rec)
-}
-
 /// Entry point of `qloop play`.
 pub fn run(args: PlayArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
@@ -116,7 +108,7 @@ pub fn run(args: PlayArgs) -> Result<()> {
         Some(s) => bail!("--wait-s must be a non-negative number of seconds, got {s}"),
     };
     let filter = args.topics.as_deref().map(topic_filter).transpose()?;
-    let rec = read(&args.file)?;
+    let rec = read_checked(&args.file, args.damage).context("cannot read the recording")?;
     let messages = select(&rec, filter.as_ref())?;
     let keys = messages
         .iter()
@@ -124,7 +116,7 @@ pub fn run(args: PlayArgs) -> Result<()> {
         .collect::<std::collections::BTreeSet<_>>()
         .len();
     let session = args.zenoh.options(DefaultEndpoint::Listen).open()?;
-    let stop = crate::interrupt::ctrl_c_flag();
+    let stop = crate::interrupt::stop_signal()?;
     tracing::info!(
         file = %args.file.display(),
         messages = messages.len(),
@@ -137,7 +129,7 @@ pub fn run(args: PlayArgs) -> Result<()> {
         repeat: args.repeat,
         wait_for_subscriber: wait,
     };
-    let report = play(&session, &messages, &opts, &stop)?;
+    let report = play(&session, &messages, &opts, stop.flag())?;
     // Closing drains what is still queued for the wire.
     session
         .close()

@@ -8,7 +8,6 @@ use recordings::{CODE_VERSION, McapLog, Recorder};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 /// Options of `qloop record`.
@@ -29,7 +28,7 @@ pub struct RecordArgs {
     #[arg(long)]
     #[serde(default)]
     pub all: bool,
-    /// Stop after this many seconds [default: until Ctrl-C].
+    /// Stop after this many seconds [default: until Ctrl-C or SIGTERM].
     #[arg(long = "duration-s")]
     pub duration_s: Option<f64>,
     /// Stop (and close the file) once this many seconds pass without a new message, after the
@@ -54,6 +53,9 @@ pub fn run(args: RecordArgs) -> Result<()> {
         vec![keys.all(), format!("{}/controller/*", keys.prefix())]
     };
     let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    // Installed before the file exists: a signal from here on stops the loop below, which
+    // finishes the file (summary and footer) instead of leaving it cut off.
+    let stop = crate::interrupt::stop_signal()?;
     let mut log =
         McapLog::create(&output).with_context(|| format!("creating {}", output.display()))?;
     let mut meta = BTreeMap::new();
@@ -63,9 +65,8 @@ pub fn run(args: RecordArgs) -> Result<()> {
     log.metadata("qloop", meta)?;
     let log = log.shared();
     let recorder = Recorder::start(&session, &subscriptions, log.clone())?;
-    let stop = crate::interrupt::ctrl_c_flag();
     eprintln!(
-        "recording {subscriptions:?} to {} (Ctrl-C to stop)",
+        "recording {subscriptions:?} to {} (Ctrl-C or SIGTERM to stop)",
         output.display()
     );
     for (name, v) in [("--duration-s", args.duration_s), ("--idle-s", args.idle_s)] {
@@ -79,7 +80,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
     let limit = args.duration_s.map(Duration::from_secs_f64);
     let idle = args.idle_s.map(Duration::from_secs_f64);
     let (mut seen, mut last_change) = (0u64, Instant::now());
-    while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
+    while !stop.is_set() && limit.is_none_or(|l| start.elapsed() < l) {
         std::thread::sleep(Duration::from_millis(50));
         let now_seen = recorder.recorded();
         if now_seen != seen {
@@ -94,8 +95,11 @@ pub fn run(args: RecordArgs) -> Result<()> {
     }
     let (recorded, failed) = recorder.stop()?;
     log.finish()?;
+    let stopped_by = stop
+        .name()
+        .map_or(String::new(), |s| format!("stopped by {s}; "));
     eprintln!(
-        "{recorded} messages recorded to {} ({failed} failed)",
+        "{stopped_by}{recorded} messages recorded to {} ({failed} failed), file finished",
         output.display()
     );
     Ok(())

@@ -1,9 +1,10 @@
 //! `qloop replay F.mcap`: re-feed a recording to a policy and compare its controls.
 
+use crate::recording::{DamageArgs, read_checked};
 use crate::replay::replay;
 use anyhow::{Result, bail};
 use clap::Args;
-use recordings::read_recording;
+use serde_json::json;
 use std::path::PathBuf;
 
 /// Options of `qloop replay`.
@@ -24,11 +25,14 @@ pub struct ReplayArgs {
     /// Print one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Damaged input.
+    #[command(flatten)]
+    pub damage: DamageArgs,
 }
 
 /// Entry point of `qloop replay`; fails (exit 1) at the first divergence.
 pub fn run(args: ReplayArgs) -> Result<()> {
-    let rec = read_recording(&args.file)?;
+    let rec = read_checked(&args.file, args.damage)?;
     if args.tolerance.is_nan() || args.tolerance < 0.0 {
         bail!("--tolerance must be non-negative");
     }
@@ -39,20 +43,29 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         args.tolerance,
     )?;
     if args.json {
-        println!("{}", serde_json::to_string(&c)?);
+        let mut v = serde_json::to_value(&c)?;
+        v["damage"] = json!(rec.damage);
+        println!("{}", serde_json::to_string(&v)?);
     }
+    // With --allow-damaged: say that only the part before the damage was compared.
+    let partial = rec.damage.as_ref().map_or(String::new(), |d| {
+        format!(
+            " (only the {} messages before the damage {d})",
+            rec.messages.len()
+        )
+    });
     match &c.divergence {
         None => {
             if !args.json {
                 println!(
-                    "replay ok: {} episodes, {} controls identical",
+                    "replay ok: {} episodes, {} controls identical{partial}",
                     c.episodes, c.compared
                 );
             }
             Ok(())
         }
         Some(d) => bail!(
-            "replay diverged at run {} episode {} step {}: {} recorded {:e} ({:#018x}), computed {:e} ({:#018x}) after {} matching controls",
+            "replay diverged at run {} episode {} step {}: {} recorded {:e} ({:#018x}), computed {:e} ({:#018x}) after {} matching controls{partial}",
             d.run,
             d.episode,
             d.step,
@@ -61,7 +74,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             d.recorded.to_bits(),
             d.computed,
             d.computed.to_bits(),
-            c.compared - 1
+            c.compared - 1,
         ),
     }
 }

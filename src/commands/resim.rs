@@ -1,9 +1,10 @@
 //! `qloop resim F.mcap`: re-simulate a recording and compare every measurement bit for bit.
 
+use crate::recording::{DamageArgs, read_checked};
 use crate::replay::resim;
 use anyhow::{Result, bail};
 use clap::Args;
-use recordings::read_recording;
+use serde_json::json;
 use std::path::PathBuf;
 
 /// Options of `qloop resim`.
@@ -14,27 +15,39 @@ pub struct ResimArgs {
     /// Print one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Damaged input.
+    #[command(flatten)]
+    pub damage: DamageArgs,
 }
 
 /// Entry point of `qloop resim`; fails (exit 1) at the first difference.
 pub fn run(args: ResimArgs) -> Result<()> {
-    let rec = read_recording(&args.file)?;
+    let rec = read_checked(&args.file, args.damage)?;
     let c = resim(&rec)?;
     if args.json {
-        println!("{}", serde_json::to_string(&c)?);
+        let mut v = serde_json::to_value(&c)?;
+        v["damage"] = json!(rec.damage);
+        println!("{}", serde_json::to_string(&v)?);
     }
+    // With --allow-damaged: say that only the part before the damage was compared.
+    let partial = rec.damage.as_ref().map_or(String::new(), |d| {
+        format!(
+            " (only the {} messages before the damage {d})",
+            rec.messages.len()
+        )
+    });
     match &c.divergence {
         None => {
             if !args.json {
                 println!(
-                    "resim ok: {} episodes, {} values bit-identical",
+                    "resim ok: {} episodes, {} values bit-identical{partial}",
                     c.episodes, c.compared
                 );
             }
             Ok(())
         }
         Some(d) => bail!(
-            "resim diverged at run {} episode {} step {}: {} recorded {:e}, re-simulated {:e}",
+            "resim diverged at run {} episode {} step {}: {} recorded {:e}, re-simulated {:e}{partial}",
             d.run,
             d.episode,
             d.step,

@@ -48,7 +48,8 @@ pub struct SimArgs {
     /// the seed, so the runs see different noise [default: 1, the run `--run` itself].
     #[arg(long)]
     pub runs: Option<usize>,
-    /// Record this node's own traffic to an MCAP file.
+    /// Record this node's own traffic to an MCAP file (on SIGINT or SIGTERM the file is
+    /// finished and the node exits 130 or 143; a killed node loses about its last second).
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// Print one JSON object with every outcome on stdout.
@@ -102,6 +103,10 @@ pub fn run(args: SimArgs) -> Result<()> {
         .as_deref()
         .map(|p| open_log(p, &specs, cfg.keys.run()))
         .transpose()?;
+    // SIGINT / SIGTERM: finish the recording (summary, footer) and exit 130 / 143.
+    if let Some(log) = &log {
+        crate::interrupt::finish_on_signal(log.clone())?;
+    }
     let runs = args.runs.unwrap_or(1);
     if runs == 0 {
         bail!("--runs must be at least 1");
