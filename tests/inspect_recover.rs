@@ -2,6 +2,7 @@
 //! `F.recovered.mcap`) reads back whole; the command says what it copied and what was lost; a
 //! whole recording's copy still replays and re-simulates bit for bit.
 
+mod common;
 use qloop::replay::{replay, resim};
 use recordings::read_recording;
 use std::path::{Path, PathBuf};
@@ -24,18 +25,6 @@ fn qloop(args: &[&str]) -> (i32, String, String) {
     )
 }
 
-/// Offset and length of the first chunk record.
-fn first_chunk(bytes: &[u8]) -> (usize, usize) {
-    let mut pos = 8;
-    loop {
-        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
-        if bytes[pos] == 0x06 {
-            return (pos, 9 + len);
-        }
-        pos += 9 + len;
-    }
-}
-
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -44,13 +33,15 @@ fn s(p: &Path) -> &str {
 fn inspect_recover_repairs_a_truncated_recording_and_reports_the_loss() {
     let dir = std::env::temp_dir().join(format!("qloop-inspect-recover-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let bytes = std::fs::read(golden()).unwrap();
-    let (start, len) = first_chunk(&bytes);
-    let cut = start + len - 500;
+    // Inside the fourth of eight chunks: the three before it are recovered.
+    let bytes = std::fs::read(common::chunked_golden(&dir)).unwrap();
+    let (start, len, _) = common::chunk_records(&bytes)[3];
+    let cut = start + len / 2;
     let cut_file = dir.join("lab.mcap");
     std::fs::write(&cut_file, &bytes[..cut]).unwrap();
     let readable = read_recording(&cut_file).unwrap();
-    assert!(readable.damage.is_some() && !readable.messages.is_empty());
+    assert!(readable.damage.is_some());
+    assert_eq!(readable.messages.len(), 3 * common::PER_CHUNK);
 
     let (code, out, err) = qloop(&["inspect", "--recover", s(&cut_file)]);
     assert_eq!(code, 0, "{err}");

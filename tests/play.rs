@@ -326,19 +326,16 @@ fn qloop_play_reports_in_json_and_loops_until_interrupted() {
 
 #[test]
 fn a_damaged_recording_plays_up_to_its_damage() {
-    let bytes = std::fs::read(golden_path()).unwrap();
     let dir = std::env::temp_dir().join(format!("qloop-play-damaged-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
+    // Inside the fourth of eight chunks: the three chunks before it are played.
+    let bytes = std::fs::read(common::chunked_golden(&dir)).unwrap();
+    let (start, len, _) = common::chunk_records(&bytes)[3];
     let cut = dir.join("cut.mcap");
-    // Inside the first chunk, late enough that its first records decode.
-    let mut pos = 8;
-    while bytes[pos] != 0x06 {
-        pos += 9 + u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
-    }
-    let chunk_len = 9 + u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
-    std::fs::write(&cut, &bytes[..pos + chunk_len - 500]).unwrap();
+    std::fs::write(&cut, &bytes[..start + len / 2]).unwrap();
     let readable = read_recording(&cut).unwrap();
-    assert!(readable.damage.is_some() && !readable.messages.is_empty());
+    assert!(readable.damage.is_some());
+    assert_eq!(readable.messages.len(), 3 * common::PER_CHUNK);
     let endpoint = loopback_endpoint(free_loopback_port().unwrap());
     let listener = ZenohOptions::listening(&endpoint).open().unwrap();
     let (_sub, got) = collect(&listener, "qloop/**");
@@ -353,13 +350,14 @@ fn a_damaged_recording_plays_up_to_its_damage() {
             "0",
             "--wait-s",
             "5",
+            "--allow-damaged",
         ])
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
     let v: serde_json::Value =
         serde_json::from_str(&finish(Guard(child), Duration::from_secs(20))).unwrap();
-    assert!(v["damage"].is_string(), "{v}");
+    assert_eq!(v["damage"]["offset"], start, "{v}");
     assert_eq!(v["messages"], readable.messages.len());
     let received = wait_for(&got, readable.messages.len(), Duration::from_secs(5));
     assert!(by_key(received) == by_key(recorded(&readable.messages)));

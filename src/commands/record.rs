@@ -52,10 +52,10 @@ pub fn run(args: RecordArgs) -> Result<()> {
     } else {
         vec![keys.all(), format!("{}/controller/*", keys.prefix())]
     };
-    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
-    // Installed before the file exists: a signal from here on stops the loop below, which
-    // finishes the file (summary and footer) instead of leaving it cut off.
+    // Installed before the session and the file: a signal from here on stops the loop below,
+    // which finishes the file (summary and footer) instead of leaving it cut off.
     let stop = crate::interrupt::stop_signal()?;
+    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
     let mut log =
         McapLog::create(&output).with_context(|| format!("creating {}", output.display()))?;
     let mut meta = BTreeMap::new();

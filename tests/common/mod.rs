@@ -1,6 +1,7 @@
 //! Helpers shared by the tests that run the `qloop` binary in child processes.
 #![allow(dead_code)]
 
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
@@ -66,4 +67,47 @@ pub(crate) fn interrupt(child: &Child) {
     unsafe {
         libc::kill(child.id() as i32, libc::SIGINT);
     }
+}
+
+/// Messages per chunk of [`chunked_golden`].
+pub(crate) const PER_CHUNK: usize = 100;
+
+/// The golden qubit recording (752 messages) written into `dir` again with one chunk per
+/// [`PER_CHUNK`] messages (8 chunks), so that damage can hit one chunk of several.
+pub(crate) fn chunked_golden(dir: &Path) -> PathBuf {
+    let golden =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("recordings/golden/qubit-demo.mcap");
+    let rec = recordings::read_recording(&golden).unwrap();
+    let path = dir.join("golden-chunked.mcap");
+    let mut log = recordings::McapLog::create(&path).unwrap();
+    for (name, entries) in &rec.metadata {
+        log.metadata(name, entries.clone()).unwrap();
+    }
+    for (i, m) in rec.messages.iter().enumerate() {
+        let schema = messages::keys::schema_for_key(&m.topic).unwrap();
+        log.write(&m.topic, schema, &m.data, m.log_time, m.publish_time)
+            .unwrap();
+        if (i + 1) % PER_CHUNK == 0 {
+            log.flush().unwrap();
+        }
+    }
+    log.finish().unwrap();
+    path
+}
+
+/// Offset, record length and compressed-data offset of every top-level chunk record of an
+/// MCAP file, walked by hand.
+pub(crate) fn chunk_records(bytes: &[u8]) -> Vec<(usize, usize, usize)> {
+    let mut out = Vec::new();
+    let mut pos = 8;
+    while pos + 9 <= bytes.len() && bytes[pos] != 0x0f {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        if bytes[pos] == 0x06 && pos + 9 + 32 <= bytes.len() {
+            let compression =
+                u32::from_le_bytes(bytes[pos + 9 + 28..pos + 9 + 32].try_into().unwrap());
+            out.push((pos, 9 + len, pos + 9 + 32 + compression as usize + 8));
+        }
+        pos = pos.saturating_add(9 + len);
+    }
+    out
 }
