@@ -41,11 +41,11 @@ pub fn finish_log(log: SharedLog) -> Result<()> {
 /// `--allow-damaged`, the same on every command that reads a recording.
 #[derive(Args, Clone, Copy, Debug, Default, Serialize, Deserialize)]
 pub struct DamageArgs {
-    /// Use a damaged or truncated recording up to its first damage: the messages of the
-    /// chunks before the first chunk that fails its CRC, the first record that does not
-    /// parse, or the cut (a damaged summary loses no message). The damage is still reported.
-    /// Without this flag such a file is an error that names the damage. Input that is not MCAP
-    /// is an error either way.
+    /// Use a damaged or truncated recording up to its first damage (the chunks before the
+    /// first one that fails its CRC or is cut off, the records before the first that does not
+    /// parse; every message when only the summary is damaged), still reporting the damage.
+    /// Without it such a file makes the command exit 1 naming the damage (inspect first
+    /// prints its summary of what precedes it). Input that is not MCAP is an error either way.
     #[arg(long = "allow-damaged")]
     #[serde(default)]
     pub allow_damaged: bool,

@@ -129,10 +129,7 @@ fn copy_verified<W: Write + Seek>(bytes: &[u8], source: &str, out: W) -> Result<
         schema_ids: HashSet::new(),
         topics: HashMap::new(),
         summary: summary_definitions(bytes),
-        report: RecoveryReport {
-            input_bytes: bytes.len() as u64,
-            ..Default::default()
-        },
+        report: RecoveryReport::default(),
     };
     let scanned = scan(bytes, Mode::SkipBadChunks, &mut copier)?;
     copier.report.chunks = scanned.chunks;

@@ -276,7 +276,20 @@ impl Walk<'_> {
         // The writer opens a chunk with all-ones sizes and fills them in when it closes it.
         let unfinished =
             body_len == Some(u64::MAX) || chunk_header(record).is_some_and(|h| h.placeholder);
-        let (kind, reason) = if unfinished {
+        // A header whose sizes fit in the file: the length field, not the file, is wrong.
+        let framed_len = chunk_header(record)
+            .and_then(|h| h.header_len.checked_add(h.compressed_size))
+            .filter(|&n| n <= (present - OPCODE_AND_LENGTH) as u64);
+        let (kind, reason) = if let (Some(n), Some(body), false) =
+            (framed_len, body_len, unfinished)
+        {
+            (
+                DamageKind::BadChunk,
+                format!(
+                    "the chunk record's length field ({body} bytes) runs past the end of the file, but its header gives {n} bytes: the length field is damaged"
+                ),
+            )
+        } else if unfinished {
             (
                 DamageKind::UnfinishedChunk,
                 format!(
@@ -385,12 +398,15 @@ impl Walk<'_> {
     /// The footer at `pos` (`body` its fields, `end` the byte after it): the summary CRC and
     /// the end magic.
     fn check_end(&mut self, pos: usize, body: &[u8], end: usize) -> Option<Damage> {
-        let summary_from = *self.summary_from.get_or_insert(pos);
+        // Without a data end record (conforming writers always write one) there is no known
+        // start of the summary to check its CRC from; damage from here on is past the data.
+        let summary_from = self.summary_from;
+        self.summary_from.get_or_insert(pos);
         if body.len() != 20 {
             let reason = format!("footer record of {} bytes, not 20", body.len());
             return Some(self.damage(DamageKind::BadRecord, pos, reason));
         }
-        if let Some(d) = self.check_summary_crc(summary_from, pos) {
+        if let Some(d) = summary_from.and_then(|from| self.check_summary_crc(from, pos)) {
             return Some(d);
         }
         let rest = &self.bytes[end..];

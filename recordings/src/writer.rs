@@ -83,11 +83,6 @@ impl SharedLog {
         &self.path
     }
 
-    /// [`McapLog::flush`] through the lock.
-    pub fn flush(&self) -> Result<()> {
-        self.with(McapLog::flush)
-    }
-
     /// [`McapLog::write`] through the lock.
     pub fn write(
         &self,

@@ -299,3 +299,63 @@ fn the_writer_closes_a_chunk_once_its_first_message_is_an_interval_old() {
     assert_eq!(chunks(&std::fs::read(&file).unwrap()).len(), 5);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn no_single_flipped_byte_goes_unnoticed_or_yields_foreign_messages() {
+    let dir = scratch("sweep");
+    let (path, bytes, layout) = chunked(&dir);
+    let original = read_recording(&path).unwrap().messages;
+    // Every byte of the first records' headers, of one chunk's header and of the file's
+    // tail, and about 600 bytes spread over the rest.
+    let c = layout[1];
+    let mut positions: Vec<usize> = (0..64).collect();
+    positions.extend(c.start..c.data + 8);
+    positions.extend(bytes.len() - 200..bytes.len());
+    positions.extend((64..bytes.len()).step_by(bytes.len() / 600));
+    for &at in &positions {
+        let damaged = flipped(&bytes, at);
+        match read_bytes(&damaged) {
+            // Only a damaged start magic makes the input something else than MCAP.
+            Err(e) => assert!(at < 8, "flip at {at}: {e}"),
+            Ok(rec) => {
+                assert!(rec.damage.is_some(), "flip at {at} went unnoticed");
+                let n = rec.messages.len();
+                assert!(n <= original.len(), "flip at {at}");
+                assert_eq!(
+                    rec.messages,
+                    original[..n],
+                    "flip at {at}: foreign messages"
+                );
+            }
+        }
+    }
+    // A chunk length that runs past the end of the file, with an intact header: named as a
+    // damaged length, not as a truncation.
+    let d = read_bytes(&flipped(&bytes, c.start + 3))
+        .unwrap()
+        .damage
+        .unwrap();
+    assert_eq!(d.kind, DamageKind::BadChunk, "{d}");
+    assert!(d.reason.contains("length field is damaged"), "{d}");
+    // Recovery copies only messages of the original, in order, and its copy is whole.
+    for &at in positions.iter().step_by(30) {
+        let bad = dir.join("bad.mcap");
+        std::fs::write(&bad, flipped(&bytes, at)).unwrap();
+        let out = dir.join("bad.recovered.mcap");
+        let Ok(report) = recover(&bad, &out) else {
+            assert!(at < 8, "recover failed on a flip at {at}");
+            continue;
+        };
+        assert!(!report.complete, "flip at {at}");
+        let copy = read_recording(&out).unwrap();
+        assert_eq!(copy.damage, None, "flip at {at}");
+        let mut rest = original.iter();
+        for m in &copy.messages {
+            assert!(
+                rest.any(|o| o == m),
+                "flip at {at}: a message not in the original"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -28,8 +28,7 @@ pub struct InspectArgs {
     /// With --recover: the repaired copy [default: F.recovered.mcap beside F].
     #[arg(long, short, requires = "recover")]
     pub output: Option<PathBuf>,
-    /// Damaged input: without it, the summary of what precedes the damage is printed and the
-    /// command exits 1.
+    /// Whether a damaged file is an error.
     #[command(flatten)]
     pub damage: DamageArgs,
 }

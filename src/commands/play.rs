@@ -47,7 +47,7 @@ pub struct PlayArgs {
     #[arg(long)]
     #[serde(default)]
     pub json: bool,
-    /// Damaged input.
+    /// Whether a damaged file is an error.
     #[command(flatten)]
     #[serde(flatten)]
     pub damage: DamageArgs,

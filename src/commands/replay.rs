@@ -25,7 +25,7 @@ pub struct ReplayArgs {
     /// Print one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
-    /// Damaged input.
+    /// Whether a damaged file is an error.
     #[command(flatten)]
     pub damage: DamageArgs,
 }

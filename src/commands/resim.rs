@@ -15,7 +15,7 @@ pub struct ResimArgs {
     /// Print one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
-    /// Damaged input.
+    /// Whether a damaged file is an error.
     #[command(flatten)]
     pub damage: DamageArgs,
 }
