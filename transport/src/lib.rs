@@ -1,9 +1,12 @@
 //! Zenoh sessions for qloop nodes.
 //!
-//! Defaults keep everything on this machine: peer mode, multicast scouting off, explicit TCP
-//! endpoints on 127.0.0.1 (a simulator listens, controllers and recorders connect). Other
-//! machines or a `zenohd` router are reached with `connect`/`listen` endpoints or a JSON5
-//! config file, whose settings the explicit options then override.
+//! Defaults keep everything on this machine and on the links the user configured: the
+//! simulator is a peer that listens on 127.0.0.1; controllers, recorders and operators are
+//! Zenoh *clients* of it (a peer routes between its clients, while peers do not route between
+//! other peers); a session listens only on the endpoints it is given (none for a node that
+//! connects), and multicast scouting and gossip are off, so no session opens a link nobody
+//! configured. Other machines or a `zenohd` router are reached with `connect`/`listen`
+//! endpoints or a JSON5 config file, whose settings the explicit options then override.
 
 use messages::v1::Timing;
 use prost::Message;
@@ -14,6 +17,9 @@ use zenoh::{Session, Wait};
 
 /// The default endpoint: the simulator listens here, other nodes connect here.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// How long a connecting session keeps trying its endpoints before `open` fails, in ms.
+pub const CONNECT_TIMEOUT_MS: u64 = 10_000;
 
 /// Errors opening or using a session.
 #[derive(Debug, thiserror::Error)]
@@ -99,9 +105,10 @@ impl ZenohOptions {
         }
     }
 
-    /// A peer connecting to `endpoint`.
+    /// A client connecting to `endpoint` (a simulator's peer session or a router).
     pub fn connecting(endpoint: &str) -> Self {
         Self {
+            mode: Some(Mode::Client),
             connect: vec![endpoint.into()],
             ..Default::default()
         }
@@ -125,7 +132,9 @@ impl ZenohOptions {
                 )
                 .map_err(zerr)?;
         }
-        if !self.listen.is_empty() {
+        // Without a config file, a session listens only where told: zenoh's own default would
+        // listen on every interface on a random port and advertise it.
+        if !self.listen.is_empty() || self.config.is_none() {
             config
                 .insert_json5("listen/endpoints", &json(&self.listen)?)
                 .map_err(zerr)?;
@@ -134,6 +143,13 @@ impl ZenohOptions {
             config
                 .insert_json5("connect/endpoints", &json(&self.connect)?)
                 .map_err(zerr)?;
+            if self.config.is_none() {
+                // A node started a moment before the simulator waits for it (zenoh's client
+                // default is to fail at once), then fails with a clear error.
+                config
+                    .insert_json5("connect/timeout_ms", &CONNECT_TIMEOUT_MS.to_string())
+                    .map_err(zerr)?;
+            }
         }
         if self.config.is_none() || self.multicast {
             config
@@ -141,6 +157,12 @@ impl ZenohOptions {
                     "scouting/multicast/enabled",
                     if self.multicast { "true" } else { "false" },
                 )
+                .map_err(zerr)?;
+        }
+        if self.config.is_none() {
+            // Gossip would make peers open direct links to the addresses others advertise.
+            config
+                .insert_json5("scouting/gossip/enabled", "false")
                 .map_err(zerr)?;
         }
         Ok(config)
