@@ -56,7 +56,8 @@ pub struct ControlArgs {
     #[arg(long = "no-batch")]
     #[serde(default)]
     pub no_batch: bool,
-    /// Record this node's own traffic to an MCAP file.
+    /// Record this node's own traffic to an MCAP file (on SIGINT or SIGTERM the file is
+    /// finished and the node exits 130 or 143; a killed node loses about its last second).
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// Print one JSON summary on stdout when done.
@@ -107,6 +108,10 @@ pub fn run(args: ControlArgs) -> Result<()> {
         ),
         None => None,
     };
+    // SIGINT / SIGTERM: finish the recording (summary, footer) and exit 130 / 143.
+    if let Some(log) = &log {
+        crate::interrupt::finish_on_signal(log.clone())?;
+    }
     if runs > 1 {
         let base = cfg.keys.run().to_string();
         let cfgs: Vec<ControllerConfig> = (0..runs)

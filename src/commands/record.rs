@@ -8,7 +8,6 @@ use recordings::{CODE_VERSION, McapLog, Recorder};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 /// Options of `qloop record`.
@@ -29,7 +28,7 @@ pub struct RecordArgs {
     #[arg(long)]
     #[serde(default)]
     pub all: bool,
-    /// Stop after this many seconds, > 0 [default: until Ctrl-C].
+    /// Stop after this many seconds, > 0 [default: until Ctrl-C or SIGTERM].
     #[arg(long = "duration-s", allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub duration_s: Option<f64>,
     /// Stop (and close the file) once this many seconds (> 0) pass without a new message,
@@ -57,6 +56,9 @@ pub fn run(args: RecordArgs) -> Result<()> {
     } else {
         vec![keys.all(), format!("{}/controller/*", keys.prefix())]
     };
+    // Installed before the session and the file: a signal from here on stops the loop below,
+    // which finishes the file (summary and footer) instead of leaving it cut off.
+    let stop = crate::interrupt::stop_signal()?;
     let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
     let mut log =
         McapLog::create(&output).with_context(|| format!("creating {}", output.display()))?;
@@ -67,14 +69,13 @@ pub fn run(args: RecordArgs) -> Result<()> {
     log.metadata("qloop", meta)?;
     let log = log.shared();
     let recorder = Recorder::start(&session, &subscriptions, log.clone())?;
-    let stop = crate::interrupt::ctrl_c_flag();
     eprintln!(
-        "recording {subscriptions:?} to {} (Ctrl-C to stop)",
+        "recording {subscriptions:?} to {} (Ctrl-C or SIGTERM to stop)",
         output.display()
     );
     let start = Instant::now();
     let (mut seen, mut last_change) = (0u64, Instant::now());
-    while !stop.load(Ordering::SeqCst) && limit.is_none_or(|l| start.elapsed() < l) {
+    while !stop.is_set() && limit.is_none_or(|l| start.elapsed() < l) {
         std::thread::sleep(Duration::from_millis(50));
         let now_seen = recorder.recorded();
         if now_seen != seen {
@@ -89,8 +90,11 @@ pub fn run(args: RecordArgs) -> Result<()> {
     }
     let (recorded, failed) = recorder.stop()?;
     log.finish()?;
+    let stopped_by = stop
+        .name()
+        .map_or(String::new(), |s| format!("stopped by {s}; "));
     eprintln!(
-        "{recorded} messages recorded to {} ({failed} failed)",
+        "{stopped_by}{recorded} messages recorded to {} ({failed} failed), file finished",
         output.display()
     );
     Ok(())

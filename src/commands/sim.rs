@@ -50,7 +50,8 @@ pub struct SimArgs {
     /// [default: 1, the run `--run` itself].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub runs: Option<usize>,
-    /// Record this node's own traffic to an MCAP file.
+    /// Record this node's own traffic to an MCAP file (on SIGINT or SIGTERM the file is
+    /// finished and the node exits 130 or 143; a killed node loses about its last second).
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// Print one JSON object with every outcome on stdout.
@@ -115,6 +116,10 @@ pub fn run(args: SimArgs) -> Result<()> {
         .as_deref()
         .map(|p| open_log(p, &specs, cfg.keys.run()))
         .transpose()?;
+    // SIGINT / SIGTERM: finish the recording (summary, footer) and exit 130 / 143.
+    if let Some(log) = &log {
+        crate::interrupt::finish_on_signal(log.clone())?;
+    }
     if runs > 1 {
         let result = serve_many(&session, &cfg, &specs, runs, log.clone(), args.json);
         if let Some(log) = log {
