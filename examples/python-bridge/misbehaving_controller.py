@@ -1,14 +1,18 @@
 #!/usr/bin/env python3
 """A controller that sends every kind of bad control, to check a bridge's validation.
 
-For each measurement (episode e, step k) it answers, in this order on the run's control key:
-garbage bytes (malformed), a control from another controller id (inactive-controller), episode
-e + 1 (wrong-episode), step k + 1 (future-step), no value (arity), NaN (non-finite), a value
-above the bound (out-of-bounds), then the valid control, then the valid control again (seen at
-the next step: repeated-step). Every --skip-every-th step it sends nothing (missing).
+It announces itself ready (and active) for each episode's spec by the spec's digest, as
+`qloop control` does, and serves only measurements that name that digest. For each
+measurement (episode e, step k) it answers, in this order on the run's control key: garbage
+bytes (malformed), a control from another controller id (inactive-controller), episode e + 1
+(wrong-episode), step k + 1 (future-step), no value (arity), NaN (non-finite), a value above
+the bound (out-of-bounds), then the valid control, then another value for step k under its own
+id (conflicting, seen at the next step), then the valid control again (repeated-step, likewise).
+Every --skip-every-th step it sends nothing (missing).
 
 Run it in place of `qloop control` against `qloop sim` and against a bridge: their Outcome
-rejection counts must agree (docs/protocol.md, "Validation").
+rejection counts must agree (docs/protocol.md, "Validation"). Like the connecting qloop nodes it
+is a Zenoh client of the simulator's (or bridge's) listening session.
 """
 
 from __future__ import annotations
@@ -23,9 +27,23 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import qloop_bridge as qb  # noqa: E402
+import qloop_protocol as qp  # noqa: E402
+
+
+def client_config(zenoh, endpoints):
+    """A Zenoh client of `endpoints` that listens nowhere, scouting and gossip off (the
+    connecting qloop nodes' configuration, transport/src/lib.rs)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf
 
 
 def main(argv=None):
+    """Runs the controller from the command line; returns the exit status."""
     here = os.path.dirname(os.path.abspath(__file__))
     p = argparse.ArgumentParser(description="A qloop controller that sends one control of each bad kind per step.")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to [default: tcp/127.0.0.1:7447]")
@@ -38,34 +56,30 @@ def main(argv=None):
     p.add_argument("--idle-s", type=qb.positive(float), default=30.0, help="give up after this long without a measurement [default: 30]")
     a = p.parse_args(sys.argv[1:] if argv is None else argv)
     for what, s in (("prefix", a.prefix), ("run", a.run), ("id", a.id)):
-        if not qb.valid_chunk(s):
+        if not qp.valid_chunk(s):
             p.error(f"--{what} {s!r} must be one key chunk")
     try:
-        msgs = qb.Messages(a.schema)
+        msgs = qp.Messages(a.schema)
         import zenoh
-    except qb.BridgeError as e:
+    except qp.SchemaError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except ImportError as e:
         print(f"error: {e}; pip install eclipse-zenoh==1.10.2", file=sys.stderr)
         return 1
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", json.dumps(a.connect or ["tcp/127.0.0.1:7447"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
     base = f"{a.prefix}/run/{a.run}"
     inbound: queue.Queue = queue.Queue()
-    session = zenoh.open(conf)
+    session = zenoh.open(client_config(zenoh, a.connect or [qb.DEFAULT_ENDPOINT]))
     try:
         cc = zenoh.CongestionControl.BLOCK
         control = session.declare_publisher(f"{base}/control", congestion_control=cc, express=True)
         status = session.declare_publisher(f"{a.prefix}/controller/{a.id}", congestion_control=cc, express=True)
         subscribers = [  # kept for the session's lifetime
-            session.declare_subscriber(f"{base}/spec", lambda s: inbound.put(("spec", s.payload.to_bytes()))),
             session.declare_subscriber(f"{base}/measurement", lambda s: inbound.put(("measurement", s.payload.to_bytes()))),
+            session.declare_subscriber(f"{base}/spec", lambda s: inbound.put(("spec", s.payload.to_bytes()))),
         ]
-        episode, steps, bound, done = None, 0, 0.0, 0
+        episode, digest, steps, bound, done = None, None, 0, 0.0, 0
         while done < a.episodes:
             try:
                 kind, payload = inbound.get(timeout=a.idle_s)
@@ -76,20 +90,23 @@ def main(argv=None):
                 spec = msgs.decode(msgs.EpisodeSpec, payload)
                 if spec is None or spec.run != a.run or spec.episode == episode:
                     continue
-                episode, steps, bound = spec.episode, spec.steps, spec.lambda_max
-                st = msgs.ControllerStatus(id=a.id, policy="misbehaving", run=a.run, active=True, episode=episode, step=0)
+                episode, digest, steps, bound = spec.episode, qp.spec_digest(payload), spec.steps, spec.lambda_max
+                st = msgs.ControllerStatus(
+                    id=a.id, policy="misbehaving", run=a.run, active=True, episode=episode, step=0, spec_digest=digest
+                )
                 status.put(st.SerializeToString())
                 continue
             m = msgs.decode(msgs.Measurement, payload)
-            if m is None or m.episode != episode:
+            if m is None or m.episode != episode or m.spec_digest != digest:
                 continue
             k = m.step
             if m.step == steps - 1:
                 done += 1
             if a.skip_every > 0 and k % a.skip_every == a.skip_every - 1:
                 continue
+            valid = 0.5 if k % 2 else -0.5
 
-            def put(ep=episode, step=k, values=(0.5 if k % 2 else -0.5,), who=a.id):
+            def put(ep=episode, step=k, values=(valid,), who=a.id):
                 c = msgs.Control(episode=ep, step=step, controller=who)
                 getattr(c, "lambda").extend(values)
                 control.put(c.SerializeToString())
@@ -102,6 +119,7 @@ def main(argv=None):
             put(values=(math.nan,))
             put(values=(bound + 1.0,))
             put()
+            put(values=(-valid,))
             put()
         time.sleep(0.2)  # let the last puts leave before the session closes
         del subscribers

@@ -3,13 +3,21 @@
 
 It speaks the protocol of docs/protocol.md with the stock `eclipse-zenoh` (1.10.x) and
 `protobuf` packages. The message classes are built at run time from the FileDescriptorSet that
-`qloop schema -o qloop.pb` writes, so no protoc is needed.
+`qloop schema -o qloop.pb` writes, so no protoc is needed. The protocol's rules (spec digest,
+readiness, who is active, swaps, control validation, tallies) are those of `qloop sim`, ported
+in `qloop_protocol.py`; this file moves bytes between Zenoh and that session and runs the
+record source.
 
-Per episode it publishes the EpisodeSpec (repeated every 200 ms and answered by a queryable)
-until the active controller announces itself ready on <prefix>/controller/<id>, then per step
-publishes Measurement k (and Truth k when it has a model), waits for Control k, validates it
-like qloop's simulator does, and holds it over interval k + 1. At the end of an episode it
-publishes the Outcome and the LoopStats.
+Like `qloop sim`, the bridge is the one authority of its run. Per episode it publishes the
+EpisodeSpec (every 200 ms, and answered by a queryable) until the active controller announces
+itself ready for that spec's digest on <prefix>/controller/<id> (if the active controller stays
+unready for min(start timeout / 2, 5 s) while another one is ready, the first ready one takes
+over); then per step it publishes Measurement k, naming the active controller and the spec's
+digest (and Truth k when it has a model), waits for Control k, validates it, and holds it over
+interval k + 1. A swap is a query on <prefix>/run/<run>/swap, answered with a SwapReply naming
+the step where the change takes effect; the change is announced on <prefix>/run/<run>/active
+when it takes effect at a measurement. At the end of an episode it publishes the Outcome and the
+LoopStats.
 
 The measurement record comes from one of two sources:
 
@@ -20,7 +28,8 @@ The measurement record comes from one of two sources:
   received, validated and reported, but cannot change a recorded record).
 
 A JSON summary (--summary F or --json) reports per episode the controls accepted, late, missing
-and rejected, and with the model the final fidelity of the true state.
+and rejected, which controller was active from which step, and with the model the final
+fidelity of the true state.
 """
 
 from __future__ import annotations
@@ -40,20 +49,12 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from qloop_protocol import Messages, SchemaError, SimSession, valid_chunk
+
 log = logging.getLogger("qloop-bridge")
 
-#: Control rejection reasons, in the order qloop's simulator reports them (sim-node
-#: control_check.rs, `Rejection::name`).
-REJECTIONS = (
-    "malformed",
-    "wrong-episode",
-    "repeated-step",
-    "future-step",
-    "arity",
-    "non-finite",
-    "out-of-bounds",
-    "inactive-controller",
-)
+#: Where the bridge listens unless told otherwise (as `qloop sim`).
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 #: The paper's example initial state sqrt(7/12)|0> + sqrt(5/12)|1> as a Bloch vector (qloop's
 #: default for the qubit).
@@ -62,67 +63,6 @@ PAPER_INITIAL = (2.0 * math.sqrt(35.0) / 12.0, 0.0, 1.0 / 6.0)
 
 class BridgeError(Exception):
     """An error with a message for the user (printed without a traceback)."""
-
-
-# ---------------------------------------------------------------------------------------------
-# Messages from the descriptor set
-
-
-class Messages:
-    """The qloop.v1 message classes, built at run time from an encoded FileDescriptorSet."""
-
-    NAMES = (
-        "EpisodeSpec",
-        "Measurement",
-        "Control",
-        "Truth",
-        "Outcome",
-        "Rejection",
-        "LoopStats",
-        "Active",
-        "ControllerStatus",
-        "Timing",
-        "History",
-    )
-
-    def __init__(self, path: str):
-        try:
-            from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-        except ImportError as e:
-            raise BridgeError(f"the protobuf package is missing ({e}); pip install protobuf") from e
-        try:
-            with open(path, "rb") as f:
-                data = f.read()
-        except OSError as e:
-            raise BridgeError(
-                f"cannot read the schema {path}: {e.strerror}; write it with `qloop schema -o {path}`"
-            ) from e
-        fds = descriptor_pb2.FileDescriptorSet()
-        try:
-            fds.ParseFromString(data)
-            pool = descriptor_pool.DescriptorPool()
-            for file in fds.file:
-                pool.Add(file)
-            for name in self.NAMES:
-                desc = pool.FindMessageTypeByName(f"qloop.v1.{name}")
-                if hasattr(message_factory, "GetMessageClass"):  # protobuf >= 4.21
-                    cls = message_factory.GetMessageClass(desc)
-                else:  # older protobuf
-                    cls = message_factory.MessageFactory(pool).GetPrototype(desc)
-                setattr(self, name, cls)
-        except Exception as e:  # DecodeError, KeyError, TypeError: not our schema
-            raise BridgeError(
-                f"{path} is not the qloop.v1 FileDescriptorSet ({e}); rewrite it with `qloop schema -o {path}`"
-            ) from e
-
-    def decode(self, cls, payload: bytes):
-        """The decoded message, or None when the payload is not a valid encoding of `cls`."""
-        msg = cls()
-        try:
-            msg.ParseFromString(payload)
-        except Exception:  # google.protobuf.message.DecodeError and friends
-            return None
-        return msg
 
 
 # ---------------------------------------------------------------------------------------------
@@ -283,23 +223,38 @@ class ReplaySource:
 
 
 @dataclass
-class Tally:
-    """Counts of one episode, as in qloop's Outcome and LoopStats."""
+class EpisodeTrace:
+    """What the bridge keeps of one episode besides the session's tallies."""
 
     controls: int = 0
-    late: int = 0
-    missing: int = 0
-    rejections: dict = field(default_factory=dict)
     latencies_us: list = field(default_factory=list)
+    fidelities: list = field(default_factory=list)
+    energy: float = float("nan")
+    #: (first step, controller) each time the measurements named another active controller.
+    active: list = field(default_factory=list)
 
-    def reject(self, reason, step):
-        log.warning("control rejected: %s (step %d)", reason, step)
-        self.rejections[reason] = self.rejections.get(reason, 0) + 1
 
-
-def valid_chunk(s):
-    """One non-empty key chunk (messages/src/keys.rs `valid_chunk`)."""
-    return bool(s) and not any(ch in s for ch in "/*$?# ")
+def zenoh_config(zenoh, a):
+    """The session's configuration and listen endpoints, as `qloop sim` makes them
+    (transport/src/lib.rs): a peer that listens on tcp/127.0.0.1:7447 unless --listen,
+    --connect or --zenoh-config is given, and nowhere it was not told to; multicast scouting
+    and gossip off. The connecting qloop nodes are Zenoh clients of this peer, which routes
+    between them (a recorder sees a controller's controls through it). A --zenoh-config file
+    comes first and the flags override it."""
+    conf = zenoh.Config.from_file(a.zenoh_config) if a.zenoh_config else zenoh.Config()
+    if a.mode or not a.zenoh_config:
+        conf.insert_json5("mode", json.dumps(a.mode or "peer"))
+    listen = a.listen if (a.listen or a.connect or a.zenoh_config) else [DEFAULT_ENDPOINT]
+    if listen or not a.zenoh_config:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if a.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(a.connect))
+    if a.multicast or not a.zenoh_config:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(a.multicast)))
+    if not a.zenoh_config:
+        # Gossip would make peers open direct links to the addresses others advertise.
+        conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf, listen
 
 
 class Bridge:
@@ -311,232 +266,209 @@ class Bridge:
         self.args = args
         self.m = msgs
         base = f"{args.prefix}/run/{args.run}"
-        self.keys = {leaf: f"{base}/{leaf}" for leaf in ("spec", "measurement", "control", "truth", "outcome", "stats", "active", "history")}
+        leaves = ("spec", "measurement", "control", "truth", "outcome", "stats", "active", "history", "swap")
+        self.keys = {leaf: f"{base}/{leaf}" for leaf in leaves}
         self.inbound: queue.Queue = queue.Queue()
+        # The session is shared by the loop and the queryables' threads.
         self.lock = threading.Lock()
-        self.active = args.controller
-        self.current_spec: bytes | None = None
+        self.session = SimSession(msgs, args.run, args.controller, args.fallback, args.clock == "realtime")
+        # The episode's measurements so far, for controllers that join mid-episode.
+        self.history = msgs.History()
 
-        conf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
-        if args.mode or not args.zenoh_config:
-            conf.insert_json5("mode", json.dumps(args.mode or "peer"))
-        listen = args.listen if (args.listen or args.connect or args.zenoh_config) else ["tcp/127.0.0.1:7447"]
-        if listen:
-            conf.insert_json5("listen/endpoints", json.dumps(listen))
-        if args.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(args.connect))
-        if args.multicast or not args.zenoh_config:
-            conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast)))
-        self.session = zenoh.open(conf)
+        conf, listen = zenoh_config(zenoh, args)
+        self.zenoh = zenoh.open(conf)
         cc = zenoh.CongestionControl.BLOCK
         self.pubs = {
-            k: self.session.declare_publisher(self.keys[k], congestion_control=cc, express=True)
-            for k in ("spec", "measurement", "truth", "outcome", "stats")
+            k: self.zenoh.declare_publisher(self.keys[k], congestion_control=cc, express=True)
+            for k in ("spec", "measurement", "truth", "outcome", "stats", "active")
         }
         self.subs = [
-            self.session.declare_subscriber(self.keys["control"], self._on_control),
-            self.session.declare_subscriber(f"{args.prefix}/controller/*", self._on_status),
-            self.session.declare_subscriber(self.keys["active"], self._on_active),
+            self.zenoh.declare_subscriber(self.keys["control"], self._on_control),
+            self.zenoh.declare_subscriber(f"{args.prefix}/controller/*", self._on_status),
         ]
-        self.queryable = self.session.declare_queryable(self.keys["spec"], self._on_spec_query)
-        # The episode's measurements so far, for controllers that join mid-episode.
-        self.history = self.m.History()
-        self.history_queryable = self.session.declare_queryable(
-            self.keys["history"], self._on_history_query
-        )
+        self.queryables = [
+            self.zenoh.declare_queryable(self.keys["spec"], self._on_spec_query),
+            self.zenoh.declare_queryable(self.keys["history"], self._on_history_query),
+            self.zenoh.declare_queryable(self.keys["swap"], self._on_swap_query),
+        ]
         log.info("bridge serving run %s (listen %s, connect %s)", args.run, listen, args.connect)
 
-    # Callbacks run on Zenoh's threads: they only decode and enqueue.
+    # Callbacks run on Zenoh's threads: subscribers only enqueue (the loop decides, in arrival
+    # order); queryables answer under the lock.
 
     def _on_control(self, sample):
         self.inbound.put(("control", sample.payload.to_bytes(), time.monotonic()))
 
     def _on_status(self, sample):
-        st = self.m.decode(self.m.ControllerStatus, sample.payload.to_bytes())
-        if st is None:
-            log.warning("malformed controller status on %s ignored", sample.key_expr)
-            return
-        self.inbound.put(("status", st))
+        self.inbound.put(("status", sample.payload.to_bytes()))
 
-    def _on_active(self, sample):
-        a = self.m.decode(self.m.Active, sample.payload.to_bytes())
-        if a is None:
-            log.warning("malformed active message ignored")
-        elif not valid_chunk(a.controller):
-            log.warning("invalid controller name %r on the active key ignored", a.controller)
-        else:
-            log.info("active controller set: %s", a.controller)
-            with self.lock:
-                self.active = a.controller
+    def _reply(self, query, key, payload, what):
+        try:
+            query.reply(key, payload)
+        except Exception as e:  # a query that went away
+            log.warning("cannot answer %s query: %s", what, e)
 
     def _on_spec_query(self, query):
         with self.lock:
-            spec = self.current_spec
-        if spec is not None:
-            try:
-                query.reply(self.keys["spec"], spec)
-            except Exception as e:  # a query that went away
-                log.warning("cannot answer spec query: %s", e)
+            spec = self.session.spec_bytes()
+        if spec:
+            self._reply(query, self.keys["spec"], spec, "spec")
 
     def _on_history_query(self, query):
         with self.lock:
             payload = self.history.SerializeToString()
-        try:
-            query.reply(self.keys["history"], payload)
-        except Exception as e:  # a query that went away
-            log.warning("cannot answer history query: %s", e)
+        self._reply(query, self.keys["history"], payload, "history")
 
-    def _active(self):
+    def _on_swap_query(self, query):
+        request = query.payload.to_bytes() if query.payload is not None else b""
         with self.lock:
-            return self.active
+            reply = self.session.on_swap(request)
+        if reply.accepted:
+            log.info("swap accepted: %s from episode %d step %d", reply.active, reply.episode, reply.step)
+        else:
+            log.warning("swap refused: %s", reply.reason)
+        self._reply(query, self.keys["swap"], reply.SerializeToString(), "swap")
 
     def _timing(self, compute_ns=0):
         t = self.m.Timing(sent_unix_ns=time.time_ns(), compute_ns=compute_ns)
         return t.SerializeToString()
 
+    def active(self):
+        """The active controller (None until one is named or announces itself)."""
+        with self.lock:
+            return self.session.active
+
     def close(self):
         """Undeclares everything and closes the session."""
-        self.session.close()
+        self.zenoh.close()
 
     # The protocol
 
-    def wait_for_controller(self, spec, spec_bytes):
-        """Publishes the spec every 200 ms until the active controller (or, with none named, the
-        first one) announces it is ready for this episode; False on --start-timeout-s."""
+    def _start_if_ready(self, hand_over_at):
+        """Under the lock: hands the run over after the grace period if the active controller
+        is not ready and another one is, and starts the episode when the active one is ready."""
+        if time.monotonic() >= hand_over_at:
+            who = self.session.hand_over()
+            if who is not None:
+                log.warning("the active controller is not ready; a ready controller takes over: %s", who)
+        if self.session.can_start():
+            self.session.start()
+            return True
+        return False
+
+    def wait_until_ready(self, spec, spec_bytes):
+        """Announces the spec (every 200 ms) until the active controller is ready for it; hands
+        the run over to the first ready controller when the active one stays away for
+        min(--start-timeout-s / 2, 5 s). False on --start-timeout-s."""
         with self.lock:
-            self.current_spec = spec_bytes
-        deadline = time.monotonic() + self.args.start_timeout_s
+            self.session.begin(spec, spec_bytes)
+            self.history = self.m.History(episode=spec.episode)
+        started = time.monotonic()
+        deadline = started + self.args.start_timeout_s
+        hand_over_at = started + min(self.args.start_timeout_s / 2, 5.0)
         while time.monotonic() < deadline:
             self.pubs["spec"].put(spec_bytes)
-            resend = min(time.monotonic() + 0.2, deadline)
+            resend = time.monotonic() + 0.2
             while True:
                 try:
-                    item = self.inbound.get(timeout=max(0.0, resend - time.monotonic()))
+                    item = self.inbound.get(timeout=max(0.0, min(resend, deadline) - time.monotonic()))
                 except queue.Empty:
                     break
                 if item[0] != "status":
                     log.debug("control before the episode started ignored")
                     continue
-                st = item[1]
-                active = self._active()
-                if st.run == self.args.run and st.episode == spec.episode and (st.id == active if active else st.active):
-                    if active is None:
-                        log.info("first ready controller becomes active: %s", st.id)
-                        with self.lock:
-                            self.active = st.id
+                with self.lock:
+                    event = self.session.on_status(item[1])
+                    if event.kind == "ready" and event.became_active:
+                        log.info("first ready controller becomes active: %s", event.id)
+                    elif event.kind == "wrong-spec":
+                        log.warning(
+                            "controller %s is ready for another spec of this episode (a second sender of specs?)",
+                            event.id,
+                        )
+                    elif event.kind == "malformed":
+                        log.warning("malformed controller status ignored")
+                    if self._start_if_ready(hand_over_at):
+                        return True
+            with self.lock:
+                if self._start_if_ready(hand_over_at):
                     return True
         return False
 
-    def check(self, payload, episode, step, lo, hi):
-        """(lambda, None) for a valid control of `step`, else (None, reason): the checks and
-        their order of qloop's simulator (sim-node control_check.rs)."""
-        c = self.m.decode(self.m.Control, payload)
-        if c is None:
-            return None, "malformed"
-        active = self._active()
-        if active is not None and c.controller != active:
-            return None, "inactive-controller"
-        if c.episode != episode:
-            return None, "wrong-episode"
-        if c.step < step:
-            return None, "repeated-step"
-        if c.step > step:
-            return None, "future-step"
-        values = getattr(c, "lambda")  # `lambda` is a Python keyword
-        if len(values) != 1:
-            return None, "arity"
-        lam = values[0]
-        if not math.isfinite(lam):
-            return None, "non-finite"
-        if not lo <= lam <= hi:
-            return None, "out-of-bounds"
-        return lam, None
-
     def run_episode(self, spec, source, model, writer):
-        """Serves one episode after the handshake; returns (tally, fidelities, final energy)."""
+        """Serves one episode after the handshake; returns its trace."""
         a = self.args
         realtime = a.clock == "realtime"
         period = a.period_us / 1e6
-        lo, hi = spec.lambda_min, spec.lambda_max
         target = (spec.target.bloch.x, spec.target.bloch.y, spec.target.bloch.z)
-        tally = Tally()
-        fidelities = []
-        energy = float("nan")
+        trace = EpisodeTrace()
         lam = spec.initial_control
-        last_answered = None
-        with self.lock:
-            self.history = self.m.History(episode=spec.episode)
         start = time.monotonic()
         for k in range(spec.steps):
             dr = source.advance(lam)
             t = (k + 1) * spec.dt
             if realtime:
                 time.sleep(max(0.0, start + period * (k + 1) - time.monotonic()))
-            meas = self.m.Measurement(episode=spec.episode, step=k, t=t, dr=[dr], applied=lam)
             with self.lock:
+                meas, announce = self.session.measurement(k, t, [dr], lam)
+                # In the history before it goes out: a controller that sees it and asks finds it.
                 self.history.measurements.append(meas)
+            if announce is not None:
+                self.pubs["active"].put(announce.SerializeToString())
+                log.info("active controller changed: %s from step %d", announce.controller, k)
+            if not trace.active or trace.active[-1][1] != meas.active:
+                trace.active.append((k, meas.active))
             sent = time.monotonic()
             self.pubs["measurement"].put(meas.SerializeToString(), attachment=self._timing())
             if writer is not None:
                 writer.writerow([spec.episode, k, repr(t), repr(dr), repr(lam)])
             if model is not None:
-                fidelity, energy, r, purity = model.truth(target, spec.initial_control)
-                fidelities.append(fidelity)
-                truth = self.m.Truth(episode=spec.episode, step=k, t=t, fidelity=fidelity, energy=energy, purity=purity)
+                fidelity, trace.energy, r, purity = model.truth(target, spec.initial_control)
+                trace.fidelities.append(fidelity)
+                truth = self.m.Truth(
+                    episode=spec.episode, step=k, t=t, fidelity=fidelity, energy=trace.energy, purity=purity
+                )
                 truth.bloch.x, truth.bloch.y, truth.bloch.z = r
-                setattr(truth, "lambda", lam)
+                setattr(truth, "lambda", lam)  # `lambda` is a Python keyword
                 self.pubs["truth"].put(truth.SerializeToString())
             deadline = start + period * (k + 2) if realtime else sent + a.timeout_ms / 1e3
-            answered = False
-            while not answered:
+            while True:
                 try:
                     item = self.inbound.get(timeout=max(0.0, deadline - time.monotonic()))
                 except queue.Empty:
                     break
-                if item[0] != "control":
+                if item[0] == "status":
+                    # A controller that joins mid-episode becomes ready (a swap target).
+                    with self.lock:
+                        event = self.session.on_status(item[1])
+                    if event.kind == "ready":
+                        log.debug("controller ready mid-episode: %s", event.id)
                     continue
                 _, payload, received = item
-                value, why = self.check(payload, spec.episode, k, lo, hi)
-                if why is None:
-                    lam, answered, last_answered = value, True, k
-                    tally.controls += 1
-                    tally.latencies_us.append((received - sent) * 1e6)
-                elif why == "repeated-step" and realtime:
-                    # Realtime: a valid control that missed its interval is applied now, late,
-                    # unless a later step's control was already applied.
-                    c = self.m.decode(self.m.Control, payload)
-                    late_value, late_why = self.check(payload, spec.episode, c.step, lo, hi)
-                    if late_why is None and (last_answered is None or c.step > last_answered):
-                        lam, last_answered = late_value, c.step
-                        tally.late += 1
-                        log.debug("late control of step %d applied at step %d", c.step, k)
-                    else:
-                        tally.reject("repeated-step", k)
-                else:
-                    tally.reject(why, k)
-            if not answered:
-                tally.missing += 1
-                log.warning("no control for step %d in time; fallback %s applied", k, a.fallback)
-                if a.fallback == "zero":
-                    lam = min(max(0.0, lo), hi)
-        return tally, fidelities, energy
+                with self.lock:
+                    event = self.session.on_control(payload)
+                if event.kind == "accepted":
+                    lam = event.lam
+                    trace.controls += 1
+                    trace.latencies_us.append((received - sent) * 1e6)
+                    break
+                if event.kind == "late":
+                    lam = event.lam
+                    log.debug("late control of step %d applied at step %d", event.step, k)
+                elif event.kind == "rejected":
+                    log.warning("control rejected: %s (step %d)", event.reason, k)
+            with self.lock:
+                if not self.session.answered():
+                    lam = self.session.missing()
+                    log.warning("no control for step %d in time; fallback %s applied", k, a.fallback)
+        return trace
 
-    def finish_episode(self, spec, tally, fidelities, energy):
+    def finish_episode(self, spec, trace):
         """Publishes the Outcome and LoopStats of an episode; returns its summary row."""
-        final_fidelity = fidelities[-1] if fidelities else float("nan")
-        outcome = self.m.Outcome(
-            episode=spec.episode,
-            steps=spec.steps,
-            final_fidelity=final_fidelity,
-            final_energy=energy,
-            late=tally.late,
-            missing=tally.missing,
-            rejected=sum(tally.rejections.values()),
-        )
-        for reason in REJECTIONS:
-            if tally.rejections.get(reason):
-                outcome.rejections.add(reason=reason, count=tally.rejections[reason])
-        lat = sorted(tally.latencies_us)
+        final_fidelity = trace.fidelities[-1] if trace.fidelities else float("nan")
+        with self.lock:
+            outcome = self.session.finish(final_fidelity, trace.energy)
+        lat = sorted(trace.latencies_us)
         n = len(lat)
 
         def pct(p):
@@ -555,12 +487,13 @@ class Bridge:
         return {
             "episode": spec.episode,
             "steps": spec.steps,
-            "controls": tally.controls,
-            "late": tally.late,
-            "missing": tally.missing,
+            "controls": trace.controls,
+            "late": outcome.late,
+            "missing": outcome.missing,
             "rejected": outcome.rejected,
-            "rejections": {r: tally.rejections[r] for r in REJECTIONS if tally.rejections.get(r)},
-            "final_fidelity": final_fidelity if fidelities else None,
+            "rejections": {r.reason: r.count for r in outcome.rejections},
+            "active": [{"from_step": k, "controller": who} for k, who in trace.active],
+            "final_fidelity": final_fidelity if trace.fidelities else None,
             "latency_p50_us": stats.latency_p50_us,
             "latency_p99_us": stats.latency_p99_us,
         }
@@ -615,6 +548,8 @@ def bloch_arg(text):
 
 
 def positive(kind):
+    """An argparse type: a finite number of `kind` above 0."""
+
     def parse(text):
         try:
             v = kind(text)
@@ -628,6 +563,7 @@ def positive(kind):
 
 
 def finite(text):
+    """An argparse type: a finite float."""
     try:
         v = float(text)
     except ValueError:
@@ -638,6 +574,7 @@ def finite(text):
 
 
 def parse_args(argv):
+    """The command line, checked (argparse exits with status 2 on a bad one)."""
     here = os.path.dirname(os.path.abspath(__file__))
     p = argparse.ArgumentParser(
         description="Example qloop lab bridge: publishes a homodyne record over Zenoh in place of "
@@ -674,8 +611,8 @@ def parse_args(argv):
     g.add_argument("--timeout-ms", type=positive(int), default=1000, help="lockstep: wait for one control [default: 1000]")
     g.add_argument("--period-us", type=positive(int), default=1000, help="realtime: the step period [default: 1000]")
     g.add_argument("--fallback", choices=["hold", "zero"], default="hold", help="what a missing control becomes [default: hold]")
-    g.add_argument("--controller", help="the active controller's id [default: the first that announces itself]")
-    g.add_argument("--start-timeout-s", type=positive(float), default=30.0, help="wait for a ready controller per episode [default: 30]")
+    g.add_argument("--controller", help="the active controller's id at start [default: the first ready one whose status says it is active]")
+    g.add_argument("--start-timeout-s", type=positive(float), default=30.0, help="wait for the active controller to be ready, per episode; after half of it (at most 5 s) the first ready controller takes over [default: 30]")
     g = p.add_argument_group("output")
     g.add_argument("--write-record", metavar="F.csv", help="write episode,step,t,dr,applied of every step")
     g.add_argument("--summary", metavar="F.json", help="write the JSON summary to this file")
@@ -723,7 +660,7 @@ def serve(a):
             episode = a.first_episode + i
             steps = len(records[i]) if records is not None else a.steps
             spec = make_spec(msgs, a, episode, steps, n_episodes)
-            if not bridge.wait_for_controller(spec, spec.SerializeToString()):
+            if not bridge.wait_until_ready(spec, spec.SerializeToString()):
                 raise BridgeError(
                     f"no controller ready for run {a.run} episode {episode} within {a.start_timeout_s} s "
                     f"(is `qloop control --run {a.run}` running and connected?)"
@@ -734,8 +671,8 @@ def serve(a):
                 rng = random.Random(f"qloop-bridge/{a.seed}/{episode}")
                 model = QubitModel(a.eps, a.kappa, a.eta, a.phi, a.dt, a.init, rng)
                 source = model
-            tally, fidelities, energy = bridge.run_episode(spec, source, model, writer)
-            row = bridge.finish_episode(spec, tally, fidelities, energy)
+            trace = bridge.run_episode(spec, source, model, writer)
+            row = bridge.finish_episode(spec, trace)
             log.info("episode %d: %s", episode, row)
             rows.append(row)
     finally:
@@ -747,7 +684,7 @@ def serve(a):
         "run": a.run,
         "source": "replay" if records is not None else "model",
         "clock": a.clock,
-        "controller": bridge.active,
+        "controller": bridge.active(),
         "episodes": rows,
         "steps": sum(r["steps"] for r in rows),
         "controls": sum(r["controls"] for r in rows),
@@ -759,6 +696,7 @@ def serve(a):
 
 
 def main(argv=None):
+    """Runs the bridge from the command line; returns the exit status."""
     a = parse_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(
         level=logging.DEBUG if a.verbose else logging.INFO,
@@ -767,7 +705,7 @@ def main(argv=None):
     )
     try:
         summary = serve(a)
-    except BridgeError as e:
+    except (BridgeError, SchemaError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
