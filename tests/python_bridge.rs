@@ -704,7 +704,7 @@ fn generated_script() -> Script {
             sc.begin(&spec, wire);
             for _ in 0..rng.below(10) {
                 match rng.below(6) {
-                    0 | 1 | 2 => {
+                    0..=2 => {
                         sc.status(random_status(&mut rng, &scene));
                     }
                     3 => {
