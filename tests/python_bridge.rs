@@ -42,6 +42,15 @@ fn python_has(modules: &str) -> bool {
         .is_ok_and(|o| o.status.success())
 }
 
+/// Serialises the tests that run nodes: each times its loop, and on a small machine they would
+/// starve one another.
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static NODES: Mutex<()> = Mutex::new(());
+    NODES
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn skip_without_packages(test: &str) -> bool {
     if python_has("zenoh, google.protobuf") {
         return false;
@@ -230,6 +239,24 @@ fn swap(endpoint: &str, run: &str, to: &str) -> (bool, Value) {
         )
     });
     (out.status.success(), reply)
+}
+
+/// Waits (up to 20 s) until a Zenoh client session to `endpoint` opens: the simulator listens.
+fn wait_until_listening(endpoint: &str) {
+    let start = Instant::now();
+    loop {
+        match transport::ZenohOptions::connecting(endpoint).open() {
+            Ok(session) => {
+                session.close().wait().unwrap();
+                return;
+            }
+            Err(e) => assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "nobody listens on {endpoint}: {e}"
+            ),
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }
 
 /// The raw spec payloads of a recording, by episode.
@@ -975,6 +1002,7 @@ fn bridge_serves_qloop_control_records_and_replays() {
     if skip_without_packages("bridge_serves_qloop_control_records_and_replays") {
         return;
     }
+    let _alone = one_at_a_time();
     let dir = temp_dir("serve");
     let schema = schema(&dir);
     let endpoint = transport::loopback_endpoint(transport::free_loopback_port().unwrap());
@@ -1100,7 +1128,7 @@ fn bridge_serves_qloop_control_records_and_replays() {
         "replaying the record gave other controls"
     );
 
-    // Zero control on the realtime clock (20 ms period): F stays 1/2 whatever the timing.
+    // Zero control on the realtime clock (100 ms period): F stays 1/2 whatever the timing.
     let (mut b, log) = bridge(
         &dir,
         &schema,
@@ -1114,19 +1142,30 @@ fn bridge_serves_qloop_control_records_and_replays() {
             "--clock",
             "realtime",
             "--period-us",
-            "20000",
+            "100000",
         ],
     );
     let mut c = control(&endpoint, "zero", "zero", 2, &[]);
     wait_with_timeout(&mut b, Duration::from_secs(40), "bridge (zero)");
     wait_with_timeout(&mut c, Duration::from_secs(10), "qloop control (zero)");
     let zero = read_json(&dir.join("zero.json"), &log);
+    let mut unapplied = 0;
     for e in zero["episodes"].as_array().unwrap() {
         let f = e["final_fidelity"].as_f64().unwrap();
         assert!((f - 0.5).abs() < 1e-12, "{e}");
-        assert_eq!(e["rejected"], 0, "{e}");
-        // A ~1 ms loop on a 20 ms period: late or missing controls are rare; half is loose.
-        assert!(e["controls"].as_u64().unwrap() >= 10, "{e}");
+        // A ~1 ms loop on a 100 ms period: on an idle machine every control is in time; on a
+        // starved one some come after their interval began (applied late and counted), and the
+        // previous episode's last ones after this episode began (rejected: wrong episode).
+        let arrived = e["controls"].as_u64().unwrap() + e["late"].as_u64().unwrap();
+        assert!(arrived >= 10, "{e}");
+        let rejected = e["rejected"].as_u64().unwrap();
+        assert!(rejected <= unapplied, "{e}");
+        assert_eq!(
+            e["rejections"]["wrong-episode"].as_u64().unwrap_or(0),
+            rejected,
+            "{e}"
+        );
+        unapplied = e["missing"].as_u64().unwrap() - e["late"].as_u64().unwrap();
     }
     let zero_mean = zero["mean_final_fidelity"].as_f64().unwrap();
     assert!(
@@ -1144,10 +1183,13 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
     if skip_without_packages("bridge_rejects_bad_controls_like_qloop_sim") {
         return;
     }
+    let _alone = one_at_a_time();
     let dir = temp_dir("bad");
     let schema = schema(&dir);
     let endpoint = transport::loopback_endpoint(transport::free_loopback_port().unwrap());
-    let episodes = ["--episodes", "2", "--steps", "20", "--timeout-ms", "500"];
+    // A skipped step waits out the timeout; a valid control that came later than it (a starved
+    // process on a loaded machine) would count as missing on one side only, so it is long.
+    let episodes = ["--episodes", "2", "--steps", "20", "--timeout-ms", "1500"];
     let bad = || {
         spawn(
             python("misbehaving_controller.py")
@@ -1169,6 +1211,8 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
             .stdout(Stdio::null())
             .stderr(Stdio::null()),
     );
+    // The misbehaving controller is a Zenoh client: it gives up if nobody listens yet.
+    wait_until_listening(&endpoint);
     let mut c = bad();
     wait_with_timeout(&mut sim, Duration::from_secs(40), "qloop sim");
     wait_with_timeout(&mut c, Duration::from_secs(10), "misbehaving controller");
@@ -1323,6 +1367,7 @@ fn bridge_swaps_controllers_at_the_step_its_reply_names() {
     if skip_without_packages("bridge_swaps_controllers_at_the_step_its_reply_names") {
         return;
     }
+    let _alone = one_at_a_time();
     let dir = temp_dir("swap");
     let schema = schema(&dir);
     let endpoint = transport::loopback_endpoint(transport::free_loopback_port().unwrap());
@@ -1475,6 +1520,7 @@ fn bridge_hands_the_run_to_a_ready_controller_when_the_named_one_stays_away() {
     ) {
         return;
     }
+    let _alone = one_at_a_time();
     let dir = temp_dir("handover");
     let schema = schema(&dir);
     let endpoint = transport::loopback_endpoint(transport::free_loopback_port().unwrap());
@@ -1493,6 +1539,8 @@ fn bridge_hands_the_run_to_a_ready_controller_when_the_named_one_stays_away() {
             "ghost",
             "--start-timeout-s",
             "8",
+            "--timeout-ms",
+            "10000",
         ],
     );
     let started = Instant::now();
