@@ -98,10 +98,28 @@ fn swap_twenty_times(topology: &Topology, dir: &Path, run: &str) -> Vec<serde_js
             .arg(&recording)
             .args(&topology.node)
             .stdout(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap(),
     );
-    std::thread::sleep(Duration::from_millis(500));
+    // The controllers start once the recorder has subscribed (it says so), so that it sees
+    // episode 0 from its spec on.
+    let stderr = recorder.0.stderr.take().unwrap();
+    let (said, heard) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.starts_with("recording ") {
+                let _ = said.send(());
+            }
+        }
+    });
+    heard
+        .recv_timeout(Duration::from_secs(20))
+        .expect("the recorder did not start");
     let control = |id: &str, shadow: bool| {
         let mut args = vec![
             "control",

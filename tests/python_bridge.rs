@@ -1489,9 +1489,16 @@ fn bridge_swaps_controllers_at_the_step_its_reply_names() {
     let announced = recording
         .decode_topic::<v1::Active>(&format!("qloop/run/{run}/active"))
         .unwrap();
+    // The first active controller is announced at its first step, then each swap where it
+    // takes effect.
     assert_eq!(
         announced,
         vec![
+            v1::Active {
+                controller: "greedy".into(),
+                episode: 0,
+                step: 0
+            },
             v1::Active {
                 controller: "paqs".into(),
                 episode: 0,

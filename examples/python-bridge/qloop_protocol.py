@@ -187,6 +187,7 @@ class _Episode:
     digest: int
     held: float
     ready: list = field(default_factory=list)
+    previous: list = field(default_factory=list)  # ready for the previous episode
     started: bool = False
     finished: bool = False
     published: int = 0
@@ -232,6 +233,8 @@ class SimSession:
         self.realtime = realtime
         self.active = active
         self.pending: str | None = None
+        self.announced: str | None = None
+        self.seen: set = set()  # every controller ever ready in this run
         self.episode: _Episode | None = None
 
     def begin(self, spec, wire: bytes):
@@ -240,7 +243,9 @@ class SimSession:
         requested after the previous episode's last measurement takes effect here."""
         if self.pending is not None:
             self.active, self.pending = self.pending, None
-        self.episode = _Episode(spec=spec, wire=wire, digest=spec_digest(wire), held=spec.initial_control)
+        previous = self.episode.ready if self.episode is not None else []
+        self.episode = _Episode(spec=spec, wire=wire, digest=spec_digest(wire), held=spec.initial_control,
+                                previous=list(previous))
 
     def spec_bytes(self) -> bytes:
         """The encoded spec being served (empty before the first episode)."""
@@ -264,6 +269,7 @@ class SimSession:
             return StatusEvent("wrong-spec", st.id)
         if st.id not in ep.ready:
             ep.ready.append(st.id)
+        self.seen.add(st.id)
         became_active = self.active is None and st.active and not ep.started
         if became_active:
             self.active = st.id
@@ -301,8 +307,12 @@ class SimSession:
             nxt, self.pending = self.pending, None
             if ep is not None:
                 ep.roles.append((step, nxt))
-                announce = self.m.Active(controller=nxt, episode=ep.spec.episode, step=step)
             self.active = nxt
+        if ep is not None and self.active is not None and self.active != self.announced:
+            # Every change of the active controller is announced where it takes effect: a swap,
+            # a swap before the episode, the first ready controller, a hand-over.
+            announce = self.m.Active(controller=self.active, episode=ep.spec.episode, step=step)
+            self.announced = self.active
         if ep is not None:
             ep.published = step + 1
             ep.awaited = (step, False)
@@ -396,8 +406,8 @@ class SimSession:
         episode starts (step 0), at the next measurement during it, and at step 0 of the next
         episode after its last measurement."""
 
-        def refuse(reason):
-            return self.m.SwapReply(accepted=False, reason=reason, active=self.active or "")
+        def refuse(reason, not_ready=False):
+            return self.m.SwapReply(accepted=False, reason=reason, active=self.active or "", not_ready=not_ready)
 
         req = self.m.decode(self.m.SwapRequest, payload)
         if req is None:
@@ -407,10 +417,14 @@ class SimSession:
         ep = self.episode
         if ep is None:
             return refuse("no episode is being served yet")
-        if req.controller not in ep.ready:
+        # Before the episode starts, a controller that was ready for the previous one is taken at
+        # its word (the episode starts when it is ready, or the run is handed to a ready one).
+        about_to_be = not ep.started and req.controller in ep.previous
+        if req.controller not in ep.ready and not about_to_be:
             return refuse(
                 f"controller {_debug_str(req.controller)} is not ready for episode {ep.spec.episode} of run {self.run} "
-                "(it must be running and have announced itself ready for this spec)"
+                "(it must be running and have announced itself ready for this spec)",
+                not_ready=req.controller in self.seen,
             )
         if not ep.started:
             self.active, self.pending = req.controller, None

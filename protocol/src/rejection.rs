@@ -27,7 +27,8 @@ pub enum Rejection {
 }
 
 impl Rejection {
-    /// Every reason, in the order of `Outcome.rejections` and of the checks.
+    /// Every reason, in the order of `Outcome.rejections` (the checks run in another order:
+    /// see `SimSession::on_control`).
     pub const ALL: [Rejection; 9] = [
         Rejection::Malformed,
         Rejection::WrongEpisode,

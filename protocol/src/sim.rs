@@ -5,7 +5,7 @@ use crate::rejection::Rejection;
 use messages::keys::valid_chunk;
 use messages::{Wire, v1};
 use physics::EpisodeSpec;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 /// What a missing control becomes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -117,6 +117,11 @@ pub struct SimSession {
     realtime: bool,
     active: Option<String>,
     pending: Option<String>,
+    /// The active controller last announced on the `active` key.
+    announced: Option<String>,
+    /// Every controller that was ever ready in this run (a swap to one that is not ready yet
+    /// is worth asking again).
+    seen: BTreeSet<String>,
     episode: Option<Episode>,
 }
 
@@ -130,6 +135,8 @@ impl SimSession {
             realtime,
             active,
             pending: None,
+            announced: None,
+            seen: BTreeSet::new(),
             episode: None,
         }
     }
@@ -199,6 +206,7 @@ impl SimSession {
         if !ep.ready.contains(&st.id) {
             ep.ready.push(st.id.clone());
         }
+        self.seen.insert(st.id.clone());
         let became_active = self.active.is_none() && st.active && !ep.started;
         if became_active {
             self.active = Some(st.id.clone());
@@ -242,7 +250,9 @@ impl SimSession {
 
     /// The Measurement of interval `step` (to be published next): it names the controller
     /// whose control `step` is accepted and the spec's digest. A pending swap takes effect
-    /// here; the `Active` announcement of the change is returned with it.
+    /// here. Every change of the active controller (a swap, one before the episode, the first
+    /// ready controller, a hand-over) is announced where it takes effect: the `Active` message
+    /// is returned with the measurement.
     pub fn measurement(
         &mut self,
         step: u64,
@@ -254,13 +264,18 @@ impl SimSession {
         if let Some(next) = self.pending.take() {
             if let Some(ep) = self.episode.as_mut() {
                 ep.roles.push((step, next.clone()));
-                announce = Some(v1::Active {
-                    controller: next.clone(),
-                    episode: ep.spec.episode,
-                    step,
-                });
             }
             self.active = Some(next);
+        }
+        if let (Some(ep), Some(active)) = (&self.episode, &self.active)
+            && self.announced.as_ref() != Some(active)
+        {
+            announce = Some(v1::Active {
+                controller: active.clone(),
+                episode: ep.spec.episode,
+                step,
+            });
+            self.announced = Some(active.clone());
         }
         let (episode, digest) = match self.episode.as_mut() {
             Some(ep) => {
@@ -426,7 +441,7 @@ impl SimSession {
         let about_to_be = !ep.started && ep.previous.contains(&req.controller);
         if !ready && !about_to_be {
             return v1::SwapReply {
-                not_ready: true,
+                not_ready: self.seen.contains(&req.controller),
                 ..refuse(
                     format!(
                         "controller {:?} is not ready for episode {} of run {} (it must be running and have announced itself ready for this spec)",

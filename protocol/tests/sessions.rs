@@ -191,7 +191,12 @@ fn every_kind_of_bad_control_is_named_and_counted() {
 #[test]
 fn a_swap_lands_at_the_step_the_simulator_names_and_only_to_a_ready_controller() {
     let (mut s, _) = started();
-    let _ = s.measurement(0, 0.03, vec![0.0], 0.0);
+    let (_, first) = s.measurement(0, 0.03, vec![0.0], 0.0);
+    assert_eq!(
+        first.map(|a| a.controller),
+        Some("a".into()),
+        "the active controller is announced at its first step"
+    );
     assert!(matches!(
         s.on_control(&control("a", 2, 0, &[1.0])),
         ControlEvent::Accepted { .. }
@@ -293,7 +298,16 @@ fn the_controller_serves_only_the_spec_the_measurements_name() {
             other => panic!("{other:?}"),
         }
     }
-    assert_eq!(c.on_spec(&real), SpecEvent::Ignored, "a copy");
+    // The simulator re-announces until it is ready: a repeat of a spec the policy is not
+    // prepared for prepares it again; a copy of the prepared one changes nothing.
+    for (payload, digest) in [(&real, dr), (&fake, df)] {
+        let SpecEvent::Prepare(p) = c.on_spec(payload) else {
+            panic!("a repeat is prepared again")
+        };
+        assert_eq!(p.digest, digest);
+        c.prepared(p.digest);
+    }
+    assert_eq!(c.on_spec(&fake), SpecEvent::Ignored, "a copy");
     let MeasurementEvent::Serve(step) = c.on_decoded(&measurement(1, 0, dr, "a", &[0.1])) else {
         panic!("not served")
     };

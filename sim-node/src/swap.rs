@@ -10,7 +10,8 @@ use zenoh::{Session, Wait};
 /// Asks the simulator of `keys` to make `controller` active at the next step boundary and
 /// returns its reply (accepted with the step where the change takes effect, or refused with a
 /// reason). Retries until `timeout` while nobody answers (the link may still be coming up) and
-/// while the simulator says the controller is not ready yet (it may be a moment behind).
+/// while the simulator says a controller it has seen is not ready yet (it may be a moment
+/// behind).
 pub fn request_swap(
     session: &Session,
     keys: &RunKeys,
@@ -22,6 +23,7 @@ pub fn request_swap(
     }
     .encode_to_vec();
     let deadline = Instant::now() + timeout;
+    let mut last = None;
     loop {
         let replies = session
             .get(keys.swap())
@@ -35,7 +37,11 @@ pub fn request_swap(
             if !reply.not_ready || Instant::now() > deadline {
                 return Ok(reply);
             }
+            last = Some(reply);
         } else if Instant::now() > deadline {
+            if let Some(reply) = last {
+                return Ok(reply);
+            }
             return Err(SimError::NoSimulator {
                 key: keys.swap(),
                 seconds: timeout.as_secs_f64(),
