@@ -42,9 +42,9 @@ pub struct ControlArgs {
     /// Stop after this many episodes, >= 1 [default: serve until interrupted or idle].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
-    /// Give up after this many seconds (> 0) without traffic from a simulator: an error (exit
-    /// 1) when an episode was in progress, none was served yet, or fewer than --episodes were
-    /// done; a normal stop otherwise [default: 60].
+    /// Give up after this many seconds (> 0) without traffic from a simulator: an error when
+    /// an episode was in progress, none was served yet, or fewer than --episodes were done,
+    /// else a normal stop [default: 60].
     #[arg(long = "idle-s", allow_hyphen_values = true, value_parser = flags::finite)]
     pub idle_s: Option<f64>,
     /// Serve this many runs at once (1..=1024, a thread each), `<run>-0` .. `<run>-<N-1>`
