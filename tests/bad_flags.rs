@@ -295,7 +295,11 @@ fn zero_and_non_finite_timeouts_and_periods_are_refused() {
     );
     refused(
         &["swap", "--to", "paqs", "--timeout-s", "-1"],
-        &["--timeout-s", ">= 0"],
+        &["--timeout-s", "> 0"],
+    );
+    refused(
+        &["swap", "--to", "paqs", "--timeout-s", "0"],
+        &["--timeout-s", "> 0"],
     );
 }
 
