@@ -8,7 +8,7 @@ use physics::models::{IsingParams, MeasurementNorm, QubitCavityParams, QubitPara
 use physics::{EpisodeSpec, ModelSpec, Scheme, StateData, TargetSpec};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
-use transport::{DEFAULT_ENDPOINT, Mode, ZenohOptions};
+use transport::{DEFAULT_ENDPOINT, Mode, Role, Secure, ZenohOptions};
 
 /// Which physical system.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize, Default)]
@@ -215,6 +215,11 @@ pub struct SessionArgs {
     #[arg(long)]
     #[serde(default)]
     pub multicast: bool,
+    /// Mutual TLS with access control at the hub: this node's shipped configuration
+    /// (config/secure/) with the certificates of DIR, made by `qloop certs --out DIR`; nodes
+    /// then listen on or connect to tls/127.0.0.1:7447 unless told otherwise.
+    #[arg(long, value_name = "DIR", conflicts_with = "zenoh_config")]
+    pub secure: Option<PathBuf>,
 }
 
 impl SessionArgs {
@@ -229,13 +234,28 @@ impl SessionArgs {
             connect: self.connect.clone(),
             config: self.zenoh_config.clone(),
             multicast: self.multicast,
+            secure: None,
         };
-        if o.listen.is_empty() && o.connect.is_empty() && o.config.is_none() {
+        if o.listen.is_empty() && o.connect.is_empty() && o.config.is_none() && self.secure.is_none()
+        {
             match default {
                 DefaultEndpoint::Listen => o.listen.push(DEFAULT_ENDPOINT.into()),
                 DefaultEndpoint::Connect => o.connect.push(DEFAULT_ENDPOINT.into()),
             }
         }
+        o
+    }
+
+    /// The session options of a node in `role` (the simulator and the router listen by
+    /// default, the others connect), with its secure configuration under `--secure DIR`.
+    pub fn options_as(&self, role: Role) -> ZenohOptions {
+        let default = if role.serves() {
+            DefaultEndpoint::Listen
+        } else {
+            DefaultEndpoint::Connect
+        };
+        let mut o = self.options(default);
+        o.secure = self.secure.clone().map(|dir| Secure { dir, role });
         o
     }
 }
@@ -259,6 +279,11 @@ impl ZenohArgs {
     /// The session options, with the default endpoint when none is configured.
     pub fn options(&self, default: DefaultEndpoint) -> ZenohOptions {
         self.session.options(default)
+    }
+
+    /// The session options of a node in `role` (see [`SessionArgs::options_as`]).
+    pub fn options_as(&self, role: Role) -> ZenohOptions {
+        self.session.options_as(role)
     }
 
     /// The run's keys.

@@ -2,7 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, control, dataset, demo, ensemble, eval, ground, inspect, play, record, replay, resim,
+    bench, certs, control, dataset, demo, ensemble, eval, ground, inspect, play, record, replay, resim,
     router, schema, sim, swap, train,
 };
 use std::process::ExitCode;
@@ -47,6 +47,8 @@ enum Command {
     Train(Box<train::TrainArgs>),
     /// A Zenoh router for nodes on several machines (they connect with --mode client).
     Router(router::RouterArgs),
+    /// Make a CA and a certificate per role (sim, controller, operator, observer, router) for mutual TLS between the nodes (--secure DIR).
+    Certs(certs::CertsArgs),
     /// Evaluate the transformer against its teacher and baselines in the paper's scenarios; --model ising: the chain's Table II.
     Eval(eval::EvalArgs),
     /// Performance figures (ns per trajectory step, ensemble throughput).
@@ -86,6 +88,7 @@ fn main() -> ExitCode {
         Command::Train(a) => train::run(*a),
         Command::Eval(a) => eval::run(a),
         Command::Router(a) => router::run(a),
+        Command::Certs(a) => certs::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,6 +1,7 @@
 //! `qloop control --policy P`: the controller node.
 
-use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::args::ZenohArgs;
+use transport::Role;
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -86,7 +87,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
         episodes: args.episodes,
         idle,
     };
-    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let session = args.zenoh.options_as(Role::Controller).open()?;
     let log = match &args.record {
         Some(p) => Some(
             McapLog::create(p)

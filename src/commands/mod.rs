@@ -1,6 +1,7 @@
 //! One module per subcommand; each has an `Args` struct and a `run`.
 
 pub mod bench;
+pub mod certs;
 pub mod control;
 pub mod dataset;
 pub mod demo;

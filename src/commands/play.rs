@@ -1,7 +1,8 @@
 //! `qloop play F.mcap`: republishes a recording's messages on their recorded keys, e.g. a lab
 //! log's spec and measurements into a running `qloop control`.
 
-use crate::args::{DefaultEndpoint, SessionArgs};
+use crate::args::SessionArgs;
+use transport::Role;
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -123,7 +124,7 @@ pub fn run(args: PlayArgs) -> Result<()> {
         .map(|m| m.topic.as_str())
         .collect::<std::collections::BTreeSet<_>>()
         .len();
-    let session = args.zenoh.options(DefaultEndpoint::Listen).open()?;
+    let session = args.zenoh.options_as(Role::Sim).open()?;
     let stop = crate::interrupt::ctrl_c_flag();
     tracing::info!(
         file = %args.file.display(),

@@ -1,6 +1,7 @@
 //! `qloop record`: the Zenoh -> MCAP recorder.
 
-use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::args::ZenohArgs;
+use transport::Role;
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -53,7 +54,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
     } else {
         vec![keys.all(), format!("{}/controller/*", keys.prefix())]
     };
-    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let session = args.zenoh.options_as(Role::Observer).open()?;
     let mut log =
         McapLog::create(&output).with_context(|| format!("creating {}", output.display()))?;
     let mut meta = BTreeMap::new();

@@ -2,12 +2,12 @@
 //! `--mode client --connect tcp/<router-host>:<port>`); it forwards every key and keeps
 //! nothing.
 
-use crate::args::{DefaultEndpoint, SessionArgs};
+use crate::args::SessionArgs;
 use anyhow::{Result, bail};
 use clap::Args;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
-use transport::Mode;
+use transport::{Mode, Role};
 use zenoh::Wait;
 
 /// Options of `qloop router`.
@@ -31,13 +31,16 @@ pub fn run(args: RouterArgs) -> Result<()> {
     {
         bail!("--duration-s must be positive, got {d}");
     }
-    let mut options = args.zenoh.options(DefaultEndpoint::Listen);
+    let mut options = args.zenoh.options_as(Role::Router);
     options.mode = Some(Mode::Router);
+    let listening = options
+        .to_config()?
+        .get_json("listen/endpoints")
+        .unwrap_or_default();
     let session = options.open()?;
     eprintln!(
-        "zenoh router {} listening on {:?} (Ctrl-C to stop)",
-        session.zid(),
-        options.listen
+        "zenoh router {} listening on {listening} (Ctrl-C to stop)",
+        session.zid()
     );
     let stop = crate::interrupt::ctrl_c_flag();
     let start = Instant::now();

@@ -1,6 +1,7 @@
 //! `qloop sim`: the simulator node.
 
-use crate::args::{DefaultEndpoint, EpisodeArgs, ZenohArgs};
+use crate::args::{EpisodeArgs, ZenohArgs};
+use transport::Role;
 use crate::config::merge_with_file;
 use crate::recording::open_log;
 use anyhow::{Result, bail};
@@ -91,7 +92,7 @@ pub fn run(args: SimArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
     let cfg = sim_config(&args)?;
     let specs = args.episode.specs(1)?;
-    let session = args.zenoh.options(DefaultEndpoint::Listen).open()?;
+    let session = args.zenoh.options_as(Role::Sim).open()?;
     tracing::info!(
         run = cfg.keys.run(),
         episodes = specs.len(),

@@ -2,7 +2,8 @@
 //! step boundary. The simulator is the run's authority: it answers with the step from which
 //! its measurements name C (or why it refuses), and the controllers follow the measurements.
 
-use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::args::ZenohArgs;
+use transport::Role;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use serde_json::json;
@@ -39,7 +40,7 @@ pub fn run(args: SwapArgs) -> Result<()> {
         bail!("--timeout-s must be a positive number of seconds, got {}", args.timeout_s);
     }
     let keys = args.zenoh.keys()?;
-    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let session = args.zenoh.options_as(Role::Operator).open()?;
     let reply = sim_node::request_swap(
         &session,
         &keys,

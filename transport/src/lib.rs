@@ -7,6 +7,23 @@
 //! connects), and multicast scouting and gossip are off, so no session opens a link nobody
 //! configured. Other machines or a `zenohd` router are reached with `connect`/`listen`
 //! endpoints or a JSON5 config file, whose settings the explicit options then override.
+//!
+//! A config file keeps those defaults where it says nothing: a session it configures listens
+//! only on the endpoints the file or the options name (zenoh's own default is every interface),
+//! and multicast scouting and gossip stay off unless the file turns them on. Authentication
+//! methods this build cannot enforce (`transport.auth.usrpwd`, `transport.auth.pubkey`) are
+//! refused rather than ignored.
+//!
+//! Mutual TLS with access control at the hub: [`certs`] makes a CA and a certificate per
+//! [`Role`]; [`Secure`] opens a session with the role's shipped configuration
+//! (`config/secure/`) and those certificates.
+
+pub mod certs;
+mod role;
+mod secure;
+
+pub use role::Role;
+pub use secure::{DEFAULT_TLS_ENDPOINT, SHIPPED, Secure, ShippedConfig, shipped_config};
 
 use messages::v1::Timing;
 use prost::Message;
@@ -32,6 +49,17 @@ pub enum TransportError {
         /// Why.
         reason: String,
     },
+    /// A certificate directory is unusable.
+    #[error("certificate directory {dir}: {reason}")]
+    Secure {
+        /// The directory.
+        dir: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Options that cannot work together.
+    #[error("{0}")]
+    Invalid(String),
 }
 
 /// Result alias of this crate.
@@ -91,6 +119,10 @@ pub struct ZenohOptions {
     pub config: Option<PathBuf>,
     /// Enable multicast scouting (off by default: nothing leaves the configured endpoints).
     pub multicast: bool,
+    /// Mutual TLS with access control: the role's shipped configuration with a directory's
+    /// certificates, applied first (instead of `config`).
+    #[serde(default)]
+    pub secure: Option<Secure>,
 }
 
 impl ZenohOptions {
@@ -113,15 +145,32 @@ impl ZenohOptions {
 
     /// The zenoh configuration these options describe.
     pub fn to_config(&self) -> Result<zenoh::Config> {
-        let mut config = match &self.config {
-            Some(path) => zenoh::Config::from_file(path).map_err(|e| TransportError::Config {
-                path: path.clone(),
-                reason: e.to_string(),
-            })?,
-            None => zenoh::Config::default(),
+        let mut config = match (&self.config, &self.secure) {
+            (Some(path), Some(secure)) => {
+                return Err(TransportError::Invalid(format!(
+                    "a zenoh config file ({}) and a certificate directory ({}) exclude each other",
+                    path.display(),
+                    secure.dir.display()
+                )));
+            }
+            (Some(path), None) => {
+                let config = zenoh::Config::from_file(path).map_err(|e| TransportError::Config {
+                    path: path.clone(),
+                    reason: e.to_string(),
+                })?;
+                refuse_unenforced_auth(&config, path)?;
+                check_tls_files(&config, path)?;
+                config
+            }
+            (None, Some(secure)) => secure.config(self.mode)?,
+            (None, None) => zenoh::Config::default(),
         };
+        // A base configuration (a file or a shipped one) decides what it sets; what it leaves
+        // at zenoh's defaults gets this crate's.
+        let based = self.config.is_some() || self.secure.is_some();
+        let unset = |config: &zenoh::Config, key: &str| !based || left_at_default(config, key);
         let json = |v: &[String]| serde_json::to_string(v).map_err(zerr);
-        if self.config.is_none() || self.mode.is_some() {
+        if !based || self.mode.is_some() {
             config
                 .insert_json5(
                     "mode",
@@ -129,9 +178,9 @@ impl ZenohOptions {
                 )
                 .map_err(zerr)?;
         }
-        // Without a config file, a session listens only where told: zenoh's own default would
-        // listen on every interface on a random port and advertise it.
-        if !self.listen.is_empty() || self.config.is_none() {
+        // A session listens only where told: zenoh's own default would listen on every
+        // interface (on a random port for a peer) and advertise it.
+        if !self.listen.is_empty() || unset(&config, "listen/endpoints") {
             config
                 .insert_json5("listen/endpoints", &json(&self.listen)?)
                 .map_err(zerr)?;
@@ -141,7 +190,7 @@ impl ZenohOptions {
                 .insert_json5("connect/endpoints", &json(&self.connect)?)
                 .map_err(zerr)?;
         }
-        if self.config.is_none() || self.multicast {
+        if self.multicast || unset(&config, "scouting/multicast/enabled") {
             config
                 .insert_json5(
                     "scouting/multicast/enabled",
@@ -149,8 +198,8 @@ impl ZenohOptions {
                 )
                 .map_err(zerr)?;
         }
-        if self.config.is_none() {
-            // Gossip would make peers open direct links to the addresses others advertise.
+        // Gossip would make peers open direct links to the addresses others advertise.
+        if unset(&config, "scouting/gossip/enabled") {
             config
                 .insert_json5("scouting/gossip/enabled", "false")
                 .map_err(zerr)?;
@@ -165,6 +214,63 @@ impl ZenohOptions {
         tracing::debug!(zid = %session.zid(), listen = ?self.listen, connect = ?self.connect, "zenoh session open");
         Ok(session)
     }
+}
+
+/// Whether `config` holds zenoh's default at `key` (a file that does not mention it).
+fn left_at_default(config: &zenoh::Config, key: &str) -> bool {
+    config.get_json(key).ok() == zenoh::Config::default().get_json(key).ok()
+}
+
+/// Refuses a file that configures an authentication method this build does not compile in:
+/// zenoh would accept it and authenticate nobody.
+fn refuse_unenforced_auth(config: &zenoh::Config, path: &std::path::Path) -> Result<()> {
+    const UNBUILT: [(&str, &str); 8] = [
+        ("usrpwd", "user"),
+        ("usrpwd", "password"),
+        ("usrpwd", "dictionary_file"),
+        ("pubkey", "public_key_pem"),
+        ("pubkey", "private_key_pem"),
+        ("pubkey", "public_key_file"),
+        ("pubkey", "private_key_file"),
+        ("pubkey", "known_keys_file"),
+    ];
+    for (method, field) in UNBUILT {
+        let key = format!("transport/auth/{method}/{field}");
+        if config.get_json(&key).is_ok_and(|v| v != "null") {
+            return Err(TransportError::Config {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "transport.auth.{method}.{field} is set, but this build has no zenoh \
+                     {method} authentication, so it would not be enforced; authenticate the \
+                     nodes with mutual TLS instead (`qloop certs`, config/secure/, \
+                     docs/security.md)"
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Checks that the certificate and key files a config file names exist, so that a wrong path
+/// is reported with the file and the key that name it.
+fn check_tls_files(config: &zenoh::Config, path: &std::path::Path) -> Result<()> {
+    for key in secure::TLS_FILE_KEYS {
+        if let Some(file) = secure::string_at(config, key)
+            && !std::path::Path::new(&file).is_file()
+        {
+            let cwd = std::env::current_dir().unwrap_or_default();
+            return Err(TransportError::Config {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{}: no file {file:?} (relative paths are resolved against the working \
+                     directory, {}; `qloop certs --out DIR` makes the certificates)",
+                    key.replace('/', "."),
+                    cwd.display()
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Blocks until `from` can reach `to`: `to` answers a query on `key` (declared here for the
@@ -308,6 +414,75 @@ mod tests {
             "no sample through the session configured by file"
         );
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    fn temp_file(name: &str, text: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("qloop-zenoh-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("zenoh.json5");
+        std::fs::write(&file, text).unwrap();
+        file
+    }
+
+    #[test]
+    fn a_config_file_that_says_nothing_listens_nowhere_and_scouts_not() {
+        let file = temp_file("silent", "{ mode: 'peer' }");
+        let options = ZenohOptions {
+            config: Some(file.clone()),
+            ..Default::default()
+        };
+        let c = options.to_config().unwrap();
+        assert_eq!(c.get_json("listen/endpoints").unwrap(), "[]");
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert_eq!(c.get_json("scouting/gossip/enabled").unwrap(), "false");
+        // What a file turns on stays on.
+        std::fs::write(
+            &file,
+            "{ mode: 'peer', listen: { endpoints: ['tcp/127.0.0.1:0'] }, \
+             scouting: { multicast: { enabled: true }, gossip: { enabled: true } } }",
+        )
+        .unwrap();
+        let c = options.to_config().unwrap();
+        assert!(c.get_json("listen/endpoints").unwrap().contains("127.0.0.1:0"));
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "true");
+        assert_eq!(c.get_json("scouting/gossip/enabled").unwrap(), "true");
+        std::fs::remove_dir_all(file.parent().unwrap()).ok();
+    }
+
+    #[test]
+    fn authentication_this_build_cannot_enforce_and_missing_certificates_are_refused() {
+        let file = temp_file(
+            "usrpwd",
+            "{ transport: { auth: { usrpwd: { user: 'lab', password: 'secret' } } } }",
+        );
+        let options = ZenohOptions {
+            config: Some(file.clone()),
+            ..Default::default()
+        };
+        let err = options.to_config().unwrap_err().to_string();
+        assert!(
+            err.contains("transport.auth.usrpwd.user") && err.contains("mutual TLS"),
+            "{err}"
+        );
+        std::fs::write(
+            &file,
+            "{ transport: { link: { tls: { root_ca_certificate: 'nowhere/ca.pem' } } } }",
+        )
+        .unwrap();
+        let err = options.to_config().unwrap_err().to_string();
+        assert!(
+            err.contains("transport.link.tls.root_ca_certificate") && err.contains("nowhere/ca.pem"),
+            "{err}"
+        );
+        let both = ZenohOptions {
+            secure: Some(Secure {
+                dir: "certs".into(),
+                role: Role::Sim,
+            }),
+            ..options
+        };
+        assert!(matches!(both.to_config(), Err(TransportError::Invalid(_))));
+        std::fs::remove_dir_all(file.parent().unwrap()).ok();
     }
 
     #[test]
