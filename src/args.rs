@@ -236,7 +236,10 @@ impl SessionArgs {
             multicast: self.multicast,
             secure: None,
         };
-        if o.listen.is_empty() && o.connect.is_empty() && o.config.is_none() && self.secure.is_none()
+        if o.listen.is_empty()
+            && o.connect.is_empty()
+            && o.config.is_none()
+            && self.secure.is_none()
         {
             match default {
                 DefaultEndpoint::Listen => o.listen.push(DEFAULT_ENDPOINT.into()),

@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, certs, control, dataset, demo, ensemble, eval, ground, inspect, play, record, replay, resim,
-    router, schema, sim, swap, train,
+    bench, certs, control, dataset, demo, ensemble, eval, ground, inspect, play, record, replay,
+    resim, router, schema, sim, swap, train,
 };
 use std::process::ExitCode;
 
@@ -55,12 +55,32 @@ enum Command {
     Bench(bench::BenchArgs),
 }
 
+impl Command {
+    /// The nodes that keep links to other processes open (and may use TLS).
+    fn is_node(&self) -> bool {
+        matches!(
+            self,
+            Command::Sim(_)
+                | Command::Control(_)
+                | Command::Swap(_)
+                | Command::Record(_)
+                | Command::Play(_)
+                | Command::Router(_)
+        )
+    }
+}
+
 fn main() -> ExitCode {
+    let cli = Cli::parse();
     // Die quietly on a closed pipe (`qloop inspect F | head`) like other command-line tools.
+    // The nodes keep ignoring SIGPIPE: a TLS link writes with writev, which raises it when the
+    // peer has gone, and a node must outlive the peers that leave.
     #[cfg(unix)]
-    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    if !cli.command.is_node() {
+        // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
     }
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -69,7 +89,6 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(a) => demo::run(*a),
         Command::Sim(a) => sim::run(*a),

@@ -5,7 +5,9 @@ use anyhow::{Result, bail};
 use clap::Args;
 use std::path::PathBuf;
 use transport::Role;
-use transport::certs::{CertRequest, DEFAULT_DAYS, MAX_DAYS, ServerName, issue};
+use transport::certs::{
+    CertRequest, DEFAULT_DAYS, MAX_DAYS, ServerName, issue, valid_controller_id,
+};
 
 /// Options of `qloop certs`.
 #[derive(Args, Clone, Debug)]
@@ -39,9 +41,18 @@ pub struct CertsArgs {
     /// one, e.g. to rotate the role certificates; the CA key is not copied into --out.
     #[arg(long, value_name = "DIR")]
     pub ca: Option<PathBuf>,
+    /// Also issue controller ID a certificate of its own (controller-ID.pem and its key, common
+    /// name qloop-controller-ID), for rules per controller id at the hub (repeatable; see
+    /// docs/security.md).
+    #[arg(long = "controller-id", value_name = "ID", value_parser = parse_controller_id)]
+    pub controller_id: Vec<String>,
     /// Replace the certificates in an existing --out directory.
     #[arg(long)]
     pub force: bool,
+}
+
+fn parse_controller_id(s: &str) -> Result<String, String> {
+    valid_controller_id(s).map(|()| s.to_string())
 }
 
 /// Entry point of `qloop certs`.
@@ -68,17 +79,23 @@ pub fn run(args: CertsArgs) -> Result<()> {
         server_names: args.san.clone(),
         days: args.days,
         ca: args.ca.clone(),
+        controller_ids: args.controller_id.clone(),
     };
     let issued = issue(&args.out, &request)?;
-    let roles: Vec<&str> = Role::ALL.iter().map(|r| r.name()).collect();
+    let mut roles: Vec<String> = Role::ALL.iter().map(|r| r.name().to_string()).collect();
+    roles.extend(
+        args.controller_id
+            .iter()
+            .map(|id| format!("controller {id}")),
+    );
     let names: Vec<String> = issued.server_names.iter().map(|n| n.to_string()).collect();
     let ca = match &args.ca {
         Some(dir) => format!("the CA of {}", dir.display()),
         None => "a new CA (ca.pem; keep ca-key.pem off the nodes)".to_string(),
     };
     eprintln!(
-        "wrote {} files to {}: {ca}, and a certificate and key for each of {} (common names \
-         qloop-<role>), valid until {}; the sim and router certificates name {}",
+        "wrote {} files to {}: {ca}, and a certificate and key for each of {}, valid until {}; \
+         the sim and router certificates name {}",
         issued.files.len(),
         args.out.display(),
         roles.join(", "),

@@ -1,7 +1,6 @@
 //! `qloop control --policy P`: the controller node.
 
 use crate::args::ZenohArgs;
-use transport::Role;
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -11,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Duration;
+use transport::Role;
 
 /// Options of `qloop control`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]

@@ -2,7 +2,6 @@
 //! log's spec and measurements into a running `qloop control`.
 
 use crate::args::SessionArgs;
-use transport::Role;
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -12,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
+use transport::Role;
 use zenoh::Wait;
 
 /// Options of `qloop play`.

@@ -1,7 +1,6 @@
 //! `qloop record`: the Zenoh -> MCAP recorder.
 
 use crate::args::ZenohArgs;
-use transport::Role;
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -11,6 +10,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
+use transport::Role;
 
 /// Options of `qloop record`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]

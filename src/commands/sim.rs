@@ -1,7 +1,6 @@
 //! `qloop sim`: the simulator node.
 
 use crate::args::{EpisodeArgs, ZenohArgs};
-use transport::Role;
 use crate::config::merge_with_file;
 use crate::recording::open_log;
 use anyhow::{Result, bail};
@@ -11,6 +10,7 @@ use serde_json::json;
 use sim_node::{ClockMode, Fallback, SimConfig, serve};
 use std::path::PathBuf;
 use std::time::Duration;
+use transport::Role;
 
 /// Options of `qloop sim`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]

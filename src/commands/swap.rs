@@ -3,11 +3,11 @@
 //! its measurements name C (or why it refuses), and the controllers follow the measurements.
 
 use crate::args::ZenohArgs;
-use transport::Role;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use serde_json::json;
 use std::time::Duration;
+use transport::Role;
 use zenoh::Wait;
 
 /// Options of `qloop swap`.
@@ -37,7 +37,10 @@ pub fn run(args: SwapArgs) -> Result<()> {
         );
     }
     if !(args.timeout_s.is_finite() && args.timeout_s > 0.0) {
-        bail!("--timeout-s must be a positive number of seconds, got {}", args.timeout_s);
+        bail!(
+            "--timeout-s must be a positive number of seconds, got {}",
+            args.timeout_s
+        );
     }
     let keys = args.zenoh.keys()?;
     let session = args.zenoh.options_as(Role::Operator).open()?;
@@ -56,7 +59,12 @@ pub fn run(args: SwapArgs) -> Result<()> {
         );
     }
     if !reply.accepted {
-        bail!("run {}: swap to {} refused: {}", keys.run(), args.to, reply.reason);
+        bail!(
+            "run {}: swap to {} refused: {}",
+            keys.run(),
+            args.to,
+            reply.reason
+        );
     }
     if !args.json {
         println!(

@@ -6,12 +6,13 @@
 //! CA's key: keep it off the nodes), and `<role>.pem` / `<role>-key.pem` for each role. Keys are
 //! ECDSA P-256 in PKCS#8 PEM, created with mode 0600. The certificates of the roles that accept
 //! connections (sim, router) name `localhost`, `127.0.0.1` and the extra hosts asked for, so
-//! that clients can verify them; the others are client certificates only.
+//! that clients can verify them; the others are client certificates only. Controllers may also
+//! get certificates of their own, `controller-<id>.pem` named `qloop-controller-<id>`.
 
 use crate::Role;
 use rcgen::{
-    BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose,
-    IsCa, Issuer, KeyPair, KeyUsagePurpose, SanType,
+    BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa,
+    Issuer, KeyPair, KeyUsagePurpose, SanType,
 };
 use std::io::Write;
 use std::net::IpAddr;
@@ -35,6 +36,27 @@ pub fn cert_file(role: Role) -> String {
 /// The key file of `role`: `<role>-key.pem`.
 pub fn key_file(role: Role) -> String {
     format!("{role}-key.pem")
+}
+
+/// The common name of the certificate of controller `id`: `qloop-controller-<id>`.
+pub fn controller_common_name(id: &str) -> String {
+    format!("{}-{id}", Role::Controller.common_name())
+}
+
+/// Checks a controller id for a certificate of its own: 1 to 64 letters, digits, '.', '_' or
+/// '-' (a key chunk and a plain common name).
+pub fn valid_controller_id(id: &str) -> Result<(), String> {
+    if (1..=64).contains(&id.len())
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+    {
+        Ok(())
+    } else {
+        Err(format!(
+            "controller id {id:?} must be 1 to 64 letters, digits, '.', '_' or '-'"
+        ))
+    }
 }
 
 /// Errors making certificates.
@@ -62,6 +84,9 @@ pub enum CertError {
         /// What is wrong.
         reason: String,
     },
+    /// A controller id cannot name a certificate.
+    #[error("{0}")]
+    ControllerId(String),
     /// The certificate library failed.
     #[error("making a certificate: {0}")]
     Generate(#[from] rcgen::Error),
@@ -131,6 +156,10 @@ pub struct CertRequest {
     /// Issue from the CA in this directory (`ca.pem`, `ca-key.pem`) instead of making a new
     /// one: nodes that trust the old `ca.pem` accept the new certificates.
     pub ca: Option<PathBuf>,
+    /// Controller ids that get a certificate of their own besides the role's:
+    /// `controller-<id>.pem` with common name `qloop-controller-<id>` (for per-id rules at the
+    /// hub).
+    pub controller_ids: Vec<String>,
 }
 
 impl Default for CertRequest {
@@ -139,6 +168,7 @@ impl Default for CertRequest {
             server_names: Vec::new(),
             days: DEFAULT_DAYS,
             ca: None,
+            controller_ids: Vec::new(),
         }
     }
 }
@@ -252,17 +282,20 @@ fn write_file(path: &Path, contents: &str, private: bool) -> Result<(), CertErro
         .map_err(io_error(path))
 }
 
-fn role_params(
-    role: Role,
+/// A leaf certificate's parameters: a client certificate, also a server one naming `names`
+/// when `serves`.
+fn leaf_params(
+    common_name: &str,
+    serves: bool,
     names: &[ServerName],
     not_before: OffsetDateTime,
     not_after: OffsetDateTime,
 ) -> Result<CertificateParams, CertError> {
     let mut params = CertificateParams::default();
-    params.distinguished_name = distinguished_name(&role.common_name());
+    params.distinguished_name = distinguished_name(common_name);
     params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
     params.extended_key_usages = vec![ExtendedKeyUsagePurpose::ClientAuth];
-    if role.serves() {
+    if serves {
         params
             .extended_key_usages
             .push(ExtendedKeyUsagePurpose::ServerAuth);
@@ -279,11 +312,15 @@ fn role_params(
     Ok(params)
 }
 
-/// Writes a CA (unless `request.ca` names one) and a certificate and key per role into `dir`,
-/// creating it (mode 0700) if needed and replacing the files of the same names.
+/// Writes a CA (unless `request.ca` names one), a certificate and key per role and per
+/// requested controller id into `dir`, creating it (mode 0700) if needed and replacing the
+/// files of the same names.
 pub fn issue(dir: &Path, request: &CertRequest) -> Result<Issued, CertError> {
     if !(1..=MAX_DAYS).contains(&request.days) {
         return Err(CertError::Validity { days: request.days });
+    }
+    for id in &request.controller_ids {
+        valid_controller_id(id).map_err(CertError::ControllerId)?;
     }
     // A little slack for clocks a few minutes apart.
     let not_before = OffsetDateTime::now_utc() - Duration::minutes(5);
@@ -318,21 +355,28 @@ pub fn issue(dir: &Path, request: &CertRequest) -> Result<Issued, CertError> {
         files.push(path);
         Ok::<(), CertError>(())
     };
-    let same_ca_dir = request.ca.as_ref().is_some_and(|ca| {
-        matches!((ca.canonicalize(), dir.canonicalize()), (Ok(a), Ok(b)) if a == b)
-    });
+    let same_ca_dir = request.ca.as_ref().is_some_and(
+        |ca| matches!((ca.canonicalize(), dir.canonicalize()), (Ok(a), Ok(b)) if a == b),
+    );
     if !same_ca_dir {
         write(CA_CERT_FILE, &authority.cert_pem, false)?;
     }
     if let Some(key_pem) = &authority.new_key_pem {
         write(CA_KEY_FILE, key_pem, true)?;
     }
-    for role in Role::ALL {
+    let leaves = Role::ALL
+        .into_iter()
+        .map(|role| (role.common_name(), role.serves(), role.name().to_string()))
+        .chain(request.controller_ids.iter().map(|id| {
+            let name = format!("{}-{id}", Role::Controller.name());
+            (controller_common_name(id), false, name)
+        }));
+    for (common_name, serves, file) in leaves {
         let key = KeyPair::generate()?;
-        let cert = role_params(role, &names, not_before, not_after)?
+        let cert = leaf_params(&common_name, serves, &names, not_before, not_after)?
             .signed_by(&key, &authority.issuer)?;
-        write(&cert_file(role), &cert.pem(), false)?;
-        write(&key_file(role), &key.serialize_pem(), true)?;
+        write(&format!("{file}.pem"), &cert.pem(), false)?;
+        write(&format!("{file}-key.pem"), &key.serialize_pem(), true)?;
     }
     tracing::debug!(dir = %dir.display(), files = files.len(), "certificates written");
     Ok(Issued {
@@ -365,11 +409,16 @@ mod tests {
         let dir = temp_dir("roles");
         let request = CertRequest {
             server_names: vec!["sim.lab.example".parse().unwrap()],
+            controller_ids: vec!["paqs".into()],
             ..Default::default()
         };
         let issued = issue(&dir, &request).unwrap();
         assert!(issued.new_ca);
-        assert_eq!(issued.files.len(), 2 + 2 * Role::ALL.len());
+        assert_eq!(issued.files.len(), 2 + 2 * (Role::ALL.len() + 1));
+        let der = parsed(&dir, "controller-paqs.pem");
+        let (_, cert) = x509_parser::parse_x509_certificate(&der).unwrap();
+        let cn = cert.subject().iter_common_name().next().unwrap();
+        assert_eq!(cn.as_str().unwrap(), "qloop-controller-paqs");
         for role in Role::ALL {
             let der = parsed(&dir, &cert_file(role));
             let (_, cert) = x509_parser::parse_x509_certificate(&der).unwrap();
@@ -479,7 +528,17 @@ mod tests {
         for bad in ["", "a..b", "-a", "a b", "999.1.1.1", "*.lab", "x_y"] {
             assert!(bad.parse::<ServerName>().is_err(), "{bad:?}");
         }
+        assert!(valid_controller_id("gru-2").is_ok());
+        assert!(valid_controller_id("a/b").is_err() && valid_controller_id("").is_err());
         let dir = temp_dir("days");
+        let bad_id = CertRequest {
+            controller_ids: vec!["x y".into()],
+            ..Default::default()
+        };
+        assert!(matches!(
+            issue(&dir, &bad_id),
+            Err(CertError::ControllerId(_))
+        ));
         for days in [0, MAX_DAYS + 1] {
             let request = CertRequest {
                 days,

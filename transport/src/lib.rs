@@ -154,10 +154,11 @@ impl ZenohOptions {
                 )));
             }
             (Some(path), None) => {
-                let config = zenoh::Config::from_file(path).map_err(|e| TransportError::Config {
-                    path: path.clone(),
-                    reason: e.to_string(),
-                })?;
+                let config =
+                    zenoh::Config::from_file(path).map_err(|e| TransportError::Config {
+                        path: path.clone(),
+                        reason: e.to_string(),
+                    })?;
                 refuse_unenforced_auth(&config, path)?;
                 check_tls_files(&config, path)?;
                 config
@@ -204,6 +205,7 @@ impl ZenohOptions {
                 .insert_json5("scouting/gossip/enabled", "false")
                 .map_err(zerr)?;
         }
+        check_tls_endpoints(&config)?;
         Ok(config)
     }
 
@@ -247,6 +249,51 @@ fn refuse_unenforced_auth(config: &zenoh::Config, path: &std::path::Path) -> Res
                 ),
             });
         }
+    }
+    Ok(())
+}
+
+/// The strings in a JSON value (an endpoint list, or one per mode).
+fn strings(value: &serde_json::Value) -> Vec<String> {
+    match value {
+        serde_json::Value::String(s) => vec![s.clone()],
+        serde_json::Value::Array(a) => a.iter().flat_map(strings).collect(),
+        serde_json::Value::Object(o) => o.values().flat_map(strings).collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// A `tls/` endpoint needs certificates: says where to get them (instead of zenoh's "missing
+/// TLS private key" when the session opens).
+fn check_tls_endpoints(config: &zenoh::Config) -> Result<()> {
+    let tls_endpoint = |key: &str| {
+        config
+            .get_json(key)
+            .ok()
+            .and_then(|json| serde_json::from_str::<serde_json::Value>(&json).ok())
+            .map(|v| strings(&v))
+            .unwrap_or_default()
+            .into_iter()
+            .find(|e| e.starts_with("tls/"))
+    };
+    let has =
+        |field: &str| secure::string_at(config, &format!("transport/link/tls/{field}")).is_some();
+    let how = "pass --secure DIR (certificates from `qloop certs --out DIR`) or a --zenoh-config \
+               that sets transport.link.tls (see config/secure/ and docs/security.md)";
+    if let Some(endpoint) = tls_endpoint("listen/endpoints")
+        && !(has("listen_certificate") && has("listen_private_key"))
+    {
+        return Err(TransportError::Invalid(format!(
+            "listening on {endpoint} needs a certificate and its key: {how}"
+        )));
+    }
+    if let Some(endpoint) = tls_endpoint("connect/endpoints")
+        && !has("root_ca_certificate")
+    {
+        return Err(TransportError::Invalid(format!(
+            "connecting to {endpoint} needs the CA certificate of the hub and a client \
+             certificate: {how}"
+        )));
     }
     Ok(())
 }
@@ -443,7 +490,11 @@ mod tests {
         )
         .unwrap();
         let c = options.to_config().unwrap();
-        assert!(c.get_json("listen/endpoints").unwrap().contains("127.0.0.1:0"));
+        assert!(
+            c.get_json("listen/endpoints")
+                .unwrap()
+                .contains("127.0.0.1:0")
+        );
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "true");
         assert_eq!(c.get_json("scouting/gossip/enabled").unwrap(), "true");
         std::fs::remove_dir_all(file.parent().unwrap()).ok();
@@ -471,7 +522,8 @@ mod tests {
         .unwrap();
         let err = options.to_config().unwrap_err().to_string();
         assert!(
-            err.contains("transport.link.tls.root_ca_certificate") && err.contains("nowhere/ca.pem"),
+            err.contains("transport.link.tls.root_ca_certificate")
+                && err.contains("nowhere/ca.pem"),
             "{err}"
         );
         let both = ZenohOptions {
@@ -482,6 +534,17 @@ mod tests {
             ..options
         };
         assert!(matches!(both.to_config(), Err(TransportError::Invalid(_))));
+        // tls/ endpoints without certificates say where to get them.
+        for options in [
+            ZenohOptions::listening("tls/127.0.0.1:7999"),
+            ZenohOptions::connecting("tls/127.0.0.1:7999"),
+        ] {
+            let err = options.to_config().unwrap_err().to_string();
+            assert!(
+                err.contains("tls/127.0.0.1:7999") && err.contains("--secure DIR"),
+                "{err}"
+            );
+        }
         std::fs::remove_dir_all(file.parent().unwrap()).ok();
     }
 

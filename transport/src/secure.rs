@@ -146,7 +146,9 @@ mod tests {
             assert_eq!(acl == "true", hub, "{}", shipped.file);
             if hub {
                 assert_eq!(
-                    config.get_json("access_control/default_permission").unwrap(),
+                    config
+                        .get_json("access_control/default_permission")
+                        .unwrap(),
                     "\"deny\"",
                     "{}",
                     shipped.file
@@ -177,7 +179,10 @@ mod tests {
     fn roles_and_modes_pick_their_files_and_a_missing_certificate_is_named() {
         let pick = |role, mode| shipped_config(role, mode).map(|s| s.file);
         assert_eq!(pick(Role::Sim, None).unwrap(), "sim.json5");
-        assert_eq!(pick(Role::Sim, Some(Mode::Client)).unwrap(), "sim-client.json5");
+        assert_eq!(
+            pick(Role::Sim, Some(Mode::Client)).unwrap(),
+            "sim-client.json5"
+        );
         assert_eq!(pick(Role::Observer, None).unwrap(), "observer.json5");
         assert_eq!(pick(Role::Router, None).unwrap(), "router.json5");
         assert!(pick(Role::Router, Some(Mode::Peer)).is_err());
@@ -192,7 +197,10 @@ mod tests {
         .config(None)
         .unwrap_err()
         .to_string();
-        assert!(err.contains("ca.pem is missing") && err.contains("qloop certs"), "{err}");
+        assert!(
+            err.contains("ca.pem is missing") && err.contains("qloop certs"),
+            "{err}"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 
@@ -216,7 +224,10 @@ mod tests {
         }
         .open()
         .unwrap();
-        let sub = hub.declare_subscriber("qloop/run/t/control").wait().unwrap();
+        let sub = hub
+            .declare_subscriber("qloop/run/t/control")
+            .wait()
+            .unwrap();
         let controller = ZenohOptions {
             secure: secure(Role::Controller),
             connect: vec![endpoint.clone()],
@@ -225,7 +236,10 @@ mod tests {
         .open()
         .unwrap();
         let got = (0..50).find_map(|_| {
-            controller.put("qloop/run/t/control", vec![5u8]).wait().unwrap();
+            controller
+                .put("qloop/run/t/control", vec![5u8])
+                .wait()
+                .unwrap();
             sub.recv_timeout(Duration::from_millis(100)).ok().flatten()
         });
         assert!(got.is_some(), "no control over mutual TLS");
@@ -235,11 +249,13 @@ mod tests {
                 .open()
                 .is_err()
         );
-        let mut anonymous = ZenohOptions::connecting(&endpoint).to_config().unwrap();
         let ca = serde_json::to_string(&dir.join(certs::CA_CERT_FILE)).unwrap();
-        anonymous
-            .insert_json5("transport/link/tls/root_ca_certificate", &ca)
-            .unwrap();
+        let anonymous = zenoh::Config::from_json5(&format!(
+            "{{ mode: 'client', connect: {{ endpoints: ['{endpoint}'] }}, \
+             scouting: {{ multicast: {{ enabled: false }} }}, \
+             transport: {{ link: {{ tls: {{ root_ca_certificate: {ca} }} }} }} }}"
+        ))
+        .unwrap();
         assert!(zenoh::open(anonymous).wait().is_err());
         std::fs::remove_dir_all(&dir).ok();
     }
