@@ -77,8 +77,7 @@ fn swapping_controllers_within_an_episode_loses_no_step() {
             let m = v1::Measurement::decode(sample.payload().to_bytes().as_ref()).unwrap();
             let (at, to) = swaps[replies.len()];
             if m.step == at {
-                let reply =
-                    request_swap(&op_session, &op_keys, to, Duration::from_secs(5)).unwrap();
+                let reply = request_swap(&op_session, &op_keys, to, Duration::from_secs(5)).unwrap();
                 assert!(reply.accepted, "{reply:?}");
                 replies.push(reply);
             }

@@ -148,13 +148,7 @@ impl Context<'_> {
             tracing::error!(error = %e, "cannot publish status");
         }
         let now = transport::unix_ns();
-        self.record(
-            &self.pubs.status_key,
-            v1::ControllerStatus::FULL_NAME,
-            &status,
-            now,
-            now,
-        );
+        self.record(&self.pubs.status_key, v1::ControllerStatus::FULL_NAME, &status, now, now);
     }
 
     /// Handles a spec payload (a put or a query reply).
@@ -167,11 +161,7 @@ impl Context<'_> {
                 match st.policy.reset(&p.spec) {
                     Ok(()) => {
                         st.session.prepared(p.digest);
-                        tracing::debug!(
-                            episode = p.spec.episode,
-                            policy = st.policy.name(),
-                            "ready for episode"
-                        );
+                        tracing::debug!(episode = p.spec.episode, policy = st.policy.name(), "ready for episode");
                         self.announce(st);
                     }
                     Err(e) => {
@@ -199,12 +189,7 @@ impl Context<'_> {
                 true
             }
             MeasurementEvent::Refused(why) => {
-                tracing::warn!(
-                    reason = why.name(),
-                    episode = m.episode,
-                    step = m.step,
-                    "measurement refused"
-                );
+                tracing::warn!(reason = why.name(), episode = m.episode, step = m.step, "measurement refused");
                 *st.report.refused.entry(why.name().into()).or_default() += 1;
                 st.report.ignored += 1;
                 false
@@ -217,10 +202,7 @@ impl Context<'_> {
                 false
             }
             MeasurementEvent::NeedSpec => {
-                tracing::debug!(
-                    episode = m.episode,
-                    "measurement of an unknown spec; fetching the spec"
-                );
+                tracing::debug!(episode = m.episode, "measurement of an unknown spec; fetching the spec");
                 st.need_spec = true;
                 st.report.ignored += 1;
                 false
@@ -346,11 +328,7 @@ pub fn serve(
         target: cfg.episodes,
         tx,
     });
-    let default_role = if cfg.shadow {
-        Role::Standby
-    } else {
-        Role::Active
-    };
+    let default_role = if cfg.shadow { Role::Standby } else { Role::Active };
     let state = Arc::new(Mutex::new(State {
         policy,
         session: ControllerSession::new(&cfg.id, keys.run(), default_role),
@@ -366,13 +344,7 @@ pub fn serve(
             let received_ns = transport::unix_ns();
             let payload = s.payload().to_bytes();
             let sent_ns = transport::read_timing(&s).map_or(received_ns, |t| t.sent_unix_ns);
-            ctx.record(
-                s.key_expr().as_str(),
-                v1::Measurement::FULL_NAME,
-                &payload,
-                received_ns,
-                sent_ns,
-            );
+            ctx.record(s.key_expr().as_str(), v1::Measurement::FULL_NAME, &payload, received_ns, sent_ns);
             let Ok(mut st) = state.lock() else { return };
             match v1::Measurement::decode_bytes(&payload) {
                 Ok(m) => {
@@ -421,11 +393,7 @@ pub fn serve(
                 if let Ok(sample) = reply.result()
                     && let Ok(mut st) = state.lock()
                 {
-                    ctx.on_spec(
-                        &mut st,
-                        &sample.payload().to_bytes(),
-                        sample.key_expr().as_str(),
-                    );
+                    ctx.on_spec(&mut st, &sample.payload().to_bytes(), sample.key_expr().as_str());
                 }
             }
         }
@@ -452,11 +420,7 @@ pub fn serve(
             let Ok(mut st) = state.lock() else { return };
             let newest = history.measurements.last().map(|m| m.step);
             let mut fed = 0;
-            for m in history
-                .measurements
-                .iter()
-                .filter(|m| m.episode == history.episode)
-            {
+            for m in history.measurements.iter().filter(|m| m.episode == history.episode) {
                 let before = st.session.position();
                 if before.is_some_and(|(e, next)| e == m.episode && m.step < next) {
                     continue;
@@ -467,11 +431,7 @@ pub fn serve(
                 fed += 1;
             }
             st.behind = false;
-            tracing::info!(
-                steps = fed,
-                episode = history.episode,
-                "caught up from the simulator's history"
-            );
+            tracing::info!(steps = fed, episode = history.episode, "caught up from the simulator's history");
         }
     };
     loop {

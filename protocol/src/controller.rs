@@ -328,7 +328,10 @@ impl ControllerSession {
         }
         let mut reset = None;
         if !current {
-            let c = self.candidate_for(m).cloned().expect("found above");
+            let c = self
+                .candidate_for(m)
+                .cloned()
+                .expect("found above");
             self.candidates.retain(|k| k.digest != c.digest);
             if self.prepared != Some(c.digest) {
                 reset = Some(Prepared {
@@ -377,13 +380,18 @@ impl ControllerSession {
 
     /// The episode in progress and its next step, if any.
     pub fn position(&self) -> Option<(u64, u64)> {
-        self.served.as_ref().map(|s| (s.spec.episode, s.next_step))
+        self.served
+            .as_ref()
+            .map(|s| (s.spec.episode, s.next_step))
     }
 
     fn candidate_for(&self, m: &v1::Measurement) -> Option<&Candidate> {
-        self.candidates.iter().rev().find(|c| {
-            c.spec.episode == m.episode && (m.spec_digest == 0 || c.digest == m.spec_digest)
-        })
+        self.candidates
+            .iter()
+            .rev()
+            .find(|c| {
+                c.spec.episode == m.episode && (m.spec_digest == 0 || c.digest == m.spec_digest)
+            })
     }
 }
 

@@ -19,7 +19,8 @@ mod rejection;
 mod sim;
 
 pub use controller::{
-    ControllerSession, InputRejection, MeasurementEvent, Prepared, Role, SpecEvent, StepToServe,
+    ControllerSession, InputRejection, MeasurementEvent, Prepared, Role, SpecEvent,
+    StepToServe,
 };
 pub use digest::spec_digest;
 pub use rejection::Rejection;

@@ -408,10 +408,7 @@ impl SimSession {
             );
         }
         let Some(ep) = self.episode.as_ref() else {
-            return refuse(
-                "no episode is being served yet".into(),
-                self.active.as_ref(),
-            );
+            return refuse("no episode is being served yet".into(), self.active.as_ref());
         };
         if !ep.ready.contains(&req.controller) {
             return refuse(

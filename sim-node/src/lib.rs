@@ -7,8 +7,8 @@
 mod node;
 mod swap;
 
-pub use node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve, serve_runs};
 pub use protocol::Rejection;
+pub use node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve, serve_runs};
 pub use swap::request_swap;
 
 /// Errors of the simulator node.
@@ -24,9 +24,7 @@ pub enum SimError {
     #[error("zenoh: {0}")]
     Zenoh(String),
     /// Nobody answered a request to the simulator's queryable.
-    #[error(
-        "no simulator answered on {key} within {seconds} s (is the simulator of this run running and reachable?)"
-    )]
+    #[error("no simulator answered on {key} within {seconds} s (is the simulator of this run running and reachable?)")]
     NoSimulator {
         /// The queried key.
         key: String,

@@ -172,11 +172,7 @@ impl<'a> Wiring<'a> {
             z.declare_subscriber(format!("{}/controller/*", keys.prefix()))
                 .callback(move |s| {
                     let payload = s.payload().to_bytes().into_owned();
-                    status_log.now(
-                        s.key_expr().as_str(),
-                        v1::ControllerStatus::FULL_NAME,
-                        &payload,
-                    );
+                    status_log.now(s.key_expr().as_str(), v1::ControllerStatus::FULL_NAME, &payload);
                     let _ = tx.send(Inbound::Status(payload));
                 })
                 .wait()
@@ -291,18 +287,8 @@ pub fn serve(
         );
         let stats = loop_stats(spec.episode, &latencies_us);
         for (key, schema, payload, p) in [
-            (
-                keys.outcome(),
-                v1::Outcome::FULL_NAME,
-                outcome.encode_to_vec(),
-                &wiring.outcome,
-            ),
-            (
-                keys.stats(),
-                v1::LoopStats::FULL_NAME,
-                stats.encode_to_vec(),
-                &wiring.stats,
-            ),
+            (keys.outcome(), v1::Outcome::FULL_NAME, outcome.encode_to_vec(), &wiring.outcome),
+            (keys.stats(), v1::LoopStats::FULL_NAME, stats.encode_to_vec(), &wiring.stats),
         ] {
             p.put(payload.clone()).wait().map_err(zerr)?;
             log.now(&key, schema, &payload);
@@ -368,9 +354,7 @@ fn wait_until_ready(
         log.now(&keys.spec(), v1::EpisodeSpec::FULL_NAME, bytes);
         let resend = Instant::now() + Duration::from_millis(200);
         loop {
-            let wait = resend
-                .min(deadline)
-                .saturating_duration_since(Instant::now());
+            let wait = resend.min(deadline).saturating_duration_since(Instant::now());
             match rx.recv_timeout(wait) {
                 Ok(Inbound::Status(payload)) => {
                     let mut s = lock(session)?;
@@ -384,9 +368,7 @@ fn wait_until_ready(
                             controller = %id,
                             "controller is ready for another spec of this episode (a second sender of specs?)"
                         ),
-                        StatusEvent::Malformed => {
-                            tracing::warn!("malformed controller status ignored")
-                        }
+                        StatusEvent::Malformed => tracing::warn!("malformed controller status ignored"),
                         StatusEvent::Ignored => {}
                     }
                     if Instant::now() >= hand_over_at
@@ -399,19 +381,8 @@ fn wait_until_ready(
                         return Ok(());
                     }
                 }
-                Ok(Inbound::Control {
-                    payload,
-                    received_ns,
-                    sent_ns,
-                    ..
-                }) => {
-                    log.write(
-                        &keys.control(),
-                        v1::Control::FULL_NAME,
-                        &payload,
-                        received_ns,
-                        sent_ns.unwrap_or(received_ns),
-                    );
+                Ok(Inbound::Control { payload, received_ns, sent_ns, .. }) => {
+                    log.write(&keys.control(), v1::Control::FULL_NAME, &payload, received_ns, sent_ns.unwrap_or(received_ns));
                     tracing::debug!("control before the episode started ignored");
                 }
                 Err(RecvTimeoutError::Timeout) => break,
@@ -532,12 +503,9 @@ fn run_episode(
                 }
             };
             let (payload, sent_ns, received, received_ns) = match msg {
-                Inbound::Control {
-                    payload,
-                    sent_ns,
-                    received,
-                    received_ns,
-                } => (payload, sent_ns, received, received_ns),
+                Inbound::Control { payload, sent_ns, received, received_ns } => {
+                    (payload, sent_ns, received, received_ns)
+                }
                 Inbound::Status(status) => {
                     // A controller that joins mid-episode becomes ready (a swap target).
                     if let StatusEvent::Ready { id, .. } = lock(session)?.on_status(&status) {
@@ -546,23 +514,14 @@ fn run_episode(
                     continue;
                 }
             };
-            log.write(
-                &control_key,
-                v1::Control::FULL_NAME,
-                &payload,
-                received_ns,
-                sent_ns.unwrap_or(received_ns),
-            );
+            log.write(&control_key, v1::Control::FULL_NAME, &payload, received_ns, sent_ns.unwrap_or(received_ns));
             match lock(session)?.on_control(&payload) {
                 ControlEvent::Accepted { lambda: value, .. } => {
                     lambda = value;
                     latencies_us.push(received.duration_since(sent).as_secs_f64() * 1e6);
                     break;
                 }
-                ControlEvent::Late {
-                    step,
-                    lambda: value,
-                } => {
+                ControlEvent::Late { step, lambda: value } => {
                     lambda = value;
                     tracing::debug!(step, now = k, "late control applied");
                 }
