@@ -1,6 +1,6 @@
 //! `qloop control --policy P`: the controller node.
 
-use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::args::ZenohArgs;
 use crate::config::merge_with_file;
 use crate::flags;
 use anyhow::{Context, Result, bail};
@@ -10,6 +10,7 @@ use recordings::McapLog;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::PathBuf;
+use transport::Role;
 
 /// Options of `qloop control`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
@@ -99,7 +100,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
         episodes: args.episodes,
         idle,
     };
-    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let session = args.zenoh.options_as(Role::Controller).open()?;
     let log = match &args.record {
         Some(p) => Some(
             McapLog::create(p)

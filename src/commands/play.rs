@@ -1,7 +1,7 @@
 //! `qloop play F.mcap`: republishes a recording's messages on their recorded keys, e.g. a lab
 //! log's spec and measurements into a running `qloop control`.
 
-use crate::args::{DefaultEndpoint, SessionArgs};
+use crate::args::SessionArgs;
 use crate::config::merge_with_file;
 use crate::recording::{DamageArgs, read_checked};
 use anyhow::{Context, Result, bail};
@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Duration;
+use transport::Role;
 use zenoh::Wait;
 
 /// Options of `qloop play`.
@@ -117,7 +118,7 @@ pub fn run(args: PlayArgs) -> Result<()> {
         .map(|m| m.topic.as_str())
         .collect::<std::collections::BTreeSet<_>>()
         .len();
-    let session = args.zenoh.options(DefaultEndpoint::Listen).open()?;
+    let session = args.zenoh.options_as(Role::Sim).open()?;
     let stop = crate::interrupt::stop_signal()?;
     tracing::info!(
         file = %args.file.display(),

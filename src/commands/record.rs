@@ -1,6 +1,6 @@
 //! `qloop record`: the Zenoh -> MCAP recorder.
 
-use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::args::ZenohArgs;
 use crate::config::merge_with_file;
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
+use transport::Role;
 
 /// Options of `qloop record`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
@@ -59,7 +60,7 @@ pub fn run(args: RecordArgs) -> Result<()> {
     // Installed before the session and the file: a signal from here on stops the loop below,
     // which finishes the file (summary and footer) instead of leaving it cut off.
     let stop = crate::interrupt::stop_signal()?;
-    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let session = args.zenoh.options_as(Role::Observer).open()?;
     let mut log =
         McapLog::create(&output).with_context(|| format!("creating {}", output.display()))?;
     let mut meta = BTreeMap::new();

@@ -1,6 +1,6 @@
 //! `qloop sim`: the simulator node.
 
-use crate::args::{DefaultEndpoint, EpisodeArgs, ZenohArgs};
+use crate::args::{EpisodeArgs, ZenohArgs};
 use crate::config::merge_with_file;
 use crate::flags;
 use crate::recording::open_log;
@@ -11,6 +11,7 @@ use serde_json::json;
 use sim_node::{ClockMode, Fallback, SimConfig, serve};
 use std::path::PathBuf;
 use std::time::Duration;
+use transport::Role;
 
 /// Options of `qloop sim`.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
@@ -105,7 +106,7 @@ pub fn run(args: SimArgs) -> Result<()> {
     let episodes = args.episode.episodes(1)?;
     episodes.check_memory(runs as u64, "qloop sim")?;
     let specs = episodes.specs();
-    let session = args.zenoh.options(DefaultEndpoint::Listen).open()?;
+    let session = args.zenoh.options_as(Role::Sim).open()?;
     tracing::info!(
         run = cfg.keys.run(),
         episodes = specs.len(),

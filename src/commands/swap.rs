@@ -2,10 +2,11 @@
 //! step boundary. The simulator is the run's authority: it answers with the step from which
 //! its measurements name C (or why it refuses), and the controllers follow the measurements.
 
-use crate::args::{DefaultEndpoint, ZenohArgs};
+use crate::args::ZenohArgs;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use serde_json::json;
+use transport::Role;
 use zenoh::Wait;
 
 /// Options of `qloop swap`.
@@ -36,7 +37,7 @@ pub fn run(args: SwapArgs) -> Result<()> {
         );
     }
     let keys = args.zenoh.keys()?;
-    let session = args.zenoh.options(DefaultEndpoint::Connect).open()?;
+    let session = args.zenoh.options_as(Role::Operator).open()?;
     let reply = sim_node::request_swap(&session, &keys, &args.to, timeout)?;
     session.close().wait().map_err(|e| anyhow!("zenoh: {e}"))?;
     if args.json {
