@@ -485,6 +485,89 @@ fn a_controller_certificate_that_claims_the_run_does_not_drive_it() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+#[test]
+fn through_a_router_the_router_enforces_the_rules_on_every_node() {
+    let dir = certificates("router");
+    let endpoint = tls_endpoint();
+    let secure = |role, mode| ZenohOptions {
+        mode,
+        secure: Some(Secure {
+            dir: dir.clone(),
+            role,
+        }),
+        connect: vec![endpoint.clone()],
+        ..Default::default()
+    };
+    let _router = ZenohOptions {
+        mode: Some(Mode::Router),
+        secure: Some(Secure {
+            dir: dir.clone(),
+            role: Role::Router,
+        }),
+        listen: vec![endpoint.clone()],
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let sim = secure(Role::Sim, Some(Mode::Client)).open().unwrap();
+    let keys = RunKeys::new("qloop", "t-router").unwrap();
+    let spec = spec(40, 6);
+    let observer = secure(Role::Observer, None).open().unwrap();
+    let watched = observer.declare_subscriber(keys.all()).wait().unwrap();
+    ping_until_subscribed(&sim, &keys.stats(), &[&watched]);
+    // A controller's certificate puts a forged spec; the router drops it.
+    let evil = secure(Role::Controller, None).open().unwrap();
+    let mut forged = messages::convert::episode_to_wire(&EpisodeSpec {
+        seed: 666,
+        ..spec.clone()
+    });
+    forged.run = keys.run().to_string();
+    let (forged, evil_key) = (forged.encode_to_vec(), keys.spec());
+    let (stop, puts, forger) = repeat(move || {
+        evil.put(&evil_key, forged.clone()).wait().unwrap();
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let real = controller(
+        &secure(Role::Controller, None).open().unwrap(),
+        &keys,
+        "paqs",
+        "paqs",
+        false,
+    );
+    let reports = serve_sim(
+        &sim,
+        &sim_config(&keys, LOCKSTEP, "paqs"),
+        std::slice::from_ref(&spec),
+        None,
+    )
+    .unwrap();
+    let served = real.join().unwrap();
+    stop.store(true, Ordering::SeqCst);
+    forger.join().unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+
+    assert!(puts.load(Ordering::SeqCst) > 10, "the forger did not run");
+    let outcome = &reports[0].outcome;
+    assert_eq!((outcome.missing, outcome.rejected), (0, 0), "{outcome:?}");
+    assert!(served.refused.is_empty(), "{:?}", served.refused);
+    driven_by("paqs", &spec, &reports[0]);
+    // The observer got the simulator's results and the controller's controls, and no forgery.
+    let mut seen = std::collections::BTreeMap::<String, usize>::new();
+    for sample in std::iter::from_fn(|| watched.try_recv().ok().flatten()) {
+        let key = sample.key_expr().as_str().to_string();
+        if key == keys.spec() {
+            let s = v1::EpisodeSpec::decode(sample.payload().to_bytes().as_ref()).unwrap();
+            assert_eq!(s.seed, spec.seed, "the observer saw a forged spec");
+        }
+        *seen.entry(key).or_default() += 1;
+    }
+    for key in [keys.spec(), keys.truth(), keys.outcome(), keys.control()] {
+        assert!(seen.contains_key(&key), "nothing on {key}: {seen:?}");
+    }
+    assert_eq!(seen[&keys.measurement()], spec.steps);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The shipped secure configuration of `role` in this repository.
 fn shipped(role: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
