@@ -568,6 +568,46 @@ fn through_a_router_the_router_enforces_the_rules_on_every_node() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+#[test]
+fn the_secure_flag_gives_each_role_its_configuration_and_the_tls_endpoint() {
+    let dir = certificates("flag");
+    let args = qloop::args::SessionArgs {
+        secure: Some(dir.clone()),
+        ..Default::default()
+    };
+    let json = |role, key: &str| {
+        args.options_as(role)
+            .to_config()
+            .unwrap()
+            .get_json(key)
+            .unwrap()
+    };
+    let endpoint = format!("[\"{}\"]", transport::DEFAULT_TLS_ENDPOINT);
+    assert_eq!(json(Role::Sim, "listen/endpoints"), endpoint);
+    assert_eq!(json(Role::Sim, "access_control/enabled"), "true");
+    for role in [Role::Controller, Role::Operator, Role::Observer] {
+        assert_eq!(json(role, "mode"), "\"client\"", "{role}");
+        assert_eq!(json(role, "connect/endpoints"), endpoint, "{role}");
+        assert_eq!(json(role, "listen/endpoints"), "[]", "{role}");
+        let cert = json(role, "transport/link/tls/connect_certificate");
+        assert!(cert.contains(&format!("{role}.pem")) && cert.contains(dir.to_str().unwrap()));
+    }
+    // The simulator behind a router is a client with its own certificate and no rules.
+    let via_router = qloop::args::SessionArgs {
+        mode: Some(Mode::Client),
+        ..args.clone()
+    };
+    let config = via_router.options_as(Role::Sim).to_config().unwrap();
+    assert_eq!(config.get_json("access_control/enabled").unwrap(), "false");
+    assert!(
+        config
+            .get_json("transport/link/tls/connect_certificate")
+            .unwrap()
+            .contains("sim.pem")
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The shipped secure configuration of `role` in this repository.
 fn shipped(role: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
