@@ -251,10 +251,11 @@ fn a_killed_controller_is_covered_by_the_fallback_and_a_restarted_one_resumes() 
     let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();
     let _second = operator.join().unwrap();
     let r = &reports[0];
-    // Steps 61..=80 at least ran on the fallback; a restart within ~6 s costs at most 60 more
-    // (without the resume all ~220 remaining steps would be missing).
+    // About steps 61..=80 ran on the fallback (the kill lands a step or two after the operator
+    // sees step 60); a restart within ~6 s costs at most 60 more (without the resume all ~220
+    // remaining steps would be missing).
     assert!(
-        (20..=80).contains(&r.outcome.missing),
+        (15..=80).contains(&r.outcome.missing),
         "missing {} (episode took {:?})",
         r.outcome.missing,
         started.elapsed()
