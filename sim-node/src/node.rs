@@ -373,6 +373,22 @@ fn report_status(event: StatusEvent) {
     }
 }
 
+/// Starts the episode if the active controller is ready, after handing the run to a ready
+/// controller once `hand_over_at` has passed; whether it started.
+fn try_start(session: &Shared, hand_over_at: Instant) -> Result<bool> {
+    let mut s = lock(session)?;
+    if Instant::now() >= hand_over_at
+        && let Some(id) = s.hand_over()
+    {
+        tracing::warn!(controller = %id, "the active controller is not ready; a ready controller takes over");
+    }
+    let start = s.can_start();
+    if start {
+        s.start();
+    }
+    Ok(start)
+}
+
 /// Announces the spec (every 200 ms) until the active controller is ready for it; hands the
 /// run over to another ready controller when the active one stays away.
 fn wait_until_ready(
@@ -397,14 +413,7 @@ fn wait_until_ready(
                 .saturating_duration_since(Instant::now());
             match rx.recv_timeout(wait) {
                 Ok(Inbound::StatusSeen) => {
-                    let mut s = lock(session)?;
-                    if Instant::now() >= hand_over_at
-                        && let Some(id) = s.hand_over()
-                    {
-                        tracing::warn!(controller = %id, "the active controller is not ready; a ready controller takes over");
-                    }
-                    if s.can_start() {
-                        s.start();
+                    if try_start(session, hand_over_at)? {
                         return Ok(());
                     }
                 }
@@ -429,14 +438,7 @@ fn wait_until_ready(
                 }
             }
         }
-        let mut s = lock(session)?;
-        if Instant::now() >= hand_over_at
-            && let Some(id) = s.hand_over()
-        {
-            tracing::warn!(controller = %id, "the active controller is not ready; a ready controller takes over");
-        }
-        if s.can_start() {
-            s.start();
+        if try_start(session, hand_over_at)? {
             return Ok(());
         }
     }
