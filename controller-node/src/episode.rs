@@ -48,20 +48,18 @@ impl EpisodeRun {
     }
 }
 
-/// Accepts `lambda` as control `step` of `spec` if it is finite and within the bounds; else
-/// [`PolicyError::BadControl`]. A control is never clipped silently.
+/// Accepts `lambda` as control `step` of `spec` by the simulator's own rule
+/// ([`protocol::control_value`]); else [`PolicyError::BadControl`] with the simulator's reason.
+/// A control is never clipped silently.
 pub fn check_control(spec: &EpisodeSpec, policy: &str, step: u64, lambda: f64) -> Result<f64> {
-    if spec.in_bounds(lambda) {
-        Ok(lambda)
-    } else {
-        Err(PolicyError::BadControl {
-            policy: policy.to_string(),
-            step,
-            lambda,
-            lambda_min: spec.lambda_min,
-            lambda_max: spec.lambda_max,
-        })
-    }
+    protocol::control_value(spec, &[lambda]).map_err(|why| PolicyError::BadControl {
+        policy: policy.to_string(),
+        reason: why.name(),
+        step,
+        lambda,
+        lambda_min: spec.lambda_min,
+        lambda_max: spec.lambda_max,
+    })
 }
 
 /// Runs one episode of `spec` under `policy` (which is reset first) and returns its record,

@@ -26,13 +26,16 @@ pub enum PolicyError {
     /// A policy name or option could not be parsed, or an option value is out of range.
     #[error("invalid policy {0:?}: {1}")]
     InvalidName(String, String),
-    /// A policy returned a control that is not finite or lies outside the episode's bounds.
+    /// A policy returned a control that the simulator would refuse (`protocol::control_value`):
+    /// not finite, or outside the episode's bounds.
     #[error(
-        "policy {policy} returned control {lambda} at step {step}, outside [{lambda_min}, {lambda_max}] or not finite"
+        "policy {policy} returned control {lambda} at step {step}: {reason} (a control is one finite value in [{lambda_min}, {lambda_max}])"
     )]
     BadControl {
         /// Policy name.
         policy: String,
+        /// The simulator's name for the refusal (`non-finite`, `out-of-bounds`).
+        reason: &'static str,
         /// The step whose control it is.
         step: u64,
         /// The rejected value.

@@ -10,12 +10,16 @@
 //!   step, spec digest, arity, finite `dr`, `applied` finite and within bounds), catch-up from
 //!   the history, and its role.
 //!
+//! - [`control_value`]: the acceptance rule of a control value, shared by the simulator, the
+//!   in-process episode loop and replay.
+//!
 //! The nodes (`sim-node`, `controller-node`) are thin adapters: they move bytes between Zenoh
 //! and these sessions and run the physics or the policy. Tests drive the sessions directly.
 
 mod controller;
 mod digest;
 mod rejection;
+mod rules;
 mod sim;
 
 pub use controller::{
@@ -23,4 +27,5 @@ pub use controller::{
 };
 pub use digest::spec_digest;
 pub use rejection::Rejection;
+pub use rules::control_value;
 pub use sim::{ControlEvent, FallbackRule, SimSession, StatusEvent};

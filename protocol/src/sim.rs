@@ -2,6 +2,7 @@
 
 use crate::digest::spec_digest;
 use crate::rejection::Rejection;
+use crate::rules::control_value;
 use messages::keys::valid_chunk;
 use messages::{Wire, v1};
 use physics::EpisodeSpec;
@@ -315,18 +316,7 @@ impl SimSession {
         if c.episode != ep.spec.episode {
             return ep.reject(Rejection::WrongEpisode);
         }
-        let value = || -> Result<f64, Rejection> {
-            let [lambda] = c.lambda.as_slice() else {
-                return Err(Rejection::Arity);
-            };
-            if !lambda.is_finite() {
-                return Err(Rejection::NonFinite);
-            }
-            if !ep.spec.in_bounds(*lambda) {
-                return Err(Rejection::OutOfBounds);
-            }
-            Ok(*lambda)
-        };
+        let value = || control_value(&ep.spec, &c.lambda);
         if c.step > awaited {
             return ep.reject(Rejection::FutureStep);
         }

@@ -52,11 +52,12 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             rec.messages.len()
         )
     });
+    let left_out = c.left_out_note();
     match &c.divergence {
         None => {
             if !args.json {
                 println!(
-                    "replay ok: {} episodes, {} controls identical{partial}",
+                    "replay ok: {} episodes, {} controls identical{partial}{left_out}",
                     c.episodes, c.compared
                 );
             }

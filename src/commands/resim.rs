@@ -36,11 +36,12 @@ pub fn run(args: ResimArgs) -> Result<()> {
             rec.messages.len()
         )
     });
+    let left_out = c.left_out_note();
     match &c.divergence {
         None => {
             if !args.json {
                 println!(
-                    "resim ok: {} episodes, {} values bit-identical{partial}",
+                    "resim ok: {} episodes, {} values bit-identical{partial}{left_out}",
                     c.episodes, c.compared
                 );
             }
