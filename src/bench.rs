@@ -8,10 +8,7 @@
 use crate::args::{ModelArgs, ModelKind};
 use crate::commands::ensemble::{EnsembleArgs, compute as ensemble};
 use anyhow::{Context, Result, anyhow, bail};
-use controller_node::episode::run_episode;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
-use controller_node::policies::{GreedyConfig, PaqsConfig, PolicyConfig, build};
-use controller_node::{Observation, Policy};
 use learning::{
     FastRecurrent, RecurrentConfig, RecurrentKind, RecurrentNet, Simd, TransformerPolicy,
 };
@@ -23,6 +20,9 @@ use physics::models::{
 use physics::{
     EpisodeSpec, Model, Scheme, State, StateData, Stepper, TargetSpec, WienerNoise, spectrum,
 };
+use policies::episode::run_episode;
+use policies::{GreedyConfig, PaqsConfig, PolicyConfig, build};
+use policies::{Observation, Policy};
 use prost::Message;
 use recordings::McapLog;
 use serde::Serialize;
@@ -339,7 +339,7 @@ fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
             ),
         ));
     }
-    let shipped = crate::policies::load_transformer(None)?;
+    let shipped = crate::policy_names::load_transformer(None)?;
     let cfg = shipped.net().config().clone();
     let size = format!(
         "{}+{} layers, d_model {}, ff {}",
@@ -796,7 +796,7 @@ fn load_figures(scale: f64) -> Result<Vec<Figure>> {
             "same, aggregate loop steps per second",
         ),
     ];
-    let net = crate::policies::load_transformer(None)?;
+    let net = crate::policy_names::load_transformer(None)?;
     let t_steps = 100.min(net.net().config().context);
     let episodes = ((5.0 * scale).round() as usize).max(1);
     let mut rates = Vec::new();

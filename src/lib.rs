@@ -12,7 +12,7 @@ pub mod footprint;
 pub mod interrupt;
 pub mod limits;
 pub mod plot;
-pub mod policies;
+pub mod policy_names;
 pub mod progress;
 pub mod recording;
 pub mod replay;

@@ -13,10 +13,10 @@
 //! simulator's acceptance rule ([`protocol::control_value`]).
 
 use anyhow::{Context, Result, bail};
-use controller_node::Observation;
 use messages::convert::episode_from_wire;
 use messages::{Wire, v1};
 use physics::{EpisodeSpec, Simulator};
+use policies::Observation;
 use protocol::{ControllerSession, MeasurementEvent, Role, SpecEvent, control_value, spec_digest};
 use recordings::Recording;
 use serde::Serialize;
@@ -356,7 +356,7 @@ impl Comparison {
 
 /// Replays every episode through the policy named `policy` (default: the recorded controller's
 /// id parsed as a policy name; `transformer` with `weights`, see
-/// [`crate::policies::policy_by_name`]) and compares controls: equal bits when `tolerance` is
+/// [`crate::policy_names::policy_by_name`]) and compares controls: equal bits when `tolerance` is
 /// 0, else `|diff| <= tolerance`. The measurements reach the policy through a
 /// [`ControllerSession`], so it sees what a live controller would have served.
 pub fn replay(
@@ -382,7 +382,7 @@ pub fn replay(
             )
         };
         let cfg = policy.unwrap_or(&first.controller);
-        let mut p = crate::policies::policy_by_name(cfg, weights).with_context(|| {
+        let mut p = crate::policy_names::policy_by_name(cfg, weights).with_context(|| {
             format!("recorded controller {cfg:?} is not a policy name; give --policy")
         })?;
         let mut session = ControllerSession::new(&first.controller, &ep.run, Role::Active);

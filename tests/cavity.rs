@@ -87,8 +87,8 @@ fn cavity_dataset_strided_training_and_serving_over_zenoh() {
     .unwrap()
     .remove(0);
     let mut p =
-        qloop::policies::policy_by_name("transformer", Some(model.to_str().unwrap())).unwrap();
-    let run = controller_node::episode::run_episode(&spec, p.as_mut()).unwrap();
+        qloop::policy_names::policy_by_name("transformer", Some(model.to_str().unwrap())).unwrap();
+    let run = policies::episode::run_episode(&spec, p.as_mut()).unwrap();
     assert_eq!(run.controls.len(), 40);
     for k in 0..40 {
         let held = if k < 3 {

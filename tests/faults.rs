@@ -7,10 +7,10 @@ mod common;
 use common::{Guard, qloop};
 
 use controller_node::node::{ControllerConfig, serve as serve_controller};
-use controller_node::policies::{PolicyConfig, build};
-use controller_node::{Observation, Policy};
 use messages::keys::RunKeys;
 use messages::v1;
+use policies::{Observation, Policy};
+use policies::{PolicyConfig, build};
 use prost::Message;
 use qloop::args::EpisodeArgs;
 use qloop::replay::episodes;
@@ -42,11 +42,11 @@ impl Policy for SlowGreedy {
         self.0.name()
     }
 
-    fn reset(&mut self, spec: &physics::EpisodeSpec) -> controller_node::Result<()> {
+    fn reset(&mut self, spec: &physics::EpisodeSpec) -> policies::Result<()> {
         self.0.reset(spec)
     }
 
-    fn act(&mut self, obs: &Observation<'_>) -> controller_node::Result<f64> {
+    fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
         std::thread::sleep(Duration::from_millis(1));
         self.0.act(obs)
     }

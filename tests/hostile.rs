@@ -5,13 +5,13 @@
 //! on every key. Each case is refused and counted, and where the intruder cannot win a race
 //! the physics stays bit-identical to the clean in-process run; no node stalls.
 
-use controller_node::episode::run_episode;
 use controller_node::node::{ControllerConfig, NodeReport, serve as serve_controller};
-use controller_node::policies::{PolicyConfig, build};
 use messages::convert::episode_to_wire;
 use messages::keys::RunKeys;
 use messages::{Wire, v1};
 use physics::{EpisodeSpec, TargetSpec};
+use policies::episode::run_episode;
+use policies::{PolicyConfig, build};
 use prost::Message;
 use qloop::args::EpisodeArgs;
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, request_swap, serve as serve_sim};

@@ -2,10 +2,7 @@
 //! final energy `<H(lambda_T)>`, and the sweep and the decision transformer serve it as they
 //! run in process.
 
-use controller_node::Policy;
-use controller_node::episode::run_episode;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
-use controller_node::policies::Sweep;
 use learning::DecisionTransformerPolicy;
 use learning::refine::{IsingTask, RefineConfig, refine, save_refined};
 use messages::keys::RunKeys;
@@ -14,6 +11,9 @@ use num_complex::Complex64;
 use physics::models::IsingParams;
 use physics::operators::{on_site, sigma_x, sigma_z};
 use physics::{EpisodeSpec, ModelSpec, Simulator, State};
+use policies::Policy;
+use policies::Sweep;
+use policies::episode::run_episode;
 use qloop::args::{EpisodeArgs, ModelArgs, ModelKind};
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve as serve_sim};
 use std::time::Duration;
@@ -104,7 +104,7 @@ fn the_outcome_energy_is_the_final_energy_of_h_lambda_t() {
         for k in 0..spec.steps {
             let dr = sim.advance(lambda).unwrap().unwrap().to_vec();
             lambda = policy
-                .act(&controller_node::Observation {
+                .act(&policies::Observation {
                     step: k as u64,
                     dr: &dr,
                     applied: lambda,
@@ -141,7 +141,7 @@ fn the_decision_transformer_serves_the_chain_as_in_process() {
         ..RefineConfig::default()
     };
     save_refined(&dir, &refine(&cfg, &|_| {}).unwrap()).unwrap();
-    let loaded = qloop::policies::policy_by_name("decision-transformer", dir.to_str()).unwrap();
+    let loaded = qloop::policy_names::policy_by_name("decision-transformer", dir.to_str()).unwrap();
     let specs = specs(3, 200, 2);
     let reports = serve("t-ising-dt", loaded, &specs);
     for (spec, report) in specs.iter().zip(&reports) {

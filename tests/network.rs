@@ -2,12 +2,12 @@
 //! physics as in process, deterministic recordings, and bad input that never changes the
 //! physics.
 
-use controller_node::episode::run_episode;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
-use controller_node::policies::{PolicyConfig, build};
 use messages::keys::RunKeys;
 use messages::v1;
 use physics::EpisodeSpec;
+use policies::episode::run_episode;
+use policies::{PolicyConfig, build};
 use prost::Message;
 use qloop::args::EpisodeArgs;
 use recordings::{McapLog, read_recording};
@@ -231,7 +231,7 @@ fn adversarial_controller(
                 .expect("measurement");
             let m = v1::Measurement::decode(sample.payload().to_bytes().as_ref()).unwrap();
             let lambda = policy
-                .act(&controller_node::Observation {
+                .act(&policies::Observation {
                     step: m.step,
                     dr: &m.dr,
                     applied,

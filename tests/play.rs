@@ -7,8 +7,8 @@ mod common;
 use common::{Guard, qloop};
 
 use controller_node::node::{ControllerConfig, serve as serve_controller};
-use controller_node::policies::{PolicyConfig, build};
 use messages::keys::RunKeys;
+use policies::{PolicyConfig, build};
 use qloop::commands::play::{select, topic_filter};
 use recordings::{Pace, PlayOptions, RecordedMessage, Recording, play, read_recording};
 use std::collections::BTreeMap;

@@ -7,12 +7,12 @@
 mod common;
 use common::{Guard, fails_with, interrupt, qloop, wait_with_timeout};
 
-use controller_node::episode::run_episode;
 use controller_node::node::{ControllerConfig, NodeReport, serve as serve_controller};
-use controller_node::policies::{PolicyConfig, build};
 use messages::keys::RunKeys;
 use messages::v1;
 use physics::EpisodeSpec;
+use policies::episode::run_episode;
+use policies::{PolicyConfig, build};
 use prost::Message;
 use qloop::args::EpisodeArgs;
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, request_swap, serve as serve_sim};

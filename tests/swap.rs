@@ -3,9 +3,9 @@
 //! step, and both controllers' controls are recorded.
 
 use controller_node::node::{ControllerConfig, serve as serve_controller};
-use controller_node::policies::{PolicyConfig, build};
 use messages::keys::RunKeys;
 use messages::v1;
+use policies::{PolicyConfig, build};
 use prost::Message;
 use qloop::args::EpisodeArgs;
 use qloop::replay::{episodes, shadow_disagreement};

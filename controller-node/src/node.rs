@@ -13,9 +13,9 @@
 //! effect exactly at the step the simulator says. Both roles feed the filter the control the
 //! simulator applied (`Measurement.applied`).
 
-use crate::{Observation, Policy};
 use messages::keys::{RunKeys, controller_status};
 use messages::{Wire, v1};
+use policies::{Observation, Policy};
 use prost::Message;
 use protocol::{ControllerSession, MeasurementEvent, Role, SpecEvent, StepToServe};
 use recordings::SharedLog;

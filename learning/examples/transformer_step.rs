@@ -7,12 +7,12 @@
 
 use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use controller_node::episode::run_episode;
-use controller_node::{Observation, Policy};
 use learning::transformer::DTYPE;
 use learning::{FastNet, ModelConfig, PolicyNet, TransformerPolicy};
 use physics::models::{ModelSpec, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use policies::episode::run_episode;
+use policies::{Observation, Policy};
 use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {

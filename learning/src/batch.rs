@@ -114,9 +114,9 @@ mod tests {
     use crate::{ModelConfig, TransformerPolicy};
     use candle_core::Device;
     use candle_nn::{VarBuilder, VarMap};
-    use controller_node::episode::run_episode;
     use physics::models::{ModelSpec, QubitParams};
     use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+    use policies::episode::run_episode;
 
     fn spec(episode: u64) -> EpisodeSpec {
         EpisodeSpec {

@@ -7,7 +7,7 @@
 //!   probability `mixed_fraction` a mixed state (Bloch vector uniform in the unit ball), else a
 //!   pure state (uniform on the Bloch sphere);
 //! - its noise is the simulator's, episode `i` of seed `s` ([`physics::EpisodeSpec`]);
-//! - the teacher (greedy or PaQS, [`controller_node::policies::build`]) drives the episode with
+//! - the teacher (greedy or PaQS, [`policies::build`]) drives the episode with
 //!   DESIGN.md's timing: control `k` is computed from `dr_0..dr_k` and held over interval
 //!   `k + 1`; interval 0 uses control 0.
 //!
@@ -42,12 +42,12 @@
 
 use crate::bins::Bins;
 use crate::error::{LearningError, Result};
-use controller_node::episode::run_episode;
-use controller_node::policies::{GreedyConfig, PolicyConfig, build};
-use controller_node::{Observation, Policy, PolicyError};
 use indicatif::{ProgressBar, ProgressStyle};
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use policies::episode::run_episode;
+use policies::{GreedyConfig, PolicyConfig, build};
+use policies::{Observation, Policy, PolicyError};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -846,8 +846,7 @@ mod tests {
     /// system, refuses one of another, and cannot train a transformer that reads controls.
     #[test]
     fn driven_datasets_label_the_drivers_path_with_the_teacher() {
-        let driver =
-            PolicyConfig::Constant(controller_node::policies::ConstantConfig { lambda: 1.5 });
+        let driver = PolicyConfig::Constant(policies::ConstantConfig { lambda: 1.5 });
         let cfg = DatasetConfig {
             driver: Some(Driver {
                 policy: driver.to_string(),

@@ -37,8 +37,8 @@ use crate::error::{LearningError, Result};
 use crate::transformer::{Attention, DTYPE, FeedForward, LayerNorm, causal_mask};
 use candle_core::{D, Device, Module, Tensor};
 use candle_nn::{Embedding, Init, Linear, VarBuilder};
-use controller_node::{Observation, Policy, PolicyError};
 use physics::{EpisodeSpec, ModelSpec};
+use policies::{Observation, Policy, PolicyError};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -559,14 +559,14 @@ impl Policy for DecisionTransformerPolicy {
         "decision-transformer"
     }
 
-    fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+    fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
         let ep = DtEpisode::new(spec, self.net.config())?;
         let rng = decode_rng(self.seed, spec.seed, spec.episode);
         self.episode = Some((ep, rng));
         Ok(())
     }
 
-    fn act(&mut self, obs: &Observation<'_>) -> controller_node::Result<f64> {
+    fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
         let Some((ep, rng)) = self.episode.as_mut() else {
             return Err(PolicyError::NotReset(self.name().into()));
         };

@@ -34,7 +34,7 @@ pub enum LearningError {
     },
     /// A teacher or student policy failed.
     #[error(transparent)]
-    Policy(#[from] controller_node::PolicyError),
+    Policy(#[from] policies::PolicyError),
     /// The physics core rejected something.
     #[error(transparent)]
     Physics(#[from] physics::PhysicsError),

@@ -8,7 +8,7 @@
 //!   [`PolicyNet`] = [`transformer::QuantumEncoder`] + [`transformer::QuantumDecoder`]).
 //! - [`train`]: cross-entropy training with AdamW or RAdam, clipping, early stopping,
 //!   checkpoints ([`train::train`], [`TrainConfig`]).
-//! - [`policy`]: [`TransformerPolicy`], the trained network as a `controller_node::Policy`,
+//! - [`policy`]: [`TransformerPolicy`], the trained network as a `policies::Policy`,
 //!   run by [`fastnet`]'s incremental O(context) step ([`FastNet`], with the f32 kernels of
 //!   [`kernels`] on AVX2 + FMA where available).
 //! - [`recurrent`]: the vanilla RNN and GRU baselines over a window of the last record

@@ -1,4 +1,4 @@
-//! [`TransformerPolicy`]: the trained [`crate::PolicyNet`] as a [`controller_node::Policy`], run by a
+//! [`TransformerPolicy`]: the trained [`crate::PolicyNet`] as a [`policies::Policy`], run by a
 //! lean incremental f32 path ([`FastNet`]) with key/value caches, so that a step costs
 //! O(context) instead of a full forward pass.
 //!
@@ -24,8 +24,8 @@ use crate::dataset::{DatasetConfig, episode_features};
 use crate::error::Result;
 use crate::fastnet::{FastNet, FastState};
 use crate::train::{CONFIG_FILE, WEIGHTS_FILE};
-use controller_node::{Observation, Policy, PolicyError};
 use physics::EpisodeSpec;
+use policies::{Observation, Policy, PolicyError};
 use std::path::Path;
 
 /// The transformer feedback policy (name `transformer`): see the module documentation.
@@ -128,7 +128,7 @@ impl TransformerPolicy {
     }
 
     /// Refuses an episode that the training data do not cover ([`DatasetConfig::mismatch`]).
-    fn check_training_match(&self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+    fn check_training_match(&self, spec: &EpisodeSpec) -> policies::Result<()> {
         match self.trained_on.as_ref().and_then(|d| d.mismatch(spec)) {
             Some(why) => Err(unsupported(why)),
             None => Ok(()),
@@ -148,7 +148,7 @@ impl Policy for TransformerPolicy {
         "transformer"
     }
 
-    fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+    fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
         self.bounds = None;
         spec.validate()?;
         self.check_training_match(spec)?;
@@ -174,7 +174,7 @@ impl Policy for TransformerPolicy {
         Ok(())
     }
 
-    fn act(&mut self, obs: &Observation<'_>) -> controller_node::Result<f64> {
+    fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
         let (lo, hi) = self
             .bounds
             .ok_or_else(|| PolicyError::NotReset("transformer".into()))?;

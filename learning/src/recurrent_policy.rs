@@ -1,5 +1,5 @@
 //! [`RecurrentPolicy`]: a trained [`crate::RecurrentNet`] (the paper's RNN and GRU baselines)
-//! as a [`controller_node::Policy`], run by [`FastRecurrent`].
+//! as a [`policies::Policy`], run by [`FastRecurrent`].
 //!
 //! `reset` takes the initial-state features; `act(step t, dr_t, applied)` appends `dr_t` and
 //! the control held over interval `t` to the policy's own state (no filter), computes control
@@ -14,8 +14,8 @@ use crate::error::Result;
 use crate::fastrnn::{FastRecurrent, RecurrentState};
 use crate::recurrent::RecurrentConfig;
 use crate::train::{CONFIG_FILE, WEIGHTS_FILE};
-use controller_node::{Observation, Policy, PolicyError};
 use physics::EpisodeSpec;
+use policies::{Observation, Policy, PolicyError};
 use std::path::Path;
 
 /// The recurrent feedback policy (name `rnn` or `gru`, after its cell): see the module
@@ -105,7 +105,7 @@ impl RecurrentPolicy {
     }
 
     /// Refuses an episode that the training data do not cover ([`DatasetConfig::mismatch`]).
-    fn check_training_match(&self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+    fn check_training_match(&self, spec: &EpisodeSpec) -> policies::Result<()> {
         match self.trained_on.as_ref().and_then(|d| d.mismatch(spec)) {
             Some(why) => Err(self.unsupported(why)),
             None => Ok(()),
@@ -118,7 +118,7 @@ impl Policy for RecurrentPolicy {
         self.net.config().kind.name()
     }
 
-    fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+    fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
         self.bounds = None;
         spec.validate()?;
         self.check_training_match(spec)?;
@@ -128,7 +128,7 @@ impl Policy for RecurrentPolicy {
         Ok(())
     }
 
-    fn act(&mut self, obs: &Observation<'_>) -> controller_node::Result<f64> {
+    fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
         let (lo, hi) = self
             .bounds
             .ok_or_else(|| PolicyError::NotReset(self.name().into()))?;

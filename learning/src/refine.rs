@@ -853,7 +853,7 @@ pub fn save_refined(dir: &Path, refined: &Refined) -> Result<()> {
 mod tests {
     use super::*;
     use crate::decision::DecisionTransformerPolicy;
-    use controller_node::episode::run_episode;
+    use policies::episode::run_episode;
 
     #[test]
     fn conditioning_on_the_return_selects_the_actions_of_that_return() {
@@ -1037,15 +1037,15 @@ mod tests {
         cfg: DtConfig,
     }
 
-    impl controller_node::Policy for Replay {
+    impl policies::Policy for Replay {
         fn name(&self) -> &str {
             "replay"
         }
-        fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+        fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
             self.ep = Some(DtEpisode::new(spec, &self.cfg)?);
             Ok(())
         }
-        fn act(&mut self, obs: &controller_node::Observation<'_>) -> controller_node::Result<f64> {
+        fn act(&mut self, obs: &policies::Observation<'_>) -> policies::Result<f64> {
             let ep = self.ep.as_mut().expect("reset");
             let step = obs.step as usize;
             if ep.observe(step, obs.dr[0]) {

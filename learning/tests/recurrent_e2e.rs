@@ -2,9 +2,6 @@
 //! trained `RecurrentPolicy` on the paper's qubit scenario (as `transformer_e2e.rs`: default
 //! qubit, target +y, dt 0.03, 100 steps, bounds [-4, 4]) against the random policy.
 
-use controller_node::Policy;
-use controller_node::episode::run_ensemble;
-use controller_node::policies::{PolicyConfig, RandomConfig, build};
 use learning::dataset::generate;
 use learning::train::{TrainIo, train_net};
 use learning::{
@@ -13,6 +10,9 @@ use learning::{
 };
 use physics::models::{ModelSpec, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use policies::Policy;
+use policies::episode::run_ensemble;
+use policies::{PolicyConfig, RandomConfig, build};
 
 fn scenario(episode: u64) -> EpisodeSpec {
     let r0 = [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0];

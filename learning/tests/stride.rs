@@ -7,13 +7,13 @@
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use controller_node::{Observation, Policy};
 use learning::dataset::generate;
 use learning::init::seeded_var_builder;
 use learning::train::batch;
 use learning::{DatasetConfig, FastNet, ModelConfig, PolicyNet, TransformerPolicy};
 use physics::models::{ModelSpec, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use policies::{Observation, Policy};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};

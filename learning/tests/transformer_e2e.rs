@@ -3,14 +3,14 @@
 //! eps 0; target Bloch (0, 1, 0); initial Bloch (2 sqrt(35) / 12, 0, 1/6); dt 0.03, 100 steps,
 //! bounds [-4, 4]) against the random policy.
 
-use controller_node::Policy;
-use controller_node::episode::run_ensemble;
-use controller_node::policies::{PolicyConfig, RandomConfig, build};
 use learning::dataset::generate;
 use learning::train::{TrainIo, train};
 use learning::{DatasetConfig, FastNet, ModelConfig, TrainConfig, TransformerPolicy};
 use physics::models::{ModelSpec, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use policies::Policy;
+use policies::episode::run_ensemble;
+use policies::{PolicyConfig, RandomConfig, build};
 
 fn scenario(episode: u64) -> EpisodeSpec {
     let r0 = [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0];

@@ -278,6 +278,46 @@ impl EpisodeSpec {
     pub fn in_bounds(&self, lambda: f64) -> bool {
         lambda.is_finite() && lambda >= self.lambda_min && lambda <= self.lambda_max
     }
+
+    /// The acceptance rule of a control, written once: a control of this episode carries
+    /// exactly one value, finite, within `[lambda_min, lambda_max]`; it is never clipped. The
+    /// simulator applies it to every control it receives (`protocol`), the in-process loop to
+    /// every answer of a local policy, and replay to every recorded control.
+    pub fn control_value(&self, lambda: &[f64]) -> std::result::Result<f64, BadControl> {
+        let [lambda] = lambda else {
+            return Err(BadControl::Arity);
+        };
+        if !lambda.is_finite() {
+            return Err(BadControl::NonFinite);
+        }
+        if !self.in_bounds(*lambda) {
+            return Err(BadControl::OutOfBounds);
+        }
+        Ok(*lambda)
+    }
+}
+
+/// Why [`EpisodeSpec::control_value`] refuses a control.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum BadControl {
+    /// Not exactly one value.
+    Arity,
+    /// NaN or infinite.
+    NonFinite,
+    /// Outside `[lambda_min, lambda_max]`.
+    OutOfBounds,
+}
+
+impl BadControl {
+    /// Stable name, the same as the simulator's rejection reason: `arity`, `non-finite`,
+    /// `out-of-bounds`.
+    pub fn name(self) -> &'static str {
+        match self {
+            BadControl::Arity => "arity",
+            BadControl::NonFinite => "non-finite",
+            BadControl::OutOfBounds => "out-of-bounds",
+        }
+    }
 }
 
 /// Per-step evaluation numbers of the true state (never shown to policies).

@@ -27,7 +27,7 @@ pub mod spectrum;
 mod state;
 mod stepper;
 
-pub use episode::{EpisodeSpec, MAX_STEPS, Simulator, StateData, TargetSpec, Truth};
+pub use episode::{BadControl, EpisodeSpec, MAX_STEPS, Simulator, StateData, TargetSpec, Truth};
 pub use error::{PhysicsError, Result};
 pub use filter::Filter;
 pub use lindblad::Lindblad;

@@ -1,24 +1,20 @@
-//! The acceptance rule of a control value, written once: the simulator applies it to every
-//! control it receives, the in-process episode loop to every answer of a local policy, and
-//! replay to every recorded control when it finds the one that was applied.
+//! The acceptance rule of a control value ([`physics::EpisodeSpec::control_value`]) as the
+//! simulator's rejection reasons: the simulator applies it to every control it receives, the
+//! in-process episode loop (through the same physics rule) to every answer of a local policy,
+//! and replay to every recorded control when it finds the one that was applied.
 
 use crate::rejection::Rejection;
-use physics::EpisodeSpec;
+use physics::{BadControl, EpisodeSpec};
 
 /// The value of a control carrying `lambda` for an episode of `spec`: exactly one value,
 /// finite, within `[lambda_min, lambda_max]`. A control is never clipped: anything else is
 /// refused with its reason.
 pub fn control_value(spec: &EpisodeSpec, lambda: &[f64]) -> Result<f64, Rejection> {
-    let [lambda] = lambda else {
-        return Err(Rejection::Arity);
-    };
-    if !lambda.is_finite() {
-        return Err(Rejection::NonFinite);
-    }
-    if !spec.in_bounds(*lambda) {
-        return Err(Rejection::OutOfBounds);
-    }
-    Ok(*lambda)
+    spec.control_value(lambda).map_err(|why| match why {
+        BadControl::Arity => Rejection::Arity,
+        BadControl::NonFinite => Rejection::NonFinite,
+        BadControl::OutOfBounds => Rejection::OutOfBounds,
+    })
 }
 
 #[cfg(test)]
@@ -65,6 +61,8 @@ mod tests {
         ];
         for (lambda, why) in cases {
             assert_eq!(control_value(&s, lambda), Err(why), "{lambda:?}");
+            let name = s.control_value(lambda).unwrap_err().name();
+            assert_eq!(name, why.name(), "{lambda:?}");
         }
     }
 }

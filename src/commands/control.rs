@@ -85,7 +85,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
             .unwrap_or(DEFAULT_IDLE),
     );
     let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
-    let policy = crate::policies::policy_by_name(&policy_str, args.weights.as_deref())?;
+    let policy = crate::policy_names::policy_by_name(&policy_str, args.weights.as_deref())?;
     let id = args
         .id
         .clone()
@@ -123,27 +123,27 @@ pub fn run(args: ControlArgs) -> Result<()> {
                 })
             })
             .collect::<Result<_>>()?;
-        let policies: Vec<Box<dyn controller_node::Policy>> =
-            if policy_str == "transformer" && !args.no_batch {
-                // One thread steps every run's transformer, batching the runs that step together.
-                let net = crate::policies::load_transformer(args.weights.as_deref())?;
-                let server = learning::BatchServer::start(net.net().clone())?;
-                (0..runs)
-                    .map(|_| {
-                        Box::new(net.clone().with_server(server.clone()))
-                            as Box<dyn controller_node::Policy>
-                    })
-                    .collect()
-            } else {
-                let mut policies = vec![policy];
-                for _ in 1..runs {
-                    policies.push(crate::policies::policy_by_name(
-                        &policy_str,
-                        args.weights.as_deref(),
-                    )?);
-                }
-                policies
-            };
+        let policies: Vec<Box<dyn policies::Policy>> = if policy_str == "transformer"
+            && !args.no_batch
+        {
+            // One thread steps every run's transformer, batching the runs that step together.
+            let net = crate::policy_names::load_transformer(args.weights.as_deref())?;
+            let server = learning::BatchServer::start(net.net().clone())?;
+            (0..runs)
+                .map(|_| {
+                    Box::new(net.clone().with_server(server.clone())) as Box<dyn policies::Policy>
+                })
+                .collect()
+        } else {
+            let mut policies = vec![policy];
+            for _ in 1..runs {
+                policies.push(crate::policy_names::policy_by_name(
+                    &policy_str,
+                    args.weights.as_deref(),
+                )?);
+            }
+            policies
+        };
         tracing::info!(%id, policy = %policy_str, runs, "controller serving runs {base}-0..{base}-{}", runs - 1);
         let reports = controller_node::node::serve_runs(&session, &cfgs, policies, log.clone());
         if let Some(log) = log {

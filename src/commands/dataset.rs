@@ -6,11 +6,11 @@ use crate::args::{flag_error, parse_bloch};
 use crate::{flags, footprint};
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use controller_node::policies::PolicyConfig;
 use learning::dataset::{CavityMode, Driver};
 use learning::{Bins, DatasetConfig, dataset};
 use physics::MAX_STEPS;
 use physics::models::QubitCavityParams;
+use policies::PolicyConfig;
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -208,14 +208,14 @@ pub fn run(args: DatasetArgs) -> Result<()> {
     let weights = match (&args.driver_weights, &args.driver) {
         (Some(p), _) => Some(p.display().to_string()),
         (None, Some(name)) if cfg.cavity.is_some() => {
-            crate::policies::shipped_weights(name, "cavity")
+            crate::policy_names::shipped_weights(name, "cavity")
         }
         _ => None,
     };
     let driver = match &args.driver {
         None => None,
         Some(name) => Some(
-            crate::policies::policy_factory(name, weights.as_deref())
+            crate::policy_names::policy_factory(name, weights.as_deref())
                 .with_context(|| format!("loading the driver {name:?}"))?,
         ),
     };

@@ -7,16 +7,16 @@
 //! against the recurrent baselines and the greedy teacher.
 
 use crate::plot::{Curve, curves_png};
-use crate::policies::policy_factory;
+use crate::policy_names::policy_factory;
 use crate::states::paper_initial_bloch;
 use crate::{flags, footprint};
 use anyhow::{Context, Result};
 use clap::Args;
-use controller_node::episode::{EnsembleSummary, run_ensemble, run_episode};
-use controller_node::{Observation, Policy};
 use learning::DatasetConfig;
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use policies::episode::{EnsembleSummary, run_ensemble, run_episode};
+use policies::{Observation, Policy};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -190,7 +190,7 @@ const QUBIT: Scenario = Scenario {
     cavity: false,
     steps: 100,
     trajectories: 1000,
-    policies: &crate::policies::COMPARED,
+    policies: &crate::policy_names::COMPARED,
 };
 
 impl Scenario {
@@ -253,11 +253,11 @@ impl Policy for Timed {
         self.inner.name()
     }
 
-    fn reset(&mut self, spec: &EpisodeSpec) -> controller_node::Result<()> {
+    fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
         self.inner.reset(spec)
     }
 
-    fn act(&mut self, obs: &Observation<'_>) -> controller_node::Result<f64> {
+    fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
         let t0 = Instant::now();
         let out = self.inner.act(obs);
         self.micros.push(t0.elapsed().as_secs_f64() * 1e6);
@@ -337,7 +337,7 @@ fn quantile(sorted: &[f64], p: f64) -> f64 {
 /// The weights of learned policy `name` in scenario `sc`: the command line's, else the
 /// scenario's shipped model (`None`: none shipped). Analytic policies need none.
 fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<String>> {
-    let base = crate::policies::split_readout(name).map_or(name, |(b, _)| b);
+    let base = crate::policy_names::split_readout(name).map_or(name, |(b, _)| b);
     let given = match base {
         "transformer" => &args.weights,
         "gru" => &args.gru_weights,
@@ -347,7 +347,7 @@ fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<Stri
     Some(
         given
             .clone()
-            .or_else(|| crate::policies::shipped_weights(name, sc.model)),
+            .or_else(|| crate::policy_names::shipped_weights(name, sc.model)),
     )
 }
 

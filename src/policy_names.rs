@@ -9,10 +9,10 @@
 
 use crate::shipped::{DEFAULT_MODEL, SHIPPED, shipped};
 use anyhow::{Context, Result, bail};
-use controller_node::Policy;
-use controller_node::policies::{PolicyConfig, build};
 use learning::bins::Readout;
 use learning::{DecisionTransformerPolicy, RecurrentKind, RecurrentPolicy, TransformerPolicy};
+use policies::Policy;
+use policies::{PolicyConfig, build};
 use std::path::Path;
 
 /// The transformer of `weights`: a checkpoint folder (or its `model.safetensors`'s folder), or
@@ -187,8 +187,8 @@ pub fn or_compared(names: &[String]) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use controller_node::episode::run_episode;
     use learning::DatasetConfig;
+    use policies::episode::run_episode;
 
     #[test]
     fn readout_suffixes_split_off_learned_names_only() {

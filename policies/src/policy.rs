@@ -26,7 +26,7 @@ pub enum PolicyError {
     /// A policy name or option could not be parsed, or an option value is out of range.
     #[error("invalid policy {0:?}: {1}")]
     InvalidName(String, String),
-    /// A policy returned a control that the simulator would refuse (`protocol::control_value`):
+    /// A policy returned a control that the simulator would refuse (`EpisodeSpec::control_value`):
     /// not finite, or outside the episode's bounds.
     #[error(
         "policy {policy} returned control {lambda} at step {step}: {reason} (a control is one finite value in [{lambda_min}, {lambda_max}])"

@@ -1,27 +1,14 @@
-//! Every feedback policy, one file each, and [`PolicyConfig`], their serde / command-line form.
+//! Every analytic policy by name: [`PolicyConfig`], their serde / command-line form, and
+//! [`build`].
 //!
 //! Names ([`NAMES`]): `zero`, `constant=<lambda>`, `random` / `random=<seed>`, `linear` /
 //! `linear=<gain>`, `greedy` / `greedy=joint`, `paqs` / `paqs=<epsilon>`, `sweep` (the Ising
-//! chain's linear sweep); [`build`] turns a config into a boxed
-//! [`Policy`].
+//! chain's linear sweep); [`build`] turns a config into a boxed [`Policy`].
 
-mod common;
-pub mod constant;
-pub mod greedy;
-pub mod linear;
-pub mod paqs;
-pub mod random;
-pub mod sweep;
-pub mod zero;
-
-pub use constant::{Constant, ConstantConfig};
-pub use greedy::{Greedy, GreedyConfig};
-pub use linear::{Linear, LinearConfig};
-pub use paqs::{Paqs, PaqsConfig, PaqsTerms};
-pub use random::{Random, RandomConfig};
-pub use sweep::Sweep;
-pub use zero::Zero;
-
+use crate::{
+    Constant, ConstantConfig, Greedy, GreedyConfig, Linear, LinearConfig, Paqs, PaqsConfig, Random,
+    RandomConfig, Sweep, Zero,
+};
 use crate::{Policy, PolicyError};
 use serde::{Deserialize, Serialize};
 use std::fmt;

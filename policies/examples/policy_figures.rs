@@ -6,11 +6,11 @@
 //! `cargo run --release -p controller-node --example policy_figures -- [episodes] [threads]`
 //! (default 2000 episodes, all cores). The numbers do not depend on the thread count.
 
-use controller_node::Observation;
-use controller_node::episode::{run_ensemble, run_episode};
-use controller_node::policies::{PolicyConfig, build};
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use policies::Observation;
+use policies::episode::{run_ensemble, run_episode};
+use policies::{PolicyConfig, build};
 use std::time::Instant;
 
 fn paper_spec(bound: f64) -> EpisodeSpec {

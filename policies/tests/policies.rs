@@ -9,11 +9,11 @@
 //! the bound is conservative. Under zero control the paper scenario keeps `y = 0` exactly (real
 //! Hamiltonian and channel), so zero's final fidelity is exactly 1/2 with s.e. 0.
 
-use controller_node::episode::{Estimate, run_ensemble, run_episode};
-use controller_node::policies::{Greedy, GreedyConfig, Paqs, PolicyConfig, build};
-use controller_node::{Observation, Policy, PolicyError};
 use physics::models::{IsingParams, ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, Simulator, State, StateData, TargetSpec, spectrum};
+use policies::episode::{Estimate, run_ensemble, run_episode};
+use policies::{Greedy, GreedyConfig, Paqs, PolicyConfig, build};
+use policies::{Observation, Policy, PolicyError};
 
 /// The paper's example initial state sqrt(7/12)|0> + sqrt(5/12)|1>: Bloch (2 sqrt(35)/12, 0, 1/6).
 fn paper_bloch() -> [f64; 3] {

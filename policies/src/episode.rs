@@ -1,4 +1,4 @@
-//! The in-process feedback loop of a simulator and a policy, with DESIGN.md's timing, and
+//! The in-process feedback loop of a simulator and a policy, with the protocol's timing, and
 //! ensembles of such episodes.
 //!
 //! Timing: interval 0 is integrated under `spec.initial_control`; measurement `k` carries the
@@ -49,17 +49,18 @@ impl EpisodeRun {
 }
 
 /// Accepts `lambda` as control `step` of `spec` by the simulator's own rule
-/// ([`protocol::control_value`]); else [`PolicyError::BadControl`] with the simulator's reason.
-/// A control is never clipped silently.
+/// ([`EpisodeSpec::control_value`]); else [`PolicyError::BadControl`] with the simulator's
+/// reason. A control is never clipped silently.
 pub fn check_control(spec: &EpisodeSpec, policy: &str, step: u64, lambda: f64) -> Result<f64> {
-    protocol::control_value(spec, &[lambda]).map_err(|why| PolicyError::BadControl {
-        policy: policy.to_string(),
-        reason: why.name(),
-        step,
-        lambda,
-        lambda_min: spec.lambda_min,
-        lambda_max: spec.lambda_max,
-    })
+    spec.control_value(&[lambda])
+        .map_err(|why| PolicyError::BadControl {
+            policy: policy.to_string(),
+            reason: why.name(),
+            step,
+            lambda,
+            lambda_min: spec.lambda_min,
+            lambda_max: spec.lambda_max,
+        })
 }
 
 /// Runs one episode of `spec` under `policy` (which is reset first) and returns its record,
@@ -238,7 +239,7 @@ pub fn run_ensemble(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policies::{Constant, ConstantConfig, Zero};
+    use crate::{Constant, ConstantConfig, Zero};
     use physics::models::{ModelSpec, QubitParams};
     use physics::{Scheme, State, StateData, TargetSpec};
 

@@ -1,0 +1,30 @@
+//! Feedback policies, with no networking below or in them.
+//!
+//! - [`Policy`]: `reset(&EpisodeSpec)`, `act(&Observation) -> lambda`.
+//! - The analytic policies, one module each: [`zero`], [`constant`], [`random`], [`linear`]
+//!   feedback, [`greedy`] (locally optimal), [`paqs`] and the Ising chain's [`sweep`].
+//! - [`registry`]: every policy by name ([`PolicyConfig`], [`build`]).
+//! - [`episode`]: the in-process loop of a simulator and a policy ([`episode::run_episode`]) and
+//!   ensembles of such episodes.
+
+mod common;
+pub mod constant;
+pub mod episode;
+pub mod greedy;
+pub mod linear;
+pub mod paqs;
+mod policy;
+pub mod random;
+pub mod registry;
+pub mod sweep;
+pub mod zero;
+
+pub use constant::{Constant, ConstantConfig};
+pub use greedy::{Greedy, GreedyConfig};
+pub use linear::{Linear, LinearConfig};
+pub use paqs::{Paqs, PaqsConfig, PaqsTerms};
+pub use policy::{Observation, Policy, PolicyError, Result};
+pub use random::{Random, RandomConfig};
+pub use registry::{NAMES, PolicyConfig, build};
+pub use sweep::Sweep;
+pub use zero::Zero;
