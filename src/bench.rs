@@ -339,7 +339,7 @@ fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
             ),
         ));
     }
-    let shipped = crate::policy_names::load_transformer(None)?;
+    let shipped = learning::registry::load_transformer(None)?;
     let cfg = shipped.net().config().clone();
     let size = format!(
         "{}+{} layers, d_model {}, ff {}",
@@ -796,7 +796,7 @@ fn load_figures(scale: f64) -> Result<Vec<Figure>> {
             "same, aggregate loop steps per second",
         ),
     ];
-    let net = crate::policy_names::load_transformer(None)?;
+    let net = learning::registry::load_transformer(None)?;
     let t_steps = 100.min(net.net().config().context);
     let episodes = ((5.0 * scale).round() as usize).max(1);
     let mut rates = Vec::new();

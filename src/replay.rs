@@ -356,7 +356,7 @@ impl Comparison {
 
 /// Replays every episode through the policy named `policy` (default: the recorded controller's
 /// id parsed as a policy name; `transformer` with `weights`, see
-/// [`crate::policy_names::policy_by_name`]) and compares controls: equal bits when `tolerance` is
+/// [`learning::policy_by_name`]) and compares controls: equal bits when `tolerance` is
 /// 0, else `|diff| <= tolerance`. The measurements reach the policy through a
 /// [`ControllerSession`], so it sees what a live controller would have served.
 pub fn replay(
@@ -382,7 +382,7 @@ pub fn replay(
             )
         };
         let cfg = policy.unwrap_or(&first.controller);
-        let mut p = crate::policy_names::policy_by_name(cfg, weights).with_context(|| {
+        let mut p = learning::policy_by_name(cfg, weights).with_context(|| {
             format!("recorded controller {cfg:?} is not a policy name; give --policy")
         })?;
         let mut session = ControllerSession::new(&first.controller, &ep.run, Role::Active);

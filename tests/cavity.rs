@@ -86,8 +86,7 @@ fn cavity_dataset_strided_training_and_serving_over_zenoh() {
     .specs(1)
     .unwrap()
     .remove(0);
-    let mut p =
-        qloop::policy_names::policy_by_name("transformer", Some(model.to_str().unwrap())).unwrap();
+    let mut p = learning::policy_by_name("transformer", Some(model.to_str().unwrap())).unwrap();
     let run = policies::episode::run_episode(&spec, p.as_mut()).unwrap();
     assert_eq!(run.controls.len(), 40);
     for k in 0..40 {

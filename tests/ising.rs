@@ -141,7 +141,7 @@ fn the_decision_transformer_serves_the_chain_as_in_process() {
         ..RefineConfig::default()
     };
     save_refined(&dir, &refine(&cfg, &|_| {}).unwrap()).unwrap();
-    let loaded = qloop::policy_names::policy_by_name("decision-transformer", dir.to_str()).unwrap();
+    let loaded = learning::policy_by_name("decision-transformer", dir.to_str()).unwrap();
     let specs = specs(3, 200, 2);
     let reports = serve("t-ising-dt", loaded, &specs);
     for (spec, report) in specs.iter().zip(&reports) {

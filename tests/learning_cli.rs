@@ -61,21 +61,17 @@ fn dataset_then_train_then_serve_the_transformer() {
     .specs(1)
     .unwrap()
     .remove(0);
-    let mut p =
-        qloop::policy_names::policy_by_name("transformer", Some(model.to_str().unwrap())).unwrap();
+    let mut p = learning::policy_by_name("transformer", Some(model.to_str().unwrap())).unwrap();
     let run = policies::episode::run_episode(&spec, p.as_mut()).unwrap();
     assert_eq!(run.controls.len(), 20);
     assert!(run.controls.iter().all(|&l| spec.in_bounds(l)));
     // Without weights the shipped default model serves the paper's episode.
-    let mut shipped = qloop::policy_names::policy_by_name("transformer", None).unwrap();
+    let mut shipped = learning::policy_by_name("transformer", None).unwrap();
     let run = policies::episode::run_episode(&spec, shipped.as_mut()).unwrap();
     assert_eq!(run.controls.len(), 20);
     let missing = dir.join("missing");
-    assert!(
-        qloop::policy_names::policy_by_name("transformer", Some(missing.to_str().unwrap()))
-            .is_err()
-    );
-    assert!(qloop::policy_names::policy_by_name("greedy", Some("qubit-fig2")).is_err());
+    assert!(learning::policy_by_name("transformer", Some(missing.to_str().unwrap())).is_err());
+    assert!(learning::policy_by_name("greedy", Some("qubit-fig2")).is_err());
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -267,31 +263,29 @@ fn dataset_then_train_then_serve_a_gru() {
     .specs(1)
     .unwrap()
     .remove(0);
-    let mut p = qloop::policy_names::policy_by_name("gru", Some(model.to_str().unwrap())).unwrap();
+    let mut p = learning::policy_by_name("gru", Some(model.to_str().unwrap())).unwrap();
     assert_eq!(p.name(), "gru");
     let run = policies::episode::run_episode(&spec, p.as_mut()).unwrap();
     assert_eq!(run.controls.len(), 20);
     assert!(run.controls.iter().all(|&l| spec.in_bounds(l)));
-    let wrong = qloop::policy_names::policy_by_name("rnn", Some(model.to_str().unwrap()))
+    let wrong = learning::policy_by_name("rnn", Some(model.to_str().unwrap()))
         .err()
         .unwrap()
         .to_string();
     assert!(wrong.contains("not rnn"), "{wrong}");
     // Without weights rnn and gru are the shipped cavity models, which refuse the bare qubit.
     for kind in ["rnn", "gru"] {
-        let mut p = qloop::policy_names::policy_by_name(kind, None).unwrap();
+        let mut p = learning::policy_by_name(kind, None).unwrap();
         let e = p.reset(&spec).err().unwrap().to_string();
         assert!(e.contains("qubit-cavity"), "{e}");
     }
-    let e = qloop::policy_names::policy_by_name("gru", Some("cavity-rnn"))
+    let e = learning::policy_by_name("gru", Some("cavity-rnn"))
         .err()
         .unwrap()
         .to_string();
     assert!(e.contains("no shipped gru model"), "{e}");
     // The transformer loader does not take a recurrent checkpoint.
-    assert!(
-        qloop::policy_names::policy_by_name("transformer", Some(model.to_str().unwrap())).is_err()
-    );
+    assert!(learning::policy_by_name("transformer", Some(model.to_str().unwrap())).is_err());
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -361,7 +355,7 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
 fn shipped_models_serve_their_target_only() {
     use physics::TargetSpec;
     use policies::episode::run_episode;
-    for m in qloop::shipped::SHIPPED {
+    for m in learning::shipped::SHIPPED {
         let (mut p, data): (Box<dyn policies::Policy>, _) = if m.policy == "transformer" {
             let p = m.policy().unwrap();
             let data = p.trained_on().cloned();
@@ -393,5 +387,5 @@ fn shipped_models_serve_their_target_only() {
             m.name
         );
     }
-    assert_eq!(qloop::shipped::SHIPPED.len(), 6);
+    assert_eq!(learning::shipped::SHIPPED.len(), 6);
 }

@@ -7,32 +7,7 @@
 use crate::error::{LearningError, Result};
 use serde::{Deserialize, Serialize};
 
-/// How a policy turns its logits over the bins into a control.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Readout {
-    /// The centre of the most likely bin (the source paper's choice).
-    #[default]
-    Argmax,
-    /// The mean centre under the softmax of the logits. Where the teacher's control is
-    /// bimodal (bang-bang at +-L) and the network cannot tell the modes apart, this applies the
-    /// expected control instead of committing to one extreme.
-    Mean,
-}
-
-impl std::str::FromStr for Readout {
-    type Err = LearningError;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "argmax" => Ok(Readout::Argmax),
-            "mean" => Ok(Readout::Mean),
-            other => Err(LearningError::Config(format!(
-                "unknown readout {other:?} (expected argmax or mean)"
-            ))),
-        }
-    }
-}
+pub use policies::registry::Readout;
 
 /// `count` equally spaced bin centres from `min` to `max` (both included).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

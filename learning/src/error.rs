@@ -44,12 +44,31 @@ pub enum LearningError {
     /// A dataset's contents do not match its metadata or the model.
     #[error("invalid dataset: {0}")]
     Dataset(String),
+    /// No weights of that name: neither a checkpoint folder nor a shipped model.
+    #[error("{0}")]
+    Weights(String),
+    /// Loading the weights `what` failed.
+    #[error("{what}: {cause}")]
+    Loading {
+        /// What was being loaded, from where.
+        what: String,
+        /// Why it failed.
+        cause: Box<LearningError>,
+    },
 }
 
 /// Result alias of this crate.
 pub type Result<T> = std::result::Result<T, LearningError>;
 
 impl LearningError {
+    /// Wraps `self` as the failure of loading `what`.
+    pub(crate) fn loading(self, what: impl Into<String>) -> Self {
+        Self::Loading {
+            what: what.into(),
+            cause: Box::new(self),
+        }
+    }
+
     /// An [`LearningError::Io`] for `path`.
     pub(crate) fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
         Self::Io {

@@ -19,6 +19,8 @@
 //!   Ising chain ([`DecisionTransformerPolicy`]) and its iterative refinement
 //!   ([`refine::refine`]: pre-training on random control strings, then rollout, relabel,
 //!   fine-tune).
+//! - [`shipped`]: the weights shipped under `models/`, embedded; [`registry`]: the learned half
+//!   of the policy registry ([`Learned`], [`policy_by_name`]).
 
 pub mod batch;
 pub mod bins;
@@ -36,6 +38,8 @@ pub mod policy;
 pub mod recurrent;
 pub mod recurrent_policy;
 pub mod refine;
+pub mod registry;
+pub mod shipped;
 pub mod train;
 pub mod transformer;
 
@@ -51,5 +55,6 @@ pub use kernels::Simd;
 pub use policy::TransformerPolicy;
 pub use recurrent::{RecurrentConfig, RecurrentKind, RecurrentNet};
 pub use recurrent_policy::RecurrentPolicy;
+pub use registry::{Learned, policy_by_name, policy_factory};
 pub use train::{TrainConfig, TrainNet, TrainReport, Trained, TrainedNet};
 pub use transformer::PolicyNet;

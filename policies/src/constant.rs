@@ -54,3 +54,23 @@ impl Policy for Constant {
             .ok_or_else(|| PolicyError::NotReset(self.name.clone()))
     }
 }
+
+/// `constant=<lambda>`.
+impl crate::registry::Analytic for Constant {
+    type Config = ConstantConfig;
+    const NAME: &'static str = "constant";
+    fn parse(value: Option<&str>) -> std::result::Result<ConstantConfig, String> {
+        match value {
+            Some(v) => Ok(ConstantConfig {
+                lambda: crate::registry::finite("the constant control", v)?,
+            }),
+            None => Err("constant needs a value: constant=<lambda>".into()),
+        }
+    }
+    fn value(config: &ConstantConfig) -> Option<String> {
+        Some(config.lambda.to_string())
+    }
+    fn from_config(config: ConstantConfig) -> Self {
+        Constant::new(config)
+    }
+}

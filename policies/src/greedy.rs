@@ -544,6 +544,32 @@ impl NumericSearch {
     }
 }
 
+/// `greedy[=reduced|joint]`.
+impl crate::registry::Analytic for Greedy {
+    type Config = GreedyConfig;
+    const NAME: &'static str = "greedy";
+    fn parse(value: Option<&str>) -> std::result::Result<GreedyConfig, String> {
+        Ok(GreedyConfig {
+            reduced: match value {
+                None | Some("reduced") => true,
+                Some("joint") => false,
+                Some(v) => {
+                    return Err(format!(
+                        "greedy takes reduced (the qubit's reduced fidelity, the default) or joint (the overlap with the target times the mode's vacuum), got {v:?}"
+                    ));
+                }
+            },
+            ..GreedyConfig::default()
+        })
+    }
+    fn value(config: &GreedyConfig) -> Option<String> {
+        (!config.reduced).then(|| "joint".to_string())
+    }
+    fn from_config(config: GreedyConfig) -> Self {
+        Greedy::new(config)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -82,6 +82,26 @@ impl Policy for Linear {
     }
 }
 
+/// `linear[=<gain>]`.
+impl crate::registry::Analytic for Linear {
+    type Config = LinearConfig;
+    const NAME: &'static str = "linear";
+    fn parse(value: Option<&str>) -> std::result::Result<LinearConfig, String> {
+        Ok(LinearConfig {
+            gain: match value {
+                None => LinearConfig::default().gain,
+                Some(v) => crate::registry::finite("the gain", v)?,
+            },
+        })
+    }
+    fn value(config: &LinearConfig) -> Option<String> {
+        (config.gain != LinearConfig::default().gain).then(|| config.gain.to_string())
+    }
+    fn from_config(config: LinearConfig) -> Self {
+        Linear::new(config)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

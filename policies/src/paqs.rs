@@ -282,6 +282,33 @@ impl Policy for Paqs {
     }
 }
 
+/// `paqs[=<epsilon>]`.
+impl crate::registry::Analytic for Paqs {
+    type Config = PaqsConfig;
+    const NAME: &'static str = "paqs";
+    fn parse(value: Option<&str>) -> std::result::Result<PaqsConfig, String> {
+        Ok(PaqsConfig {
+            epsilon: match value {
+                None => PaqsConfig::default().epsilon,
+                Some(v) => {
+                    let e = crate::registry::finite("epsilon", v)?;
+                    if e <= 0.0 {
+                        return Err(format!("epsilon must be positive, got {e}"));
+                    }
+                    e
+                }
+            },
+            ..PaqsConfig::default()
+        })
+    }
+    fn value(config: &PaqsConfig) -> Option<String> {
+        (config.epsilon != PaqsConfig::default().epsilon).then(|| config.epsilon.to_string())
+    }
+    fn from_config(config: PaqsConfig) -> Self {
+        Paqs::new(config)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -23,6 +23,14 @@ pub enum PolicyError {
     /// `act` was called before `reset`.
     #[error("policy {0} was not reset for an episode")]
     NotReset(String),
+    /// A learned policy's weights could not be found or loaded.
+    #[error("{reason}")]
+    Load {
+        /// The policy (`transformer`, `gru`, ...).
+        policy: String,
+        /// What failed, from where.
+        reason: String,
+    },
     /// A policy name or option could not be parsed, or an option value is out of range.
     #[error("invalid policy {0:?}: {1}")]
     InvalidName(String, String),

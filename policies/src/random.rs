@@ -85,6 +85,28 @@ impl Policy for Random {
     }
 }
 
+/// `random[=<seed>]`.
+impl crate::registry::Analytic for Random {
+    type Config = RandomConfig;
+    const NAME: &'static str = "random";
+    fn parse(value: Option<&str>) -> std::result::Result<RandomConfig, String> {
+        Ok(RandomConfig {
+            seed: match value {
+                None => RandomConfig::default().seed,
+                Some(v) => v
+                    .parse()
+                    .map_err(|_| format!("the seed must be an unsigned integer, got {v:?}"))?,
+            },
+        })
+    }
+    fn value(config: &RandomConfig) -> Option<String> {
+        (config.seed != RandomConfig::default().seed).then(|| config.seed.to_string())
+    }
+    fn from_config(config: RandomConfig) -> Self {
+        Random::new(config)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

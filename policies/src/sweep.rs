@@ -63,6 +63,20 @@ impl Policy for Sweep {
     }
 }
 
+impl crate::registry::Analytic for Sweep {
+    type Config = ();
+    const NAME: &'static str = "sweep";
+    fn parse(value: Option<&str>) -> std::result::Result<(), String> {
+        crate::registry::no_value(Self::NAME, value)
+    }
+    fn value(_: &()) -> Option<String> {
+        None
+    }
+    fn from_config(_: ()) -> Self {
+        Sweep::new()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -35,6 +35,20 @@ impl Policy for Zero {
     }
 }
 
+impl crate::registry::Analytic for Zero {
+    type Config = ();
+    const NAME: &'static str = "zero";
+    fn parse(value: Option<&str>) -> std::result::Result<(), String> {
+        crate::registry::no_value(Self::NAME, value)
+    }
+    fn value(_: &()) -> Option<String> {
+        None
+    }
+    fn from_config(_: ()) -> Self {
+        Zero::new()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

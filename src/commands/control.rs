@@ -85,7 +85,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
             .unwrap_or(DEFAULT_IDLE),
     );
     let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
-    let policy = crate::policy_names::policy_by_name(&policy_str, args.weights.as_deref())?;
+    let policy = learning::policy_by_name(&policy_str, args.weights.as_deref())?;
     let id = args
         .id
         .clone()
@@ -127,7 +127,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
             && !args.no_batch
         {
             // One thread steps every run's transformer, batching the runs that step together.
-            let net = crate::policy_names::load_transformer(args.weights.as_deref())?;
+            let net = learning::registry::load_transformer(args.weights.as_deref())?;
             let server = learning::BatchServer::start(net.net().clone())?;
             (0..runs)
                 .map(|_| {
@@ -137,7 +137,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
         } else {
             let mut policies = vec![policy];
             for _ in 1..runs {
-                policies.push(crate::policy_names::policy_by_name(
+                policies.push(learning::policy_by_name(
                     &policy_str,
                     args.weights.as_deref(),
                 )?);

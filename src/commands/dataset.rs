@@ -208,14 +208,14 @@ pub fn run(args: DatasetArgs) -> Result<()> {
     let weights = match (&args.driver_weights, &args.driver) {
         (Some(p), _) => Some(p.display().to_string()),
         (None, Some(name)) if cfg.cavity.is_some() => {
-            crate::policy_names::shipped_weights(name, "cavity")
+            learning::registry::shipped_weights(name, "cavity")
         }
         _ => None,
     };
     let driver = match &args.driver {
         None => None,
         Some(name) => Some(
-            crate::policy_names::policy_factory(name, weights.as_deref())
+            learning::policy_factory(name, weights.as_deref())
                 .with_context(|| format!("loading the driver {name:?}"))?,
         ),
     };

@@ -59,7 +59,7 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 /// Runs the demo and returns each policy's reports (also used by tests).
 pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<Vec<PolicyResult>> {
-    let policies = crate::policy_names::or_compared(&args.policy);
+    let policies = policies::registry::or_compared(&args.policy);
     let episodes = args.episode.episodes(200)?;
     episodes.check_memory(policies.len() as u64, "qloop demo")?;
     let specs = episodes.specs();
@@ -67,13 +67,16 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
     let built: Vec<Box<dyn policies::Policy>> = policies
         .iter()
         .map(|p| {
-            let weights = if p == "transformer" || crate::policy_names::recurrent_kind(p).is_some()
-            {
+            let learned = matches!(
+                p.parse::<policies::registry::PolicyName>(),
+                Ok(policies::registry::PolicyName::Learned { .. })
+            );
+            let weights = if learned {
                 args.weights.as_deref()
             } else {
                 None
             };
-            crate::policy_names::policy_by_name(p, weights)
+            learning::policy_by_name(p, weights).map_err(anyhow::Error::from)
         })
         .collect::<Result<_>>()?;
     let port = free_loopback_port()?;
@@ -159,7 +162,7 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
 pub fn run(args: DemoArgs) -> Result<()> {
     let start = Instant::now();
     let episodes = args.episode.episodes(200)?;
-    let policies = crate::policy_names::or_compared(&args.policy).len() as u64;
+    let policies = policies::registry::or_compared(&args.policy).len() as u64;
     episodes.check_memory(policies, "qloop demo")?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;

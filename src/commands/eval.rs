@@ -7,12 +7,12 @@
 //! against the recurrent baselines and the greedy teacher.
 
 use crate::plot::{Curve, curves_png};
-use crate::policy_names::policy_factory;
 use crate::states::paper_initial_bloch;
 use crate::{flags, footprint};
 use anyhow::{Context, Result};
 use clap::Args;
 use learning::DatasetConfig;
+use learning::policy_factory;
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
 use policies::episode::{EnsembleSummary, run_ensemble, run_episode};
@@ -190,7 +190,7 @@ const QUBIT: Scenario = Scenario {
     cavity: false,
     steps: 100,
     trajectories: 1000,
-    policies: &crate::policy_names::COMPARED,
+    policies: &policies::registry::COMPARED,
 };
 
 impl Scenario {
@@ -337,7 +337,9 @@ fn quantile(sorted: &[f64], p: f64) -> f64 {
 /// The weights of learned policy `name` in scenario `sc`: the command line's, else the
 /// scenario's shipped model (`None`: none shipped). Analytic policies need none.
 fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<String>> {
-    let base = crate::policy_names::split_readout(name).map_or(name, |(b, _)| b);
+    let base = name
+        .parse::<policies::registry::PolicyName>()
+        .map_or("", |n| n.base());
     let given = match base {
         "transformer" => &args.weights,
         "gru" => &args.gru_weights,
@@ -347,7 +349,7 @@ fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<Stri
     Some(
         given
             .clone()
-            .or_else(|| crate::policy_names::shipped_weights(name, sc.model)),
+            .or_else(|| learning::registry::shipped_weights(name, sc.model)),
     )
 }
 

@@ -2,9 +2,9 @@
 //! `models/README.md`), embedded in the binary so that `--policy transformer` (and `gru`,
 //! `rnn` on the cavity) work from any directory without flags.
 
-use anyhow::{Context, Result, bail};
-use learning::TransformerPolicy;
-use learning::recurrent_policy::RecurrentPolicy;
+use crate::error::{LearningError, Result};
+use crate::policy::TransformerPolicy;
+use crate::recurrent_policy::RecurrentPolicy;
 
 /// One shipped checkpoint: the three files `qloop train` writes.
 #[derive(Clone, Copy, Debug)]
@@ -31,19 +31,19 @@ macro_rules! shipped {
             about: $about,
             config: include_str!(concat!(
                 env!("CARGO_MANIFEST_DIR"),
-                "/models/",
+                "/../models/",
                 $name,
                 "/model.json"
             )),
             weights: include_bytes!(concat!(
                 env!("CARGO_MANIFEST_DIR"),
-                "/models/",
+                "/../models/",
                 $name,
                 "/model.safetensors"
             )),
             report: include_str!(concat!(
                 env!("CARGO_MANIFEST_DIR"),
-                "/models/",
+                "/../models/",
                 $name,
                 "/train.json"
             )),
@@ -97,25 +97,24 @@ impl ShippedModel {
     /// Its transformer policy; an error for a recurrent model.
     pub fn policy(&self) -> Result<TransformerPolicy> {
         if self.policy != "transformer" {
-            bail!(
+            return Err(LearningError::Weights(format!(
                 "the shipped model {} is a {}, not a transformer",
-                self.name,
-                self.policy
-            );
+                self.name, self.policy
+            )));
         }
         TransformerPolicy::from_bytes(self.config, self.weights, Some(self.report))
-            .with_context(|| format!("loading the shipped model {}", self.name))
+            .map_err(|e| e.loading(format!("loading the shipped model {}", self.name)))
     }
 
     /// Its recurrent policy; an error for a transformer.
     pub fn recurrent(&self) -> Result<RecurrentPolicy> {
         if self.policy == "transformer" {
-            bail!(
+            return Err(LearningError::Weights(format!(
                 "the shipped model {} is a transformer, not rnn or gru",
                 self.name
-            );
+            )));
         }
         RecurrentPolicy::from_bytes(self.config, self.weights, Some(self.report))
-            .with_context(|| format!("loading the shipped model {}", self.name))
+            .map_err(|e| e.loading(format!("loading the shipped model {}", self.name)))
     }
 }
