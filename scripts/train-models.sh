@@ -29,7 +29,7 @@ if pick fig2; then model fig2 3000 - --seed 1; fi
 if pick fig4a; then model fig4a 600 models/qubit-fig2 --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
 # Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>.
 if pick fig4b; then model fig4b 600 models/qubit-fig2 --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi
-# The qubit + cavity mode (PHYSICS.md system 2; g 0.5, d 6, Omega 1, kappa 0.2, eta 0.7),
+# The qubit + cavity mode (docs/physics.md, system 2; g 0.5, d 6, Omega 1, kappa 0.2, eta 0.7),
 # 2000-step episodes: one dataset of 2000 greedy (reduced-fidelity) trajectories for all three.
 # The transformer takes one token per 10 steps (--stride 10) and fine-tunes qubit-fig2 (its
 # position tables are extended to the 200 tokens); the GRU and the RNN (hidden 128, window 60)

@@ -37,7 +37,7 @@ pub fn parse_norm(s: &str) -> Result<MeasurementNorm, String> {
 }
 
 /// The model and its parameters. Unset parameters take the model's documented defaults (the
-/// source paper's scenarios, see PHYSICS.md); a parameter that the model does not have is an
+/// source paper's scenarios, see docs/physics.md); a parameter that the model does not have is an
 /// error.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
 pub struct ModelArgs {

@@ -271,7 +271,7 @@ fn recorded_specs(rec: &recordings::Recording) -> BTreeMap<u64, Vec<u8>> {
         .collect()
 }
 
-/// The bridge's built-in qubit is PHYSICS.md system 1 exactly as `physics` integrates it: fed
+/// The bridge's built-in qubit is docs/physics.md, system 1 exactly as `physics` integrates it: fed
 /// the Rust simulator's record increments and controls (with eps, phi and eta < 1 all
 /// non-trivial), its state follows the Rust true state to rounding.
 #[test]

@@ -21,7 +21,7 @@ LoopStats.
 
 The measurement record comes from one of two sources:
 
-- the built-in model (default): PHYSICS.md system 1, the driven qubit
+- the built-in model (default): docs/physics.md, system 1, the driven qubit
   H = eps/2 sz + lambda/2 sx measured on c = sqrt(kappa) e^{-i phi} sigma_-, integrated with the
   Rouchon-Ralph Kraus map in pure Python (no numpy);
 - a file (--replay F.csv): recorded dr values played back as they are (the controls are
@@ -66,7 +66,7 @@ class BridgeError(Exception):
 
 
 # ---------------------------------------------------------------------------------------------
-# The built-in model: PHYSICS.md system 1 in pure Python
+# The built-in model: docs/physics.md, system 1 in pure Python
 
 
 def _mul(a, b):
@@ -92,7 +92,7 @@ def bloch_of(rho):
 
 
 class QubitModel:
-    """The true state of the driven, measured qubit (PHYSICS.md, system 1), hbar = 1:
+    """The true state of the driven, measured qubit (docs/physics.md, system 1), hbar = 1:
 
     H(lambda) = eps/2 sz + lambda/2 sx,  c = sqrt(kappa) e^{-i phi} sigma_-,  sigma_- = |0><1|,
     dr = Tr[(c + c^dag) rho] dt + dW / sqrt(eta),  dW ~ N(0, dt),

@@ -1,4 +1,4 @@
-//! The qloop wire protocol (DESIGN.md, "Protocol over Zenoh").
+//! The qloop wire protocol (docs/protocol.md).
 //!
 //! - [`v1`]: the prost types of `proto/qloop/v1/qloop.proto` (package `qloop.v1`).
 //! - [`keys`]: the Zenoh key expressions of a run.

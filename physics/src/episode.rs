@@ -1,6 +1,6 @@
 //! One feedback episode as data ([`EpisodeSpec`]) and its simulator side ([`Simulator`]).
 //!
-//! Timing (DESIGN.md): measurement `k` carries the record `dr` integrated over interval `k`;
+//! Timing (docs/physics.md, "The timing of one step"): measurement `k` carries the record `dr` integrated over interval `k`;
 //! the controller answers with control `k`, computed from `dr_0..dr_k`, which the simulator
 //! holds over interval `k + 1` (zero-order hold). Interval 0 uses `initial_control`.
 //! Episode `e` of seed `s` draws its noise from ChaCha8 stream `e` of seed `s`.

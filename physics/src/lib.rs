@@ -10,7 +10,7 @@
 //!   diagonalisation; [`WienerNoise`]: seeded ChaCha noise; [`ensemble`]: per-step observables
 //!   and their ensemble statistics.
 //!
-//! Conventions (PHYSICS.md): hbar = 1; basis |0>, |1> with `sz = |0><0| - |1><1|` and
+//! Conventions (docs/physics.md): hbar = 1; basis |0>, |1> with `sz = |0><0| - |1><1|` and
 //! `sigma_- = |0><1|`; Bloch vector `(<sx>, <sy>, <sz>)`; Ito form with `Var dW = dt`.
 
 pub mod ensemble;

@@ -1,6 +1,6 @@
 //! Integrators of the stochastic master equation driven by the measurement record.
 //!
-//! Conventions (PHYSICS.md): hbar = 1, Ito calculus, `dW` Wiener increments of variance `dt`.
+//! Conventions (docs/physics.md): hbar = 1, Ito calculus, `dW` Wiener increments of variance `dt`.
 //! For each channel `(c, eta)`
 //!
 //! ```text

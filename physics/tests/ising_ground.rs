@@ -1,5 +1,5 @@
 //! Exact ground energies of the mixed-field Ising chain at the paper's parameters
-//! (PHYSICS.md): E_0 / g = -6.5199 (N = 4), -9.7841 (N = 6), -13.0400 (N = 8) for H(lambda_T),
+//! (docs/physics.md): E_0 / g = -6.5199 (N = 4), -9.7841 (N = 6), -13.0400 (N = 8) for H(lambda_T),
 //! to 1e-4 (the reference values are rounded to 4 decimals).
 
 use physics::models::{IsingChain, IsingParams, PAPER_G};

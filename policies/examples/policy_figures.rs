@@ -1,4 +1,4 @@
-//! Figures of the analytic policies on the source paper's qubit scenario (PHYSICS.md, system 1:
+//! Figures of the analytic policies on the source paper's qubit scenario (docs/physics.md, system 1:
 //! eta = 0.7, kappa = 1, eps = 0, target Bloch (0, 1, 0), initial Bloch (2 sqrt(35)/12, 0, 1/6),
 //! dt = 0.03, 100 steps) with bounds [-4, 4] and [-40, 40], plus the qubit-cavity model with the
 //! reduced-qubit target, and the cost of one `act` call.

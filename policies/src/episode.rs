@@ -279,7 +279,7 @@ mod tests {
         }
     }
 
-    /// The loop follows DESIGN.md's timing: interval 0 under the initial control, interval k+1
+    /// The loop follows the timing of docs/physics.md: interval 0 under the initial control, interval k+1
     /// under control k; the simulator driven by hand with those controls gives the same record.
     #[test]
     fn timing_matches_design() {

@@ -1,4 +1,4 @@
-//! Locally optimal (greedy) feedback, PHYSICS.md "Feedback": each step the rotation
+//! Locally optimal (greedy) feedback, docs/physics.md "Feedback rules": each step the rotation
 //! `U = exp(-i theta H_c)` that maximises the filter state's fidelity `Tr[P U rho_f U^dag]`,
 //! held as `lambda = theta / dt`; for a qubit the closed form `theta* = atan2(B, A)`.
 //!
@@ -15,7 +15,7 @@
 //! A = n.r - (n.u)(u.r),   B = n.(u x r),
 //! ```
 //!
-//! which for `u = x` is PHYSICS.md's `A = n_y y + n_z z`, `B = n_z y - n_y z`. The maximum is at
+//! which for `u = x` is docs/physics.md's `A = n_y y + n_z z`, `B = n_z y - n_y z`. The maximum is at
 //! `phi* = atan2(B, A)` (up to multiples of 2 pi). `F` is a sinusoid of `phi`: if some
 //! `phi* + 2 pi k` is feasible the one of least `|phi|` is chosen; otherwise `F` decreases
 //! monotonically with the distance to `phi*` on the circle, so the best feasible angle is the
@@ -40,7 +40,7 @@
 //! `|psi_T, 0><psi_T, 0|` without [`GreedyConfig::reduced`]).
 //!
 //! The drift `H_drift` and the dissipation over the next interval are not part of the rule: it is
-//! the instantaneous-rotation form of PHYSICS.md.
+//! the instantaneous-rotation form of docs/physics.md.
 
 use super::common::{Bounds, C, Setup, new_filter, restart_filter, target_projector};
 use crate::{Observation, Policy, PolicyError, Result};

@@ -1,5 +1,5 @@
 //! PaQS feedback in the infinitesimal form `theta = A0 + A1 dW + A2 dt` (Zhang, Martin, Whaley,
-//! PRA 102, 062418, 2020), derived from the stationarity condition `dF/dtheta = 0` (PHYSICS.md
+//! PRA 102, 062418, 2020), derived from the stationarity condition `dF/dtheta = 0` (docs/physics.md
 //! "Feedback"), not from the paper's printed closed forms, which set the change of fidelity to
 //! zero and so freeze `F`.
 //!

@@ -1,5 +1,5 @@
 //! The linear sweep, the adiabatic baseline of ground-state preparation on the Ising chain
-//! (PHYSICS.md, system 3): interval `j` of `steps` holds
+//! (docs/physics.md, system 3): interval `j` of `steps` holds
 //! `lambda_j = lambda_0 + (lambda_T - lambda_0) j / steps`, so interval 0 holds `lambda_0` and
 //! the control reaches `lambda_T` at the end (open loop; the record is ignored).
 

@@ -1,4 +1,4 @@
-//! MCAP recordings of qloop traffic (DESIGN.md, "Recording and replay").
+//! MCAP recordings of qloop traffic (docs/architecture.md, "Recordings").
 //!
 //! One channel per key expression, message encoding `protobuf`, schema the FileDescriptorSet
 //! of the message type ([`messages::FILE_DESCRIPTOR_SET`]), so Foxglove and the official MCAP

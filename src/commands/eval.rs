@@ -93,7 +93,7 @@ struct Scenario {
     target: [f64; 3],
     /// The shipped transformer trained for it (the recurrent ones are `<model>-gru`, ...).
     model: &'static str,
-    /// The qubit coupled to the cavity mode (PHYSICS.md system 2) rather than the bare qubit.
+    /// The qubit coupled to the cavity mode (docs/physics.md, system 2) rather than the bare qubit.
     cavity: bool,
     steps: usize,
     /// Its trajectories per policy unless told.
@@ -107,7 +107,7 @@ const CAVITY_COMPARED: &[&str] = &["transformer", "gru", "rnn", "greedy", "rando
 
 const SQRT_HALF: f64 = std::f64::consts::FRAC_1_SQRT_2;
 
-/// The scenarios of the source paper (PHYSICS.md, system 1).
+/// The scenarios of the source paper (docs/physics.md, system 1).
 fn scenarios() -> Vec<Scenario> {
     let fig2_target = [0.0, 1.0, 0.0];
     vec![

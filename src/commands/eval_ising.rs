@@ -1,4 +1,4 @@
-//! `qloop eval --model ising`: the source paper's Table II (PHYSICS.md, system 3) —
+//! `qloop eval --model ising`: the source paper's Table II (docs/physics.md, system 3) —
 //! ground-state preparation on the Ising chain for each chain length and measurement
 //! normalisation: the exact ground energy of `H(lambda_T)`, the linear sweep, the best of K
 //! random control strings, and the decision transformer (trained here, or loaded with

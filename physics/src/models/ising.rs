@@ -1,4 +1,4 @@
-//! Mixed-field Ising chain with a collective measurement (PHYSICS.md, system 3), open chain,
+//! Mixed-field Ising chain with a collective measurement (docs/physics.md, system 3), open chain,
 //! Pauli operators: `H(lambda) = lambda sum_i sz_i + g sum_{i<N} sx_i sx_{i+1} + h sum_i sx_i`,
 //! `c = s_N sqrt(kappa) e^{-i phi} sum_i sz_i` with the normalisation `s_N` of
 //! [`MeasurementNorm`]. Spin `i` is tensor factor `i` (spin 0 on the slowest index), so basis

@@ -1,4 +1,4 @@
-//! Driven qubit measured on its decay channel (PHYSICS.md, system 1):
+//! Driven qubit measured on its decay channel (docs/physics.md, system 1):
 //! `H(lambda) = eps/2 sz + lambda/2 sx`, `c = sqrt(kappa) e^{-i phi} sigma_-`.
 
 use super::{Channel, Model, channel_prefactor, check_eta, check_finite, check_rate};

@@ -1,4 +1,4 @@
-//! Qubit coupled to a damped cavity mode whose output is measured (PHYSICS.md, system 2; a
+//! Qubit coupled to a damped cavity mode whose output is measured (docs/physics.md, system 2; a
 //! "reaction coordinate" embedding of a structured bath):
 //! `H(lambda) = eps/2 sz + lambda/2 sx + Omega a^dag a + g sz (a + a^dag)`,
 //! `c = sqrt(kappa) e^{-i phi} a`. Space ordering: qubit (x) mode, the mode truncated to `d`.
