@@ -2,6 +2,7 @@
 //! `CommonArgs` pattern): one clap struct for the model and its parameters.
 
 use crate::flags;
+pub use crate::flags::parse_bloch;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, ValueEnum};
 use messages::keys::RunKeys;
@@ -544,20 +545,6 @@ pub fn state_flag(flag: &str, value: Option<&str>) -> String {
         Some(v) => format!("invalid value {v:?} for --{flag}"),
         None => format!("the default --{flag}"),
     }
-}
-
-/// Parses a comma-separated Bloch vector `x,y,z`.
-pub fn parse_bloch(s: &str) -> Result<[f64; 3]> {
-    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    let [x, y, z] = parts.as_slice() else {
-        bail!("expected a Bloch vector x,y,z, got {s:?}");
-    };
-    let p = |v: &str| match v.parse::<f64>() {
-        Ok(x) if x.is_finite() => Ok(x),
-        Ok(_) => bail!("{v:?} in {s:?} is not a finite number"),
-        Err(e) => bail!("bad number {v:?} in {s:?}: {e}"),
-    };
-    Ok([p(x)?, p(y)?, p(z)?])
 }
 
 #[cfg(test)]

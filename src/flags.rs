@@ -223,3 +223,17 @@ mod tests {
         assert!(seconds("wait-s", -1.0, true).is_err());
     }
 }
+
+/// Parses a comma-separated Bloch vector `x,y,z`.
+pub fn parse_bloch(s: &str) -> Result<[f64; 3]> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [x, y, z] = parts.as_slice() else {
+        bail!("expected a Bloch vector x,y,z, got {s:?}");
+    };
+    let p = |v: &str| match v.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        Ok(_) => bail!("{v:?} in {s:?} is not a finite number"),
+        Err(e) => bail!("bad number {v:?} in {s:?}: {e}"),
+    };
+    Ok([p(x)?, p(y)?, p(z)?])
+}

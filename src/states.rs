@@ -1,6 +1,6 @@
 //! Initial states and targets named on the command line (`x,y,z` Bloch vectors or `ground`).
 
-use crate::args::parse_bloch;
+use crate::flags::parse_bloch;
 use anyhow::{Result, bail};
 use physics::ensemble::Target;
 use physics::{Model, ModelSpec, Scheme, State, spectrum};

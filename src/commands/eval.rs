@@ -550,7 +550,14 @@ fn print_tables(report: &Report) {
 /// Entry point of `qloop eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
     if args.ising.model == Some(crate::args::ModelKind::Ising) {
-        return super::eval_ising::run(&args);
+        return super::eval_ising::run(super::eval_ising::IsingEval {
+            ising: &args.ising,
+            weights: args.weights.as_deref(),
+            seed: args.seed,
+            threads: args.threads,
+            out: &args.out,
+            json: args.json,
+        });
     }
     let start = Instant::now();
     if let Some(n) = args.trajectories {

@@ -5,7 +5,6 @@
 //! `--weights DIR` holding one `n<N>-<norm>` folder per row), as mean final energy ± s.e. in
 //! units of g over held-out noise; a table, `ising.json` and the wall time of each row.
 
-use super::eval::EvalArgs;
 use super::train_dt::{DtTrainArgs, train_with_progress};
 use crate::args::{ModelArgs, ModelKind, parse_norm};
 use anyhow::{Context, Result, bail};
@@ -91,10 +90,27 @@ fn stats(energies: &[f64], g: f64) -> MeanSem {
     MeanSem { mean, sem }
 }
 
+/// What `qloop eval --model ising` takes from `qloop eval`'s options.
+#[derive(Clone, Copy, Debug)]
+pub struct IsingEval<'a> {
+    /// The Ising options.
+    pub ising: &'a IsingEvalArgs,
+    /// `--weights`: a refined decision transformer to evaluate instead of refining one.
+    pub weights: Option<&'a str>,
+    /// `--seed`: the evaluation noise.
+    pub seed: u64,
+    /// `--threads` (0: all cores).
+    pub threads: usize,
+    /// `--out`: where the table and the refined networks go.
+    pub out: &'a std::path::Path,
+    /// `--json`.
+    pub json: bool,
+}
+
 /// Entry point of `qloop eval --model ising`.
-pub fn run(args: &EvalArgs) -> Result<()> {
+pub fn run(args: IsingEval<'_>) -> Result<()> {
     let start = Instant::now();
-    let ia = &args.ising;
+    let ia = args.ising;
     let ns = if ia.n.is_empty() {
         vec![4, 6, 8]
     } else {
@@ -128,7 +144,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     }
     let threads = args.threads.max(1);
     let show = !args.json && std::io::IsTerminal::is_terminal(&std::io::stderr());
-    std::fs::create_dir_all(&args.out)
+    std::fs::create_dir_all(args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut rows = Vec::new();
     for &norm in &norms {
@@ -144,7 +160,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 .dt
                 .config(model.spec(n)?, train_seed, threads, 1e-3, 32)?;
             let name = format!("n{n}-{}", norm_name(norm));
-            let (net, weights, train_seconds) = match &args.weights {
+            let (net, weights, train_seconds) = match args.weights {
                 Some(dir) => {
                     let path = std::path::Path::new(dir).join(&name);
                     let net = DtNet::load(&path)

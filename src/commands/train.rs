@@ -136,7 +136,16 @@ fn check(args: &TrainArgs) -> Result<()> {
 pub fn run(args: TrainArgs) -> Result<()> {
     check(&args)?;
     if args.policy == "decision-transformer" {
-        return super::train_dt::run(&args);
+        return super::train_dt::run(super::train_dt::DtTrain {
+            dt: &args.dt,
+            model: &args.model,
+            seed: args.seed,
+            threads: args.threads,
+            lr: args.lr,
+            batch: args.batch,
+            out: &args.out,
+            json: args.json,
+        });
     }
     let recurrent = match args.policy.as_str() {
         "transformer" => None,

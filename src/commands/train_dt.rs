@@ -2,8 +2,7 @@
 //! ground-state preparation, pre-trained on random control strings and iteratively refined
 //! (`learning::refine`), with a progress bar of the mean energy per iteration.
 
-use super::train::TrainArgs;
-use crate::args::ModelKind;
+use crate::args::{ModelArgs, ModelKind};
 use anyhow::{Result, bail};
 use clap::Args;
 use learning::DtConfig;
@@ -200,13 +199,34 @@ pub fn train_with_progress(cfg: &RefineConfig, label: &str, show: bool) -> Resul
     Ok(out)
 }
 
+/// What `qloop train --policy decision-transformer` takes from `qloop train`'s options.
+#[derive(Clone, Copy, Debug)]
+pub struct DtTrain<'a> {
+    /// The decision transformer's options.
+    pub dt: &'a DtTrainArgs,
+    /// The model flags (`--model ising` and its parameters).
+    pub model: &'a ModelArgs,
+    /// `--seed`.
+    pub seed: u64,
+    /// `--threads` (0: all cores).
+    pub threads: usize,
+    /// `--lr`.
+    pub lr: f64,
+    /// `--batch`.
+    pub batch: usize,
+    /// `--out`.
+    pub out: &'a std::path::Path,
+    /// `--json`.
+    pub json: bool,
+}
+
 /// `qloop train --policy decision-transformer`: trains and writes `--out`.
-pub fn run(args: &TrainArgs) -> Result<()> {
-    let model = &args.model;
+pub fn run(args: DtTrain<'_>) -> Result<()> {
+    let model = args.model;
     if model.kind() != ModelKind::Ising {
         bail!("--policy decision-transformer trains on --model ising");
     }
-    let (out, json_out) = (args.out.as_path(), args.json);
+    let (out, json_out) = (args.out, args.json);
     let cfg = args.dt.config(
         model.spec(model.single_n()?)?,
         args.seed,
