@@ -139,6 +139,20 @@ pub fn ticks(flag: &str, value: u64, per_second: u64) -> Result<()> {
     count(flag, value, 1, MAX_SECONDS * per_second, MAX_SECONDS_WHY)
 }
 
+/// Parses a comma-separated Bloch vector `x,y,z`.
+pub fn parse_bloch(s: &str) -> Result<[f64; 3]> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [x, y, z] = parts.as_slice() else {
+        bail!("expected a Bloch vector x,y,z, got {s:?}");
+    };
+    let p = |v: &str| match v.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        Ok(_) => bail!("{v:?} in {s:?} is not a finite number"),
+        Err(e) => bail!("bad number {v:?} in {s:?}: {e}"),
+    };
+    Ok([p(x)?, p(y)?, p(z)?])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -222,18 +236,4 @@ mod tests {
         assert!(ticks("timeout-ms", 1_000_000_000_001, 1000).is_err());
         assert!(seconds("wait-s", -1.0, true).is_err());
     }
-}
-
-/// Parses a comma-separated Bloch vector `x,y,z`.
-pub fn parse_bloch(s: &str) -> Result<[f64; 3]> {
-    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    let [x, y, z] = parts.as_slice() else {
-        bail!("expected a Bloch vector x,y,z, got {s:?}");
-    };
-    let p = |v: &str| match v.parse::<f64>() {
-        Ok(x) if x.is_finite() => Ok(x),
-        Ok(_) => bail!("{v:?} in {s:?} is not a finite number"),
-        Err(e) => bail!("bad number {v:?} in {s:?}: {e}"),
-    };
-    Ok([p(x)?, p(y)?, p(z)?])
 }
