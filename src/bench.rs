@@ -15,11 +15,9 @@ use learning::{
 use messages::keys::RunKeys;
 use messages::{Wire, v1};
 use physics::models::{
-    IsingChain, IsingParams, ModelSpec, Qubit, QubitCavity, QubitCavityParams, QubitParams,
+    IsingChain, IsingParams, Qubit, QubitCavity, QubitCavityParams, QubitParams,
 };
-use physics::{
-    EpisodeSpec, Model, Scheme, State, StateData, Stepper, TargetSpec, WienerNoise, spectrum,
-};
+use physics::{EpisodeSpec, Model, Scheme, State, Stepper, WienerNoise, spectrum};
 use policies::episode::run_episode;
 use policies::{GreedyConfig, PaqsConfig, PolicyConfig, build};
 use policies::{Observation, Policy};
@@ -101,7 +99,7 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
     let sized = |n: f64| ((n * scale) as usize).max(10);
     let mut out = Vec::new();
     let qubit = Qubit::new(QubitParams::default())?;
-    let q0 = State::from_bloch(crate::states::paper_initial_bloch())?;
+    let q0 = State::from_bloch(physics::presets::paper_initial_bloch())?;
     for (scheme, goal) in [(Scheme::Euler, ""), (Scheme::Rouchon, "; goal <= 50 ns")] {
         let ns = ns_per_step(&qubit, scheme, &q0, 0.03, sized(2e6))?;
         out.push(figure(
@@ -249,17 +247,10 @@ pub fn memory(scale: f64, only: &[String]) -> u128 {
 /// `(2 sqrt(35) / 12, 0, 1 / 6)`, target `+y`, bounds `[-4, 4]`.
 fn paper_qubit_spec(steps: usize, seed: u64, episode: u64) -> Result<EpisodeSpec> {
     Ok(EpisodeSpec {
-        model: ModelSpec::Qubit(QubitParams::default()),
-        scheme: Scheme::Rouchon,
-        dt: 0.03,
         steps,
         seed,
         episode,
-        initial: StateData::from_state(&State::from_bloch(crate::states::paper_initial_bloch())?),
-        target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
-        lambda_min: -4.0,
-        lambda_max: 4.0,
-        initial_control: 0.0,
+        ..physics::presets::FIG2.spec()
     })
 }
 

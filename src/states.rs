@@ -5,10 +5,7 @@ use anyhow::{Result, bail};
 use physics::ensemble::Target;
 use physics::{Model, ModelSpec, Scheme, State, spectrum};
 
-/// The paper's example initial state `sqrt(7/12)|0> + sqrt(5/12)|1>` as a Bloch vector.
-pub fn paper_initial_bloch() -> [f64; 3] {
-    [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0]
-}
+pub use physics::presets::paper_initial_bloch;
 
 /// The product state of `n` copies of a qubit state.
 fn product(one: &State, n: usize) -> State {

@@ -21,6 +21,7 @@ mod lindblad;
 pub mod models;
 mod noise;
 pub mod operators;
+pub mod presets;
 mod qubit_kernel;
 pub mod sparse;
 pub mod spectrum;

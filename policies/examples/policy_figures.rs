@@ -6,33 +6,25 @@
 //! `cargo run --release -p controller-node --example policy_figures -- [episodes] [threads]`
 //! (default 2000 episodes, all cores). The numbers do not depend on the thread count.
 
-use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
-use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use physics::models::{ModelSpec, QubitCavityParams};
+use physics::{EpisodeSpec, State, StateData};
 use policies::Observation;
 use policies::episode::{run_ensemble, run_episode};
 use policies::{PolicyConfig, build};
 use std::time::Instant;
 
 fn paper_spec(bound: f64) -> EpisodeSpec {
-    let r = [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0];
     EpisodeSpec {
-        model: ModelSpec::Qubit(QubitParams::default()),
-        scheme: Scheme::Rouchon,
-        dt: 0.03,
-        steps: 100,
         seed: 2024,
-        episode: 0,
-        initial: StateData::from_state(&State::from_bloch(r).expect("valid Bloch vector")),
-        target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
         lambda_min: -bound,
         lambda_max: bound,
-        initial_control: 0.0,
+        ..physics::presets::FIG2.spec()
     }
 }
 
 fn cavity_spec(bound: f64) -> EpisodeSpec {
     let p = QubitCavityParams::default();
-    let q = State::pure_from_bloch([2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0]).expect("unit");
+    let q = State::pure_from_bloch(physics::presets::paper_initial_bloch()).expect("unit");
     let vac = State::basis(p.d, 0).expect("vacuum");
     EpisodeSpec {
         model: ModelSpec::QubitCavity(p),

@@ -573,8 +573,8 @@ impl crate::registry::Analytic for Greedy {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use physics::models::{ModelSpec, QubitCavity, QubitCavityParams, QubitParams};
-    use physics::{Model, Scheme, StateData, TargetSpec};
+    use physics::models::{QubitCavity, QubitCavityParams};
+    use physics::{Model, TargetSpec};
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -798,19 +798,10 @@ mod tests {
     }
 
     fn qubit_spec(steps: usize) -> EpisodeSpec {
-        let r = [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0];
         EpisodeSpec {
-            model: ModelSpec::Qubit(QubitParams::default()),
-            scheme: Scheme::Rouchon,
-            dt: 0.03,
             steps,
             seed: 1,
-            episode: 0,
-            initial: StateData::from_state(&State::from_bloch(r).unwrap()),
-            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
-            lambda_min: -4.0,
-            lambda_max: 4.0,
-            initial_control: 0.0,
+            ..physics::presets::FIG2.spec()
         }
     }
 

@@ -333,7 +333,7 @@ mod tests {
     }
 
     fn paper_initial() -> State {
-        State::from_bloch([2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0]).unwrap()
+        State::from_bloch(physics::presets::paper_initial_bloch()).unwrap()
     }
 
     fn trace(x: &DMatrix<C>, rho: &DMatrix<C>) -> f64 {

@@ -9,7 +9,7 @@
 //! the bound is conservative. Under zero control the paper scenario keeps `y = 0` exactly (real
 //! Hamiltonian and channel), so zero's final fidelity is exactly 1/2 with s.e. 0.
 
-use physics::models::{IsingParams, ModelSpec, QubitCavityParams, QubitParams};
+use physics::models::{IsingParams, ModelSpec, QubitCavityParams};
 use physics::{EpisodeSpec, Scheme, Simulator, State, StateData, TargetSpec, spectrum};
 use policies::episode::{Estimate, run_ensemble, run_episode};
 use policies::{Greedy, GreedyConfig, Paqs, PolicyConfig, build};
@@ -17,23 +17,16 @@ use policies::{Observation, Policy, PolicyError};
 
 /// The paper's example initial state sqrt(7/12)|0> + sqrt(5/12)|1>: Bloch (2 sqrt(35)/12, 0, 1/6).
 fn paper_bloch() -> [f64; 3] {
-    [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0]
+    physics::presets::paper_initial_bloch()
 }
 
 /// The source paper's qubit scenario (eta 0.7, kappa 1, eps 0; target +y; dt 0.03, 100 steps).
 fn paper_spec(bound: f64) -> EpisodeSpec {
     EpisodeSpec {
-        model: ModelSpec::Qubit(QubitParams::default()),
-        scheme: Scheme::Rouchon,
-        dt: 0.03,
-        steps: 100,
         seed: 77,
-        episode: 0,
-        initial: StateData::from_state(&State::from_bloch(paper_bloch()).unwrap()),
-        target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
         lambda_min: -bound,
         lambda_max: bound,
-        initial_control: 0.0,
+        ..physics::presets::FIG2.spec()
     }
 }
 

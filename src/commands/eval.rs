@@ -7,13 +7,13 @@
 //! against the recurrent baselines and the greedy teacher.
 
 use crate::plot::{Curve, curves_png};
-use crate::states::paper_initial_bloch;
 use crate::{flags, footprint};
 use anyhow::{Context, Result};
 use clap::Args;
 use learning::DatasetConfig;
 use learning::policy_factory;
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
+use physics::presets::{FIG2, FIG4A, FIG4B, Preset, paper_initial_bloch};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
 use policies::episode::{EnsembleSummary, run_ensemble, run_episode};
 use policies::{Observation, Policy};
@@ -105,21 +105,13 @@ struct Scenario {
 /// The policies of the cavity scenario.
 const CAVITY_COMPARED: &[&str] = &["transformer", "gru", "rnn", "greedy", "random", "zero"];
 
-const SQRT_HALF: f64 = std::f64::consts::FRAC_1_SQRT_2;
-
 /// The scenarios of the source paper (docs/physics.md, system 1).
 fn scenarios() -> Vec<Scenario> {
     let fig2_target = [0.0, 1.0, 0.0];
     vec![
         Scenario {
-            name: "fig2",
-            about: "Fig. 2: sqrt(7/12)|0> + sqrt(5/12)|1> to (|0> + i|1>)/sqrt2, eta 0.7, eps 0",
-            eta: 0.7,
-            eps: 0.0,
-            initial: Initial::Fixed(paper_initial_bloch()),
-            target: fig2_target,
             model: "qubit-fig2",
-            ..QUBIT
+            ..Scenario::of(FIG2)
         },
         Scenario {
             name: "fig2-eps0.5",
@@ -132,24 +124,12 @@ fn scenarios() -> Vec<Scenario> {
             ..QUBIT
         },
         Scenario {
-            name: "fig4a",
-            about: "Fig. 4: 0.7|0><0| + 0.3|1><1| to sqrt(0.3)|0> + i sqrt(0.7)|1>, eta 0.8",
-            eta: 0.8,
-            eps: 0.0,
-            initial: Initial::Fixed([0.0, 0.0, 0.4]),
-            target: [0.0, 2.0 * 0.21f64.sqrt(), -0.4],
             model: "qubit-fig4a",
-            ..QUBIT
+            ..Scenario::of(FIG4A)
         },
         Scenario {
-            name: "fig4b",
-            about: "Fig. 4: [[0.6, 0.2+0.1i], [0.2-0.1i, 0.4]] to |0>/sqrt2 + (1+i)/2 |1>, eta 0.65",
-            eta: 0.65,
-            eps: 0.0,
-            initial: Initial::Fixed([0.4, -0.2, 0.2]),
-            target: [SQRT_HALF, SQRT_HALF, 0.0],
             model: "qubit-fig4b",
-            ..QUBIT
+            ..Scenario::of(FIG4B)
         },
         Scenario {
             name: "random-init",
@@ -176,6 +156,20 @@ fn scenarios() -> Vec<Scenario> {
             policies: CAVITY_COMPARED,
         },
     ]
+}
+
+impl Scenario {
+    /// The paper's scenario `p` ([`physics::presets`]), with the shared qubit fields.
+    const fn of(p: Preset) -> Scenario {
+        Scenario {
+            name: p.name,
+            about: p.cites,
+            eta: p.eta,
+            initial: Initial::Fixed(p.initial),
+            target: p.target,
+            ..QUBIT
+        }
+    }
 }
 
 /// The fields every qubit scenario shares.
