@@ -4,7 +4,7 @@
 //! `cargo run --release -p learning --example train_threads [SECONDS_PER_RUN]`
 
 use learning::dataset::generate;
-use learning::train::{TrainIo, train};
+use learning::training::{TrainIo, train};
 use learning::{DatasetConfig, ModelConfig, TrainConfig};
 
 fn main() -> anyhow::Result<()> {

@@ -7,7 +7,7 @@
 
 use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use learning::transformer::DTYPE;
+use learning::DTYPE;
 use learning::{FastNet, ModelConfig, PolicyNet, TransformerPolicy};
 use physics::models::{ModelSpec, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};

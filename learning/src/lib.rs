@@ -1,60 +1,51 @@
-//! Transformer feedback policies for the continuously measured qubit (PHYSICS.md "Learning"),
-//! and the paper's recurrent baselines.
+//! Learned feedback policies for the continuously measured qubit (see `docs/physics.md`,
+//! "Learning"), the paper's recurrent baselines, and the decision transformer of the Ising
+//! chain. One folder per network, training and data apart:
 //!
-//! - [`dataset`]: teacher trajectories (greedy or PaQS) as safetensors shards plus JSON
-//!   metadata ([`Dataset`], [`DatasetConfig`], [`dataset::generate`]).
-//! - [`bins`]: the discretisation of the control into bins ([`Bins`]).
-//! - [`config`] and [`transformer`]: the encoder-decoder network in candle ([`ModelConfig`],
-//!   [`PolicyNet`] = [`transformer::QuantumEncoder`] + [`transformer::QuantumDecoder`]).
-//! - [`train`]: cross-entropy training with AdamW or RAdam, clipping, early stopping,
-//!   checkpoints ([`train::train`], [`TrainConfig`]).
-//! - [`policy`]: [`TransformerPolicy`], the trained network as a `policies::Policy`,
-//!   run by [`fastnet`]'s incremental O(context) step ([`FastNet`], with the f32 kernels of
-//!   [`kernels`] on AVX2 + FMA where available).
-//! - [`recurrent`]: the vanilla RNN and GRU baselines over a window of the last record
-//!   increments ([`RecurrentConfig`], [`RecurrentNet`], trained by [`train::train_net`]);
-//!   [`recurrent_policy`]: [`RecurrentPolicy`], run by [`fastrnn`]'s allocation-free window
-//!   ([`FastRecurrent`]).
-//! - [`decision`] and [`refine`]: the decision transformer for ground-state preparation on the
-//!   Ising chain ([`DecisionTransformerPolicy`]) and its iterative refinement
-//!   ([`refine::refine`]: pre-training on random control strings, then rollout, relabel,
-//!   fine-tune).
+//! - [`transformer`]: the encoder-decoder network in candle ([`PolicyNet`]), its incremental
+//!   f32 path ([`FastNet`], with the kernels of [`kernels`] on AVX2 + FMA where available), the
+//!   served [`TransformerPolicy`] and the batched inference server ([`BatchServer`]).
+//! - [`recurrent`]: the vanilla RNN and GRU baselines ([`RecurrentNet`], [`FastRecurrent`],
+//!   [`RecurrentPolicy`]).
+//! - [`decision`]: the decision transformer for ground-state preparation on the Ising chain
+//!   ([`DtNet`], [`DecisionTransformerPolicy`]).
+//! - [`training`]: supervised training ([`training::train`], [`training::train_net`],
+//!   [`TrainConfig`]) and the refinement loop of the decision transformer ([`refine`]).
+//! - [`data`]: teacher trajectories as safetensors shards plus JSON metadata ([`Dataset`],
+//!   [`DatasetConfig`], [`dataset::generate`]) and the bins of the control ([`Bins`]).
+//! - [`checkpoint`]: the files every network is saved as and loaded from ([`checkpoint::Checkpoint`]).
 //! - [`shipped`]: the weights shipped under `models/`, embedded; [`registry`]: the learned half
 //!   of the policy registry ([`Learned`], [`policy_by_name`]).
 
-pub mod batch;
-pub mod bins;
-pub mod config;
-pub mod dataset;
+pub mod checkpoint;
+pub mod data;
 pub mod decision;
 mod error;
-pub mod fastnet;
-pub mod fastrnn;
-pub mod fidelity_loss;
-pub mod init;
-pub mod json_file;
 pub mod kernels;
-pub mod policy;
 pub mod recurrent;
-pub mod recurrent_policy;
-pub mod refine;
 pub mod registry;
 pub mod shipped;
-pub mod train;
+pub mod training;
 pub mod transformer;
 
-pub use batch::BatchServer;
-pub use bins::Bins;
-pub use config::{ModelConfig, Positions};
-pub use dataset::{Dataset, DatasetConfig};
+pub use data::{bins, dataset};
+pub use training::refine;
+
+pub use checkpoint::TrainReport;
+pub use data::bins::Bins;
+pub use data::dataset::{Dataset, DatasetConfig};
 pub use decision::{DecisionTransformerPolicy, DtConfig, DtNet};
 pub use error::{LearningError, Result};
-pub use fastnet::{BatchScratch, FastNet, FastState};
-pub use fastrnn::{FastRecurrent, RecurrentState};
 pub use kernels::Simd;
-pub use policy::TransformerPolicy;
-pub use recurrent::{RecurrentConfig, RecurrentKind, RecurrentNet};
-pub use recurrent_policy::RecurrentPolicy;
+pub use recurrent::{
+    FastRecurrent, RecurrentConfig, RecurrentKind, RecurrentNet, RecurrentPolicy, RecurrentState,
+};
 pub use registry::{Learned, policy_by_name, policy_factory};
-pub use train::{TrainConfig, TrainNet, TrainReport, Trained, TrainedNet};
-pub use transformer::PolicyNet;
+pub use training::{TrainConfig, TrainNet, Trained, TrainedNet};
+pub use transformer::{
+    BatchScratch, BatchServer, FastNet, FastState, ModelConfig, PolicyNet, Positions,
+    TransformerPolicy,
+};
+
+/// The dtype of every weight and activation.
+pub const DTYPE: candle_core::DType = candle_core::DType::F32;

@@ -3,8 +3,8 @@
 //! `rnn` on the cavity) work from any directory without flags.
 
 use crate::error::{LearningError, Result};
-use crate::policy::TransformerPolicy;
-use crate::recurrent_policy::RecurrentPolicy;
+use crate::recurrent::policy::RecurrentPolicy;
+use crate::transformer::policy::TransformerPolicy;
 
 /// One shipped checkpoint: the three files `qloop train` writes.
 #[derive(Clone, Copy, Debug)]

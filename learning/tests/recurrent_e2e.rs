@@ -3,7 +3,7 @@
 //! qubit, target +y, dt 0.03, 100 steps, bounds [-4, 4]) against the random policy.
 
 use learning::dataset::generate;
-use learning::train::{TrainIo, train_net};
+use learning::training::{TrainIo, train_net};
 use learning::{
     DatasetConfig, FastRecurrent, RecurrentConfig, RecurrentKind, RecurrentNet, RecurrentPolicy,
     TrainConfig,

@@ -8,8 +8,8 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use learning::dataset::generate;
-use learning::init::seeded_var_builder;
-use learning::train::batch;
+use learning::training::batch;
+use learning::training::init::seeded_var_builder;
 use learning::{DatasetConfig, FastNet, ModelConfig, PolicyNet, TransformerPolicy};
 use physics::models::{ModelSpec, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};

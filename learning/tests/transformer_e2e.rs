@@ -4,7 +4,7 @@
 //! bounds [-4, 4]) against the random policy.
 
 use learning::dataset::generate;
-use learning::train::{TrainIo, train};
+use learning::training::{TrainIo, train};
 use learning::{DatasetConfig, FastNet, ModelConfig, TrainConfig, TransformerPolicy};
 use physics::models::{ModelSpec, QubitParams};
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};

@@ -5,7 +5,7 @@
 use crate::{flags, footprint};
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use learning::train::{OptimizerKind, TrainIo, train, train_net};
+use learning::training::{OptimizerKind, TrainIo, train, train_net};
 use learning::{Dataset, ModelConfig, RecurrentConfig, RecurrentKind, RecurrentNet, TrainConfig};
 use serde_json::json;
 use std::path::PathBuf;

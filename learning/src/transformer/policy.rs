@@ -17,13 +17,13 @@
 //!
 //! On the qubit + cavity model the initial-state token is the qubit's reduced initial state.
 
-use crate::batch::BatchServer;
-use crate::bins::Readout;
-use crate::config::ModelConfig;
-use crate::dataset::{DatasetConfig, episode_features};
+use crate::checkpoint::{Checkpoint, Layout};
+use crate::data::bins::Readout;
+use crate::data::dataset::{DatasetConfig, episode_features};
 use crate::error::Result;
-use crate::fastnet::{FastNet, FastState};
-use crate::train::{CONFIG_FILE, WEIGHTS_FILE};
+use crate::transformer::config::ModelConfig;
+use crate::transformer::fast::{FastNet, FastState};
+use crate::transformer::server::BatchServer;
 use physics::EpisodeSpec;
 use policies::{Observation, Policy, PolicyError};
 use std::path::Path;
@@ -73,7 +73,7 @@ impl TransformerPolicy {
     }
 
     /// The same policy stepping on `server`'s thread, batched with the other episodes that
-    /// use it (see [`crate::batch`]); the server must run the same network.
+    /// use it (see [`crate::transformer::server`]); the server must run the same network.
     pub fn with_server(mut self, server: BatchServer) -> Self {
         self.server = Some(server);
         self
@@ -87,15 +87,11 @@ impl TransformerPolicy {
         self
     }
 
-    /// Loads a checkpoint folder ([`CONFIG_FILE`] and [`WEIGHTS_FILE`], and [`crate::train::REPORT_FILE`]
-    /// for the training data's configuration when present), as written by
-    /// [`crate::train::save_checkpoint`].
+    /// Loads a checkpoint folder ([`Layout::SUPERVISED`]: the config, the weights, and the
+    /// training report for the training data's configuration when present), as written by
+    /// [`crate::training::save_checkpoint`].
     pub fn load(dir: impl AsRef<Path>) -> Result<Self> {
-        let dir = dir.as_ref();
-        let cfg = ModelConfig::load(dir.join(CONFIG_FILE))?;
-        let net = FastNet::load(&cfg, dir.join(WEIGHTS_FILE))?;
-        let data = crate::json_file::training_data_in(dir)?;
-        Ok(Self::new(net).with_training_data(data))
+        Self::from_checkpoint(&Checkpoint::read(dir.as_ref(), Layout::SUPERVISED)?)
     }
 
     /// The policy of a checkpoint held in memory (the three files' contents), e.g. weights
@@ -105,11 +101,13 @@ impl TransformerPolicy {
         weights: &[u8],
         report_json: Option<&str>,
     ) -> Result<Self> {
-        let cfg: ModelConfig = crate::json_file::parse(config_json, "<embedded>")?;
-        cfg.validate()?;
-        let net = FastNet::load_bytes(&cfg, weights)?;
-        let data = crate::json_file::training_data_of(report_json)?;
-        Ok(Self::new(net).with_training_data(data))
+        Self::from_checkpoint(&Checkpoint::from_bytes(config_json, weights, report_json)?)
+    }
+
+    /// The policy of a checkpoint read into memory.
+    pub fn from_checkpoint(ck: &Checkpoint<ModelConfig>) -> Result<Self> {
+        let net = FastNet::from_tensors(&ck.config, &ck.tensors)?;
+        Ok(Self::new(net).with_training_data(ck.training_data()?))
     }
 
     /// The network.

@@ -26,14 +26,12 @@
 //!   return in the buffer and sample their bins at [`RefineConfig::temperature`]; the saved
 //!   config's `target_return` is the best return of the final buffer.
 
-use crate::decision::{
-    DT_CONFIG_FILE, DT_WEIGHTS_FILE, Decode, DtBatch, DtConfig, DtEpisode, DtNet, choose,
-    decode_rng,
-};
+use crate::DTYPE;
+use crate::checkpoint::Layout;
+use crate::decision::{Decode, DtBatch, DtConfig, DtEpisode, DtNet, choose, decode_rng};
 use crate::error::{LearningError, Result};
-use crate::init::seeded_var_builder;
-use crate::train::{ParamsRAdam, RAdam, clip_grad_norm};
-use crate::transformer::DTYPE;
+use crate::training::init::seeded_var_builder;
+use crate::training::optim::{ParamsRAdam, RAdam, clip_grad_norm};
 use candle_core::{Device, Var};
 use candle_nn::{Optimizer, VarMap};
 use physics::models::IsingParams;
@@ -44,9 +42,6 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
-
-/// Training report file of a decision-transformer folder.
-pub const DT_REPORT_FILE: &str = "train.json";
 
 /// The episodes of the ground-state preparation task.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -584,7 +579,7 @@ pub struct IterationReport {
     pub seconds: f64,
 }
 
-/// The report of [`refine`] ([`DT_REPORT_FILE`]).
+/// The report of [`refine`] (the report file of its checkpoint).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RefineReport {
     /// The configuration.
@@ -837,16 +832,16 @@ fn refine_in_pool(
     })
 }
 
-/// Writes the weights ([`DT_WEIGHTS_FILE`]), the config ([`DT_CONFIG_FILE`]) and the report
-/// ([`DT_REPORT_FILE`]) into `dir`.
+/// Writes the weights, the config and the report into `dir`, laid out as
+/// [`Layout::DECISION`].
 pub fn save_refined(dir: &Path, refined: &Refined) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| LearningError::io(dir, e))?;
-    refined.varmap.save(dir.join(DT_WEIGHTS_FILE))?;
-    refined.net.config().save(dir.join(DT_CONFIG_FILE))?;
-    let path = dir.join(DT_REPORT_FILE);
-    let text =
-        serde_json::to_string_pretty(&refined.report).map_err(|e| LearningError::json(&path, e))?;
-    std::fs::write(&path, text).map_err(|e| LearningError::io(&path, e))
+    crate::checkpoint::save(
+        dir,
+        Layout::DECISION,
+        &refined.varmap,
+        refined.net.config(),
+        &refined.report,
+    )
 }
 
 #[cfg(test)]

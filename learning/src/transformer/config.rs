@@ -1,6 +1,6 @@
 //! The configuration of the transformer policy's network ([`ModelConfig`]).
 
-use crate::bins::{Bins, Readout};
+use crate::data::bins::{Bins, Readout};
 use crate::error::{LearningError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -141,14 +141,20 @@ impl ModelConfig {
 
     /// Reads a JSON config.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        let cfg: Self = crate::json_file::read(path.as_ref())?;
+        let cfg: Self = crate::checkpoint::read_json(path.as_ref())?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     /// Writes the config as JSON.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        crate::json_file::write(path.as_ref(), self)
+        crate::checkpoint::write_json(path.as_ref(), self)
+    }
+}
+
+impl crate::checkpoint::NetConfig for ModelConfig {
+    fn check(&self) -> Result<()> {
+        self.validate()
     }
 }
 

@@ -6,7 +6,7 @@
 //! batching costs a thread hand-over and gains when many runs step at the same time.
 
 use crate::error::{LearningError, Result};
-use crate::fastnet::{BatchScratch, FastNet, FastState};
+use crate::transformer::fast::{BatchScratch, FastNet, FastState};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
 /// Most jobs stepped together.
@@ -110,7 +110,8 @@ fn serve(net: &FastNet, rx: &Receiver<Box<Job>>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::transformer::{DTYPE, PolicyNet};
+    use crate::DTYPE;
+    use crate::transformer::PolicyNet;
     use crate::{ModelConfig, TransformerPolicy};
     use candle_core::Device;
     use candle_nn::{VarBuilder, VarMap};

@@ -11,12 +11,12 @@
 //! on AVX2 + FMA where the CPU has it, [`Simd`]), with a branch-free `tanh` and `sigmoid` built
 //! on its `exp`; the logits match candle's within 1e-5 (tested).
 
+use super::config::{RecurrentConfig, RecurrentKind};
+use super::names::{CELL_BIAS_HH, CELL_BIAS_IH, CELL_WEIGHT_HH, CELL_WEIGHT_IH, HEAD, INIT};
+use crate::checkpoint::{BIAS, Tensors, WEIGHT, f32_weights, join, tensors_of_varmap};
 use crate::error::{LearningError, Result};
 use crate::kernels::{Lin, Simd, exp};
-use crate::recurrent::{RecurrentConfig, RecurrentKind};
-use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use std::collections::HashMap;
 use std::path::Path;
 
 /// `tanh(x) = 1 - 2 / (1 + exp(2x))` (absolute error about 2e-7; saturates cleanly, since
@@ -63,66 +63,45 @@ pub struct RecurrentState {
     logits: Vec<f32>,
 }
 
-fn weights(map: &HashMap<String, Tensor>, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
-    let t = map
-        .get(name)
-        .ok_or_else(|| LearningError::Config(format!("weight {name} is missing")))?;
-    if t.dims() != shape {
-        return Err(LearningError::Config(format!(
-            "weight {name} has shape {:?}, expected {shape:?}",
-            t.dims()
-        )));
-    }
-    Ok(t.flatten_all()?
-        .to_dtype(candle_core::DType::F32)?
-        .to_vec1::<f32>()?)
-}
-
 impl FastRecurrent {
-    /// The network of `config` from named tensors (the names of [`crate::recurrent`]).
-    pub fn from_tensors(config: &RecurrentConfig, map: &HashMap<String, Tensor>) -> Result<Self> {
+    /// The network of `config` from named tensors (the names of [`super::names`]).
+    pub fn from_tensors(config: &RecurrentConfig, map: &Tensors) -> Result<Self> {
         config.validate()?;
         let h = config.hidden;
         let g = config.kind.gates() * h;
         let lin = |w: &str, b: &str, n_in: usize, n_out: usize| -> Result<Lin> {
             Ok(Lin::from_row_major(
-                &weights(map, w, &[n_out, n_in])?,
-                weights(map, b, &[n_out])?,
+                &f32_weights(map, w, &[n_out, n_in])?,
+                f32_weights(map, b, &[n_out])?,
                 n_in,
             ))
+        };
+        let layer = |prefix: &str, n_in: usize, n_out: usize| {
+            lin(&join(prefix, WEIGHT), &join(prefix, BIAS), n_in, n_out)
         };
         Ok(Self {
             config: config.clone(),
             simd: Simd::detect(),
-            init: lin("init.weight", "init.bias", 8, h)?,
-            ih: lin("cell.weight_ih", "cell.bias_ih", 2, g)?,
-            hh: lin("cell.weight_hh", "cell.bias_hh", h, g)?,
-            head: lin("head.weight", "head.bias", h, config.bins.count)?,
+            init: layer(INIT, 8, h)?,
+            ih: lin(CELL_WEIGHT_IH, CELL_BIAS_IH, 2, g)?,
+            hh: lin(CELL_WEIGHT_HH, CELL_BIAS_HH, h, g)?,
+            head: layer(HEAD, h, config.bins.count)?,
         })
     }
 
     /// The network of `config` from the variables of a [`VarMap`].
     pub fn from_varmap(config: &RecurrentConfig, varmap: &VarMap) -> Result<Self> {
-        let map: HashMap<String, Tensor> = varmap
-            .data()
-            .lock()
-            .map_err(|_| LearningError::Config("the VarMap lock is poisoned".into()))?
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
-        Self::from_tensors(config, &map)
+        Self::from_tensors(config, &tensors_of_varmap(varmap)?)
     }
 
     /// The network of a safetensors weights file.
     pub fn load(config: &RecurrentConfig, weights: impl AsRef<Path>) -> Result<Self> {
-        let map = candle_core::safetensors::load(weights.as_ref(), &Device::Cpu)?;
-        Self::from_tensors(config, &map)
+        Self::from_tensors(config, &crate::checkpoint::read_tensors(weights.as_ref())?)
     }
 
     /// The network of safetensors weights held in memory.
     pub fn load_bytes(config: &RecurrentConfig, bytes: &[u8]) -> Result<Self> {
-        let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)?;
-        Self::from_tensors(config, &map)
+        Self::from_tensors(config, &crate::checkpoint::parse_tensors(bytes)?)
     }
 
     /// Its configuration.
@@ -161,7 +140,7 @@ impl FastRecurrent {
         }
     }
 
-    /// Starts an episode from the initial-state features ([`crate::dataset::rho_features`]).
+    /// Starts an episode from the initial-state features ([`crate::data::dataset::rho_features`]).
     pub fn start(&self, s: &mut RecurrentState, rho0: &[f32; 8]) {
         s.steps = 0;
         #[cfg(target_arch = "x86_64")]
@@ -291,7 +270,7 @@ impl FastRecurrent {
 mod tests {
     use super::*;
     use crate::recurrent::RecurrentNet;
-    use crate::transformer::DTYPE;
+    use candle_core::{Device, Tensor};
 
     #[test]
     fn fast_path_equals_the_candle_forward_pass() {
@@ -307,9 +286,7 @@ mod tests {
                 window: 12,
                 ..RecurrentConfig::of(kind)
             };
-            let vm = VarMap::new();
-            let net = RecurrentNet::new(&cfg, crate::init::seeded_var_builder(&vm, 9, DTYPE, &dev))
-                .unwrap();
+            let (vm, net) = RecurrentNet::seeded(&cfg, 9).unwrap();
             let n = 30;
             let f = |k: usize| (((k as f64) * 0.754_877_7).fract() - 0.5) as f32;
             let rho0: [f32; 8] = std::array::from_fn(|k| f(k + 3));

@@ -4,16 +4,16 @@
 //! `reset` takes the initial-state features; `act(step t, dr_t, applied)` appends `dr_t` and
 //! the control held over interval `t` to the policy's own state (no filter), computes control
 //! `t` from the window of the last `window` steps (every open window is advanced by the new
-//! step, see [`crate::fastrnn`]) and returns the control its logits stand for (the config's
+//! step, see [`crate::recurrent::fast`]) and returns the control its logits stand for (the config's
 //! `readout`: the centre of the argmax bin by default), clipped to the
 //! episode's bounds.
 
-use crate::bins::Readout;
-use crate::dataset::{DatasetConfig, episode_features};
+use crate::checkpoint::{Checkpoint, Layout};
+use crate::data::bins::Readout;
+use crate::data::dataset::{DatasetConfig, episode_features};
 use crate::error::Result;
-use crate::fastrnn::{FastRecurrent, RecurrentState};
-use crate::recurrent::RecurrentConfig;
-use crate::train::{CONFIG_FILE, WEIGHTS_FILE};
+use crate::recurrent::config::RecurrentConfig;
+use crate::recurrent::fast::{FastRecurrent, RecurrentState};
 use physics::EpisodeSpec;
 use policies::{Observation, Policy, PolicyError};
 use std::path::Path;
@@ -57,15 +57,11 @@ impl RecurrentPolicy {
         self
     }
 
-    /// Loads a checkpoint folder written by `train_net::<RecurrentNet>` ([`CONFIG_FILE`],
-    /// [`WEIGHTS_FILE`], and [`crate::train::REPORT_FILE`] for the training data's configuration when
-    /// present).
+    /// Loads a checkpoint folder ([`Layout::SUPERVISED`]: the config, the weights, and the
+    /// training report for the training data's configuration when present), as written by
+    /// [`crate::training::save_checkpoint`].
     pub fn load(dir: impl AsRef<Path>) -> Result<Self> {
-        let dir = dir.as_ref();
-        let cfg = RecurrentConfig::load(dir.join(CONFIG_FILE))?;
-        let net = FastRecurrent::load(&cfg, dir.join(WEIGHTS_FILE))?;
-        let data = crate::json_file::training_data_in(dir)?;
-        Ok(Self::new(net).with_training_data(data))
+        Self::from_checkpoint(&Checkpoint::read(dir.as_ref(), Layout::SUPERVISED)?)
     }
 
     /// The policy of a checkpoint held in memory (the three files' contents), e.g. weights
@@ -75,11 +71,13 @@ impl RecurrentPolicy {
         weights: &[u8],
         report_json: Option<&str>,
     ) -> Result<Self> {
-        let cfg: RecurrentConfig = crate::json_file::parse(config_json, "<embedded>")?;
-        cfg.validate()?;
-        let net = FastRecurrent::load_bytes(&cfg, weights)?;
-        let data = crate::json_file::training_data_of(report_json)?;
-        Ok(Self::new(net).with_training_data(data))
+        Self::from_checkpoint(&Checkpoint::from_bytes(config_json, weights, report_json)?)
+    }
+
+    /// The policy of a checkpoint read into memory.
+    pub fn from_checkpoint(ck: &Checkpoint<RecurrentConfig>) -> Result<Self> {
+        let net = FastRecurrent::from_tensors(&ck.config, &ck.tensors)?;
+        Ok(Self::new(net).with_training_data(ck.training_data()?))
     }
 
     /// The network.

@@ -11,13 +11,13 @@
 //! rewards putting probability on every bin that does as well as the teacher's, where the
 //! cross-entropy rewards the teacher's bin alone.
 
-use crate::dataset::Dataset;
+use crate::data::dataset::Dataset;
 use crate::error::{LearningError, Result};
 use candle_core::{D, Device, Tensor};
 use physics::models::{ModelSpec, QubitParams};
 use physics::{Filter, Scheme, State};
 
-/// The initial state of the stored features ([`crate::dataset::rho_features`]): `Re rho`
+/// The initial state of the stored features ([`crate::data::dataset::rho_features`]): `Re rho`
 /// row-major then `Im rho`, as a Bloch vector shortened to the unit ball (f32 rounding).
 fn state_of_features(f: &[f32]) -> Result<State> {
     let mut r = [
@@ -96,7 +96,7 @@ pub fn expected_fidelity_loss(logits: &Tensor, table: &[f32], device: &Device) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::{DatasetConfig, generate, rho_features};
+    use crate::data::dataset::{DatasetConfig, generate, rho_features};
 
     #[test]
     fn features_round_trip_to_the_state() {

@@ -17,127 +17,17 @@
 //!   interval `t + 1`.
 //!
 //! Blocks are pre-norm: `x += Attn(LN(x))`, `x += FF(LN(x))`, `FF = W2 gelu(W1 x)` (tanh form),
-//! and a final layer norm closes each stack. Weights are named by [`VarBuilder`] prefixes:
-//! `enc.init`, `enc.dr`, `enc.pos`, `enc.layers.{i}.{ln1,attn.{q,k,v,o},ln2,ff.{fc1,fc2}}`,
-//! `enc.ln_f`, `dec.tok`, `dec.pos`, `dec.layers.{i}.{ln1,self_attn,ln2,cross_attn,ln3,ff}`,
-//! `dec.ln_f`, `dec.head`.
+//! and a final layer norm closes each stack (the blocks of [`super::layers`]). Weights are named
+//! by the table of [`super::names`], shared with the fast path.
 
-use crate::config::{ModelConfig, Positions, sinusoids};
+use super::config::{ModelConfig, Positions, sinusoids};
+use super::layers::{Attention, FeedForward, LayerNorm, causal_mask};
+use super::names::{
+    self, DEC_HEAD, DEC_LN_F, DEC_POS, DEC_TOK, ENC_DR, ENC_INIT, ENC_LN_F, ENC_POS, WEIGHT,
+};
 use crate::error::Result;
-use candle_core::{D, DType, Device, Module, Tensor};
+use candle_core::{Module, Tensor};
 use candle_nn::{Embedding, Init, Linear, VarBuilder};
-
-/// A large negative number added to masked attention scores (exp underflows to exactly 0).
-const MASKED: f32 = -1e9;
-
-/// Layer norm written out from differentiable ops: `(x - mean) / sqrt(var + eps) * w + b` over
-/// the last dimension.
-#[derive(Clone, Debug)]
-pub struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
-    eps: f64,
-}
-
-impl LayerNorm {
-    /// Weights `weight` (ones) and `bias` (zeros) of width `d` under `vb`.
-    pub fn new(d: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
-            bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
-            eps,
-        })
-    }
-}
-
-impl Module for LayerNorm {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?
-            .broadcast_mul(&self.weight)?
-            .broadcast_add(&self.bias)
-    }
-}
-
-/// Multi-head attention of queries from `x` over keys and values from `memory`, with an
-/// additive mask.
-#[derive(Clone, Debug)]
-pub struct Attention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
-    heads: usize,
-}
-
-impl Attention {
-    /// Projections `q`, `k`, `v`, `o` (each `d -> d`) under `vb`.
-    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        Self::sized(cfg.d_model, cfg.heads, vb)
-    }
-
-    /// Projections of width `d` with `heads` heads (which must divide `d`) under `vb`.
-    pub fn sized(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            q: candle_nn::linear(d, d, vb.pp("q"))?,
-            k: candle_nn::linear(d, d, vb.pp("k"))?,
-            v: candle_nn::linear(d, d, vb.pp("v"))?,
-            o: candle_nn::linear(d, d, vb.pp("o"))?,
-            heads,
-        })
-    }
-
-    fn split(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (b, l, d) = x.dims3()?;
-        x.reshape((b, l, self.heads, d / self.heads))?
-            .transpose(1, 2)?
-            .contiguous()
-    }
-
-    /// `x`: `[B, L, d]`, `memory`: `[B, S, d]`, `mask`: `[L, S]` (0 or [`MASKED`]) ->
-    /// `[B, L, d]`.
-    pub fn forward(&self, x: &Tensor, memory: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let (b, l, d) = x.dims3()?;
-        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let q = self.split(&self.q.forward(x)?)?;
-        let k = self.split(&self.k.forward(memory)?)?;
-        let v = self.split(&self.v.forward(memory)?)?;
-        let scores = (q.matmul(&k.t()?.contiguous()?)? * scale)?.broadcast_add(mask)?;
-        let p = candle_nn::ops::softmax(&scores, D::Minus1)?;
-        let y = p.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?;
-        Ok(self.o.forward(&y)?)
-    }
-}
-
-/// `W2 gelu(W1 x)`.
-#[derive(Clone, Debug)]
-pub struct FeedForward {
-    fc1: Linear,
-    fc2: Linear,
-}
-
-impl FeedForward {
-    /// Layers `fc1` (`d -> ff`) and `fc2` (`ff -> d`) under `vb`.
-    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        Self::sized(cfg.d_model, cfg.ff, vb)
-    }
-
-    /// Layers `fc1` (`d -> ff`) and `fc2` (`ff -> d`) under `vb`.
-    pub fn sized(d: usize, ff: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self {
-            fc1: candle_nn::linear(d, ff, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(ff, d, vb.pp("fc2"))?,
-        })
-    }
-}
-
-impl Module for FeedForward {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
-    }
-}
 
 /// A position table: learned (a variable) or sinusoidal (a constant).
 #[derive(Clone, Debug)]
@@ -149,7 +39,7 @@ impl PositionTable {
         Ok(Self(match cfg.positions {
             Positions::Learned => vb.get_with_hints(
                 (n, d),
-                "weight",
+                WEIGHT,
                 Init::Randn {
                     mean: 0.0,
                     stdev: 0.1,
@@ -163,14 +53,6 @@ impl PositionTable {
     fn first(&self, len: usize) -> Result<Tensor> {
         Ok(self.0.narrow(0, 0, len)?.unsqueeze(0)?)
     }
-}
-
-/// `[l, s]` mask: position `i` may attend to `j` iff `j <= i + shift`.
-pub(crate) fn causal_mask(l: usize, s: usize, shift: usize, device: &Device) -> Result<Tensor> {
-    let v: Vec<f32> = (0..l)
-        .flat_map(|i| (0..s).map(move |j| if j <= i + shift { 0.0 } else { MASKED }))
-        .collect();
-    Ok(Tensor::from_vec(v, (l, s), device)?)
 }
 
 #[derive(Clone, Debug)]
@@ -194,27 +76,28 @@ pub struct QuantumEncoder {
 }
 
 impl QuantumEncoder {
-    /// The encoder of `cfg` under `vb` (prefix `enc` in [`PolicyNet`]).
+    /// The encoder of `cfg` under the network's root `vb` (the `enc.*` names of
+    /// [`super::names`]).
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.d_model;
         let eps = cfg.layer_norm_eps;
         let layers = (0..cfg.encoder_layers)
             .map(|i| {
-                let vb = vb.pp("layers").pp(i);
+                let n = names::encoder_block(i);
                 Ok(EncoderBlock {
-                    ln1: LayerNorm::new(d, eps, vb.pp("ln1"))?,
-                    attn: Attention::new(cfg, vb.pp("attn"))?,
-                    ln2: LayerNorm::new(d, eps, vb.pp("ln2"))?,
-                    ff: FeedForward::new(cfg, vb.pp("ff"))?,
+                    ln1: LayerNorm::new(d, eps, vb.pp(&n.ln1))?,
+                    attn: Attention::new(cfg, vb.pp(&n.attn))?,
+                    ln2: LayerNorm::new(d, eps, vb.pp(&n.ln2))?,
+                    ff: FeedForward::new(cfg, vb.pp(&n.ff))?,
                 })
             })
             .collect::<Result<_>>()?;
         Ok(Self {
-            init: candle_nn::linear(8, d, vb.pp("init"))?,
-            dr: candle_nn::linear(1, d, vb.pp("dr"))?,
-            pos: PositionTable::new(cfg, cfg.context + 1, vb.pp("pos"))?,
+            init: candle_nn::linear(8, d, vb.pp(ENC_INIT))?,
+            dr: candle_nn::linear(1, d, vb.pp(ENC_DR))?,
+            pos: PositionTable::new(cfg, cfg.context + 1, vb.pp(ENC_POS))?,
             layers,
-            ln_f: LayerNorm::new(d, eps, vb.pp("ln_f"))?,
+            ln_f: LayerNorm::new(d, eps, vb.pp(ENC_LN_F))?,
             dr_scale: cfg.dr_scale,
         })
     }
@@ -257,26 +140,27 @@ pub struct QuantumDecoder {
 }
 
 impl QuantumDecoder {
-    /// The decoder of `cfg` under `vb` (prefix `dec` in [`PolicyNet`]).
+    /// The decoder of `cfg` under the network's root `vb` (the `dec.*` names of
+    /// [`super::names`]).
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.d_model;
         let eps = cfg.layer_norm_eps;
         let layers = (0..cfg.decoder_layers)
             .map(|i| {
-                let vb = vb.pp("layers").pp(i);
+                let n = names::decoder_block(i);
                 Ok(DecoderBlock {
-                    ln1: LayerNorm::new(d, eps, vb.pp("ln1"))?,
-                    self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
-                    ln2: LayerNorm::new(d, eps, vb.pp("ln2"))?,
-                    cross_attn: Attention::new(cfg, vb.pp("cross_attn"))?,
-                    ln3: LayerNorm::new(d, eps, vb.pp("ln3"))?,
-                    ff: FeedForward::new(cfg, vb.pp("ff"))?,
+                    ln1: LayerNorm::new(d, eps, vb.pp(&n.ln1))?,
+                    self_attn: Attention::new(cfg, vb.pp(&n.self_attn))?,
+                    ln2: LayerNorm::new(d, eps, vb.pp(&n.ln2))?,
+                    cross_attn: Attention::new(cfg, vb.pp(&n.cross_attn))?,
+                    ln3: LayerNorm::new(d, eps, vb.pp(&n.ln3))?,
+                    ff: FeedForward::new(cfg, vb.pp(&n.ff))?,
                 })
             })
             .collect::<Result<_>>()?;
-        let tok = vb.pp("tok").get_with_hints(
+        let tok = vb.pp(DEC_TOK).get_with_hints(
             (cfg.bins.count + 1, d),
-            "weight",
+            WEIGHT,
             Init::Randn {
                 mean: 0.0,
                 stdev: 0.1,
@@ -284,10 +168,10 @@ impl QuantumDecoder {
         )?;
         Ok(Self {
             tok: Embedding::new(tok, d),
-            pos: PositionTable::new(cfg, cfg.context, vb.pp("pos"))?,
+            pos: PositionTable::new(cfg, cfg.context, vb.pp(DEC_POS))?,
             layers,
-            ln_f: LayerNorm::new(d, eps, vb.pp("ln_f"))?,
-            head: candle_nn::linear(d, cfg.bins.count, vb.pp("head"))?,
+            ln_f: LayerNorm::new(d, eps, vb.pp(DEC_LN_F))?,
+            head: candle_nn::linear(d, cfg.bins.count, vb.pp(DEC_HEAD))?,
         })
     }
 
@@ -310,7 +194,8 @@ impl QuantumDecoder {
     }
 }
 
-/// The whole network: [`QuantumEncoder`] (prefix `enc`) and [`QuantumDecoder`] (prefix `dec`).
+/// The whole network: [`QuantumEncoder`] (the `enc.*` weights) and [`QuantumDecoder`] (the
+/// `dec.*` weights).
 #[derive(Clone, Debug)]
 pub struct PolicyNet {
     /// The encoder.
@@ -326,8 +211,8 @@ impl PolicyNet {
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;
         Ok(Self {
-            encoder: QuantumEncoder::new(cfg, vb.pp("enc"))?,
-            decoder: QuantumDecoder::new(cfg, vb.pp("dec"))?,
+            encoder: QuantumEncoder::new(cfg, vb.clone())?,
+            decoder: QuantumDecoder::new(cfg, vb)?,
             config: cfg.clone(),
         })
     }
@@ -362,12 +247,11 @@ pub fn shift_right(bins: &[u32], t: usize, n_bins: usize) -> Vec<u32> {
     out
 }
 
-/// The dtype of every weight and activation.
-pub const DTYPE: DType = DType::F32;
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::DTYPE;
+    use candle_core::Device;
     use candle_nn::VarMap;
 
     fn net(cfg: &ModelConfig) -> (VarMap, PolicyNet) {

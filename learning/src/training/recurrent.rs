@@ -1,330 +1,30 @@
-//! The recurrent baselines of the source paper (PHYSICS.md "Learning": a vanilla RNN and a GRU,
-//! hidden 128, over a window of the last 60 record increments plus the initial state), in
-//! candle ([`RecurrentNet`], configured by [`RecurrentConfig`]).
-//!
-//! # Inputs, window and causality
-//!
-//! The hidden state starts from the initial state: `h_0 = tanh(W_init rho0 + b_init)` (the 8
-//! features of [`crate::dataset::rho_features`]). Step `k` reads
-//! `x_k = (dr_k * dr_scale, u_k * control_scale)`, where `u_k` is the control held over
-//! interval `k` (the previous applied control; the episode's initial control at `k = 0`), and
-//! updates
-//!
-//! ```text
-//! RNN:  h' = tanh(W x + b_ih + U h + b_hh)
-//! GRU:  r = sigmoid(W_r x + b_ir + U_r h + b_hr),   z = sigmoid(W_z x + b_iz + U_z h + b_hz)
-//!       n = tanh(W_n x + b_in + r * (U_n h + b_hn)),  h' = (1 - z) * n + z * h
-//! ```
-//!
-//! (PyTorch's `nn.RNN` / `nn.GRU` conventions, gates stacked `r, z, n`). Control `t` is
-//! `head(h)` after the steps `s..=t` of its window, `s = max(0, t + 1 - window)`, run from `h_0`:
-//! it depends on `dr_s..dr_t` and `u_s..u_t` only (and `u_t` is the control `t - 1`).
-//!
-//! A batch holds windows of different lengths left-padded to one width; a padded step has mask
-//! 0 and leaves `h` unchanged exactly (`h = h + m (h' - h)`).
-//!
-//! Weights: `init.{weight,bias}` `[H, 8]`, `cell.{weight_ih [gH, 2], weight_hh [gH, H],
-//! bias_ih [gH], bias_hh [gH]}` (`g` = 1 for the RNN, 3 for the GRU), `head.{weight,bias}`
-//! `[bins, H]`.
+//! Supervised training of the recurrent baselines: the windows of a batch of (trajectory, step)
+//! samples, the [`TrainNet`] of [`RecurrentNet`], and networks of fresh seeded weights.
 
-use crate::bins::{Bins, Readout};
-use crate::dataset::Dataset;
+use super::TrainNet;
+use super::init::seeded_var_builder;
+use crate::DTYPE;
+use crate::data::dataset::Dataset;
 use crate::error::{LearningError, Result};
-use crate::init::seeded_var_builder;
-use crate::train::TrainNet;
-use crate::transformer::DTYPE;
-use candle_core::{Device, Module, Tensor};
-use candle_nn::{Init, Linear, VarBuilder, VarMap};
+use crate::recurrent::{RecurrentConfig, RecurrentNet};
+use candle_core::{Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
-use std::path::Path;
-
-/// Which recurrent cell.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum RecurrentKind {
-    /// The vanilla (Elman) RNN, `h' = tanh(W x + U h + b)`.
-    Rnn,
-    /// The gated recurrent unit (Cho et al. 2014, PyTorch's form).
-    #[default]
-    Gru,
-}
-
-impl RecurrentKind {
-    /// The policy name: `rnn` or `gru`.
-    pub fn name(self) -> &'static str {
-        match self {
-            RecurrentKind::Rnn => "rnn",
-            RecurrentKind::Gru => "gru",
-        }
-    }
-
-    /// Stacked gate blocks of the cell's weights: 1 (RNN) or 3 (GRU: `r, z, n`).
-    pub fn gates(self) -> usize {
-        match self {
-            RecurrentKind::Rnn => 1,
-            RecurrentKind::Gru => 3,
-        }
-    }
-}
-
-impl std::fmt::Display for RecurrentKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for RecurrentKind {
-    type Err = LearningError;
-
-    /// `rnn` or `gru`.
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "rnn" => Ok(RecurrentKind::Rnn),
-            "gru" => Ok(RecurrentKind::Gru),
-            _ => Err(LearningError::Config(format!(
-                "unknown recurrent cell {s:?} (expected rnn or gru)"
-            ))),
-        }
-    }
-}
 
 /// Validation samples of a recurrent training run at most: a fixed pseudo-random subset of
 /// the validation set's (trajectory, step) pairs when it has more (each pair costs a whole
 /// window of steps, so validating on every pair of a long-episode dataset would dominate).
 pub const MAX_VALIDATION_SAMPLES: usize = 8192;
 
-/// Sizes and input conventions of a [`RecurrentNet`]. Defaults: the paper's baseline sizes
-/// (hidden 128, window 60), a GRU, 51 bins on [-4, 4], `dr_scale = 1 / sqrt(0.03)`,
-/// `control_scale = 1 / 4`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct RecurrentConfig {
-    /// The cell. Default GRU.
-    pub kind: RecurrentKind,
-    /// Width of the hidden state. Default 128.
-    pub hidden: usize,
-    /// Most steps a control sees (the last `window` record increments). Default 60.
-    pub window: usize,
-    /// Output bins: their number and the control range `[min, max]`. Default 51 on [-4, 4].
-    pub bins: Bins,
-    /// Factor applied to each record increment; training sets it to `1 / sqrt(dt)` of the
-    /// data (unit-variance noise). Default `1 / sqrt(0.03)`.
-    pub dr_scale: f64,
-    /// Factor applied to the previous control; training sets it to `1 / lambda_max` of the
-    /// data, so that it lies in `[-1, 1]`. Default `1 / 4`.
-    pub control_scale: f64,
-    /// Whether the window carries the applied controls besides the record. Without them a
-    /// network cannot learn to copy its previous control (the teacher's controls are strongly
-    /// correlated in time, and a copying network drifts in closed loop); it then sees the
-    /// record only (its control input is zero). Default true.
-    pub control_input: bool,
-    /// How the served policy reads a control off its logits. Default argmax.
-    pub readout: Readout,
-}
-
-impl Default for RecurrentConfig {
-    fn default() -> Self {
-        Self {
-            kind: RecurrentKind::Gru,
-            hidden: 128,
-            window: 60,
-            bins: Bins::default(),
-            dr_scale: 1.0 / 0.03f64.sqrt(),
-            control_scale: 0.25,
-            control_input: true,
-            readout: Readout::Argmax,
-        }
-    }
-}
-
-impl RecurrentConfig {
-    /// The paper's baseline of cell `kind` (hidden 128, window 60).
-    pub fn of(kind: RecurrentKind) -> Self {
-        Self {
-            kind,
-            ..Self::default()
-        }
-    }
-
-    /// The factor the applied controls enter with: `control_scale`, or 0 without the control
-    /// input.
-    pub fn control_factor(&self) -> f64 {
-        if self.control_input {
-            self.control_scale
-        } else {
-            0.0
-        }
-    }
-
-    /// Checks that the sizes and scales are usable.
-    pub fn validate(&self) -> Result<()> {
-        self.bins.validate()?;
-        if self.hidden == 0 || self.window == 0 {
-            return Err(LearningError::Config(
-                "hidden and window must be positive".into(),
-            ));
-        }
-        let positive = |x: f64| x.is_finite() && x > 0.0;
-        if !positive(self.dr_scale) || !positive(self.control_scale) {
-            return Err(LearningError::Config(
-                "dr_scale and control_scale must be finite and positive".into(),
-            ));
-        }
-        Ok(())
-    }
-
-    /// Reads a JSON config.
-    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        let cfg: Self = crate::json_file::read(path.as_ref())?;
-        cfg.validate()?;
-        Ok(cfg)
-    }
-
-    /// Writes the config as JSON.
-    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        crate::json_file::write(path.as_ref(), self)
-    }
-}
-
-/// `sigmoid(x) = (1 + tanh(x / 2)) / 2`, from ops with backward passes.
-fn sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
-    x.affine(0.5, 0.0)?.tanh()?.affine(0.5, 0.5)
-}
-
-/// The recurrent policy network (see the module documentation).
-#[derive(Clone, Debug)]
-pub struct RecurrentNet {
-    init: Linear,
-    weight_ih: Tensor,
-    weight_hh: Tensor,
-    bias_ih: Tensor,
-    bias_hh: Tensor,
-    head: Linear,
-    config: RecurrentConfig,
-}
-
 impl RecurrentNet {
-    /// Builds the network of `cfg` (validated) with weights from `vb`. The cell's weights and
-    /// biases are uniform on `[-1/sqrt(H), 1/sqrt(H)]` (PyTorch's initialisation).
-    pub fn new(cfg: &RecurrentConfig, vb: VarBuilder) -> Result<Self> {
-        cfg.validate()?;
-        let (h, g) = (cfg.hidden, cfg.kind.gates() * cfg.hidden);
-        let k = 1.0 / (h as f64).sqrt();
-        let u = Init::Uniform { lo: -k, up: k };
-        let cell = vb.pp("cell");
-        Ok(Self {
-            init: candle_nn::linear(8, h, vb.pp("init"))?,
-            weight_ih: cell.get_with_hints((g, 2), "weight_ih", u)?,
-            weight_hh: cell.get_with_hints((g, h), "weight_hh", u)?,
-            bias_ih: cell.get_with_hints(g, "bias_ih", u)?,
-            bias_hh: cell.get_with_hints(g, "bias_hh", u)?,
-            head: candle_nn::linear(h, cfg.bins.count, vb.pp("head"))?,
-            config: cfg.clone(),
-        })
-    }
-
     /// A network of `cfg` on the CPU with fresh weights drawn from `seed`
-    /// ([`crate::init::seeded_var_builder`]), and the [`VarMap`] that holds them.
+    /// ([`seeded_var_builder`]), and the [`VarMap`] that holds them.
     pub fn seeded(cfg: &RecurrentConfig, seed: u64) -> Result<(VarMap, Self)> {
         let vm = VarMap::new();
         let net = Self::new(cfg, seeded_var_builder(&vm, seed, DTYPE, &Device::Cpu))?;
         Ok((vm, net))
-    }
-
-    /// The configuration.
-    pub fn config(&self) -> &RecurrentConfig {
-        &self.config
-    }
-
-    /// The logits of one window on the CPU (a batch of one, every step unmasked): the record
-    /// increments `dr` and the controls `applied` held over the same intervals.
-    pub fn window_logits(&self, rho0: &[f32; 8], dr: &[f32], applied: &[f32]) -> Result<Vec<f32>> {
-        let (dev, w) = (Device::Cpu, dr.len());
-        if applied.len() != w {
-            return Err(LearningError::Config(format!(
-                "{w} record increments but {} controls",
-                applied.len()
-            )));
-        }
-        Ok(self
-            .forward(
-                &Tensor::from_vec(rho0.to_vec(), (1, 8), &dev)?,
-                &Tensor::from_vec(dr.to_vec(), (1, w), &dev)?,
-                &Tensor::from_vec(applied.to_vec(), (1, w), &dev)?,
-                &Tensor::ones((1, w), DTYPE, &dev)?,
-            )?
-            .squeeze(0)?
-            .to_vec1()?)
-    }
-
-    /// Logits `[B, bins]` of the control after the last step of each window, from `rho0`
-    /// `[B, 8]`, the record increments `dr` `[B, W]`, the controls `applied` `[B, W]` held over
-    /// the same intervals, and `mask` `[B, W]` (1 for a step of the window, 0 for padding; a
-    /// window's steps are its last ones). All f32; `W` may be anything up to memory.
-    pub fn forward(
-        &self,
-        rho0: &Tensor,
-        dr: &Tensor,
-        applied: &Tensor,
-        mask: &Tensor,
-    ) -> Result<Tensor> {
-        let hd = self.config.hidden;
-        let w = dr.dim(1)?;
-        // The inputs and the mask are constants (no gradient), so slicing them per step is
-        // cheap; slicing a projection of every step would give each step's backward pass a
-        // gradient the size of the whole sequence.
-        let x = Tensor::stack(
-            &[
-                (dr * self.config.dr_scale)?,
-                (applied * self.config.control_factor())?,
-            ],
-            2,
-        )?;
-        // Per gate `i`: input weights `[H, 2]`, recurrent weights `[H, H]` (transposed for the
-        // product) and biases.
-        let gate = |i: usize| -> Result<[Tensor; 4]> {
-            Ok([
-                self.weight_ih.narrow(0, i * hd, hd)?.t()?,
-                self.weight_hh.narrow(0, i * hd, hd)?.t()?,
-                self.bias_ih.narrow(0, i * hd, hd)?,
-                self.bias_hh.narrow(0, i * hd, hd)?,
-            ])
-        };
-        let gates = (0..self.config.kind.gates())
-            .map(gate)
-            .collect::<Result<Vec<_>>>()?;
-        let mut h = self.init.forward(rho0)?.tanh()?;
-        for k in 0..w {
-            let xk = x.narrow(1, k, 1)?.squeeze(1)?;
-            // (W_i x + b_i, U_i h + b_h) of gate i.
-            let pre = |g: &[Tensor; 4]| -> candle_core::Result<(Tensor, Tensor)> {
-                Ok((
-                    xk.matmul(&g[0])?.broadcast_add(&g[2])?,
-                    h.matmul(&g[1])?.broadcast_add(&g[3])?,
-                ))
-            };
-            let h_new = match self.config.kind {
-                RecurrentKind::Rnn => {
-                    let (a, b) = pre(&gates[0])?;
-                    (a + b)?.tanh()?
-                }
-                RecurrentKind::Gru => {
-                    let (xr, hr) = pre(&gates[0])?;
-                    let (xz, hz) = pre(&gates[1])?;
-                    let (xn, hn) = pre(&gates[2])?;
-                    let r = sigmoid(&(xr + hr)?)?;
-                    let z = sigmoid(&(xz + hz)?)?;
-                    let n = (xn + (r * hn)?)?.tanh()?;
-                    (&n + (z * (&h - &n)?)?)?
-                }
-            };
-            let m = mask.narrow(1, k, 1)?;
-            h = (&h + (h_new - &h)?.broadcast_mul(&m)?)?;
-        }
-        Ok(self.head.forward(&h)?)
     }
 }
 
@@ -434,15 +134,18 @@ impl TrainNet for RecurrentNet {
                 "the fidelity loss is implemented for the transformer only".into(),
             ));
         }
-        let [rho0, dr, applied, mask, target] = windows(data, idx, self.config.window, dev)?;
+        let [rho0, dr, applied, mask, target] = windows(data, idx, self.config().window, dev)?;
         let logits = self.forward(&rho0, &dr, &applied, &mask)?;
         Ok(candle_nn::loss::cross_entropy(&logits, &target)?)
     }
 }
 
+/// The candle network's own tests, here because they draw seeded weights and cut windows out
+/// of a dataset.
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::recurrent::RecurrentKind;
 
     fn net(cfg: &RecurrentConfig) -> (VarMap, RecurrentNet) {
         RecurrentNet::seeded(cfg, 5).unwrap()
@@ -665,25 +368,5 @@ mod tests {
                 );
             }
         }
-    }
-
-    #[test]
-    fn configs_round_trip_and_validate() {
-        let dir = std::env::temp_dir().join(format!("qloop-rnn-cfg-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let cfg = RecurrentConfig::of(RecurrentKind::Rnn);
-        cfg.save(dir.join("model.json")).unwrap();
-        assert_eq!(RecurrentConfig::load(dir.join("model.json")).unwrap(), cfg);
-        assert!(
-            RecurrentConfig {
-                window: 0,
-                ..cfg.clone()
-            }
-            .validate()
-            .is_err()
-        );
-        assert_eq!("gru".parse::<RecurrentKind>().unwrap(), RecurrentKind::Gru);
-        assert!("lstm".parse::<RecurrentKind>().is_err());
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -40,7 +40,7 @@
 //! | `final_fidelity` | F32 | `[n]` | fidelity of the true state after the last interval |
 //! | `applied` | F32 | `[n, steps]` | driven datasets only: the driver's control `k` |
 
-use crate::bins::Bins;
+use crate::data::bins::Bins;
 use crate::error::{LearningError, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
@@ -914,14 +914,14 @@ mod tests {
         .unwrap();
         assert!(Dataset::concat(&[taught, other]).is_err());
         let reads_controls = crate::ModelConfig::tiny();
-        let e = crate::train::config_for(&reads_controls, &data).unwrap_err();
+        let e = crate::training::config_for(&reads_controls, &data).unwrap_err();
         assert!(e.to_string().contains("--record-only"), "{e}");
         let record_only = crate::ModelConfig {
             control_input: false,
             context: 64,
             ..crate::ModelConfig::tiny()
         };
-        assert!(crate::train::config_for(&record_only, &data).is_ok());
+        assert!(crate::training::config_for(&record_only, &data).is_ok());
     }
 
     #[test]

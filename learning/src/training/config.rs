@@ -1,0 +1,142 @@
+//! The hyper-parameters of supervised training ([`TrainConfig`]) and where it runs
+//! ([`TrainDevice`]).
+
+use super::optim::OptimizerKind;
+use crate::error::{LearningError, Result};
+use candle_core::Device;
+use serde::{Deserialize, Serialize};
+
+/// Where training runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainDevice {
+    /// The CPU (the default, and what the tests use).
+    #[default]
+    Cpu,
+    /// CUDA GPU number `n`: needs a build with the `cuda` feature and an NVIDIA GPU.
+    Cuda(usize),
+}
+
+impl TrainDevice {
+    /// The candle device; an error naming what is missing when CUDA is not available.
+    pub fn device(self) -> Result<Device> {
+        match self {
+            TrainDevice::Cpu => Ok(Device::Cpu),
+            TrainDevice::Cuda(n) => Device::new_cuda(n).map_err(|e| {
+                LearningError::Config(format!(
+                    "CUDA device {n} is not available ({e}); build with `--features cuda` on a machine with the CUDA toolkit and an NVIDIA GPU"
+                ))
+            }),
+        }
+    }
+}
+
+impl std::str::FromStr for TrainDevice {
+    type Err = LearningError;
+
+    /// `cpu`, `cuda` (GPU 0) or `cuda:N`.
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "cpu" => Ok(TrainDevice::Cpu),
+            "cuda" => Ok(TrainDevice::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(TrainDevice::Cuda)
+                .ok_or_else(|| {
+                    LearningError::Config(format!(
+                        "unknown device {s:?} (expected cpu, cuda or cuda:N)"
+                    ))
+                }),
+        }
+    }
+}
+
+/// Training hyper-parameters (defaults after the source paper: RAdam, lr 1e-3, 100 epochs,
+/// early stopping on validation loss, clipping at norm 1).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Optimiser. Default RAdam.
+    pub optimizer: OptimizerKind,
+    /// Learning rate. Default 1e-3.
+    pub lr: f64,
+    /// Decoupled weight decay. Default 0.
+    pub weight_decay: f64,
+    /// Samples per batch ([`TrainNet::samples`]: trajectories for the transformer, (trajectory,
+    /// step) pairs for the recurrent networks). Default 32.
+    pub batch_size: usize,
+    /// Most epochs. Default 100.
+    pub epochs: usize,
+    /// Stop after this many epochs without a better validation loss. Default 5.
+    pub patience: usize,
+    /// Fraction of trajectories held out for validation (the last ones). Default 0.1.
+    pub val_fraction: f64,
+    /// Global gradient-norm clip. Default 1.
+    pub clip_norm: f64,
+    /// Weight of the fidelity loss ([`crate::training::fidelity_loss`]) added to the cross-entropy
+    /// during training; 0 (the default) trains on cross-entropy alone. Validation and early
+    /// stopping always use the cross-entropy.
+    pub fidelity_weight: f64,
+    /// Seed of the batch order. Default 0.
+    pub seed: u64,
+    /// Threads of the training pool. Default 1.
+    pub threads: usize,
+    /// Stop after this many seconds of training (checked after each step). Default none.
+    pub max_seconds: Option<f64>,
+    /// Stop after this many optimiser steps (deterministic, unlike `max_seconds`). Default
+    /// none.
+    pub max_steps: Option<u64>,
+    /// Evaluate (and maybe stop) every this many optimiser steps as well as after each epoch;
+    /// 0: after epochs only. Default 0.
+    pub eval_every: usize,
+    /// Show a progress bar on stderr. Default false.
+    pub progress: bool,
+    /// Where to train. Default the CPU.
+    #[serde(default)]
+    pub device: TrainDevice,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            optimizer: OptimizerKind::RAdam,
+            lr: 1e-3,
+            weight_decay: 0.0,
+            batch_size: 32,
+            epochs: 100,
+            patience: 5,
+            val_fraction: 0.1,
+            clip_norm: 1.0,
+            fidelity_weight: 0.0,
+            seed: 0,
+            threads: 1,
+            max_seconds: None,
+            max_steps: None,
+            eval_every: 0,
+            progress: false,
+            device: TrainDevice::Cpu,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_parse_and_cuda_without_the_feature_is_a_clear_error() {
+        assert_eq!("cpu".parse::<TrainDevice>().unwrap(), TrainDevice::Cpu);
+        assert_eq!("cuda".parse::<TrainDevice>().unwrap(), TrainDevice::Cuda(0));
+        assert_eq!(
+            "cuda:2".parse::<TrainDevice>().unwrap(),
+            TrainDevice::Cuda(2)
+        );
+        assert!("gpu".parse::<TrainDevice>().is_err());
+        assert!("cuda:x".parse::<TrainDevice>().is_err());
+        if !candle_core::utils::cuda_is_available() {
+            let e = TrainDevice::Cuda(0).device().unwrap_err().to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
+    }
+}
