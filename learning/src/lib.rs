@@ -1,5 +1,5 @@
 //! Learned feedback policies for the continuously measured qubit (see `docs/physics.md`,
-//! "Learning"), the paper's recurrent baselines, and the decision transformer of the Ising
+//! "What the learned policies see"), the paper's recurrent baselines, and the decision transformer of the Ising
 //! chain. One folder per network, training and data apart:
 //!
 //! - [`transformer`]: the encoder-decoder network in candle ([`PolicyNet`]), its incremental

@@ -1,6 +1,6 @@
-//! Decision transformer for ground-state preparation on the Ising chain (PHYSICS.md
-//! "Learning": tokens (return-to-go, record, action) per step; Chen et al., "Decision
-//! Transformer", NeurIPS 2021), in candle from ops with backward passes (STACK.md).
+//! Decision transformer for ground-state preparation on the Ising chain (`docs/physics.md`,
+//! "What the learned policies see": tokens (return-to-go, record, action) per step; Chen et al., "Decision
+//! Transformer", NeurIPS 2021), in candle from ops with backward passes.
 //!
 //! # The control string
 //!
@@ -13,7 +13,7 @@
 //! one of [`DtConfig::bins`] equally spaced values on `[-max, max]` (an odd count, so the
 //! middle bin is offset 0 and the all-middle string is exactly the linear sweep). Interval
 //! `j = k m + i` holds `lambda(k) + (lambda(k + 1) - lambda(k)) i / m` (zero-order hold per
-//! interval, DESIGN.md), clipped to the episode's bounds.
+//! interval, the timing of `docs/physics.md`), clipped to the episode's bounds.
 //!
 //! # Tokens and causality
 //!
@@ -32,10 +32,10 @@
 //! Weights are named by the table of [`names`]: `rtg`, `rec`, `act`, `pos`,
 //! `layers.{i}.{ln1,attn.{q,k,v,o},ln2,ff}`, `ln_f`, `head`.
 //!
-//! - [`config`]: [`DtConfig`]; [`net`]: the candle network [`DtNet`] (training and inference:
-//!   a decision is one short forward pass per segment, so there is no separate fast path);
-//! - [`episode`]: the knot-string bookkeeping [`DtEpisode`] and the decoding of bins;
-//! - [`policy`]: [`DecisionTransformerPolicy`].
+//! The configuration is [`DtConfig`] ([`config`]) and the candle network [`DtNet`] ([`net`]),
+//! used for training and for inference alike (a decision is one short forward pass per segment,
+//! so there is no separate fast path); [`episode`] holds the knot-string bookkeeping
+//! ([`DtEpisode`]) and the decoding of bins, [`policy`] the [`DecisionTransformerPolicy`].
 
 pub mod config;
 pub mod episode;

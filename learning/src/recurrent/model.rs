@@ -1,4 +1,4 @@
-//! The recurrent baselines of the source paper (PHYSICS.md "Learning": a vanilla RNN and a GRU,
+//! The recurrent baselines of the source paper (`docs/physics.md`, "What the learned policies see": a vanilla RNN and a GRU,
 //! hidden 128, over a window of the last 60 record increments plus the initial state), in
 //! candle ([`RecurrentNet`], configured by [`RecurrentConfig`]).
 //!

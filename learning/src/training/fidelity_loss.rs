@@ -1,4 +1,4 @@
-//! The fidelity loss through the simulated next state (PHYSICS.md "Learning": the paper's
+//! The fidelity loss through the simulated next state (`docs/physics.md`, "What the learned policies see": the paper's
 //! second loss beside cross-entropy).
 //!
 //! For control `t` of a teacher trajectory the filter state `rho_{t+1}` (after `dr_0..dr_t`,

@@ -18,7 +18,7 @@ pub enum Positions {
 }
 
 /// Sizes and input conventions of the encoder-decoder network. The defaults are the small CPU
-/// model of PHYSICS.md "Learning" (2 + 2 layers, d_model 64, 4 heads); the paper used 6 + 6
+/// model of `docs/physics.md`, "What the learned policies see" (2 + 2 layers, d_model 64, 4 heads); the paper used 6 + 6
 /// layers, d_model 512, 8 heads, context 1024 ([`ModelConfig::paper`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -1,5 +1,5 @@
 //! The encoder-decoder transformer policy of the source paper (see `docs/physics.md`,
-//! "Learning"): the network twice, once in candle for training ([`model`], from the blocks of
+//! "What the learned policies see"): the network twice, once in candle for training ([`model`], from the blocks of
 //! [`layers`]) and once as plain f32 arrays for serving ([`fast`]), both reading their weights
 //! by the one table of [`names`]; the served policy ([`policy`]) and the thread that steps many
 //! episodes' networks together ([`server`]).

@@ -1,6 +1,6 @@
-//! The encoder-decoder transformer of the source paper's feedback policy (PHYSICS.md
-//! "Learning"), in candle, built only from ops that have backward passes (hand-written layer
-//! norm, `ops::softmax(x, D::Minus1)`, no fused or flash kernels; STACK.md).
+//! The encoder-decoder transformer of the source paper's feedback policy (`docs/physics.md`,
+//! "What the learned policies see"), in candle, built only from ops that have backward passes (hand-written layer
+//! norm, `ops::softmax(x, D::Minus1)`, no fused or flash kernels).
 //!
 //! # Tokens and causality
 //!
@@ -12,8 +12,8 @@
 //! - [`QuantumDecoder`]: token `t` is the control held over interval `t` (a learned embedding
 //!   of its bin; a start token of index `bins` for `t = 0`), plus positions; causally masked
 //!   self-attention over tokens `0..=t`; cross-attention to encoder tokens `0..=t + 1` (the
-//!   initial state and `dr_0..dr_t`); feed-forward; the logits over the bins. With DESIGN.md's
-//!   timing, the output at `t` is control `t`, computed from `dr_0..dr_t` and held over
+//!   initial state and `dr_0..dr_t`); feed-forward; the logits over the bins. With the
+//!   timing (`docs/physics.md`), the output at `t` is control `t`, computed from `dr_0..dr_t` and held over
 //!   interval `t + 1`.
 //!
 //! Blocks are pre-norm: `x += Attn(LN(x))`, `x += FF(LN(x))`, `FF = W2 gelu(W1 x)` (tanh form),

@@ -1,4 +1,4 @@
-//! Teacher trajectories for supervised training (PHYSICS.md "Learning"), on the qubit or on the
+//! Teacher trajectories for supervised training (`docs/physics.md`, "What the learned policies see"), on the qubit or on the
 //! qubit coupled to a damped cavity mode ([`DatasetConfig::cavity`]; the mode starts in vacuum,
 //! the record is the cavity output's, and the initial-state token is still the qubit's).
 //!
@@ -8,7 +8,7 @@
 //!   pure state (uniform on the Bloch sphere);
 //! - its noise is the simulator's, episode `i` of seed `s` ([`physics::EpisodeSpec`]);
 //! - the teacher (greedy or PaQS, [`policies::build`]) drives the episode with
-//!   DESIGN.md's timing: control `k` is computed from `dr_0..dr_k` and held over interval
+//!   the timing of one step (`docs/physics.md`): control `k` is computed from `dr_0..dr_k` and held over interval
 //!   `k + 1`; interval 0 uses control 0.
 //!
 //! Every trajectory has its own seeds, so the data do not depend on the number of threads.
@@ -61,7 +61,7 @@ pub const FORMAT: &str = "qloop-teacher-v1";
 /// Name of the metadata file in a dataset folder.
 pub const METADATA_FILE: &str = "metadata.json";
 
-/// The cavity mode of a dataset on the qubit + cavity model (PHYSICS.md, system 2). The mode
+/// The cavity mode of a dataset on the qubit + cavity model (`docs/physics.md`, system 2). The mode
 /// starts in vacuum; the dataset's `kappa` is then the cavity's decay rate.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -86,7 +86,7 @@ impl Default for CavityMode {
 }
 
 /// Configuration of a teacher dataset (defaults: the source paper's training scenario on the
-/// qubit, PHYSICS.md "Systems" 1, with its code's dt = 0.03 and 100 steps).
+/// qubit, `docs/physics.md`, system 1, with its code's dt = 0.03 and 100 steps).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DatasetConfig {

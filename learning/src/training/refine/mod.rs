@@ -1,5 +1,5 @@
-//! Iterative refinement of the [`crate::decision`] transformer on the Ising chain (PHYSICS.md
-//! "Learning"): pre-train on random knot strings labelled with the final energies they reach;
+//! Iterative refinement of the [`crate::decision`] transformer on the Ising chain (`docs/physics.md`,
+//! "What the learned policies see"): pre-train on random knot strings labelled with the final energies they reach;
 //! then repeat: roll out the current policy, relabel each rollout with the energy it reached,
 //! add it to the buffer, fine-tune.
 //!
