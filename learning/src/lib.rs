@@ -21,6 +21,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod decision;
 mod error;
+pub mod figures;
 pub mod kernels;
 pub mod recurrent;
 pub mod registry;

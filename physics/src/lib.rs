@@ -16,6 +16,7 @@
 pub mod ensemble;
 pub mod episode;
 mod error;
+pub mod figures;
 mod filter;
 mod lindblad;
 pub mod models;
@@ -26,6 +27,7 @@ mod qubit_kernel;
 pub mod sparse;
 pub mod spectrum;
 mod state;
+pub mod stats;
 mod stepper;
 
 pub use episode::{BadControl, EpisodeSpec, MAX_STEPS, Simulator, StateData, TargetSpec, Truth};

@@ -10,6 +10,7 @@
 mod common;
 pub mod constant;
 pub mod episode;
+pub mod figures;
 pub mod greedy;
 pub mod linear;
 pub mod paqs;

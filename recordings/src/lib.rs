@@ -10,15 +10,18 @@
 //! of every record, the footer and end magic) and reports the first [`Damage`] with what
 //! precedes it; [`recover`] writes a properly finished copy of what passes those checks in a
 //! damaged or truncated file; [`play`] publishes a recording's messages back onto Zenoh on
-//! their recorded keys. The writer closes a chunk at least once a second, so a killed writer
+//! their recorded keys; [`replay`] re-feeds a recording to a policy and re-simulates it, reading
+//! it by the protocol's rules. The writer closes a chunk at least once a second, so a killed writer
 //! loses at most its last second.
 
 mod damage;
+pub mod figures;
 mod logtime;
 mod player;
 mod reader;
 mod recorder;
 mod recover;
+pub mod replay;
 mod scan;
 mod writer;
 

@@ -617,13 +617,7 @@ fn loop_stats(episode: u64, latencies: &[f64]) -> v1::LoopStats {
     let mut sorted = latencies.to_vec();
     sorted.sort_by(f64::total_cmp);
     let n = sorted.len();
-    let pct = |p: f64| {
-        if n == 0 {
-            0.0
-        } else {
-            sorted[((p * (n - 1) as f64).round() as usize).min(n - 1)]
-        }
-    };
+    let pct = |p: f64| physics::stats::percentile(&sorted, p).unwrap_or(0.0);
     v1::LoopStats {
         episode,
         samples: n as u32,

@@ -49,12 +49,9 @@ pub struct PolicyResult {
     pub reports: Vec<EpisodeReport>,
 }
 
+/// The nearest-rank percentile, 0 for no values.
 fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        0.0
-    } else {
-        sorted[((p * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)]
-    }
+    physics::stats::percentile(sorted, p).unwrap_or(0.0)
 }
 
 /// Runs the demo and returns each policy's reports (also used by tests).

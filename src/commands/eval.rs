@@ -321,11 +321,9 @@ struct Report {
     seconds: f64,
 }
 
+/// The nearest-rank quantile, NaN for no values.
 fn quantile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((p * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)]
+    physics::stats::percentile(sorted, p).unwrap_or(f64::NAN)
 }
 
 /// The weights of learned policy `name` in scenario `sc`: the command line's, else the

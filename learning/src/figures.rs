@@ -1,0 +1,157 @@
+//! Performance figures of the learned policies and of teacher datasets, shared by `qloop bench`
+//! and `cargo bench`.
+
+use crate::error::Result;
+use crate::{FastRecurrent, RecurrentConfig, RecurrentKind, RecurrentNet, Simd, TransformerPolicy};
+use physics::WienerNoise;
+use physics::figures::{Figure, best_ns_per_call, figure};
+use policies::Policy;
+use policies::figures::policy_ns_per_step;
+use std::time::Instant;
+
+/// The shipped transformer's step on each instruction set, and its ratio to `paqs_ns`, PaQS's
+/// ns per act measured in the same run (the paper's timing comparison).
+pub fn transformer_figures(scale: f64, paqs_ns: f64) -> Result<Vec<Figure>> {
+    let mut out = Vec::new();
+    let shipped = crate::registry::load_transformer(None)?;
+    let cfg = shipped.net().config().clone();
+    let size = format!(
+        "{}+{} layers, d_model {}, ff {}",
+        cfg.encoder_layers, cfg.decoder_layers, cfg.d_model, cfg.ff
+    );
+    let t_calls = ((2e4 * scale) as usize).max(100);
+    let mut simd_ns = Vec::new();
+    for simd in [Simd::Avx2Fma, Simd::Portable] {
+        if !simd.available() {
+            continue;
+        }
+        let net = shipped.net().clone().with_simd(simd)?;
+        let data = shipped.trained_on().cloned();
+        let make = || -> Box<dyn Policy> {
+            Box::new(TransformerPolicy::new(net.clone()).with_training_data(data.clone()))
+        };
+        let ns = policy_ns_per_step("transformer", &make, t_calls)?;
+        simd_ns.push((simd, ns));
+        let (tag, goal) = match simd {
+            Simd::Avx2Fma => ("", "; goal <= 20 us"),
+            Simd::Portable => ("_portable", ""),
+        };
+        out.push(figure(
+            &format!("transformer{tag}_us_per_step"),
+            ns / 1e3,
+            "us",
+            &format!(
+                "one act of the shipped transformer ({size}; {simd:?} kernels), mean over 100-step episodes{goal}"
+            ),
+        ));
+    }
+    if let Some((_, ns)) = simd_ns.first() {
+        out.push(figure(
+            "transformer_over_paqs_step_ratio",
+            ns / paqs_ns,
+            "x",
+            "transformer act / PaQS act, same run (the paper's laptop: PaQS with a gradient solver 19.05 s vs transformer 0.23 s per 100 steps)",
+        ));
+    }
+    Ok(out)
+}
+
+/// `rnn_us_per_step` and `gru_us_per_step`: one step of [`FastRecurrent`] (the paper's sizes,
+/// hidden 128, window 60, seeded random weights: none are shipped) with a full window, best of
+/// three runs of a long episode; and the candle forward pass of the same window (batch 1).
+pub fn recurrent_figures(scale: f64) -> Result<Vec<Figure>> {
+    let steps = ((2e4 * scale) as usize).max(100);
+    let mut out = Vec::new();
+    for kind in [RecurrentKind::Rnn, RecurrentKind::Gru] {
+        let cfg = RecurrentConfig::of(kind);
+        let (vm, net) = RecurrentNet::seeded(&cfg, 1)?;
+        let fast = FastRecurrent::from_varmap(&cfg, &vm)?;
+        let w = cfg.window;
+        let mut noise = WienerNoise::new(3, 0, 0.03);
+        let mut dr = vec![0.0; 3 * steps + w];
+        noise.fill(&mut dr);
+        let dr: Vec<f32> = dr.iter().map(|&d| d as f32).collect();
+        let mut state = fast.new_state();
+        fast.start(&mut state, &[0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0]);
+        // Fill the window first; each timed run continues the episode with full windows.
+        for &d in &dr[..w] {
+            fast.step(&mut state, d, 0.0);
+        }
+        let mut run = 0;
+        let ns = best_ns_per_call(steps, || {
+            for &d in &dr[w + run * steps..w + (run + 1) * steps] {
+                std::hint::black_box(fast.step(&mut state, d, 1.0));
+            }
+            run += 1;
+        });
+        let name = kind.name();
+        out.push(figure(
+            &format!("{name}_us_per_step"),
+            ns / 1e3,
+            "us",
+            &format!(
+                "one act of the {name} fast path (hidden {}, window {w}: every open window advanced each step; {:?} kernels), random weights",
+                cfg.hidden,
+                fast.simd()
+            ),
+        ));
+        let rho0 = [0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0];
+        let applied = vec![1.0f32; w];
+        let calls = (steps / 20).max(10);
+        let mut failed = None;
+        let candle_ns = best_ns_per_call(calls, || {
+            for _ in 0..calls {
+                match net.window_logits(&rho0, &dr[..w], &applied) {
+                    Ok(l) => {
+                        std::hint::black_box(l);
+                    }
+                    Err(e) => failed = Some(e),
+                }
+            }
+        });
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        out.push(figure(
+            &format!("{name}_candle_us_per_step"),
+            candle_ns / 1e3,
+            "us",
+            &format!(
+                "the same window through the candle forward pass (batch 1), against {name}_us_per_step"
+            ),
+        ));
+    }
+    Ok(out)
+}
+
+/// Seconds to generate (all cores) and write a teacher dataset of the paper's scale, 200
+/// initial states x 1000 trajectories x 1000 steps, extrapolated from a measured slice.
+/// `trajectories` of 1000 steps are generated and written.
+pub fn dataset_figure(trajectories: usize) -> Result<Figure> {
+    let n = trajectories;
+    let cfg = crate::DatasetConfig {
+        trajectories: n,
+        steps: 1000,
+        seed: 5,
+        ..crate::DatasetConfig::default()
+    };
+    let tmp = tempfile::tempdir().map_err(|e| crate::LearningError::io("a temporary folder", e))?;
+    let dir = tmp.path().join("data");
+    let start = Instant::now();
+    let data = crate::dataset::generate(&cfg, false)?;
+    let generated = start.elapsed().as_secs_f64();
+    data.save(&dir)?;
+    let total = start.elapsed().as_secs_f64();
+    let factor = 200_000.0 / n as f64;
+    Ok(figure(
+        "dataset_paper_scale_s",
+        total * factor,
+        "s",
+        &format!(
+            "qloop dataset at 200 x 1000 trajectories x 1000 steps (greedy, all cores), extrapolated from {n} trajectories: generation {:.0} s + writing {:.0} s; {:.1} GB",
+            generated * factor,
+            (total - generated) * factor,
+            200_000.0 * 1000.0 * 16.0 / 1e9
+        ),
+    ))
+}

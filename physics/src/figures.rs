@@ -1,0 +1,126 @@
+//! Performance figures of the steppers, shared by `qloop bench` and `cargo bench`: each times a
+//! seeded workload on one core and keeps the best of three repeats, which is the least
+//! disturbed by other load. [`Figure`] and the timing helpers are used by the other crates'
+//! figures too.
+
+use crate::error::Result;
+use crate::models::{IsingChain, IsingParams, Qubit, QubitCavity, QubitCavityParams, QubitParams};
+use crate::{Model, Scheme, State, Stepper, WienerNoise, spectrum};
+use serde::Serialize;
+use std::time::Instant;
+
+/// One measured figure.
+#[derive(Clone, Debug, Serialize)]
+pub struct Figure {
+    /// Stable identifier.
+    pub name: String,
+    /// The measured value.
+    pub value: f64,
+    /// Unit of `value`.
+    pub unit: String,
+    /// What was measured and the goal, if any.
+    pub note: String,
+}
+
+/// Best-of-three wall time per call of `f`, in nanoseconds, where one run does `calls` calls.
+pub fn best_ns_per_call(calls: usize, mut run: impl FnMut()) -> f64 {
+    (0..3)
+        .map(|_| {
+            let start = Instant::now();
+            run();
+            start.elapsed().as_nanos() as f64 / calls as f64
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// ns per trajectory step (noise draw, record, update) of one model and scheme on one core.
+pub fn ns_per_step(
+    model: &dyn Model,
+    scheme: Scheme,
+    init: &State,
+    dt: f64,
+    steps: usize,
+) -> Result<f64> {
+    let mut stepper = Stepper::new(model, scheme, dt)?;
+    let n = stepper.channels();
+    let mut failed = None;
+    let ns = best_ns_per_call(steps, || {
+        let mut s = init.clone();
+        let mut noise = WienerNoise::new(1, 0, dt);
+        let (mut dw, mut dr) = (vec![0.0; n], vec![0.0; n]);
+        for _ in 0..steps {
+            noise.fill(&mut dw);
+            if let Err(e) = stepper.simulate(&mut s, 0.7, &dw, &mut dr) {
+                failed = Some(e);
+                return;
+            }
+        }
+        std::hint::black_box(&s);
+    });
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(ns),
+    }
+}
+
+/// A [`Figure`].
+pub fn figure(name: &str, value: f64, unit: &str, note: &str) -> Figure {
+    Figure {
+        name: name.into(),
+        value,
+        unit: unit.into(),
+        note: note.into(),
+    }
+}
+
+/// One trajectory step of each model on one core: the qubit (Euler, Rouchon), the qubit and
+/// cavity mode (d = 6), the Ising chain (N = 8, SSE); `scale` multiplies the workload sizes
+/// (1.0 for the reported figures, smaller for a quick check).
+pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
+    let sized = |n: f64| ((n * scale) as usize).max(10);
+    let mut out = Vec::new();
+    let qubit = Qubit::new(QubitParams::default())?;
+    let q0 = State::from_bloch(crate::presets::paper_initial_bloch())?;
+    for (scheme, goal) in [(Scheme::Euler, ""), (Scheme::Rouchon, "; goal <= 50 ns")] {
+        let ns = ns_per_step(&qubit, scheme, &q0, 0.03, sized(2e6))?;
+        out.push(figure(
+            &format!("qubit_{}_ns_per_step", scheme.name()),
+            ns,
+            "ns",
+            &format!("one trajectory step on one core, eta = 0.7, incl. noise{goal}; QuTiP 5 smesolve ~5700 ns here"),
+        ));
+    }
+    let cavity = QubitCavity::new(QubitCavityParams::default())?;
+    let c0 = State::from_bloch([0.0, 0.0, 1.0])?
+        .tensor(&State::basis(6, 0)?)
+        .into_density();
+    for (scheme, goal) in [(Scheme::Euler, ""), (Scheme::Rouchon, "; goal <= 2000 ns")] {
+        let ns = ns_per_step(&cavity, scheme, &c0, 0.03, sized(2e5))?;
+        out.push(figure(
+            &format!("cavity_d6_{}_ns_per_step", scheme.name()),
+            ns,
+            "ns",
+            &format!("qubit + cavity mode d = 6 (dim 12), one core{goal}"),
+        ));
+    }
+    let chain = IsingChain::new(IsingParams {
+        n: 8,
+        ..Default::default()
+    })?;
+    let i0 = State::Pure(spectrum::ground_state(&chain, chain.params().lambda_0)?.ground_state);
+    let ns = ns_per_step(
+        &chain,
+        Scheme::Sse,
+        &i0,
+        chain.params().duration / 2000.0,
+        sized(2e4),
+    )?;
+    out.push(figure(
+        "ising_n8_sse_ns_per_step",
+        ns,
+        "ns",
+        "Ising chain N = 8 (dim 256), pure state, one core; goal <= 20000 ns",
+    ));
+
+    Ok(out)
+}
