@@ -5,6 +5,8 @@
 //! the decision transformer ([`refine`]).
 
 pub mod config;
+#[cfg(test)]
+mod decision_tests;
 pub mod fidelity_loss;
 pub mod init;
 pub mod optim;
