@@ -40,8 +40,8 @@ impl TrainNet for PolicyNet {
 /// The model config for `data`: `base` with the data's bins and `dr_scale = 1 / sqrt(dt s)`
 /// for the stride `s` (a token's noise has unit variance); an error if the trajectories are
 /// longer than the context or not a whole number of strides, or if the data are driven
-/// ([`crate::data::dataset::Driver`]) and the network would read its applied controls (its decoder
-/// tokens are teacher labels, which a driver did not apply).
+/// ([`crate::data::dataset::Driver`]) and the network would read its applied controls (its
+/// decoder tokens are teacher labels, which a driver did not apply).
 pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
     if base.control_input && data.config.driver.is_some() {
         return Err(LearningError::Config(
@@ -150,4 +150,39 @@ pub fn objective(
     let table = next_fidelities(data, idx)?;
     let fl = expected_fidelity_loss(&logits, &table, dev)?;
     Ok((ce + fl.affine(fidelity_weight, 0.0)?)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::data::dataset::{DatasetConfig, Driver, generate_driven};
+    use policies::{PolicyConfig, build};
+
+    /// A driven dataset (its `applied` are the driver's controls, its labels the teacher's)
+    /// cannot train a transformer that reads controls, only one that reads the record.
+    #[test]
+    fn driven_datasets_train_only_record_only_transformers() {
+        let driver = PolicyConfig::Constant(policies::ConstantConfig { lambda: 1.5 });
+        let cfg = DatasetConfig {
+            trajectories: 24,
+            steps: 30,
+            shard_size: 10,
+            seed: 5,
+            driver: Some(Driver {
+                policy: driver.to_string(),
+                weights: None,
+            }),
+            ..DatasetConfig::default()
+        };
+        let make = || build(&driver);
+        let data = generate_driven(&cfg, Some(&make), false).unwrap();
+        let reads_controls = crate::ModelConfig::tiny();
+        let e = crate::training::config_for(&reads_controls, &data).unwrap_err();
+        assert!(e.to_string().contains("--record-only"), "{e}");
+        let record_only = crate::ModelConfig {
+            control_input: false,
+            context: 64,
+            ..crate::ModelConfig::tiny()
+        };
+        assert!(crate::training::config_for(&record_only, &data).is_ok());
+    }
 }

@@ -1,0 +1,47 @@
+//! The initial-state token's 8 numbers: of a qubit state ([`rho_features`]) and of an
+//! episode's initial state ([`episode_features`]).
+
+use crate::error::{LearningError, Result};
+use physics::models::ModelSpec;
+use physics::{EpisodeSpec, State};
+
+/// The initial-state token's 8 numbers of an episode: its qubit's initial state (on the
+/// qubit + cavity model the qubit's reduced state). An error for models without a qubit.
+pub fn episode_features(spec: &EpisodeSpec) -> Result<[f32; 8]> {
+    let initial = spec.initial.to_state()?;
+    let qubit = match &spec.model {
+        ModelSpec::Qubit(_) => initial,
+        ModelSpec::QubitCavity(p) => State::Density(physics::partial_trace(
+            &initial.to_density(),
+            2,
+            p.d,
+            physics::Keep::First,
+        )?),
+        other => {
+            return Err(LearningError::Config(format!(
+                "trained for a qubit, not the {} model",
+                other.name()
+            )));
+        }
+    };
+    rho_features(&qubit)
+}
+
+/// The 8 input numbers of a qubit state: `Re rho` row-major, then `Im rho` row-major.
+pub fn rho_features(state: &State) -> Result<[f32; 8]> {
+    if state.dim() != 2 {
+        return Err(LearningError::Config(format!(
+            "the initial-state token needs a qubit, got dimension {}",
+            state.dim()
+        )));
+    }
+    let m = state.to_density();
+    let mut out = [0.0f32; 8];
+    for i in 0..2 {
+        for j in 0..2 {
+            out[2 * i + j] = m[(i, j)].re as f32;
+            out[4 + 2 * i + j] = m[(i, j)].im as f32;
+        }
+    }
+    Ok(out)
+}

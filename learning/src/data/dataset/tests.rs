@@ -1,0 +1,191 @@
+//! Tests of generation, storage and the initial states of teacher datasets.
+
+use super::*;
+use physics::State;
+use policies::episode::run_episode;
+use policies::{Observation, PolicyConfig, build};
+
+fn small() -> DatasetConfig {
+    DatasetConfig {
+        trajectories: 24,
+        steps: 30,
+        shard_size: 10,
+        seed: 5,
+        ..DatasetConfig::default()
+    }
+}
+
+#[test]
+fn generation_is_thread_independent_and_round_trips() {
+    let cfg = small();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(|| generate(&cfg, false))
+        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap()
+        .install(|| generate(&cfg, false))
+        .unwrap();
+    assert_eq!(one, two);
+    assert_eq!(one.len(), 24);
+    assert_eq!(one.dr.len(), 24 * 30);
+    let dir = std::env::temp_dir().join(format!("qloop-dataset-test-{}", std::process::id()));
+    let meta = one.save(&dir).unwrap();
+    assert_eq!(meta.shards.len(), 3);
+    assert_eq!(meta.shards[2].trajectories, 4);
+    let back = Dataset::load(&dir).unwrap();
+    assert_eq!(back, one);
+    std::fs::remove_dir_all(&dir).unwrap();
+    // Bins are the nearest centres of the teacher's controls, which lie within bounds.
+    for (&c, &b) in one.control.iter().zip(&one.bin) {
+        assert!(c.abs() <= 4.0);
+        assert!((cfg.bins.centre(b as usize) - c as f64).abs() <= cfg.bins.width() / 2.0 + 1e-6);
+    }
+    // The greedy teacher acts: not all controls are zero.
+    assert!(one.control.iter().any(|&c| c.abs() > 0.1));
+}
+
+/// A driven dataset applies the driver's controls and labels each step with what the
+/// teacher computes from the same record and those controls: replaying the driver alone
+/// (same seed, so the same record) and feeding a fresh teacher its observations gives the
+/// stored labels. It round-trips with `applied`, joins a teacher dataset of the same
+/// system and refuses one of another (that it cannot train a transformer that reads controls
+/// is tested in `training::transformer`).
+#[test]
+fn driven_datasets_label_the_drivers_path_with_the_teacher() {
+    let driver = PolicyConfig::Constant(policies::ConstantConfig { lambda: 1.5 });
+    let cfg = DatasetConfig {
+        driver: Some(Driver {
+            policy: driver.to_string(),
+            weights: None,
+        }),
+        ..small()
+    };
+    let make = || build(&driver);
+    let data = generate_driven(&cfg, Some(&make), false).unwrap();
+    assert!(generate_driven(&cfg, None, false).is_err());
+    assert!(generate_driven(&small(), Some(&make), false).is_err());
+    let t = cfg.steps;
+    for i in [0usize, 7, 23] {
+        let spec = cfg.spec(i as u64, cfg.initial_bloch(i as u64)).unwrap();
+        let mut alone = build(&driver);
+        let run = run_episode(&spec, alone.as_mut()).unwrap();
+        let mut teacher = build(&cfg.teacher);
+        teacher.reset(&spec).unwrap();
+        let mut lambda = spec.initial_control;
+        for k in 0..t {
+            assert_eq!(data.dr[i * t + k], run.dr[k][0] as f32);
+            assert_eq!(data.applied[i * t + k], run.controls[k] as f32);
+            let label = teacher
+                .act(&Observation {
+                    step: k as u64,
+                    dr: &run.dr[k],
+                    applied: lambda,
+                })
+                .unwrap();
+            assert_eq!(
+                data.control[i * t + k],
+                label as f32,
+                "trajectory {i} step {k}"
+            );
+            assert_eq!(data.bin[i * t + k], cfg.bins.index(label) as u32);
+            lambda = run.controls[k];
+        }
+        assert_eq!(data.final_fidelity[i], run.final_fidelity() as f32);
+    }
+    // The constant driver applies 1.5 throughout; the greedy labels vary.
+    assert!(data.applied.iter().all(|&c| c == 1.5));
+    assert!(data.control.iter().any(|&c| (c - 1.5).abs() > 0.1));
+    let dir = std::env::temp_dir().join(format!("qloop-driven-test-{}", std::process::id()));
+    data.save(&dir).unwrap();
+    let back = Dataset::load(&dir).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert_eq!(back, data);
+    let taught = generate(&small(), false).unwrap();
+    assert_eq!(taught.applied, taught.control);
+    let joined = Dataset::concat(&[taught.clone(), data.clone()]).unwrap();
+    assert_eq!(joined.len(), 48);
+    assert_eq!(joined.config.trajectories, 48);
+    assert_eq!(joined.config.driver, cfg.driver);
+    let mut first_driven = data.select(&[0]);
+    first_driven.config = joined.config.clone();
+    assert_eq!(joined.select(&[24]), first_driven);
+    let other = generate(
+        &DatasetConfig {
+            eta: 0.5,
+            trajectories: 2,
+            ..small()
+        },
+        false,
+    )
+    .unwrap();
+    assert!(Dataset::concat(&[taught, other]).is_err());
+}
+
+#[test]
+fn initial_states_are_valid_and_mixed_as_configured() {
+    let cfg = DatasetConfig {
+        mixed_fraction: 0.5,
+        ..small()
+    };
+    let (mut pure, mut mixed) = (0, 0);
+    let mut mean = [0.0; 3];
+    let n = 4000;
+    for i in 0..n {
+        let r = cfg.initial_bloch(i);
+        let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+        assert!(len <= 1.0 + 1e-12);
+        if (len - 1.0).abs() < 1e-12 {
+            pure += 1;
+        } else {
+            mixed += 1;
+        }
+        for k in 0..3 {
+            mean[k] += r[k] / n as f64;
+        }
+        let f = rho_features(&State::from_bloch(r).unwrap()).unwrap();
+        // Tr rho = 1, Hermitian: rho01 = conj(rho10).
+        assert!((f[0] + f[3] - 1.0).abs() < 1e-6);
+        assert!((f[1] - f[2]).abs() < 1e-6 && (f[5] + f[6]).abs() < 1e-6);
+    }
+    // Binomial(4000, 1/2): 5 standard deviations are ~158.
+    assert!((pure as i64 - mixed as i64).abs() < 316, "{pure} {mixed}");
+    // Isotropic: each mean component has standard error < 1/sqrt(3 n) ~ 0.009.
+    for m in mean {
+        assert!(m.abs() < 0.05, "{mean:?}");
+    }
+    let all_pure = DatasetConfig {
+        mixed_fraction: 0.0,
+        ..small()
+    };
+    let r = all_pure.initial_bloch(7);
+    assert!(((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt() - 1.0).abs() < 1e-12);
+}
+
+#[test]
+fn bad_configs_are_rejected() {
+    for cfg in [
+        DatasetConfig {
+            teacher: PolicyConfig::Zero,
+            ..small()
+        },
+        DatasetConfig {
+            mixed_fraction: 1.5,
+            ..small()
+        },
+        DatasetConfig {
+            dt: -1.0,
+            ..small()
+        },
+        DatasetConfig {
+            shard_size: 0,
+            ..small()
+        },
+    ] {
+        assert!(generate(&cfg, false).is_err(), "{cfg:?}");
+    }
+}
