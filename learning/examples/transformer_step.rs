@@ -1,6 +1,7 @@
 //! Per-step inference time of the `TransformerPolicy` (the incremental f32 path) for the
-//! default small model (2 + 2 layers, d_model 64, 4 heads) on the paper's qubit scenario, and
-//! for comparison the time of one full candle forward pass over the whole episode.
+//! default small model (2 + 2 layers, d_model 64, 4 heads) on the paper's qubit scenario
+//! (`physics::presets::FIG2`), and for comparison the time of one full candle forward pass over
+//! the whole episode.
 //!
 //! `cargo run --release -p learning --example transformer_step [CHECKPOINT_DIR]`: with a
 //! checkpoint folder its weights are used, else freshly initialised ones (the cost is the same).
@@ -9,8 +10,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use learning::DTYPE;
 use learning::{FastNet, ModelConfig, PolicyNet, TransformerPolicy};
-use physics::models::{ModelSpec, QubitParams};
-use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use physics::{EpisodeSpec, State, StateData, presets};
 use policies::episode::run_episode;
 use policies::{Observation, Policy};
 use std::time::Instant;
@@ -33,20 +33,14 @@ fn main() -> anyhow::Result<()> {
             )
         }
     };
-    let r0 = [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0];
     let steps = 100.min(cfg.context);
+    // The paper's scenario, its initial state as a pure state (the preset's is a density
+    // matrix).
     let spec = EpisodeSpec {
-        model: ModelSpec::Qubit(QubitParams::default()),
-        scheme: Scheme::Rouchon,
-        dt: 0.03,
         steps,
         seed: 1,
-        episode: 0,
-        initial: StateData::from_state(&State::pure_from_bloch(r0)?),
-        target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
-        lambda_min: -4.0,
-        lambda_max: 4.0,
-        initial_control: 0.0,
+        initial: StateData::from_state(&State::pure_from_bloch(presets::paper_initial_bloch())?),
+        ..presets::FIG2.spec()
     };
     // A recorded episode supplies the record; then the policy is timed on it, step by step.
     let run = run_episode(&spec, &mut policy)?;

@@ -1,31 +1,25 @@
 //! End to end: a greedy teacher's dataset, a few seconds of training, and the trained
-//! `TransformerPolicy` on the paper's qubit scenario (QubitParams default: eta 0.7, kappa 1,
-//! eps 0; target Bloch (0, 1, 0); initial Bloch (2 sqrt(35) / 12, 0, 1/6); dt 0.03, 100 steps,
-//! bounds [-4, 4]) against the random policy.
+//! `TransformerPolicy` on the paper's qubit scenario (`physics::presets::FIG2`: eta 0.7, kappa
+//! 1, eps 0; target Bloch (0, 1, 0); initial Bloch (2 sqrt(35) / 12, 0, 1/6), here as a pure
+//! state; dt 0.03, 100 steps, bounds [-4, 4]) against the random policy.
 
 use learning::dataset::generate;
 use learning::training::{TrainIo, train};
 use learning::{DatasetConfig, FastNet, ModelConfig, TrainConfig, TransformerPolicy};
-use physics::models::{ModelSpec, QubitParams};
-use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use physics::{EpisodeSpec, State, StateData, presets};
 use policies::Policy;
 use policies::episode::run_ensemble;
 use policies::{PolicyConfig, RandomConfig, build};
 
 fn scenario(episode: u64) -> EpisodeSpec {
-    let r0 = [2.0 * 35f64.sqrt() / 12.0, 0.0, 1.0 / 6.0];
+    // The pure-state representation of the paper's initial state (the preset's is a density
+    // matrix).
+    let initial = State::pure_from_bloch(presets::paper_initial_bloch()).unwrap();
     EpisodeSpec {
-        model: ModelSpec::Qubit(QubitParams::default()),
-        scheme: Scheme::Rouchon,
-        dt: 0.03,
-        steps: 100,
         seed: 2024,
         episode,
-        initial: StateData::from_state(&State::pure_from_bloch(r0).unwrap()),
-        target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
-        lambda_min: -4.0,
-        lambda_max: 4.0,
-        initial_control: 0.0,
+        initial: StateData::from_state(&initial),
+        ..presets::FIG2.spec()
     }
 }
 
