@@ -1,6 +1,6 @@
-//! Learned feedback policies for the continuously measured qubit (see `docs/physics.md`,
-//! "What the learned policies see"), the paper's recurrent baselines, and the decision transformer of the Ising
-//! chain. One folder per network, training and data apart:
+//! Learned feedback policies for the continuously measured qubit (see `docs/physics.md`, "What the
+//! learned policies see"), the paper's recurrent baselines, and the decision transformer of the
+//! Ising chain. One folder per network, training and data apart:
 //!
 //! - [`transformer`]: the encoder-decoder network in candle ([`PolicyNet`]), its incremental
 //!   f32 path ([`FastNet`], with the kernels of [`kernels`] on AVX2 + FMA where available), the
@@ -13,7 +13,8 @@
 //!   [`TrainConfig`]) and the refinement loop of the decision transformer ([`refine`]).
 //! - [`data`]: teacher trajectories as safetensors shards plus JSON metadata ([`Dataset`],
 //!   [`DatasetConfig`], [`dataset::generate`]) and the bins of the control ([`Bins`]).
-//! - [`checkpoint`]: the files every network is saved as and loaded from ([`checkpoint::Checkpoint`]).
+//! - [`checkpoint`]: the files every network is saved as and loaded from
+//!   ([`checkpoint::Checkpoint`]).
 //! - [`shipped`]: the weights shipped under `models/`, embedded; [`registry`]: the learned half
 //!   of the policy registry ([`Learned`], [`policy_by_name`]).
 

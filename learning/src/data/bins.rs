@@ -1,5 +1,5 @@
-//! Discretisation of the control `lambda` into bins (`docs/physics.md`, "What the learned policies see": the source code
-//! uses 51 bins on [-4, 4]).
+//! Discretisation of the control `lambda` into bins (`docs/physics.md`, "What the learned policies
+//! see": the source code uses 51 bins on [-4, 4]).
 //!
 //! Bin `k` of `n` bins on `[lo, hi]` has centre `lo + k (hi - lo) / (n - 1)`; a control is
 //! clipped to `[lo, hi]` and mapped to the nearest centre.

@@ -1,6 +1,6 @@
-//! Decision transformer for ground-state preparation on the Ising chain (`docs/physics.md`,
-//! "What the learned policies see": tokens (return-to-go, record, action) per step; Chen et al., "Decision
-//! Transformer", NeurIPS 2021), in candle from ops with backward passes.
+//! Decision transformer for ground-state preparation on the Ising chain (`docs/physics.md`, "What
+//! the learned policies see": tokens (return-to-go, record, action) per step; Chen et al.,
+//! "Decision Transformer", NeurIPS 2021), in candle from ops with backward passes.
 //!
 //! # The control string
 //!

@@ -55,8 +55,8 @@ impl std::str::FromStr for RecurrentKind {
     }
 }
 
-/// Sizes and input conventions of a [`RecurrentNet`]. Defaults: the paper's baseline sizes
-/// (hidden 128, window 60), a GRU, 51 bins on [-4, 4], `dr_scale = 1 / sqrt(0.03)`,
+/// Sizes and input conventions of a [`RecurrentNet`](super::RecurrentNet). Defaults: the paper's
+/// baseline sizes (hidden 128, window 60), a GRU, 51 bins on [-4, 4], `dr_scale = 1 / sqrt(0.03)`,
 /// `control_scale = 1 / 4`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

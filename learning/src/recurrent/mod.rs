@@ -1,6 +1,6 @@
-//! The recurrent baselines of the source paper (a vanilla RNN and a GRU over a window of the
-//! last record increments; see `docs/physics.md`, "What the learned policies see"): the configuration ([`config`]),
-//! the network in candle for training ([`model`]) and as plain f32 arrays for serving
+//! The recurrent baselines of the source paper (a vanilla RNN and a GRU over a window of the last
+//! record increments; see `docs/physics.md`, "What the learned policies see"): the configuration
+//! ([`config`]), the network in candle for training ([`model`]) and as plain f32 arrays for serving
 //! ([`fast`]), both reading their weights by the one table of [`names`], and the served policy
 //! ([`policy`]).
 

@@ -1,6 +1,6 @@
-//! The recurrent baselines of the source paper (`docs/physics.md`, "What the learned policies see": a vanilla RNN and a GRU,
-//! hidden 128, over a window of the last 60 record increments plus the initial state), in
-//! candle ([`RecurrentNet`], configured by [`RecurrentConfig`]).
+//! The recurrent baselines of the source paper (`docs/physics.md`, "What the learned policies see":
+//! a vanilla RNN and a GRU, hidden 128, over a window of the last 60 record increments plus the
+//! initial state), in candle ([`RecurrentNet`], configured by [`RecurrentConfig`]).
 //!
 //! # Inputs, window and causality
 //!

@@ -63,8 +63,8 @@ pub struct TrainConfig {
     pub lr: f64,
     /// Decoupled weight decay. Default 0.
     pub weight_decay: f64,
-    /// Samples per batch ([`TrainNet::samples`]: trajectories for the transformer, (trajectory,
-    /// step) pairs for the recurrent networks). Default 32.
+    /// Samples per batch ([`TrainNet::samples`](super::TrainNet::samples): trajectories for the
+    /// transformer, (trajectory, step) pairs for the recurrent networks). Default 32.
     pub batch_size: usize,
     /// Most epochs. Default 100.
     pub epochs: usize,

@@ -1,13 +1,13 @@
-//! The fidelity loss through the simulated next state (`docs/physics.md`, "What the learned policies see": the paper's
-//! second loss beside cross-entropy).
+//! The fidelity loss through the simulated next state (`docs/physics.md`, "What the learned
+//! policies see": the paper's second loss beside cross-entropy).
 //!
-//! For control `t` of a teacher trajectory the filter state `rho_{t+1}` (after `dr_0..dr_t`,
-//! with the controls applied (the teacher's, or a driver's in a driven dataset), from the
-//! stored initial state) is propagated one noise-free step (`dW = 0`, so `dr` is its mean; the same Rouchon map the simulator uses)
-//! under each bin's control `lambda_b`, giving the next-state fidelities `F_{t,b}`. The loss is
-//! `1 - mean_t sum_b p_{t,b} F_{t,b}`, `p = softmax(logits)`: one minus the fidelity the
-//! network's control distribution reaches in expectation one step ahead. Its gradient flows
-//! through the softmax only (the table is data), so it needs no differentiable simulator; it
+//! For control `t` of a teacher trajectory the filter state `rho_{t+1}` (after `dr_0..dr_t`, with
+//! the controls applied (the teacher's, or a driver's in a driven dataset), from the stored initial
+//! state) is propagated one noise-free step (`dW = 0`, so `dr` is its mean; the same Rouchon map
+//! the simulator uses) under each bin's control `lambda_b`, giving the next-state fidelities
+//! `F_{t,b}`. The loss is `1 - mean_t sum_b p_{t,b} F_{t,b}`, `p = softmax(logits)`: one minus the
+//! fidelity the network's control distribution reaches in expectation one step ahead. Its gradient
+//! flows through the softmax only (the table is data), so it needs no differentiable simulator; it
 //! rewards putting probability on every bin that does as well as the teacher's, where the
 //! cross-entropy rewards the teacher's bin alone.
 

@@ -133,8 +133,8 @@ pub fn save_checkpoint<C: Serialize>(
     crate::checkpoint::save(dir, Layout::SUPERVISED, varmap, config, report)
 }
 
-/// Trains a transformer of `base` (adapted to the data by [`super::transformer::config_for`]) on `data` under
-/// `cfg`. The returned weights are those of the best validation loss.
+/// Trains a transformer of `base` (adapted to the data by [`super::transformer::config_for`]) on
+/// `data` under `cfg`. The returned weights are those of the best validation loss.
 pub fn train(
     data: &Dataset,
     base: &ModelConfig,

@@ -17,9 +17,9 @@ pub enum Positions {
     Sinusoidal,
 }
 
-/// Sizes and input conventions of the encoder-decoder network. The defaults are the small CPU
-/// model of `docs/physics.md`, "What the learned policies see" (2 + 2 layers, d_model 64, 4 heads); the paper used 6 + 6
-/// layers, d_model 512, 8 heads, context 1024 ([`ModelConfig::paper`]).
+/// Sizes and input conventions of the encoder-decoder network. The defaults are the small CPU model
+/// of `docs/physics.md`, "What the learned policies see" (2 + 2 layers, d_model 64, 4 heads); the
+/// paper used 6 + 6 layers, d_model 512, 8 heads, context 1024 ([`ModelConfig::paper`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {

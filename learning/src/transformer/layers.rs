@@ -79,7 +79,7 @@ impl Attention {
             .contiguous()
     }
 
-    /// `x`: `[B, L, d]`, `memory`: `[B, S, d]`, `mask`: `[L, S]` (0 or [`MASKED`]) ->
+    /// `x`: `[B, L, d]`, `memory`: `[B, S, d]`, `mask`: `[L, S]` (0 or `MASKED`, -1e9) ->
     /// `[B, L, d]`.
     pub fn forward(&self, x: &Tensor, memory: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let (b, l, d) = x.dims3()?;

@@ -1,6 +1,6 @@
-//! The encoder-decoder transformer of the source paper's feedback policy (`docs/physics.md`,
-//! "What the learned policies see"), in candle, built only from ops that have backward passes (hand-written layer
-//! norm, `ops::softmax(x, D::Minus1)`, no fused or flash kernels).
+//! The encoder-decoder transformer of the source paper's feedback policy (`docs/physics.md`, "What
+//! the learned policies see"), in candle, built only from ops that have backward passes
+//! (hand-written layer norm, `ops::softmax(x, D::Minus1)`, no fused or flash kernels).
 //!
 //! # Tokens and causality
 //!
@@ -9,12 +9,12 @@
 //!   [`ModelConfig::dr_scale`], a linear layer from 1 number); plus positions. Its
 //!   self-attention is causally masked, so the output at token `j + 1` depends on the initial
 //!   state and `dr_0..dr_j` only.
-//! - [`QuantumDecoder`]: token `t` is the control held over interval `t` (a learned embedding
-//!   of its bin; a start token of index `bins` for `t = 0`), plus positions; causally masked
-//!   self-attention over tokens `0..=t`; cross-attention to encoder tokens `0..=t + 1` (the
-//!   initial state and `dr_0..dr_t`); feed-forward; the logits over the bins. With the
-//!   timing (`docs/physics.md`), the output at `t` is control `t`, computed from `dr_0..dr_t` and held over
-//!   interval `t + 1`.
+//! - [`QuantumDecoder`]: token `t` is the control held over interval `t` (a learned embedding of
+//!   its bin; a start token of index `bins` for `t = 0`), plus positions; causally masked
+//!   self-attention over tokens `0..=t`; cross-attention to encoder tokens `0..=t + 1` (the initial
+//!   state and `dr_0..dr_t`); feed-forward; the logits over the bins. With the timing
+//!   (`docs/physics.md`), the output at `t` is control `t`, computed from `dr_0..dr_t` and held
+//!   over interval `t + 1`.
 //!
 //! Blocks are pre-norm: `x += Attn(LN(x))`, `x += FF(LN(x))`, `FF = W2 gelu(W1 x)` (tanh form),
 //! and a final layer norm closes each stack (the blocks of [`super::layers`]). Weights are named
