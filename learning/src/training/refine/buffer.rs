@@ -63,20 +63,7 @@ impl Buffer {
     }
 }
 
-/// Mean and standard error of `xs` (s.e. 0 for fewer than two).
-pub fn mean_sem(xs: impl IntoIterator<Item = f64>) -> (f64, f64) {
-    let v: Vec<f64> = xs.into_iter().collect();
-    let n = v.len() as f64;
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let mean = v.iter().sum::<f64>() / n;
-    if v.len() < 2 {
-        return (mean, 0.0);
-    }
-    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    (mean, (var / n).sqrt())
-}
+pub use physics::stats::mean_sem;
 
 /// The batch of buffer rows `idx`: every token carries its episode's normalised return.
 pub fn batch_of(buf: &[Rollout], idx: &[usize], cfg: &DtConfig, g: f64) -> DtBatch {
