@@ -5,6 +5,10 @@
 //! listening peer) in separate processes on a loopback port, and its validation of bad controls
 //! against `qloop sim`'s. The tests skip themselves (with a message) when `python3` lacks the
 //! `eclipse-zenoh` or `protobuf` packages they need.
+//!
+//! Why this file is long: each test starts the Python bridge as a process and shares its
+//! launcher, its skip logic and the generated session inputs (3,605 of them) with the others;
+//! the differential test's input generator is most of the length.
 
 mod common;
 use common::{Guard, qloop};

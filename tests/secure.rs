@@ -3,6 +3,9 @@
 //! certificate of the CA do not connect; a controller's certificate cannot put a spec, fake the
 //! simulator's measurements or active controller, or swap; an observer cannot swap; and a full
 //! run of `qloop sim`, `control`, `record` and `swap` as processes works and replays.
+//!
+//! Why this file is long: every test needs the same certificates, configuration files and
+//! process launchers of the secure topology, set up here once.
 
 mod common;
 use common::{Guard, fails_with, interrupt, qloop, wait_with_timeout};

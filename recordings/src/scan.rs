@@ -8,6 +8,10 @@
 //! ([`crate::recover`]) skips a damaged chunk whole and goes on when the chunk's record is
 //! framed consistently (its length equals its header's plus its compressed size), so that the
 //! next record starts where the chunk says it does.
+//!
+//! Why this file is about 600 lines: it is the one record walker that both the reader and the
+//! recovery use, and its checks run in the order the format defines them; split, the order
+//! would have to be read across files.
 
 use crate::damage::{ChunkInfo, Damage, DamageKind};
 use crate::{RecordingError, Result};

@@ -1,0 +1,74 @@
+//! Tests of [`super`]: the args module's unit tests, apart so that the module reads at once.
+
+use super::*;
+
+#[test]
+fn defaults_are_the_paper_scenarios_and_foreign_flags_are_rejected() {
+    let a = ModelArgs::default();
+    assert_eq!(a.spec(4).unwrap(), ModelSpec::Qubit(QubitParams::default()));
+    let a = ModelArgs {
+        model: Some(ModelKind::Qubit),
+        omega: Some(1.0),
+        ..Default::default()
+    };
+    assert!(a.spec(4).unwrap_err().to_string().contains("--omega"));
+    let a = ModelArgs {
+        model: Some(ModelKind::Ising),
+        n: vec![4, 6],
+        ..Default::default()
+    };
+    assert!(a.single_n().is_err());
+    assert!(matches!(
+        a.spec(6).unwrap(),
+        ModelSpec::Ising(IsingParams { n: 6, .. })
+    ));
+    assert!(parse_bloch("0, 1,0").unwrap() == [0.0, 1.0, 0.0]);
+    assert!(parse_bloch("0,1").is_err());
+    assert!(
+        parse_bloch("0,inf,0")
+            .unwrap_err()
+            .to_string()
+            .contains("finite")
+    );
+}
+
+#[test]
+fn episodes_are_checked_counted_and_expanded() {
+    let args = EpisodeArgs {
+        episodes: Some(3),
+        steps: Some(10),
+        ..Default::default()
+    };
+    let e = args.episodes(1).unwrap();
+    assert_eq!((e.count, e.first.steps, e.channels), (3, 10, 1));
+    let indices: Vec<u64> = e.specs().iter().map(|s| s.episode).collect();
+    assert_eq!(indices, [0, 1, 2]);
+    assert!(e.memory(2) > e.memory(1));
+    assert!(e.check_memory(1, "test").is_ok());
+    let huge = Episodes {
+        count: u64::from(u32::MAX),
+        ..e
+    };
+    let err = huge.check_memory(1000, "test").unwrap_err().to_string();
+    assert!(
+        err.contains("1000 runs") && err.contains("--episodes or --steps"),
+        "{err}"
+    );
+    let bad = EpisodeArgs {
+        model: ModelArgs {
+            eta: Some(1.5),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let err = bad.episodes(1).unwrap_err().to_string();
+    assert!(
+        err.contains("1.5 for --eta") && err.contains("(0, 1]"),
+        "{err}"
+    );
+    let bad = EpisodeArgs {
+        steps: Some(0),
+        ..Default::default()
+    };
+    assert!(bad.episodes(1).unwrap_err().to_string().contains("--steps"));
+}
