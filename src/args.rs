@@ -46,41 +46,41 @@ pub struct ModelArgs {
     #[arg(long, value_enum)]
     pub model: Option<ModelKind>,
     /// Detection efficiency in (0, 1] [default: 0.7; ising 1].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Measured channel (every model)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub eta: Option<f64>,
     /// Measured decay rate, >= 0 [default: qubit 1, qubit-cavity 0.2, ising 0.148 g].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Measured channel (every model)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub kappa: Option<f64>,
     /// Qubit detuning eps of eps/2 sz [default: 0].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Qubit (qubit, qubit-cavity)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub eps: Option<f64>,
     /// Local-oscillator phase in radians (0: x quadrature, 1.5708: y quadrature) [default: 0].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Measured channel (every model)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub phi: Option<f64>,
     /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Cavity mode (qubit-cavity)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub omega: Option<f64>,
     /// Coupling: qubit-mode g (qubit-cavity, default 0.5) or sx sx coupling (ising, default 6.07).
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Couplings (qubit-cavity, ising)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub g: Option<f64>,
     /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
+    #[arg(help_heading = "Cavity mode (qubit-cavity)", long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub d: Option<usize>,
     /// Chain length(s) in 1..=12 (ising), comma-separated where a command takes several [default: 4].
-    #[arg(long, value_delimiter = ',', allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
+    #[arg(help_heading = "Ising chain (ising)", long, value_delimiter = ',', allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     #[serde(default)]
     pub n: Vec<usize>,
     /// Longitudinal field h (ising) [default: 1.19 g].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Ising chain (ising)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub h: Option<f64>,
     /// Measurement normalisation (ising): collective, per-spin (1/sqrt N) or mean (1/N) [default: collective].
-    #[arg(long, value_parser = parse_norm)]
+    #[arg(help_heading = "Ising chain (ising)", long, value_parser = parse_norm)]
     pub norm: Option<MeasurementNorm>,
     /// Initial control lambda_0 (ising) [default: -0.097 g].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Ising chain (ising)", long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda0: Option<f64>,
     /// Final control lambda_T (ising) [default: 1.27 g].
-    #[arg(long = "lambda-t", allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(help_heading = "Ising chain (ising)", long = "lambda-t", allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_t: Option<f64>,
 }
 
@@ -99,9 +99,32 @@ impl ModelArgs {
         }
     }
 
-    fn reject(&self, model: &str, flags: &[(&str, bool)]) -> Result<()> {
-        for (name, given) in flags {
-            if *given {
+    /// Every model parameter flag, whether it is given, and the models it applies to: the one
+    /// place that says which flag belongs to which model (a model's help heading says it too).
+    fn parameter_flags(&self) -> [(&'static str, bool, &'static [ModelKind]); 12] {
+        use ModelKind::{Ising, Qubit, QubitCavity};
+        const ALL: &[ModelKind] = &[Qubit, QubitCavity, Ising];
+        const QUBITS: &[ModelKind] = &[Qubit, QubitCavity];
+        [
+            ("eta", self.eta.is_some(), ALL),
+            ("kappa", self.kappa.is_some(), ALL),
+            ("phi", self.phi.is_some(), ALL),
+            ("eps", self.eps.is_some(), QUBITS),
+            ("omega", self.omega.is_some(), &[QubitCavity]),
+            ("d", self.d.is_some(), &[QubitCavity]),
+            ("g", self.g.is_some(), &[QubitCavity, Ising]),
+            ("n", !self.n.is_empty(), &[Ising]),
+            ("h", self.h.is_some(), &[Ising]),
+            ("norm", self.norm.is_some(), &[Ising]),
+            ("lambda0", self.lambda0.is_some(), &[Ising]),
+            ("lambda-t", self.lambda_t.is_some(), &[Ising]),
+        ]
+    }
+
+    /// Refuses a given flag that does not apply to `kind`.
+    fn reject_foreign(&self, kind: ModelKind, model: &str) -> Result<()> {
+        for (name, given, models) in self.parameter_flags() {
+            if given && !models.contains(&kind) {
                 bail!("--{name} does not apply to --model {model}");
             }
         }
@@ -119,19 +142,7 @@ impl ModelArgs {
     fn unchecked_spec(&self, n: usize) -> Result<ModelSpec> {
         Ok(match self.kind() {
             ModelKind::Qubit => {
-                self.reject(
-                    "qubit",
-                    &[
-                        ("omega", self.omega.is_some()),
-                        ("g", self.g.is_some()),
-                        ("d", self.d.is_some()),
-                        ("n", !self.n.is_empty()),
-                        ("h", self.h.is_some()),
-                        ("norm", self.norm.is_some()),
-                        ("lambda0", self.lambda0.is_some()),
-                        ("lambda-t", self.lambda_t.is_some()),
-                    ],
-                )?;
+                self.reject_foreign(ModelKind::Qubit, "qubit")?;
                 let d = QubitParams::default();
                 ModelSpec::Qubit(QubitParams {
                     eps: self.eps.unwrap_or(d.eps),
@@ -141,16 +152,7 @@ impl ModelArgs {
                 })
             }
             ModelKind::QubitCavity => {
-                self.reject(
-                    "qubit-cavity",
-                    &[
-                        ("n", !self.n.is_empty()),
-                        ("h", self.h.is_some()),
-                        ("norm", self.norm.is_some()),
-                        ("lambda0", self.lambda0.is_some()),
-                        ("lambda-t", self.lambda_t.is_some()),
-                    ],
-                )?;
+                self.reject_foreign(ModelKind::QubitCavity, "qubit-cavity")?;
                 let d = QubitCavityParams::default();
                 ModelSpec::QubitCavity(QubitCavityParams {
                     eps: self.eps.unwrap_or(d.eps),
@@ -163,14 +165,7 @@ impl ModelArgs {
                 })
             }
             ModelKind::Ising => {
-                self.reject(
-                    "ising",
-                    &[
-                        ("eps", self.eps.is_some()),
-                        ("omega", self.omega.is_some()),
-                        ("d", self.d.is_some()),
-                    ],
-                )?;
+                self.reject_foreign(ModelKind::Ising, "ising")?;
                 let d = IsingParams::default();
                 ModelSpec::Ising(IsingParams {
                     n,
@@ -336,34 +331,50 @@ impl ZenohArgs {
     }
 }
 
-/// The episodes a simulator serves: model, timing, states and control bounds.
+/// The trajectories of a model: the model, steps, time step, seed, integrator, initial state
+/// and target. One group for every command that integrates a model (`sim`, `demo`, `ensemble`
+/// and the others that take [`EpisodeArgs`]), so each flag and its help are written once.
 #[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
-pub struct EpisodeArgs {
+pub struct TrajectoryArgs {
     /// Model and parameters.
     #[command(flatten)]
     #[serde(flatten)]
     pub model: ModelArgs,
-    /// Number of episodes, 1..=4294967295 (episode k uses noise stream k of the seed).
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
-    pub episodes: Option<u64>,
-    /// Steps per episode, 1..=4294967295 [default: 100; ising 2000].
+    /// Steps per trajectory (episode), >= 1; an episode served over the network at most
+    /// 4294967295 [default: 100; ising 2000, i.e. the paper's g T = 5.56].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Time step, > 0 [default: 0.03; ising T/steps].
     #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
-    /// Seed of the noise [default: 0].
+    /// Seed of the noise (trajectory or episode k uses ChaCha8 stream k) [default: 0].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: Option<u64>,
-    /// Integrator of the true state [default: rouchon; ising sse at eta = 1].
+    /// Integrator of the true state: euler, rouchon or sse (pure states, eta = 1) [default:
+    /// rouchon; ising sse at eta = 1].
     #[arg(long)]
     pub scheme: Option<Scheme>,
-    /// Initial state: Bloch x,y,z or ground [default: the paper's sqrt(7/12)|0> + sqrt(5/12)|1>; ising ground].
+    /// Initial state: qubit Bloch vector x,y,z (cavity in vacuum; every spin of a chain) or
+    /// ground [default: the paper's sqrt(7/12)|0> + sqrt(5/12)|1>; ising ground of H(lambda_0)].
     #[arg(long, allow_hyphen_values = true)]
     pub init: Option<String>,
-    /// Fidelity target: unit Bloch x,y,z or ground [default: 0,1,0; ising ground of H(lambda_T)].
+    /// Fidelity target: unit Bloch vector x,y,z or ground (ising: of H(lambda_T)) [default:
+    /// 0,1,0; ising ground].
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<String>,
+}
+
+/// The episodes a simulator serves: the trajectories ([`TrajectoryArgs`], whose fields read
+/// through this struct), their number and the control bounds.
+#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
+pub struct EpisodeArgs {
+    /// Model, steps, time step, seed, integrator and states.
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub trajectory: TrajectoryArgs,
+    /// Number of episodes, 1..=4294967295 (episode k uses noise stream k of the seed).
+    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
+    pub episodes: Option<u64>,
     /// Control bound L >= 0: controls lie in [-L, L] [default: 4, the paper's code; ising
     /// max(|lambda_0|, |lambda_T|) + 6].
     #[arg(long = "lambda-max", allow_hyphen_values = true, value_parser = flags::finite)]
@@ -371,6 +382,14 @@ pub struct EpisodeArgs {
     /// Control held over the first interval, in [-L, L] [default: 0; ising lambda_0].
     #[arg(long = "initial-control", allow_hyphen_values = true, value_parser = flags::finite)]
     pub initial_control: Option<f64>,
+}
+
+impl std::ops::Deref for EpisodeArgs {
+    type Target = TrajectoryArgs;
+
+    fn deref(&self) -> &TrajectoryArgs {
+        &self.trajectory
+    }
 }
 
 /// Steps and time step of a model's runs: the given values, else 100 steps of 0.03 (the paper's

@@ -75,12 +75,15 @@ fn cavity_dataset_strided_training_and_serving_over_zenoh() {
 
     // The checkpoint serves a cavity episode, holding each decision over 4 steps.
     let spec = qloop::args::EpisodeArgs {
-        model: qloop::args::ModelArgs {
-            model: Some(qloop::args::ModelKind::QubitCavity),
+        trajectory: qloop::args::TrajectoryArgs {
+            model: qloop::args::ModelArgs {
+                model: Some(qloop::args::ModelKind::QubitCavity),
+                ..Default::default()
+            },
+            steps: Some(40),
+            init: Some("0,0,1".into()),
             ..Default::default()
         },
-        steps: Some(40),
-        init: Some("0,0,1".into()),
         ..Default::default()
     }
     .specs(1)
@@ -99,7 +102,10 @@ fn cavity_dataset_strided_training_and_serving_over_zenoh() {
     }
     // It refuses the bare qubit, which it was not trained for.
     let qubit = qloop::args::EpisodeArgs {
-        steps: Some(40),
+        trajectory: qloop::args::TrajectoryArgs {
+            steps: Some(40),
+            ..Default::default()
+        },
         ..Default::default()
     }
     .specs(1)

@@ -12,7 +12,7 @@ use messages::v1;
 use policies::{Observation, Policy};
 use policies::{PolicyConfig, build};
 use prost::Message;
-use qloop::args::EpisodeArgs;
+use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use qloop::replay::episodes;
 use recordings::{McapLog, Recorder, read_recording};
 use sim_node::{ClockMode, Fallback, SimConfig, serve as serve_sim};
@@ -23,9 +23,12 @@ use zenoh::Wait;
 
 fn spec(steps: usize, seed: u64) -> physics::EpisodeSpec {
     EpisodeArgs {
+        trajectory: TrajectoryArgs {
+            steps: Some(steps),
+            seed: Some(seed),
+            ..Default::default()
+        },
         episodes: Some(1),
-        steps: Some(steps),
-        seed: Some(seed),
         ..Default::default()
     }
     .specs(1)

@@ -13,7 +13,7 @@ use physics::{EpisodeSpec, TargetSpec};
 use policies::episode::run_episode;
 use policies::{PolicyConfig, build};
 use prost::Message;
-use qloop::args::EpisodeArgs;
+use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, request_swap, serve as serve_sim};
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -24,9 +24,12 @@ const STEPS: usize = 40;
 
 fn specs(seed: u64) -> Vec<EpisodeSpec> {
     EpisodeArgs {
+        trajectory: TrajectoryArgs {
+            seed: Some(seed),
+            steps: Some(STEPS),
+            ..Default::default()
+        },
         episodes: Some(2),
-        seed: Some(seed),
-        steps: Some(STEPS),
         ..Default::default()
     }
     .specs(2)

@@ -14,7 +14,7 @@ use physics::{EpisodeSpec, ModelSpec, Simulator, State};
 use policies::Policy;
 use policies::Sweep;
 use policies::episode::run_episode;
-use qloop::args::{EpisodeArgs, ModelArgs, ModelKind};
+use qloop::args::{EpisodeArgs, ModelArgs, ModelKind, TrajectoryArgs};
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve as serve_sim};
 use std::time::Duration;
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint};
@@ -23,14 +23,17 @@ type C = Complex64;
 
 fn specs(n: usize, steps: usize, episodes: u64) -> Vec<EpisodeSpec> {
     EpisodeArgs {
-        model: ModelArgs {
-            model: Some(ModelKind::Ising),
-            n: vec![n],
-            ..ModelArgs::default()
+        trajectory: TrajectoryArgs {
+            model: ModelArgs {
+                model: Some(ModelKind::Ising),
+                n: vec![n],
+                ..ModelArgs::default()
+            },
+            seed: Some(11),
+            steps: Some(steps),
+            ..Default::default()
         },
         episodes: Some(episodes),
-        seed: Some(11),
-        steps: Some(steps),
         ..Default::default()
     }
     .specs(episodes)

@@ -55,7 +55,10 @@ fn dataset_then_train_then_serve_the_transformer() {
     }
     // The checkpoint is a policy: it acts within the bounds of the paper's episode.
     let spec: EpisodeSpec = qloop::args::EpisodeArgs {
-        steps: Some(20),
+        trajectory: qloop::args::TrajectoryArgs {
+            steps: Some(20),
+            ..Default::default()
+        },
         ..Default::default()
     }
     .specs(1)
@@ -257,7 +260,10 @@ fn dataset_then_train_then_serve_a_gru() {
         );
     }
     let spec: EpisodeSpec = qloop::args::EpisodeArgs {
-        steps: Some(20),
+        trajectory: qloop::args::TrajectoryArgs {
+            steps: Some(20),
+            ..Default::default()
+        },
         ..Default::default()
     }
     .specs(1)

@@ -9,7 +9,7 @@ use physics::EpisodeSpec;
 use policies::episode::run_episode;
 use policies::{PolicyConfig, build};
 use prost::Message;
-use qloop::args::EpisodeArgs;
+use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use recordings::{McapLog, read_recording};
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve as serve_sim};
 use std::time::Duration;
@@ -29,9 +29,12 @@ fn peers() -> (Session, Session) {
 
 fn specs(episodes: u64, seed: u64) -> Vec<EpisodeSpec> {
     EpisodeArgs {
+        trajectory: TrajectoryArgs {
+            seed: Some(seed),
+            steps: Some(40),
+            ..Default::default()
+        },
         episodes: Some(episodes),
-        seed: Some(seed),
-        steps: Some(40),
         ..Default::default()
     }
     .specs(episodes)

@@ -17,7 +17,7 @@ use physics::EpisodeSpec;
 use policies::episode::run_episode;
 use policies::{PolicyConfig, build};
 use prost::Message;
-use qloop::args::EpisodeArgs;
+use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, request_swap, serve as serve_sim};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -103,9 +103,12 @@ fn ping_until_subscribed(hub: &Session, key: &str, subs: &[&Subscriber]) {
 
 fn spec(steps: usize, seed: u64) -> EpisodeSpec {
     EpisodeArgs {
+        trajectory: TrajectoryArgs {
+            steps: Some(steps),
+            seed: Some(seed),
+            ..Default::default()
+        },
         episodes: Some(1),
-        steps: Some(steps),
-        seed: Some(seed),
         ..Default::default()
     }
     .specs(1)

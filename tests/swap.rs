@@ -7,7 +7,7 @@ use messages::keys::RunKeys;
 use messages::v1;
 use policies::{PolicyConfig, build};
 use prost::Message;
-use qloop::args::EpisodeArgs;
+use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use qloop::replay::{episodes, shadow_disagreement};
 use recordings::{McapLog, Recorder, read_recording};
 use sim_node::{ClockMode, Fallback, SimConfig, request_swap, serve as serve_sim};
@@ -18,9 +18,12 @@ use zenoh::Wait;
 #[test]
 fn swapping_controllers_within_an_episode_loses_no_step() {
     let spec = EpisodeArgs {
+        trajectory: TrajectoryArgs {
+            steps: Some(80),
+            seed: Some(9),
+            ..Default::default()
+        },
         episodes: Some(1),
-        steps: Some(80),
-        seed: Some(9),
         ..Default::default()
     }
     .specs(1)

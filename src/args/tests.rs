@@ -35,8 +35,11 @@ fn defaults_are_the_paper_scenarios_and_foreign_flags_are_rejected() {
 #[test]
 fn episodes_are_checked_counted_and_expanded() {
     let args = EpisodeArgs {
+        trajectory: TrajectoryArgs {
+            steps: Some(10),
+            ..Default::default()
+        },
         episodes: Some(3),
-        steps: Some(10),
         ..Default::default()
     };
     let e = args.episodes(1).unwrap();
@@ -55,8 +58,11 @@ fn episodes_are_checked_counted_and_expanded() {
         "{err}"
     );
     let bad = EpisodeArgs {
-        model: ModelArgs {
-            eta: Some(1.5),
+        trajectory: TrajectoryArgs {
+            model: ModelArgs {
+                eta: Some(1.5),
+                ..Default::default()
+            },
             ..Default::default()
         },
         ..Default::default()
@@ -67,7 +73,10 @@ fn episodes_are_checked_counted_and_expanded() {
         "{err}"
     );
     let bad = EpisodeArgs {
-        steps: Some(0),
+        trajectory: TrajectoryArgs {
+            steps: Some(0),
+            ..Default::default()
+        },
         ..Default::default()
     };
     assert!(bad.episodes(1).unwrap_err().to_string().contains("--steps"));

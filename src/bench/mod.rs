@@ -10,7 +10,7 @@
 //! Latency figures over Zenoh are percentiles of one long series (two sessions of this process
 //! over TCP loopback, after a warm-up), the least of three such rounds.
 
-use crate::args::{ModelArgs, ModelKind};
+use crate::args::{ModelArgs, ModelKind, TrajectoryArgs};
 use crate::commands::ensemble::{EnsembleArgs, compute as ensemble};
 use anyhow::{Result, bail};
 use physics::EpisodeSpec;
@@ -30,12 +30,15 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
     let traj = sized(4000.0);
     let steps = 100;
     let args = |threads| EnsembleArgs {
-        model: ModelArgs {
-            model: Some(ModelKind::Qubit),
+        trajectory: TrajectoryArgs {
+            model: ModelArgs {
+                model: Some(ModelKind::Qubit),
+                ..Default::default()
+            },
+            steps: Some(steps),
             ..Default::default()
         },
         traj: Some(traj),
-        steps: Some(steps),
         threads: Some(threads),
         ..Default::default()
     };

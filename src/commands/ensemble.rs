@@ -1,7 +1,7 @@
 //! `qloop ensemble`: an in-process ensemble of one model under open-loop (constant) control,
 //! with per-step means and standard errors of the qubit observables, fidelity and energy.
 
-use crate::args::{ModelArgs, default_scheme, state_flag, steps_and_dt};
+use crate::args::{TrajectoryArgs, default_scheme, state_flag, steps_and_dt};
 use crate::config::merge_with_file;
 use crate::progress::progress_bar;
 use crate::states::{initial_state, target};
@@ -21,36 +21,17 @@ pub struct EnsembleArgs {
     #[arg(long)]
     #[serde(skip)]
     pub config: Option<PathBuf>,
-    /// Model and parameters.
+    /// Model, steps, time step, seed, integrator and states.
     #[command(flatten)]
     #[serde(flatten)]
-    pub model: ModelArgs,
+    pub trajectory: TrajectoryArgs,
     /// Constant control lambda held over the whole run [default: 0].
     #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda: Option<f64>,
-    /// Time step, > 0 [default: 0.03; ising T/2000].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub dt: Option<f64>,
-    /// Number of steps, >= 1 [default: 100; ising 2000, i.e. the paper's g T = 5.56].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
-    pub steps: Option<usize>,
     /// Number of trajectories, >= 1 (with --steps, as many as fit in the available memory:
     /// about 2.5 bytes per trajectory step are held until the end) [default: 1000].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub traj: Option<usize>,
-    /// Seed of the noise (trajectory k uses ChaCha8 stream k) [default: 0].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
-    pub seed: Option<u64>,
-    /// Integrator: euler, rouchon or sse (pure states, eta = 1) [default: rouchon; ising sse at eta = 1].
-    #[arg(long)]
-    pub scheme: Option<Scheme>,
-    /// Initial state: qubit Bloch vector x,y,z (cavity in vacuum; every spin of a chain) or
-    /// ground [default: the paper's sqrt(7/12)|0> + sqrt(5/12)|1>; ising ground of H(lambda_0)].
-    #[arg(long, allow_hyphen_values = true)]
-    pub init: Option<String>,
-    /// Fidelity target: unit Bloch vector x,y,z or ground (ising: of H(lambda_T)) [default: 0,1,0; ising ground].
-    #[arg(long, allow_hyphen_values = true)]
-    pub target: Option<String>,
     /// Worker threads, 0 for all cores, at most 4 x the cores [default: 0]. Results do not
     /// depend on it.
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
@@ -59,6 +40,14 @@ pub struct EnsembleArgs {
     #[arg(long)]
     #[serde(default)]
     pub json: bool,
+}
+
+impl std::ops::Deref for EnsembleArgs {
+    type Target = TrajectoryArgs;
+
+    fn deref(&self) -> &TrajectoryArgs {
+        &self.trajectory
+    }
 }
 
 /// Per-step ensemble statistics.
