@@ -25,6 +25,17 @@ pub enum ModelKind {
     Ising,
 }
 
+impl ModelKind {
+    /// Its `--model` name.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Qubit => "qubit",
+            ModelKind::QubitCavity => "qubit-cavity",
+            ModelKind::Ising => "ising",
+        }
+    }
+}
+
 /// Parses a measurement normalisation: collective, per-spin or mean.
 pub fn parse_norm(s: &str) -> Result<MeasurementNorm, String> {
     match s {
@@ -125,7 +136,11 @@ impl ModelArgs {
     fn reject_foreign(&self, kind: ModelKind, model: &str) -> Result<()> {
         for (name, given, models) in self.parameter_flags() {
             if given && !models.contains(&kind) {
-                bail!("--{name} does not apply to --model {model}");
+                let owners: Vec<&str> = models.iter().map(|m| m.name()).collect();
+                bail!(
+                    "--{name} applies to --model {} only, not to --model {model}",
+                    owners.join(", ")
+                );
             }
         }
         Ok(())

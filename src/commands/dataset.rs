@@ -2,14 +2,14 @@
 //! (safetensors shards + JSON); with `--driver` a trained policy drives the episodes and the
 //! teacher labels them (DAgger data, [`learning::dataset`]).
 
-use crate::args::{flag_error, parse_bloch};
+use crate::args::{ModelArgs, flag_error, parse_bloch};
 use crate::{flags, footprint};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::dataset::{CavityMode, Driver};
 use learning::{Bins, DatasetConfig, dataset};
 use physics::MAX_STEPS;
-use physics::models::QubitCavityParams;
+use physics::ModelSpec;
 use policies::PolicyConfig;
 use serde_json::json;
 use std::path::PathBuf;
@@ -21,10 +21,11 @@ pub struct DatasetArgs {
     /// Output folder (metadata.json + shard-*.safetensors).
     #[arg(long, short)]
     pub out: PathBuf,
-    /// System: qubit, or qubit-cavity (the qubit coupled to a damped cavity mode that starts
-    /// in vacuum; the record is the cavity output's).
-    #[arg(long, default_value = "qubit")]
-    pub model: String,
+    /// Model and parameters: `--model qubit` or `qubit-cavity` (the qubit coupled to a damped
+    /// cavity mode that starts in vacuum; the record is the cavity output's), with the model
+    /// flags of every command (`--eta`, `--eps`, `--kappa`; `--omega`, `--g`, `--d`).
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Teacher policy: greedy (maximises the qubit's reduced fidelity), greedy=joint (the
     /// overlap with target (x) vacuum, qubit-cavity only) or paqs (qubit only).
     #[arg(long, default_value = "greedy")]
@@ -51,25 +52,6 @@ pub struct DatasetArgs {
     /// Time step, > 0.
     #[arg(long, default_value_t = 0.03, allow_hyphen_values = true, value_parser = flags::finite)]
     pub dt: f64,
-    /// Detection efficiency in (0, 1].
-    #[arg(long, default_value_t = 0.7, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub eta: f64,
-    /// Qubit detuning.
-    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub eps: f64,
-    /// Decay rate of the measured channel (the qubit's, or the cavity's), >= 0 [default:
-    /// qubit 1, qubit-cavity 0.2].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub kappa: Option<f64>,
-    /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub omega: Option<f64>,
-    /// Qubit-mode coupling g (qubit-cavity) [default: 0.5].
-    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub g: Option<f64>,
-    /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
-    #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
-    pub d: Option<usize>,
     /// Control bound L > 0 (controls in [-L, L]).
     #[arg(long = "lambda-max", default_value_t = 4.0, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_max: f64,
@@ -148,44 +130,40 @@ pub fn run(args: DatasetArgs) -> Result<()> {
     if !matches!(teacher, PolicyConfig::Greedy(_) | PolicyConfig::Paqs(_)) {
         bail!("the teacher must be greedy or paqs, got {}", args.teacher);
     }
-    let cavity = match args.model.as_str() {
-        "qubit" => {
-            for (flag, set) in [
-                ("omega", args.omega.is_some()),
-                ("g", args.g.is_some()),
-                ("d", args.d.is_some()),
-            ] {
-                if set {
-                    bail!("--{flag} applies to --model qubit-cavity only");
-                }
-            }
+    if args.model.phi.is_some() {
+        bail!("--phi: qloop dataset records the x quadrature only (phi = 0)");
+    }
+    // (eta, eps, kappa) of the measured channel, and the cavity mode if there is one.
+    let (params, cavity) = match args.model.spec(1)? {
+        ModelSpec::Qubit(p) => {
             if matches!(teacher, PolicyConfig::Greedy(ref g) if !g.reduced) {
                 bail!("--teacher greedy=joint needs --model qubit-cavity");
             }
-            None
+            ((p.eta, p.eps, p.kappa), None)
         }
-        "qubit-cavity" => {
+        ModelSpec::QubitCavity(p) => {
             if matches!(teacher, PolicyConfig::Paqs(_)) {
                 bail!("PaQS is derived for a bare qubit; use --teacher greedy or greedy=joint");
             }
-            let mode = CavityMode::default();
-            Some(CavityMode {
-                omega: args.omega.unwrap_or(mode.omega),
-                g: args.g.unwrap_or(mode.g),
-                d: args.d.unwrap_or(mode.d),
-            })
+            let mode = CavityMode {
+                omega: p.omega,
+                g: p.g,
+                d: p.d,
+            };
+            ((p.eta, p.eps, p.kappa), Some(mode))
         }
-        other => bail!("unknown --model {other:?} (expected qubit or qubit-cavity)"),
+        ModelSpec::Ising(_) => {
+            bail!(
+                "unknown --model \"ising\" for qloop dataset (expected qubit or qubit-cavity; the chain's decision transformer makes its own data: qloop train --policy decision-transformer)"
+            )
+        }
     };
-    let (default_kappa, default_steps) = match cavity {
-        None => (1.0, 100),
-        Some(_) => (QubitCavityParams::default().kappa, 2000),
-    };
+    let default_steps = if cavity.is_some() { 2000 } else { 100 };
     let cfg = DatasetConfig {
         teacher,
-        eta: args.eta,
-        eps: args.eps,
-        kappa: args.kappa.unwrap_or(default_kappa),
+        eta: params.0,
+        eps: params.1,
+        kappa: params.2,
         cavity,
         dt: args.dt,
         steps: args.steps.unwrap_or(default_steps),
