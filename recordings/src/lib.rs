@@ -17,6 +17,7 @@
 mod damage;
 pub mod figures;
 mod logtime;
+mod own_log;
 mod player;
 mod reader;
 mod recorder;
@@ -27,6 +28,7 @@ mod writer;
 
 pub use damage::{ChunkInfo, Damage, DamageKind};
 pub use logtime::{describe_log_range, describe_log_time, is_calendar_time};
+pub use own_log::OwnLog;
 pub use player::{Pace, PlayOptions, PlayReport, play};
 pub use reader::{RecordedMessage, Recording, read_bytes, read_recording};
 pub use recorder::Recorder;

@@ -19,9 +19,12 @@
 //! (`config/secure/`) and those certificates.
 
 pub mod certs;
+mod publish;
 mod role;
+pub mod runs;
 mod secure;
 
+pub use publish::Outlet;
 pub use role::Role;
 pub use secure::{DEFAULT_TLS_ENDPOINT, SHIPPED, Secure, ShippedConfig, shipped_config};
 
