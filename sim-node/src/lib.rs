@@ -4,10 +4,15 @@
 //! the truth, takes the control back (rejecting and counting bad ones), and at the end
 //! publishes the outcome and the loop statistics.
 
+mod config;
+mod episode;
 mod node;
+mod ready;
 mod swap;
+mod wiring;
 
-pub use node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve, serve_runs};
+pub use config::{ClockMode, EpisodeReport, Fallback, SimConfig};
+pub use node::{serve, serve_runs};
 pub use protocol::Rejection;
 pub use swap::request_swap;
 
