@@ -1,0 +1,84 @@
+//! What a controller asks the simulator's queryables for: the spec (published before this
+//! node started, or missed while its subscriptions were propagating) and the history of the
+//! episode in progress (joining or restarting mid-episode).
+
+use crate::context::{Context, State};
+use messages::keys::RunKeys;
+use messages::{Wire, v1};
+use std::sync::Mutex;
+use std::time::Duration;
+use zenoh::{Session, Wait};
+
+/// Fetches the spec from the simulator's queryable and handles each reply as a spec.
+pub(crate) fn spec(z: &Session, keys: &RunKeys, state: &Mutex<State>, ctx: &Context) {
+    let Ok(replies) = z
+        .get(keys.spec())
+        .timeout(Duration::from_millis(200))
+        .wait()
+    else {
+        return;
+    };
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result()
+            && let Ok(mut st) = state.lock()
+        {
+            ctx.on_spec(
+                &mut st,
+                &sample.payload().to_bytes(),
+                sample.key_expr().as_str(),
+            );
+        }
+    }
+}
+
+/// Feeds the steps missed from the simulator's history; only the newest step's control is
+/// published (the simulator waits for it).
+pub(crate) fn history(z: &Session, keys: &RunKeys, state: &Mutex<State>, ctx: &Context) {
+    let Ok(replies) = z
+        .get(keys.history())
+        .timeout(Duration::from_millis(500))
+        .wait()
+    else {
+        return;
+    };
+    while let Ok(reply) = replies.recv() {
+        let Ok(sample) = reply.result() else { continue };
+        let history = match v1::History::decode_bytes(&sample.payload().to_bytes()) {
+            Ok(h) => h,
+            Err(e) => {
+                tracing::warn!(error = %e, "malformed history refused");
+                continue;
+            }
+        };
+        let Ok(mut st) = state.lock() else { return };
+        let fed = catch_up(&mut st, ctx, &history);
+        st.behind = false;
+        tracing::info!(
+            steps = fed,
+            episode = history.episode,
+            "caught up from the simulator's history"
+        );
+    }
+}
+
+/// Feeds the history's steps this node has not served yet, until one is not served; how many
+/// were fed.
+fn catch_up(st: &mut State, ctx: &Context, history: &v1::History) -> usize {
+    let newest = history.measurements.last().map(|m| m.step);
+    let mut fed = 0;
+    for m in history
+        .measurements
+        .iter()
+        .filter(|m| m.episode == history.episode)
+    {
+        let before = st.session.position();
+        if before.is_some_and(|(e, next)| e == m.episode && m.step < next) {
+            continue;
+        }
+        if !ctx.on_measurement(st, m, Some(m.step) == newest) {
+            break;
+        }
+        fed += 1;
+    }
+    fed
+}
