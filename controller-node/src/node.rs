@@ -2,7 +2,7 @@
 //! [`protocol::ControllerSession`].
 //!
 //! Receive -> check (the session) -> act -> encode -> publish, in the subscriber callback (the
-//! fastest path measured on this stack; see [`crate::context`]). A spec is a candidate until
+//! fastest path measured on this stack; see `context`). A spec is a candidate until
 //! the simulator's measurements name it by digest; on a candidate the policy is reset and the
 //! node announces itself ready on `<prefix>/controller/<id>` with the spec's digest, and the
 //! simulator starts the episode when the active controller is ready for its own spec.

@@ -1,6 +1,6 @@
 //! The simulator node's entry points: [`serve`] serves a run's episodes one after another,
 //! [`serve_runs`] several runs at once on one session. Per episode: announce the spec and wait
-//! for a ready controller ([`crate::ready`]), run the steps ([`crate::episode`]), publish the
+//! for a ready controller (`ready`), run the steps (`episode`), publish the
 //! outcome and the loop statistics.
 
 use crate::episode::{Episode, Trace};
