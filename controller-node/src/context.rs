@@ -2,8 +2,8 @@
 //! [`protocol::ControllerSession`]: reset the policy and announce readiness on a spec, act on
 //! a measurement and publish the control on the key of the role the simulator gave it.
 
-use crate::node::{ControllerConfig, NodeError, NodeReport};
-use crate::wiring::Outlets;
+use crate::config::{ControllerConfig, NodeError, NodeReport};
+use crate::outlets::Outlets;
 use messages::{Wire, v1};
 use policies::{Observation, Policy};
 use prost::Message;

@@ -13,84 +13,15 @@
 //! effect exactly at the step the simulator says. Both roles feed the filter the control the
 //! simulator applied (`Measurement.applied`).
 
+use crate::config::zerr;
+pub use crate::config::{ControllerConfig, NodeError, NodeReport};
 use crate::context::{Context, State, Wake};
-use crate::wiring::zerr;
-use messages::keys::RunKeys;
 use policies::Policy;
 use recordings::{OwnLog, SharedLog};
-use std::collections::BTreeMap;
 use std::sync::mpsc::{Receiver, channel};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::Session;
-
-/// Configuration of a controller node.
-#[derive(Clone, Debug)]
-pub struct ControllerConfig {
-    /// The run's keys.
-    pub keys: RunKeys,
-    /// This controller's id (its name in `Control.controller` and in swap requests).
-    pub id: String,
-    /// Standby for measurements that name no active controller (bridges that predate
-    /// `Measurement.active`); otherwise the simulator's measurements decide the role.
-    pub shadow: bool,
-    /// Stop after this many episodes (`None`: serve until the process ends or `idle` passes).
-    pub episodes: Option<u64>,
-    /// Give up when no message from a simulator arrived for this long: an error when an
-    /// episode was in progress, none was served yet, or fewer than `episodes` were done.
-    pub idle: Option<Duration>,
-}
-
-/// Errors of the controller node.
-#[derive(Debug, thiserror::Error)]
-pub enum NodeError {
-    /// Zenoh failed.
-    #[error("zenoh: {0}")]
-    Zenoh(String),
-    /// No simulator traffic for the idle time while one was still expected.
-    #[error(
-        "no simulator traffic for {seconds} s on run {run} ({done} episodes done{expected}); is the simulator running and reachable?"
-    )]
-    Idle {
-        /// The run.
-        run: String,
-        /// The idle time.
-        seconds: f64,
-        /// Episodes completed.
-        done: u64,
-        /// ", of N expected" or ", one in progress" or empty.
-        expected: String,
-    },
-}
-
-/// What a controller node did.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct NodeReport {
-    /// Episodes completed (final step answered).
-    pub episodes: u64,
-    /// Controls published on the control key (as the active controller).
-    pub controls: u64,
-    /// Controls published on the shadow key (as a standby).
-    pub shadow_controls: u64,
-    /// Measurements not fed to the policy (refused, stale, ahead of the expected step, or of
-    /// an episode not yet known).
-    pub ignored: u64,
-    /// Input refused by the session, by reason (specs and measurements; see
-    /// `protocol::InputRejection`).
-    pub refused: BTreeMap<String, u64>,
-    /// Specs the policy was reset for (the simulator's, one per episode; more when another
-    /// sender's spec reached this node before the simulator's measurements named its own).
-    pub prepared: u64,
-    /// Policy errors (the simulator applies its fallback).
-    pub policy_errors: u64,
-    /// Role changes, as the simulator's measurements stated them.
-    pub role_changes: u64,
-    /// Steps fed to the policy from the simulator's history (joining or restarting
-    /// mid-episode), without publishing their controls.
-    pub caught_up: u64,
-    /// Wall time of `act` calls, in nanoseconds, one per control.
-    pub compute_ns: Vec<u64>,
-}
 
 /// Serves `policy` for run `cfg.keys` until `cfg.episodes` are done or `cfg.idle` passes with
 /// no traffic. Records its own traffic into `log` when given.

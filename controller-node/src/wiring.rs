@@ -1,40 +1,12 @@
-//! The Zenoh side of a controller node: its publishers (control, shadow, status) and its
-//! subscriptions (measurements, then specs).
+//! The Zenoh subscriptions of a controller node (measurements, then specs); its publishers are
+//! in `outlets`.
 
+use crate::config::{NodeError, zerr};
 use crate::context::{Context, State};
-use crate::node::NodeError;
-use messages::keys::{RunKeys, controller_status};
+use messages::keys::RunKeys;
 use std::sync::{Arc, Mutex};
-use transport::Outlet;
 use zenoh::pubsub::Subscriber;
 use zenoh::{Session, Wait};
-
-/// A Zenoh (or transport) failure as this crate's error.
-pub(crate) fn zerr(e: impl std::fmt::Display) -> NodeError {
-    NodeError::Zenoh(e.to_string())
-}
-
-/// The node's publishers.
-pub(crate) struct Outlets {
-    /// Controls as the active controller.
-    pub(crate) control: Outlet,
-    /// Controls as a standby.
-    pub(crate) shadow: Outlet,
-    /// This node's status (ready for a spec, its role).
-    pub(crate) status: Outlet,
-}
-
-impl Outlets {
-    /// Declares the publishers of controller `id` in run `keys`.
-    pub(crate) fn declare(z: &Session, keys: &RunKeys, id: &str) -> Result<Self, NodeError> {
-        let outlet = |key| Outlet::declare(z, key).map_err(zerr);
-        Ok(Self {
-            control: outlet(keys.control())?,
-            shadow: outlet(keys.shadow(id))?,
-            status: outlet(controller_status(keys.prefix(), id))?,
-        })
-    }
-}
 
 /// The node's subscriptions, kept for as long as it serves.
 pub(crate) struct Subscriptions {
