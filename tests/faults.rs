@@ -207,14 +207,16 @@ fn control_process(endpoint: &str, run: &str) -> Guard {
     )
 }
 
-/// The controller process is killed (SIGKILL) at step 60 of a 300-step lockstep episode: the
+/// The controller process is killed (SIGKILL) at step 60 of a 3000-step lockstep episode: the
 /// simulator applies its fallback to the following steps and counts them missing; a new
-/// controller process started at step 80 resumes at the current step (it feeds the steps it
+/// controller process started some 16 fallback steps later resumes at the current step (it feeds the steps it
 /// missed from the history), so the rest of the episode runs on its controls. Killed at once
 /// and restarted within a few seconds, the loss stays small and bounded.
 #[test]
 fn a_killed_controller_is_covered_by_the_fallback_and_a_restarted_one_resumes() {
-    let spec = spec(300, 23);
+    // Long enough that the kill lands mid-episode however late the operator's thread sees
+    // step 60 (a healthy lockstep step takes tens of microseconds).
+    let spec = spec(3000, 23);
     let endpoint = loopback_endpoint(free_loopback_port().unwrap());
     let sim_session = ZenohOptions::listening(&endpoint).open().unwrap();
     let op_session = ZenohOptions::connecting(&endpoint).open().unwrap();
@@ -227,17 +229,29 @@ fn a_killed_controller_is_covered_by_the_fallback_and_a_restarted_one_resumes() 
             .wait()
             .unwrap();
         let mut first = Some(first);
+        // Steps on the fallback arrive one lockstep timeout (100 ms) apart; the measurements
+        // queued before the kill arrive at once. Counting the slow ones makes the restart come
+        // after ~15 missing steps however late this thread saw step 60 on a loaded machine.
+        let (mut last, mut slow) = (Instant::now(), 0);
         loop {
             let Ok(Some(sample)) = meas.recv_timeout(Duration::from_secs(20)) else {
                 panic!("no measurement")
             };
             let m = v1::Measurement::decode(sample.payload().to_bytes().as_ref()).unwrap();
-            if m.step == 60 {
+            if m.step >= 60 && first.is_some() {
                 // Dropping the guard kills the process.
                 drop(first.take());
+                last = Instant::now();
+                continue;
             }
-            if m.step == 80 {
-                return control_process(&op_endpoint, op_keys.run());
+            if first.is_none() {
+                if last.elapsed() >= Duration::from_millis(60) {
+                    slow += 1;
+                }
+                last = Instant::now();
+                if slow >= 16 {
+                    return control_process(&op_endpoint, op_keys.run());
+                }
             }
         }
     });
@@ -254,9 +268,9 @@ fn a_killed_controller_is_covered_by_the_fallback_and_a_restarted_one_resumes() 
     let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();
     let _second = operator.join().unwrap();
     let r = &reports[0];
-    // About steps 61..=80 ran on the fallback (the kill lands a step or two after the operator
-    // sees step 60); a restart within ~6 s costs at most 60 more (without the resume all ~220
-    // remaining steps would be missing).
+    // About 16 steps after the kill ran on the fallback before the restart (counted by their
+    // spacing, whenever the operator saw step 60); a restart within ~6 s costs at most 60 more
+    // (without the resume all remaining steps would be missing).
     assert!(
         (15..=80).contains(&r.outcome.missing),
         "missing {} (episode took {:?})",

@@ -36,7 +36,7 @@ REJECTIONS = (
 )
 
 #: How many accepted controls are kept to tell a repeat from a conflict (Rust `trim`).
-ACCEPTED_KEPT = 16
+ACCEPTED_KEPT = 1024
 
 _FNV_OFFSET = 0xCBF29CE484222325
 _FNV_PRIME = 0x100000001B3

@@ -28,4 +28,4 @@ pub use controller::{
 pub use digest::spec_digest;
 pub use rejection::Rejection;
 pub use rules::control_value;
-pub use sim::{ControlEvent, FallbackRule, SimSession, StatusEvent};
+pub use sim::{ACCEPTED_KEPT, ControlEvent, FallbackRule, SimSession, StatusEvent};

@@ -490,8 +490,12 @@ impl SimSession {
 }
 
 /// Keeps the last few accepted controls (enough to tell a repeat from a conflict).
+/// How many accepted controls a session remembers to tell a repeat from a conflict: a second
+/// sender under one id that lags further behind is counted as `repeated-step`.
+pub const ACCEPTED_KEPT: usize = 1024;
+
 fn trim(accepted: &mut VecDeque<(u64, f64, String)>) {
-    while accepted.len() > 16 {
+    while accepted.len() > ACCEPTED_KEPT {
         accepted.pop_front();
     }
 }
