@@ -11,7 +11,7 @@ use messages::keys::RunKeys;
 use messages::{Wire, v1};
 use physics::{EpisodeSpec, TargetSpec};
 use policies::episode::run_episode;
-use policies::{PolicyConfig, build};
+use policies::{Policy, PolicyConfig, build};
 use prost::Message;
 use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, request_swap, serve as serve_sim};
@@ -49,6 +49,22 @@ fn run_under_attack(
     specs: &[EpisodeSpec],
     intruder: impl FnOnce(Session, RunKeys) + Send + 'static,
 ) -> Attacked {
+    run_policy_under_attack(run, specs, build(&greedy()), intruder)
+}
+
+/// How long the paced controller and intruder take per step where a test counts every one of
+/// the intruder's controls: a lockstep step otherwise lasts tens of microseconds, and on a
+/// loaded machine (the tests of this file run in parallel) the intruder's thread can fall a
+/// whole episode behind, its controls arriving after the episode ended, where nothing counts.
+const PACE: Duration = Duration::from_millis(5);
+
+/// [`run_under_attack`] with the controller's `policy`.
+fn run_policy_under_attack(
+    run: &str,
+    specs: &[EpisodeSpec],
+    policy: Box<dyn Policy>,
+    intruder: impl FnOnce(Session, RunKeys) + Send + 'static,
+) -> Attacked {
     let endpoint = loopback_endpoint(free_loopback_port().unwrap());
     let sim_session = ZenohOptions::listening(&endpoint).open().unwrap();
     let ctrl_session = ZenohOptions::connecting(&endpoint).open().unwrap();
@@ -62,7 +78,7 @@ fn run_under_attack(
         idle: Some(Duration::from_secs(20)),
     };
     let controller =
-        std::thread::spawn(move || serve_controller(&ctrl_session, &ccfg, build(&greedy()), None));
+        std::thread::spawn(move || serve_controller(&ctrl_session, &ccfg, policy, None));
     let evil_keys = keys.clone();
     let evil = std::thread::spawn(move || intruder(evil_session, evil_keys));
     let cfg = SimConfig {
@@ -291,7 +307,8 @@ fn invalid_and_conflicting_specs_mid_episode_are_refused_whole() {
 #[test]
 fn puts_on_the_active_key_and_swaps_to_nobody_take_over_nothing() {
     let specs = specs(34);
-    let attacked = run_under_attack("h-active", &specs, |s, keys| {
+    let paced = Box::new(Paced(build(&greedy()), PACE));
+    let attacked = run_policy_under_attack("h-active", &specs, paced, |s, keys| {
         put(
             &s,
             &keys.active(),
@@ -351,8 +368,12 @@ fn puts_on_the_active_key_and_swaps_to_nobody_take_over_nothing() {
 #[test]
 fn a_second_sender_under_the_controllers_id_is_detected_at_every_step() {
     let specs = specs(35);
-    let attacked = run_under_attack("h-spoof", &specs, |s, keys| {
+    // Both senders take PACE per step, so whichever wins a step the other's control arrives
+    // while the episode still runs.
+    let paced = Box::new(Paced(build(&greedy()), PACE));
+    let attacked = run_policy_under_attack("h-spoof", &specs, paced, |s, keys| {
         watch_measurements(&s, &keys, Duration::from_secs(20), |m| {
+            std::thread::sleep(PACE);
             put(
                 &s,
                 &keys.control(),
@@ -435,6 +456,24 @@ fn garbage_on_every_key_changes_nothing_and_stalls_nobody() {
             "{:?}",
             r.outcome
         );
+    }
+}
+
+/// A policy that takes at least `.1` per step (then answers as `.0`).
+struct Paced(Box<dyn Policy>, Duration);
+
+impl Policy for Paced {
+    fn name(&self) -> &str {
+        self.0.name()
+    }
+
+    fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
+        self.0.reset(spec)
+    }
+
+    fn act(&mut self, obs: &policies::Observation<'_>) -> policies::Result<f64> {
+        std::thread::sleep(self.1);
+        self.0.act(obs)
     }
 }
 
