@@ -55,8 +55,10 @@ pub struct RecordedEpisode {
     pub run: String,
     /// The spec the simulator served (the one its measurements name).
     pub spec: EpisodeSpec,
-    /// The spec as published (its digest is `spec_digest`).
+    /// The spec as published.
     pub spec_bytes: Vec<u8>,
+    /// Its digest (`protocol::spec_digest` of `spec_bytes`), computed once.
+    pub digest: u64,
     /// Measurements by step (the first of each step that names this spec).
     pub measurements: BTreeMap<u64, v1::Measurement>,
     /// Truth by step (carries the control applied over each interval).
@@ -209,6 +211,7 @@ pub fn read_run(rec: &Recording) -> Result<RecordedRun> {
             run,
             spec,
             spec_bytes: bytes,
+            digest,
             measurements: BTreeMap::new(),
             truth: BTreeMap::new(),
             controls: Vec::new(),
@@ -231,7 +234,7 @@ pub fn read_run(rec: &Recording) -> Result<RecordedRun> {
                 continue;
             };
             if let Some(i) = find(&mut out, x.episode) {
-                if x.spec_digest != 0 && x.spec_digest != spec_digest(&out[i].spec_bytes) {
+                if x.spec_digest != 0 && x.spec_digest != out[i].digest {
                     skip("foreign measurement");
                     continue;
                 }
