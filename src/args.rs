@@ -1,230 +1,22 @@
-//! Argument groups shared by every subcommand that takes a model (zenoh examples'
-//! `CommonArgs` pattern): one clap struct for the model and its parameters.
+//! Argument groups shared by the subcommands (zenoh examples' `CommonArgs` pattern): the
+//! model and its parameters ([`model`]), the trajectories and episodes of a model, and the
+//! Zenoh session and keys.
 
 use crate::flags;
 pub use crate::flags::parse_bloch;
-use anyhow::{Context, Result, anyhow, bail};
-use clap::{Args, ValueEnum};
+use anyhow::{Context, Result};
+use clap::Args;
 use messages::keys::RunKeys;
-use physics::models::{IsingParams, MeasurementNorm, QubitCavityParams, QubitParams};
-use physics::{EpisodeSpec, MAX_STEPS, ModelSpec, PhysicsError, Scheme, StateData, TargetSpec};
+use physics::{EpisodeSpec, MAX_STEPS, ModelSpec, Scheme, StateData, TargetSpec, presets};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use transport::{DEFAULT_ENDPOINT, Mode, Role, Secure, ZenohOptions};
 
-/// Which physical system.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum ModelKind {
-    /// Driven qubit measured on its decay channel.
-    #[default]
-    Qubit,
-    /// Qubit coupled to a damped, measured cavity mode.
-    QubitCavity,
-    /// Mixed-field Ising chain with a collective measurement.
-    Ising,
-}
-
-impl ModelKind {
-    /// Its `--model` name.
-    pub fn name(self) -> &'static str {
-        match self {
-            ModelKind::Qubit => "qubit",
-            ModelKind::QubitCavity => "qubit-cavity",
-            ModelKind::Ising => "ising",
-        }
-    }
-}
-
-/// Parses a measurement normalisation: collective, per-spin or mean.
-pub fn parse_norm(s: &str) -> Result<MeasurementNorm, String> {
-    match s {
-        "collective" => Ok(MeasurementNorm::Collective),
-        "per-spin" => Ok(MeasurementNorm::PerSpin),
-        "mean" => Ok(MeasurementNorm::Mean),
-        other => Err(format!(
-            "unknown normalisation {other:?} (expected collective, per-spin or mean)"
-        )),
-    }
-}
-
-/// The model and its parameters. Unset parameters take the model's documented defaults (the
-/// source paper's scenarios, see docs/physics.md); a parameter that the model does not have is an
-/// error.
-#[derive(Args, Clone, Debug, Default, Serialize, Deserialize)]
-pub struct ModelArgs {
-    /// System: qubit, qubit-cavity or ising [default: qubit].
-    #[arg(long, value_enum)]
-    pub model: Option<ModelKind>,
-    /// Detection efficiency in (0, 1] [default: 0.7; ising 1].
-    #[arg(help_heading = "Measured channel (every model)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub eta: Option<f64>,
-    /// Measured decay rate, >= 0 [default: qubit 1, qubit-cavity 0.2, ising 0.148 g].
-    #[arg(help_heading = "Measured channel (every model)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub kappa: Option<f64>,
-    /// Qubit detuning eps of eps/2 sz [default: 0].
-    #[arg(help_heading = "Qubit (qubit, qubit-cavity)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub eps: Option<f64>,
-    /// Local-oscillator phase in radians (0: x quadrature, 1.5708: y quadrature) [default: 0].
-    #[arg(help_heading = "Measured channel (every model)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub phi: Option<f64>,
-    /// Cavity mode frequency Omega (qubit-cavity) [default: 1].
-    #[arg(help_heading = "Cavity mode (qubit-cavity)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub omega: Option<f64>,
-    /// Coupling: qubit-mode g (qubit-cavity, default 0.5) or sx sx coupling (ising, default 6.07).
-    #[arg(help_heading = "Couplings (qubit-cavity, ising)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub g: Option<f64>,
-    /// Cavity Fock-space truncation in 2..=64 (qubit-cavity) [default: 6].
-    #[arg(help_heading = "Cavity mode (qubit-cavity)", long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
-    pub d: Option<usize>,
-    /// Chain length(s) in 1..=12 (ising), comma-separated where a command takes several [default: 4].
-    #[arg(help_heading = "Ising chain (ising)", long, value_delimiter = ',', allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
-    #[serde(default)]
-    pub n: Vec<usize>,
-    /// Longitudinal field h (ising) [default: 1.19 g].
-    #[arg(help_heading = "Ising chain (ising)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub h: Option<f64>,
-    /// Measurement normalisation (ising): collective, per-spin (1/sqrt N) or mean (1/N) [default: collective].
-    #[arg(help_heading = "Ising chain (ising)", long, value_parser = parse_norm)]
-    pub norm: Option<MeasurementNorm>,
-    /// Initial control lambda_0 (ising) [default: -0.097 g].
-    #[arg(help_heading = "Ising chain (ising)", long, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub lambda0: Option<f64>,
-    /// Final control lambda_T (ising) [default: 1.27 g].
-    #[arg(help_heading = "Ising chain (ising)", long = "lambda-t", allow_hyphen_values = true, value_parser = flags::finite)]
-    pub lambda_t: Option<f64>,
-}
-
-impl ModelArgs {
-    /// The chosen model kind.
-    pub fn kind(&self) -> ModelKind {
-        self.model.unwrap_or_default()
-    }
-
-    /// The one chain length of a command that takes a single model (default 4).
-    pub fn single_n(&self) -> Result<usize> {
-        match self.n.as_slice() {
-            [] => Ok(IsingParams::default().n),
-            [n] => Ok(*n),
-            many => bail!("this command takes one chain length, got --n {many:?}"),
-        }
-    }
-
-    /// Every model parameter flag, whether it is given, and the models it applies to: the one
-    /// place that says which flag belongs to which model (a model's help heading says it too).
-    fn parameter_flags(&self) -> [(&'static str, bool, &'static [ModelKind]); 12] {
-        use ModelKind::{Ising, Qubit, QubitCavity};
-        const ALL: &[ModelKind] = &[Qubit, QubitCavity, Ising];
-        const QUBITS: &[ModelKind] = &[Qubit, QubitCavity];
-        [
-            ("eta", self.eta.is_some(), ALL),
-            ("kappa", self.kappa.is_some(), ALL),
-            ("phi", self.phi.is_some(), ALL),
-            ("eps", self.eps.is_some(), QUBITS),
-            ("omega", self.omega.is_some(), &[QubitCavity]),
-            ("d", self.d.is_some(), &[QubitCavity]),
-            ("g", self.g.is_some(), &[QubitCavity, Ising]),
-            ("n", !self.n.is_empty(), &[Ising]),
-            ("h", self.h.is_some(), &[Ising]),
-            ("norm", self.norm.is_some(), &[Ising]),
-            ("lambda0", self.lambda0.is_some(), &[Ising]),
-            ("lambda-t", self.lambda_t.is_some(), &[Ising]),
-        ]
-    }
-
-    /// Refuses a given flag that does not apply to `kind`.
-    fn reject_foreign(&self, kind: ModelKind, model: &str) -> Result<()> {
-        for (name, given, models) in self.parameter_flags() {
-            if given && !models.contains(&kind) {
-                let owners: Vec<&str> = models.iter().map(|m| m.name()).collect();
-                bail!(
-                    "--{name} applies to --model {} only, not to --model {model}",
-                    owners.join(", ")
-                );
-            }
-        }
-        Ok(())
-    }
-
-    /// The model spec, with chain length `n` for the Ising chain, every parameter checked
-    /// (an error names the flag).
-    pub fn spec(&self, n: usize) -> Result<ModelSpec> {
-        let spec = self.unchecked_spec(n)?;
-        spec.validate().map_err(flag_error)?;
-        Ok(spec)
-    }
-
-    fn unchecked_spec(&self, n: usize) -> Result<ModelSpec> {
-        Ok(match self.kind() {
-            ModelKind::Qubit => {
-                self.reject_foreign(ModelKind::Qubit, "qubit")?;
-                let d = QubitParams::default();
-                ModelSpec::Qubit(QubitParams {
-                    eps: self.eps.unwrap_or(d.eps),
-                    kappa: self.kappa.unwrap_or(d.kappa),
-                    eta: self.eta.unwrap_or(d.eta),
-                    phi: self.phi.unwrap_or(d.phi),
-                })
-            }
-            ModelKind::QubitCavity => {
-                self.reject_foreign(ModelKind::QubitCavity, "qubit-cavity")?;
-                let d = QubitCavityParams::default();
-                ModelSpec::QubitCavity(QubitCavityParams {
-                    eps: self.eps.unwrap_or(d.eps),
-                    kappa: self.kappa.unwrap_or(d.kappa),
-                    eta: self.eta.unwrap_or(d.eta),
-                    phi: self.phi.unwrap_or(d.phi),
-                    omega: self.omega.unwrap_or(d.omega),
-                    g: self.g.unwrap_or(d.g),
-                    d: self.d.unwrap_or(d.d),
-                })
-            }
-            ModelKind::Ising => {
-                self.reject_foreign(ModelKind::Ising, "ising")?;
-                let d = IsingParams::default();
-                ModelSpec::Ising(IsingParams {
-                    n,
-                    g: self.g.unwrap_or(d.g),
-                    h: self.h.unwrap_or(d.h),
-                    kappa: self.kappa.unwrap_or(d.kappa),
-                    eta: self.eta.unwrap_or(d.eta),
-                    phi: self.phi.unwrap_or(d.phi),
-                    norm: self.norm.unwrap_or(d.norm),
-                    lambda_0: self.lambda0.unwrap_or(d.lambda_0),
-                    lambda_t: self.lambda_t.unwrap_or(d.lambda_t),
-                    duration: d.duration,
-                })
-            }
-        })
-    }
-}
-
-/// The flag of a physics parameter (`lambda_0` is `--lambda0`).
-fn flag_of(name: &str) -> &str {
-    match name {
-        "lambda_0" => "lambda0",
-        "lambda_t" => "lambda-t",
-        "lambda_max" => "lambda-max",
-        "initial_control" => "initial-control",
-        other => other,
-    }
-}
-
-/// A physics error as a flag error: an invalid parameter names its flag, value and range.
-pub fn flag_error(e: PhysicsError) -> anyhow::Error {
-    match e {
-        PhysicsError::InvalidParameter {
-            name,
-            value,
-            reason,
-        } => anyhow!(
-            "invalid value {} for --{}: {reason}",
-            flags::show(value),
-            flag_of(name)
-        ),
-        other => other.into(),
-    }
-}
+mod model;
+pub use model::{
+    CavityArgs, ChannelArgs, CouplingArgs, IsingArgs, ModelArgs, ModelKind, QubitArgs, flag_error,
+    parse_norm,
+};
 
 /// Where a node goes when given no endpoint: the simulator listens on the default endpoint,
 /// everything else connects to it.
@@ -341,7 +133,7 @@ impl ZenohArgs {
             self.prefix
                 .as_deref()
                 .unwrap_or(messages::keys::DEFAULT_PREFIX),
-            self.run.as_deref().unwrap_or("r0"),
+            self.run.as_deref().unwrap_or(messages::keys::DEFAULT_RUN),
         )?)
     }
 }
@@ -412,10 +204,13 @@ impl std::ops::Deref for EpisodeArgs {
 pub fn steps_and_dt(spec: &ModelSpec, steps: Option<usize>, dt: Option<f64>) -> (usize, f64) {
     match spec {
         ModelSpec::Ising(p) => {
-            let steps = steps.unwrap_or(2000);
+            let steps = steps.unwrap_or(presets::ISING_TABLE2.steps);
             (steps, dt.unwrap_or(p.duration / steps as f64))
         }
-        _ => (steps.unwrap_or(100), dt.unwrap_or(0.03)),
+        _ => (
+            steps.unwrap_or(presets::QUBIT_STEPS),
+            dt.unwrap_or(presets::QUBIT_DT),
+        ),
     }
 }
 

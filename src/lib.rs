@@ -11,7 +11,6 @@ pub mod flags;
 pub mod footprint;
 pub mod interrupt;
 pub mod limits;
-pub mod plot;
 pub mod progress;
 pub mod recording;
 pub mod replay;

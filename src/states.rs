@@ -39,12 +39,7 @@ pub fn initial_state(
         } else {
             parse_bloch(init)?
         };
-        let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-        let qubit = if (len - 1.0).abs() < 1e-9 {
-            State::pure_from_bloch(r)?
-        } else {
-            State::from_bloch(r)?
-        };
+        let qubit = State::qubit_from_bloch(r)?;
         match spec {
             ModelSpec::Qubit(_) => qubit,
             ModelSpec::QubitCavity(p) => qubit.tensor(&State::basis(p.d, 0)?),

@@ -15,7 +15,7 @@ use prost::Message;
 use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use qloop::replay::episodes;
 use recordings::{McapLog, Recorder, read_recording};
-use sim_node::{ClockMode, Fallback, SimConfig, serve as serve_sim};
+use sim_node::{ClockMode, SimConfig, serve as serve_sim};
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint, wait_until_reachable};
@@ -135,9 +135,9 @@ fn a_standby_started_mid_episode_catches_up_and_takes_over() {
         clock: ClockMode::Lockstep {
             timeout: Duration::from_secs(2),
         },
-        fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(10),
         controller: Some("a".into()),
+        ..SimConfig::default()
     };
     let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();
     let b = operator.join().unwrap();
@@ -260,9 +260,9 @@ fn a_killed_controller_is_covered_by_the_fallback_and_a_restarted_one_resumes() 
         clock: ClockMode::Lockstep {
             timeout: Duration::from_millis(100),
         },
-        fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(20),
         controller: Some("greedy".into()),
+        ..SimConfig::default()
     };
     let started = Instant::now();
     let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();
@@ -403,9 +403,9 @@ fn a_stopped_controller_is_covered_by_the_fallback_and_resumes_when_continued() 
         clock: ClockMode::Lockstep {
             timeout: Duration::from_millis(50),
         },
-        fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(20),
         controller: Some("greedy".into()),
+        ..SimConfig::default()
     };
     let started = Instant::now();
     let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();

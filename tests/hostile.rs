@@ -14,7 +14,7 @@ use policies::episode::run_episode;
 use policies::{Policy, PolicyConfig, build};
 use prost::Message;
 use qloop::args::{EpisodeArgs, TrajectoryArgs};
-use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, request_swap, serve as serve_sim};
+use sim_node::{ClockMode, EpisodeReport, SimConfig, request_swap, serve as serve_sim};
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint};
@@ -73,9 +73,9 @@ fn run_policy_under_attack(
     let ccfg = ControllerConfig {
         keys: keys.clone(),
         id: "greedy".into(),
-        shadow: false,
         episodes: Some(specs.len() as u64),
         idle: Some(Duration::from_secs(20)),
+        ..ControllerConfig::default()
     };
     let controller =
         std::thread::spawn(move || serve_controller(&ctrl_session, &ccfg, policy, None));
@@ -86,9 +86,9 @@ fn run_policy_under_attack(
         clock: ClockMode::Lockstep {
             timeout: Duration::from_secs(2),
         },
-        fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(10),
         controller: Some("greedy".into()),
+        ..SimConfig::default()
     };
     let started = Instant::now();
     let reports = serve_sim(&sim_session, &cfg, specs, None).unwrap();

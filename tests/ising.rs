@@ -14,8 +14,8 @@ use physics::{EpisodeSpec, ModelSpec, Simulator, State};
 use policies::Policy;
 use policies::Sweep;
 use policies::episode::run_episode;
-use qloop::args::{EpisodeArgs, ModelArgs, ModelKind, TrajectoryArgs};
-use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve as serve_sim};
+use qloop::args::{EpisodeArgs, ModelArgs, TrajectoryArgs};
+use sim_node::{ClockMode, EpisodeReport, SimConfig, serve as serve_sim};
 use std::time::Duration;
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint};
 
@@ -24,11 +24,7 @@ type C = Complex64;
 fn specs(n: usize, steps: usize, episodes: u64) -> Vec<EpisodeSpec> {
     EpisodeArgs {
         trajectory: TrajectoryArgs {
-            model: ModelArgs {
-                model: Some(ModelKind::Ising),
-                n: vec![n],
-                ..ModelArgs::default()
-            },
+            model: ModelArgs::ising(n, None),
             seed: Some(11),
             steps: Some(steps),
             ..Default::default()
@@ -49,9 +45,9 @@ fn serve(run: &str, policy: Box<dyn Policy>, specs: &[EpisodeSpec]) -> Vec<Episo
     let ccfg = ControllerConfig {
         keys: keys.clone(),
         id: id.clone(),
-        shadow: false,
         episodes: Some(specs.len() as u64),
         idle: Some(Duration::from_secs(20)),
+        ..ControllerConfig::default()
     };
     let controller =
         std::thread::spawn(move || serve_controller(&ctrl_session, &ccfg, policy, None));
@@ -60,9 +56,9 @@ fn serve(run: &str, policy: Box<dyn Policy>, specs: &[EpisodeSpec]) -> Vec<Episo
         clock: ClockMode::Lockstep {
             timeout: Duration::from_secs(5),
         },
-        fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(10),
         controller: Some(id),
+        ..SimConfig::default()
     };
     let reports = serve_sim(&sim_session, &scfg, specs, None).unwrap();
     controller.join().unwrap().unwrap();

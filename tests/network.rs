@@ -66,9 +66,9 @@ fn serve(
     let ccfg = ControllerConfig {
         keys,
         id: policy.into(),
-        shadow: false,
         episodes: Some(specs.len() as u64),
         idle: Some(Duration::from_secs(20)),
+        ..ControllerConfig::default()
     };
     let p = build(&policy.parse::<PolicyConfig>().unwrap());
     let controller = std::thread::spawn(move || serve_controller(&ctrl_session, &ccfg, p, None));
@@ -290,9 +290,9 @@ fn bad_control_input_is_rejected_counted_recorded_and_leaves_the_physics_unchang
     let icfg = ControllerConfig {
         keys: keys.clone(),
         id: "zero".into(),
-        shadow: false,
         episodes: Some(1),
         idle: Some(Duration::from_secs(5)),
+        ..ControllerConfig::default()
     };
     let intruder = std::thread::spawn(move || {
         serve_controller(&intruder_session, &icfg, build(&PolicyConfig::Zero), None)

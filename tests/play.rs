@@ -157,9 +157,9 @@ fn a_played_log_drives_a_controller_to_the_recorded_controls_bit_for_bit() {
         let cfg = ControllerConfig {
             keys: keys.clone(),
             id: policy.into(),
-            shadow: false,
             episodes: Some(2),
             idle: Some(Duration::from_secs(10)),
+            ..ControllerConfig::default()
         };
         let p = build(&policy.parse::<PolicyConfig>().unwrap());
         let node = std::thread::spawn(move || serve_controller(&ctrl_session, &cfg, p, None));

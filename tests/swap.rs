@@ -10,7 +10,7 @@ use prost::Message;
 use qloop::args::{EpisodeArgs, TrajectoryArgs};
 use qloop::replay::{episodes, shadow_disagreement};
 use recordings::{McapLog, Recorder, read_recording};
-use sim_node::{ClockMode, Fallback, SimConfig, request_swap, serve as serve_sim};
+use sim_node::{ClockMode, SimConfig, request_swap, serve as serve_sim};
 use std::time::Duration;
 use transport::{ZenohOptions, free_loopback_port, loopback_endpoint, wait_until_reachable};
 use zenoh::Wait;
@@ -95,9 +95,9 @@ fn swapping_controllers_within_an_episode_loses_no_step() {
         clock: ClockMode::Lockstep {
             timeout: Duration::from_secs(5),
         },
-        fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(10),
         controller: Some("greedy".into()),
+        ..SimConfig::default()
     };
     let reports = serve_sim(&sim_session, &cfg, std::slice::from_ref(&spec), None).unwrap();
     let replies = operator.join().unwrap();

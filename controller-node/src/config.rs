@@ -1,24 +1,51 @@
 //! What a controller node is told (its configuration), what it reports, and its errors.
 
 use messages::keys::RunKeys;
+use serde::{Deserialize, Serialize};
+use serde_with::{DurationSecondsWithFrac, serde_as};
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-/// Configuration of a controller node.
-#[derive(Clone, Debug)]
+/// Configuration of a controller node: a serde struct whose every field has a default, so a
+/// config file (or a test) names only what differs; `idle` is written in seconds.
+#[serde_as]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ControllerConfig {
-    /// The run's keys.
+    /// The run's keys [default: run `r0` under `qloop`].
     pub keys: RunKeys,
-    /// This controller's id (its name in `Control.controller` and in swap requests).
+    /// This controller's id (its name in `Control.controller` and in swap requests)
+    /// [default: `controller`].
     pub id: String,
     /// Standby for measurements that name no active controller (bridges that predate
-    /// `Measurement.active`); otherwise the simulator's measurements decide the role.
+    /// `Measurement.active`); otherwise the simulator's measurements decide the role
+    /// [default: false].
     pub shadow: bool,
-    /// Stop after this many episodes (`None`: serve until the process ends or `idle` passes).
+    /// Stop after this many episodes (`None`, the default: serve until the process ends or
+    /// `idle` passes).
     pub episodes: Option<u64>,
     /// Give up when no message from a simulator arrived for this long: an error when an
-    /// episode was in progress, none was served yet, or fewer than `episodes` were done.
+    /// episode was in progress, none was served yet, or fewer than `episodes` were done
+    /// (`None`: never) [default: 60 s].
+    #[serde_as(as = "Option<DurationSecondsWithFrac<f64>>")]
     pub idle: Option<Duration>,
+}
+
+impl ControllerConfig {
+    /// How long a controller waits for simulator traffic unless told.
+    pub const IDLE: Duration = Duration::from_secs(60);
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            keys: RunKeys::default(),
+            id: "controller".into(),
+            shadow: false,
+            episodes: None,
+            idle: Some(Self::IDLE),
+        }
+    }
 }
 
 /// Errors of the controller node.

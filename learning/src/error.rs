@@ -55,6 +55,22 @@ pub enum LearningError {
         /// Why it failed.
         cause: Box<LearningError>,
     },
+    /// `cause`, while doing `what` (e.g. evaluating one policy in one scenario).
+    #[error("{what}: {cause}")]
+    Context {
+        /// What was being done.
+        what: String,
+        /// Why it failed.
+        cause: Box<LearningError>,
+    },
+    /// A plot could not be drawn or written.
+    #[error("plotting {path}: {reason}")]
+    Plot {
+        /// The image file.
+        path: String,
+        /// What went wrong.
+        reason: String,
+    },
 }
 
 /// Result alias of this crate.
@@ -64,6 +80,14 @@ impl LearningError {
     /// Wraps `self` as the failure of loading `what`.
     pub(crate) fn loading(self, what: impl Into<String>) -> Self {
         Self::Loading {
+            what: what.into(),
+            cause: Box::new(self),
+        }
+    }
+
+    /// Wraps `self` as the failure of doing `what`.
+    pub(crate) fn context(self, what: impl Into<String>) -> Self {
+        Self::Context {
             what: what.into(),
             cause: Box::new(self),
         }

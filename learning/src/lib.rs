@@ -17,11 +17,14 @@
 //!   ([`checkpoint::Checkpoint`]).
 //! - [`shipped`]: the weights shipped under `models/`, embedded; [`registry`]: the learned half
 //!   of the policy registry ([`Learned`], [`policy_by_name`]).
+//! - [`evaluation`]: every policy on held-out noise in the paper's scenarios (`qloop eval`),
+//!   with its plots.
 
 pub mod checkpoint;
 pub mod data;
 pub mod decision;
 mod error;
+pub mod evaluation;
 pub mod figures;
 pub mod kernels;
 pub mod recurrent;

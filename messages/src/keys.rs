@@ -16,16 +16,47 @@
 /// The default key prefix.
 pub const DEFAULT_PREFIX: &str = "qloop";
 
+/// The default run id.
+pub const DEFAULT_RUN: &str = "r0";
+
 /// Checks that a prefix, run id or controller id is one non-empty chunk of a key expression.
 pub fn valid_chunk(s: &str) -> bool {
     !s.is_empty() && !s.contains(['/', '*', '$', '?', '#', ' '])
 }
 
-/// The keys of one run.
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// The keys of one run. In a config file, `{ prefix = "qloop", run = "r0" }`, both checked as
+/// by [`RunKeys::new`].
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "KeyChunks")]
 pub struct RunKeys {
     prefix: String,
     run: String,
+}
+
+/// The unchecked fields of [`RunKeys`], as a config file writes them.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct KeyChunks {
+    prefix: String,
+    run: String,
+}
+
+impl TryFrom<KeyChunks> for RunKeys {
+    type Error = crate::MessageError;
+
+    fn try_from(k: KeyChunks) -> crate::Result<Self> {
+        RunKeys::new(&k.prefix, &k.run)
+    }
+}
+
+impl Default for RunKeys {
+    /// Run [`DEFAULT_RUN`] under [`DEFAULT_PREFIX`].
+    fn default() -> Self {
+        Self {
+            prefix: DEFAULT_PREFIX.into(),
+            run: DEFAULT_RUN.into(),
+        }
+    }
 }
 
 impl RunKeys {
@@ -157,5 +188,23 @@ mod tests {
             Some("qloop.v1.ControllerStatus")
         );
         assert_eq!(schema_for_key("qloop/run/r1/unknown"), None);
+    }
+
+    #[test]
+    fn keys_in_a_config_are_checked_like_keys_on_the_command_line() {
+        let k: RunKeys = serde_json::from_str(r#"{"prefix": "lab", "run": "r7"}"#).unwrap();
+        assert_eq!(k, RunKeys::new("lab", "r7").unwrap());
+        assert_eq!(
+            serde_json::to_string(&RunKeys::default()).unwrap(),
+            r#"{"prefix":"qloop","run":"r0"}"#
+        );
+        for bad in [
+            r#"{"prefix": "a/b", "run": "r0"}"#,
+            r#"{"prefix": "qloop", "run": ""}"#,
+            r#"{"prefix": "qloop"}"#,
+            r#"{"prefix": "qloop", "run": "r0", "extra": 1}"#,
+        ] {
+            assert!(serde_json::from_str::<RunKeys>(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -1,20 +1,38 @@
-//! The source paper's qubit scenarios, written once, as named presets (figure and parameters
-//! cited). `qloop eval`, the defaults of the command line, the tests and the examples take them
-//! from here: `EpisodeSpec { steps: 40, seed: 7, ..presets::FIG2.spec() }`.
+//! The source paper's scenarios, written once, as named presets (figure and parameters
+//! cited). `qloop eval`, the defaults of the command line and of the dataset generator, the
+//! tests and the examples take them from here:
+//! `EpisodeSpec { steps: 40, seed: 7, ..presets::FIG2.spec() }`.
 //!
-//! Every preset is the driven qubit measured on its decay channel (`kappa = 1`, `eps = 0`,
-//! homodyne phase 0), integrated by the Rouchon scheme at `dt = 0.03` over 100 steps with
-//! controls in `[-4, 4]` starting from 0, as the source paper's code runs it. Initial states
-//! and targets are Bloch vectors; see docs/physics.md, system 1.
+//! - [`FIG2`], [`FIG4A`], [`FIG4B`]: the driven qubit measured on its decay channel
+//!   (`kappa = 1`, `eps = 0`, homodyne phase 0), integrated by the Rouchon scheme at
+//!   [`QUBIT_DT`] over [`QUBIT_STEPS`] steps with controls in `[-QUBIT_LAMBDA_MAX,
+//!   QUBIT_LAMBDA_MAX]` starting from 0, as the source paper's code runs it. Initial states and
+//!   targets are Bloch vectors; see docs/physics.md, system 1.
+//! - [`CAVITY`]: the qubit coupled to a damped, measured cavity mode (system 2), on the same
+//!   time step and bounds over [`CAVITY_STEPS`] steps.
+//! - [`ISING_TABLE2`]: ground-state preparation on the mixed-field Ising chain (system 3), the
+//!   paper's Table II: its chain lengths, measurement normalisations and step count.
 
 use crate::episode::{EpisodeSpec, StateData, TargetSpec};
-use crate::models::{ModelSpec, QubitParams};
+use crate::models::{IsingParams, MeasurementNorm, ModelSpec, QubitCavityParams, QubitParams};
 use crate::state::State;
 use crate::stepper::Scheme;
 
 /// The paper's example initial state `sqrt(7/12)|0> + sqrt(5/12)|1>` as a Bloch vector
 /// `(2 sqrt(35)/12, 0, 1/6)` (the literals are those expressions, correctly rounded).
 pub const PAPER_INITIAL_BLOCH: [f64; 3] = [0.986_013_297_183_269_3, 0.0, 0.166_666_666_666_666_66];
+
+/// Time step of the paper's qubit scenarios (and of the cavity's), in units of `1/kappa`.
+pub const QUBIT_DT: f64 = 0.03;
+
+/// Steps of an episode of the paper's qubit scenarios (`T = 3 / kappa`).
+pub const QUBIT_STEPS: usize = 100;
+
+/// Control bound `L` of the paper's qubit and cavity scenarios: `lambda` lies in `[-L, L]`.
+pub const QUBIT_LAMBDA_MAX: f64 = 4.0;
+
+/// The paper's qubit target `(|0> + i|1>)/sqrt2` (Fig. 2, and the cavity scenario's).
+pub const PLUS_Y: [f64; 3] = [0.0, 1.0, 0.0];
 
 /// [`PAPER_INITIAL_BLOCH`].
 pub fn paper_initial_bloch() -> [f64; 3] {
@@ -45,7 +63,7 @@ pub const FIG2: Preset = Preset {
     cites: "Fig. 2: sqrt(7/12)|0> + sqrt(5/12)|1> to (|0> + i|1>)/sqrt2, eta 0.7, eps 0",
     eta: 0.7,
     initial: PAPER_INITIAL_BLOCH,
-    target: [0.0, 1.0, 0.0],
+    target: PLUS_Y,
 };
 
 /// Fig. 4 (a): the mixed state `0.7|0><0| + 0.3|1><1|` to `sqrt(0.3)|0> + i sqrt(0.7)|1>`,
@@ -92,15 +110,109 @@ impl Preset {
         EpisodeSpec {
             model: ModelSpec::Qubit(self.params()),
             scheme: Scheme::Rouchon,
-            dt: 0.03,
-            steps: 100,
+            dt: QUBIT_DT,
+            steps: QUBIT_STEPS,
             seed: 0,
             episode: 0,
             initial: StateData::from_state(&initial),
             target: TargetSpec::Bloch(self.target),
-            lambda_min: -4.0,
-            lambda_max: 4.0,
+            lambda_min: -QUBIT_LAMBDA_MAX,
+            lambda_max: QUBIT_LAMBDA_MAX,
             initial_control: 0.0,
+        }
+    }
+}
+
+/// Steps of an episode of the cavity scenario: 2000 x [`QUBIT_DT`], `T = 60 / Omega`.
+pub const CAVITY_STEPS: usize = 2000;
+
+/// The qubit coupled to a damped cavity mode, the source paper's non-Markovian scenario
+/// (transfer learning from [`FIG2`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CavityPreset {
+    /// Its name (`cavity`).
+    pub name: &'static str,
+    /// Where the paper shows it, and what it is.
+    pub cites: &'static str,
+    /// Steps per episode.
+    pub steps: usize,
+    /// The qubit's target Bloch vector (the mode is traced out).
+    pub target: [f64; 3],
+}
+
+/// The cavity scenario: [`QubitCavityParams::default`] (g 0.5, d 6, Omega 1, kappa 0.2,
+/// eta 0.7), the cavity starting in vacuum, the qubit driven to `(|0> + i|1>)/sqrt2` over
+/// [`CAVITY_STEPS`] steps.
+pub const CAVITY: CavityPreset = CavityPreset {
+    name: "cavity",
+    cites: "qubit + cavity mode (g 0.5, d 6, Omega 1, kappa 0.2, eta 0.7), the cavity in vacuum, \
+            to (|0> + i|1>)/sqrt2, 2000 steps",
+    steps: CAVITY_STEPS,
+    target: PLUS_Y,
+};
+
+impl CavityPreset {
+    /// The model's parameters.
+    pub fn params(&self) -> QubitCavityParams {
+        QubitCavityParams::default()
+    }
+
+    /// Episode 0 with noise seed 0, the qubit starting from Bloch vector `qubit` (pure when
+    /// its length is 1) and the mode in vacuum.
+    pub fn spec(&self, qubit: [f64; 3]) -> crate::Result<EpisodeSpec> {
+        let p = self.params();
+        let initial = State::qubit_from_bloch(qubit)?.tensor(&State::basis(p.d, 0)?);
+        Ok(EpisodeSpec {
+            model: ModelSpec::QubitCavity(p),
+            scheme: Scheme::Rouchon,
+            dt: QUBIT_DT,
+            steps: self.steps,
+            seed: 0,
+            episode: 0,
+            initial: StateData::from_state(&initial),
+            target: TargetSpec::Bloch(self.target),
+            lambda_min: -QUBIT_LAMBDA_MAX,
+            lambda_max: QUBIT_LAMBDA_MAX,
+            initial_control: 0.0,
+        })
+    }
+}
+
+/// The source paper's Table II: ground-state preparation on the mixed-field Ising chain.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct IsingTable {
+    /// Where the paper shows it.
+    pub cites: &'static str,
+    /// Its chain lengths.
+    pub ns: &'static [usize],
+    /// Its measurement normalisations.
+    pub norms: &'static [MeasurementNorm],
+    /// Steps per episode over the duration `g T = 5.56`.
+    pub steps: usize,
+}
+
+/// Table II: N = 4, 6, 8 under each normalisation of the collective measurement, with
+/// [`IsingParams::default`] (g 6.07, h 1.19 g, kappa 0.148 g, lambda from -0.097 g to 1.27 g
+/// over g T = 5.56, eta 1), 2000 steps.
+pub const ISING_TABLE2: IsingTable = IsingTable {
+    cites: "Table II: ground-state preparation, N = 4, 6, 8, collective measurement (and its \
+            1/sqrt N and 1/N normalisations)",
+    ns: &[4, 6, 8],
+    norms: &[
+        MeasurementNorm::Collective,
+        MeasurementNorm::PerSpin,
+        MeasurementNorm::Mean,
+    ],
+    steps: 2000,
+};
+
+impl IsingTable {
+    /// The chain of length `n` measured with normalisation `norm`.
+    pub fn params(&self, n: usize, norm: MeasurementNorm) -> IsingParams {
+        IsingParams {
+            n,
+            norm,
+            ..IsingParams::default()
         }
     }
 }
@@ -131,6 +243,30 @@ mod tests {
             let spec = p.spec();
             spec.validate().unwrap();
             assert_eq!(preset(p.name), Some(p));
+        }
+    }
+
+    #[test]
+    fn the_cavity_and_chain_presets_are_the_papers_models() {
+        let spec = CAVITY.spec(PAPER_INITIAL_BLOCH).unwrap();
+        spec.validate().unwrap();
+        assert_eq!((spec.steps, spec.dt, spec.lambda_max), (2000, 0.03, 4.0));
+        let ModelSpec::QubitCavity(p) = &spec.model else {
+            panic!("not the cavity model: {:?}", spec.model);
+        };
+        assert_eq!((p.g, p.d, p.omega, p.kappa, p.eta), (0.5, 6, 1.0, 0.2, 0.7));
+        // The qubit's pure state times the vacuum: a 12-dimensional state vector.
+        assert!(spec.initial.pure && spec.initial.dim == 12);
+        assert_eq!(ISING_TABLE2.ns, [4, 6, 8]);
+        for &n in ISING_TABLE2.ns {
+            for &norm in ISING_TABLE2.norms {
+                let p = ISING_TABLE2.params(n, norm);
+                p.validate().unwrap();
+                assert_eq!((p.n, p.norm), (n, norm));
+                assert!(
+                    (p.h / p.g - 1.19).abs() < 1e-12 && (p.duration * p.g - 5.56).abs() < 1e-12
+                );
+            }
         }
     }
 }

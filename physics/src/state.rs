@@ -44,6 +44,17 @@ impl State {
         )))
     }
 
+    /// A qubit from its Bloch vector `r`: the state vector when `|r| = 1` (within 1e-9), else
+    /// the density matrix.
+    pub fn qubit_from_bloch(r: [f64; 3]) -> Result<Self> {
+        let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+        if (len - 1.0).abs() < 1e-9 {
+            State::pure_from_bloch(r)
+        } else {
+            State::from_bloch(r)
+        }
+    }
+
     /// A pure qubit state vector with Bloch vector `n` (`|n| = 1`), up to a global phase:
     /// `cos(theta/2)|0> + e^{i phi} sin(theta/2)|1>`.
     pub fn pure_from_bloch(n: [f64; 3]) -> Result<Self> {

@@ -1,6 +1,7 @@
 //! Tests of [`super`]: the args module's unit tests, apart so that the module reads at once.
 
 use super::*;
+use physics::models::{IsingParams, QubitParams};
 
 #[test]
 fn defaults_are_the_paper_scenarios_and_foreign_flags_are_rejected() {
@@ -8,13 +9,19 @@ fn defaults_are_the_paper_scenarios_and_foreign_flags_are_rejected() {
     assert_eq!(a.spec(4).unwrap(), ModelSpec::Qubit(QubitParams::default()));
     let a = ModelArgs {
         model: Some(ModelKind::Qubit),
-        omega: Some(1.0),
+        cavity: CavityArgs {
+            omega: Some(1.0),
+            ..Default::default()
+        },
         ..Default::default()
     };
     assert!(a.spec(4).unwrap_err().to_string().contains("--omega"));
     let a = ModelArgs {
         model: Some(ModelKind::Ising),
-        n: vec![4, 6],
+        ising: IsingArgs {
+            n: vec![4, 6],
+            ..Default::default()
+        },
         ..Default::default()
     };
     assert!(a.single_n().is_err());
@@ -60,7 +67,10 @@ fn episodes_are_checked_counted_and_expanded() {
     let bad = EpisodeArgs {
         trajectory: TrajectoryArgs {
             model: ModelArgs {
-                eta: Some(1.5),
+                channel: ChannelArgs {
+                    eta: Some(1.5),
+                    ..Default::default()
+                },
                 ..Default::default()
             },
             ..Default::default()
@@ -80,4 +90,48 @@ fn episodes_are_checked_counted_and_expanded() {
         ..Default::default()
     };
     assert!(bad.episodes(1).unwrap_err().to_string().contains("--steps"));
+}
+
+#[test]
+fn each_model_group_has_its_heading_and_the_other_flags_keep_none() {
+    let cmd = <TrajectoryArgs as clap::Args>::augment_args(clap::Command::new("t"));
+    let heading = |id: &str| {
+        cmd.get_arguments()
+            .find(|a| a.get_id() == id)
+            .unwrap_or_else(|| panic!("no argument {id}"))
+            .get_help_heading()
+    };
+    assert_eq!(heading("eta"), Some("Measured channel (every model)"));
+    assert_eq!(heading("eps"), Some("Qubit (qubit, qubit-cavity)"));
+    assert_eq!(heading("omega"), Some("Cavity mode (qubit-cavity)"));
+    assert_eq!(heading("lambda_t"), Some("Ising chain (ising)"));
+    for id in ["model", "steps", "dt", "seed", "scheme", "init", "target"] {
+        assert_eq!(heading(id), None, "--{id}");
+    }
+    // Every group's flag is refused, by name, on a model it does not apply to.
+    let on_qubit = |a: ModelArgs| a.spec(4).unwrap_err().to_string();
+    let g = ModelArgs {
+        coupling: CouplingArgs { g: Some(1.0) },
+        ..Default::default()
+    };
+    assert!(on_qubit(g).contains("--g applies to --model qubit-cavity, ising only"));
+    let h = ModelArgs {
+        model: Some(ModelKind::QubitCavity),
+        ising: IsingArgs {
+            h: Some(1.0),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    assert!(
+        h.spec(4)
+            .unwrap_err()
+            .to_string()
+            .contains("--h applies to --model ising only, not to --model qubit-cavity")
+    );
+    let eps = ModelArgs {
+        qubit: QubitArgs { eps: Some(0.5) },
+        ..ModelArgs::ising(4, None)
+    };
+    assert!(eps.spec(4).unwrap_err().to_string().contains("--eps"));
 }

@@ -13,7 +13,7 @@ use policies::Policy;
 use policies::{PaqsConfig, PolicyConfig, build};
 use prost::Message;
 use recordings::figures::{BENCH_CONTROLLER, measurement_bytes};
-use sim_node::{ClockMode, Fallback, SimConfig, serve as serve_sim};
+use sim_node::{ClockMode, SimConfig, serve as serve_sim};
 use std::sync::mpsc::{RecvTimeoutError, channel};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
@@ -43,9 +43,9 @@ fn lockstep_loop(
     let ccfg = ControllerConfig {
         keys: keys.clone(),
         id: BENCH_CONTROLLER.into(),
-        shadow: false,
         episodes: Some(2),
         idle: Some(Duration::from_secs(5)),
+        ..ControllerConfig::default()
     };
     let session = ctrl.clone();
     let controller = std::thread::spawn(move || {
@@ -56,9 +56,9 @@ fn lockstep_loop(
         clock: ClockMode::Lockstep {
             timeout: Duration::from_secs(1),
         },
-        fallback: Fallback::Hold,
         start_timeout: Duration::from_secs(10),
         controller: Some(BENCH_CONTROLLER.into()),
+        ..SimConfig::default()
     };
     let specs = [
         paper_qubit_spec(warm, 11, 0)?,
@@ -219,9 +219,9 @@ fn load_run(
             clock: ClockMode::Lockstep {
                 timeout: Duration::from_secs(5),
             },
-            fallback: Fallback::Hold,
             start_timeout: Duration::from_secs(30),
             controller: Some(id.into()),
+            ..SimConfig::default()
         })
         .collect();
     let ctrls: Vec<ControllerConfig> = keys
@@ -229,9 +229,9 @@ fn load_run(
         .map(|k| ControllerConfig {
             keys: k.clone(),
             id: id.into(),
-            shadow: false,
             episodes: Some(episodes as u64),
             idle: Some(Duration::from_secs(60)),
+            ..ControllerConfig::default()
         })
         .collect();
     let specs: Vec<Vec<EpisodeSpec>> = (0..runs as u64)

@@ -67,9 +67,6 @@ pub struct ControlArgs {
     pub json: bool,
 }
 
-/// How long a controller waits for simulator traffic before it gives up.
-const DEFAULT_IDLE: std::time::Duration = std::time::Duration::from_secs(60);
-
 /// Entry point of `qloop control`.
 pub fn run(args: ControlArgs) -> Result<()> {
     let args = merge_with_file(&args, args.config.as_deref())?;
@@ -82,7 +79,7 @@ pub fn run(args: ControlArgs) -> Result<()> {
         args.idle_s
             .map(|s| flags::seconds("idle-s", s, false))
             .transpose()?
-            .unwrap_or(DEFAULT_IDLE),
+            .unwrap_or(ControllerConfig::IDLE),
     );
     let policy_str = args.policy.clone().unwrap_or_else(|| "greedy".into());
     let policy = learning::policy_by_name(&policy_str, args.weights.as_deref())?;

@@ -8,8 +8,8 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::dataset::{CavityMode, Driver};
 use learning::{Bins, DatasetConfig, dataset};
-use physics::MAX_STEPS;
 use physics::ModelSpec;
+use physics::{MAX_STEPS, presets};
 use policies::PolicyConfig;
 use serde_json::json;
 use std::path::PathBuf;
@@ -50,10 +50,10 @@ pub struct DatasetArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Time step, > 0.
-    #[arg(long, default_value_t = 0.03, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(long, default_value_t = presets::QUBIT_DT, allow_hyphen_values = true, value_parser = flags::finite)]
     pub dt: f64,
     /// Control bound L > 0 (controls in [-L, L]).
-    #[arg(long = "lambda-max", default_value_t = 4.0, allow_hyphen_values = true, value_parser = flags::finite)]
+    #[arg(long = "lambda-max", default_value_t = presets::QUBIT_LAMBDA_MAX, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_max: f64,
     /// Number of control bins over [-L, L], >= 2.
     #[arg(long, default_value_t = 51, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
@@ -130,7 +130,7 @@ pub fn run(args: DatasetArgs) -> Result<()> {
     if !matches!(teacher, PolicyConfig::Greedy(_) | PolicyConfig::Paqs(_)) {
         bail!("the teacher must be greedy or paqs, got {}", args.teacher);
     }
-    if args.model.phi.is_some() {
+    if args.model.channel.phi.is_some() {
         bail!("--phi: qloop dataset records the x quadrature only (phi = 0)");
     }
     // (eta, eps, kappa) of the measured channel, and the cavity mode if there is one.
@@ -158,7 +158,11 @@ pub fn run(args: DatasetArgs) -> Result<()> {
             )
         }
     };
-    let default_steps = if cavity.is_some() { 2000 } else { 100 };
+    let default_steps = if cavity.is_some() {
+        presets::CAVITY_STEPS
+    } else {
+        presets::QUBIT_STEPS
+    };
     let cfg = DatasetConfig {
         teacher,
         eta: params.0,

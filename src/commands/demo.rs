@@ -3,16 +3,16 @@
 //! an MCAP recording and a PNG plot under `runs/`.
 
 use crate::args::EpisodeArgs;
-use crate::plot::{Curve, curves_png};
 use anyhow::{Context, Result};
 use clap::Args;
 use controller_node::node::{ControllerConfig, serve as serve_controller};
+use learning::evaluation::plot::{Curve, curves_png};
 use messages::keys::RunKeys;
 use physics::Simulator;
 use physics::ensemble::Accumulator;
 use recordings::{CODE_VERSION, McapLog, Recorder};
 use serde_json::json;
-use sim_node::{ClockMode, EpisodeReport, Fallback, SimConfig, serve as serve_sim};
+use sim_node::{ClockMode, EpisodeReport, SimConfig, serve as serve_sim};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -119,9 +119,9 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
         let ccfg = ControllerConfig {
             keys: keys.clone(),
             id: name.clone(),
-            shadow: false,
             episodes: Some(specs.len() as u64),
             idle: Some(Duration::from_secs(30)),
+            ..ControllerConfig::default()
         };
         let session = ctrl_session.clone();
         let controller =
@@ -131,9 +131,9 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
             clock: ClockMode::Lockstep {
                 timeout: Duration::from_secs(2),
             },
-            fallback: Fallback::Hold,
             start_timeout: Duration::from_secs(10),
             controller: Some(name.clone()),
+            ..SimConfig::default()
         };
         let reports = serve_sim(&sim_session, &scfg, &specs, None);
         let served = controller

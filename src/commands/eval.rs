@@ -4,19 +4,14 @@
 //! s.e., final fidelity, times to thresholds, the inference time per step of each policy; a
 //! table, a JSON report and one PNG plot per scenario. The `cavity` scenario (asked for by
 //! name, as its episodes are 2000 steps long) puts the qubit + cavity model's transformer
-//! against the recurrent baselines and the greedy teacher.
+//! against the recurrent baselines and the greedy teacher. The evaluation itself is
+//! [`learning::evaluation`]; this module checks the options, prints and writes the report.
 
-mod scenarios;
-
-use crate::plot::{Curve, curves_png};
 use crate::{flags, footprint};
 use anyhow::{Context, Result};
 use clap::Args;
-use learning::policy_factory;
-use physics::EpisodeSpec;
-use policies::episode::{EnsembleSummary, run_ensemble, run_episode};
-use policies::{Observation, Policy};
-use scenarios::{Scenario, scenarios};
+use learning::evaluation::qubit::{self, Options, ScenarioEval, Timing, Weights};
+use learning::evaluation::scenarios::{Scenario, scenarios};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -72,82 +67,6 @@ pub struct EvalArgs {
     pub ising: super::eval_ising::IsingEvalArgs,
 }
 
-/// A policy that records the wall time of each `act`.
-struct Timed {
-    inner: Box<dyn Policy>,
-    micros: Vec<f64>,
-}
-
-impl Policy for Timed {
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-
-    fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
-        self.inner.reset(spec)
-    }
-
-    fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
-        let t0 = Instant::now();
-        let out = self.inner.act(obs);
-        self.micros.push(t0.elapsed().as_secs_f64() * 1e6);
-        out
-    }
-}
-
-/// Mean and standard error.
-#[derive(Clone, Copy, Debug, Serialize)]
-struct MeanSem {
-    mean: f64,
-    sem: f64,
-}
-
-/// One policy's results in one scenario.
-#[derive(Debug, Serialize)]
-struct PolicyEval {
-    policy: String,
-    final_fidelity: MeanSem,
-    /// Mean over the last half of the episode of the mean fidelity curve.
-    late_fidelity: f64,
-    /// First time the mean fidelity reaches each threshold (`null`: never).
-    time_to_threshold: Vec<Option<f64>>,
-    /// Mean fidelity at `t`, and its s.e.
-    mean: Vec<f64>,
-    sem: Vec<f64>,
-}
-
-/// One scenario's results.
-#[derive(Debug, Serialize)]
-struct ScenarioEval {
-    name: String,
-    about: String,
-    eta: f64,
-    eps: f64,
-    target: [f64; 3],
-    /// The transformer's weights (`null`: no shipped model for this scenario; not evaluated).
-    transformer_weights: Option<String>,
-    /// The weights of every learned policy evaluated (transformer, gru, rnn).
-    weights: std::collections::BTreeMap<String, String>,
-    trajectories: u64,
-    t: Vec<f64>,
-    thresholds: Vec<f64>,
-    policies: Vec<PolicyEval>,
-    plot: String,
-    seconds: f64,
-}
-
-/// Inference time of one policy.
-#[derive(Debug, Serialize)]
-struct Timing {
-    /// The scenario whose episodes were timed.
-    scenario: String,
-    policy: String,
-    steps: usize,
-    p50_us: f64,
-    p99_us: f64,
-    mean_us: f64,
-}
-
 /// The whole report (`eval.json`).
 #[derive(Debug, Serialize)]
 struct Report {
@@ -155,163 +74,6 @@ struct Report {
     scenarios: Vec<ScenarioEval>,
     inference: Vec<Timing>,
     seconds: f64,
-}
-
-/// The nearest-rank quantile, NaN for no values.
-fn quantile(sorted: &[f64], p: f64) -> f64 {
-    physics::stats::percentile(sorted, p).unwrap_or(f64::NAN)
-}
-
-/// The weights of learned policy `name` in scenario `sc`: the command line's, else the
-/// scenario's shipped model (`None`: none shipped). Analytic policies need none.
-fn weights_for(args: &EvalArgs, sc: &Scenario, name: &str) -> Option<Option<String>> {
-    let base = name
-        .parse::<policies::registry::PolicyName>()
-        .map_or("", |n| n.base());
-    let given = match base {
-        "transformer" => &args.weights,
-        "gru" => &args.gru_weights,
-        "rnn" => &args.rnn_weights,
-        _ => return None,
-    };
-    Some(
-        given
-            .clone()
-            .or_else(|| learning::registry::shipped_weights(name, sc.model)),
-    )
-}
-
-fn evaluate(
-    args: &EvalArgs,
-    sc: &Scenario,
-    policies: &[String],
-    bar: &indicatif::ProgressBar,
-) -> Result<ScenarioEval> {
-    let start = Instant::now();
-    let trajectories = args.trajectories.unwrap_or(sc.trajectories);
-    let mut weights = std::collections::BTreeMap::new();
-    let first = sc.spec(args.seed, 0)?;
-    let dt = first.dt;
-    let t: Vec<f64> = (0..=first.steps).map(|k| k as f64 * dt).collect();
-    let mut out = Vec::new();
-    let mut curves = Vec::new();
-    for name in policies {
-        let make = match weights_for(args, sc, name) {
-            Some(None) => {
-                tracing::warn!(
-                    scenario = sc.name,
-                    policy = name.as_str(),
-                    "no shipped {name} model for this scenario (train it with scripts/train-models.sh, or give its weights); skipped"
-                );
-                bar.inc(1);
-                continue;
-            }
-            Some(Some(w)) => {
-                let make = policy_factory(name, Some(&w))?;
-                weights.insert(name.clone(), w);
-                make
-            }
-            None => policy_factory(name, None)?,
-        };
-        // Every policy sees the same noise streams and initial states (common random numbers).
-        let spec_for = |k: u64| sc.spec(args.seed, k).expect("validated by the first spec");
-        let summary: EnsembleSummary = run_ensemble(spec_for, trajectories, &*make, args.threads)
-            .with_context(|| format!("{}: policy {name}", sc.name))?;
-        let f = &summary.fidelity;
-        let half = f.mean.len() / 2;
-        let late = f.mean[half..].iter().sum::<f64>() / (f.mean.len() - half) as f64;
-        let time_to_threshold = args
-            .thresholds
-            .iter()
-            .map(|&thr| f.mean.iter().position(|&m| m >= thr).map(|k| t[k]))
-            .collect();
-        curves.push(Curve {
-            name: name.clone(),
-            t: t.clone(),
-            mean: f.mean.clone(),
-            sem: f.sem.clone(),
-        });
-        bar.inc(1);
-        let last = summary.final_fidelity();
-        out.push(PolicyEval {
-            policy: name.clone(),
-            final_fidelity: MeanSem {
-                mean: last.mean,
-                sem: last.sem,
-            },
-            late_fidelity: late,
-            time_to_threshold,
-            mean: f.mean.clone(),
-            sem: f.sem.clone(),
-        });
-    }
-    let plot = args.out.join(format!("{}-fidelity.png", sc.name));
-    curves_png(
-        &plot,
-        &format!(
-            "{}: mean fidelity, {} trajectories per policy",
-            sc.name, trajectories
-        ),
-        if sc.cavity {
-            "t (1/Omega)"
-        } else {
-            "t (1/kappa)"
-        },
-        "fidelity",
-        &curves,
-    )?;
-    Ok(ScenarioEval {
-        name: sc.name.into(),
-        about: sc.about.into(),
-        eta: sc.eta,
-        eps: sc.eps,
-        target: sc.target,
-        transformer_weights: weights.get("transformer").cloned(),
-        weights,
-        trajectories,
-        t,
-        thresholds: args.thresholds.clone(),
-        policies: out,
-        plot: plot.display().to_string(),
-        seconds: start.elapsed().as_secs_f64(),
-    })
-}
-
-/// Per-step inference time of each policy over `episodes` episodes of `sc`, one thread, one
-/// run (learned policies without weights are skipped).
-fn inference_times(
-    args: &EvalArgs,
-    sc: &Scenario,
-    policies: &[String],
-    episodes: usize,
-) -> Result<Vec<Timing>> {
-    let mut out = Vec::new();
-    for name in policies {
-        let w = match weights_for(args, sc, name) {
-            Some(None) => continue,
-            w => w.flatten(),
-        };
-        let make = policy_factory(name, w.as_deref())?;
-        let mut timed = Timed {
-            inner: make(),
-            micros: Vec::new(),
-        };
-        for k in 0..episodes as u64 {
-            run_episode(&sc.spec(args.seed, k)?, &mut timed)?;
-        }
-        let mut v = timed.micros;
-        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
-        v.sort_by(f64::total_cmp);
-        out.push(Timing {
-            scenario: sc.name.to_string(),
-            policy: name.clone(),
-            steps: v.len(),
-            p50_us: quantile(&v, 0.5),
-            p99_us: quantile(&v, 0.99),
-            mean_us: mean,
-        });
-    }
-    Ok(out)
 }
 
 fn print_tables(report: &Report) {
@@ -442,17 +204,32 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "ensembles (scenario x policy)",
         !args.json && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     );
+    let weights = Weights {
+        transformer: args.weights.clone(),
+        gru: args.gru_weights.clone(),
+        rnn: args.rnn_weights.clone(),
+    };
+    let opts = Options {
+        trajectories: args.trajectories,
+        seed: args.seed,
+        thresholds: &args.thresholds,
+        threads: args.threads,
+        out: &args.out,
+        weights: &weights,
+    };
     let mut results = Vec::new();
     for sc in &chosen {
-        results.push(evaluate(&args, sc, &policies_of(sc), &bar)?);
+        results.push(qubit::evaluate(&opts, sc, &policies_of(sc), &|| {
+            bar.inc(1)
+        })?);
     }
     bar.finish_and_clear();
     let mut inference = Vec::new();
     if args.timing_episodes > 0 {
         // One timing per system: on fig2 for the qubit, on the scenario itself for the cavity.
         if let Some(sc) = chosen.iter().find(|s| !s.cavity) {
-            inference.extend(inference_times(
-                &args,
+            inference.extend(qubit::inference_times(
+                &opts,
                 &all[0],
                 &policies_of(sc),
                 args.timing_episodes,
@@ -460,7 +237,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         if let Some(sc) = chosen.iter().find(|s| s.cavity) {
             let episodes = args.timing_episodes.div_ceil(20);
-            inference.extend(inference_times(&args, sc, &policies_of(sc), episodes)?);
+            inference.extend(qubit::inference_times(
+                &opts,
+                sc,
+                &policies_of(sc),
+                episodes,
+            )?);
         }
     }
     let report = Report {

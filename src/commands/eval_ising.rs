@@ -10,12 +10,10 @@ use crate::args::{ModelArgs, ModelKind, parse_norm};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::DtNet;
-use learning::decision::Decode;
-use learning::refine::{
-    Actor, label_open_loop, label_seed, mean_sem, random_strings, rollouts, save_refined,
-};
+use learning::evaluation::ising::{MeanSem, RowOptions, evaluate_row, norm_name};
+use learning::refine::save_refined;
 use physics::models::MeasurementNorm;
-use serde::Serialize;
+use physics::presets::ISING_TABLE2;
 use serde_json::json;
 use std::time::Instant;
 
@@ -48,48 +46,6 @@ pub struct IsingEvalArgs {
     pub dt: DtTrainArgs,
 }
 
-/// Mean and standard error, in units of g.
-#[derive(Clone, Copy, Debug, Serialize)]
-struct MeanSem {
-    mean: f64,
-    sem: f64,
-}
-
-/// One row of the table.
-#[derive(Debug, Serialize)]
-struct Row {
-    n: usize,
-    norm: MeasurementNorm,
-    /// Exact ground energy of H(lambda_T) / g.
-    ground: f64,
-    sweep: MeanSem,
-    best_random: MeanSem,
-    decision_transformer: MeanSem,
-    /// E_DT - E_sweep episode by episode (the same noise streams): mean ± s.e.
-    dt_minus_sweep: MeanSem,
-    /// (E_DT - E_0) / |E_0|.
-    dt_gap_to_ground: f64,
-    /// The return the decision transformer was conditioned on (-E/g).
-    target_return: f64,
-    weights: String,
-    train_seconds: f64,
-    eval_seconds: f64,
-    seconds: f64,
-}
-
-fn norm_name(n: MeasurementNorm) -> &'static str {
-    match n {
-        MeasurementNorm::Collective => "collective",
-        MeasurementNorm::PerSpin => "per-spin",
-        MeasurementNorm::Mean => "mean",
-    }
-}
-
-fn stats(energies: &[f64], g: f64) -> MeanSem {
-    let (mean, sem) = mean_sem(energies.iter().map(|e| e / g));
-    MeanSem { mean, sem }
-}
-
 /// What `qloop eval --model ising` takes from `qloop eval`'s options.
 #[derive(Clone, Copy, Debug)]
 pub struct IsingEval<'a> {
@@ -112,16 +68,12 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
     let start = Instant::now();
     let ia = args.ising;
     let ns = if ia.n.is_empty() {
-        vec![4, 6, 8]
+        ISING_TABLE2.ns.to_vec()
     } else {
         ia.n.clone()
     };
     let norms = if ia.norm.is_empty() {
-        vec![
-            MeasurementNorm::Collective,
-            MeasurementNorm::PerSpin,
-            MeasurementNorm::Mean,
-        ]
+        ISING_TABLE2.norms.to_vec()
     } else {
         ia.norm.clone()
     };
@@ -131,12 +83,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
     crate::flags::at_least("best-of", best_of as u64, 1)?;
     crate::limits::threads("threads", args.threads)?;
     for &n in &ns {
-        ModelArgs {
-            model: Some(ModelKind::Ising),
-            n: vec![n],
-            ..ModelArgs::default()
-        }
-        .spec(n)?;
+        ModelArgs::ising(n, None).spec(n)?;
     }
     let train_seed = ia.train_seed.unwrap_or(0);
     if args.seed == train_seed {
@@ -149,13 +96,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
     let mut rows = Vec::new();
     for &norm in &norms {
         for &n in &ns {
-            let row_start = Instant::now();
-            let model = ModelArgs {
-                model: Some(ModelKind::Ising),
-                n: vec![n],
-                norm: Some(norm),
-                ..ModelArgs::default()
-            };
+            let model = ModelArgs::ising(n, Some(norm));
             let cfg = ia
                 .dt
                 .config(model.spec(n)?, train_seed, threads, 1e-3, 32)?;
@@ -180,105 +121,25 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
                     )
                 }
             };
-            let t_eval = Instant::now();
-            let eps = cfg.task.episodes()?;
-            let g = eps.g;
-            let dcfg = net.config().clone();
-            let count = episodes as usize;
-            let sweep = vec![vec![dcfg.sweep_bin(); dcfg.decisions()]; count];
-            let sweep = rollouts(
-                &eps,
-                &dcfg,
-                Actor::Fixed(&sweep),
-                args.seed,
-                0,
-                count,
-                threads,
-            )?;
-            let strings = random_strings(&dcfg, train_seed, best_of);
-            let mut labelled = rollouts(
-                &eps,
-                &dcfg,
-                Actor::Fixed(&strings),
-                train_seed,
-                0,
-                best_of,
-                threads,
-            )?;
-            if cfg.label_episodes > 0 {
-                label_open_loop(
-                    &eps,
-                    &dcfg,
-                    &mut labelled,
-                    label_seed(train_seed),
-                    cfg.label_episodes,
-                    threads,
-                )?;
-            }
-            let best = labelled
-                .iter()
-                .min_by(|a, b| a.energy.total_cmp(&b.energy))
-                .map(|r| r.actions.clone())
-                .context("no random strings")?;
-            let best = vec![best; count];
-            let random = rollouts(
-                &eps,
-                &dcfg,
-                Actor::Fixed(&best),
-                args.seed,
-                0,
-                count,
-                threads,
-            )?;
-            let dt = rollouts(
-                &eps,
-                &dcfg,
-                Actor::Net {
-                    net: &net,
-                    target_return: dcfg.target_return,
-                    decode: Decode::Greedy,
-                    seed: 0,
-                },
-                args.seed,
-                0,
-                count,
-                threads,
-            )?;
-            let energies =
-                |v: &[learning::refine::Rollout]| v.iter().map(|r| r.energy).collect::<Vec<_>>();
-            let dt_stats = stats(&energies(&dt), g);
-            let paired: Vec<f64> = dt
-                .iter()
-                .zip(&sweep)
-                .map(|(d, s)| d.energy - s.energy)
-                .collect();
-            let ground = eps.ground_energy / g;
-            let row = Row {
-                n,
-                norm,
-                ground,
-                sweep: stats(&energies(&sweep), g),
-                best_random: stats(&energies(&random), g),
-                decision_transformer: dt_stats,
-                dt_minus_sweep: stats(&paired, g),
-                dt_gap_to_ground: (dt_stats.mean - ground) / ground.abs(),
-                target_return: dcfg.target_return,
+            let row = evaluate_row(
+                &cfg,
+                &net,
                 weights,
                 train_seconds,
-                eval_seconds: t_eval.elapsed().as_secs_f64(),
-                seconds: row_start.elapsed().as_secs_f64(),
-            };
+                RowOptions {
+                    seed: args.seed,
+                    train_seed,
+                    episodes: episodes as usize,
+                    best_of,
+                    threads,
+                },
+            )?;
             tracing::info!(n, norm = norm_name(norm), seconds = row.seconds, "row done");
             rows.push(row);
         }
     }
     let first_cfg = ia.dt.config(
-        ModelArgs {
-            model: Some(ModelKind::Ising),
-            n: vec![ns[0]],
-            ..ModelArgs::default()
-        }
-        .spec(ns[0])?,
+        ModelArgs::ising(ns[0], None).spec(ns[0])?,
         train_seed,
         threads,
         1e-3,

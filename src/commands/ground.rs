@@ -55,8 +55,8 @@ pub struct GroundRow {
 
 /// Diagonalises every requested model.
 pub fn compute(args: &GroundArgs) -> Result<Vec<GroundRow>> {
-    let ns = match (args.model.kind(), args.model.n.is_empty()) {
-        (ModelKind::Ising, false) => args.model.n.clone(),
+    let ns = match (args.model.kind(), args.model.ising.n.is_empty()) {
+        (ModelKind::Ising, false) => args.model.ising.n.clone(),
         _ => vec![args.model.single_n()?],
     };
     let mut rows = Vec::new();

@@ -63,9 +63,12 @@ pub struct SimArgs {
 
 /// The simulator configuration of these options.
 pub fn sim_config(args: &SimArgs) -> Result<SimConfig> {
+    let d = SimConfig::default();
     let (timeout_ms, period_us) = (
-        args.timeout_ms.unwrap_or(1000),
-        args.period_us.unwrap_or(1000),
+        args.timeout_ms
+            .unwrap_or(ClockMode::LOCKSTEP_TIMEOUT.as_millis() as u64),
+        args.period_us
+            .unwrap_or(ClockMode::REALTIME_PERIOD.as_micros() as u64),
     );
     flags::ticks("timeout-ms", timeout_ms, 1000)?;
     flags::ticks("period-us", period_us, 1_000_000)?;
@@ -78,16 +81,16 @@ pub fn sim_config(args: &SimArgs) -> Result<SimConfig> {
         },
         other => bail!("unknown clock {other:?} (expected lockstep or realtime)"),
     };
-    let fallback = match args.fallback.as_deref().unwrap_or("hold") {
-        "hold" => Fallback::Hold,
-        "zero" => Fallback::Zero,
-        other => bail!("unknown fallback {other:?} (expected hold or zero)"),
+    let fallback = match args.fallback.as_deref() {
+        None => d.fallback,
+        Some("hold") => Fallback::Hold,
+        Some("zero") => Fallback::Zero,
+        Some(other) => bail!("unknown fallback {other:?} (expected hold or zero)"),
     };
-    let start_timeout = flags::seconds(
-        "start-timeout-s",
-        args.start_timeout_s.unwrap_or(30.0),
-        false,
-    )?;
+    let start_timeout = match args.start_timeout_s {
+        Some(s) => flags::seconds("start-timeout-s", s, false)?,
+        None => d.start_timeout,
+    };
     Ok(SimConfig {
         keys: args.zenoh.keys()?,
         clock,

@@ -6,6 +6,7 @@
 use crate::data::bins::Bins;
 use crate::error::{LearningError, Result};
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
+use physics::presets;
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
 use policies::{GreedyConfig, Policy, PolicyConfig};
 use rand::{RngExt, SeedableRng};
@@ -92,16 +93,18 @@ pub type DriverFactory<'a> = dyn Fn() -> Box<dyn Policy> + Sync + 'a;
 
 impl Default for DatasetConfig {
     fn default() -> Self {
-        let q = QubitParams::default();
+        // The paper's training scenario, Fig. 2.
+        let fig2 = presets::FIG2;
+        let q = fig2.params();
         Self {
             teacher: PolicyConfig::Greedy(GreedyConfig::default()),
             eta: q.eta,
             eps: q.eps,
             kappa: q.kappa,
-            dt: 0.03,
-            steps: 100,
-            lambda_max: 4.0,
-            target: [0.0, 1.0, 0.0],
+            dt: presets::QUBIT_DT,
+            steps: presets::QUBIT_STEPS,
+            lambda_max: presets::QUBIT_LAMBDA_MAX,
+            target: fig2.target,
             trajectories: 1000,
             mixed_fraction: 0.5,
             seed: 0,

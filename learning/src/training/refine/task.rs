@@ -23,7 +23,7 @@ impl Default for IsingTask {
     fn default() -> Self {
         Self {
             params: IsingParams::default(),
-            steps: 2000,
+            steps: physics::presets::ISING_TABLE2.steps,
             margin: 6.0,
         }
     }

@@ -1,7 +1,7 @@
 //! PNG plots of mean curves with standard-error bands (plotters, bitmap backend, embedded
 //! DejaVu font so no system fonts are needed).
 
-use anyhow::{Result, anyhow};
+use crate::{LearningError, Result};
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::Once;
@@ -40,9 +40,12 @@ pub fn curves_png(
 ) -> Result<()> {
     register_font();
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)?;
+        std::fs::create_dir_all(parent).map_err(|e| LearningError::io(parent, e))?;
     }
-    let err = |e: &dyn std::fmt::Display| anyhow!("plotting {}: {e}", path.display());
+    let err = |e: &dyn std::fmt::Display| LearningError::Plot {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
     let (x0, x1) = curves
         .iter()
         .flat_map(|c| c.t.iter().copied())
@@ -56,7 +59,7 @@ pub fn curves_png(
             (a.min(y), b.max(y))
         });
     if !(x0.is_finite() && x1 > x0 && y0.is_finite() && y1.is_finite()) {
-        return Err(anyhow!("nothing to plot"));
+        return Err(err(&"nothing to plot"));
     }
     let pad = ((y1 - y0) * 0.05).max(1e-3);
     y0 -= pad;
