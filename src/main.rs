@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, certs, control, dataset, demo, ensemble, eval, ground, inspect, play, record, replay,
-    resim, router, schema, sim, swap, train,
+    bench, certs, control, dataset, demo, ensemble, eval, ground, inspect, optimal, play, record,
+    replay, resim, router, schema, sim, swap, train,
 };
 use std::process::ExitCode;
 
@@ -51,6 +51,8 @@ enum Command {
     Certs(certs::CertsArgs),
     /// Evaluate the transformer against its teacher and baselines in the paper's scenarios; --model ising: the chain's Table II.
     Eval(eval::EvalArgs),
+    /// How fine the optimal policy's dynamic program must be: its predicted and Monte Carlo values, and its gain over greedy, as the grid and the control set are refined.
+    Optimal(optimal::OptimalArgs),
     /// Performance figures (ns per trajectory step, ensemble throughput).
     Bench(bench::BenchArgs),
 }
@@ -106,6 +108,7 @@ fn main() -> ExitCode {
         Command::Dataset(a) => dataset::run(a),
         Command::Train(a) => train::run(*a),
         Command::Eval(a) => eval::run(a),
+        Command::Optimal(a) => optimal::run(a),
         Command::Router(a) => router::run(a),
         Command::Certs(a) => certs::run(a),
     };

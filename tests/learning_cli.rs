@@ -339,6 +339,45 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
             assert!(gap > 5.0 * se, "{better} {b:?} vs {base_name} {base:?}");
         }
     }
+    // The reference rows: each objective's optimum beats greedy on its own objective, paired
+    // over the same noise, and the final fidelity's optimum is the open-loop park schedule's
+    // or better, far above greedy's.
+    let policy = |name: &str| {
+        sc["policies"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["policy"] == name)
+            .unwrap_or_else(|| panic!("no {name} in {sc}"))
+            .clone()
+    };
+    let paired = |name: &str, objective: &str| {
+        let q = &policy(name)["paired"];
+        assert_eq!(q["against"], "greedy", "{name}: {q}");
+        (
+            q[objective]["mean"].as_f64().unwrap(),
+            q[objective]["sem"].as_f64().unwrap(),
+        )
+    };
+    assert!(policy("greedy")["paired"].is_null());
+    let (gain, se) = paired("optimal", "average_fidelity");
+    assert!(
+        gain > 0.02 && gain > 5.0 * se,
+        "optimal - greedy: {gain} +- {se}"
+    );
+    let (gain, se) = paired("optimal=final", "final_fidelity");
+    assert!(
+        gain > 0.1 && gain > 5.0 * se,
+        "optimal=final - greedy: {gain} +- {se}"
+    );
+    let (park, _) = get("park");
+    let (best_final, best_se) = get("optimal=final");
+    assert!(
+        best_final > park - 3.0 * best_se,
+        "{best_final} vs park {park}"
+    );
+    let average = |name: &str| policy(name)["average_fidelity"]["mean"].as_f64().unwrap();
+    assert!(average("park") < average("greedy") - 0.1);
     assert!(std::path::Path::new(sc["plot"].as_str().unwrap()).exists());
     assert!(dir.join("eval.json").exists());
     let timed: Vec<&str> = r["inference"]
@@ -347,7 +386,19 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
         .iter()
         .map(|t| t["policy"].as_str().unwrap())
         .collect();
-    assert_eq!(timed, ["transformer", "greedy", "paqs", "random", "zero"]);
+    assert_eq!(
+        timed,
+        [
+            "transformer",
+            "greedy",
+            "paqs",
+            "random",
+            "zero",
+            "optimal",
+            "optimal=final",
+            "park"
+        ]
+    );
     fails_with(
         &["eval", "--scenario", "fig9", "--out", dir.to_str().unwrap()],
         "unknown scenario",

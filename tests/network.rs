@@ -113,7 +113,7 @@ fn assert_same_as_in_process(spec: &EpisodeSpec, report: &EpisodeReport, policy:
 #[test]
 fn lockstep_episodes_over_the_network_equal_the_in_process_loop() {
     let specs = specs(3, 7);
-    for policy in ["greedy", "paqs", "random=3"] {
+    for policy in ["greedy", "paqs", "random=3", "optimal", "park"] {
         let reports = serve(
             &format!("t-equal-{}", policy.replace('=', "_")),
             policy,

@@ -143,6 +143,41 @@ pub struct EnsembleSummary {
     pub energy: Curve,
     /// Control `k`, `k = 0..steps`.
     pub controls: Curve,
+    /// Each episode's returns, by episode index (for paired comparisons over common noise;
+    /// not serialised).
+    #[serde(skip)]
+    pub returns: Vec<Returns>,
+}
+
+/// One episode's two fidelity objectives.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Returns {
+    /// The time-averaged fidelity, the mean of `F(t_k)` over `k = 1..N` (the fidelity after
+    /// each interval; `F(t_0)` is the initial state's, which no control changes).
+    pub average: f64,
+    /// The final fidelity `F(t_N)`.
+    pub last: f64,
+}
+
+impl Returns {
+    /// The returns of a fidelity curve `F(t_0) .. F(t_N)`.
+    pub fn of(fidelity: &[f64]) -> Self {
+        let n = fidelity.len().saturating_sub(1);
+        Self {
+            average: if n == 0 {
+                f64::NAN
+            } else {
+                fidelity[1..].iter().sum::<f64>() / n as f64
+            },
+            last: fidelity.last().copied().unwrap_or(f64::NAN),
+        }
+    }
+}
+
+/// Mean and standard error of `values`.
+fn estimate(values: impl IntoIterator<Item = f64>) -> Estimate {
+    let (mean, sem) = physics::stats::mean_sem(values);
+    Estimate { mean, sem }
 }
 
 impl EnsembleSummary {
@@ -154,6 +189,24 @@ impl EnsembleSummary {
     /// Mean and standard error of the final energy.
     pub fn final_energy(&self) -> Estimate {
         self.energy.last()
+    }
+
+    /// Mean and standard error of the time-averaged fidelity ([`Returns::average`]).
+    pub fn average_fidelity(&self) -> Estimate {
+        estimate(self.returns.iter().map(|r| r.average))
+    }
+
+    /// Mean and standard error, episode by episode over common noise, of `f(self) - f(other)`
+    /// for a return `f` (`None`: the ensembles differ in size).
+    pub fn paired(&self, other: &Self, f: impl Fn(&Returns) -> f64) -> Option<Estimate> {
+        (self.returns.len() == other.returns.len()).then(|| {
+            estimate(
+                self.returns
+                    .iter()
+                    .zip(&other.returns)
+                    .map(|(a, b)| f(a) - f(b)),
+            )
+        })
     }
 }
 
@@ -177,6 +230,7 @@ pub fn run_ensemble(
         reason: "too many episodes for this platform",
     })?;
     let row_len = 3 * steps + 2;
+    let returns = Mutex::new(vec![Returns::default(); traj]);
     let failures: Mutex<Vec<(usize, PolicyError)>> = Mutex::new(Vec::new());
     let fail = |k: usize, e: PolicyError| {
         let msg = e.to_string();
@@ -204,6 +258,9 @@ pub fn run_ensemble(
                 ));
             }
             let run = run_episode(&spec, policy.as_mut()).map_err(|e| fail(k, e))?;
+            if let Ok(mut r) = returns.lock() {
+                r[k] = Returns::of(&run.fidelity);
+            }
             row[..=steps].copy_from_slice(&run.fidelity);
             row[steps + 1..2 * steps + 2].copy_from_slice(&run.energy);
             row[2 * steps + 2..].copy_from_slice(&run.controls);
@@ -233,6 +290,7 @@ pub fn run_ensemble(
         fidelity: curve(0..steps + 1),
         energy: curve(steps + 1..2 * steps + 2),
         controls: curve(2 * steps + 2..row_len),
+        returns: returns.into_inner().unwrap_or_else(|p| p.into_inner()),
     })
 }
 

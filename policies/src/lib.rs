@@ -2,7 +2,8 @@
 //!
 //! - [`Policy`]: `reset(&EpisodeSpec)`, `act(&Observation) -> lambda`.
 //! - The analytic policies, one module each: [`zero`], [`constant`], [`random`], [`linear`]
-//!   feedback, [`greedy`] (locally optimal), [`paqs`] and the Ising chain's [`sweep`].
+//!   feedback, [`greedy`] (locally optimal), [`paqs`], [`optimal`] (the dynamic-programming
+//!   optimum of the qubit), the open-loop [`park`] schedule and the Ising chain's [`sweep`].
 //! - [`registry`]: every policy by name ([`PolicyConfig`], [`build`]).
 //! - [`episode`]: the in-process loop of a simulator and a policy ([`episode::run_episode`]) and
 //!   ensembles of such episodes.
@@ -13,7 +14,9 @@ pub mod episode;
 pub mod figures;
 pub mod greedy;
 pub mod linear;
+pub mod optimal;
 pub mod paqs;
+pub mod park;
 mod policy;
 pub mod random;
 pub mod registry;
@@ -23,7 +26,9 @@ pub mod zero;
 pub use constant::{Constant, ConstantConfig};
 pub use greedy::{Greedy, GreedyConfig};
 pub use linear::{Linear, LinearConfig};
+pub use optimal::{Optimal, OptimalConfig};
 pub use paqs::{Paqs, PaqsConfig, PaqsTerms};
+pub use park::Park;
 pub use policy::{Observation, Policy, PolicyError, Result};
 pub use random::{Random, RandomConfig};
 pub use registry::{NAMES, PolicyConfig, build};

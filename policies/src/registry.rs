@@ -112,6 +112,8 @@ analytic_policies! {
         Zero => crate::Zero,
         /// The Ising chain's linear sweep `lambda_0 -> lambda_T`.
         Sweep => crate::Sweep,
+        /// Open loop: park in the dark state, rotate onto the target at the end.
+        Park => crate::Park,
     ],
     configured: [
         /// A constant control.
@@ -124,6 +126,8 @@ analytic_policies! {
         Greedy(crate::GreedyConfig) => crate::Greedy,
         /// PaQS, `theta = A0 + A1 dW + A2 dt`.
         Paqs(crate::PaqsConfig) => crate::Paqs,
+        /// The dynamic-programming optimum of the qubit (time-averaged or final fidelity).
+        Optimal(crate::OptimalConfig) => crate::Optimal,
     ],
 }
 

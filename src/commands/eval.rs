@@ -8,7 +8,7 @@
 //! [`learning::evaluation`]; this module checks the options, prints and writes the report.
 
 use crate::{flags, footprint};
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::evaluation::qubit::{self, Options, ScenarioEval, Timing, Weights};
 use learning::evaluation::scenarios::{Scenario, scenarios};
@@ -23,8 +23,9 @@ pub struct EvalArgs {
     /// 100 steps) and cavity (the qubit + cavity model, 2000 steps) [default: the qubit ones].
     #[arg(long, value_delimiter = ',')]
     pub scenario: Vec<String>,
-    /// Policies, comma-separated [default: transformer,greedy,paqs,random,zero on the qubit;
-    /// transformer,gru,rnn,greedy,random,zero on the cavity].
+    /// Policies, comma-separated [default: transformer,greedy,paqs,random,zero and the
+    /// references optimal,optimal=final,park on the qubit; transformer,gru,rnn,greedy,random,zero
+    /// on the cavity].
     #[arg(long, value_delimiter = ',')]
     pub policy: Vec<String>,
     /// Transformer weights for every scenario (a `qloop train` folder or a shipped model)
@@ -59,6 +60,10 @@ pub struct EvalArgs {
     /// Folder for `eval.json` and the plots.
     #[arg(long, default_value = "runs/eval")]
     pub out: PathBuf,
+    /// The policy every other is paired with, episode by episode over the same noise
+    /// [default: greedy when evaluated, else the first policy].
+    #[arg(long = "paired-with")]
+    pub paired_with: Option<String>,
     /// Print the JSON report on stdout instead of the tables.
     #[arg(long)]
     pub json: bool,
@@ -98,10 +103,22 @@ fn print_tables(report: &Report) {
             .iter()
             .map(|t| format!(" {:>10}", format!("t(F>={t})")))
             .collect();
+        let against = sc
+            .policies
+            .iter()
+            .find_map(|p| p.paired.as_ref().map(|q| q.against.clone()))
+            .unwrap_or_default();
         println!(
-            "{:<12} {:>20} {:>12}{thr}",
-            "policy", "final fidelity", "late mean"
+            "{:<14} {:>17} {:>17} {:>17} {:>17} {:>10}{thr}",
+            "policy",
+            "time-avg F",
+            "final F",
+            format!("avg - {against}"),
+            format!("final - {against}"),
+            "late mean"
         );
+        let pm = |m: &qubit::MeanSem| format!("{:.4} ± {:.4}", m.mean, m.sem);
+        let signed = |m: &qubit::MeanSem| format!("{:+.4} ± {:.4}", m.mean, m.sem);
         for p in &sc.policies {
             let times: String = p
                 .time_to_threshold
@@ -111,9 +128,18 @@ fn print_tables(report: &Report) {
                     None => format!(" {:>10}", "-"),
                 })
                 .collect();
+            let (da, df) = match &p.paired {
+                Some(q) => (signed(&q.average_fidelity), signed(&q.final_fidelity)),
+                None => ("-".to_string(), "-".to_string()),
+            };
             println!(
-                "{:<12} {:>11.4} ± {:<6.4} {:>12.4}{times}",
-                p.policy, p.final_fidelity.mean, p.final_fidelity.sem, p.late_fidelity
+                "{:<14} {:>17} {:>17} {:>17} {:>17} {:>10.4}{times}",
+                p.policy,
+                pm(&p.average_fidelity),
+                pm(&p.final_fidelity),
+                da,
+                df,
+                p.late_fidelity
             );
         }
         println!("plot: {}", sc.plot);
@@ -132,8 +158,11 @@ fn print_tables(report: &Report) {
         }
     }
     println!(
-        "\n'late mean': the mean fidelity curve averaged over the second half of the episode; \
-         t(F>=x): first time the mean curve reaches x."
+        "\n'time-avg F': the fidelity averaged over t_1..t_N, episode by episode (the objective of \
+         optimal); 'final F': at t_N (the objective of optimal=final; park is the open-loop \
+         schedule that a final fidelity rewards); 'avg - X', 'final - X': paired differences to \
+         policy X over the same noise; 'late mean': the mean fidelity curve averaged over the \
+         second half of the episode; t(F>=x): first time the mean curve reaches x."
     );
 }
 
@@ -185,6 +214,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
             args.policy.clone()
         }
     };
+    if let Some(r) = &args.paired_with
+        && let Some(sc) = chosen.iter().find(|sc| !policies_of(sc).contains(r))
+    {
+        bail!(
+            "--paired-with {r}: not among the policies of scenario {} ({})",
+            sc.name,
+            policies_of(sc).join(", ")
+        );
+    }
     for sc in &chosen {
         let trajectories = args.trajectories.unwrap_or(sc.trajectories);
         let row = 3 * sc.steps as u128 + 2;
@@ -216,6 +254,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         threads: args.threads,
         out: &args.out,
         weights: &weights,
+        reference: args.paired_with.as_deref(),
     };
     let mut results = Vec::new();
     for sc in &chosen {

@@ -1,6 +1,8 @@
 //! Policies against each other on the qubit scenarios ([`super::scenarios`]): mean fidelity vs
-//! time with s.e. over common noise, the final fidelity, the late mean, times to thresholds,
-//! and the inference time per step of each policy, with one PNG plot per scenario.
+//! time with s.e. over common noise, both objectives (the time-averaged fidelity and the final
+//! fidelity) with each policy's paired difference to a reference policy over the same noise,
+//! the late mean, times to thresholds, and the inference time per step of each policy, with
+//! one PNG plot per scenario.
 
 use super::plot::{Curve, curves_png};
 use super::scenarios::Scenario;
@@ -22,13 +24,37 @@ pub struct MeanSem {
     pub sem: f64,
 }
 
+impl From<policies::episode::Estimate> for MeanSem {
+    fn from(e: policies::episode::Estimate) -> Self {
+        Self {
+            mean: e.mean,
+            sem: e.sem,
+        }
+    }
+}
+
+/// A policy minus the reference policy, episode by episode over the same noise.
+#[derive(Clone, Debug, Serialize)]
+pub struct Paired {
+    /// The reference policy.
+    pub against: String,
+    /// Difference of the time-averaged fidelities.
+    pub average_fidelity: MeanSem,
+    /// Difference of the final fidelities.
+    pub final_fidelity: MeanSem,
+}
+
 /// One policy's results in one scenario.
 #[derive(Debug, Serialize)]
 pub struct PolicyEval {
     /// The policy's name.
     pub policy: String,
+    /// The time-averaged fidelity, the mean of `F(t_k)` over `k = 1..N` (stabilisation).
+    pub average_fidelity: MeanSem,
     /// Fidelity at the end of the episode.
     pub final_fidelity: MeanSem,
+    /// This policy minus the reference (`null` for the reference itself, or without one).
+    pub paired: Option<Paired>,
     /// Mean over the last half of the episode of the mean fidelity curve.
     pub late_fidelity: f64,
     /// First time the mean fidelity reaches each threshold (`null`: never).
@@ -134,6 +160,8 @@ pub struct Options<'a> {
     pub out: &'a Path,
     /// The learned policies' weights.
     pub weights: &'a Weights,
+    /// The policy the others are paired with (`None`: greedy when evaluated, else the first).
+    pub reference: Option<&'a str>,
 }
 
 /// A policy that records the wall time of each `act`.
@@ -182,6 +210,7 @@ pub fn evaluate(
     let t: Vec<f64> = (0..=first.steps).map(|k| k as f64 * first.dt).collect();
     let mut out = Vec::new();
     let mut curves = Vec::new();
+    let mut summaries = Vec::new();
     for name in policies {
         let make = match opts.weights.of(sc, name) {
             Some(None) => {
@@ -220,18 +249,38 @@ pub fn evaluate(
             sem: f.sem.clone(),
         });
         done();
-        let last = summary.final_fidelity();
         out.push(PolicyEval {
             policy: name.clone(),
-            final_fidelity: MeanSem {
-                mean: last.mean,
-                sem: last.sem,
-            },
+            average_fidelity: summary.average_fidelity().into(),
+            final_fidelity: summary.final_fidelity().into(),
+            paired: None,
             late_fidelity: late,
             time_to_threshold,
             mean: f.mean.clone(),
             sem: f.sem.clone(),
         });
+        summaries.push(summary);
+    }
+    let reference = opts
+        .reference
+        .and_then(|r| out.iter().position(|p| p.policy == r))
+        .or_else(|| out.iter().position(|p| p.policy == "greedy"))
+        .or((!out.is_empty()).then_some(0));
+    if let Some(r) = reference {
+        let against = out[r].policy.clone();
+        for (i, p) in out.iter_mut().enumerate() {
+            let (a, b) = (&summaries[i], &summaries[r]);
+            if i == r {
+                continue;
+            }
+            if let (Some(avg), Some(last)) = (a.paired(b, |x| x.average), a.paired(b, |x| x.last)) {
+                p.paired = Some(Paired {
+                    against: against.clone(),
+                    average_fidelity: avg.into(),
+                    final_fidelity: last.into(),
+                });
+            }
+        }
     }
     let plot = opts.out.join(format!("{}-fidelity.png", sc.name));
     curves_png(

@@ -43,6 +43,20 @@ pub struct Scenario {
     pub policies: &'static [&'static str],
 }
 
+/// The policies of the qubit scenarios: the shipped transformer, its teacher, PaQS, the random
+/// and zero baselines, and as references the dynamic-programming optimum of each objective
+/// and the open-loop park-and-rotate schedule.
+pub const QUBIT_COMPARED: &[&str] = &[
+    "transformer",
+    "greedy",
+    "paqs",
+    "random",
+    "zero",
+    "optimal",
+    "optimal=final",
+    "park",
+];
+
 /// The policies of the cavity scenario.
 pub const CAVITY_COMPARED: &[&str] = &["transformer", "gru", "rnn", "greedy", "random", "zero"];
 
@@ -106,7 +120,7 @@ impl Scenario {
             cavity: false,
             steps: QUBIT_STEPS,
             trajectories: 1000,
-            policies: &policies::registry::COMPARED,
+            policies: QUBIT_COMPARED,
         }
     }
 

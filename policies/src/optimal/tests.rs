@@ -1,0 +1,159 @@
+//! Tests of [`super`]: the recursion against brute force, and the policy against greedy and
+//! against its own prediction.
+
+use super::bellman::{Objective, bloch, density};
+use super::*;
+use crate::episode::run_episode;
+use crate::{Greedy, GreedyConfig};
+use physics::presets::FIG2;
+
+/// Fig. 2's qubit over `steps` intervals.
+fn fig2(steps: usize) -> EpisodeSpec {
+    EpisodeSpec {
+        steps,
+        ..FIG2.spec()
+    }
+}
+
+#[test]
+fn the_recursion_on_a_grid_matches_brute_force_expectimax_on_a_short_horizon() {
+    for objective in [Objective::Average, Objective::Final] {
+        let config = OptimalConfig {
+            objective,
+            controls: 5,
+            nodes: 3,
+            ..OptimalConfig::default()
+        };
+        let problem = problem_of(&fig2(4), &config, "optimal").unwrap();
+        let solution = problem.solve(41);
+        for r in [
+            [0.98, 0.0, 0.16],
+            [0.0, 0.0, 1.0],
+            [0.3, -0.4, 0.2],
+            [-0.5, 0.5, -0.5],
+        ] {
+            let rho = density(r);
+            let exact = problem.expectimax(&rho, 1);
+            let grid = solution.grid.interpolate(solution.value(1), bloch(&rho));
+            // Four rewards of at most 1: the grid's interpolation error stays below 0.5 %.
+            assert!(
+                (exact - grid).abs() < 0.005 * exact.abs().max(1.0),
+                "{objective:?} at {r:?}: expectimax {exact}, grid {grid}"
+            );
+        }
+    }
+}
+
+/// Time-averaged fidelity over `t_1..t_N` and final fidelity of one episode.
+fn returns(spec: &EpisodeSpec, policy: &mut dyn Policy) -> (f64, f64) {
+    let run = run_episode(spec, policy).unwrap();
+    let f = &run.fidelity;
+    let n = f.len() - 1;
+    (f[1..].iter().sum::<f64>() / n as f64, f[n])
+}
+
+#[test]
+fn the_optimal_policy_beats_greedy_and_reaches_its_predicted_value() {
+    let config = OptimalConfig {
+        grid: 21,
+        controls: 17,
+        nodes: 5,
+        online_controls: 65,
+        ..OptimalConfig::default()
+    };
+    let spec = fig2(100);
+    let predicted = predicted_value(&spec, &config).unwrap();
+    let mut optimal = Optimal::new(config);
+    let mut greedy = Greedy::new(GreedyConfig::default());
+    let episodes = 300;
+    let mut diffs = Vec::new();
+    let mut values = Vec::new();
+    for k in 0..episodes {
+        let spec = EpisodeSpec {
+            episode: k,
+            ..spec.clone()
+        };
+        let (o, _) = returns(&spec, &mut optimal);
+        let (g, _) = returns(&spec, &mut greedy);
+        values.push(o);
+        diffs.push(o - g);
+    }
+    let (mean, sem) = physics::stats::mean_sem(values.iter().copied());
+    let (gain, gain_sem) = physics::stats::mean_sem(diffs.iter().copied());
+    // Greedy is myopic by about 0.03 in the time-averaged fidelity (paired, common noise).
+    assert!(
+        gain > 0.015 && gain > 5.0 * gain_sem,
+        "optimal - greedy = {gain} +- {gain_sem}"
+    );
+    // The Monte Carlo value of the policy is the table's prediction, within the statistical
+    // error and the interpolation error of a coarse grid (it converges from above: the value
+    // is convex in the Bloch vector, so trilinear interpolation overestimates it).
+    assert!(
+        (mean - predicted).abs() < 4.0 * sem + 0.01,
+        "Monte Carlo {mean} +- {sem}, predicted {predicted}"
+    );
+}
+
+#[test]
+fn the_final_objective_parks_and_rotates_instead_of_tracking() {
+    let config = OptimalConfig {
+        objective: Objective::Final,
+        grid: 21,
+        controls: 17,
+        nodes: 5,
+        online_controls: 65,
+    };
+    let spec = fig2(100);
+    let mut optimal = Optimal::new(config.clone());
+    let mut park = crate::Park::new();
+    let (mut o, mut p) = (Vec::new(), Vec::new());
+    for k in 0..200 {
+        let spec = EpisodeSpec {
+            episode: k,
+            ..spec.clone()
+        };
+        o.push(returns(&spec, &mut optimal).1);
+        p.push(returns(&spec, &mut park).1);
+    }
+    let (o, o_sem) = physics::stats::mean_sem(o);
+    let (p, _) = physics::stats::mean_sem(p);
+    // The optimum of the final fidelity is at least the open-loop schedule's (about 0.955).
+    assert!(
+        o > p - 3.0 * o_sem && o > 0.93,
+        "optimal=final {o} +- {o_sem}, park {p}"
+    );
+    let predicted = predicted_value(&spec, &config).unwrap();
+    assert!(
+        (o - predicted).abs() < 4.0 * o_sem + 0.01,
+        "{o} vs {predicted}"
+    );
+}
+
+#[test]
+fn other_models_and_bad_sizes_are_refused() {
+    let cavity = physics::presets::CAVITY.spec([0.0, 0.0, 1.0]).unwrap();
+    let mut p = Optimal::new(OptimalConfig::default());
+    assert!(matches!(
+        p.reset(&cavity),
+        Err(PolicyError::Unsupported { .. })
+    ));
+    let mut p = Optimal::new(OptimalConfig {
+        grid: 2,
+        ..OptimalConfig::default()
+    });
+    assert!(p.reset(&fig2(10)).is_err());
+    let obs = Observation {
+        step: 0,
+        dr: &[0.0],
+        applied: 0.0,
+    };
+    assert!(matches!(p.act(&obs), Err(PolicyError::NotReset(_))));
+    assert_eq!(
+        "optimal=final"
+            .parse::<crate::PolicyConfig>()
+            .unwrap()
+            .to_string(),
+        "optimal=final"
+    );
+    assert!("optimal=best".parse::<crate::PolicyConfig>().is_err());
+}
