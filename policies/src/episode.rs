@@ -223,6 +223,9 @@ pub fn run_ensemble(
 ) -> Result<EnsembleSummary> {
     let first = spec_for_episode(0);
     first.validate()?;
+    // Reset one policy before the pool starts: a policy that prepares a table per setup
+    // (optimal) prepares it once, here, instead of on every thread at once.
+    make_policy().reset(&first)?;
     let (steps, dt) = (first.steps, first.dt);
     let traj = usize::try_from(episodes).map_err(|_| PhysicsError::InvalidParameter {
         name: "episodes",

@@ -45,7 +45,7 @@
 use super::common::{Bounds, C, Setup, new_filter, restart_filter, target_projector};
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
-use physics::{EpisodeSpec, Filter, State};
+use physics::{EpisodeSpec, Filter, ModelSpec, State};
 use serde::{Deserialize, Serialize};
 
 /// Largest number of grid points of the numeric search.
@@ -64,6 +64,10 @@ pub struct GreedyConfig {
     pub force_numeric: bool,
     /// Least number of grid points of the numeric search over the bounds. Default 33.
     pub grid: usize,
+    /// The detuning `eps` the filter and the rule assume, whatever the spec says (`None`, the
+    /// default: the spec's). `greedy=eps:0` is the fair comparator of a network trained at
+    /// `eps = 0` and served at another bias: it knows the record, not the bias.
+    pub assume_eps: Option<f64>,
 }
 
 impl Default for GreedyConfig {
@@ -72,8 +76,28 @@ impl Default for GreedyConfig {
             reduced: true,
             force_numeric: false,
             grid: 33,
+            assume_eps: None,
         }
     }
+}
+
+/// `spec` with the detuning the policy assumes (qubit models only).
+fn assumed(spec: &EpisodeSpec, eps: Option<f64>, name: &str) -> Result<EpisodeSpec> {
+    let Some(eps) = eps else {
+        return Ok(spec.clone());
+    };
+    let mut out = spec.clone();
+    match &mut out.model {
+        ModelSpec::Qubit(p) => p.eps = eps,
+        ModelSpec::QubitCavity(p) => p.eps = eps,
+        other => {
+            return Err(PolicyError::Unsupported {
+                policy: name.to_string(),
+                reason: format!("an assumed eps needs a qubit model, not {}", other.name()),
+            });
+        }
+    }
+    Ok(out)
 }
 
 /// The greedy (locally optimal) policy: see the module documentation.
@@ -103,14 +127,14 @@ enum Solver {
 impl Greedy {
     /// A greedy policy with `config`.
     pub fn new(config: GreedyConfig) -> Self {
-        let name = if config.reduced {
-            "greedy"
-        } else {
-            "greedy=joint"
+        let name = match (config.reduced, config.assume_eps) {
+            (true, None) => "greedy".to_string(),
+            (false, _) => "greedy=joint".to_string(),
+            (true, Some(eps)) => format!("greedy=eps:{eps}"),
         };
         Self {
             config,
-            name: name.to_string(),
+            name,
             prepared: None,
             ready: false,
         }
@@ -179,6 +203,7 @@ impl Policy for Greedy {
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
         self.ready = false;
         spec.validate()?;
+        let spec = &assumed(spec, self.config.assume_eps, &self.name)?;
         if self.config.grid < 2 {
             return Err(PolicyError::InvalidName(
                 self.name.clone(),
@@ -549,21 +574,30 @@ impl crate::registry::Analytic for Greedy {
     type Config = GreedyConfig;
     const NAME: &'static str = "greedy";
     fn parse(value: Option<&str>) -> std::result::Result<GreedyConfig, String> {
-        Ok(GreedyConfig {
-            reduced: match value {
-                None | Some("reduced") => true,
-                Some("joint") => false,
-                Some(v) => {
-                    return Err(format!(
-                        "greedy takes reduced (the qubit's reduced fidelity, the default) or joint (the overlap with the target times the mode's vacuum), got {v:?}"
-                    ));
-                }
+        let d = GreedyConfig::default();
+        Ok(match value {
+            None | Some("reduced") => d,
+            Some("joint") => GreedyConfig {
+                reduced: false,
+                ..d
             },
-            ..GreedyConfig::default()
+            Some(v) if v.starts_with("eps:") => GreedyConfig {
+                assume_eps: Some(crate::registry::finite("the assumed eps", &v[4..])?),
+                ..d
+            },
+            Some(v) => {
+                return Err(format!(
+                    "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum) or eps:<value> (the detuning its filter assumes), got {v:?}"
+                ));
+            }
         })
     }
     fn value(config: &GreedyConfig) -> Option<String> {
-        (!config.reduced).then(|| "joint".to_string())
+        match (config.reduced, config.assume_eps) {
+            (false, _) => Some("joint".to_string()),
+            (true, Some(eps)) => Some(format!("eps:{eps}")),
+            (true, None) => None,
+        }
     }
     fn from_config(config: GreedyConfig) -> Self {
         Greedy::new(config)

@@ -3,7 +3,8 @@
 //! - Analytic policies ([`PolicyConfig`], [`build`]): each module implements [`Analytic`] (its
 //!   name, the form of its command-line value, its config) and is registered by one line in
 //!   the [`analytic_policies!`] list below. Names ([`NAMES`]): `zero`, `constant=<lambda>`,
-//!   `random` / `random=<seed>`, `linear` / `linear=<gain>`, `greedy` / `greedy=joint`, `paqs` /
+//!   `random` / `random=<seed>`, `linear` / `linear=<gain>`, `greedy` / `greedy=joint` /
+//!   `greedy=eps:<eps>`, `optimal` / `optimal=final`, `park`, `paqs` /
 //!   `paqs=<epsilon>`, `sweep` (the Ising chain's linear sweep).
 //! - Learned policies ([`Network`]): `transformer`, `rnn`, `gru`, `decision-transformer`, with an
 //!   optional readout suffix (`transformer=mean`, [`Readout`]). Their weights are loaded by a
@@ -155,7 +156,8 @@ impl FromStr for PolicyConfig {
     type Err = PolicyError;
 
     /// Parses `zero`, `constant=<lambda>`, `random[=<seed>]`, `linear[=<gain>]`,
-    /// `greedy[=reduced|joint]`, `paqs[=<epsilon>]` and `sweep`.
+    /// `greedy[=reduced|joint|eps:<eps>]`, `paqs[=<epsilon>]`, `optimal[=average|final]`,
+    /// `park` and `sweep`.
     fn from_str(s: &str) -> Result<Self, PolicyError> {
         let (name, value) = split_value(s);
         match PolicyConfig::parse_named(name, value) {
@@ -401,7 +403,9 @@ pub fn or_compared(names: &[String]) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{ConstantConfig, GreedyConfig, LinearConfig, PaqsConfig, RandomConfig};
+    use crate::{
+        ConstantConfig, GreedyConfig, LinearConfig, OptimalConfig, PaqsConfig, RandomConfig,
+    };
 
     #[test]
     fn names_parse_and_round_trip() {
@@ -426,7 +430,23 @@ mod tests {
                     ..Default::default()
                 }),
             ),
+            (
+                "greedy=eps:0.5",
+                PolicyConfig::Greedy(GreedyConfig {
+                    assume_eps: Some(0.5),
+                    ..Default::default()
+                }),
+            ),
             ("sweep", PolicyConfig::Sweep),
+            ("park", PolicyConfig::Park),
+            ("optimal", PolicyConfig::Optimal(OptimalConfig::default())),
+            (
+                "optimal=final",
+                PolicyConfig::Optimal(OptimalConfig {
+                    objective: crate::optimal::bellman::Objective::Final,
+                    ..Default::default()
+                }),
+            ),
             ("paqs", PolicyConfig::Paqs(PaqsConfig::default())),
             (
                 "paqs=0.01",

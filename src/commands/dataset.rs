@@ -27,7 +27,9 @@ pub struct DatasetArgs {
     #[command(flatten)]
     pub model: ModelArgs,
     /// Teacher policy: greedy (maximises the qubit's reduced fidelity), greedy=joint (the
-    /// overlap with target (x) vacuum, qubit-cavity only) or paqs (qubit only).
+    /// overlap with target (x) vacuum, qubit-cavity only), paqs (qubit only), optimal or
+    /// optimal=final (the dynamic-programming optimum, qubit only), or any other `qloop
+    /// control` analytic policy.
     #[arg(long, default_value = "greedy")]
     pub teacher: String,
     /// Policy that drives the episodes while the teacher labels every step (DAgger): a
@@ -127,9 +129,6 @@ fn check(cfg: &DatasetConfig) -> Result<()> {
 /// Entry point of `qloop dataset`.
 pub fn run(args: DatasetArgs) -> Result<()> {
     let teacher: PolicyConfig = args.teacher.parse()?;
-    if !matches!(teacher, PolicyConfig::Greedy(_) | PolicyConfig::Paqs(_)) {
-        bail!("the teacher must be greedy or paqs, got {}", args.teacher);
-    }
     if args.model.channel.phi.is_some() {
         bail!("--phi: qloop dataset records the x quadrature only (phi = 0)");
     }

@@ -57,6 +57,20 @@ pub const QUBIT_COMPARED: &[&str] = &[
     "park",
 ];
 
+/// The policies of the unseen-bias scenario: [`QUBIT_COMPARED`] and greedy whose filter
+/// assumes the training bias `eps = 0`, the fair comparator of a network trained there.
+pub const EPS_COMPARED: &[&str] = &[
+    "transformer",
+    "greedy",
+    "greedy=eps:0",
+    "paqs",
+    "random",
+    "zero",
+    "optimal",
+    "optimal=final",
+    "park",
+];
+
 /// The policies of the cavity scenario.
 pub const CAVITY_COMPARED: &[&str] = &["transformer", "gru", "rnn", "greedy", "random", "zero"];
 
@@ -69,9 +83,11 @@ pub fn scenarios() -> Vec<Scenario> {
         },
         Scenario {
             name: "fig2-eps0.5",
-            about: "Fig. 2 with the detuning eps = 0.5, unseen in training",
+            about: "Fig. 2 with the detuning eps = 0.5, unseen in training (greedy=eps:0: greedy \
+                    whose filter assumes eps = 0, as the transformer does)",
             eps: 0.5,
             model: "qubit-fig2",
+            policies: EPS_COMPARED,
             ..Scenario::of(FIG2)
         },
         Scenario {

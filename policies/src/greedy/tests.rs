@@ -273,3 +273,48 @@ fn act_before_reset_is_an_error() {
         .unwrap_err();
     assert!(matches!(err, PolicyError::NotReset(_)));
 }
+
+#[test]
+fn greedy_that_assumes_no_bias_loses_to_greedy_that_knows_it() {
+    use crate::episode::run_episode;
+    use physics::models::{ModelSpec, QubitParams};
+    let spec = EpisodeSpec {
+        model: ModelSpec::Qubit(QubitParams {
+            eps: 0.5,
+            ..QubitParams::default()
+        }),
+        ..physics::presets::FIG2.spec()
+    };
+    let mut knows = Greedy::new(GreedyConfig::default());
+    let mut blind: Greedy = crate::registry::Analytic::from_config(
+        <Greedy as crate::registry::Analytic>::parse(Some("eps:0")).unwrap(),
+    );
+    assert_eq!(blind.name(), "greedy=eps:0");
+    let diffs: Vec<f64> = (0..300)
+        .map(|k| {
+            let spec = EpisodeSpec {
+                episode: k,
+                ..spec.clone()
+            };
+            let a = run_episode(&spec, &mut knows).unwrap().final_fidelity();
+            let b = run_episode(&spec, &mut blind).unwrap().final_fidelity();
+            a - b
+        })
+        .collect();
+    let (gain, sem) = physics::stats::mean_sem(diffs);
+    assert!(gain > 3.0 * sem, "knowing the bias gains {gain} +- {sem}");
+    // Its filter runs the assumed model: after an episode it no longer equals the truth.
+    let run = run_episode(&spec, &mut blind).unwrap();
+    let truth_y = 2.0 * run.fidelity[spec.steps] - 1.0;
+    let filter_y = crate::greedy::qubit_bloch(blind.filter().unwrap().state())[1];
+    assert!((truth_y - filter_y).abs() > 1e-6);
+    let mut on_chain = Greedy::new(GreedyConfig {
+        assume_eps: Some(0.0),
+        ..GreedyConfig::default()
+    });
+    let ising = EpisodeSpec {
+        model: ModelSpec::Ising(physics::models::IsingParams::default()),
+        ..spec.clone()
+    };
+    assert!(on_chain.reset(&ising).is_err());
+}

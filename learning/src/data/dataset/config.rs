@@ -43,7 +43,8 @@ impl Default for CavityMode {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DatasetConfig {
-    /// The teacher policy (greedy or PaQS). Default greedy.
+    /// The teacher policy: any analytic policy that serves the model (greedy, PaQS, the
+    /// dynamic-programming optimum, ...). Default greedy.
     pub teacher: PolicyConfig,
     /// Detection efficiency. Default 0.7.
     pub eta: f64,
@@ -120,15 +121,6 @@ impl DatasetConfig {
     /// Checks the numbers that the episode spec does not check.
     pub fn validate(&self) -> Result<()> {
         self.bins.validate()?;
-        if !matches!(
-            self.teacher,
-            PolicyConfig::Greedy(_) | PolicyConfig::Paqs(_)
-        ) {
-            return Err(LearningError::Config(format!(
-                "the teacher must be greedy or paqs, got {}",
-                self.teacher
-            )));
-        }
         if !(0.0..=1.0).contains(&self.mixed_fraction) {
             return Err(LearningError::Config(format!(
                 "mixed_fraction must lie in [0, 1], got {}",

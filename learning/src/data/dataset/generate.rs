@@ -103,6 +103,11 @@ pub fn generate_driven(
             "a driven dataset needs both the driver policy and its name in the config".into(),
         ));
     }
+    // The teacher serves the setup (or says why not) before any work starts, and a teacher
+    // that solves a table per setup (optimal) solves it once, here, not on every thread.
+    build(&cfg.teacher)
+        .reset(&cfg.spec(0, cfg.initial_bloch(0))?)
+        .map_err(|e| LearningError::Config(format!("teacher {}: {e}", cfg.teacher)))?;
     let n = cfg.trajectories;
     let bar = if progress {
         let bar = ProgressBar::new(n as u64);

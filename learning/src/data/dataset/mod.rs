@@ -8,7 +8,7 @@
 //!   probability `mixed_fraction` a mixed state (Bloch vector uniform in the unit ball), else a
 //!   pure state (uniform on the Bloch sphere);
 //! - its noise is the simulator's, episode `i` of seed `s` ([`physics::EpisodeSpec`]);
-//! - the teacher (greedy or PaQS, [`policies::build`]) drives the episode with the timing of
+//! - the teacher (greedy, PaQS, optimal or any analytic policy, [`policies::build`]) drives the episode with the timing of
 //!   one step (`docs/physics.md`): control `k` is computed from `dr_0..dr_k` and held over
 //!   interval `k + 1`; interval 0 uses control 0.
 //!
