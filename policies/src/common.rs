@@ -1,6 +1,7 @@
-//! Pieces shared by the filter-based policies (greedy, PaQS): the fidelity projector of an
+//! Pieces shared by the filter-based policies (greedy, PaQS, optimal): the fidelity projector of an
 //! episode's target, the controller's filter, dense expectation values and the conversion from
-//! a rotation angle `theta` to a held control `lambda = theta / dt`.
+//! a rotation angle `theta` to a held control `lambda = theta / dt`, the Bloch vector of a
+//! qubit state, and the spec a policy assumes (`greedy=eps:<eps>`).
 
 use crate::{PolicyError, Result};
 use nalgebra::DMatrix;
@@ -195,6 +196,40 @@ impl Observable {
 /// `[a, b] = a b - b a`.
 pub(crate) fn commutator(a: &DMatrix<C>, b: &DMatrix<C>) -> DMatrix<C> {
     a * b - b * a
+}
+
+/// The Bloch vector of a qubit state, without allocating.
+pub(crate) fn qubit_bloch(s: &State) -> [f64; 3] {
+    match s {
+        State::Density(m) => {
+            let r10 = m[(1, 0)];
+            [2.0 * r10.re, 2.0 * r10.im, (m[(0, 0)] - m[(1, 1)]).re]
+        }
+        State::Pure(v) => {
+            let (a, b) = (v[0], v[1]);
+            let r10 = b * a.conj();
+            [2.0 * r10.re, 2.0 * r10.im, a.norm_sqr() - b.norm_sqr()]
+        }
+    }
+}
+
+/// `spec` with the detuning the policy assumes (qubit models only).
+pub(crate) fn assumed(spec: &EpisodeSpec, eps: Option<f64>, name: &str) -> Result<EpisodeSpec> {
+    let Some(eps) = eps else {
+        return Ok(spec.clone());
+    };
+    let mut out = spec.clone();
+    match &mut out.model {
+        ModelSpec::Qubit(p) => p.eps = eps,
+        ModelSpec::QubitCavity(p) => p.eps = eps,
+        other => {
+            return Err(PolicyError::Unsupported {
+                policy: name.to_string(),
+                reason: format!("an assumed eps needs a qubit model, not {}", other.name()),
+            });
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -42,10 +42,12 @@
 //! The drift `H_drift` and the dissipation over the next interval are not part of the rule: it is
 //! the instantaneous-rotation form of docs/physics.md.
 
-use super::common::{Bounds, C, Setup, new_filter, restart_filter, target_projector};
+use super::common::{
+    Bounds, C, Setup, assumed, new_filter, qubit_bloch, restart_filter, target_projector,
+};
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
-use physics::{EpisodeSpec, Filter, ModelSpec, State};
+use physics::{EpisodeSpec, Filter, State};
 use serde::{Deserialize, Serialize};
 
 /// Largest number of grid points of the numeric search.
@@ -79,25 +81,6 @@ impl Default for GreedyConfig {
             assume_eps: None,
         }
     }
-}
-
-/// `spec` with the detuning the policy assumes (qubit models only).
-fn assumed(spec: &EpisodeSpec, eps: Option<f64>, name: &str) -> Result<EpisodeSpec> {
-    let Some(eps) = eps else {
-        return Ok(spec.clone());
-    };
-    let mut out = spec.clone();
-    match &mut out.model {
-        ModelSpec::Qubit(p) => p.eps = eps,
-        ModelSpec::QubitCavity(p) => p.eps = eps,
-        other => {
-            return Err(PolicyError::Unsupported {
-                policy: name.to_string(),
-                reason: format!("an assumed eps needs a qubit model, not {}", other.name()),
-            });
-        }
-    }
-    Ok(out)
 }
 
 /// The greedy (locally optimal) policy: see the module documentation.
@@ -235,21 +218,6 @@ impl Policy for Greedy {
             }
         };
         p.bounds.control(theta, &self.name)
-    }
-}
-
-/// The Bloch vector of a qubit state, without allocating.
-pub(crate) fn qubit_bloch(s: &State) -> [f64; 3] {
-    match s {
-        State::Density(m) => {
-            let r10 = m[(1, 0)];
-            [2.0 * r10.re, 2.0 * r10.im, (m[(0, 0)] - m[(1, 1)]).re]
-        }
-        State::Pure(v) => {
-            let (a, b) = (v[0], v[1]);
-            let r10 = b * a.conj();
-            [2.0 * r10.re, 2.0 * r10.im, a.norm_sqr() - b.norm_sqr()]
-        }
     }
 }
 

@@ -306,7 +306,7 @@ fn greedy_that_assumes_no_bias_loses_to_greedy_that_knows_it() {
     // Its filter runs the assumed model: after an episode it no longer equals the truth.
     let run = run_episode(&spec, &mut blind).unwrap();
     let truth_y = 2.0 * run.fidelity[spec.steps] - 1.0;
-    let filter_y = crate::greedy::qubit_bloch(blind.filter().unwrap().state())[1];
+    let filter_y = crate::common::qubit_bloch(blind.filter().unwrap().state())[1];
     assert!((truth_y - filter_y).abs() > 1e-6);
     let mut on_chain = Greedy::new(GreedyConfig {
         assume_eps: Some(0.0),

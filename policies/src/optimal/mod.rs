@@ -18,8 +18,8 @@ pub mod bellman;
 pub mod grid;
 pub mod quadrature;
 
+use crate::common::qubit_bloch;
 use crate::common::{new_filter, restart_filter};
-use crate::greedy::qubit_bloch;
 use crate::{Observation, Policy, PolicyError, Result};
 use bellman::{Objective, Problem, Solution, control_grid, density};
 use physics::{EpisodeSpec, Filter, ModelSpec, QubitKernel, Scheme, TargetSpec};

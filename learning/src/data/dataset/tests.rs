@@ -170,7 +170,7 @@ fn initial_states_are_valid_and_mixed_as_configured() {
 fn bad_configs_are_rejected() {
     for cfg in [
         DatasetConfig {
-            teacher: PolicyConfig::Zero,
+            teacher: PolicyConfig::Sweep,
             ..small()
         },
         DatasetConfig {
