@@ -2,7 +2,8 @@
 //! `optimal=final`): the finite-horizon Bellman recursion over the filter's Bloch vector
 //! ([`bellman`]), solved once per episode setup on a grid ([`grid`]) with Gauss-Hermite
 //! quadrature over the record ([`quadrature`]), and kept in a process-wide cache so that an
-//! ensemble or a served run of many episodes solves it once.
+//! ensemble or a served run of many episodes solves it once, and on disk ([`store`]) so that
+//! the next process reads it.
 //!
 //! At each step the policy updates its filter with the newest record and picks, among
 //! `online_controls` controls evenly spaced over the bounds, the one that maximises the
@@ -17,6 +18,7 @@
 pub mod bellman;
 pub mod grid;
 pub mod quadrature;
+pub mod store;
 
 use crate::common::qubit_bloch;
 use crate::common::{new_filter, restart_filter};
@@ -78,8 +80,10 @@ impl OptimalConfig {
 
 /// What fixes a solved table: the episode's dynamics, horizon, bounds and target, and the
 /// resolution (not its initial state, seed or index: one table serves them all).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize)]
 struct Key {
+    /// The store's format version.
+    format: u32,
     model: ModelSpec,
     scheme: Scheme,
     dt: f64,
@@ -143,6 +147,7 @@ pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Res
 fn solved(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Arc<Solved>> {
     let problem = problem_of(spec, config, name)?;
     let key = Key {
+        format: 1,
         model: spec.model.clone(),
         scheme: spec.scheme,
         dt: spec.dt,
@@ -164,16 +169,30 @@ fn solved(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Arc<
     if let Some((_, s)) = lock().iter().find(|(k, _)| *k == key) {
         return Ok(s.clone());
     }
-    let start = std::time::Instant::now();
-    let solution = problem.solve(config.grid);
-    tracing::debug!(
-        policy = name,
-        grid = config.grid,
-        controls = config.controls,
-        steps = spec.steps,
-        seconds = start.elapsed().as_secs_f64(),
-        "solved the dynamic program"
-    );
+    let stored = store::folder().zip(serde_json::to_string(&key).ok());
+    let loaded = stored
+        .as_ref()
+        .and_then(|(dir, text)| store::load(dir, text))
+        .filter(|s| s.grid.points() == config.grid && s.values.len() == spec.steps.max(1));
+    let solution = match loaded {
+        Some(s) => s,
+        None => {
+            let start = std::time::Instant::now();
+            let solution = problem.solve(config.grid);
+            tracing::debug!(
+                policy = name,
+                grid = config.grid,
+                controls = config.controls,
+                steps = spec.steps,
+                seconds = start.elapsed().as_secs_f64(),
+                "solved the dynamic program"
+            );
+            if let Some((dir, text)) = &stored {
+                store::save(dir, text, &solution);
+            }
+            solution
+        }
+    };
     let s = Arc::new(Solved { problem, solution });
     let mut cache = lock();
     cache.retain(|(k, _)| *k != key);
