@@ -72,7 +72,8 @@ pub fn policy_ns_per_step(
     Ok(best)
 }
 
-/// `greedy_ns_per_step` and `paqs_ns_per_step`: one act on a recorded paper-qubit episode;
+/// `greedy_ns_per_step`, `paqs_ns_per_step` and `optimal_ns_per_step`: one act on a recorded
+/// paper-qubit episode, and `optimal_solve_s`, the solve of its table;
 /// returns the figures and PaQS's ns per act (the transformer's figures compare with it).
 pub fn analytic_figures(scale: f64) -> Result<(Vec<Figure>, f64)> {
     let calls = ((5e5 * scale) as usize).max(100);
@@ -95,5 +96,31 @@ pub fn analytic_figures(scale: f64) -> Result<(Vec<Figure>, f64)> {
             ),
         ));
     }
+    // The dynamic-programming optimum: one act (filter update and the lookahead over 65
+    // controls x 5 quadrature nodes), then the solve of Fig. 2's table from scratch.
+    let optimal = crate::OptimalConfig::default();
+    let ns = policy_ns_per_step(
+        "optimal",
+        &|| build(&PolicyConfig::Optimal(optimal.clone())),
+        (calls / 100).max(100),
+    )?;
+    out.push(figure(
+        "optimal_ns_per_step",
+        ns,
+        "ns",
+        "one optimal act (filter update + lookahead over 65 controls x 5 Gauss-Hermite nodes on the solved table) on a recorded paper-qubit episode",
+    ));
+    let problem = crate::optimal::problem_of(&physics::presets::FIG2.spec(), &optimal, "optimal")?;
+    let grid = if scale >= 1.0 { optimal.grid } else { 15 };
+    let start = Instant::now();
+    std::hint::black_box(problem.solve(grid));
+    out.push(figure(
+        "optimal_solve_s",
+        start.elapsed().as_secs_f64(),
+        "s",
+        &format!(
+            "solving the optimal policy's table for Fig. 2 from scratch ({grid}^3 grid, 17 controls, 5 nodes, 99 backward steps, all cores; done once per setup, then read from the store)"
+        ),
+    ));
     Ok((out, paqs_ns))
 }
