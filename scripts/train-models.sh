@@ -2,7 +2,8 @@
 # Regenerates the shipped weights under models/ (see models/README.md).
 # Deterministic: fixed seeds, fixed step counts, one training thread.
 #   scripts/train-models.sh            # every model
-#   scripts/train-models.sh fig2       # one of fig2, fig4a, fig4b, cavity, cavity-gru, cavity-rnn
+#   scripts/train-models.sh fig2       # one of fig2, fig2-optimal, fig4a, fig4b, cavity,
+#                                      # cavity-gru, cavity-rnn
 # QLOOP overrides the command (default: cargo run --release --quiet --).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,6 +24,9 @@ pick() { [[ ${#sel[@]} -eq 0 ]] || [[ " ${sel[*]} " == *" $1 "* ]]; }
 
 # Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2.
 if pick fig2; then model fig2 3000 - --seed 1; fi
+# Fig. 2 with the dynamic-programming optimum of the time-averaged fidelity as the teacher,
+# fine-tuned from the greedy-imitating qubit-fig2 (same inputs, other labels).
+if pick fig2-optimal; then model fig2-optimal 1500 models/qubit-fig2 --seed 1 --teacher optimal; fi
 # The Fig. 4 models fine-tune the Fig. 2 model (same qubit, other eta and target): the filter
 # it has learnt carries over, so a few hundred steps suffice.
 # Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>.

@@ -365,6 +365,12 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
         gain > 0.02 && gain > 5.0 * se,
         "optimal - greedy: {gain} +- {se}"
     );
+    // The transformer taught by the optimum passes greedy, its old teacher.
+    let (gain, se) = paired("transformer@qubit-fig2-optimal", "average_fidelity");
+    assert!(
+        gain > 0.01 && gain > 5.0 * se,
+        "optimal-taught transformer - greedy: {gain} +- {se}"
+    );
     let (gain, se) = paired("optimal=final", "final_fidelity");
     assert!(
         gain > 0.1 && gain > 5.0 * se,
@@ -390,6 +396,7 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
         timed,
         [
             "transformer",
+            "transformer@qubit-fig2-optimal",
             "greedy",
             "paqs",
             "random",
@@ -444,5 +451,5 @@ fn shipped_models_serve_their_target_only() {
             m.name
         );
     }
-    assert_eq!(learning::shipped::SHIPPED.len(), 6);
+    assert_eq!(learning::shipped::SHIPPED.len(), 7);
 }

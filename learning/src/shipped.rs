@@ -59,6 +59,11 @@ pub const SHIPPED: &[ShippedModel] = &[
         "the paper's Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2, greedy teacher"
     ),
     shipped!(
+        "qubit-fig2-optimal",
+        "transformer",
+        "the paper's Fig. 2 with the dynamic-programming optimum of the time-averaged fidelity as teacher, fine-tuned from qubit-fig2"
+    ),
+    shipped!(
         "qubit-fig4a",
         "transformer",
         "the paper's Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>, fine-tuned from qubit-fig2"

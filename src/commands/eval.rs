@@ -23,9 +23,10 @@ pub struct EvalArgs {
     /// 100 steps) and cavity (the qubit + cavity model, 2000 steps) [default: the qubit ones].
     #[arg(long, value_delimiter = ',')]
     pub scenario: Vec<String>,
-    /// Policies, comma-separated [default: transformer,greedy,paqs,random,zero and the
-    /// references optimal,optimal=final,park on the qubit; transformer,gru,rnn,greedy,random,zero
-    /// on the cavity].
+    /// Policies, comma-separated; `<network>@<weights>` evaluates a learned policy with other
+    /// weights beside the scenario's own (e.g. transformer@qubit-fig2-optimal) [default:
+    /// transformer,greedy,paqs,random,zero and the references optimal,optimal=final,park on the
+    /// qubit; transformer,gru,rnn,greedy,random,zero on the cavity].
     #[arg(long, value_delimiter = ',')]
     pub policy: Vec<String>,
     /// Transformer weights for every scenario (a `qloop train` folder or a shipped model)

@@ -127,7 +127,12 @@ pub struct Weights {
 impl Weights {
     /// The weights of learned policy `name` in scenario `sc`: the given ones, else the
     /// scenario's shipped model (`Some(None)`: none shipped). `None`: an analytic policy.
+    /// `name` may be `<policy>@<weights>` (e.g. `transformer@qubit-fig2-optimal`): a learned
+    /// policy with those weights, so that one scenario can compare two networks.
     pub fn of(&self, sc: &Scenario, name: &str) -> Option<Option<String>> {
+        if let Some((_, w)) = name.split_once('@') {
+            return Some(Some(w.to_string()));
+        }
         let base = name
             .parse::<policies::registry::PolicyName>()
             .map_or("", |n| n.base());
@@ -143,6 +148,11 @@ impl Weights {
                 .or_else(|| crate::registry::shipped_weights(name, sc.model)),
         )
     }
+}
+
+/// The policy of an evaluated name (`transformer@W` is `transformer`).
+fn policy_of(name: &str) -> &str {
+    name.split_once('@').map_or(name, |(p, _)| p)
 }
 
 /// How a scenario is evaluated.
@@ -223,7 +233,7 @@ pub fn evaluate(
                 continue;
             }
             Some(Some(w)) => {
-                let make = policy_factory(name, Some(&w))?;
+                let make = policy_factory(policy_of(name), Some(&w))?;
                 weights.insert(name.clone(), w);
                 make
             }
@@ -328,7 +338,7 @@ pub fn inference_times(
             Some(None) => continue,
             w => w.flatten(),
         };
-        let make = policy_factory(name, w.as_deref())?;
+        let make = policy_factory(policy_of(name), w.as_deref())?;
         let mut timed = Timed {
             inner: make(),
             micros: Vec::new(),

@@ -57,10 +57,26 @@ pub const QUBIT_COMPARED: &[&str] = &[
     "park",
 ];
 
-/// The policies of the unseen-bias scenario: [`QUBIT_COMPARED`] and greedy whose filter
+/// The policies of the scenarios with the Fig. 2 target: [`QUBIT_COMPARED`] and the
+/// transformer trained on the optimal teacher (`qubit-fig2-optimal`) beside the shipped
+/// greedy-imitating one.
+pub const FIG2_COMPARED: &[&str] = &[
+    "transformer",
+    "transformer@qubit-fig2-optimal",
+    "greedy",
+    "paqs",
+    "random",
+    "zero",
+    "optimal",
+    "optimal=final",
+    "park",
+];
+
+/// The policies of the unseen-bias scenario: [`FIG2_COMPARED`] and greedy whose filter
 /// assumes the training bias `eps = 0`, the fair comparator of a network trained there.
 pub const EPS_COMPARED: &[&str] = &[
     "transformer",
+    "transformer@qubit-fig2-optimal",
     "greedy",
     "greedy=eps:0",
     "paqs",
@@ -79,6 +95,7 @@ pub fn scenarios() -> Vec<Scenario> {
     vec![
         Scenario {
             model: "qubit-fig2",
+            policies: FIG2_COMPARED,
             ..Scenario::of(FIG2)
         },
         Scenario {
@@ -103,6 +120,7 @@ pub fn scenarios() -> Vec<Scenario> {
             about: "held-out initial states from the training distribution, eta 0.7, eps 0",
             initial: Initial::Random,
             model: "qubit-fig2",
+            policies: FIG2_COMPARED,
             ..Scenario::of(FIG2)
         },
         Scenario {
