@@ -69,7 +69,9 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
 }
 
 /// The groups of figures, in the order `qloop bench` runs them.
-pub const GROUPS: [&str; 6] = ["physics", "policy", "dataset", "loop", "load", "mcap"];
+pub const GROUPS: [&str; 7] = [
+    "physics", "policy", "dataset", "train", "loop", "load", "mcap",
+];
 
 /// Every figure of the groups named in `only` (all of [`GROUPS`] when empty).
 pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
@@ -91,6 +93,11 @@ pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
         out.push(learning::figures::dataset_figure(dataset_trajectories(
             scale,
         ))?);
+    }
+    if want("train") {
+        out.push(learning::figures::training_figure(
+            ((40.0 * scale) as u64).max(3),
+        )?);
     }
     if want("loop") {
         out.extend(network::loop_figures(scale)?);

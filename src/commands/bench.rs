@@ -12,8 +12,8 @@ pub struct BenchArgs {
     /// scales are refused where their workloads do not fit in the available memory).
     #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub scale: f64,
-    /// Only these groups of figures, comma-separated: physics, policy, dataset, loop, load,
-    /// mcap [default: all].
+    /// Only these groups of figures, comma-separated: physics, policy, dataset, train, loop,
+    /// load, mcap [default: all].
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
     /// Print `{"figures":[{"name","value","unit","note"}]}` on stdout instead of a table.
