@@ -106,6 +106,10 @@ static CACHE: Mutex<Vec<(Key, Arc<Solved>)>> = Mutex::new(Vec::new());
 /// How many tables the cache keeps.
 const CACHED: usize = 8;
 
+/// The largest table the policy builds, in bytes (a 31^3 grid over 18000 steps): a spec of
+/// more steps, or a finer grid, is refused at reset instead of exhausting the memory.
+pub const MAX_TABLE_BYTES: u128 = 4 << 30;
+
 /// The problem of `spec` under `config`, or why the optimal policy does not apply.
 pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Problem> {
     let unsupported = |reason: String| PolicyError::Unsupported {
@@ -146,6 +150,19 @@ pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Res
 /// The solved table of `spec` under `config`, from the cache or solved now.
 fn solved(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Arc<Solved>> {
     let problem = problem_of(spec, config, name)?;
+    let bytes = (config.grid as u128).pow(3) * spec.steps.max(1) as u128 * 8;
+    if bytes > MAX_TABLE_BYTES {
+        return Err(PolicyError::Unsupported {
+            policy: name.to_string(),
+            reason: format!(
+                "its table would hold {:.1} GB ({}^3 grid x {} steps), above the {} GB it builds: use fewer steps or a smaller grid",
+                bytes as f64 / 1e9,
+                config.grid,
+                spec.steps,
+                MAX_TABLE_BYTES >> 30
+            ),
+        });
+    }
     let key = Key {
         format: 1,
         model: spec.model.clone(),

@@ -148,6 +148,21 @@ fn other_models_and_bad_sizes_are_refused() {
         applied: 0.0,
     };
     assert!(matches!(p.act(&obs), Err(PolicyError::NotReset(_))));
+    // A spec whose table would not fit is refused before anything is allocated.
+    let mut p = Optimal::new(OptimalConfig::default());
+    let long = EpisodeSpec {
+        steps: 1_000_000,
+        ..fig2(10)
+    };
+    match p.reset(&long) {
+        Err(PolicyError::Unsupported { reason, .. }) => {
+            assert!(
+                reason.contains("GB") && reason.contains("fewer steps"),
+                "{reason}"
+            )
+        }
+        other => panic!("a 238 GB table was not refused: {:?}", other.err()),
+    }
     assert_eq!(
         "optimal=final"
             .parse::<crate::PolicyConfig>()
