@@ -21,7 +21,7 @@ pub mod quadrature;
 pub mod store;
 
 use crate::common::qubit_bloch;
-use crate::common::{new_filter, restart_filter};
+use crate::common::{Setup, new_filter, restart_filter};
 use crate::{Observation, Policy, PolicyError, Result};
 use bellman::{Objective, Problem, Solution, control_grid, density};
 use physics::{EpisodeSpec, Filter, ModelSpec, QubitKernel, Scheme, TargetSpec};
@@ -239,7 +239,7 @@ pub struct Optimal {
     name: String,
     solved: Option<Arc<Solved>>,
     online: Vec<f64>,
-    filter: Option<Filter>,
+    filter: Option<(Setup, Filter)>,
     steps: u64,
     fallback: f64,
     ready: bool,
@@ -280,9 +280,14 @@ impl Policy for Optimal {
             spec.lambda_max,
             self.config.online_controls,
         );
+        // The filter is rebuilt when the model, scheme or step changes, restarted otherwise.
+        let setup = Setup::of(spec);
         match &mut self.filter {
-            Some(f) if f.stepper().scheme() == spec.scheme => restart_filter(f, spec)?,
-            _ => self.filter = Some(new_filter(spec.model.build()?.as_ref(), spec)?),
+            Some((s, f)) if *s == setup => restart_filter(f, spec)?,
+            _ => {
+                self.filter = None;
+                self.filter = Some((setup, new_filter(spec.model.build()?.as_ref(), spec)?));
+            }
         }
         self.steps = spec.steps as u64;
         self.fallback = spec.clip(0.0);
@@ -291,7 +296,7 @@ impl Policy for Optimal {
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
-        let (Some(s), Some(filter)) = (&self.solved, self.filter.as_mut()) else {
+        let (Some(s), Some((_, filter))) = (&self.solved, self.filter.as_mut()) else {
             return Err(PolicyError::NotReset(self.name.clone()));
         };
         if !self.ready {

@@ -130,6 +130,30 @@ fn the_final_objective_parks_and_rotates_instead_of_tracking() {
 }
 
 #[test]
+fn one_policy_serving_other_setups_in_turn_acts_as_a_fresh_one_on_each() {
+    let small = OptimalConfig {
+        grid: 11,
+        controls: 9,
+        nodes: 3,
+        online_controls: 17,
+        ..OptimalConfig::default()
+    };
+    let fig4a = EpisodeSpec {
+        steps: 20,
+        ..physics::presets::FIG4A.spec()
+    };
+    let mut reused = Optimal::new(small.clone());
+    for spec in [fig2(20), fig4a.clone(), fig2(20), fig4a] {
+        let a = run_episode(&spec, &mut reused).unwrap().controls;
+        let b = run_episode(&spec, &mut Optimal::new(small.clone()))
+            .unwrap()
+            .controls;
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a), bits(&b));
+    }
+}
+
+#[test]
 fn other_models_and_bad_sizes_are_refused() {
     let cavity = physics::presets::CAVITY.spec([0.0, 0.0, 1.0]).unwrap();
     let mut p = Optimal::new(OptimalConfig::default());
