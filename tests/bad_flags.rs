@@ -384,6 +384,24 @@ fn other_subcommands_check_their_numbers() {
         &["eval", "--model", "ising", "--n", "20"],
         &["--n", "1..=12"],
     );
+    refused(&["optimal", "--grid", "2"], &["grid", "3..=129"]);
+    refused(
+        &["optimal", "--controls", "17,1"],
+        &["controls", "2..=1025"],
+    );
+    refused(
+        &["optimal", "--scenario", "cavity"],
+        &["unknown scenario", "fig2"],
+    );
+    refused(&["optimal", "--objective", "best"], &["average or final"]);
+    refused(
+        &["optimal", "--trajectories", "1"],
+        &["--trajectories", "at least 2"],
+    );
+    refused(
+        &["eval", "--scenario", "fig2", "--paired-with", "gru"],
+        &["--paired-with gru", "not among"],
+    );
     refused(&["bench", "--scale", "0"], &["--scale", "> 0"]);
     refused(&["bench", "--scale", "nan"], &["'--scale", "finite"]);
     for p in ["never", "missing-out"] {

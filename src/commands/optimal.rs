@@ -104,6 +104,10 @@ pub fn run(args: OptimalArgs) -> Result<()> {
         online: args.online_controls.clone(),
     }
     .configs(args.objective);
+    for c in &configs {
+        c.validate("optimal")
+            .map_err(|e| anyhow::anyhow!("invalid resolution: {e}"))?;
+    }
     let objective = match args.objective {
         Objective::Average => "time-averaged fidelity over t_1..t_N",
         Objective::Final => "final fidelity",

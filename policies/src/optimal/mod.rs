@@ -59,8 +59,8 @@ impl Default for OptimalConfig {
 }
 
 impl OptimalConfig {
-    /// Checks the sizes.
-    fn validate(&self, name: &str) -> Result<()> {
+    /// Checks the sizes (`name`: the policy's name in the error).
+    pub fn validate(&self, name: &str) -> Result<()> {
         for (what, v, lo, hi) in [
             ("grid", self.grid, 3, 129),
             ("controls", self.controls, 2, 1025),
@@ -149,6 +149,7 @@ pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Res
 
 /// The solved table of `spec` under `config`, from the cache or solved now.
 fn solved(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Arc<Solved>> {
+    config.validate(name)?;
     let problem = problem_of(spec, config, name)?;
     let bytes = (config.grid as u128).pow(3) * spec.steps.max(1) as u128 * 8;
     if bytes > MAX_TABLE_BYTES {
