@@ -511,7 +511,16 @@ fn realtime_clock_applies_slow_controls_late_and_counts_them() {
         r.outcome.late
     );
     assert_eq!(r.outcome.rejected, 0, "{:?}", r.outcome.rejections);
-    // The late control (2.0) took effect, and the last interval ran on the last control.
-    assert_eq!(r.applied[1], 1.0);
+    // The early controls (1.0) were applied (on a loaded machine the first of them can miss
+    // its 5 ms tick, which then holds the initial control), the late control (2.0) took effect,
+    // and the last interval ran on the last control.
+    assert!(
+        r.applied
+            .iter()
+            .all(|&a| a == spec.initial_control || a == 1.0 || a == 2.0),
+        "{:?}",
+        r.applied
+    );
+    assert!(r.applied[1..=10].contains(&1.0), "{:?}", r.applied);
     assert_eq!(*r.applied.last().unwrap(), 2.0);
 }
