@@ -82,3 +82,33 @@ fn catch_up(st: &mut State, ctx: &Context, history: &v1::History) -> usize {
     }
     fed
 }
+
+/// Before the node subscribes: resets `policy` once for the spec the simulator already serves,
+/// if it answers within 200 ms, on the calling thread. A policy whose first reset is slow (the
+/// optimal policy solving its table) thereby does its slow work here rather than inside a
+/// subscriber callback, where it would hold the node's lock and stall the Zenoh callbacks
+/// behind it; the protocol's own reset of the same spec then finds it prepared. Nothing of the
+/// protocol's state changes here, and a spec that cannot be decoded or served is ignored (the
+/// session refuses or reports it when it arrives again).
+pub(crate) fn warm_up(z: &Session, keys: &RunKeys, policy: &mut dyn policies::Policy) {
+    let Ok(replies) = z
+        .get(keys.spec())
+        .timeout(Duration::from_millis(200))
+        .wait()
+    else {
+        return;
+    };
+    let Ok(reply) = replies.recv() else { return };
+    let Ok(sample) = reply.result() else { return };
+    let Ok(wire) = v1::EpisodeSpec::decode_bytes(&sample.payload().to_bytes()) else {
+        return;
+    };
+    if wire.run != keys.run() {
+        return;
+    }
+    if let Ok(spec) = messages::convert::episode_from_wire(&wire)
+        && let Err(e) = policy.reset(&spec)
+    {
+        tracing::debug!(error = %e, "warm-up reset failed; the session will report it");
+    }
+}

@@ -31,6 +31,8 @@ pub fn serve(
     policy: Box<dyn Policy>,
     log: Option<SharedLog>,
 ) -> Result<NodeReport, NodeError> {
+    let mut policy = policy;
+    crate::fetch::warm_up(session, &cfg.keys, policy.as_mut());
     let (tx, rx) = channel::<Wake>();
     let ctx = Arc::new(Context::new(session, cfg, OwnLog::new(log), tx)?);
     let state = Arc::new(Mutex::new(State::new(cfg, policy)));
