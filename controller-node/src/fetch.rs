@@ -7,10 +7,12 @@ use messages::keys::RunKeys;
 use messages::{Wire, v1};
 use std::sync::Mutex;
 use std::time::Duration;
+use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 
-/// Fetches the spec from the simulator's queryable and handles each reply as a spec.
-pub(crate) fn spec(z: &Session, keys: &RunKeys, state: &Mutex<State>, ctx: &Context) {
+/// Asks the simulator's spec queryable (answers within 200 ms) and hands each reply, as it
+/// arrives, to `f` until `f` returns false.
+fn each_served_spec(z: &Session, keys: &RunKeys, mut f: impl FnMut(&Sample) -> bool) {
     let Ok(replies) = z
         .get(keys.spec())
         .timeout(Duration::from_millis(200))
@@ -20,15 +22,25 @@ pub(crate) fn spec(z: &Session, keys: &RunKeys, state: &Mutex<State>, ctx: &Cont
     };
     while let Ok(reply) = replies.recv() {
         if let Ok(sample) = reply.result()
-            && let Ok(mut st) = state.lock()
+            && !f(sample)
         {
+            return;
+        }
+    }
+}
+
+/// Fetches the spec from the simulator's queryable and handles each reply as a spec.
+pub(crate) fn spec(z: &Session, keys: &RunKeys, state: &Mutex<State>, ctx: &Context) {
+    each_served_spec(z, keys, |sample| {
+        if let Ok(mut st) = state.lock() {
             ctx.on_spec(
                 &mut st,
                 &sample.payload().to_bytes(),
                 sample.key_expr().as_str(),
             );
         }
-    }
+        true
+    });
 }
 
 /// Feeds the steps missed from the simulator's history; only the newest step's control is
@@ -91,24 +103,12 @@ fn catch_up(st: &mut State, ctx: &Context, history: &v1::History) -> usize {
 /// protocol's state changes here, and a spec that cannot be decoded or served is ignored (the
 /// session refuses or reports it when it arrives again).
 pub(crate) fn warm_up(z: &Session, keys: &RunKeys, policy: &mut dyn policies::Policy) {
-    let Ok(replies) = z
-        .get(keys.spec())
-        .timeout(Duration::from_millis(200))
-        .wait()
-    else {
-        return;
-    };
-    let Ok(reply) = replies.recv() else { return };
-    let Ok(sample) = reply.result() else { return };
-    let Ok(wire) = v1::EpisodeSpec::decode_bytes(&sample.payload().to_bytes()) else {
-        return;
-    };
-    if wire.run != keys.run() {
-        return;
-    }
-    if let Ok(spec) = messages::convert::episode_from_wire(&wire)
-        && let Err(e) = policy.reset(&spec)
-    {
-        tracing::debug!(error = %e, "warm-up reset failed; the session will report it");
-    }
+    each_served_spec(z, keys, |sample| {
+        if let Some(spec) = protocol::valid_spec(&sample.payload().to_bytes(), keys.run())
+            && let Err(e) = policy.reset(&spec)
+        {
+            tracing::debug!(error = %e, "warm-up reset failed; the session will report it");
+        }
+        false
+    });
 }

@@ -18,6 +18,7 @@ pub mod episode;
 mod error;
 pub mod figures;
 mod filter;
+pub mod hash;
 mod lindblad;
 pub mod models;
 mod noise;

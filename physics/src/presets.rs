@@ -158,22 +158,17 @@ impl CavityPreset {
     }
 
     /// Episode 0 with noise seed 0, the qubit starting from Bloch vector `qubit` (pure when
-    /// its length is 1) and the mode in vacuum.
+    /// its length is 1) and the mode in vacuum; scheme, time step and bounds are the qubit
+    /// scenarios' ([`FIG2`]'s).
     pub fn spec(&self, qubit: [f64; 3]) -> crate::Result<EpisodeSpec> {
         let p = self.params();
         let initial = State::qubit_from_bloch(qubit)?.tensor(&State::basis(p.d, 0)?);
         Ok(EpisodeSpec {
             model: ModelSpec::QubitCavity(p),
-            scheme: Scheme::Rouchon,
-            dt: QUBIT_DT,
             steps: self.steps,
-            seed: 0,
-            episode: 0,
             initial: StateData::from_state(&initial),
             target: TargetSpec::Bloch(self.target),
-            lambda_min: -QUBIT_LAMBDA_MAX,
-            lambda_max: QUBIT_LAMBDA_MAX,
-            initial_control: 0.0,
+            ..FIG2.spec()
         })
     }
 }

@@ -174,10 +174,12 @@ impl Returns {
     }
 }
 
-/// Mean and standard error of `values`.
-fn estimate(values: impl IntoIterator<Item = f64>) -> Estimate {
-    let (mean, sem) = physics::stats::mean_sem(values);
-    Estimate { mean, sem }
+impl Estimate {
+    /// Mean and standard error of `values`.
+    pub fn of(values: impl IntoIterator<Item = f64>) -> Self {
+        let (mean, sem) = physics::stats::mean_sem(values);
+        Self { mean, sem }
+    }
 }
 
 impl EnsembleSummary {
@@ -193,14 +195,14 @@ impl EnsembleSummary {
 
     /// Mean and standard error of the time-averaged fidelity ([`Returns::average`]).
     pub fn average_fidelity(&self) -> Estimate {
-        estimate(self.returns.iter().map(|r| r.average))
+        Estimate::of(self.returns.iter().map(|r| r.average))
     }
 
     /// Mean and standard error, episode by episode over common noise, of `f(self) - f(other)`
     /// for a return `f` (`None`: the ensembles differ in size).
     pub fn paired(&self, other: &Self, f: impl Fn(&Returns) -> f64) -> Option<Estimate> {
         (self.returns.len() == other.returns.len()).then(|| {
-            estimate(
+            Estimate::of(
                 self.returns
                     .iter()
                     .zip(&other.returns)

@@ -403,6 +403,16 @@ impl From<StepToServe> for MeasurementEvent {
     }
 }
 
+/// The spec `payload` carries, if it is a well-formed, valid spec of run `run`: the checks
+/// [`ControllerSession::on_spec`] makes before it keeps a spec, without any session state.
+pub fn valid_spec(payload: &[u8], run: &str) -> Option<EpisodeSpec> {
+    let wire = v1::EpisodeSpec::decode_bytes(payload).ok()?;
+    if wire.run != run {
+        return None;
+    }
+    validate(&wire).ok().map(|(spec, _)| spec)
+}
+
 /// Validates a wire spec whole: conversion, physics checks, model build, state dimensions.
 fn validate(wire: &v1::EpisodeSpec) -> Result<(EpisodeSpec, usize), String> {
     let spec = episode_from_wire(wire).map_err(|e| e.to_string())?;

@@ -4,11 +4,7 @@
 /// `ControllerStatus.spec_digest` carry. It tells apart specs, it does not authenticate them
 /// (anyone can compute it); authentication is the transport's job (TLS, access control).
 pub fn spec_digest(spec_bytes: &[u8]) -> u64 {
-    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
-    const PRIME: u64 = 0x0000_0100_0000_01b3;
-    spec_bytes
-        .iter()
-        .fold(OFFSET, |h, b| (h ^ u64::from(*b)).wrapping_mul(PRIME))
+    physics::hash::fnv1a(spec_bytes)
 }
 
 #[cfg(test)]

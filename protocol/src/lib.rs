@@ -24,6 +24,7 @@ mod sim;
 
 pub use controller::{
     ControllerSession, InputRejection, MeasurementEvent, Prepared, Role, SpecEvent, StepToServe,
+    valid_spec,
 };
 pub use digest::spec_digest;
 pub use rejection::Rejection;

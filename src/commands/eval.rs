@@ -118,8 +118,8 @@ fn print_tables(report: &Report) {
             format!("final - {against}"),
             "late mean"
         );
-        let pm = |m: &qubit::MeanSem| format!("{:.4} ± {:.4}", m.mean, m.sem);
-        let signed = |m: &qubit::MeanSem| format!("{:+.4} ± {:.4}", m.mean, m.sem);
+        let pm = |m: &policies::episode::Estimate| format!("{:.4} ± {:.4}", m.mean, m.sem);
+        let signed = |m: &policies::episode::Estimate| format!("{:+.4} ± {:.4}", m.mean, m.sem);
         for p in &sc.policies {
             let times: String = p
                 .time_to_threshold

@@ -10,10 +10,11 @@ use crate::args::{ModelArgs, ModelKind, parse_norm};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::DtNet;
-use learning::evaluation::ising::{MeanSem, RowOptions, evaluate_row, norm_name};
+use learning::evaluation::ising::{RowOptions, evaluate_row, norm_name};
 use learning::refine::save_refined;
 use physics::models::MeasurementNorm;
 use physics::presets::ISING_TABLE2;
+use policies::episode::Estimate;
 use serde_json::json;
 use std::time::Instant;
 
@@ -148,7 +149,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
     let scenarios: Vec<_> = rows
         .iter()
         .map(|r| {
-            let e = |m: &MeanSem| json!({"mean": m.mean, "sem": m.sem});
+            let e = |m: &Estimate| json!({"mean": m.mean, "sem": m.sem});
             json!({
                 "name": format!("ising-n{}-{}", r.n, norm_name(r.norm)),
                 "model": "ising", "eta": 1.0, "traj": episodes,
@@ -200,7 +201,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
         "total s"
     );
     for r in &rows {
-        let f = |m: &MeanSem| format!("{:.4} ± {:.4}", m.mean, m.sem);
+        let f = |m: &Estimate| format!("{:.4} ± {:.4}", m.mean, m.sem);
         println!(
             "{:<11} {:>2} {:>9.4} {:>18} {:>18} {:>18} {:>18} {:>7.1}% {:>8.1} {:>8.1}",
             norm_name(r.norm),

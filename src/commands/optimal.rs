@@ -21,7 +21,7 @@ pub struct OptimalArgs {
     #[arg(long, default_value = "fig2")]
     pub scenario: String,
     /// Objective: average (time-averaged fidelity) or final (fidelity at the final time).
-    #[arg(long, default_value = "average", value_parser = parse_objective)]
+    #[arg(long, default_value = "average", value_parser = str::parse::<Objective>)]
     pub objective: Objective,
     /// Grid points per axis, comma-separated: the first is the base, each other one a row
     /// that changes only the grid.
@@ -48,17 +48,6 @@ pub struct OptimalArgs {
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
-}
-
-/// Parses an objective.
-fn parse_objective(s: &str) -> Result<Objective, String> {
-    match s {
-        "average" => Ok(Objective::Average),
-        "final" => Ok(Objective::Final),
-        other => Err(format!(
-            "unknown objective {other:?} (expected average or final)"
-        )),
-    }
 }
 
 /// One row of the table.

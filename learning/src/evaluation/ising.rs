@@ -10,24 +10,13 @@ use crate::refine::{
 };
 use crate::{DtNet, LearningError, Result};
 use physics::models::MeasurementNorm;
+use policies::episode::Estimate;
 use serde::Serialize;
 use std::time::Instant;
 
-/// Mean and standard error, in units of g.
-#[derive(Clone, Copy, Debug, Serialize)]
-pub struct MeanSem {
-    /// The mean.
-    pub mean: f64,
-    /// Its standard error.
-    pub sem: f64,
-}
-
-impl MeanSem {
-    /// Mean and s.e. of `energies / g`.
-    fn of(energies: impl IntoIterator<Item = f64>, g: f64) -> Self {
-        let (mean, sem) = physics::stats::mean_sem(energies.into_iter().map(|e| e / g));
-        Self { mean, sem }
-    }
+/// Mean and s.e. of `energies / g`.
+fn in_units_of_g(energies: impl IntoIterator<Item = f64>, g: f64) -> Estimate {
+    Estimate::of(energies.into_iter().map(|e| e / g))
 }
 
 /// One row of the table.
@@ -40,13 +29,13 @@ pub struct Row {
     /// Exact ground energy of H(lambda_T) / g.
     pub ground: f64,
     /// The linear sweep from lambda_0 to lambda_T.
-    pub sweep: MeanSem,
+    pub sweep: Estimate,
     /// The best of K random strings, selected on their training labels.
-    pub best_random: MeanSem,
+    pub best_random: Estimate,
     /// The decision transformer, greedy decoding, conditioned on its target return.
-    pub decision_transformer: MeanSem,
+    pub decision_transformer: Estimate,
     /// E_DT - E_sweep episode by episode (the same noise streams): mean ± s.e.
-    pub dt_minus_sweep: MeanSem,
+    pub dt_minus_sweep: Estimate,
     /// (E_DT - E_0) / |E_0|.
     pub dt_gap_to_ground: f64,
     /// The return the decision transformer was conditioned on (-E/g).
@@ -159,7 +148,7 @@ pub fn evaluate_row(
         threads,
     )?;
     let energies = |v: &[Rollout]| v.iter().map(|r| r.energy).collect::<Vec<_>>();
-    let dt_stats = MeanSem::of(energies(&dt), g);
+    let dt_stats = in_units_of_g(energies(&dt), g);
     let paired = dt.iter().zip(&sweep).map(|(d, s)| d.energy - s.energy);
     let ground = eps.ground_energy / g;
     let (n, norm) = (cfg.task.params.n, cfg.task.params.norm);
@@ -167,10 +156,10 @@ pub fn evaluate_row(
         n,
         norm,
         ground,
-        sweep: MeanSem::of(energies(&sweep), g),
-        best_random: MeanSem::of(energies(&random), g),
+        sweep: in_units_of_g(energies(&sweep), g),
+        best_random: in_units_of_g(energies(&random), g),
         decision_transformer: dt_stats,
-        dt_minus_sweep: MeanSem::of(paired, g),
+        dt_minus_sweep: in_units_of_g(paired, g),
         dt_gap_to_ground: (dt_stats.mean - ground) / ground.abs(),
         target_return: dcfg.target_return,
         weights,

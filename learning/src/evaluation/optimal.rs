@@ -4,10 +4,9 @@
 //! time (`qloop optimal`). The defaults are fine enough when no refinement moves the Monte
 //! Carlo value beyond its error.
 
-use super::qubit::MeanSem;
 use super::scenarios::Scenario;
 use crate::Result;
-use policies::episode::run_ensemble;
+use policies::episode::{Estimate, run_ensemble};
 use policies::optimal::bellman::Objective;
 use policies::optimal::predicted_value;
 use policies::{Greedy, GreedyConfig, Optimal, OptimalConfig, Policy};
@@ -23,9 +22,9 @@ pub struct Row {
     /// `t_1..t_N`, or the final fidelity).
     pub predicted: f64,
     /// The policy's Monte Carlo value of the same objective.
-    pub monte_carlo: MeanSem,
+    pub monte_carlo: Estimate,
     /// The policy minus greedy, episode by episode over the same noise.
-    pub minus_greedy: MeanSem,
+    pub minus_greedy: Estimate,
     /// Wall time of solving the table.
     pub solve_seconds: f64,
     /// Wall time of the two ensembles.
@@ -119,15 +118,14 @@ pub fn convergence(
             Objective::Average => r.average,
             Objective::Final => r.last,
         };
-        let (mean, sem) = physics::stats::mean_sem(ours.returns.iter().map(value));
         let minus = ours
             .paired(&greedy, value)
             .expect("two ensembles of the same size");
         let row = Row {
             config: config.clone(),
             predicted,
-            monte_carlo: MeanSem { mean, sem },
-            minus_greedy: minus.into(),
+            monte_carlo: Estimate::of(ours.returns.iter().map(value)),
+            minus_greedy: minus,
             solve_seconds,
             monte_carlo_seconds: t1.elapsed().as_secs_f64(),
         };

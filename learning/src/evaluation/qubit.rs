@@ -8,30 +8,12 @@ use super::plot::{Curve, curves_png};
 use super::scenarios::Scenario;
 use crate::{LearningError, Result, policy_factory};
 use physics::EpisodeSpec;
-use policies::episode::{run_ensemble, run_episode};
+use policies::episode::{Estimate, run_ensemble, run_episode};
 use policies::{Observation, Policy};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
-
-/// Mean and standard error.
-#[derive(Clone, Copy, Debug, Serialize)]
-pub struct MeanSem {
-    /// The mean.
-    pub mean: f64,
-    /// Its standard error.
-    pub sem: f64,
-}
-
-impl From<policies::episode::Estimate> for MeanSem {
-    fn from(e: policies::episode::Estimate) -> Self {
-        Self {
-            mean: e.mean,
-            sem: e.sem,
-        }
-    }
-}
 
 /// A policy minus the reference policy, episode by episode over the same noise.
 #[derive(Clone, Debug, Serialize)]
@@ -39,9 +21,9 @@ pub struct Paired {
     /// The reference policy.
     pub against: String,
     /// Difference of the time-averaged fidelities.
-    pub average_fidelity: MeanSem,
+    pub average_fidelity: Estimate,
     /// Difference of the final fidelities.
-    pub final_fidelity: MeanSem,
+    pub final_fidelity: Estimate,
 }
 
 /// One policy's results in one scenario.
@@ -50,9 +32,9 @@ pub struct PolicyEval {
     /// The policy's name.
     pub policy: String,
     /// The time-averaged fidelity, the mean of `F(t_k)` over `k = 1..N` (stabilisation).
-    pub average_fidelity: MeanSem,
+    pub average_fidelity: Estimate,
     /// Fidelity at the end of the episode.
-    pub final_fidelity: MeanSem,
+    pub final_fidelity: Estimate,
     /// This policy minus the reference (`null` for the reference itself, or without one).
     pub paired: Option<Paired>,
     /// Mean over the last half of the episode of the mean fidelity curve.
@@ -261,8 +243,8 @@ pub fn evaluate(
         done();
         out.push(PolicyEval {
             policy: name.clone(),
-            average_fidelity: summary.average_fidelity().into(),
-            final_fidelity: summary.final_fidelity().into(),
+            average_fidelity: summary.average_fidelity(),
+            final_fidelity: summary.final_fidelity(),
             paired: None,
             late_fidelity: late,
             time_to_threshold,
@@ -286,8 +268,8 @@ pub fn evaluate(
             if let (Some(avg), Some(last)) = (a.paired(b, |x| x.average), a.paired(b, |x| x.last)) {
                 p.paired = Some(Paired {
                     against: against.clone(),
-                    average_fidelity: avg.into(),
-                    final_fidelity: last.into(),
+                    average_fidelity: avg,
+                    final_fidelity: last,
                 });
             }
         }

@@ -13,9 +13,7 @@ use rand_distr::StandardNormal;
 
 /// FNV-1a of a name: the stream of its variable.
 fn name_stream(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+    physics::hash::fnv1a(name.as_bytes())
 }
 
 /// A [`VarMap`] whose new variables are drawn from seeded streams.

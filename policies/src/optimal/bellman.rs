@@ -37,6 +37,21 @@ pub enum Objective {
     Final,
 }
 
+impl std::str::FromStr for Objective {
+    type Err = String;
+
+    /// `average` or `final`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "average" => Ok(Objective::Average),
+            "final" => Ok(Objective::Final),
+            other => Err(format!(
+                "unknown objective {other:?} (expected average or final)"
+            )),
+        }
+    }
+}
+
 /// One qubit control problem: the map, the noise, the horizon, the controls and the target.
 #[derive(Clone, Debug)]
 pub struct Problem {

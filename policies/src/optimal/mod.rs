@@ -110,8 +110,8 @@ const CACHED: usize = 8;
 /// more steps, or a finer grid, is refused at reset instead of exhausting the memory.
 pub const MAX_TABLE_BYTES: u128 = 4 << 30;
 
-/// The problem of `spec` under `config`, or why the optimal policy does not apply.
-pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Problem> {
+/// The target's Bloch vector of `spec`, or why the optimal policy does not apply to it.
+fn bloch_target(spec: &EpisodeSpec, name: &str) -> Result<[f64; 3]> {
     let unsupported = |reason: String| PolicyError::Unsupported {
         policy: name.to_string(),
         reason,
@@ -125,6 +125,12 @@ pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Res
     let TargetSpec::Bloch(target) = spec.target else {
         return Err(unsupported("it needs a Bloch-vector target".into()));
     };
+    Ok(target)
+}
+
+/// The problem of `spec` under `config`, or why the optimal policy does not apply.
+pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Problem> {
+    let target = bloch_target(spec, name)?;
     let model = spec.model.build()?;
     let channel = &model.channels()[0];
     Ok(Problem {
@@ -147,10 +153,11 @@ pub fn problem_of(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Res
     .with_nodes(config.nodes))
 }
 
-/// The solved table of `spec` under `config`, from the cache or solved now.
+/// The solved table of `spec` under `config`, from the cache, else from the store, else
+/// solved now (the model is built only then: a reset that finds its table is cheap).
 fn solved(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Arc<Solved>> {
     config.validate(name)?;
-    let problem = problem_of(spec, config, name)?;
+    let target = bloch_target(spec, name)?;
     let bytes = (config.grid as u128).pow(3) * spec.steps.max(1) as u128 * 8;
     if bytes > MAX_TABLE_BYTES {
         return Err(PolicyError::Unsupported {
@@ -170,7 +177,7 @@ fn solved(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Arc<
         scheme: spec.scheme,
         dt: spec.dt,
         steps: spec.steps,
-        target: problem.target,
+        target,
         lambda_min: spec.lambda_min,
         lambda_max: spec.lambda_max,
         // The controls searched per step do not change the table.
@@ -187,6 +194,7 @@ fn solved(spec: &EpisodeSpec, config: &OptimalConfig, name: &str) -> Result<Arc<
     if let Some((_, s)) = lock().iter().find(|(k, _)| *k == key) {
         return Ok(s.clone());
     }
+    let problem = problem_of(spec, config, name)?;
     let stored = store::folder().zip(serde_json::to_string(&key).ok());
     let loaded = stored
         .as_ref()
@@ -321,13 +329,10 @@ impl crate::registry::Analytic for Optimal {
     const NAME: &'static str = "optimal";
     fn parse(value: Option<&str>) -> std::result::Result<OptimalConfig, String> {
         let objective = match value {
-            None | Some("average") => Objective::Average,
-            Some("final") => Objective::Final,
-            Some(other) => {
-                return Err(format!(
-                    "optimal takes average or final (the objective), got {other:?}"
-                ));
-            }
+            None => Objective::Average,
+            Some(v) => v.parse().map_err(|_| {
+                format!("optimal takes average or final (the objective), got {v:?}")
+            })?,
         };
         Ok(OptimalConfig {
             objective,

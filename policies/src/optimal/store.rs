@@ -11,6 +11,7 @@
 
 use super::bellman::Solution;
 use super::grid::BlochGrid;
+use physics::hash::fnv1a;
 use std::path::{Path, PathBuf};
 
 /// The folder of the stored tables (`None`: the store is off or no folder is known).
@@ -24,13 +25,6 @@ pub fn folder() -> Option<PathBuf> {
         },
     };
     Some(base.join("optimal"))
-}
-
-/// FNV-1a over `bytes`.
-fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-    })
 }
 
 /// The file of the setup whose key is `key` (JSON) in `dir`.

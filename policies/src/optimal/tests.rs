@@ -3,7 +3,7 @@
 
 use super::bellman::{Objective, bloch, density};
 use super::*;
-use crate::episode::run_episode;
+use crate::episode::{EnsembleSummary, Estimate, run_ensemble, run_episode};
 use crate::{Greedy, GreedyConfig};
 use physics::presets::FIG2;
 
@@ -44,12 +44,18 @@ fn the_recursion_on_a_grid_matches_brute_force_expectimax_on_a_short_horizon() {
     }
 }
 
-/// Time-averaged fidelity over `t_1..t_N` and final fidelity of one episode.
-fn returns(spec: &EpisodeSpec, policy: &mut dyn Policy) -> (f64, f64) {
-    let run = run_episode(spec, policy).unwrap();
-    let f = &run.fidelity;
-    let n = f.len() - 1;
-    (f[1..].iter().sum::<f64>() / n as f64, f[n])
+/// `episodes` episodes of `spec` (episode `k` on noise stream `k`) under policies of `make`,
+/// one thread.
+fn ensemble(
+    spec: &EpisodeSpec,
+    episodes: u64,
+    make: impl Fn() -> Box<dyn Policy> + Sync,
+) -> EnsembleSummary {
+    let spec_for = |k| EpisodeSpec {
+        episode: k,
+        ..spec.clone()
+    };
+    run_ensemble(spec_for, episodes, make, 1).unwrap()
 }
 
 #[test]
@@ -63,23 +69,15 @@ fn the_optimal_policy_beats_greedy_and_reaches_its_predicted_value() {
     };
     let spec = fig2(100);
     let predicted = predicted_value(&spec, &config).unwrap();
-    let mut optimal = Optimal::new(config);
-    let mut greedy = Greedy::new(GreedyConfig::default());
-    let episodes = 300;
-    let mut diffs = Vec::new();
-    let mut values = Vec::new();
-    for k in 0..episodes {
-        let spec = EpisodeSpec {
-            episode: k,
-            ..spec.clone()
-        };
-        let (o, _) = returns(&spec, &mut optimal);
-        let (g, _) = returns(&spec, &mut greedy);
-        values.push(o);
-        diffs.push(o - g);
-    }
-    let (mean, sem) = physics::stats::mean_sem(values.iter().copied());
-    let (gain, gain_sem) = physics::stats::mean_sem(diffs.iter().copied());
+    let optimal = ensemble(&spec, 300, || Box::new(Optimal::new(config.clone())));
+    let greedy = ensemble(&spec, 300, || {
+        Box::new(Greedy::new(GreedyConfig::default()))
+    });
+    let Estimate { mean, sem } = optimal.average_fidelity();
+    let Estimate {
+        mean: gain,
+        sem: gain_sem,
+    } = optimal.paired(&greedy, |r| r.average).unwrap();
     // Greedy is myopic by about 0.03 in the time-averaged fidelity (paired, common noise).
     assert!(
         gain > 0.015 && gain > 5.0 * gain_sem,
@@ -104,19 +102,13 @@ fn the_final_objective_parks_and_rotates_instead_of_tracking() {
         online_controls: 65,
     };
     let spec = fig2(100);
-    let mut optimal = Optimal::new(config.clone());
-    let mut park = crate::Park::new();
-    let (mut o, mut p) = (Vec::new(), Vec::new());
-    for k in 0..200 {
-        let spec = EpisodeSpec {
-            episode: k,
-            ..spec.clone()
-        };
-        o.push(returns(&spec, &mut optimal).1);
-        p.push(returns(&spec, &mut park).1);
-    }
-    let (o, o_sem) = physics::stats::mean_sem(o);
-    let (p, _) = physics::stats::mean_sem(p);
+    let optimal = ensemble(&spec, 200, || Box::new(Optimal::new(config.clone())));
+    let park = ensemble(&spec, 200, || Box::new(crate::Park::new()));
+    let Estimate {
+        mean: o,
+        sem: o_sem,
+    } = optimal.final_fidelity();
+    let p = park.final_fidelity().mean;
     // The optimum of the final fidelity is at least the open-loop schedule's (about 0.955).
     assert!(
         o > p - 3.0 * o_sem && o > 0.93,
