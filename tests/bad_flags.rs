@@ -343,6 +343,40 @@ fn other_subcommands_check_their_numbers() {
         &["--batch", "at least 1"],
     );
     refused(
+        &["train", "--data", "missing", "-o", "never", "--shards", "0"],
+        &["--shards", "at least 1"],
+    );
+    refused(
+        &[
+            "train", "--data", "missing", "-o", "never", "--batch", "4", "--shards", "5",
+        ],
+        &["--shards 5", "--batch 4"],
+    );
+    refused(
+        &[
+            "train",
+            "--data",
+            "missing",
+            "-o",
+            "never",
+            "--regret-weight",
+            "-1",
+        ],
+        &["--regret-weight"],
+    );
+    refused(
+        &[
+            "train",
+            "--data",
+            "missing",
+            "-o",
+            "never",
+            "--cross-entropy-weight",
+            "0",
+        ],
+        &["all 0", "nothing to train on"],
+    );
+    refused(
         &[
             "train",
             "--data",

@@ -252,6 +252,8 @@ fn bench_json_lists_every_figure() {
         "optimal_ns_per_step",
         "optimal_solve_s",
         "train_step_ms",
+        "train_step_ms_2_shards",
+        "train_speedup_2_shards",
         "loop_p50_us",
         "loop_p99_us",
         "zenoh_pingpong_p50_us",

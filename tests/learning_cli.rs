@@ -206,22 +206,21 @@ fn dataset_then_train_then_serve_a_gru() {
     )
     .unwrap();
     assert_eq!(cfg["readout"], "mean");
-    let (driven_dir, refused_dir) = (driven.to_str().unwrap(), dir.join("refused"));
-    let refused_dir = refused_dir.to_str().unwrap();
-    fails_with(
-        &[
-            "train",
-            "--preset",
-            "tiny",
-            "--max-steps",
-            "1",
-            "--data",
-            driven_dir,
-            "--out",
-            refused_dir,
-        ],
-        "--record-only",
-    );
+    // A transformer that reads its controls trains on the driven data too: its decoder
+    // reads the controls the GRU applied.
+    let transformer = json(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--max-steps",
+        "1",
+        "--data",
+        driven.to_str().unwrap(),
+        "--out",
+        dir.join("transformer").to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(transformer["steps"], 1);
     // Size flags of the other kind of network are refused, not ignored.
     for (policy, flag, value, message) in [
         (
@@ -244,6 +243,8 @@ fn dataset_then_train_then_serve_a_gru() {
         ),
     ] {
         let data_dir = data.to_str().unwrap();
+        let refused_dir = dir.join("refused");
+        let refused_dir = refused_dir.to_str().unwrap();
         fails_with(
             &[
                 "train",
@@ -452,4 +453,103 @@ fn shipped_models_serve_their_target_only() {
         );
     }
     assert_eq!(learning::shipped::SHIPPED.len(), 7);
+}
+
+/// The on-policy path end to end: a tiny transformer drives episodes (`qloop dataset
+/// --driver`), then fine-tunes on them with the regret loss against the optimum, the anchor,
+/// its own decoder tokens and two gradient shards; the regret it is validated on falls.
+#[test]
+fn a_transformer_fine_tunes_on_the_regret_over_its_own_episodes() {
+    let dir = std::env::temp_dir().join(format!("qloop-learn-regret-{}", std::process::id()));
+    let (data, model, driven, tuned) = (
+        dir.join("data"),
+        dir.join("model"),
+        dir.join("driven"),
+        dir.join("tuned"),
+    );
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    json(&[
+        "dataset",
+        "--out",
+        &s(&data),
+        "--trajectories",
+        "48",
+        "--steps",
+        "20",
+        "--seed",
+        "3",
+        "--json",
+    ]);
+    json(&[
+        "train",
+        "--data",
+        &s(&data),
+        "--out",
+        &s(&model),
+        "--preset",
+        "tiny",
+        "--max-steps",
+        "10",
+        "--batch",
+        "8",
+        "--lr",
+        "3e-3",
+        "--json",
+    ]);
+    let d = json(&[
+        "dataset",
+        "--out",
+        &s(&driven),
+        "--trajectories",
+        "40",
+        "--steps",
+        "20",
+        "--seed",
+        "4",
+        "--teacher",
+        "optimal",
+        "--driver",
+        "transformer",
+        "--driver-weights",
+        &s(&model),
+        "--json",
+    ]);
+    assert_eq!(d["driver"], "transformer");
+    let t = json(&[
+        "train",
+        "--data",
+        &s(&driven),
+        "--out",
+        &s(&tuned),
+        "--init-from",
+        &s(&model),
+        "--preset",
+        "tiny",
+        "--cross-entropy-weight",
+        "0",
+        "--regret-weight",
+        "1",
+        "--anchor-weight",
+        "0.01",
+        "--own-tokens",
+        "1",
+        "--shards",
+        "2",
+        "--max-steps",
+        "20",
+        "--batch",
+        "8",
+        "--lr",
+        "3e-3",
+        "--json",
+    ]);
+    let (first, best) = (
+        t["initial_val_loss"].as_f64().unwrap(),
+        t["best_val_loss"].as_f64().unwrap(),
+    );
+    // A regret is a time-averaged fidelity given up: between 0 and 1, and it falls.
+    assert!(first > 0.0 && first < 1.0, "{first}");
+    assert!(best < first, "the regret did not fall: {first} -> {best}");
+    assert!(tuned.join("model.safetensors").exists());
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -155,38 +155,3 @@ pub fn dataset_figure(trajectories: usize) -> Result<Figure> {
         ),
     ))
 }
-
-/// Milliseconds per optimiser step of the shipped transformer's size (2 + 2 layers, d_model
-/// 64; RAdam, batch 32, one thread, as `qloop train` runs it) on the paper's qubit data: the
-/// training throughput. `steps` steps are timed (validation excluded).
-pub fn training_figure(steps: u64) -> Result<Figure> {
-    let data = crate::dataset::generate(
-        &crate::DatasetConfig {
-            trajectories: 256,
-            seed: 5,
-            ..crate::DatasetConfig::default()
-        },
-        false,
-    )?;
-    let cfg = crate::TrainConfig {
-        max_steps: Some(steps.max(1)),
-        ..crate::TrainConfig::default()
-    };
-    let trained = crate::training::train(
-        &data,
-        &crate::ModelConfig::default(),
-        &cfg,
-        &crate::training::TrainIo::default(),
-    )?;
-    let ms = trained.report.step_ms;
-    Ok(figure(
-        "train_step_ms",
-        ms,
-        "ms",
-        &format!(
-            "one optimiser step of the shipped transformer size (2 + 2 layers, d_model 64, context 128; RAdam, batch 32 of 100-step trajectories, one thread, CPU), mean of {} steps; {:.2} steps/s",
-            trained.report.steps,
-            1e3 / ms
-        ),
-    ))
-}

@@ -19,6 +19,7 @@ use physics::figures::{best_ns_per_call, figure};
 use recordings::figures::measurement_bytes;
 
 mod network;
+mod training;
 
 /// The physics figures: every stepper ([`physics::figures::stepper_figures`]) and the
 /// ensemble throughput through the full `qloop ensemble` path.
@@ -95,9 +96,7 @@ pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
         ))?);
     }
     if want("train") {
-        out.push(learning::figures::training_figure(
-            ((40.0 * scale) as u64).max(3),
-        )?);
+        out.extend(training::training_figures(((40.0 * scale) as u64).max(3))?);
     }
     if want("loop") {
         out.extend(network::loop_figures(scale)?);

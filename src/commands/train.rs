@@ -70,11 +70,31 @@ pub struct TrainArgs {
     /// Learning rate, > 0.
     #[arg(long, default_value_t = 1e-3, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lr: f64,
-    /// Weight of the fidelity loss through the simulated next state, added to the
-    /// cross-entropy (0: cross-entropy only). Validation and early stopping use the
-    /// cross-entropy; >= 0.
+    /// Weight of the cross-entropy to the teacher's bins, >= 0. Validation and early stopping
+    /// use the cross-entropy where it is trained on; at 0 they use the training objective.
+    #[arg(long = "cross-entropy-weight", default_value_t = 1.0, allow_hyphen_values = true, value_parser = flags::finite)]
+    pub cross_entropy_weight: f64,
+    /// Weight of the fidelity loss through the simulated next state (the paper's second
+    /// loss), added to the objective, >= 0 (transformer, stride 1).
     #[arg(long = "fidelity-weight", default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
     pub fidelity_weight: f64,
+    /// Weight of the regret loss against the dynamic-programming optimum, added to the
+    /// objective, >= 0 (transformer, stride 1, the bare qubit): the time-averaged fidelity
+    /// the network's control distribution gives up at each decision, with the optimum's
+    /// table as the critic. `--cross-entropy-weight 0 --regret-weight 1` on data driven by
+    /// the network itself (`qloop dataset --driver transformer`) trains on the objective.
+    #[arg(long = "regret-weight", default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
+    pub regret_weight: f64,
+    /// Weight of the anchor, the cross-entropy to the controls the data applied, >= 0: on
+    /// data the network drove itself, a trust region that keeps it near the driving policy
+    /// while --regret-weight improves it (transformer, stride 1).
+    #[arg(long = "anchor-weight", default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
+    pub anchor_weight: f64,
+    /// Feed the transformer's decoder its own previous controls (the argmax of this many
+    /// passes without gradient) instead of the data's applied ones: a network trained on
+    /// another policy's controls leans on them and drifts in closed loop (0: the data's).
+    #[arg(long = "own-tokens", default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
+    pub own_tokens: usize,
     /// Batch size, >= 1.
     #[arg(long, default_value_t = 32, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub batch: usize,
@@ -94,9 +114,16 @@ pub struct TrainArgs {
     /// Where to train: cpu, cuda or cuda:N (GPU N; needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Threads, 1 to 4 x the cores (one is faster than two for small models on this machine).
+    /// Threads of one shard's matrix products, 1 to 4 x the cores (one is faster than two
+    /// for small models on this machine; use --shards for more cores).
     #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub threads: usize,
+    /// Shards of each batch whose gradients are computed at once, each on its own thread,
+    /// and summed (data parallelism: --shards 2 runs about twice as many steps per second on
+    /// two cores), 1 to the batch size and 4 x the cores. The result depends on the shards,
+    /// not on the threads.
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
+    pub shards: usize,
     /// Seed of the initialisation and the batch order.
     #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
@@ -108,8 +135,20 @@ pub struct TrainArgs {
 /// Checks every number of the options (with the flag's name) before anything is loaded.
 fn check(args: &TrainArgs) -> Result<()> {
     flags::positive("lr", args.lr)?;
+    flags::non_negative("cross-entropy-weight", args.cross_entropy_weight)?;
     flags::non_negative("fidelity-weight", args.fidelity_weight)?;
+    flags::non_negative("regret-weight", args.regret_weight)?;
+    if args.cross_entropy_weight + args.fidelity_weight + args.regret_weight <= 0.0 {
+        bail!(
+            "--cross-entropy-weight, --fidelity-weight and --regret-weight are all 0: nothing to train on"
+        );
+    }
     flags::at_least("batch", args.batch as u64, 1)?;
+    flags::at_least("shards", args.shards as u64, 1)?;
+    crate::limits::threads("shards", args.shards)?;
+    if args.shards > args.batch {
+        bail!("--shards {} exceeds --batch {}", args.shards, args.batch);
+    }
     flags::at_least("epochs", args.epochs as u64, 1)?;
     if let Some(n) = args.max_steps {
         flags::at_least("max-steps", n, 1)?;
@@ -130,6 +169,21 @@ fn check(args: &TrainArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Process set-up of `qloop train`, called first in `main`, before any thread starts.
+///
+/// With `--shards` above 1 the shards are the parallelism, and candle's matrix products must
+/// then run serially inside each shard: in candle's parallel mode two concurrent shards ran
+/// slower together than one (`qloop bench --only train`). Candle reads the mode from
+/// `RAYON_NUM_THREADS` at every product, so it is set to 1 here unless the user set it; the
+/// training pools name their thread counts, which that variable does not change.
+pub fn before_threads(args: &TrainArgs) {
+    if args.shards > 1 && std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called from `main` before any thread is spawned, so nothing reads the
+        // environment concurrently.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
 }
 
 /// Entry point of `qloop train`.
@@ -213,7 +267,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let cfg = TrainConfig {
         optimizer,
         lr: args.lr,
+        cross_entropy_weight: args.cross_entropy_weight,
         fidelity_weight: args.fidelity_weight,
+        regret_weight: args.regret_weight,
+        anchor_weight: args.anchor_weight,
+        own_tokens: args.own_tokens,
+        shards: args.shards,
         batch_size: args.batch,
         epochs: args.epochs,
         seed: args.seed,

@@ -74,10 +74,30 @@ pub struct TrainConfig {
     pub val_fraction: f64,
     /// Global gradient-norm clip. Default 1.
     pub clip_norm: f64,
-    /// Weight of the fidelity loss ([`crate::training::fidelity_loss`]) added to the cross-entropy
-    /// during training; 0 (the default) trains on cross-entropy alone. Validation and early
-    /// stopping always use the cross-entropy.
+    /// Weight of the cross-entropy to the teacher's bins. Default 1.
+    pub cross_entropy_weight: f64,
+    /// Weight of the fidelity loss ([`crate::training::fidelity_loss`]) added to the
+    /// objective; 0 (the default) leaves it out.
     pub fidelity_weight: f64,
+    /// Weight of the regret loss against the optimum ([`crate::training::regret_loss`]) added
+    /// to the objective; 0 (the default) leaves it out.
+    pub regret_weight: f64,
+    /// Weight of the anchor: the cross-entropy to the bins of the controls the data applied.
+    /// On data the network drove itself it keeps the network near the policy that drove
+    /// (a trust region for the regret loss, whose gradient is small and leaves most of the
+    /// network's behaviour unconstrained). 0 (the default) leaves it out.
+    pub anchor_weight: f64,
+    /// Feed the transformer's decoder its own previous controls instead of the data's: the
+    /// argmax bins of a forward pass without gradient, shifted right, repeated this many times
+    /// (pass `k` is exact for the last `k` controls), before the pass that is trained. A
+    /// network trained on another policy's controls learns to lean on them (they carry that
+    /// policy's knowledge of the state) and drifts in closed loop, where it reads its own.
+    /// Default 0 (the data's applied controls).
+    pub own_tokens: usize,
+    /// Shards of each batch whose gradients are computed at once, each on its own thread,
+    /// and summed in shard order (data parallelism; the result depends on the shards, not on
+    /// the threads). Above 1, `threads` is not used for the steps. Default 1.
+    pub shards: usize,
     /// Seed of the batch order. Default 0.
     pub seed: u64,
     /// Threads of the training pool. Default 1.
@@ -108,7 +128,12 @@ impl Default for TrainConfig {
             patience: 5,
             val_fraction: 0.1,
             clip_norm: 1.0,
+            cross_entropy_weight: 1.0,
             fidelity_weight: 0.0,
+            regret_weight: 0.0,
+            anchor_weight: 0.0,
+            own_tokens: 0,
+            shards: 1,
             seed: 0,
             threads: 1,
             max_seconds: None,
@@ -116,6 +141,83 @@ impl Default for TrainConfig {
             eval_every: 0,
             progress: false,
             device: TrainDevice::Cpu,
+        }
+    }
+}
+
+/// A training objective: the weights of its terms, and what the transformer's decoder reads.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Loss {
+    /// The cross-entropy to the teacher's bins.
+    pub cross_entropy: f64,
+    /// The fidelity loss through the simulated next state.
+    pub fidelity: f64,
+    /// The regret loss against the optimum.
+    pub regret: f64,
+    /// The cross-entropy to the bins of the controls the data applied (the driver's).
+    pub anchor: f64,
+    /// Passes of the network's own argmax fed back as its decoder tokens (0: the data's
+    /// applied controls); see [`TrainConfig::own_tokens`].
+    pub own_tokens: usize,
+}
+
+impl Loss {
+    /// The cross-entropy alone.
+    pub const CROSS_ENTROPY: Loss = Loss {
+        cross_entropy: 1.0,
+        fidelity: 0.0,
+        regret: 0.0,
+        anchor: 0.0,
+        own_tokens: 0,
+    };
+
+    /// Whether the objective has any term beside the cross-entropy.
+    pub fn beyond_cross_entropy(&self) -> bool {
+        self.fidelity != 0.0 || self.regret != 0.0 || self.anchor != 0.0
+    }
+
+    /// An error unless every weight is finite and non-negative and one is positive.
+    pub fn validate(&self) -> Result<()> {
+        for (what, w) in [
+            ("cross_entropy_weight", self.cross_entropy),
+            ("fidelity_weight", self.fidelity),
+            ("regret_weight", self.regret),
+            ("anchor_weight", self.anchor),
+        ] {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(LearningError::Config(format!(
+                    "{what} must be finite and non-negative, got {w}"
+                )));
+            }
+        }
+        if self.cross_entropy + self.fidelity + self.regret + self.anchor <= 0.0 {
+            return Err(LearningError::Config(
+                "every loss weight is 0: the objective is empty".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl TrainConfig {
+    /// The weights of the training objective.
+    pub fn loss(&self) -> Loss {
+        Loss {
+            cross_entropy: self.cross_entropy_weight,
+            fidelity: self.fidelity_weight,
+            regret: self.regret_weight,
+            anchor: self.anchor_weight,
+            own_tokens: self.own_tokens,
+        }
+    }
+
+    /// The weights of the validation loss (early stopping, the best checkpoint): the
+    /// cross-entropy where training uses it, else the training objective.
+    pub fn validation_loss(&self) -> Loss {
+        if self.cross_entropy_weight > 0.0 {
+            Loss::CROSS_ENTROPY
+        } else {
+            self.loss()
         }
     }
 }

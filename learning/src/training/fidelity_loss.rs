@@ -11,68 +11,34 @@
 //! rewards putting probability on every bin that does as well as the teacher's, where the
 //! cross-entropy rewards the teacher's bin alone.
 
+use super::filter_walk::{qubit_model, walk};
 use crate::data::dataset::Dataset;
 use crate::error::{LearningError, Result};
 use candle_core::{D, Device, Tensor};
-use physics::models::{ModelSpec, QubitParams};
-use physics::{Filter, Scheme, State};
-
-/// The initial state of the stored features ([`crate::data::dataset::rho_features`]): `Re rho`
-/// row-major then `Im rho`, as a Bloch vector shortened to the unit ball (f32 rounding).
-fn state_of_features(f: &[f32]) -> Result<State> {
-    let mut r = [
-        2.0 * f[1] as f64,
-        -2.0 * f[5] as f64,
-        f[0] as f64 - f[3] as f64,
-    ];
-    let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-    if len > 1.0 {
-        r.iter_mut().for_each(|v| *v /= len);
-    }
-    Ok(State::from_bloch(r)?)
-}
+use physics::{Scheme, State};
 
 /// `F_{t,b}` for the trajectories `idx` of `data`: `[idx.len() * steps * bins]`, row-major.
 pub fn next_fidelities(data: &Dataset, idx: &[usize]) -> Result<Vec<f32>> {
     let cfg = &data.config;
-    let model = ModelSpec::Qubit(QubitParams {
-        eps: cfg.eps,
-        kappa: cfg.kappa,
-        eta: cfg.eta,
-        ..QubitParams::default()
-    })
-    .build()?;
-    let (t_len, bins) = (data.steps, cfg.bins.count);
+    let model = qubit_model(data)?;
+    let bins = cfg.bins.count;
     let n = cfg.target;
     let fidelity = |s: &State| -> Result<f64> {
         let r = s.bloch_vector()?;
         Ok(0.5 * (1.0 + n[0] * r[0] + n[1] * r[1] + n[2] * r[2]))
     };
-    let mut out = Vec::with_capacity(idx.len() * t_len * bins);
+    let mut out = Vec::with_capacity(idx.len() * data.steps * bins);
     let mut probe = physics::Stepper::new(model.as_ref(), Scheme::Rouchon, cfg.dt)?;
     let mut dr_mean = [0.0f64];
     for &i in idx {
-        if i >= data.len() {
-            return Err(LearningError::Config(format!(
-                "trajectory {i} out of range ({} in the dataset)",
-                data.len()
-            )));
-        }
-        let rho0 = state_of_features(&data.rho0[8 * i..8 * i + 8])?;
-        let mut filter = Filter::new(model.as_ref(), Scheme::Rouchon, cfg.dt, rho0)?;
-        for t in 0..t_len {
-            let applied = if t == 0 {
-                0.0
-            } else {
-                data.applied[i * t_len + t - 1] as f64
-            };
-            filter.update(applied, &[data.dr[i * t_len + t] as f64])?;
+        walk(data, model.as_ref(), i, |_, state| {
             for b in 0..bins {
-                let mut s = filter.state().clone();
+                let mut s = state.clone();
                 probe.simulate(&mut s, cfg.bins.centre(b), &[0.0], &mut dr_mean)?;
                 out.push(fidelity(&s)? as f32);
             }
-        }
+            Ok(())
+        })?;
     }
     Ok(out)
 }
@@ -95,6 +61,7 @@ pub fn expected_fidelity_loss(logits: &Tensor, table: &[f32], device: &Device) -
 
 #[cfg(test)]
 mod tests {
+    use super::super::filter_walk::state_of_features;
     use super::*;
     use crate::data::dataset::{DatasetConfig, generate, rho_features};
 

@@ -1,8 +1,8 @@
 //! Supervised training of the recurrent baselines: the windows of a batch of (trajectory, step)
 //! samples, the [`TrainNet`] of [`RecurrentNet`], and networks of fresh seeded weights.
 
-use super::TrainNet;
 use super::init::seeded_var_builder;
+use super::{Loss, TrainNet};
 use crate::DTYPE;
 use crate::data::dataset::Dataset;
 use crate::error::{LearningError, Result};
@@ -120,18 +120,20 @@ impl TrainNet for RecurrentNet {
         all
     }
 
-    /// The mean cross-entropy of the controls `idx`; the fidelity loss is the transformer's
-    /// only (an error when `fidelity_weight > 0`).
+    /// The mean cross-entropy of the controls `idx` (times its weight); the fidelity and
+    /// regret losses are the transformer's only (an error when either weight is set).
     fn objective(
         &self,
         data: &Dataset,
         idx: &[usize],
-        fidelity_weight: f64,
+        loss: &Loss,
         dev: &Device,
     ) -> Result<Tensor> {
-        if fidelity_weight != 0.0 {
+        if loss.beyond_cross_entropy() || loss.cross_entropy != 1.0 {
             return Err(LearningError::Config(
-                "the fidelity loss is implemented for the transformer only".into(),
+                "the recurrent networks train on the cross-entropy alone (weight 1); the \
+                 fidelity and regret losses are the transformer's"
+                    .into(),
             ));
         }
         let [rho0, dr, applied, mask, target] = windows(data, idx, self.config().window, dev)?;

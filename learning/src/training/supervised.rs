@@ -10,7 +10,7 @@
 //! A checkpoint folder ([`crate::checkpoint`], [`Layout::SUPERVISED`]) holds the weights
 //! (`VarMap::save`), the network's config (e.g. the [`ModelConfig`]) and the [`TrainReport`].
 
-use super::config::TrainConfig;
+use super::config::{Loss, TrainConfig};
 use super::optim::{OptimizerKind, ParamsRAdam, RAdam, clip_grad_norm};
 use crate::DTYPE;
 use crate::checkpoint::{EvalPoint, Layout, TrainReport};
@@ -32,7 +32,7 @@ use std::time::Instant;
 /// A network that [`train_net`] trains: built from a [`VarBuilder`], adapted to the data, with
 /// an objective over numbered samples of a dataset (a trajectory for the transformer, a
 /// (trajectory, step) pair for the recurrent networks).
-pub trait TrainNet: Sized + Send {
+pub trait TrainNet: Sized + Send + Sync {
     /// Its configuration, written as the checkpoint's config file.
     type Config: Clone + std::fmt::Debug + Serialize + Send + Sync;
     /// `base` adapted to `data` (its bins and input scales), checked.
@@ -45,15 +45,11 @@ pub trait TrainNet: Sized + Send {
     fn validation_samples(data: &Dataset) -> Vec<usize> {
         (0..Self::samples(data)).collect()
     }
-    /// The training objective on the samples `idx` of `data`: a mean cross-entropy per
-    /// control, plus `fidelity_weight` times the fidelity loss where the network has one.
-    fn objective(
-        &self,
-        data: &Dataset,
-        idx: &[usize],
-        fidelity_weight: f64,
-        dev: &Device,
-    ) -> Result<Tensor>;
+    /// The training objective on the samples `idx` of `data`: the terms of `loss` (a mean
+    /// cross-entropy per control, and the fidelity and regret losses where the network has
+    /// them), weighted.
+    fn objective(&self, data: &Dataset, idx: &[usize], loss: &Loss, dev: &Device)
+    -> Result<Tensor>;
 }
 
 /// A trained network with its weights.
@@ -90,12 +86,18 @@ pub struct TrainIo {
     pub checkpoint_dir: Option<PathBuf>,
 }
 
-fn evaluate<N: TrainNet>(net: &N, data: &Dataset, batch_size: usize, dev: &Device) -> Result<f64> {
+fn evaluate<N: TrainNet>(
+    net: &N,
+    data: &Dataset,
+    loss: &Loss,
+    batch_size: usize,
+    dev: &Device,
+) -> Result<f64> {
     let idx = N::validation_samples(data);
     let n = idx.len();
     let mut sum = 0.0;
     for chunk in idx.chunks(batch_size.max(1)) {
-        let l = net.objective(data, chunk, 0.0, dev)?.to_scalar::<f32>()? as f64;
+        let l = net.objective(data, chunk, loss, dev)?.to_scalar::<f32>()? as f64;
         sum += l * chunk.len() as f64;
     }
     Ok(sum / n.max(1) as f64)
@@ -113,6 +115,63 @@ impl Opt {
             Opt::RAdam(o) => o.step(grads),
         }
     }
+}
+
+/// The objective of `net` on the samples `idx` and its gradients, the batch cut into `shards`
+/// parts whose gradients are computed at once, each on its own thread, and summed in order
+/// (each part's mean weighted by its share: the gradient of the whole batch's mean).
+///
+/// Each shard's thread runs its own one-thread rayon pool, so candle's matrix products inside
+/// a shard run serially there: the parallelism is across shards, where the work is large,
+/// not inside the small products of one shard (nested, those ran slower than one thread).
+fn gradients<N: TrainNet>(
+    net: &N,
+    data: &Dataset,
+    idx: &[usize],
+    loss: &Loss,
+    shards: usize,
+    dev: &Device,
+) -> Result<(f64, GradStore)> {
+    if shards <= 1 {
+        let l = net.objective(data, idx, loss, dev)?;
+        return Ok((l.to_scalar::<f32>()? as f64, l.backward()?));
+    }
+    let total = idx.len() as f64;
+    let shard = |part: &[usize]| -> Result<(f64, GradStore)> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .map_err(|e| LearningError::Config(format!("cannot build a shard's pool: {e}")))?;
+        pool.install(|| {
+            let share = part.len() as f64 / total;
+            let l = net.objective(data, part, loss, dev)?.affine(share, 0.0)?;
+            Ok((l.to_scalar::<f32>()? as f64, l.backward()?))
+        })
+    };
+    let results: Vec<Result<(f64, GradStore)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = idx
+            .chunks(idx.len().div_ceil(shards))
+            .map(|part| scope.spawn(move || shard(part)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    Err(LearningError::Config("a gradient shard panicked".into()))
+                })
+            })
+            .collect()
+    });
+    let mut results = results.into_iter();
+    let (mut sum, mut grads) = results
+        .next()
+        .ok_or_else(|| LearningError::Config("an empty batch".into()))??;
+    for r in results {
+        let (l, g) = r?;
+        sum += l;
+        grads.extend(g)?;
+    }
+    Ok((sum, grads))
 }
 
 fn snapshot(vars: &[(String, Var)]) -> Result<Vec<Tensor>> {
@@ -177,11 +236,11 @@ fn train_in_pool<N: TrainNet>(
             "batch_size, lr and clip_norm must be positive".into(),
         ));
     }
-    if !(cfg.fidelity_weight.is_finite() && cfg.fidelity_weight >= 0.0) {
-        return Err(LearningError::Config(format!(
-            "fidelity_weight must be finite and non-negative, got {}",
-            cfg.fidelity_weight
-        )));
+    let loss = cfg.loss();
+    loss.validate()?;
+    let val_loss_weights = cfg.validation_loss();
+    if cfg.shards == 0 {
+        return Err(LearningError::Config("shards must be at least 1".into()));
     }
     let (train_set, val_set) = data.split(cfg.val_fraction);
     if train_set.is_empty() || val_set.is_empty() {
@@ -230,7 +289,7 @@ fn train_in_pool<N: TrainNet>(
         )?),
     };
     let start = Instant::now();
-    let initial_val_loss = evaluate(&net, &val_set, cfg.batch_size, &device)?;
+    let initial_val_loss = evaluate(&net, &val_set, &val_loss_weights, cfg.batch_size, &device)?;
     let mut report = TrainReport {
         initial_val_loss,
         curve: Vec::new(),
@@ -266,11 +325,9 @@ fn train_in_pool<N: TrainNet>(
         order.shuffle(&mut rng);
         for (j, chunk) in order.chunks(cfg.batch_size).enumerate() {
             let t0 = Instant::now();
-            let loss = net.objective(&train_set, chunk, cfg.fidelity_weight, &device)?;
-            let mut grads = loss.backward()?;
+            let (l, mut grads) = gradients(&net, &train_set, chunk, &loss, cfg.shards, &device)?;
             clip_grad_norm(&mut grads, &vars, cfg.clip_norm)?;
             opt.step(&grads)?;
-            let l = loss.to_scalar::<f32>()? as f64;
             step_time += t0.elapsed().as_secs_f64();
             report.steps += 1;
             acc += l;
@@ -284,7 +341,8 @@ fn train_in_pool<N: TrainNet>(
             let timed_out = out_of_time || out_of_steps;
             let periodic = cfg.eval_every > 0 && report.steps.is_multiple_of(cfg.eval_every as u64);
             if last || periodic || timed_out {
-                let val_loss = evaluate(&net, &val_set, cfg.batch_size, &device)?;
+                let val_loss =
+                    evaluate(&net, &val_set, &val_loss_weights, cfg.batch_size, &device)?;
                 report.curve.push(EvalPoint {
                     step: report.steps,
                     epoch,
@@ -339,6 +397,51 @@ fn train_in_pool<N: TrainNet>(
 mod tests {
     use super::*;
     use crate::data::dataset::{DatasetConfig, generate};
+
+    /// The gradient summed over shards (of unequal sizes, computed in parallel) is the whole
+    /// batch's, within f32 rounding.
+    #[test]
+    fn sharded_gradients_equal_the_whole_batchs() {
+        let data = generate(
+            &DatasetConfig {
+                trajectories: 7,
+                steps: 20,
+                seed: 3,
+                ..DatasetConfig::default()
+            },
+            false,
+        )
+        .unwrap();
+        let config = crate::training::config_for(&ModelConfig::tiny(), &data).unwrap();
+        let varmap = VarMap::new();
+        let net =
+            PolicyNet::new(&config, seeded_var_builder(&varmap, 4, DTYPE, &Device::Cpu)).unwrap();
+        let idx: Vec<usize> = (0..7).collect();
+        let loss = Loss::CROSS_ENTROPY;
+        let (l1, g1) = gradients(&net, &data, &idx, &loss, 1, &Device::Cpu).unwrap();
+        let (l3, g3) = gradients(&net, &data, &idx, &loss, 3, &Device::Cpu).unwrap();
+        assert!((l1 - l3).abs() < 1e-5 * l1.abs(), "{l1} vs {l3}");
+        let vars = varmap.all_vars();
+        assert!(!vars.is_empty());
+        let flat = |g: &GradStore, v: &Var| -> Vec<f32> {
+            g.get(v).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        // Rounding is relative to the largest gradients, so the bound is too.
+        let scale = vars
+            .iter()
+            .flat_map(|v| flat(&g1, v))
+            .map(f32::abs)
+            .fold(0.0f32, f32::max);
+        assert!(scale > 0.0);
+        for v in &vars {
+            for (x, y) in flat(&g1, v).iter().zip(&flat(&g3, v)) {
+                assert!(
+                    (x - y).abs() <= 1e-5 * scale,
+                    "{x} vs {y} (largest {scale})"
+                );
+            }
+        }
+    }
 
     #[test]
     fn tiny_training_lowers_the_loss_and_checkpoints_round_trip() {

@@ -1,9 +1,10 @@
 //! Supervised training of the transformer ([`crate::transformer::PolicyNet`]): its config for
-//! a dataset, the teacher-forced batches (strided or not) and the objective (cross-entropy plus
-//! the optional fidelity loss).
+//! a dataset, the teacher-forced batches (strided or not) and the objective (cross-entropy, the
+//! fidelity loss and the regret loss, weighted).
 
-use super::TrainNet;
 use super::fidelity_loss::{expected_fidelity_loss, next_fidelities};
+use super::regret_loss::{action_values, expected_regret_loss, regrets};
+use super::{Loss, TrainNet};
 use crate::data::dataset::Dataset;
 use crate::error::{LearningError, Result};
 use crate::transformer::{ModelConfig, PolicyNet, shift_right};
@@ -30,27 +31,17 @@ impl TrainNet for PolicyNet {
         &self,
         data: &Dataset,
         idx: &[usize],
-        fidelity_weight: f64,
+        loss: &Loss,
         dev: &Device,
     ) -> Result<Tensor> {
-        objective(self, data, idx, fidelity_weight, dev)
+        objective(self, data, idx, loss, dev)
     }
 }
 
 /// The model config for `data`: `base` with the data's bins and `dr_scale = 1 / sqrt(dt s)`
 /// for the stride `s` (a token's noise has unit variance); an error if the trajectories are
-/// longer than the context or not a whole number of strides, or if the data are driven
-/// ([`crate::data::dataset::Driver`]) and the network would read its applied controls (its
-/// decoder tokens are teacher labels, which a driver did not apply).
+/// longer than the context or not a whole number of strides.
 pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
-    if base.control_input && data.config.driver.is_some() {
-        return Err(LearningError::Config(
-            "driven data label the teacher's controls along another policy's path, so a \
-             transformer's decoder tokens (the previous labels) are not the controls applied: \
-             train it record only (--record-only)"
-                .into(),
-        ));
-    }
     let cfg = ModelConfig {
         bins: data.config.bins,
         dr_scale: 1.0 / (data.config.dt * base.stride.max(1) as f64).sqrt(),
@@ -83,7 +74,10 @@ pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
 /// is held over the next `s` intervals, where the teacher applied its controls `k .. k + s - 1`
 /// (fewer at the end of the episode). The target is the bin of their mean: the same total
 /// rotation. (The teacher's control at step `k` alone would be a one-step rotation, which held
-/// for `s` steps overshoots.) The decoder's tokens are the previous targets, shifted right.
+/// for `s` steps overshoots.) The decoder's tokens are the controls applied before, shifted
+/// right: the previous targets, or in a driven dataset (DAgger) the bins of the driver's
+/// controls at the decision steps, which is what the network reads in closed loop when it
+/// drives.
 pub fn batch(data: &Dataset, idx: &[usize], stride: usize, device: &Device) -> Result<[Tensor; 4]> {
     let sub = data.select(idx);
     let s = stride.max(1);
@@ -111,7 +105,19 @@ pub fn batch(data: &Dataset, idx: &[usize], stride: usize, device: &Device) -> R
             .collect();
         (dr, bins)
     };
-    let prev = shift_right(&bins, t, data.config.bins.count);
+    let grid = data.config.bins;
+    let prev = match data.config.driver {
+        None => shift_right(&bins, t, grid.count),
+        Some(_) => {
+            // The decision of token j is applied from step (j + 1) s - 1 on.
+            let applied: Vec<u32> = sub
+                .applied
+                .chunks_exact(steps)
+                .flat_map(|row| (0..t).map(move |j| grid.index(row[(j + 1) * s - 1] as f64) as u32))
+                .collect();
+            shift_right(&applied, t, grid.count)
+        }
+    };
     Ok([
         Tensor::from_vec(sub.rho0, (b, 8), device)?,
         Tensor::from_vec(dr, (b, t), device)?,
@@ -120,36 +126,90 @@ pub fn batch(data: &Dataset, idx: &[usize], stride: usize, device: &Device) -> R
     ])
 }
 
-/// Mean cross-entropy per control of `net` on the trajectories `idx` of `data`.
-pub fn loss_on(net: &PolicyNet, data: &Dataset, idx: &[usize]) -> Result<Tensor> {
-    objective(net, data, idx, 0.0, &Device::Cpu)
+/// The decoder tokens a network of `cfg` would read in closed loop given its `logits`
+/// `[B, T, bins]`: the start token, then the bins of the controls its readout takes from
+/// logits `0..T - 1` (as the served policy reads them).
+fn own_tokens(logits: &Tensor, cfg: &ModelConfig) -> Result<Tensor> {
+    let (b, t, n) = logits.dims3()?;
+    let flat: Vec<f32> = logits.flatten_all()?.to_vec1()?;
+    let mut tokens = Vec::with_capacity(b * t);
+    for row in flat.chunks_exact(t * n) {
+        tokens.push(cfg.bins.count as u32);
+        tokens.extend(
+            row.chunks_exact(n)
+                .take(t - 1)
+                .map(|l| cfg.bins.index(cfg.bins.read(l, cfg.readout)) as u32),
+        );
+    }
+    Ok(Tensor::from_vec(tokens, (b, t), logits.device())?)
 }
 
-/// The training objective on the trajectories `idx` of `data`: the mean cross-entropy plus
-/// `fidelity_weight` times the fidelity loss ([`crate::training::fidelity_loss`]; skipped at 0).
+/// `w term` (the term itself at weight 1).
+fn weighted(term: Tensor, w: f64) -> Result<Tensor> {
+    Ok(if w == 1.0 { term } else { term.affine(w, 0.0)? })
+}
+
+/// Mean cross-entropy per control of `net` on the trajectories `idx` of `data`.
+pub fn loss_on(net: &PolicyNet, data: &Dataset, idx: &[usize]) -> Result<Tensor> {
+    objective(net, data, idx, &Loss::CROSS_ENTROPY, &Device::Cpu)
+}
+
+/// The training objective on the trajectories `idx` of `data`: the mean cross-entropy, the
+/// fidelity loss ([`crate::training::fidelity_loss`]) and the regret loss
+/// ([`crate::training::regret_loss`]), weighted by `loss` (a term of weight 0 is skipped).
 pub fn objective(
     net: &PolicyNet,
     data: &Dataset,
     idx: &[usize],
-    fidelity_weight: f64,
+    loss: &Loss,
     dev: &Device,
 ) -> Result<Tensor> {
     let stride = net.config().stride;
-    if fidelity_weight != 0.0 && stride != 1 {
+    if loss.beyond_cross_entropy() && stride != 1 {
         return Err(LearningError::Config(
-            "the fidelity loss is built for stride 1".into(),
+            "the fidelity, regret and anchor losses are built for stride 1".into(),
         ));
     }
-    let [rho0, dr, prev, target] = batch(data, idx, stride, dev)?;
+    let [rho0, dr, mut prev, target] = batch(data, idx, stride, dev)?;
+    if net.config().control_input {
+        for _ in 0..loss.own_tokens {
+            prev = own_tokens(&net.forward(&rho0, &dr, &prev)?.detach(), net.config())?;
+        }
+    }
     let logits = net.forward(&rho0, &dr, &prev)?;
     let (b, t, n) = logits.dims3()?;
-    let ce = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &target)?;
-    if fidelity_weight == 0.0 {
-        return Ok(ce);
+    let mut terms = Vec::new();
+    if loss.cross_entropy != 0.0 {
+        let ce = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &target)?;
+        terms.push(weighted(ce, loss.cross_entropy)?);
     }
-    let table = next_fidelities(data, idx)?;
-    let fl = expected_fidelity_loss(&logits, &table, dev)?;
-    Ok((ce + fl.affine(fidelity_weight, 0.0)?)?)
+    if loss.fidelity != 0.0 {
+        let table = next_fidelities(data, idx)?;
+        let fl = expected_fidelity_loss(&logits, &table, dev)?;
+        terms.push(weighted(fl, loss.fidelity)?);
+    }
+    if loss.anchor != 0.0 {
+        let grid = data.config.bins;
+        let applied: Vec<u32> = data
+            .select(idx)
+            .applied
+            .iter()
+            .map(|&c| grid.index(c as f64) as u32)
+            .collect();
+        let applied = Tensor::from_vec(applied, b * t, dev)?;
+        let anchor = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &applied)?;
+        terms.push(weighted(anchor, loss.anchor)?);
+    }
+    if loss.regret != 0.0 {
+        let table = regrets(data, &action_values(data)?, idx)?;
+        let rl = expected_regret_loss(&logits, &table, dev)?;
+        terms.push(weighted(rl, loss.regret)?);
+    }
+    let mut terms = terms.into_iter();
+    let first = terms
+        .next()
+        .ok_or_else(|| LearningError::Config("every loss weight is 0".into()))?;
+    terms.try_fold(first, |acc, term| Ok((acc + term)?))
 }
 
 #[cfg(test)]
@@ -157,32 +217,110 @@ mod tests {
     use crate::data::dataset::{DatasetConfig, Driver, generate_driven};
     use policies::{PolicyConfig, build};
 
-    /// A driven dataset (its `applied` are the driver's controls, its labels the teacher's)
-    /// cannot train a transformer that reads controls, only one that reads the record.
+    /// `k` passes of the network's own readout fix its first `k` decoder tokens to what it
+    /// reads in closed loop (decoding one control at a time): after `T` passes all of them.
     #[test]
-    fn driven_datasets_train_only_record_only_transformers() {
+    fn own_token_passes_reach_the_closed_loop_tokens() {
+        use super::*;
+        let data = crate::data::dataset::generate(
+            &DatasetConfig {
+                trajectories: 3,
+                steps: 12,
+                seed: 9,
+                ..DatasetConfig::default()
+            },
+            false,
+        )
+        .unwrap();
+        let cfg = config_for(&ModelConfig::tiny(), &data).unwrap();
+        let varmap = candle_nn::VarMap::new();
+        let vb = crate::training::init::seeded_var_builder(&varmap, 2, crate::DTYPE, &Device::Cpu);
+        let net = PolicyNet::new(&cfg, vb).unwrap();
+        let idx = [0usize, 1, 2];
+        let [rho0, dr, data_tokens, _] = batch(&data, &idx, 1, &Device::Cpu).unwrap();
+        let t = data.steps;
+        // Closed loop: token j + 1 is the readout of control j given tokens 0..=j.
+        let mut closed = vec![vec![cfg.bins.count as u32]; idx.len()];
+        for j in 0..t - 1 {
+            let prev: Vec<u32> = closed
+                .iter()
+                .flat_map(|row| row.iter().copied().chain(std::iter::repeat(0)).take(t))
+                .collect();
+            let prev = Tensor::from_vec(prev, (idx.len(), t), &Device::Cpu).unwrap();
+            let logits: Vec<Vec<Vec<f32>>> =
+                net.forward(&rho0, &dr, &prev).unwrap().to_vec3().unwrap();
+            for (row, l) in closed.iter_mut().zip(&logits) {
+                row.push(cfg.bins.index(cfg.bins.read(&l[j], cfg.readout)) as u32);
+            }
+        }
+        let mut tokens = data_tokens.clone();
+        let mut exact = Vec::new();
+        for _ in 0..t {
+            tokens = own_tokens(&net.forward(&rho0, &dr, &tokens).unwrap(), &cfg).unwrap();
+            let got: Vec<Vec<u32>> = tokens.to_vec2().unwrap();
+            exact.push(
+                (0..t)
+                    .take_while(|&j| got.iter().zip(&closed).all(|(g, c)| g[j] == c[j]))
+                    .count(),
+            );
+        }
+        for (k, &e) in exact.iter().enumerate() {
+            assert!(e >= (k + 2).min(t), "pass {}: {e} tokens exact", k + 1);
+        }
+        let start: Vec<Vec<u32>> = data_tokens.to_vec2().unwrap();
+        assert_ne!(
+            start, closed,
+            "the test needs data tokens that are not the network's"
+        );
+    }
+
+    /// A driven dataset (its `applied` are the driver's controls, its labels the teacher's)
+    /// feeds the driver's controls to the decoder and the teacher's bins as targets, at any
+    /// stride; teacher data feed the previous targets.
+    #[test]
+    fn driven_datasets_feed_the_drivers_controls_to_the_decoder() {
         let driver = PolicyConfig::Constant(policies::ConstantConfig { lambda: 1.5 });
-        let cfg = DatasetConfig {
+        let base = DatasetConfig {
             trajectories: 24,
             steps: 30,
             shard_size: 10,
             seed: 5,
+            ..DatasetConfig::default()
+        };
+        let cfg = DatasetConfig {
             driver: Some(Driver {
                 policy: driver.to_string(),
                 weights: None,
             }),
-            ..DatasetConfig::default()
+            ..base.clone()
         };
         let make = || build(&driver);
         let data = generate_driven(&cfg, Some(&make), false).unwrap();
-        let reads_controls = crate::ModelConfig::tiny();
-        let e = crate::training::config_for(&reads_controls, &data).unwrap_err();
-        assert!(e.to_string().contains("--record-only"), "{e}");
-        let record_only = crate::ModelConfig {
-            control_input: false,
-            context: 64,
-            ..crate::ModelConfig::tiny()
-        };
-        assert!(crate::training::config_for(&record_only, &data).is_ok());
+        assert!(crate::training::config_for(&crate::ModelConfig::tiny(), &data).is_ok());
+        let grid = data.config.bins;
+        let (start, held) = (grid.count as u32, grid.index(1.5) as u32);
+        let dev = candle_core::Device::Cpu;
+        for stride in [1usize, 2, 3] {
+            let [_, _, prev, target] =
+                crate::training::batch(&data, &[0, 3], stride, &dev).unwrap();
+            let prev: Vec<Vec<u32>> = prev.to_vec2().unwrap();
+            for row in &prev {
+                assert_eq!(row[0], start);
+                assert!(
+                    row[1..].iter().all(|&b| b == held),
+                    "stride {stride}: {row:?}"
+                );
+            }
+            let target: Vec<u32> = target.to_vec1().unwrap();
+            assert!(
+                target.iter().any(|&b| b != held),
+                "the teacher's labels vary"
+            );
+        }
+        let teacher = crate::data::dataset::generate(&base, false).unwrap();
+        let [_, _, prev, target] = crate::training::batch(&teacher, &[1], 1, &dev).unwrap();
+        let (prev, target): (Vec<Vec<u32>>, Vec<u32>) =
+            (prev.to_vec2().unwrap(), target.to_vec1().unwrap());
+        assert_eq!(prev[0][1..], target[..target.len() - 1]);
     }
 }

@@ -242,6 +242,43 @@ pub fn predicted_value(spec: &EpisodeSpec, config: &OptimalConfig) -> Result<f64
     })
 }
 
+/// The solved table of a spec as action values: what each control, decided at a step from
+/// the filter's state, is worth over the rest of the episode when the optimum follows. It is
+/// the critic a learned policy trains against (the regret loss of the `learning` crate).
+#[derive(Clone)]
+pub struct ActionValues {
+    solved: Arc<Solved>,
+    steps: usize,
+}
+
+impl ActionValues {
+    /// The table of `spec` under `config` (from the cache or the store, else solved now), or
+    /// why the optimal policy does not apply to `spec`.
+    pub fn of(spec: &EpisodeSpec, config: &OptimalConfig) -> Result<Self> {
+        spec.validate()?;
+        Ok(Self {
+            solved: solved(spec, config, "optimal")?,
+            steps: spec.steps,
+        })
+    }
+
+    /// `Q_k(rho, a) = E[V_{k+2}(Phi(rho, a, dr))]` for the control `a` decided at step `k`
+    /// from the filter's state `rho = rho_{k+1}` (after the record of interval `k`) and held
+    /// over interval `k + 1`, where `V_j` sums the objective's rewards from `t_j` on; `None`
+    /// for the last step, whose control holds over no interval. `rho` is a Bloch vector.
+    pub fn value(&self, rho: [f64; 3], step: usize, a: f64) -> Option<f64> {
+        let next = step + 2;
+        if next > self.steps {
+            return None;
+        }
+        let s = &self.solved;
+        Some(
+            s.problem
+                .expected(&s.solution.grid, s.solution.value(next), &density(rho), a),
+        )
+    }
+}
+
 /// The dynamic-programming policy.
 pub struct Optimal {
     config: OptimalConfig,

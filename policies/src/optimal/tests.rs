@@ -44,6 +44,42 @@ fn the_recursion_on_a_grid_matches_brute_force_expectimax_on_a_short_horizon() {
     }
 }
 
+#[test]
+fn action_values_match_brute_force_and_end_with_the_last_interval() {
+    let config = OptimalConfig {
+        controls: 5,
+        nodes: 3,
+        grid: 41,
+        ..OptimalConfig::default()
+    };
+    let spec = fig2(4);
+    let values = ActionValues::of(&spec, &config).unwrap();
+    let problem = problem_of(&spec, &config, "optimal").unwrap();
+    for r in [[0.98, 0.0, 0.16], [0.3, -0.4, 0.2]] {
+        let rho = density(r);
+        let mean = problem.kernel.record_mean(&rho) * problem.dt;
+        let sd = (problem.dt / problem.eta).sqrt();
+        for a in [-4.0, -1.0, 0.0, 2.0, 4.0] {
+            // Decided at step 0 from rho_1, held over interval 1: E[V_2(rho_2)].
+            let exact: f64 = problem
+                .quadrature
+                .iter()
+                .map(|&(x, w)| w * problem.expectimax(&problem.step(&rho, a, mean + sd * x), 2))
+                .sum();
+            let table = values.value(r, 0, a).unwrap();
+            assert!(
+                (exact - table).abs() < 0.005 * exact.abs().max(1.0),
+                "{r:?}, {a}: expectimax {exact}, table {table}"
+            );
+        }
+        assert!(values.value(r, 2, 0.0).is_some());
+        assert!(
+            values.value(r, 3, 0.0).is_none(),
+            "the last control holds over nothing"
+        );
+    }
+}
+
 /// `episodes` episodes of `spec` (episode `k` on noise stream `k`) under policies of `make`,
 /// one thread.
 fn ensemble(

@@ -1,0 +1,72 @@
+//! The qubit filter along a stored trajectory, shared by the losses that score every bin's
+//! control from the state the network decides in ([`super::fidelity_loss`],
+//! [`super::regret_loss`]).
+
+use crate::data::dataset::Dataset;
+use crate::error::{LearningError, Result};
+use physics::models::{Model, ModelSpec, QubitParams};
+use physics::{Filter, Scheme, State};
+
+/// The bare qubit the filter of `data` assumes (its efficiency, bias and decay rate).
+pub fn qubit_model(data: &Dataset) -> Result<Box<dyn Model>> {
+    let cfg = &data.config;
+    if cfg.cavity.is_some() {
+        return Err(LearningError::Config(
+            "this loss follows the bare qubit's filter; the data are of the qubit and a cavity"
+                .into(),
+        ));
+    }
+    Ok(ModelSpec::Qubit(QubitParams {
+        eps: cfg.eps,
+        kappa: cfg.kappa,
+        eta: cfg.eta,
+        ..QubitParams::default()
+    })
+    .build()?)
+}
+
+/// The initial state of the stored features ([`crate::data::dataset::rho_features`]): `Re rho`
+/// row-major then `Im rho`, as a Bloch vector shortened to the unit ball (f32 rounding).
+pub fn state_of_features(f: &[f32]) -> Result<State> {
+    let mut r = [
+        2.0 * f[1] as f64,
+        -2.0 * f[5] as f64,
+        f[0] as f64 - f[3] as f64,
+    ];
+    let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+    if len > 1.0 {
+        r.iter_mut().for_each(|v| *v /= len);
+    }
+    Ok(State::from_bloch(r)?)
+}
+
+/// Runs the filter of `model` (Rouchon, the data's step) along trajectory `i` of `data`: from
+/// the stored initial state, with the controls applied (0 over interval 0) and the stored
+/// record, calling `visit(t, rho_{t+1})` after the record of interval `t`, the state control
+/// `t` is decided in.
+pub fn walk(
+    data: &Dataset,
+    model: &dyn Model,
+    i: usize,
+    mut visit: impl FnMut(usize, &State) -> Result<()>,
+) -> Result<()> {
+    if i >= data.len() {
+        return Err(LearningError::Config(format!(
+            "trajectory {i} out of range ({} in the dataset)",
+            data.len()
+        )));
+    }
+    let t_len = data.steps;
+    let rho0 = state_of_features(&data.rho0[8 * i..8 * i + 8])?;
+    let mut filter = Filter::new(model, Scheme::Rouchon, data.config.dt, rho0)?;
+    for t in 0..t_len {
+        let applied = if t == 0 {
+            0.0
+        } else {
+            data.applied[i * t_len + t - 1] as f64
+        };
+        filter.update(applied, &[data.dr[i * t_len + t] as f64])?;
+        visit(t, filter.state())?;
+    }
+    Ok(())
+}
