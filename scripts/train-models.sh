@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerates the shipped weights under models/ (see models/README.md).
-# Deterministic: fixed seeds, fixed step counts, one training thread.
+# Deterministic: fixed seeds, fixed step counts, fixed thread and shard counts.
 #   scripts/train-models.sh            # every model
 #   scripts/train-models.sh fig2       # one of fig2, fig2-optimal, fig4a, fig4b, cavity,
 #                                      # cavity-gru, cavity-rnn
@@ -16,26 +16,37 @@ model() { # name, training steps, init (a checkpoint or "-"), dataset flags...
   local from=()
   [[ $init == - ]] || from=(--init-from "$init")
   $QLOOP dataset -o "$DATA/$name" --trajectories 8000 "$@"
-  $QLOOP train --data "$DATA/$name" -o "models/qubit-$name" --max-steps "$steps" --seed 0 "${from[@]}"
+  $QLOOP train --data "$DATA/$name" -o "${OUT:-models/qubit-$name}" --max-steps "$steps" --seed 0 "${from[@]}"
+}
+# The first stage of qubit-fig2 (3000 steps), from which the other qubit models and the cavity
+# transformer were fine-tuned; the shipped qubit-fig2 continues it.
+FIG2_1=$DATA/stages/fig2-1
+fig2_stage1() {
+  [[ -f $FIG2_1/model.safetensors ]] || OUT=$FIG2_1 model fig2 3000 - --seed 1
 }
 
 sel=("$@")
 pick() { [[ ${#sel[@]} -eq 0 ]] || [[ " ${sel[*]} " == *" $1 "* ]]; }
 
-# Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2.
-if pick fig2; then model fig2 3000 - --seed 1; fi
+# Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2. Two stages on the same data: 3000
+# steps from a seeded initialisation, then 3000 more (a fresh optimiser, batch-order seed 1,
+# the batch in two gradient shards).
+if pick fig2; then
+  fig2_stage1
+  $QLOOP train --data "$DATA/fig2" -o models/qubit-fig2 --init-from "$FIG2_1" --max-steps 3000 --seed 1 --shards 2
+fi
 # Fig. 2 with the dynamic-programming optimum of the time-averaged fidelity as the teacher,
-# fine-tuned from the greedy-imitating qubit-fig2 (same inputs, other labels).
-if pick fig2-optimal; then model fig2-optimal 1500 models/qubit-fig2 --seed 1 --teacher optimal; fi
-# The Fig. 4 models fine-tune the Fig. 2 model (same qubit, other eta and target): the filter
+# fine-tuned from the first stage of qubit-fig2 (same inputs, other labels).
+if pick fig2-optimal; then fig2_stage1; model fig2-optimal 1500 "$FIG2_1" --seed 1 --teacher optimal; fi
+# The Fig. 4 models fine-tune the Fig. 2 model's first stage (same qubit, other eta and target): the filter
 # it has learnt carries over, so a few hundred steps suffice.
 # Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>.
-if pick fig4a; then model fig4a 600 models/qubit-fig2 --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
+if pick fig4a; then fig2_stage1; model fig4a 600 "$FIG2_1" --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
 # Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>.
-if pick fig4b; then model fig4b 600 models/qubit-fig2 --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi
+if pick fig4b; then fig2_stage1; model fig4b 600 "$FIG2_1" --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi
 # The qubit + cavity mode (docs/physics.md, system 2; g 0.5, d 6, Omega 1, kappa 0.2, eta 0.7),
 # 2000-step episodes: one dataset of 2000 greedy (reduced-fidelity) trajectories for all three.
-# The transformer takes one token per 10 steps (--stride 10) and fine-tunes qubit-fig2 (its
+# The transformer takes one token per 10 steps (--stride 10) and fine-tunes the first stage of qubit-fig2 (its
 # position tables are extended to the 200 tokens); the GRU and the RNN (hidden 128, window 60)
 # start from scratch. All three see the record only (--record-only: no applied controls in
 # their inputs; fed the controls, each learned to copy its previous one and drifted in closed
@@ -67,7 +78,8 @@ stages() {
 }
 if pick cavity; then
   cavity_data
-  stages "$CAVITY_TRANSFORMER_STAGES" models/cavity models/qubit-fig2 --stride 10 --batch 8
+  fig2_stage1
+  stages "$CAVITY_TRANSFORMER_STAGES" models/cavity "$FIG2_1" --stride 10 --batch 8
 fi
 for cell in gru rnn; do
   if pick "cavity-$cell"; then

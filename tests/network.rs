@@ -48,7 +48,9 @@ fn sim_config(run: &str, controller: &str) -> SimConfig {
             timeout: Duration::from_secs(5),
         },
         fallback: Fallback::Hold,
-        start_timeout: Duration::from_secs(10),
+        // Long enough for a controller that solves the optimal policy's table on a loaded
+        // machine before it announces itself (about 3 s when idle).
+        start_timeout: Duration::from_secs(30),
         controller: Some(controller.into()),
     }
 }

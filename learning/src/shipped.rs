@@ -61,22 +61,22 @@ pub const SHIPPED: &[ShippedModel] = &[
     shipped!(
         "qubit-fig2-optimal",
         "transformer",
-        "the paper's Fig. 2 with the dynamic-programming optimum of the time-averaged fidelity as teacher, fine-tuned from qubit-fig2"
+        "the paper's Fig. 2 with the dynamic-programming optimum of the time-averaged fidelity as teacher, fine-tuned from the first stage of qubit-fig2"
     ),
     shipped!(
         "qubit-fig4a",
         "transformer",
-        "the paper's Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>, fine-tuned from qubit-fig2"
+        "the paper's Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>, fine-tuned from the first stage of qubit-fig2"
     ),
     shipped!(
         "qubit-fig4b",
         "transformer",
-        "the paper's Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>, fine-tuned from qubit-fig2"
+        "the paper's Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>, fine-tuned from the first stage of qubit-fig2"
     ),
     shipped!(
         "cavity",
         "transformer",
-        "the qubit + cavity mode (g 0.5, d 6, kappa 0.2, eta 0.7), 2000-step episodes, one token per 10 steps, record only, fine-tuned from qubit-fig2"
+        "the qubit + cavity mode (g 0.5, d 6, kappa 0.2, eta 0.7), 2000-step episodes, one token per 10 steps, record only, fine-tuned from the first stage of qubit-fig2"
     ),
     shipped!(
         "cavity-gru",
