@@ -43,19 +43,31 @@ pub fn next_fidelities(data: &Dataset, idx: &[usize]) -> Result<Vec<f32>> {
     Ok(out)
 }
 
-/// `1 - mean_t sum_b softmax(logits)_{t,b} F_{t,b}` for logits `[B, T, bins]` and the table of
-/// [`next_fidelities`].
-pub fn expected_fidelity_loss(logits: &Tensor, table: &[f32], device: &Device) -> Result<Tensor> {
+/// `sum_b softmax(logits)_{t,b} table_{t,b}` for logits `[B, T, bins]` and a table of the same
+/// size (row-major), as `[B, T]`: the expectation of a per-bin score under the network's
+/// control distribution (`what` names the table in the error).
+pub fn softmax_expectation(
+    logits: &Tensor,
+    table: &[f32],
+    what: &str,
+    device: &Device,
+) -> Result<Tensor> {
     let (b, t, n) = logits.dims3()?;
     if table.len() != b * t * n {
         return Err(LearningError::Config(format!(
-            "fidelity table of {} entries for logits {b} x {t} x {n}",
+            "{what} table of {} entries for logits {b} x {t} x {n}",
             table.len()
         )));
     }
-    let f = Tensor::from_slice(table, (b, t, n), device)?;
+    let scores = Tensor::from_slice(table, (b, t, n), device)?;
     let p = candle_nn::ops::softmax(logits, D::Minus1)?;
-    let expected = (p * f)?.sum(D::Minus1)?.mean_all()?;
+    Ok((p * scores)?.sum(D::Minus1)?)
+}
+
+/// `1 - mean_t sum_b softmax(logits)_{t,b} F_{t,b}` for logits `[B, T, bins]` and the table of
+/// [`next_fidelities`].
+pub fn expected_fidelity_loss(logits: &Tensor, table: &[f32], device: &Device) -> Result<Tensor> {
+    let expected = softmax_expectation(logits, table, "fidelity", device)?.mean_all()?;
     Ok(expected.affine(-1.0, 1.0)?)
 }
 

@@ -16,10 +16,11 @@
 //! worth the same, where the cross-entropy to the optimum's bin does. As for the fidelity loss
 //! the gradient flows through the softmax only (the table is data).
 
+use super::fidelity_loss::softmax_expectation;
 use super::filter_walk::{qubit_model, walk};
 use crate::data::dataset::Dataset;
 use crate::error::{LearningError, Result};
-use candle_core::{D, Device, Tensor};
+use candle_core::{Device, Tensor};
 use policies::OptimalConfig;
 use policies::optimal::ActionValues;
 
@@ -59,16 +60,9 @@ pub fn regrets(data: &Dataset, values: &ActionValues, idx: &[usize]) -> Result<V
 /// `mean_trajectories sum_t sum_b softmax(logits)_{t,b} R_{t,b}` for logits `[B, T, bins]` and
 /// the table of [`regrets`].
 pub fn expected_regret_loss(logits: &Tensor, table: &[f32], device: &Device) -> Result<Tensor> {
-    let (b, t, n) = logits.dims3()?;
-    if table.len() != b * t * n {
-        return Err(LearningError::Config(format!(
-            "regret table of {} entries for logits {b} x {t} x {n}",
-            table.len()
-        )));
-    }
-    let r = Tensor::from_slice(table, (b, t, n), device)?;
-    let p = candle_nn::ops::softmax(logits, D::Minus1)?;
-    Ok(((p * r)?.sum_all()? / b as f64)?)
+    let b = logits.dim(0)?;
+    let expected = softmax_expectation(logits, table, "regret", device)?;
+    Ok((expected.sum_all()? / b as f64)?)
 }
 
 #[cfg(test)]
