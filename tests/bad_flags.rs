@@ -371,6 +371,33 @@ fn other_subcommands_check_their_numbers() {
             "missing",
             "-o",
             "never",
+            "--anchor-weight",
+            "-1",
+        ],
+        &["--anchor-weight"],
+    );
+    // The anchor alone is an objective: the flags pass, the missing data are what fails.
+    refused(
+        &[
+            "train",
+            "--data",
+            "missing",
+            "-o",
+            "never",
+            "--cross-entropy-weight",
+            "0",
+            "--anchor-weight",
+            "1",
+        ],
+        &["reading dataset missing"],
+    );
+    refused(
+        &[
+            "train",
+            "--data",
+            "missing",
+            "-o",
+            "never",
             "--cross-entropy-weight",
             "0",
         ],

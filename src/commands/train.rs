@@ -114,8 +114,9 @@ pub struct TrainArgs {
     /// Where to train: cpu, cuda or cuda:N (GPU N; needs a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Threads of one shard's matrix products, 1 to 4 x the cores (one is faster than two
-    /// for small models on this machine; use --shards for more cores).
+    /// Threads of the training pool with one shard, 1 to 4 x the cores (one is faster than
+    /// two for small models on this machine; use --shards for more cores, each shard then on
+    /// its own thread).
     #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub threads: usize,
     /// Shards of each batch whose gradients are computed at once, each on its own thread,
@@ -138,9 +139,12 @@ fn check(args: &TrainArgs) -> Result<()> {
     flags::non_negative("cross-entropy-weight", args.cross_entropy_weight)?;
     flags::non_negative("fidelity-weight", args.fidelity_weight)?;
     flags::non_negative("regret-weight", args.regret_weight)?;
-    if args.cross_entropy_weight + args.fidelity_weight + args.regret_weight <= 0.0 {
+    flags::non_negative("anchor-weight", args.anchor_weight)?;
+    if args.cross_entropy_weight + args.fidelity_weight + args.regret_weight + args.anchor_weight
+        <= 0.0
+    {
         bail!(
-            "--cross-entropy-weight, --fidelity-weight and --regret-weight are all 0: nothing to train on"
+            "--cross-entropy-weight, --fidelity-weight, --regret-weight and --anchor-weight are all 0: nothing to train on"
         );
     }
     flags::at_least("batch", args.batch as u64, 1)?;

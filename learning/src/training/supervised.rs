@@ -117,31 +117,45 @@ impl Opt {
     }
 }
 
-/// The objective of `net` on the samples `idx` and its gradients, the batch cut into `shards`
-/// parts whose gradients are computed at once, each on its own thread, and summed in order
-/// (each part's mean weighted by its share: the gradient of the whole batch's mean).
+/// One one-thread rayon pool per gradient shard (none for one shard), built once per
+/// training run.
+fn shard_pools(shards: usize) -> Result<Vec<rayon::ThreadPool>> {
+    if shards <= 1 {
+        return Ok(Vec::new());
+    }
+    (0..shards)
+        .map(|_| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .map_err(|e| LearningError::Config(format!("cannot build a shard's pool: {e}")))
+        })
+        .collect()
+}
+
+/// The objective of `net` on the samples `idx` and its gradients, the batch cut into one part
+/// per pool of `pools` (the whole batch at once when there are none) whose gradients are
+/// computed at once, each on its own thread inside its pool, and summed in order (each part's
+/// mean weighted by its share: the gradient of the whole batch's mean).
 ///
-/// Each shard's thread runs its own one-thread rayon pool, so candle's matrix products inside
-/// a shard run serially there: the parallelism is across shards, where the work is large,
-/// not inside the small products of one shard (nested, those ran slower than one thread).
+/// A shard's rayon work (candle's matrix products in their parallel mode) stays in its own
+/// one-thread pool instead of meeting the other shards' in a shared one; `qloop train` also
+/// switches candle's products to their serial mode when it shards
+/// (`commands::train::before_threads`), which is what makes shards fast.
 fn gradients<N: TrainNet>(
     net: &N,
     data: &Dataset,
     idx: &[usize],
     loss: &Loss,
-    shards: usize,
+    pools: &[rayon::ThreadPool],
     dev: &Device,
 ) -> Result<(f64, GradStore)> {
-    if shards <= 1 {
+    if pools.len() <= 1 {
         let l = net.objective(data, idx, loss, dev)?;
         return Ok((l.to_scalar::<f32>()? as f64, l.backward()?));
     }
     let total = idx.len() as f64;
-    let shard = |part: &[usize]| -> Result<(f64, GradStore)> {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .map_err(|e| LearningError::Config(format!("cannot build a shard's pool: {e}")))?;
+    let shard = |pool: &rayon::ThreadPool, part: &[usize]| -> Result<(f64, GradStore)> {
         pool.install(|| {
             let share = part.len() as f64 / total;
             let l = net.objective(data, part, loss, dev)?.affine(share, 0.0)?;
@@ -150,8 +164,9 @@ fn gradients<N: TrainNet>(
     };
     let results: Vec<Result<(f64, GradStore)>> = std::thread::scope(|scope| {
         let handles: Vec<_> = idx
-            .chunks(idx.len().div_ceil(shards))
-            .map(|part| scope.spawn(move || shard(part)))
+            .chunks(idx.len().div_ceil(pools.len()))
+            .zip(pools)
+            .map(|(part, pool)| scope.spawn(move || shard(pool, part)))
             .collect();
         handles
             .into_iter()
@@ -242,6 +257,7 @@ fn train_in_pool<N: TrainNet>(
     if cfg.shards == 0 {
         return Err(LearningError::Config("shards must be at least 1".into()));
     }
+    let pools = shard_pools(cfg.shards)?;
     let (train_set, val_set) = data.split(cfg.val_fraction);
     if train_set.is_empty() || val_set.is_empty() {
         return Err(LearningError::Dataset(format!(
@@ -325,7 +341,7 @@ fn train_in_pool<N: TrainNet>(
         order.shuffle(&mut rng);
         for (j, chunk) in order.chunks(cfg.batch_size).enumerate() {
             let t0 = Instant::now();
-            let (l, mut grads) = gradients(&net, &train_set, chunk, &loss, cfg.shards, &device)?;
+            let (l, mut grads) = gradients(&net, &train_set, chunk, &loss, &pools, &device)?;
             clip_grad_norm(&mut grads, &vars, cfg.clip_norm)?;
             opt.step(&grads)?;
             step_time += t0.elapsed().as_secs_f64();
@@ -418,8 +434,9 @@ mod tests {
             PolicyNet::new(&config, seeded_var_builder(&varmap, 4, DTYPE, &Device::Cpu)).unwrap();
         let idx: Vec<usize> = (0..7).collect();
         let loss = Loss::CROSS_ENTROPY;
-        let (l1, g1) = gradients(&net, &data, &idx, &loss, 1, &Device::Cpu).unwrap();
-        let (l3, g3) = gradients(&net, &data, &idx, &loss, 3, &Device::Cpu).unwrap();
+        let (l1, g1) = gradients(&net, &data, &idx, &loss, &[], &Device::Cpu).unwrap();
+        let pools = shard_pools(3).unwrap();
+        let (l3, g3) = gradients(&net, &data, &idx, &loss, &pools, &Device::Cpu).unwrap();
         assert!((l1 - l3).abs() < 1e-5 * l1.abs(), "{l1} vs {l3}");
         let vars = varmap.all_vars();
         assert!(!vars.is_empty());

@@ -79,6 +79,17 @@ pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
 /// controls at the decision steps, which is what the network reads in closed loop when it
 /// drives.
 pub fn batch(data: &Dataset, idx: &[usize], stride: usize, device: &Device) -> Result<[Tensor; 4]> {
+    Ok(batch_and_applied(data, idx, stride, device)?.0)
+}
+
+/// [`batch`], and the bins of the controls applied at each decision step (`[B T]`, the
+/// driver's in a driven dataset, the teacher's otherwise): the anchor's targets.
+fn batch_and_applied(
+    data: &Dataset,
+    idx: &[usize],
+    stride: usize,
+    device: &Device,
+) -> Result<([Tensor; 4], Vec<u32>)> {
     let sub = data.select(idx);
     let s = stride.max(1);
     let steps = data.steps;
@@ -106,24 +117,25 @@ pub fn batch(data: &Dataset, idx: &[usize], stride: usize, device: &Device) -> R
         (dr, bins)
     };
     let grid = data.config.bins;
+    // The decision of token j is applied from step (j + 1) s - 1 on.
+    let applied: Vec<u32> = sub
+        .applied
+        .chunks_exact(steps)
+        .flat_map(|row| (0..t).map(move |j| grid.index(row[(j + 1) * s - 1] as f64) as u32))
+        .collect();
     let prev = match data.config.driver {
         None => shift_right(&bins, t, grid.count),
-        Some(_) => {
-            // The decision of token j is applied from step (j + 1) s - 1 on.
-            let applied: Vec<u32> = sub
-                .applied
-                .chunks_exact(steps)
-                .flat_map(|row| (0..t).map(move |j| grid.index(row[(j + 1) * s - 1] as f64) as u32))
-                .collect();
-            shift_right(&applied, t, grid.count)
-        }
+        Some(_) => shift_right(&applied, t, grid.count),
     };
-    Ok([
-        Tensor::from_vec(sub.rho0, (b, 8), device)?,
-        Tensor::from_vec(dr, (b, t), device)?,
-        Tensor::from_vec(prev, (b, t), device)?,
-        Tensor::from_vec(bins, b * t, device)?,
-    ])
+    Ok((
+        [
+            Tensor::from_vec(sub.rho0, (b, 8), device)?,
+            Tensor::from_vec(dr, (b, t), device)?,
+            Tensor::from_vec(prev, (b, t), device)?,
+            Tensor::from_vec(bins, b * t, device)?,
+        ],
+        applied,
+    ))
 }
 
 /// The decoder tokens a network of `cfg` would read in closed loop given its `logits`
@@ -170,7 +182,7 @@ pub fn objective(
             "the fidelity, regret and anchor losses are built for stride 1".into(),
         ));
     }
-    let [rho0, dr, mut prev, target] = batch(data, idx, stride, dev)?;
+    let ([rho0, dr, mut prev, target], applied) = batch_and_applied(data, idx, stride, dev)?;
     if net.config().control_input {
         for _ in 0..loss.own_tokens {
             prev = own_tokens(&net.forward(&rho0, &dr, &prev)?.detach(), net.config())?;
@@ -189,13 +201,6 @@ pub fn objective(
         terms.push(weighted(fl, loss.fidelity)?);
     }
     if loss.anchor != 0.0 {
-        let grid = data.config.bins;
-        let applied: Vec<u32> = data
-            .select(idx)
-            .applied
-            .iter()
-            .map(|&c| grid.index(c as f64) as u32)
-            .collect();
         let applied = Tensor::from_vec(applied, b * t, dev)?;
         let anchor = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &applied)?;
         terms.push(weighted(anchor, loss.anchor)?);
