@@ -10,19 +10,20 @@ cd "$(dirname "$0")/.."
 QLOOP=${QLOOP:-"cargo run --release --quiet --"}
 DATA=${DATA:-runs/model-data}
 
-model() { # name, training steps, init (a checkpoint or "-"), dataset flags...
-  local name=$1 steps=$2 init=$3
-  shift 3
+model() { # name, training steps, init (a checkpoint or "-"), readout, dataset flags...
+  local name=$1 steps=$2 init=$3 readout=$4
+  shift 4
   local from=()
   [[ $init == - ]] || from=(--init-from "$init")
   $QLOOP dataset -o "$DATA/$name" --trajectories 8000 "$@"
-  $QLOOP train --data "$DATA/$name" -o "${OUT:-models/qubit-$name}" --max-steps "$steps" --seed 0 "${from[@]}"
+  $QLOOP train --data "$DATA/$name" -o "${OUT:-models/qubit-$name}" --max-steps "$steps" --seed 0 \
+    --readout "$readout" "${from[@]}"
 }
 # The first stage of qubit-fig2 (3000 steps), from which the other qubit models and the cavity
 # transformer were fine-tuned; the shipped qubit-fig2 continues it.
 FIG2_1=$DATA/stages/fig2-1
 fig2_stage1() {
-  [[ -f $FIG2_1/model.safetensors ]] || OUT=$FIG2_1 model fig2 3000 - --seed 1
+  [[ -f $FIG2_1/model.safetensors ]] || OUT=$FIG2_1 model fig2 3000 - argmax --seed 1
 }
 
 sel=("$@")
@@ -30,20 +31,30 @@ pick() { [[ ${#sel[@]} -eq 0 ]] || [[ " ${sel[*]} " == *" $1 "* ]]; }
 
 # Fig. 2: eta = 0.7, eps = 0, target (|0> + i|1>)/sqrt2. Two stages on the same data: 3000
 # steps from a seeded initialisation, then 3000 more (a fresh optimiser, batch-order seed 1,
-# the batch in two gradient shards).
+# the batch in two gradient shards). The greedy imitators (qubit-fig2, fig4a, fig4b) read their
+# control as the softmax mean (--readout mean): greedy's control is continuous, and the mean
+# passes greedy on both objectives where the argmax bin trails it (docs/results.md).
 if pick fig2; then
   fig2_stage1
-  $QLOOP train --data "$DATA/fig2" -o models/qubit-fig2 --init-from "$FIG2_1" --max-steps 3000 --seed 1 --shards 2
+  $QLOOP train --data "$DATA/fig2" -o models/qubit-fig2 --init-from "$FIG2_1" --max-steps 3000 --seed 1 --shards 2 \
+    --readout mean
 fi
 # Fig. 2 with the dynamic-programming optimum of the time-averaged fidelity as the teacher,
-# fine-tuned from the first stage of qubit-fig2 (same inputs, other labels).
-if pick fig2-optimal; then fig2_stage1; model fig2-optimal 1500 "$FIG2_1" --seed 1 --teacher optimal; fi
+# fine-tuned from the first stage of qubit-fig2 (same inputs, other labels), in two stages on
+# the same data: 1500 steps (seed 0, one thread), then 1500 more (batch-order seed 1, a fresh
+# optimiser, two gradient shards), read by the softmax mean.
+if pick fig2-optimal; then
+  fig2_stage1
+  OUT=$DATA/stages/fig2-optimal-1 model fig2-optimal 1500 "$FIG2_1" argmax --seed 1 --teacher optimal
+  $QLOOP train --data "$DATA/fig2-optimal" -o models/qubit-fig2-optimal --init-from "$DATA/stages/fig2-optimal-1" \
+    --max-steps 1500 --seed 1 --shards 2 --readout mean
+fi
 # The Fig. 4 models fine-tune the Fig. 2 model's first stage (same qubit, other eta and target): the filter
 # it has learnt carries over, so a few hundred steps suffice.
 # Fig. 4 (a): eta = 0.8, target sqrt(0.3)|0> + i sqrt(0.7)|1>.
-if pick fig4a; then fig2_stage1; model fig4a 600 "$FIG2_1" --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
+if pick fig4a; then fig2_stage1; model fig4a 600 "$FIG2_1" mean --seed 2 --eta 0.8 --target 0,0.916515138991168,-0.4; fi
 # Fig. 4 (b): eta = 0.65, target |0>/sqrt2 + (1+i)/2 |1>.
-if pick fig4b; then fig2_stage1; model fig4b 600 "$FIG2_1" --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi
+if pick fig4b; then fig2_stage1; model fig4b 600 "$FIG2_1" mean --seed 3 --eta 0.65 --target 0.7071067811865476,0.7071067811865476,0; fi
 # The qubit + cavity mode (docs/physics.md, system 2; g 0.5, d 6, Omega 1, kappa 0.2, eta 0.7),
 # 2000-step episodes: one dataset of 2000 greedy (reduced-fidelity) trajectories for all three.
 # The transformer takes one token per 10 steps (--stride 10) and fine-tunes the first stage of qubit-fig2 (its

@@ -430,6 +430,34 @@ fn other_subcommands_check_their_numbers() {
         &["--bins", "odd"],
     );
     refused(
+        &[
+            "train",
+            "--policy",
+            "decision-transformer",
+            "--model",
+            "ising",
+            "-o",
+            "never",
+            "--elite",
+            "0",
+        ],
+        &["--elite", "at least 1"],
+    );
+    refused(
+        &[
+            "train",
+            "--policy",
+            "decision-transformer",
+            "--model",
+            "ising",
+            "-o",
+            "never",
+            "--mutation-scale",
+            "-0.5",
+        ],
+        &["--mutation-scale", ">= 0"],
+    );
+    refused(
         &["eval", "--trajectories", "0"],
         &["--trajectories", "at least 1"],
     );

@@ -133,6 +133,7 @@ fn the_decision_transformer_serves_the_chain_as_in_process() {
         pretrain: 16,
         iterations: 1,
         rollouts: 8,
+        mutants: 8,
         buffer: 16,
         pretrain_steps: 20,
         finetune_steps: 5,

@@ -366,11 +366,32 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
         gain > 0.02 && gain > 5.0 * se,
         "optimal - greedy: {gain} +- {se}"
     );
+    // The greedy-imitating transformer (softmax-mean readout) is within 0.005 of its teacher on
+    // both objectives, paired over the same noise (measured on 1000 held-out episodes:
+    // +0.006 time-averaged, +0.011 final).
+    for objective in ["average_fidelity", "final_fidelity"] {
+        let (gain, se) = paired("transformer", objective);
+        assert!(
+            gain > -0.005 + 3.0 * se,
+            "transformer - greedy, {objective}: {gain} +- {se}"
+        );
+    }
     // The transformer taught by the optimum passes greedy, its old teacher.
     let (gain, se) = paired("transformer@qubit-fig2-optimal", "average_fidelity");
     assert!(
         gain > 0.01 && gain > 5.0 * se,
         "optimal-taught transformer - greedy: {gain} +- {se}"
+    );
+    // ... and comes within 0.005 of the optimum on the time-averaged fidelity (measured on 1000
+    // held-out episodes: -0.0042 +- 0.0004, paired to optimal). Both are paired to greedy over
+    // the same noise, so their difference is the paired difference; its s.e. is at most the
+    // sum of the two.
+    let (opt_gain, opt_se) = paired("optimal", "average_fidelity");
+    assert!(
+        opt_gain - gain < 0.005 + 3.0 * (se + opt_se),
+        "optimal - optimal-taught transformer: {} (+- {})",
+        opt_gain - gain,
+        se + opt_se
     );
     let (gain, se) = paired("optimal=final", "final_fidelity");
     assert!(

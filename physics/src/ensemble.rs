@@ -8,6 +8,8 @@
 use crate::error::{PhysicsError, Result};
 use crate::models::Model;
 use crate::noise::WienerNoise;
+use crate::qubit_batch::{Entries2, LANES, QubitBatch, QubitLanes};
+use crate::qubit_kernel::Mat2;
 use crate::sparse::SparseOp;
 use crate::state::State;
 use crate::stepper::Stepper;
@@ -158,6 +160,25 @@ impl Accumulator {
         self.count += 1;
     }
 
+    /// Adds entry `index` of the next `n <= LANES` trajectories, one per lane in lane order
+    /// (the sums [`Accumulator::add`] of their rows would form, entry by entry); count them
+    /// with [`Accumulator::count_added`] once all their entries are in.
+    #[inline]
+    pub fn add_lanes(&mut self, index: usize, values: &[f64; LANES], n: usize) {
+        let (mut s, mut q) = (self.sum[index], self.sum_sq[index]);
+        for &v in values.iter().take(n) {
+            s += v;
+            q += v * v;
+        }
+        self.sum[index] = s;
+        self.sum_sq[index] = q;
+    }
+
+    /// Counts `n` trajectories whose entries [`Accumulator::add_lanes`] added.
+    pub fn count_added(&mut self, n: usize) {
+        self.count += n as u64;
+    }
+
     /// Adds another accumulator's sums (order matters for bit-identical floating sums).
     pub fn merge(&mut self, other: &Accumulator) {
         assert_eq!(other.len, self.len, "row length differs");
@@ -217,7 +238,44 @@ where
     M: Fn() -> W + Sync,
     F: Fn(&mut W, usize, &mut [f64]) -> Result<()> + Sync,
 {
+    run_parallel_blocks(
+        traj,
+        row_len,
+        1,
+        threads,
+        || (make(), vec![0.0; row_len]),
+        |(w, row), k, _, acc| {
+            run(w, k, row)?;
+            acc.add(row);
+            Ok(())
+        },
+        progress,
+    )
+}
+
+/// [`run_parallel`] for workers that run `block` trajectories at once: `run(worker, k, n, acc)`
+/// adds the rows of trajectories `k..k + n` to `acc` (`n <= block`, less only in the last
+/// block; `block` must divide [`CHUNK`]) in trajectory order, entry by entry, so the result
+/// equals [`run_parallel`]'s whenever each row does, for any `block` and `threads`.
+pub fn run_parallel_blocks<W, M, F>(
+    traj: usize,
+    row_len: usize,
+    block: usize,
+    threads: usize,
+    make: M,
+    run: F,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Accumulator>
+where
+    M: Fn() -> W + Sync,
+    F: Fn(&mut W, usize, usize, &mut Accumulator) -> Result<()> + Sync,
+{
     use rayon::prelude::*;
+    if block == 0 || !CHUNK.is_multiple_of(block) {
+        return Err(PhysicsError::Numerical(format!(
+            "a block of {block} trajectories does not divide a chunk of {CHUNK}"
+        )));
+    }
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
@@ -228,12 +286,10 @@ where
             .map(|c| {
                 let mut worker = make();
                 let mut acc = Accumulator::new(row_len);
-                let mut row = vec![0.0; row_len];
                 let range = c * CHUNK..((c + 1) * CHUNK).min(traj);
                 let n = range.len();
-                for k in range {
-                    run(&mut worker, k, &mut row)?;
-                    acc.add(&row);
+                for first in range.clone().step_by(block) {
+                    run(&mut worker, first, block.min(range.end - first), &mut acc)?;
                 }
                 progress(n);
                 Ok(acc)
@@ -245,6 +301,96 @@ where
         total.merge(&chunk?);
     }
     Ok(total)
+}
+
+/// The lane-wise form of a [`Probe`] on a qubit (a Bloch-vector target or none), for the
+/// batched path ([`open_loop_block`]): the same columns, computed with the same arithmetic.
+#[derive(Clone, Debug)]
+pub struct LaneProbe {
+    ops: Vec<Entries2>,
+    target: Option<[f64; 3]>,
+    energy: Entries2,
+    columns: usize,
+}
+
+impl Probe {
+    /// Its lane-wise form, where it has one: 2x2 operators and no pure-state target.
+    pub fn lanes(&self) -> Option<LaneProbe> {
+        if self.energy.dim() != 2 || self.ops.iter().any(|o| o.dim() != 2) {
+            return None;
+        }
+        let target = match &self.target {
+            Some(Target::Bloch(n)) if self.ops.len() >= 3 => Some(*n),
+            Some(_) => return None,
+            None => None,
+        };
+        Some(LaneProbe {
+            ops: self.ops.iter().map(Entries2::of).collect(),
+            target,
+            energy: Entries2::of(&self.energy),
+            columns: self.names.len(),
+        })
+    }
+}
+
+/// Runs `LANES` open-loop trajectories `first..first + LANES` of noise seed `seed` side by side
+/// on the batched qubit path ([`QubitBatch`]) under constant `lambda` for `steps` steps, from
+/// `init`, and adds the probe rows of the first `n` of them to `acc` in trajectory order: the
+/// sums [`Accumulator::add`] of [`open_loop_trajectory`]'s rows would give, bit for bit
+/// (`physics/tests/batched.rs`).
+#[allow(clippy::too_many_arguments)]
+pub fn open_loop_block(
+    batch: &QubitBatch,
+    probe: &Probe,
+    lanes: &LaneProbe,
+    init: &State,
+    lambda: f64,
+    steps: usize,
+    seed: u64,
+    first: u64,
+    dt: f64,
+    n: usize,
+    acc: &mut Accumulator,
+) -> Result<()> {
+    let k = lanes.columns;
+    let State::Density(rho) = init else {
+        return Err(PhysicsError::StateKind {
+            scheme: "rouchon",
+            kind: init.kind(),
+        });
+    };
+    if n > LANES || acc.len != (steps + 1) * k {
+        return Err(PhysicsError::Numerical(format!(
+            "at most {LANES} trajectories into rows of {} numbers",
+            (steps + 1) * k
+        )));
+    }
+    let s = rho.as_slice();
+    // nalgebra is column-major: [a00, a10, a01, a11].
+    let mut state = QubitLanes::splat(&Mat2([s[0], s[2], s[1], s[3]]));
+    let mut first_row = vec![0.0; k];
+    probe.measure(init, &mut first_row);
+    for (j, &v) in first_row.iter().enumerate() {
+        acc.add_lanes(j, &[v; LANES], n);
+    }
+    let mut noise: Vec<WienerNoise> = (0..LANES as u64)
+        .map(|l| WienerNoise::new(seed, first + l, dt))
+        .collect();
+    let control = [lambda; LANES];
+    let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
+    let mut cols = vec![[0.0; LANES]; k];
+    for step in 1..=steps {
+        for (d, n) in dw.iter_mut().zip(&mut noise) {
+            n.fill(std::slice::from_mut(d));
+        }
+        batch.simulate(&mut state, &control, &dw, &mut dr);
+        batch.observe(&lanes.ops, lanes.target, &lanes.energy, &state, &mut cols);
+        for (j, c) in cols.iter().enumerate() {
+            acc.add_lanes(step * k + j, c, n);
+        }
+    }
+    acc.count_added(n);
+    Ok(())
 }
 
 #[cfg(test)]

@@ -84,18 +84,18 @@ impl Mat2 {
 /// Precomputed operators of one qubit with one channel `c` of efficiency `eta` at step `dt`.
 #[derive(Clone, Debug)]
 pub struct QubitKernel {
-    dt: f64,
-    eta: f64,
-    sqrt_eta: f64,
-    c: Mat2,
+    pub(crate) dt: f64,
+    pub(crate) eta: f64,
+    pub(crate) sqrt_eta: f64,
+    pub(crate) c: Mat2,
     record: Mat2,
     // Rouchon-Ralph: M = k0 + lambda k1 + dy k2 + (dy^2 - dt) k3.
-    k0: Mat2,
-    k1: Mat2,
-    k2: Mat2,
-    k3: Mat2,
+    pub(crate) k0: Mat2,
+    pub(crate) k1: Mat2,
+    pub(crate) k2: Mat2,
+    pub(crate) k3: Mat2,
     /// Whether `c^2 != 0` (it vanishes for `sigma_-`, saving work on the critical path).
-    has_k3: bool,
+    pub(crate) has_k3: bool,
     // Euler: G = g0 + lambda g1 with G = -iH - c^dag c / 2.
     g0: Mat2,
     g1: Mat2,

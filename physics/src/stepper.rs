@@ -15,6 +15,7 @@
 
 use crate::error::{PhysicsError, Result, check};
 use crate::models::Model;
+use crate::qubit_batch::QubitBatch;
 use crate::qubit_kernel::{Mat2, QubitKernel};
 use crate::sparse::{SparseCombination, SparseOp, adjoint_into};
 use crate::state::State;
@@ -219,6 +220,21 @@ impl Stepper {
     /// Number of measurement channels (record increments per step).
     pub fn channels(&self) -> usize {
         self.etas.len()
+    }
+
+    /// The batched form of this stepper ([`QubitBatch`]: [`crate::LANES`] trajectories side
+    /// by side, each bit-identical to [`Stepper::simulate`] on its own), where it has one: a
+    /// qubit with one channel under the Rouchon scheme.
+    pub fn qubit_batch(&self) -> Option<QubitBatch> {
+        match (&self.kernel, self.scheme) {
+            (Kernel::Qubit(q), Scheme::Rouchon) => Some(QubitBatch::new(
+                (**q).clone(),
+                &self.record_ops[0],
+                self.etas[0],
+                self.dt,
+            )),
+            _ => None,
+        }
     }
 
     /// Writes `Tr[(c_j + c_j^dag) rho]` per channel into `out`: the expected `dr_j / dt`.

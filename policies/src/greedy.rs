@@ -70,6 +70,12 @@ pub struct GreedyConfig {
     /// default: the spec's). `greedy=eps:0` is the fair comparator of a network trained at
     /// `eps = 0` and served at another bias: it knows the record, not the bias.
     pub assume_eps: Option<f64>,
+    /// Decide once per `hold` intervals and hold the control in between (`greedy=hold:<S>`):
+    /// the control of interval `j + 1` is the rule's when `hold` divides `j + 1`, else the one
+    /// applied over interval `j`. The filter still reads every increment. This is the teacher
+    /// under the timing of a network that decides once per `S` steps (`qloop train --stride
+    /// S`), and so measures what that stride costs. Default 1 (every interval).
+    pub hold: usize,
 }
 
 impl Default for GreedyConfig {
@@ -79,6 +85,7 @@ impl Default for GreedyConfig {
             force_numeric: false,
             grid: 33,
             assume_eps: None,
+            hold: 1,
         }
     }
 }
@@ -110,10 +117,9 @@ enum Solver {
 impl Greedy {
     /// A greedy policy with `config`.
     pub fn new(config: GreedyConfig) -> Self {
-        let name = match (config.reduced, config.assume_eps) {
-            (true, None) => "greedy".to_string(),
-            (false, _) => "greedy=joint".to_string(),
-            (true, Some(eps)) => format!("greedy=eps:{eps}"),
+        let name = match <Self as crate::registry::Analytic>::value(&config) {
+            Some(v) => format!("greedy={v}"),
+            None => "greedy".to_string(),
         };
         Self {
             config,
@@ -187,6 +193,12 @@ impl Policy for Greedy {
         self.ready = false;
         spec.validate()?;
         let spec = &assumed(spec, self.config.assume_eps, &self.name)?;
+        if self.config.hold == 0 {
+            return Err(PolicyError::InvalidName(
+                self.name.clone(),
+                "hold needs at least 1 interval".to_string(),
+            ));
+        }
         if self.config.grid < 2 {
             return Err(PolicyError::InvalidName(
                 self.name.clone(),
@@ -209,6 +221,9 @@ impl Policy for Greedy {
             return Err(PolicyError::NotReset(self.name.clone()));
         };
         p.filter.update(obs.applied, obs.dr)?;
+        if !(obs.step + 1).is_multiple_of(self.config.hold as u64) {
+            return Ok(obs.applied);
+        }
         let (tmin, tmax) = p.bounds.theta();
         let theta = match &mut p.solver {
             Solver::Bloch(b) => b.best_angle(qubit_bloch(p.filter.state()), tmin, tmax),
@@ -542,30 +557,49 @@ impl crate::registry::Analytic for Greedy {
     type Config = GreedyConfig;
     const NAME: &'static str = "greedy";
     fn parse(value: Option<&str>) -> std::result::Result<GreedyConfig, String> {
-        let d = GreedyConfig::default();
-        Ok(match value {
-            None | Some("reduced") => d,
-            Some("joint") => GreedyConfig {
-                reduced: false,
-                ..d
-            },
-            Some(v) if v.starts_with("eps:") => GreedyConfig {
-                assume_eps: Some(crate::registry::finite("the assumed eps", &v[4..])?),
-                ..d
-            },
-            Some(v) => {
-                return Err(format!(
-                    "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum) or eps:<value> (the detuning its filter assumes), got {v:?}"
-                ));
+        let mut c = GreedyConfig::default();
+        let Some(value) = value else {
+            return Ok(c);
+        };
+        for part in value.split('+').map(str::trim) {
+            match part {
+                "reduced" => c.reduced = true,
+                "joint" => c.reduced = false,
+                v if v.starts_with("eps:") => {
+                    c.assume_eps = Some(crate::registry::finite("the assumed eps", &v[4..])?);
+                }
+                v if v.starts_with("hold:") => {
+                    c.hold = match v[5..].parse::<usize>() {
+                        Ok(n) if n >= 1 => n,
+                        _ => {
+                            return Err(format!(
+                                "hold takes a whole number of intervals >= 1, got {:?}",
+                                &v[5..]
+                            ));
+                        }
+                    };
+                }
+                v => {
+                    return Err(format!(
+                        "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum), eps:<value> (the detuning its filter assumes) or hold:<intervals> (decide once per that many intervals), joined by '+' (e.g. joint+hold:10), got {v:?}"
+                    ));
+                }
             }
-        })
+        }
+        Ok(c)
     }
     fn value(config: &GreedyConfig) -> Option<String> {
-        match (config.reduced, config.assume_eps) {
-            (false, _) => Some("joint".to_string()),
-            (true, Some(eps)) => Some(format!("eps:{eps}")),
-            (true, None) => None,
+        let mut parts = Vec::new();
+        if !config.reduced {
+            parts.push("joint".to_string());
         }
+        if let Some(eps) = config.assume_eps {
+            parts.push(format!("eps:{eps}"));
+        }
+        if config.hold > 1 {
+            parts.push(format!("hold:{}", config.hold));
+        }
+        (!parts.is_empty()).then(|| parts.join("+"))
     }
     fn from_config(config: GreedyConfig) -> Self {
         Greedy::new(config)

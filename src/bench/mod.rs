@@ -13,9 +13,9 @@
 use crate::args::{ModelArgs, ModelKind, TrajectoryArgs};
 use crate::commands::ensemble::{EnsembleArgs, compute as ensemble};
 use anyhow::{Result, bail};
-use physics::EpisodeSpec;
 pub use physics::figures::Figure;
 use physics::figures::{best_ns_per_call, figure};
+use physics::{EpisodeSpec, LANES};
 use recordings::figures::measurement_bytes;
 
 mod network;
@@ -30,7 +30,7 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let traj = sized(4000.0);
     let steps = 100;
-    let args = |threads| EnsembleArgs {
+    let args = |threads, one_by_one| EnsembleArgs {
         trajectory: TrajectoryArgs {
             model: ModelArgs {
                 model: Some(ModelKind::Qubit),
@@ -41,11 +41,12 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
         },
         traj: Some(traj),
         threads: Some(threads),
+        one_by_one,
         ..Default::default()
     };
     let mut rates = Vec::new();
-    for threads in [1, cores] {
-        let a = args(threads);
+    for (threads, one_by_one) in [(1, false), (cores, false), (1, true), (cores, true)] {
+        let a = args(threads, one_by_one);
         let ns = best_ns_per_call(traj * steps, || {
             std::hint::black_box(ensemble(&a, false).ok());
         });
@@ -55,7 +56,10 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
         "ensemble_qubit_steps_per_s_1_thread",
         rates[0],
         "steps/s",
-        "qloop ensemble, qubit Rouchon, with per-step observables, 1 thread",
+        &format!(
+            "qloop ensemble, qubit Rouchon, with per-step observables, 1 thread, batched ({LANES} trajectories side by side): {:.1} ns per trajectory step",
+            1e9 / rates[0]
+        ),
     ));
     out.push(figure(
         "ensemble_qubit_steps_per_s_all_threads",
@@ -64,6 +68,25 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
         &format!(
             "same on {cores} threads; speed-up {:.2}x",
             rates[1] / rates[0]
+        ),
+    ));
+    out.push(figure(
+        "ensemble_qubit_one_by_one_steps_per_s_1_thread",
+        rates[2],
+        "steps/s",
+        &format!(
+            "the same ensemble, each trajectory stepped alone (--one-by-one), 1 thread: {:.1} ns per trajectory step; batched / alone {:.2}x, same run",
+            1e9 / rates[2],
+            rates[0] / rates[2]
+        ),
+    ));
+    out.push(figure(
+        "ensemble_qubit_one_by_one_steps_per_s_all_threads",
+        rates[3],
+        "steps/s",
+        &format!(
+            "same on {cores} threads; batched / alone {:.2}x",
+            rates[1] / rates[3]
         ),
     ));
     Ok(out)

@@ -8,8 +8,10 @@ use crate::states::{initial_state, target};
 use crate::{flags, footprint, limits};
 use anyhow::{Context, Result};
 use clap::Args;
-use physics::ensemble::{Probe, open_loop_trajectory, run_parallel};
-use physics::{ModelSpec, Scheme, Stepper, WienerNoise};
+use physics::ensemble::{
+    Probe, open_loop_block, open_loop_trajectory, run_parallel, run_parallel_blocks,
+};
+use physics::{LANES, ModelSpec, Scheme, State, Stepper, WienerNoise};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -40,6 +42,11 @@ pub struct EnsembleArgs {
     #[arg(long)]
     #[serde(default)]
     pub json: bool,
+    /// Step every trajectory alone instead of eight side by side on the batched qubit path
+    /// (the numbers are the same, bit for bit; for timing comparisons).
+    #[arg(long)]
+    #[serde(default)]
+    pub one_by_one: bool,
 }
 
 impl std::ops::Deref for EnsembleArgs {
@@ -141,17 +148,48 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let probe = Probe::new(model.as_ref(), Some(target), lambda)?;
     let k = probe.names().len();
     let bar = progress_bar(traj as u64, "trajectories", show_progress);
-    let acc = run_parallel(
-        traj,
-        (steps + 1) * k,
-        threads,
-        || stepper.clone(),
-        |stepper, idx, row| {
-            let mut noise = WienerNoise::new(seed, idx as u64, dt);
-            open_loop_trajectory(stepper, &init, lambda, steps, &mut noise, &probe, row)
-        },
-        &|done| bar.inc(done as u64),
-    )?;
+    let batched = match (stepper.qubit_batch(), probe.lanes(), &init) {
+        (Some(batch), Some(lanes), State::Density(_)) if !args.one_by_one => Some((batch, lanes)),
+        _ => None,
+    };
+    let acc = match batched {
+        // Qubit under Rouchon: eight trajectories side by side, each bit-identical to the
+        // one-trajectory path below.
+        Some((batch, lanes)) => run_parallel_blocks(
+            traj,
+            (steps + 1) * k,
+            LANES,
+            threads,
+            || (),
+            |_, first, n, acc| {
+                open_loop_block(
+                    &batch,
+                    &probe,
+                    &lanes,
+                    &init,
+                    lambda,
+                    steps,
+                    seed,
+                    first as u64,
+                    dt,
+                    n,
+                    acc,
+                )
+            },
+            &|done| bar.inc(done as u64),
+        )?,
+        None => run_parallel(
+            traj,
+            (steps + 1) * k,
+            threads,
+            || stepper.clone(),
+            |stepper, idx, row| {
+                let mut noise = WienerNoise::new(seed, idx as u64, dt);
+                open_loop_trajectory(stepper, &init, lambda, steps, &mut noise, &probe, row)
+            },
+            &|done| bar.inc(done as u64),
+        )?,
+    };
     bar.finish_and_clear();
     let (mean, sem) = (acc.mean(), acc.sem());
     Ok(EnsembleReport {

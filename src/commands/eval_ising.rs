@@ -31,7 +31,8 @@ pub struct IsingEvalArgs {
     /// (1/sqrt N), mean (1/N) [default: collective,per-spin,mean].
     #[arg(long, value_delimiter = ',', value_parser = parse_norm)]
     pub norm: Vec<MeasurementNorm>,
-    /// Ising: held-out episodes per policy and row, >= 1 [default: 64].
+    /// Ising: held-out episodes per policy and row (the same noise for every policy), >= 1
+    /// [default: 256].
     #[arg(long = "eval-episodes", allow_negative_numbers = true, value_parser = crate::flags::whole::<u64>)]
     pub eval_episodes: Option<u64>,
     /// Ising: K of the best-of-K random strings (the first K pre-training strings, selected
@@ -78,7 +79,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
     } else {
         ia.norm.clone()
     };
-    let episodes = ia.eval_episodes.unwrap_or(64);
+    let episodes = ia.eval_episodes.unwrap_or(256);
     let best_of = ia.best_of.unwrap_or(64);
     crate::flags::at_least("eval-episodes", episodes, 1)?;
     crate::flags::at_least("best-of", best_of as u64, 1)?;
@@ -160,7 +161,8 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
                     {"policy": "sweep", "final_energy": e(&r.sweep)},
                     {"policy": format!("best-of-{best_of}-random"), "final_energy": e(&r.best_random)},
                     {"policy": "decision-transformer", "final_energy": e(&r.decision_transformer),
-                     "minus_sweep": e(&r.dt_minus_sweep)},
+                     "minus_sweep": e(&r.dt_minus_sweep),
+                     "minus_best_random": e(&r.dt_minus_best_random)},
                 ],
             })
         })
@@ -188,7 +190,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
         args.seed
     );
     println!(
-        "{:<11} {:>2} {:>9} {:>18} {:>18} {:>18} {:>18} {:>8} {:>8} {:>8}",
+        "{:<11} {:>2} {:>9} {:>18} {:>18} {:>18} {:>18} {:>18} {:>8} {:>8} {:>8}",
         "norm",
         "N",
         "ground",
@@ -196,6 +198,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
         format!("best of {best_of}"),
         "decision tr.",
         "DT - sweep",
+        format!("DT - best of {best_of}"),
         "DT gap",
         "train s",
         "total s"
@@ -203,7 +206,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
     for r in &rows {
         let f = |m: &Estimate| format!("{:.4} ± {:.4}", m.mean, m.sem);
         println!(
-            "{:<11} {:>2} {:>9.4} {:>18} {:>18} {:>18} {:>18} {:>7.1}% {:>8.1} {:>8.1}",
+            "{:<11} {:>2} {:>9.4} {:>18} {:>18} {:>18} {:>18} {:>18} {:>7.1}% {:>8.1} {:>8.1}",
             norm_name(r.norm),
             r.n,
             r.ground,
@@ -211,6 +214,7 @@ pub fn run(args: IsingEval<'_>) -> Result<()> {
             f(&r.best_random),
             f(&r.decision_transformer),
             f(&r.dt_minus_sweep),
+            f(&r.dt_minus_best_random),
             100.0 * r.dt_gap_to_ground,
             r.train_seconds,
             r.seconds

@@ -25,6 +25,19 @@ pub struct DtTrainArgs {
     /// Decision transformer: rollouts per iteration, M >= 1 [default: 48].
     #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub rollouts: Option<usize>,
+    /// Decision transformer: mutants per iteration, smooth variations of the buffer's best
+    /// strings played open loop and labelled like the rollouts (0: the network's rollouts
+    /// alone) [default: 48].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
+    pub mutants: Option<usize>,
+    /// Decision transformer: the best strings of the buffer that the mutants vary, >= 1
+    /// [default: 8].
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
+    pub elite: Option<usize>,
+    /// Decision transformer: largest amplitude of a mutant's detour from its elite string, as a
+    /// fraction of --max-offset, >= 0 [default: 0.5].
+    #[arg(long = "mutation-scale", allow_hyphen_values = true, value_parser = crate::flags::finite)]
+    pub mutation_scale: Option<f64>,
     /// Decision transformer: buffer size (the lowest energies are kept), >= 1 [default: 256].
     #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub buffer: Option<usize>,
@@ -67,6 +80,7 @@ impl DtTrainArgs {
         at_least("pretrain", self.pretrain, 1)?;
         at_least("rollouts", self.rollouts, 1)?;
         at_least("buffer", self.buffer, 1)?;
+        at_least("elite", self.elite, 1)?;
         at_least("segments", self.segments, 2)?;
         at_least("bins", self.bins, 3)?;
         if let Some(b) = self.bins
@@ -87,6 +101,9 @@ impl DtTrainArgs {
         }
         if let Some(m) = self.max_offset {
             flags::positive("max-offset", m)?;
+        }
+        if let Some(m) = self.mutation_scale {
+            flags::non_negative("mutation-scale", m)?;
         }
         if let Some(t) = self.temperature {
             flags::non_negative("temperature", t)?;
@@ -128,6 +145,9 @@ impl DtTrainArgs {
             pretrain: self.pretrain.unwrap_or(d.pretrain),
             iterations: self.iterations.unwrap_or(d.iterations),
             rollouts: self.rollouts.unwrap_or(d.rollouts),
+            mutants: self.mutants.unwrap_or(d.mutants),
+            elite: self.elite.unwrap_or(d.elite),
+            mutation_scale: self.mutation_scale.unwrap_or(d.mutation_scale),
             buffer: self.buffer.unwrap_or(d.buffer),
             pretrain_steps: self.pretrain_steps.unwrap_or(d.pretrain_steps),
             finetune_steps: self.finetune_steps.unwrap_or(d.finetune_steps),
@@ -139,14 +159,15 @@ impl DtTrainArgs {
             threads,
             ..d
         };
-        let strings = cfg.pretrain as u128 + cfg.buffer as u128 + cfg.rollouts as u128;
+        let strings =
+            cfg.pretrain as u128 + cfg.buffer as u128 + cfg.rollouts as u128 + cfg.mutants as u128;
         crate::limits::check_memory(
             crate::footprint::rollouts(strings, cfg.model.segments as u128),
             &format!(
                 "the decision transformer's {strings} control strings x {} segments",
                 cfg.model.segments
             ),
-            "--pretrain, --buffer, --rollouts or --segments",
+            "--pretrain, --buffer, --rollouts, --mutants or --segments",
         )?;
         cfg.model.validate()?;
         if !cfg.task.steps.is_multiple_of(cfg.model.segments) {

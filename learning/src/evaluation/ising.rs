@@ -36,6 +36,8 @@ pub struct Row {
     pub decision_transformer: Estimate,
     /// E_DT - E_sweep episode by episode (the same noise streams): mean ± s.e.
     pub dt_minus_sweep: Estimate,
+    /// E_DT - E_best-of-K episode by episode (the same noise streams): mean ± s.e.
+    pub dt_minus_best_random: Estimate,
     /// (E_DT - E_0) / |E_0|.
     pub dt_gap_to_ground: f64,
     /// The return the decision transformer was conditioned on (-E/g).
@@ -149,7 +151,10 @@ pub fn evaluate_row(
     )?;
     let energies = |v: &[Rollout]| v.iter().map(|r| r.energy).collect::<Vec<_>>();
     let dt_stats = in_units_of_g(energies(&dt), g);
-    let paired = dt.iter().zip(&sweep).map(|(d, s)| d.energy - s.energy);
+    let paired = |other: &[Rollout]| {
+        let diffs = dt.iter().zip(other).map(|(d, o)| d.energy - o.energy);
+        in_units_of_g(diffs.collect::<Vec<_>>(), g)
+    };
     let ground = eps.ground_energy / g;
     let (n, norm) = (cfg.task.params.n, cfg.task.params.norm);
     Ok(Row {
@@ -159,7 +164,8 @@ pub fn evaluate_row(
         sweep: in_units_of_g(energies(&sweep), g),
         best_random: in_units_of_g(energies(&random), g),
         decision_transformer: dt_stats,
-        dt_minus_sweep: in_units_of_g(paired, g),
+        dt_minus_sweep: paired(&sweep),
+        dt_minus_best_random: paired(&random),
         dt_gap_to_ground: (dt_stats.mean - ground) / ground.abs(),
         target_return: dcfg.target_return,
         weights,

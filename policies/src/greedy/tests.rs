@@ -318,3 +318,48 @@ fn greedy_that_assumes_no_bias_loses_to_greedy_that_knows_it() {
     };
     assert!(on_chain.reset(&ising).is_err());
 }
+
+#[test]
+fn greedy_with_hold_decides_once_per_hold_intervals_on_the_same_filter() {
+    let spec = qubit_spec(30);
+    let cfg = <Greedy as crate::registry::Analytic>::parse(Some("hold:3")).unwrap();
+    assert_eq!(cfg.hold, 3);
+    let mut held = Greedy::new(cfg);
+    assert_eq!(held.name(), "greedy=hold:3");
+    let mut every = Greedy::default();
+    held.reset(&spec).unwrap();
+    every.reset(&spec).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut applied = 0.0;
+    let mut decided = 0;
+    for step in 0..30u64 {
+        let dr = [0.3 * (rng.random::<f64>() - 0.5)];
+        let obs = Observation {
+            step,
+            dr: &dr,
+            applied,
+        };
+        let h = held.act(&obs).unwrap();
+        // Plain greedy on the same observations: the same filter, so the same rule.
+        let e = every.act(&obs).unwrap();
+        if (step + 1) % 3 == 0 {
+            assert_eq!(h.to_bits(), e.to_bits(), "step {step}");
+            decided += 1;
+        } else {
+            assert_eq!(h.to_bits(), applied.to_bits(), "step {step}: held");
+        }
+        applied = h;
+    }
+    assert_eq!(decided, 10);
+    assert!(applied != 0.0, "the held policy acted");
+    // Parts combine with '+' and print back the same way; a bad hold is refused.
+    let parse = <Greedy as crate::registry::Analytic>::parse;
+    let both = parse(Some("joint+hold:10")).unwrap();
+    assert!(!both.reduced && both.hold == 10);
+    assert_eq!(
+        <Greedy as crate::registry::Analytic>::value(&both).as_deref(),
+        Some("joint+hold:10")
+    );
+    assert!(parse(Some("hold:0")).unwrap_err().contains("hold"));
+    assert!(parse(Some("hold:x")).is_err());
+}

@@ -36,6 +36,7 @@ mod buffer;
 mod labels;
 mod rollout;
 mod run;
+mod search;
 mod task;
 #[cfg(test)]
 mod tests;
@@ -44,4 +45,5 @@ pub use buffer::{Buffer, Trainer, batch_of, mean_sem};
 pub use labels::{label_open_loop, label_seed};
 pub use rollout::{Actor, Rollout, random_strings, rollouts};
 pub use run::{IterationReport, RefineConfig, RefineReport, Refined, refine, save_refined};
+pub use search::{Mutation, mutants};
 pub use task::{IsingEpisodes, IsingTask};

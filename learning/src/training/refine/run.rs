@@ -5,6 +5,7 @@
 use super::buffer::{Buffer, Trainer, mean_sem};
 use super::labels::{label_in_pool, label_seed};
 use super::rollout::{Actor, Rollout, random_strings, rollouts_in_pool};
+use super::search::{Mutation, mutants};
 use super::task::{IsingEpisodes, IsingTask};
 use crate::DTYPE;
 use crate::checkpoint::Layout;
@@ -31,6 +32,16 @@ pub struct RefineConfig {
     pub iterations: usize,
     /// Rollouts per iteration (M). Default 48.
     pub rollouts: usize,
+    /// Mutants per iteration: smooth variations of the buffer's best strings
+    /// ([`mutants`](super::mutants)), played open loop and labelled like the rollouts.
+    /// Default 48 (0: the network's rollouts alone, the first version, which lost to the best
+    /// of 64 random strings in 6 of the 9 rows of Table II).
+    pub mutants: usize,
+    /// The best strings of the buffer that the mutants vary. Default 8.
+    pub elite: usize,
+    /// Largest amplitude of a mutation's detour, as a fraction of the largest offset.
+    /// Default 0.5.
+    pub mutation_scale: f64,
     /// Buffer size (best rollouts kept). Default 256.
     pub buffer: usize,
     /// Optimiser steps of pre-training. Default 600.
@@ -65,6 +76,9 @@ impl Default for RefineConfig {
             pretrain: 256,
             iterations: 10,
             rollouts: 48,
+            mutants: 48,
+            elite: 8,
+            mutation_scale: 0.5,
             buffer: 256,
             pretrain_steps: 600,
             finetune_steps: 200,
@@ -84,8 +98,8 @@ impl Default for RefineConfig {
 pub struct IterationReport {
     /// Iteration, 0 for pre-training.
     pub iteration: usize,
-    /// Mean final energy this iteration's new rollouts reached on their own noise (the random
-    /// strings at 0).
+    /// Mean final energy this iteration's network rollouts reached on their own noise (the
+    /// random strings at 0; the mutants are not counted).
     pub mean_energy: f64,
     /// Its standard error.
     pub sem_energy: f64,
@@ -157,6 +171,12 @@ fn refine_in_pool(
 ) -> Result<Refined> {
     let start = Instant::now();
     cfg.model.validate()?;
+    if !(cfg.mutation_scale.is_finite() && cfg.mutation_scale >= 0.0) {
+        return Err(LearningError::Config(format!(
+            "mutation_scale must be finite and >= 0, got {}",
+            cfg.mutation_scale
+        )));
+    }
     if cfg.pretrain == 0 || cfg.buffer == 0 {
         return Err(LearningError::Config(
             "pretrain and buffer must be positive".into(),
@@ -236,6 +256,30 @@ fn refine_in_pool(
         next_episode += cfg.rollouts as u64;
         let (mean, sem) = mean_sem(new.iter().map(|r| r.reached));
         label(&mut new, net.config())?;
+        let strings = mutants(
+            &buffer.items,
+            net.config(),
+            Mutation {
+                count: cfg.mutants,
+                elite: cfg.elite,
+                scale: cfg.mutation_scale,
+            },
+            cfg.seed,
+            it,
+        );
+        if !strings.is_empty() {
+            let mut varied = rollouts_in_pool(
+                &eps,
+                net.config(),
+                Actor::Fixed(&strings),
+                cfg.seed,
+                next_episode,
+                strings.len(),
+            )?;
+            next_episode += strings.len() as u64;
+            label(&mut varied, net.config())?;
+            new.extend(varied);
+        }
         buffer.add(new);
         let loss = trainer.train(&net, &buffer.items, g, cfg.finetune_steps)?;
         let rep = IterationReport {
