@@ -211,7 +211,8 @@ mod tests {
 
     #[test]
     fn the_mean_readout_applies_controls_between_the_bin_centres() {
-        // The shipped default model on an episode of its own training distribution.
+        // The shipped default model (softmax-mean readout in its model.json) on an episode of
+        // its own training distribution, read both ways.
         let data = DatasetConfig {
             steps: 40,
             ..DatasetConfig::default()
@@ -219,7 +220,7 @@ mod tests {
         let spec = data.spec(3, data.initial_bloch(3)).unwrap();
         let bins = data.bins;
         let on_grid = |u: f64| (0..bins.count).any(|k| (bins.centre(k) - u).abs() < 1e-9);
-        let mut argmax = policy_by_name("transformer", None).unwrap();
+        let mut argmax = policy_by_name("transformer=argmax", None).unwrap();
         let a = run_episode(&spec, argmax.as_mut()).unwrap();
         assert!(
             a.controls
