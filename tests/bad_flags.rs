@@ -415,48 +415,26 @@ fn other_subcommands_check_their_numbers() {
         ],
         &["'--max-seconds", "finite"],
     );
-    refused(
-        &[
-            "train",
-            "--policy",
-            "decision-transformer",
-            "--model",
-            "ising",
-            "-o",
-            "never",
-            "--bins",
-            "4",
-        ],
-        &["--bins", "odd"],
-    );
-    refused(
-        &[
-            "train",
-            "--policy",
-            "decision-transformer",
-            "--model",
-            "ising",
-            "-o",
-            "never",
-            "--elite",
-            "0",
-        ],
-        &["--elite", "at least 1"],
-    );
-    refused(
-        &[
-            "train",
-            "--policy",
-            "decision-transformer",
-            "--model",
-            "ising",
-            "-o",
-            "never",
-            "--mutation-scale",
-            "-0.5",
-        ],
-        &["--mutation-scale", ">= 0"],
-    );
+    for (flag, value, why) in [
+        ("--bins", "4", "odd"),
+        ("--elite", "0", "at least 1"),
+        ("--mutation-scale", "-0.5", ">= 0"),
+    ] {
+        refused(
+            &[
+                "train",
+                "--policy",
+                "decision-transformer",
+                "--model",
+                "ising",
+                "-o",
+                "never",
+                flag,
+                value,
+            ],
+            &[flag, why],
+        );
+    }
     refused(
         &["eval", "--trajectories", "0"],
         &["--trajectories", "at least 1"],

@@ -333,64 +333,124 @@ impl Probe {
     }
 }
 
-/// Runs `LANES` open-loop trajectories `first..first + LANES` of noise seed `seed` side by side
-/// on the batched qubit path ([`QubitBatch`]) under constant `lambda` for `steps` steps, from
-/// `init`, and adds the probe rows of the first `n` of them to `acc` in trajectory order: the
-/// sums [`Accumulator::add`] of [`open_loop_trajectory`]'s rows would give, bit for bit
-/// (`physics/tests/batched.rs`).
-#[allow(clippy::too_many_arguments)]
-pub fn open_loop_block(
-    batch: &QubitBatch,
-    probe: &Probe,
-    lanes: &LaneProbe,
-    init: &State,
-    lambda: f64,
-    steps: usize,
-    seed: u64,
-    first: u64,
-    dt: f64,
-    n: usize,
-    acc: &mut Accumulator,
-) -> Result<()> {
-    let k = lanes.columns;
-    let State::Density(rho) = init else {
-        return Err(PhysicsError::StateKind {
-            scheme: "rouchon",
-            kind: init.kind(),
-        });
-    };
-    if n > LANES || acc.len != (steps + 1) * k {
-        return Err(PhysicsError::Numerical(format!(
-            "at most {LANES} trajectories into rows of {} numbers",
-            (steps + 1) * k
-        )));
+/// An open-loop ensemble's set-up: the initial state, the constant control, the steps, the
+/// noise seed (trajectory `k` draws from stream `k`) and the time step.
+#[derive(Clone, Copy, Debug)]
+pub struct OpenLoop<'a> {
+    /// Every trajectory's initial state.
+    pub init: &'a State,
+    /// The control held over every step.
+    pub lambda: f64,
+    /// Steps per trajectory.
+    pub steps: usize,
+    /// Noise seed.
+    pub seed: u64,
+    /// Time step.
+    pub dt: f64,
+}
+
+/// The batched qubit path of one model and probe: the stepper's [`QubitBatch`] and the
+/// probe's [`LaneProbe`].
+#[derive(Clone, Debug)]
+pub struct BatchedQubit<'a> {
+    /// The batched stepper ([`crate::Stepper::qubit_batch`]).
+    pub batch: QubitBatch,
+    /// The probe.
+    pub probe: &'a Probe,
+    /// Its lane-wise form ([`Probe::lanes`]).
+    pub lanes: LaneProbe,
+}
+
+impl<'a> BatchedQubit<'a> {
+    /// The batched path of `stepper` and `probe`, where both have one.
+    pub fn of(stepper: &crate::Stepper, probe: &'a Probe) -> Option<Self> {
+        Some(Self {
+            batch: stepper.qubit_batch()?,
+            probe,
+            lanes: probe.lanes()?,
+        })
     }
-    let s = rho.as_slice();
-    // nalgebra is column-major: [a00, a10, a01, a11].
-    let mut state = QubitLanes::splat(&Mat2([s[0], s[2], s[1], s[3]]));
-    let mut first_row = vec![0.0; k];
-    probe.measure(init, &mut first_row);
-    for (j, &v) in first_row.iter().enumerate() {
-        acc.add_lanes(j, &[v; LANES], n);
+
+    /// Runs `traj` trajectories of `run` in blocks of [`LANES`] on `threads` threads
+    /// ([`run_parallel_blocks`]): the accumulator [`run_parallel`] over
+    /// [`open_loop_trajectory`] gives, bit for bit.
+    pub fn ensemble(
+        &self,
+        run: OpenLoop<'_>,
+        traj: usize,
+        threads: usize,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<Accumulator> {
+        run_parallel_blocks(
+            traj,
+            (run.steps + 1) * self.lanes.columns,
+            LANES,
+            threads,
+            || (),
+            |_, first, n, acc| self.block(run, first as u64, n, acc),
+            progress,
+        )
     }
-    let mut noise: Vec<WienerNoise> = (0..LANES as u64)
-        .map(|l| WienerNoise::new(seed, first + l, dt))
-        .collect();
-    let control = [lambda; LANES];
-    let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
-    let mut cols = vec![[0.0; LANES]; k];
-    for step in 1..=steps {
-        for (d, n) in dw.iter_mut().zip(&mut noise) {
-            n.fill(std::slice::from_mut(d));
+
+    /// Runs `LANES` trajectories `first..first + LANES` of `run` side by side and adds the probe
+    /// rows of the first `n` of them to `acc` in trajectory order: the sums
+    /// [`Accumulator::add`] of [`open_loop_trajectory`]'s rows would give, bit for bit
+    /// (`physics/tests/batched.rs`).
+    pub fn block(
+        &self,
+        run: OpenLoop<'_>,
+        first: u64,
+        n: usize,
+        acc: &mut Accumulator,
+    ) -> Result<()> {
+        let (batch, probe, lanes) = (&self.batch, self.probe, &self.lanes);
+        let OpenLoop {
+            init,
+            lambda,
+            steps,
+            seed,
+            dt,
+        } = run;
+        let k = lanes.columns;
+        let State::Density(rho) = init else {
+            return Err(PhysicsError::StateKind {
+                scheme: "rouchon",
+                kind: init.kind(),
+            });
+        };
+        if n > LANES || acc.len != (steps + 1) * k {
+            return Err(PhysicsError::Numerical(format!(
+                "at most {LANES} trajectories into rows of {} numbers",
+                (steps + 1) * k
+            )));
         }
-        batch.simulate(&mut state, &control, &dw, &mut dr);
-        batch.observe(&lanes.ops, lanes.target, &lanes.energy, &state, &mut cols);
-        for (j, c) in cols.iter().enumerate() {
-            acc.add_lanes(step * k + j, c, n);
+        let s = rho.as_slice();
+        // nalgebra is column-major: [a00, a10, a01, a11].
+        let mut state = QubitLanes::splat(&Mat2([s[0], s[2], s[1], s[3]]));
+        let mut first_row = vec![0.0; k];
+        probe.measure(init, &mut first_row);
+        for (j, &v) in first_row.iter().enumerate() {
+            acc.add_lanes(j, &[v; LANES], n);
         }
+        let mut noise: Vec<WienerNoise> = (0..LANES as u64)
+            .map(|l| WienerNoise::new(seed, first + l, dt))
+            .collect();
+        let control = [lambda; LANES];
+        let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
+        let mut cols = vec![[0.0; LANES]; k];
+        for step in 1..=steps {
+            for (d, n) in dw.iter_mut().zip(&mut noise) {
+                n.fill(std::slice::from_mut(d));
+            }
+            batch.simulate(&mut state, &control, &dw, &mut dr);
+            batch.observe(&lanes.ops, lanes.target, &lanes.energy, &state, &mut cols);
+            for (j, c) in cols.iter().enumerate() {
+                acc.add_lanes(step * k + j, c, n);
+            }
+        }
+        acc.count_added(n);
+        Ok(())
     }
-    acc.count_added(n);
-    Ok(())
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 //! on any number of threads; and its ensemble mean obeys the Lindblad equation.
 
 use physics::ensemble::{
-    Accumulator, CHUNK, Probe, Target, open_loop_block, open_loop_trajectory, run_parallel,
+    Accumulator, BatchedQubit, CHUNK, OpenLoop, Probe, Target, open_loop_trajectory, run_parallel,
     run_parallel_blocks,
 };
 use physics::models::{Qubit, QubitParams};
@@ -37,20 +37,21 @@ fn both_paths(
 ) -> (Vec<Accumulator>, Vec<Accumulator>) {
     let dt = 0.01;
     let mut stepper = Stepper::new(model, Scheme::Rouchon, dt).unwrap();
-    let batch = stepper
-        .qubit_batch()
-        .expect("a qubit under rouchon has a batch");
     let probe = Probe::new(model, Some(Target::Bloch([0.0, 1.0, 0.0])), lambda).unwrap();
-    let lanes = probe.lanes().expect("the qubit probe has a lane-wise form");
+    let path = BatchedQubit::of(&stepper, &probe).expect("a qubit under rouchon has a batch");
     let len = (steps + 1) * probe.names().len();
     let init = paper_initial_state();
+    let run = OpenLoop {
+        init: &init,
+        lambda,
+        steps,
+        seed: 7,
+        dt,
+    };
     let batched = (1..=LANES)
         .map(|n| {
             let mut acc = Accumulator::new(len);
-            open_loop_block(
-                &batch, &probe, &lanes, &init, lambda, steps, 7, first, dt, n, &mut acc,
-            )
-            .unwrap();
+            path.block(run, first, n, &mut acc).unwrap();
             acc
         })
         .collect();
@@ -137,9 +138,8 @@ fn batched_ensembles_equal_the_one_trajectory_ensembles_on_any_thread_count() {
     let dt = 0.03;
     let steps = 60;
     let stepper = Stepper::new(&model, Scheme::Rouchon, dt).unwrap();
-    let batch = stepper.qubit_batch().unwrap();
     let probe = Probe::new(&model, Some(Target::Bloch([0.0, 1.0, 0.0])), 0.5).unwrap();
-    let lanes = probe.lanes().unwrap();
+    let path = BatchedQubit::of(&stepper, &probe).unwrap();
     let init = paper_initial_state();
     let row = (steps + 1) * probe.names().len();
     // Not a multiple of the block or the chunk: the last block is partial.
@@ -157,30 +157,14 @@ fn batched_ensembles_equal_the_one_trajectory_ensembles_on_any_thread_count() {
     )
     .unwrap();
     for threads in [1, 2] {
-        let batched = run_parallel_blocks(
-            traj,
-            row,
-            LANES,
-            threads,
-            || (),
-            |_, first, n, acc| {
-                open_loop_block(
-                    &batch,
-                    &probe,
-                    &lanes,
-                    &init,
-                    0.5,
-                    steps,
-                    5,
-                    first as u64,
-                    dt,
-                    n,
-                    acc,
-                )
-            },
-            &|_| {},
-        )
-        .unwrap();
+        let run = OpenLoop {
+            init: &init,
+            lambda: 0.5,
+            steps,
+            seed: 5,
+            dt,
+        };
+        let batched = path.ensemble(run, traj, threads, &|_| {}).unwrap();
         assert_eq!(batched.count(), traj as u64);
         assert_eq!(batched, scalar, "{threads} threads");
     }
@@ -194,35 +178,18 @@ fn the_batched_ensemble_mean_is_lindblad() {
     let model = qubit(0.7, 0.5);
     let (dt, steps, lambda) = (0.005, 400, 1.3);
     let stepper = Stepper::new(&model, Scheme::Rouchon, dt).unwrap();
-    let batch = stepper.qubit_batch().unwrap();
     let probe = Probe::new(&model, None, lambda).unwrap();
-    let lanes = probe.lanes().unwrap();
+    let path = BatchedQubit::of(&stepper, &probe).unwrap();
     let k = probe.names().len();
     let init = paper_initial_state();
-    let acc = run_parallel_blocks(
-        4000,
-        (steps + 1) * k,
-        LANES,
-        2,
-        || (),
-        |_, first, n, acc| {
-            open_loop_block(
-                &batch,
-                &probe,
-                &lanes,
-                &init,
-                lambda,
-                steps,
-                2024,
-                first as u64,
-                dt,
-                n,
-                acc,
-            )
-        },
-        &|_| {},
-    )
-    .unwrap();
+    let run = OpenLoop {
+        init: &init,
+        lambda,
+        steps,
+        seed: 2024,
+        dt,
+    };
+    let acc = path.ensemble(run, 4000, 2, &|_| {}).unwrap();
     let (mean, sem) = (acc.mean(), acc.sem());
     let lindblad = Lindblad::new(&model);
     let rho0 = init.to_density();

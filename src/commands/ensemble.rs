@@ -8,10 +8,8 @@ use crate::states::{initial_state, target};
 use crate::{flags, footprint, limits};
 use anyhow::{Context, Result};
 use clap::Args;
-use physics::ensemble::{
-    Probe, open_loop_block, open_loop_trajectory, run_parallel, run_parallel_blocks,
-};
-use physics::{LANES, ModelSpec, Scheme, State, Stepper, WienerNoise};
+use physics::ensemble::{BatchedQubit, OpenLoop, Probe, open_loop_trajectory, run_parallel};
+use physics::{ModelSpec, Scheme, State, Stepper, WienerNoise};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use std::path::PathBuf;
@@ -148,34 +146,23 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let probe = Probe::new(model.as_ref(), Some(target), lambda)?;
     let k = probe.names().len();
     let bar = progress_bar(traj as u64, "trajectories", show_progress);
-    let batched = match (stepper.qubit_batch(), probe.lanes(), &init) {
-        (Some(batch), Some(lanes), State::Density(_)) if !args.one_by_one => Some((batch, lanes)),
+    let batched = match (BatchedQubit::of(&stepper, &probe), &init) {
+        (Some(b), State::Density(_)) if !args.one_by_one => Some(b),
         _ => None,
     };
     let acc = match batched {
         // Qubit under Rouchon: eight trajectories side by side, each bit-identical to the
         // one-trajectory path below.
-        Some((batch, lanes)) => run_parallel_blocks(
-            traj,
-            (steps + 1) * k,
-            LANES,
-            threads,
-            || (),
-            |_, first, n, acc| {
-                open_loop_block(
-                    &batch,
-                    &probe,
-                    &lanes,
-                    &init,
-                    lambda,
-                    steps,
-                    seed,
-                    first as u64,
-                    dt,
-                    n,
-                    acc,
-                )
+        Some(b) => b.ensemble(
+            OpenLoop {
+                init: &init,
+                lambda,
+                steps,
+                seed,
+                dt,
             },
+            traj,
+            threads,
             &|done| bar.inc(done as u64),
         )?,
         None => run_parallel(
