@@ -5,7 +5,7 @@
 
 use crate::error::Result;
 use crate::models::{IsingChain, IsingParams, Qubit, QubitCavity, QubitCavityParams, QubitParams};
-use crate::{Model, Scheme, State, Stepper, WienerNoise, spectrum};
+use crate::{LANES, Model, QubitLanes, Scheme, State, Stepper, WienerNoise, spectrum};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -63,6 +63,44 @@ pub fn ns_per_step(
     }
 }
 
+/// ns per trajectory step of the qubit's batched Rouchon path ([`crate::QubitBatch`]: noise
+/// draws, records and updates of [`LANES`] trajectories side by side) on one core, over `steps`
+/// block steps, and whether it ran the AVX2 instantiation.
+pub fn batched_ns_per_step(
+    model: &dyn Model,
+    init: &State,
+    dt: f64,
+    steps: usize,
+) -> Result<(f64, bool)> {
+    let stepper = Stepper::new(model, Scheme::Rouchon, dt)?;
+    let batch = stepper.qubit_batch().ok_or_else(|| {
+        crate::PhysicsError::Numerical(format!("{} has no batched path", model.name()))
+    })?;
+    let State::Density(rho) = init else {
+        return Err(crate::PhysicsError::StateKind {
+            scheme: "rouchon",
+            kind: init.kind(),
+        });
+    };
+    let s = rho.as_slice();
+    let start = QubitLanes::splat(&crate::Mat2([s[0], s[2], s[1], s[3]]));
+    let ns = best_ns_per_call(steps * LANES, || {
+        let mut state = start;
+        let mut noise: Vec<WienerNoise> = (0..LANES as u64)
+            .map(|l| WienerNoise::new(1, l, dt))
+            .collect();
+        let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
+        for _ in 0..steps {
+            for (d, n) in dw.iter_mut().zip(&mut noise) {
+                n.fill(std::slice::from_mut(d));
+            }
+            batch.simulate(&mut state, &[0.7; LANES], &dw, &mut dr);
+        }
+        std::hint::black_box(&state);
+    });
+    Ok((ns, batch.uses_avx2()))
+}
+
 /// A [`Figure`].
 pub fn figure(name: &str, value: f64, unit: &str, note: &str) -> Figure {
     Figure {
@@ -81,8 +119,10 @@ pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
     let mut out = Vec::new();
     let qubit = Qubit::new(QubitParams::default())?;
     let q0 = State::from_bloch(crate::presets::paper_initial_bloch())?;
+    let mut alone = 0.0;
     for (scheme, goal) in [(Scheme::Euler, ""), (Scheme::Rouchon, "; goal <= 50 ns")] {
         let ns = ns_per_step(&qubit, scheme, &q0, 0.03, sized(2e6))?;
+        alone = ns;
         out.push(figure(
             &format!("qubit_{}_ns_per_step", scheme.name()),
             ns,
@@ -90,6 +130,17 @@ pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
             &format!("one trajectory step on one core, eta = 0.7, incl. noise{goal}; QuTiP 5 smesolve ~5700 ns here"),
         ));
     }
+    let (batched, avx2) = batched_ns_per_step(&qubit, &q0, 0.03, sized(2e6 / LANES as f64))?;
+    out.push(figure(
+        "qubit_rouchon_batched_ns_per_step",
+        batched,
+        "ns",
+        &format!(
+            "per trajectory step, {LANES} trajectories side by side (AVX2 {}), incl. noise, one core; alone / batched {:.2}x, same run",
+            if avx2 { "on" } else { "off" },
+            alone / batched
+        ),
+    ));
     let cavity = QubitCavity::new(QubitCavityParams::default())?;
     let c0 = State::from_bloch([0.0, 0.0, 1.0])?
         .tensor(&State::basis(6, 0)?)
