@@ -8,8 +8,7 @@
 use crate::error::{PhysicsError, Result};
 use crate::models::Model;
 use crate::noise::WienerNoise;
-use crate::qubit_batch::{Entries2, LANES, QubitBatch, QubitLanes};
-use crate::qubit_kernel::Mat2;
+use crate::qubit_batch::{Entries2, LANES, LaneNoise, QubitBatch, QubitLanes};
 use crate::sparse::SparseOp;
 use crate::state::State;
 use crate::stepper::Stepper;
@@ -412,36 +411,24 @@ impl<'a> BatchedQubit<'a> {
             dt,
         } = run;
         let k = lanes.columns;
-        let State::Density(rho) = init else {
-            return Err(PhysicsError::StateKind {
-                scheme: "rouchon",
-                kind: init.kind(),
-            });
-        };
         if n > LANES || acc.len != (steps + 1) * k {
             return Err(PhysicsError::Numerical(format!(
                 "at most {LANES} trajectories into rows of {} numbers",
                 (steps + 1) * k
             )));
         }
-        let s = rho.as_slice();
-        // nalgebra is column-major: [a00, a10, a01, a11].
-        let mut state = QubitLanes::splat(&Mat2([s[0], s[2], s[1], s[3]]));
+        let mut state = QubitLanes::of_state(init)?;
         let mut first_row = vec![0.0; k];
         probe.measure(init, &mut first_row);
         for (j, &v) in first_row.iter().enumerate() {
             acc.add_lanes(j, &[v; LANES], n);
         }
-        let mut noise: Vec<WienerNoise> = (0..LANES as u64)
-            .map(|l| WienerNoise::new(seed, first + l, dt))
-            .collect();
+        let mut noise = LaneNoise::new(seed, first, dt);
         let control = [lambda; LANES];
         let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
         let mut cols = vec![[0.0; LANES]; k];
         for step in 1..=steps {
-            for (d, n) in dw.iter_mut().zip(&mut noise) {
-                n.fill(std::slice::from_mut(d));
-            }
+            noise.fill(&mut dw);
             batch.simulate(&mut state, &control, &dw, &mut dr);
             batch.observe(&lanes.ops, lanes.target, &lanes.energy, &state, &mut cols);
             for (j, c) in cols.iter().enumerate() {

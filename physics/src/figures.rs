@@ -5,6 +5,7 @@
 
 use crate::error::Result;
 use crate::models::{IsingChain, IsingParams, Qubit, QubitCavity, QubitCavityParams, QubitParams};
+use crate::qubit_batch::LaneNoise;
 use crate::{LANES, Model, QubitLanes, Scheme, State, Stepper, WienerNoise, spectrum};
 use serde::Serialize;
 use std::time::Instant;
@@ -76,24 +77,13 @@ pub fn batched_ns_per_step(
     let batch = stepper.qubit_batch().ok_or_else(|| {
         crate::PhysicsError::Numerical(format!("{} has no batched path", model.name()))
     })?;
-    let State::Density(rho) = init else {
-        return Err(crate::PhysicsError::StateKind {
-            scheme: "rouchon",
-            kind: init.kind(),
-        });
-    };
-    let s = rho.as_slice();
-    let start = QubitLanes::splat(&crate::Mat2([s[0], s[2], s[1], s[3]]));
+    let start = QubitLanes::of_state(init)?;
     let ns = best_ns_per_call(steps * LANES, || {
         let mut state = start;
-        let mut noise: Vec<WienerNoise> = (0..LANES as u64)
-            .map(|l| WienerNoise::new(1, l, dt))
-            .collect();
+        let mut noise = LaneNoise::new(1, 0, dt);
         let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
         for _ in 0..steps {
-            for (d, n) in dw.iter_mut().zip(&mut noise) {
-                n.fill(std::slice::from_mut(d));
-            }
+            noise.fill(&mut dw);
             batch.simulate(&mut state, &[0.7; LANES], &dw, &mut dr);
         }
         std::hint::black_box(&state);

@@ -10,8 +10,11 @@
 //! a batched trajectory is bit-identical to the same trajectory stepped alone, whatever the
 //! block it shares and whichever instruction set runs it (`physics/tests/batched.rs`).
 
+use crate::error::{PhysicsError, Result};
+use crate::noise::WienerNoise;
 use crate::qubit_kernel::{Mat2, QubitKernel};
 use crate::sparse::SparseOp;
+use crate::state::State;
 use num_complex::Complex64;
 
 type C = Complex64;
@@ -44,6 +47,20 @@ impl QubitLanes {
         }
     }
 
+    /// Every lane in the density matrix `state` (what [`crate::Stepper::step`] hands the
+    /// one-trajectory kernel); a state vector is refused.
+    pub fn of_state(state: &State) -> Result<Self> {
+        let State::Density(rho) = state else {
+            return Err(PhysicsError::StateKind {
+                scheme: "rouchon",
+                kind: state.kind(),
+            });
+        };
+        let s = rho.as_slice();
+        // nalgebra is column-major: [a00, a10, a01, a11].
+        Ok(Self::splat(&Mat2([s[0], s[2], s[1], s[3]])))
+    }
+
     /// Lane `l` as a Hermitian 2x2 matrix, as the one-trajectory kernel returns it.
     pub fn lane(&self, l: usize) -> Mat2 {
         let r01 = C::new(self.re01[l], self.im01[l]);
@@ -53,6 +70,29 @@ impl QubitLanes {
             r01.conj(),
             C::new(self.r11[l], 0.0),
         ])
+    }
+}
+
+/// The Wiener noise of [`LANES`] trajectories: lane `l` draws from stream `first + l` of
+/// `seed`, as trajectory `first + l` alone does ([`WienerNoise`]).
+#[derive(Clone, Debug)]
+pub struct LaneNoise(Vec<WienerNoise>);
+
+impl LaneNoise {
+    /// The noise of trajectories `first..first + LANES` of `seed` at step `dt`.
+    pub fn new(seed: u64, first: u64, dt: f64) -> Self {
+        Self(
+            (0..LANES as u64)
+                .map(|l| WienerNoise::new(seed, first + l, dt))
+                .collect(),
+        )
+    }
+
+    /// One increment per lane, each lane's next draw.
+    pub fn fill(&mut self, dw: &mut [f64; LANES]) {
+        for (d, n) in dw.iter_mut().zip(&mut self.0) {
+            n.fill(std::slice::from_mut(d));
+        }
     }
 }
 
@@ -142,20 +182,17 @@ fn add_row(
 pub struct QubitBatch {
     kernel: QubitKernel,
     record: Entries2,
-    dt: f64,
-    sqrt_eta: f64,
     simd: bool,
 }
 
 impl QubitBatch {
-    /// The batch of `kernel` (a qubit's Rouchon kernel at step `dt`) whose channel has record
-    /// operator `record = c + c^dag` and efficiency `eta`. AVX2 is used where the CPU has it.
-    pub fn new(kernel: QubitKernel, record: &SparseOp, eta: f64, dt: f64) -> Self {
+    /// The batch of `kernel` (a qubit's Rouchon kernel, which holds the step and the channel's
+    /// efficiency) whose channel has record operator `record = c + c^dag`. AVX2 is used where
+    /// the CPU has it.
+    pub fn new(kernel: QubitKernel, record: &SparseOp) -> Self {
         Self {
             kernel,
             record: Entries2::of(record),
-            dt,
-            sqrt_eta: eta.sqrt(),
             simd: avx2(),
         }
     }
@@ -169,11 +206,6 @@ impl QubitBatch {
     /// Whether this batch runs the AVX2 instantiation.
     pub fn uses_avx2(&self) -> bool {
         self.simd
-    }
-
-    /// `Re Tr[op rho]` of every lane (an `op` of [`Entries2::of`]).
-    pub fn expect(&self, op: &Entries2, s: &QubitLanes, out: &mut [f64; LANES]) {
-        op.expect_re(s, out);
     }
 
     /// The probe columns of every lane into `cols` (one array of lanes per column): `Re
@@ -216,17 +248,6 @@ impl QubitBatch {
         }
         simulate_lanes(self, s, lambda, dw, dr);
     }
-
-    /// Advances every lane by one step given its record increment `dr[l]` (a filter's update).
-    pub fn step(&self, s: &mut QubitLanes, lambda: &[f64; LANES], dr: &[f64; LANES]) {
-        #[cfg(target_arch = "x86_64")]
-        if self.simd {
-            // SAFETY: `simd` is set only where the CPU reports AVX2.
-            unsafe { step_avx2(self, s, lambda, dr) };
-            return;
-        }
-        step_lanes(self, s, lambda, dr);
-    }
 }
 
 /// Whether the CPU runs AVX2.
@@ -252,7 +273,7 @@ fn simulate_lanes(
     let mut mean = [0.0; LANES];
     b.record.expect_re(s, &mut mean);
     for l in 0..LANES {
-        dr[l] = mean[l] * b.dt + dw[l] / b.sqrt_eta;
+        dr[l] = mean[l] * b.kernel.dt + dw[l] / b.kernel.sqrt_eta;
     }
     step_lanes(b, s, lambda, dr);
 }
@@ -387,10 +408,4 @@ unsafe fn simulate_avx2(
     dr: &mut [f64; LANES],
 ) {
     simulate_lanes(b, s, lambda, dw, dr);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn step_avx2(b: &QubitBatch, s: &mut QubitLanes, lambda: &[f64; LANES], dr: &[f64; LANES]) {
-    step_lanes(b, s, lambda, dr);
 }

@@ -227,12 +227,9 @@ impl Stepper {
     /// qubit with one channel under the Rouchon scheme.
     pub fn qubit_batch(&self) -> Option<QubitBatch> {
         match (&self.kernel, self.scheme) {
-            (Kernel::Qubit(q), Scheme::Rouchon) => Some(QubitBatch::new(
-                (**q).clone(),
-                &self.record_ops[0],
-                self.etas[0],
-                self.dt,
-            )),
+            (Kernel::Qubit(q), Scheme::Rouchon) => {
+                Some(QubitBatch::new((**q).clone(), &self.record_ops[0]))
+            }
             _ => None,
         }
     }
