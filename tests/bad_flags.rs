@@ -342,79 +342,31 @@ fn other_subcommands_check_their_numbers() {
         &["train", "--data", "missing", "-o", "never", "--batch", "0"],
         &["--batch", "at least 1"],
     );
-    refused(
-        &["train", "--data", "missing", "-o", "never", "--shards", "0"],
-        &["--shards", "at least 1"],
-    );
-    refused(
-        &[
-            "train", "--data", "missing", "-o", "never", "--batch", "4", "--shards", "5",
-        ],
-        &["--shards 5", "--batch 4"],
-    );
-    refused(
-        &[
-            "train",
-            "--data",
-            "missing",
-            "-o",
-            "never",
-            "--regret-weight",
-            "-1",
-        ],
-        &["--regret-weight"],
-    );
-    refused(
-        &[
-            "train",
-            "--data",
-            "missing",
-            "-o",
-            "never",
-            "--anchor-weight",
-            "-1",
-        ],
-        &["--anchor-weight"],
-    );
-    // The anchor alone is an objective: the flags pass, the missing data are what fails.
-    refused(
-        &[
-            "train",
-            "--data",
-            "missing",
-            "-o",
-            "never",
-            "--cross-entropy-weight",
-            "0",
-            "--anchor-weight",
-            "1",
-        ],
-        &["reading dataset missing"],
-    );
-    refused(
-        &[
-            "train",
-            "--data",
-            "missing",
-            "-o",
-            "never",
-            "--cross-entropy-weight",
-            "0",
-        ],
-        &["all 0", "nothing to train on"],
-    );
-    refused(
-        &[
-            "train",
-            "--data",
-            "missing",
-            "-o",
-            "never",
-            "--max-seconds",
-            "nan",
-        ],
-        &["'--max-seconds", "finite"],
-    );
+    // The anchor alone is an objective: there the flags pass and the missing data are what
+    // fails.
+    let missing = ["train", "--data", "missing", "-o", "never"];
+    let cases: [(&[&str], &[&str]); 7] = [
+        (&["--shards", "0"], &["--shards", "at least 1"]),
+        (
+            &["--batch", "4", "--shards", "5"],
+            &["--shards 5", "--batch 4"],
+        ),
+        (&["--regret-weight", "-1"], &["--regret-weight"]),
+        (&["--anchor-weight", "-1"], &["--anchor-weight"]),
+        (
+            &["--cross-entropy-weight", "0", "--anchor-weight", "1"],
+            &["reading dataset missing"],
+        ),
+        (
+            &["--cross-entropy-weight", "0"],
+            &["all 0", "nothing to train on"],
+        ),
+        (&["--max-seconds", "nan"], &["'--max-seconds", "finite"]),
+    ];
+    for (extra, needles) in cases {
+        let args: Vec<&str> = missing.iter().chain(extra).copied().collect();
+        refused(&args, needles);
+    }
     for (flag, value, why) in [
         ("--bins", "4", "odd"),
         ("--elite", "0", "at least 1"),

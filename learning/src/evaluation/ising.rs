@@ -152,8 +152,7 @@ pub fn evaluate_row(
     let energies = |v: &[Rollout]| v.iter().map(|r| r.energy).collect::<Vec<_>>();
     let dt_stats = in_units_of_g(energies(&dt), g);
     let paired = |other: &[Rollout]| {
-        let diffs = dt.iter().zip(other).map(|(d, o)| d.energy - o.energy);
-        in_units_of_g(diffs.collect::<Vec<_>>(), g)
+        in_units_of_g(dt.iter().zip(other).map(|(d, o)| d.energy - o.energy), g)
     };
     let ground = eps.ground_energy / g;
     let (n, norm) = (cfg.task.params.n, cfg.task.params.norm);

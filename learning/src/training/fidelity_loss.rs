@@ -71,6 +71,18 @@ pub fn expected_fidelity_loss(logits: &Tensor, table: &[f32], device: &Device) -
     Ok(expected.affine(-1.0, 1.0)?)
 }
 
+/// Logits `[rows, steps, bins]` whose softmax sits on each sample's bin in `bins` (30 nats
+/// above the others): a network that plays those bins, for the losses' tests.
+#[cfg(test)]
+pub(crate) fn teacher_logits(bins: &[u32], shape: (usize, usize, usize), dev: &Device) -> Tensor {
+    let n = shape.2;
+    let one_hot: Vec<f32> = bins
+        .iter()
+        .flat_map(|&b| (0..n).map(move |k| if k == b as usize { 30.0 } else { 0.0 }))
+        .collect();
+    Tensor::from_vec(one_hot, shape, dev).expect("one logit per bin of each sample")
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::filter_walk::state_of_features;
@@ -119,12 +131,7 @@ mod tests {
             "gap {worst_gap}, spread {spread}"
         );
         let dev = Device::Cpu;
-        let one_hot: Vec<f32> = data
-            .bin
-            .iter()
-            .flat_map(|&b| (0..n).map(move |k| if k == b as usize { 30.0 } else { 0.0 }))
-            .collect();
-        let teacher = Tensor::from_vec(one_hot, (4, t_len, n), &dev).unwrap();
+        let teacher = teacher_logits(&data.bin, (4, t_len, n), &dev);
         let uniform = Tensor::zeros((4, t_len, n), candle_core::DType::F32, &dev).unwrap();
         let lt = expected_fidelity_loss(&teacher, &table, &dev)
             .unwrap()

@@ -105,13 +105,8 @@ mod tests {
             "the last control holds over nothing"
         );
         let dev = Device::Cpu;
-        let one_hot: Vec<f32> = data
-            .bin
-            .iter()
-            .flat_map(|&b| (0..n).map(move |k| if k == b as usize { 30.0 } else { 0.0 }))
-            .collect();
         let shape = (data.len(), data.steps, n);
-        let on_teacher = Tensor::from_vec(one_hot, shape, &dev).unwrap();
+        let on_teacher = super::super::fidelity_loss::teacher_logits(&data.bin, shape, &dev);
         let uniform = Tensor::zeros(shape, candle_core::DType::F32, &dev).unwrap();
         let lt = expected_regret_loss(&on_teacher, &table, &dev)
             .unwrap()
