@@ -370,6 +370,13 @@ impl<'a> BatchedQubit<'a> {
         })
     }
 
+    /// The probe's columns of every lane of `s` into `cols` (one array of lanes per column,
+    /// [`Probe::names`] in order): [`Probe::measure`] of each lane, bit for bit.
+    pub fn observe(&self, s: &QubitLanes, cols: &mut [[f64; LANES]]) {
+        let l = &self.lanes;
+        self.batch.observe(&l.ops, l.target, &l.energy, s, cols);
+    }
+
     /// Runs `traj` trajectories of `run` in blocks of [`LANES`] on `threads` threads
     /// ([`run_parallel_blocks`]): the accumulator [`run_parallel`] over
     /// [`open_loop_trajectory`] gives, bit for bit.
@@ -430,7 +437,7 @@ impl<'a> BatchedQubit<'a> {
         for step in 1..=steps {
             noise.fill(&mut dw);
             batch.simulate(&mut state, &control, &dw, &mut dr);
-            batch.observe(&lanes.ops, lanes.target, &lanes.energy, &state, &mut cols);
+            self.observe(&state, &mut cols);
             for (j, c) in cols.iter().enumerate() {
                 acc.add_lanes(step * k + j, c, n);
             }

@@ -61,6 +61,16 @@ impl QubitLanes {
         Ok(Self::splat(&Mat2([s[0], s[2], s[1], s[3]])))
     }
 
+    /// Puts lane `l` in the density matrix `state` (as [`QubitLanes::of_state`] reads it).
+    pub fn set(&mut self, l: usize, state: &State) -> Result<()> {
+        let one = Self::of_state(state)?;
+        self.r00[l] = one.r00[0];
+        self.r11[l] = one.r11[0];
+        self.re01[l] = one.re01[0];
+        self.im01[l] = one.im01[0];
+        Ok(())
+    }
+
     /// Lane `l` as a Hermitian 2x2 matrix, as the one-trajectory kernel returns it.
     pub fn lane(&self, l: usize) -> Mat2 {
         let r01 = C::new(self.re01[l], self.im01[l]);

@@ -71,8 +71,10 @@ pub struct GreedyConfig {
     /// `eps = 0` and served at another bias: it knows the record, not the bias.
     pub assume_eps: Option<f64>,
     /// Decide once per `hold` intervals and hold the control in between (`greedy=hold:<S>`):
-    /// the control of interval `j + 1` is the rule's when `hold` divides `j + 1`, else the one
-    /// applied over interval `j`. The filter still reads every increment. This is the teacher
+    /// the control of interval `j + 1` is the rule's when `hold` divides `j + 1`, else its last
+    /// decision (the initial control before the first). In its own episodes that is the
+    /// control applied over interval `j`; where another policy drives (a labelled dataset) it
+    /// stays the teacher's answer. The filter still reads every increment. This is the teacher
     /// under the timing of a network that decides once per `S` steps (`qloop train --stride
     /// S`), and so measures what that stride costs. Default 1 (every interval).
     pub hold: usize,
@@ -97,6 +99,8 @@ pub struct Greedy {
     name: String,
     prepared: Option<Prepared>,
     ready: bool,
+    /// The last decision of a `hold` policy (`None` before the first).
+    held: Option<f64>,
 }
 
 /// What one setup (model, scheme, step, target, bounds) fixes; ensembles reuse it.
@@ -126,6 +130,7 @@ impl Greedy {
             name,
             prepared: None,
             ready: false,
+            held: None,
         }
     }
 
@@ -191,6 +196,7 @@ impl Policy for Greedy {
 
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
         self.ready = false;
+        self.held = None;
         spec.validate()?;
         let spec = &assumed(spec, self.config.assume_eps, &self.name)?;
         if self.config.hold == 0 {
@@ -222,7 +228,7 @@ impl Policy for Greedy {
         };
         p.filter.update(obs.applied, obs.dr)?;
         if !(obs.step + 1).is_multiple_of(self.config.hold as u64) {
-            return Ok(obs.applied);
+            return Ok(self.held.unwrap_or(obs.applied));
         }
         let (tmin, tmax) = p.bounds.theta();
         let theta = match &mut p.solver {
@@ -232,7 +238,9 @@ impl Policy for Greedy {
                 s.maximise(tmin, tmax)
             }
         };
-        p.bounds.control(theta, &self.name)
+        let control = p.bounds.control(theta, &self.name)?;
+        self.held = Some(control);
+        Ok(control)
     }
 }
 
@@ -288,13 +296,47 @@ impl BlochRotation {
         if self.rate <= 0.0 {
             return 0.0_f64.clamp(theta_min, theta_max);
         }
+        let (a, b) = self.terms(r);
+        let phi = best_phase(b.atan2(a), self.rate * theta_min, self.rate * theta_max);
+        (phi / self.rate).clamp(theta_min, theta_max)
+    }
+
+    /// `(A, B)` of the module documentation for filter Bloch vector `r`: `F` is largest at the
+    /// phase `atan2(B, A)`.
+    #[inline]
+    pub(crate) fn terms(&self, r: [f64; 3]) -> (f64, f64) {
         let u = self.axis;
         let ur = dot(u, r);
         let a = dot(self.n, r) - dot(self.n, u) * ur;
         let b = dot(self.n, cross(u, r));
-        let phi = best_phase(b.atan2(a), self.rate * theta_min, self.rate * theta_max);
-        (phi / self.rate).clamp(theta_min, theta_max)
+        (a, b)
     }
+
+    /// The rotation rate `omega` (phase per unit of `theta`).
+    pub(crate) fn rate(&self) -> f64 {
+        self.rate
+    }
+}
+
+/// `v.round()` (halves away from zero) without libm's `round`, a call on x86-64 without
+/// SSE4.1: the truncation and the remainder are exact below 2^52 (larger or non-finite values
+/// go to `f64::round`).
+#[inline]
+fn round(v: f64) -> f64 {
+    if v.is_nan() || v.abs() >= 4.0e15 {
+        return v.round();
+    }
+    let whole = v as i64 as f64;
+    let rest = v - whole;
+    let rounded = if rest >= 0.5 {
+        whole + 1.0
+    } else if rest <= -0.5 {
+        whole - 1.0
+    } else {
+        whole
+    };
+    // The sign of zero too: -0.3 rounds to -0.
+    rounded.copysign(v)
 }
 
 /// The `phi` in `[lo, hi]` that maximises `cos(phi - phi_star)`: the `phi_star + 2 pi k` of least
@@ -302,7 +344,7 @@ impl BlochRotation {
 pub(crate) fn best_phase(phi_star: f64, lo: f64, hi: f64) -> f64 {
     use std::f64::consts::TAU;
     let c = 0.0_f64.clamp(lo, hi);
-    let k0 = ((c - phi_star) / TAU).round();
+    let k0 = round((c - phi_star) / TAU);
     let mut best: Option<f64> = None;
     for k in [k0 - 1.0, k0, k0 + 1.0] {
         let p = phi_star + k * TAU;
@@ -605,6 +647,10 @@ impl crate::registry::Analytic for Greedy {
         Greedy::new(config)
     }
 }
+
+pub mod lanes;
+
+pub use lanes::GreedyLanes;
 
 #[cfg(test)]
 mod tests;

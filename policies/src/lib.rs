@@ -4,6 +4,7 @@
 //! - The analytic policies, one module each: [`zero`], [`constant`], [`random`], [`linear`]
 //!   feedback, [`greedy`] (locally optimal), [`paqs`], [`optimal`] (the dynamic-programming
 //!   optimum of the qubit), the open-loop [`park`] schedule and the Ising chain's [`sweep`].
+//! - [`explored`]: exploration around any policy, for imitation data.
 //! - [`registry`]: every policy by name ([`PolicyConfig`], [`build`]).
 //! - [`episode`]: the in-process loop of a simulator and a policy ([`episode::run_episode`]) and
 //!   ensembles of such episodes.
@@ -11,6 +12,7 @@
 mod common;
 pub mod constant;
 pub mod episode;
+pub mod explored;
 pub mod figures;
 pub mod greedy;
 pub mod linear;
@@ -24,7 +26,8 @@ pub mod sweep;
 pub mod zero;
 
 pub use constant::{Constant, ConstantConfig};
-pub use greedy::{Greedy, GreedyConfig};
+pub use explored::{Draw, ExploreConfig, Explored};
+pub use greedy::{Greedy, GreedyConfig, GreedyLanes};
 pub use linear::{Linear, LinearConfig};
 pub use optimal::{Optimal, OptimalConfig};
 pub use paqs::{Paqs, PaqsConfig, PaqsTerms};

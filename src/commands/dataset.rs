@@ -10,7 +10,7 @@ use learning::dataset::{CavityMode, Driver};
 use learning::{Bins, DatasetConfig, dataset};
 use physics::ModelSpec;
 use physics::{MAX_STEPS, presets};
-use policies::PolicyConfig;
+use policies::{Draw, ExploreConfig, PolicyConfig};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -44,6 +44,22 @@ pub struct DatasetArgs {
     /// `cavity-gru`, `cavity-rnn`].
     #[arg(long = "driver-weights")]
     pub driver_weights: Option<PathBuf>,
+    /// Exploration, a probability in [0, 1]: at each decision of the driver (the teacher
+    /// where there is none) a uniform random control in the bounds replaces its choice with
+    /// this probability, while the teacher labels every step. Data for networks that read
+    /// their own controls, which on the teacher's own episodes learn to copy the last control
+    /// (train on them alone, or with other driven data).
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    pub explore: Option<f64>,
+    /// Decisions of the exploration: once per this many intervals, held in between, >= 1;
+    /// the stride of the network to be trained (`qloop train --stride`) and the teacher's
+    /// `hold:S` [default: the teacher's hold, else 1].
+    #[arg(long = "explore-every", allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
+    pub explore_every: Option<usize>,
+    /// What an exploring decision applies: uniform (over the bounds) or bounds (one of the two,
+    /// the controls of a bang-bang teacher such as greedy on the cavity).
+    #[arg(long = "explore-draw", value_enum, default_value = "uniform")]
+    pub explore_draw: ExploreDraw,
     /// Number of trajectories, >= 1 (all held in memory until written: about 32 bytes per
     /// trajectory step).
     #[arg(long, default_value_t = 1000, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
@@ -70,6 +86,10 @@ pub struct DatasetArgs {
     /// Seed.
     #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
+    /// Step every trajectory alone: the bare qubit under the greedy teacher otherwise runs in
+    /// blocks of 8 trajectories side by side, which gives the same data bit for bit, faster.
+    #[arg(long = "one-by-one")]
+    pub one_by_one: bool,
     /// Print one JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
@@ -124,6 +144,49 @@ fn check(cfg: &DatasetConfig) -> Result<()> {
         ),
         "--trajectories or --steps",
     )
+}
+
+/// The exploration of `--explore` and `--explore-every`, checked.
+fn explore(args: &DatasetArgs, teacher: &PolicyConfig) -> Result<Option<ExploreConfig>> {
+    let Some(probability) = args.explore else {
+        if args.explore_every.is_some() {
+            bail!("--explore-every needs --explore");
+        }
+        if args.explore_draw != ExploreDraw::Uniform {
+            bail!("--explore-draw needs --explore");
+        }
+        return Ok(None);
+    };
+    flags::float(
+        "explore",
+        probability,
+        (0.0..=1.0).contains(&probability),
+        "a probability lies in [0, 1]",
+    )?;
+    let hold = match teacher {
+        PolicyConfig::Greedy(g) => g.hold,
+        _ => 1,
+    };
+    let every = args.explore_every.unwrap_or(hold);
+    flags::at_least("explore-every", every as u64, 1)?;
+    let draw = match args.explore_draw {
+        ExploreDraw::Uniform => Draw::Uniform,
+        ExploreDraw::Bounds => Draw::Bounds,
+    };
+    Ok(Some(ExploreConfig {
+        probability,
+        every,
+        draw,
+    }))
+}
+
+/// `--explore-draw`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExploreDraw {
+    /// Uniform over the bounds.
+    Uniform,
+    /// One of the two bounds.
+    Bounds,
 }
 
 /// Entry point of `qloop dataset`.
@@ -200,19 +263,33 @@ pub fn run(args: DatasetArgs) -> Result<()> {
                 .with_context(|| format!("loading the driver {name:?}"))?,
         ),
     };
+    let explore = explore(&args, &cfg.teacher)?;
     let cfg = DatasetConfig {
         driver: args.driver.clone().map(|policy| Driver { policy, weights }),
+        explore,
         ..cfg
     };
     let start = Instant::now();
-    let data = dataset::generate_driven(&cfg, driver.as_deref(), !args.json)?;
+    let data = if args.one_by_one {
+        dataset::generate_one_by_one(&cfg, driver.as_deref(), !args.json)?
+    } else {
+        dataset::generate_driven(&cfg, driver.as_deref(), !args.json)?
+    };
     let generated = start.elapsed().as_secs_f64();
     data.save(&args.out)
         .with_context(|| format!("writing {}", args.out.display()))?;
     let fidelity = data.mean_final_fidelity();
+    let explored = cfg
+        .explore
+        .map(|e| format!(" exploring {} per {} steps", e.probability, e.every))
+        .unwrap_or_default();
     let who = match &args.driver {
-        None => format!("{} teacher", args.teacher),
-        Some(d) => format!("driver {d}, labels by the {} teacher", args.teacher),
+        None if explored.is_empty() => format!("{} teacher", args.teacher),
+        None => format!("{} teacher{explored}, labels by it", args.teacher),
+        Some(d) => format!(
+            "driver {d}{explored}, labels by the {} teacher",
+            args.teacher
+        ),
     };
     if args.json {
         println!(

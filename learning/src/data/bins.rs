@@ -91,7 +91,15 @@ impl Bins {
             return self.count / 2;
         }
         let x = (lambda.clamp(self.min, self.max) - self.min) / self.width();
-        (x.round() as usize).min(self.count - 1)
+        // x.round() for the x >= 0 here, without libm's round (a call on x86-64 without
+        // SSE4.1): the truncation and the remainder are exact below 2^52.
+        let whole = x as usize;
+        let rounded = if x - whole as f64 >= 0.5 {
+            whole + 1
+        } else {
+            whole
+        };
+        rounded.min(self.count - 1)
     }
 }
 
@@ -133,6 +141,19 @@ mod tests {
         assert_eq!(b.index(0.081), 26);
         for k in 0..b.count {
             assert_eq!(b.index(b.centre(k)), k);
+        }
+        // The nearest centre, halves away from the lower one: f64::round on the scaled
+        // value, at and a few ulps either side of every half-way point.
+        let by_round = |lambda: f64| {
+            let x = (lambda.clamp(b.min, b.max) - b.min) / b.width();
+            (x.round() as usize).min(b.count - 1)
+        };
+        for k in 0..b.count {
+            let half = b.min + (k as f64 + 0.5) * b.width();
+            for ulps in -4i64..=4 {
+                let lambda = f64::from_bits((half.to_bits() as i64 + ulps) as u64);
+                assert_eq!(b.index(lambda), by_round(lambda), "{lambda}");
+            }
         }
         assert!(Bins { count: 1, ..b }.validate().is_err());
         assert!(

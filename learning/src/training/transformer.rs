@@ -123,9 +123,10 @@ fn batch_and_applied(
         .chunks_exact(steps)
         .flat_map(|row| (0..t).map(move |j| grid.index(row[(j + 1) * s - 1] as f64) as u32))
         .collect();
-    let prev = match data.config.driver {
-        None => shift_right(&bins, t, grid.count),
-        Some(_) => shift_right(&applied, t, grid.count),
+    let prev = if data.config.driven() {
+        shift_right(&applied, t, grid.count)
+    } else {
+        shift_right(&bins, t, grid.count)
     };
     Ok((
         [

@@ -363,3 +363,34 @@ fn greedy_with_hold_decides_once_per_hold_intervals_on_the_same_filter() {
     assert!(parse(Some("hold:0")).unwrap_err().contains("hold"));
     assert!(parse(Some("hold:x")).is_err());
 }
+
+#[test]
+fn the_phase_rounding_is_f64_round() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let halves = (-6..=6).map(|k| k as f64 + 0.5);
+    let randoms: Vec<f64> = (0..10_000)
+        .map(|_| 40.0 * rng.random::<f64>() - 20.0)
+        .collect();
+    for v in halves.chain(randoms).chain([
+        0.0,
+        -0.0,
+        0.49999999999999994,
+        -0.49999999999999994,
+        1e17,
+        f64::NAN,
+        f64::INFINITY,
+    ]) {
+        for ulps in -2i64..=2 {
+            let v = if v.is_finite() && v != 0.0 {
+                f64::from_bits((v.to_bits() as i64 + ulps) as u64)
+            } else {
+                v
+            };
+            let (got, want) = (super::round(v), v.round());
+            assert!(
+                got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                "{v}: {got} vs {want}"
+            );
+        }
+    }
+}

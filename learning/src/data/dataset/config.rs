@@ -8,7 +8,7 @@ use crate::error::{LearningError, Result};
 use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
 use physics::presets;
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
-use policies::{GreedyConfig, Policy, PolicyConfig};
+use policies::{ExploreConfig, GreedyConfig, Policy, PolicyConfig};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -75,6 +75,10 @@ pub struct DatasetConfig {
     /// The policy that drove the episodes while the teacher labelled them; `None` (the
     /// default): the teacher drove them itself.
     pub driver: Option<Driver>,
+    /// Exploration around the driver (the teacher where there is none): at each of its
+    /// decisions a uniform random control with the given probability ([`policies::explored`]);
+    /// `None` (the default): none.
+    pub explore: Option<ExploreConfig>,
 }
 
 /// Which policy drove a driven dataset ([`DatasetConfig::driver`]), as given on the command
@@ -113,6 +117,7 @@ impl Default for DatasetConfig {
             shard_size: 4096,
             cavity: None,
             driver: None,
+            explore: None,
         }
     }
 }
@@ -130,8 +135,17 @@ impl DatasetConfig {
         if self.shard_size == 0 {
             return Err(LearningError::Config("shard_size must be positive".into()));
         }
+        if let Some(e) = &self.explore {
+            e.validate().map_err(LearningError::Config)?;
+        }
         self.spec(0, [0.0, 0.0, 1.0])?.validate()?;
         Ok(())
+    }
+
+    /// Whether another policy than the teacher chose the applied controls (a driver, or
+    /// exploration): the data then hold the applied controls beside the teacher's labels.
+    pub fn driven(&self) -> bool {
+        self.driver.is_some() || self.explore.is_some()
     }
 
     /// The model of the trajectories.

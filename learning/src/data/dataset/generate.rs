@@ -1,5 +1,5 @@
-//! Generation: each trajectory run under the teacher, or under a driver while the teacher
-//! labels it ([`generate`], [`generate_driven`]), on rayon's pool.
+//! Generation: each trajectory run under the teacher, or under a driver (or the explored
+//! teacher) while the teacher labels it ([`generate`], [`generate_driven`]), on rayon's pool.
 
 use super::config::{DatasetConfig, DriverFactory};
 use super::features::rho_features;
@@ -9,17 +9,17 @@ use indicatif::{ProgressBar, ProgressStyle};
 use physics::{EpisodeSpec, State};
 use policies::build;
 use policies::episode::run_episode;
-use policies::{Observation, Policy, PolicyError};
+use policies::{Explored, Observation, Policy, PolicyError};
 use rayon::prelude::*;
 
 /// One generated trajectory.
-struct Trajectory {
-    rho0: [f32; 8],
-    dr: Vec<f32>,
-    control: Vec<f32>,
-    bin: Vec<u32>,
-    final_fidelity: f32,
-    applied: Vec<f32>,
+pub(super) struct Trajectory {
+    pub(super) rho0: [f32; 8],
+    pub(super) dr: Vec<f32>,
+    pub(super) control: Vec<f32>,
+    pub(super) bin: Vec<u32>,
+    pub(super) final_fidelity: f32,
+    pub(super) applied: Vec<f32>,
 }
 
 /// A driven episode's policy: the driver's controls are applied, the teacher (fed the same
@@ -56,15 +56,23 @@ fn trajectory(
     let spec = cfg.spec(i as u64, r)?;
     let rho0 = rho_features(&State::from_bloch(r)?)?;
     let mut teacher = build(&cfg.teacher);
+    let driver = match (driver, &cfg.explore) {
+        (None, None) => None,
+        (Some(make), None) => Some(make()),
+        (make, Some(explore)) => {
+            let inner = make.map_or_else(|| build(&cfg.teacher), |make| make());
+            Some(Box::new(Explored::new(inner, *explore)?) as Box<dyn Policy>)
+        }
+    };
     let (run, labels) = match driver {
         None => {
             let run = run_episode(&spec, teacher.as_mut())?;
             let labels = run.controls.clone();
             (run, labels)
         }
-        Some(make) => {
+        Some(driver) => {
             let mut both = Labelled {
-                driver: make(),
+                driver,
                 teacher,
                 labels: Vec::with_capacity(cfg.steps),
             };
@@ -89,6 +97,16 @@ pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
     generate_driven(cfg, None, progress)
 }
 
+/// [`generate_driven`] with every trajectory stepped alone, never on the batched path (which
+/// gives the same data, faster, where it serves: the bare qubit under the greedy teacher).
+pub fn generate_one_by_one(
+    cfg: &DatasetConfig,
+    driver: Option<&DriverFactory<'_>>,
+    progress: bool,
+) -> Result<Dataset> {
+    generate_with(cfg, driver, progress, false)
+}
+
 /// [`generate`], with the episodes driven by a policy from `driver` (one per trajectory)
 /// while the teacher labels them (the module documentation's driven datasets). `driver` must
 /// be given exactly when `cfg.driver` names one. Deterministic when the driver is.
@@ -96,6 +114,15 @@ pub fn generate_driven(
     cfg: &DatasetConfig,
     driver: Option<&DriverFactory<'_>>,
     progress: bool,
+) -> Result<Dataset> {
+    generate_with(cfg, driver, progress, true)
+}
+
+fn generate_with(
+    cfg: &DatasetConfig,
+    driver: Option<&DriverFactory<'_>>,
+    progress: bool,
+    batched: bool,
 ) -> Result<Dataset> {
     cfg.validate()?;
     if driver.is_some() != cfg.driver.is_some() {
@@ -116,22 +143,39 @@ pub fn generate_driven(
         ) {
             bar.set_style(style);
         }
+        let explore = cfg
+            .explore
+            .map(|e| {
+                format!(
+                    ", exploring {} per {} steps ({:?})",
+                    e.probability, e.every, e.draw
+                )
+            })
+            .unwrap_or_default();
         bar.set_message(match &cfg.driver {
-            None => format!("teacher {}", cfg.teacher),
-            Some(d) => format!("driver {}, teacher {}", d.policy, cfg.teacher),
+            None => format!("teacher {}{explore}", cfg.teacher),
+            Some(d) => format!("driver {}{explore}, teacher {}", d.policy, cfg.teacher),
         });
         bar
     } else {
         ProgressBar::hidden()
     };
-    let trajs: Vec<Trajectory> = (0..n)
-        .into_par_iter()
-        .map(|i| {
-            let t = trajectory(cfg, driver, i);
-            bar.inc(1);
-            t
-        })
-        .collect::<Result<_>>()?;
+    let on_lanes = if batched {
+        super::batched::trajectories(cfg, &bar)?
+    } else {
+        None
+    };
+    let trajs: Vec<Trajectory> = match on_lanes {
+        Some(trajs) => trajs,
+        None => (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let t = trajectory(cfg, driver, i);
+                bar.inc(1);
+                t
+            })
+            .collect::<Result<_>>()?,
+    };
     bar.finish_and_clear();
     let t = cfg.steps;
     let mut out = Dataset {

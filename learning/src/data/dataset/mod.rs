@@ -13,6 +13,8 @@
 //!   interval `k + 1`; interval 0 uses control 0.
 //!
 //! Every trajectory has its own seeds, so the data do not depend on the number of threads.
+//! On the bare qubit under the greedy teacher the trajectories run in blocks of
+//! [`physics::LANES`] side by side (`batched.rs`), giving the same data bit for bit.
 //!
 //! # Driven datasets (DAgger)
 //!
@@ -23,6 +25,11 @@
 //! loop (DAgger; Ross, Gordon and Bagnell 2011). Such a dataset has an extra tensor `applied`
 //! (the driver's controls); `control` and `bin` stay the teacher's labels and
 //! `final_fidelity` is the driver's.
+//!
+//! With exploration ([`DatasetConfig::explore`], [`policies::explored`]) the driver, or the
+//! teacher where there is none, is replaced at each decision by a uniform random control with
+//! the given probability; the teacher still labels every step. Such data are driven in the
+//! same sense (they have `applied`).
 //!
 //! # Files
 //!
@@ -42,8 +49,10 @@
 //! | `applied` | F32 | `[n, steps]` | driven datasets only: the driver's control `k` |
 //!
 //! The parts: the configuration (`config.rs`), the initial-state features (`features.rs`),
-//! the dataset in memory and its files (`storage.rs`) and the generation (`generate.rs`).
+//! the dataset in memory and its files (`storage.rs`), the generation (`generate.rs`) and its
+//! batched path (`batched.rs`).
 
+mod batched;
 mod config;
 mod features;
 mod generate;
@@ -53,5 +62,5 @@ mod tests;
 
 pub use config::{CavityMode, DatasetConfig, Driver, DriverFactory};
 pub use features::{episode_features, rho_features};
-pub use generate::{generate, generate_driven};
+pub use generate::{generate, generate_driven, generate_one_by_one};
 pub use storage::{Dataset, FORMAT, METADATA_FILE, Metadata, ShardInfo};

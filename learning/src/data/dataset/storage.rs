@@ -98,7 +98,7 @@ impl Dataset {
     }
 
     /// The trajectories of `parts` one after another, as one dataset with the first part's
-    /// configuration (its `trajectories` the total, its `driver` the first driver among the
+    /// configuration (its `trajectories` the total, its `driver` and `explore` the first among the
     /// parts). An error unless every part has the same system, teacher, time step, steps,
     /// bounds, target and bins: their labels must mean the same thing.
     pub fn concat(parts: &[Dataset]) -> Result<Dataset> {
@@ -111,6 +111,7 @@ impl Dataset {
             mixed_fraction: 0.0,
             shard_size: 0,
             driver: None,
+            explore: None,
             ..c.clone()
         };
         let mut out = first.clone();
@@ -132,6 +133,9 @@ impl Dataset {
             out.applied.extend_from_slice(&part.applied);
             if out.config.driver.is_none() {
                 out.config.driver = part.config.driver.clone();
+            }
+            if out.config.explore.is_none() {
+                out.config.explore = part.config.explore;
             }
         }
         out.config.trajectories = out.len();
@@ -202,7 +206,7 @@ impl Dataset {
                 ),
             ];
             let applied;
-            if self.config.driver.is_some() {
+            if self.config.driven() {
                 applied = f32_bytes(&self.applied[start * t..end * t]);
                 views.push((
                     "applied",
@@ -289,7 +293,7 @@ impl Dataset {
             );
             out.final_fidelity
                 .extend(f32_from(get("final_fidelity", Dtype::F32, vec![m])?));
-            if meta.config.driver.is_some() {
+            if meta.config.driven() {
                 out.applied
                     .extend(f32_from(get("applied", Dtype::F32, vec![m, t])?));
             } else {

@@ -49,6 +49,45 @@ fn generation_is_thread_independent_and_round_trips() {
     assert!(one.control.iter().any(|&c| c.abs() > 0.1));
 }
 
+/// The batched path (the bare qubit under the greedy teacher, blocks of `LANES`) gives the
+/// one-by-one data bit for bit: a trajectory count that is not a whole number of blocks, on
+/// one and two threads, at the default efficiency and at eta = 1, with a detuning and another
+/// target and bounds.
+#[test]
+fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
+    for cfg in [
+        DatasetConfig {
+            trajectories: 13,
+            ..small()
+        },
+        DatasetConfig {
+            trajectories: 9,
+            eta: 1.0,
+            eps: 0.5,
+            lambda_max: 2.5,
+            bins: crate::Bins {
+                count: 21,
+                min: -2.5,
+                max: 2.5,
+            },
+            target: [1.0, 0.0, 0.0],
+            ..small()
+        },
+    ] {
+        let alone = generate_one_by_one(&cfg, None, false).unwrap();
+        for threads in [1, 2] {
+            let batched = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| generate(&cfg, false))
+                .unwrap();
+            assert_eq!(batched, alone, "{threads} threads, {cfg:?}");
+        }
+        assert!(alone.control.iter().any(|&c| c.abs() > 0.1));
+    }
+}
+
 /// A driven dataset applies the driver's controls and labels each step with what the
 /// teacher computes from the same record and those controls: replaying the driver alone
 /// (same seed, so the same record) and feeding a fresh teacher its observations gives the
@@ -124,6 +163,75 @@ fn driven_datasets_label_the_drivers_path_with_the_teacher() {
     )
     .unwrap();
     assert!(Dataset::concat(&[taught, other]).is_err());
+}
+
+/// An explored dataset applies the explored teacher's controls (replayed alone: the same
+/// controls and record) and labels every step with a plain teacher fed that record and those
+/// controls; for a teacher that holds, its label between decisions is its own last decision,
+/// not the random control applied. It is driven data: `applied` round-trips.
+#[test]
+fn explored_datasets_label_the_explored_path_with_the_teacher() {
+    let teacher: PolicyConfig = "greedy=hold:5".parse().unwrap();
+    let explore = policies::ExploreConfig {
+        probability: 0.4,
+        every: 5,
+        draw: policies::Draw::Bounds,
+    };
+    let cfg = DatasetConfig {
+        teacher: teacher.clone(),
+        explore: Some(explore),
+        steps: 60,
+        ..small()
+    };
+    assert!(cfg.driven());
+    let data = generate(&cfg, false).unwrap();
+    let t = cfg.steps;
+    let mut departures = 0;
+    for i in [0usize, 9, 23] {
+        let spec = cfg.spec(i as u64, cfg.initial_bloch(i as u64)).unwrap();
+        let mut alone = policies::Explored::new(build(&teacher), explore).unwrap();
+        let run = run_episode(&spec, &mut alone).unwrap();
+        let mut plain = build(&teacher);
+        plain.reset(&spec).unwrap();
+        let mut lambda = spec.initial_control;
+        for k in 0..t {
+            assert_eq!(data.dr[i * t + k], run.dr[k][0] as f32);
+            assert_eq!(data.applied[i * t + k], run.controls[k] as f32);
+            let label = plain
+                .act(&Observation {
+                    step: k as u64,
+                    dr: &run.dr[k],
+                    applied: lambda,
+                })
+                .unwrap();
+            assert_eq!(
+                data.control[i * t + k],
+                label as f32,
+                "trajectory {i} step {k}"
+            );
+            if k >= 4 {
+                let decision = k - (k + 1) % 5;
+                assert_eq!(data.control[i * t + k], data.control[i * t + decision]);
+            }
+            departures += usize::from(data.applied[i * t + k] != data.control[i * t + k]);
+            lambda = run.controls[k];
+        }
+    }
+    assert!(departures > 0, "some decisions explore at p = 0.4");
+    let dir = std::env::temp_dir().join(format!("qloop-explored-test-{}", std::process::id()));
+    data.save(&dir).unwrap();
+    let back = Dataset::load(&dir).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert_eq!(back, data);
+    let bad = DatasetConfig {
+        explore: Some(policies::ExploreConfig {
+            probability: 2.0,
+            every: 5,
+            draw: policies::Draw::Uniform,
+        }),
+        ..small()
+    };
+    assert!(generate(&bad, false).is_err());
 }
 
 #[test]
