@@ -264,6 +264,7 @@ fn bench_json_lists_every_figure() {
         "transformer_us_per_step",
         "transformer_over_paqs_step_ratio",
         "dataset_paper_scale_s",
+        "dataset_paper_scale_one_by_one_s",
         "load_lost_steps",
         "load_p50_us",
         "load_p99_us",

@@ -125,9 +125,11 @@ pub fn recurrent_figures(scale: f64) -> Result<Vec<Figure>> {
 }
 
 /// Seconds to generate (all cores) and write a teacher dataset of the paper's scale, 200
-/// initial states x 1000 trajectories x 1000 steps, extrapolated from a measured slice.
-/// `trajectories` of 1000 steps are generated and written.
-pub fn dataset_figure(trajectories: usize) -> Result<Figure> {
+/// initial states x 1000 trajectories x 1000 steps, extrapolated from a measured slice of
+/// `trajectories` trajectories of 1000 steps, generated and written on the batched path
+/// (`dataset_paper_scale_s`), then generated one by one (`dataset_paper_scale_one_by_one_s`, a
+/// tenth of the slice, at least 20 trajectories) in the same run.
+pub fn dataset_figures(trajectories: usize) -> Result<Vec<Figure>> {
     let n = trajectories;
     let cfg = crate::DatasetConfig {
         trajectories: n,
@@ -142,16 +144,36 @@ pub fn dataset_figure(trajectories: usize) -> Result<Figure> {
     let generated = start.elapsed().as_secs_f64();
     data.save(&dir)?;
     let total = start.elapsed().as_secs_f64();
+    drop(data);
     let factor = 200_000.0 / n as f64;
-    Ok(figure(
-        "dataset_paper_scale_s",
-        total * factor,
-        "s",
-        &format!(
-            "qloop dataset at 200 x 1000 trajectories x 1000 steps (greedy, all cores), extrapolated from {n} trajectories: generation {:.0} s + writing {:.0} s; {:.1} GB",
-            generated * factor,
-            (total - generated) * factor,
-            200_000.0 * 1000.0 * 16.0 / 1e9
+    let slice = (n / 10).max(20);
+    let alone_cfg = crate::DatasetConfig {
+        trajectories: slice,
+        ..cfg
+    };
+    let start = Instant::now();
+    crate::dataset::generate_one_by_one(&alone_cfg, None, false)?;
+    let alone = start.elapsed().as_secs_f64() * 200_000.0 / slice as f64;
+    Ok(vec![
+        figure(
+            "dataset_paper_scale_s",
+            total * factor,
+            "s",
+            &format!(
+                "qloop dataset at 200 x 1000 trajectories x 1000 steps (greedy, all cores, 8 trajectories side by side), extrapolated from {n} trajectories: generation {:.1} s + writing {:.1} s; {:.1} GB; goal <= 15 s",
+                generated * factor,
+                (total - generated) * factor,
+                200_000.0 * 1000.0 * 16.0 / 1e9
+            ),
         ),
-    ))
+        figure(
+            "dataset_paper_scale_one_by_one_s",
+            alone,
+            "s",
+            &format!(
+                "the same generation with every trajectory alone (--one-by-one), extrapolated from {slice} trajectories, same run; one by one / batched generation {:.2}x",
+                alone / (generated * factor)
+            ),
+        ),
+    ])
 }

@@ -114,7 +114,7 @@ pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
         out.extend(policy_figures(scale)?);
     }
     if want("dataset") {
-        out.push(learning::figures::dataset_figure(dataset_trajectories(
+        out.extend(learning::figures::dataset_figures(dataset_trajectories(
             scale,
         ))?);
     }
@@ -135,7 +135,7 @@ pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
 
 /// Trajectories (of 1000 steps) of the dataset figure at `scale`.
 fn dataset_trajectories(scale: f64) -> usize {
-    ((1000.0 * scale) as usize).max(20)
+    ((10_000.0 * scale) as usize).max(20)
 }
 
 /// Messages of the MCAP figure at `scale` (all encoded before the timing).

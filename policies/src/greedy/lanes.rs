@@ -16,8 +16,10 @@
 //! of `hi`), and which bound is nearer is the side of the arc's bisector. Where every sign is
 //! clear by [`MARGIN`] (relative to `|A| + |B|`: about 1e-9 rad, against the 1e-15 rad to which
 //! `atan2` and the scalar rule's comparisons are exact) the bound is returned without `atan2`;
-//! otherwise the scalar rule runs. Either way the control is the scalar rule's, bit for bit
-//! (tested below on random and on adversarial vectors).
+//! otherwise `phi*` is computed, and where it lies in an arc within `(-pi, pi)` it is itself
+//! the answer (the scalar rule's only feasible candidate); only what is left runs the scalar
+//! rule's search. Either way the control is the scalar rule's, bit for bit (tested below on
+//! random and on adversarial vectors).
 
 use super::{BlochRotation, GreedyConfig};
 use crate::Result;
@@ -41,6 +43,9 @@ pub struct GreedyLanes {
 struct Arc {
     lo: f64,
     hi: f64,
+    /// Whether the arc lies within `(-pi, pi)`, the range of `atan2`: a `phi*` inside it is
+    /// then the rule's only feasible phase.
+    centred: bool,
     lo_dir: [f64; 2],
     hi_dir: [f64; 2],
     mid_dir: [f64; 2],
@@ -54,9 +59,11 @@ impl Arc {
             return None;
         }
         let dir = |p: f64| [p.cos(), p.sin()];
+        let pi = std::f64::consts::PI;
         Some(Self {
             lo,
             hi,
+            centred: lo > -pi && hi < pi,
             lo_dir: dir(lo),
             hi_dir: dir(hi),
             mid_dir: dir(0.5 * (lo + hi)),
@@ -143,10 +150,20 @@ impl GreedyLanes {
         let theta = match self.arc {
             Some(arc) => {
                 let (a, b) = self.rotation.terms(r);
-                match arc.bound(a, b) {
-                    Some(phi) => (phi / self.rotation.rate()).clamp(tmin, tmax),
-                    None => self.rotation.best_angle(r, tmin, tmax),
-                }
+                let phi = match arc.bound(a, b) {
+                    Some(phi) => phi,
+                    None => {
+                        let star = b.atan2(a);
+                        // The scalar rule's unique feasible candidate `star + 0 TAU` is `star`
+                        // itself, except for the sign of a zero.
+                        if arc.centred && star != 0.0 && star >= arc.lo && star <= arc.hi {
+                            star
+                        } else {
+                            super::best_phase(star, arc.lo, arc.hi)
+                        }
+                    }
+                };
+                (phi / self.rotation.rate()).clamp(tmin, tmax)
             }
             None => self.rotation.best_angle(r, tmin, tmax),
         };
@@ -219,7 +236,15 @@ mod tests {
                     }
                 }
             }
-            check([0.0, 0.0, 0.0]);
+            for r in [
+                [0.0, 0.0, 0.0],
+                [0.0, 0.5, 0.0],
+                [0.0, 0.5, -0.0],
+                [0.5, 0.0, 0.0],
+                [-0.0, 0.0, 0.5],
+            ] {
+                check(r);
+            }
         }
         assert!(bounds_taken > 10_000, "the fast path was exercised");
     }

@@ -7,7 +7,7 @@
 
 use super::config::DatasetConfig;
 use super::features::rho_features;
-use super::generate::Trajectory;
+use super::storage::Dataset;
 use crate::error::{LearningError, Result};
 use indicatif::ProgressBar;
 use physics::ensemble::{BatchedQubit, Probe};
@@ -16,12 +16,9 @@ use physics::{LANES, QubitLanes, State, Stepper};
 use policies::{GreedyLanes, PolicyConfig};
 use rayon::prelude::*;
 
-/// The trajectories of `cfg` on the batched path, or `None` where it does not serve them
-/// (another system or teacher, a driver, exploration).
-pub(super) fn trajectories(
-    cfg: &DatasetConfig,
-    bar: &ProgressBar,
-) -> Result<Option<Vec<Trajectory>>> {
+/// The dataset of `cfg` on the batched path, written in place block by block, or `None`
+/// where the path does not serve it (another system or teacher, a driver, exploration).
+pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<Dataset>> {
     let PolicyConfig::Greedy(g) = &cfg.teacher else {
         return Ok(None);
     };
@@ -47,69 +44,107 @@ pub(super) fn trajectories(
         .iter()
         .position(|&n| n == "fidelity")
         .ok_or_else(|| LearningError::Config("the probe has no fidelity column".into()))?;
-    let n = cfg.trajectories;
-    let blocks: Vec<Vec<Trajectory>> = (0..n.div_ceil(LANES))
-        .into_par_iter()
-        .map(|b| {
-            let first = b * LANES;
-            let keep = LANES.min(n - first);
-            let block = block(cfg, &batched, &greedy, fidelity, first, keep);
-            bar.inc(keep as u64);
-            block
-        })
-        .collect::<Result<_>>()?;
-    Ok(Some(blocks.into_iter().flatten().collect()))
+    let (n, t) = (cfg.trajectories, cfg.steps);
+    let mut out = Dataset {
+        config: cfg.clone(),
+        steps: t,
+        rho0: vec![0.0; n * 8],
+        dr: vec![0.0; n * t],
+        control: vec![0.0; n * t],
+        bin: vec![0; n * t],
+        final_fidelity: vec![0.0; n],
+        applied: Vec::new(),
+    };
+    let run = Run {
+        cfg,
+        batched: &batched,
+        greedy: &greedy,
+        fidelity,
+    };
+    out.rho0
+        .par_chunks_mut(LANES * 8)
+        .zip(out.dr.par_chunks_mut(LANES * t))
+        .zip(out.control.par_chunks_mut(LANES * t))
+        .zip(out.bin.par_chunks_mut(LANES * t))
+        .zip(out.final_fidelity.par_chunks_mut(LANES))
+        .enumerate()
+        .try_for_each(|(b, ((((rho0, dr), control), bin), fid))| {
+            run.block(
+                b * LANES,
+                Block {
+                    rho0,
+                    dr,
+                    control,
+                    bin,
+                    fid,
+                },
+            )?;
+            bar.inc(fid.len() as u64);
+            Ok::<_, LearningError>(())
+        })?;
+    // The teacher applied its own labels.
+    out.applied = out.control.clone();
+    Ok(Some(out))
 }
 
-/// Trajectories `first..first + keep` (`keep <= LANES`; the block's other lanes run and are
-/// dropped).
-fn block(
-    cfg: &DatasetConfig,
-    batched: &BatchedQubit<'_>,
-    greedy: &GreedyLanes,
+/// What every block shares.
+struct Run<'a> {
+    cfg: &'a DatasetConfig,
+    batched: &'a BatchedQubit<'a>,
+    greedy: &'a GreedyLanes,
     fidelity: usize,
-    first: usize,
-    keep: usize,
-) -> Result<Vec<Trajectory>> {
-    let steps = cfg.steps;
-    let mut state = QubitLanes::default();
-    let mut lambda = [0.0; LANES];
-    let mut out = Vec::with_capacity(LANES);
-    for (l, lambda) in lambda.iter_mut().enumerate() {
-        // As the one-trajectory path: the spec's initial state, made a density matrix.
-        let i = (first + l) as u64;
-        let r = cfg.initial_bloch(i);
-        let spec = cfg.spec(i, r)?;
-        state.set(l, &spec.initial.to_state()?.into_density())?;
-        *lambda = spec.initial_control;
-        out.push(Trajectory {
-            rho0: rho_features(&State::from_bloch(r)?)?,
-            dr: Vec::with_capacity(steps),
-            control: Vec::with_capacity(steps),
-            bin: Vec::with_capacity(steps),
-            final_fidelity: 0.0,
-            applied: Vec::new(),
-        });
-    }
-    let mut noise = LaneNoise::new(cfg.seed, first as u64, cfg.dt);
-    let (mut dw, mut dr, mut next) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
-    for _ in 0..steps {
-        noise.fill(&mut dw);
-        batched.batch.simulate(&mut state, &lambda, &dw, &mut dr);
-        greedy.act(&state, &mut next)?;
-        for (l, t) in out.iter_mut().enumerate() {
-            t.dr.push(dr[l] as f32);
-            t.control.push(next[l] as f32);
-            t.bin.push(cfg.bins.index(next[l]) as u32);
+}
+
+/// One block's rows of the dataset's tensors (fewer than [`LANES`] trajectories in the last).
+struct Block<'a> {
+    rho0: &'a mut [f32],
+    dr: &'a mut [f32],
+    control: &'a mut [f32],
+    bin: &'a mut [u32],
+    fid: &'a mut [f32],
+}
+
+impl Run<'_> {
+    /// Trajectories `first..first + out.fid.len()` into `out` (the block's other lanes run and
+    /// are dropped).
+    fn block(&self, first: usize, out: Block<'_>) -> Result<()> {
+        let cfg = self.cfg;
+        let (steps, keep) = (cfg.steps, out.fid.len());
+        let mut state = QubitLanes::default();
+        let mut lambda = [0.0; LANES];
+        for (l, lambda) in lambda.iter_mut().enumerate() {
+            // As the one-trajectory path: the spec's initial state, made a density matrix.
+            let i = (first + l) as u64;
+            let r = cfg.initial_bloch(i);
+            let spec = cfg.spec(i, r)?;
+            state.set(l, &spec.initial.to_state()?.into_density())?;
+            *lambda = spec.initial_control;
+            if l < keep {
+                out.rho0[l * 8..(l + 1) * 8]
+                    .copy_from_slice(&rho_features(&State::from_bloch(r)?)?);
+            }
         }
-        lambda = next;
+        let mut noise = LaneNoise::new(cfg.seed, first as u64, cfg.dt);
+        let (mut dw, mut dr, mut next) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
+        for k in 0..steps {
+            noise.fill(&mut dw);
+            self.batched
+                .batch
+                .simulate(&mut state, &lambda, &dw, &mut dr);
+            self.greedy.act(&state, &mut next)?;
+            for l in 0..keep {
+                let at = l * steps + k;
+                out.dr[at] = dr[l] as f32;
+                out.control[at] = next[l] as f32;
+                out.bin[at] = cfg.bins.index(next[l]) as u32;
+            }
+            lambda = next;
+        }
+        let mut cols = vec![[0.0; LANES]; self.batched.probe.names().len()];
+        self.batched.observe(&state, &mut cols);
+        for (l, f) in out.fid.iter_mut().enumerate() {
+            *f = cols[self.fidelity][l] as f32;
+        }
+        Ok(())
     }
-    let mut cols = vec![[0.0; LANES]; batched.probe.names().len()];
-    batched.observe(&state, &mut cols);
-    out.truncate(keep);
-    for (l, t) in out.iter_mut().enumerate() {
-        t.final_fidelity = cols[fidelity][l] as f32;
-        t.applied = t.control.clone();
-    }
-    Ok(out)
 }

@@ -13,13 +13,13 @@ use policies::{Explored, Observation, Policy, PolicyError};
 use rayon::prelude::*;
 
 /// One generated trajectory.
-pub(super) struct Trajectory {
-    pub(super) rho0: [f32; 8],
-    pub(super) dr: Vec<f32>,
-    pub(super) control: Vec<f32>,
-    pub(super) bin: Vec<u32>,
-    pub(super) final_fidelity: f32,
-    pub(super) applied: Vec<f32>,
+struct Trajectory {
+    rho0: [f32; 8],
+    dr: Vec<f32>,
+    control: Vec<f32>,
+    bin: Vec<u32>,
+    final_fidelity: f32,
+    applied: Vec<f32>,
 }
 
 /// A driven episode's policy: the driver's controls are applied, the teacher (fed the same
@@ -160,22 +160,18 @@ fn generate_with(
     } else {
         ProgressBar::hidden()
     };
-    let on_lanes = if batched {
-        super::batched::trajectories(cfg, &bar)?
-    } else {
-        None
-    };
-    let trajs: Vec<Trajectory> = match on_lanes {
-        Some(trajs) => trajs,
-        None => (0..n)
-            .into_par_iter()
-            .map(|i| {
-                let t = trajectory(cfg, driver, i);
-                bar.inc(1);
-                t
-            })
-            .collect::<Result<_>>()?,
-    };
+    if batched && let Some(data) = super::batched::dataset(cfg, &bar)? {
+        bar.finish_and_clear();
+        return Ok(data);
+    }
+    let trajs: Vec<Trajectory> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let t = trajectory(cfg, driver, i);
+            bar.inc(1);
+            t
+        })
+        .collect::<Result<_>>()?;
     bar.finish_and_clear();
     let t = cfg.steps;
     let mut out = Dataset {
