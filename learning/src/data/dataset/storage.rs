@@ -4,6 +4,7 @@
 
 use super::config::DatasetConfig;
 use crate::error::{LearningError, Result};
+use rayon::prelude::*;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -165,60 +166,11 @@ impl Dataset {
         std::fs::create_dir_all(dir).map_err(|e| LearningError::io(dir, e))?;
         let (n, t) = (self.len(), self.steps);
         let size = self.config.shard_size.max(1);
-        let mut shards = Vec::new();
-        for (j, start) in (0..n).step_by(size).enumerate() {
-            let end = (start + size).min(n);
-            let m = end - start;
-            let file = format!("shard-{j:05}.safetensors");
-            let path = dir.join(&file);
-            let rho0 = f32_bytes(&self.rho0[start * 8..end * 8]);
-            let dr = f32_bytes(&self.dr[start * t..end * t]);
-            let control = f32_bytes(&self.control[start * t..end * t]);
-            let bin: Vec<u8> = self.bin[start * t..end * t]
-                .iter()
-                .flat_map(|b| b.to_le_bytes())
-                .collect();
-            let fid = f32_bytes(&self.final_fidelity[start..end]);
-            let st = |e: safetensors::SafeTensorError| LearningError::Safetensors {
-                path: path.display().to_string(),
-                reason: e.to_string(),
-            };
-            let mut views = vec![
-                (
-                    "rho0",
-                    TensorView::new(Dtype::F32, vec![m, 8], &rho0).map_err(st)?,
-                ),
-                (
-                    "dr",
-                    TensorView::new(Dtype::F32, vec![m, t], &dr).map_err(st)?,
-                ),
-                (
-                    "control",
-                    TensorView::new(Dtype::F32, vec![m, t], &control).map_err(st)?,
-                ),
-                (
-                    "bin",
-                    TensorView::new(Dtype::U32, vec![m, t], &bin).map_err(st)?,
-                ),
-                (
-                    "final_fidelity",
-                    TensorView::new(Dtype::F32, vec![m], &fid).map_err(st)?,
-                ),
-            ];
-            let applied;
-            if self.config.driven() {
-                applied = f32_bytes(&self.applied[start * t..end * t]);
-                views.push((
-                    "applied",
-                    TensorView::new(Dtype::F32, vec![m, t], &applied).map_err(st)?,
-                ));
-            }
-            safetensors::tensor::serialize_to_file(views, None, &path).map_err(st)?;
-            shards.push(ShardInfo {
-                file,
-                trajectories: m,
-            });
-        }
+        // Shards are independent files: written in parallel.
+        let shards = (0..n.div_ceil(size))
+            .into_par_iter()
+            .map(|j| self.write_shard(dir, j, j * size, ((j + 1) * size).min(n)))
+            .collect::<Result<Vec<_>>>()?;
         let meta = Metadata {
             format: FORMAT.to_string(),
             config: self.config.clone(),
@@ -231,6 +183,61 @@ impl Dataset {
             serde_json::to_string_pretty(&meta).map_err(|e| LearningError::json(&path, e))?;
         std::fs::write(&path, text).map_err(|e| LearningError::io(&path, e))?;
         Ok(meta)
+    }
+
+    /// Writes trajectories `start..end` as shard `j` into `dir`.
+    fn write_shard(&self, dir: &Path, j: usize, start: usize, end: usize) -> Result<ShardInfo> {
+        let t = self.steps;
+        let m = end - start;
+        let file = format!("shard-{j:05}.safetensors");
+        let path = dir.join(&file);
+        let rho0 = f32_bytes(&self.rho0[start * 8..end * 8]);
+        let dr = f32_bytes(&self.dr[start * t..end * t]);
+        let control = f32_bytes(&self.control[start * t..end * t]);
+        let bin: Vec<u8> = self.bin[start * t..end * t]
+            .iter()
+            .flat_map(|b| b.to_le_bytes())
+            .collect();
+        let fid = f32_bytes(&self.final_fidelity[start..end]);
+        let st = |e: safetensors::SafeTensorError| LearningError::Safetensors {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        };
+        let mut views = vec![
+            (
+                "rho0",
+                TensorView::new(Dtype::F32, vec![m, 8], &rho0).map_err(st)?,
+            ),
+            (
+                "dr",
+                TensorView::new(Dtype::F32, vec![m, t], &dr).map_err(st)?,
+            ),
+            (
+                "control",
+                TensorView::new(Dtype::F32, vec![m, t], &control).map_err(st)?,
+            ),
+            (
+                "bin",
+                TensorView::new(Dtype::U32, vec![m, t], &bin).map_err(st)?,
+            ),
+            (
+                "final_fidelity",
+                TensorView::new(Dtype::F32, vec![m], &fid).map_err(st)?,
+            ),
+        ];
+        let applied;
+        if self.config.driven() {
+            applied = f32_bytes(&self.applied[start * t..end * t]);
+            views.push((
+                "applied",
+                TensorView::new(Dtype::F32, vec![m, t], &applied).map_err(st)?,
+            ));
+        }
+        safetensors::tensor::serialize_to_file(views, None, &path).map_err(st)?;
+        Ok(ShardInfo {
+            file,
+            trajectories: m,
+        })
     }
 
     /// Reads a dataset folder written by [`Dataset::save`], checking shapes and dtypes.
