@@ -30,7 +30,8 @@ pub struct ExploreConfig {
     /// Decide once per `every` intervals (at steps `k` with `every | k + 1`, the timing of
     /// `greedy=hold:<every>` and of a network of stride `every`) and hold in between; >= 1.
     pub every: usize,
-    /// What a departure applies.
+    /// What a departure applies (default uniform).
+    #[serde(default)]
     pub draw: Draw,
 }
 
