@@ -327,6 +327,26 @@ fn other_subcommands_check_their_numbers() {
         &["--bins", "at least 2"],
     );
     refused(
+        &["dataset", "-o", "never", "--explore", "1.5"],
+        &["--explore", "[0, 1]"],
+    );
+    refused(
+        &[
+            "dataset",
+            "-o",
+            "never",
+            "--explore",
+            "0.3",
+            "--explore-every",
+            "0",
+        ],
+        &["--explore-every", "at least 1"],
+    );
+    refused(
+        &["dataset", "-o", "never", "--explore-draw", "bounds"],
+        &["--explore-draw", "needs --explore"],
+    );
+    refused(
         &["dataset", "-o", "never", "--lambda-max", "0"],
         &["--lambda-max", "> 0"],
     );
