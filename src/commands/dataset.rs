@@ -45,8 +45,8 @@ pub struct DatasetArgs {
     #[arg(long = "driver-weights")]
     pub driver_weights: Option<PathBuf>,
     /// Exploration, a probability in [0, 1]: at each decision of the driver (the teacher
-    /// where there is none) a uniform random control in the bounds replaces its choice with
-    /// this probability, while the teacher labels every step. Data for networks that read
+    /// where there is none) a random control (`--explore-draw`) replaces its choice with this
+    /// probability, while the teacher labels every step. Data for networks that read
     /// their own controls, which on the teacher's own episodes learn to copy the last control
     /// (train on them alone, or with other driven data).
     #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
