@@ -49,6 +49,40 @@ fn generation_is_thread_independent_and_round_trips() {
     assert!(one.control.iter().any(|&c| c.abs() > 0.1));
 }
 
+/// Asserts that trajectory `i` of `data` holds the record and applied controls of `run` (its
+/// episode replayed alone) and, at every step, the label and bin that a fresh teacher of `cfg`
+/// computes from that record and those controls.
+fn assert_labels_are_the_teachers(
+    data: &Dataset,
+    cfg: &DatasetConfig,
+    i: usize,
+    run: &policies::episode::EpisodeRun,
+) {
+    let t = cfg.steps;
+    let spec = cfg.spec(i as u64, cfg.initial_bloch(i as u64)).unwrap();
+    let mut teacher = build(&cfg.teacher);
+    teacher.reset(&spec).unwrap();
+    let mut lambda = spec.initial_control;
+    for k in 0..t {
+        assert_eq!(data.dr[i * t + k], run.dr[k][0] as f32);
+        assert_eq!(data.applied[i * t + k], run.controls[k] as f32);
+        let label = teacher
+            .act(&Observation {
+                step: k as u64,
+                dr: &run.dr[k],
+                applied: lambda,
+            })
+            .unwrap();
+        assert_eq!(
+            data.control[i * t + k],
+            label as f32,
+            "trajectory {i} step {k}"
+        );
+        assert_eq!(data.bin[i * t + k], cfg.bins.index(label) as u32);
+        lambda = run.controls[k];
+    }
+}
+
 /// The batched path (the bare qubit under the greedy teacher, blocks of `LANES`) gives the
 /// one-by-one data bit for bit: a trajectory count that is not a whole number of blocks, on
 /// one and two threads, at the default efficiency and at eta = 1, with a detuning and another
@@ -108,32 +142,10 @@ fn driven_datasets_label_the_drivers_path_with_the_teacher() {
     let data = generate_driven(&cfg, Some(&make), false).unwrap();
     assert!(generate_driven(&cfg, None, false).is_err());
     assert!(generate_driven(&small(), Some(&make), false).is_err());
-    let t = cfg.steps;
     for i in [0usize, 7, 23] {
         let spec = cfg.spec(i as u64, cfg.initial_bloch(i as u64)).unwrap();
-        let mut alone = build(&driver);
-        let run = run_episode(&spec, alone.as_mut()).unwrap();
-        let mut teacher = build(&cfg.teacher);
-        teacher.reset(&spec).unwrap();
-        let mut lambda = spec.initial_control;
-        for k in 0..t {
-            assert_eq!(data.dr[i * t + k], run.dr[k][0] as f32);
-            assert_eq!(data.applied[i * t + k], run.controls[k] as f32);
-            let label = teacher
-                .act(&Observation {
-                    step: k as u64,
-                    dr: &run.dr[k],
-                    applied: lambda,
-                })
-                .unwrap();
-            assert_eq!(
-                data.control[i * t + k],
-                label as f32,
-                "trajectory {i} step {k}"
-            );
-            assert_eq!(data.bin[i * t + k], cfg.bins.index(label) as u32);
-            lambda = run.controls[k];
-        }
+        let run = run_episode(&spec, build(&driver).as_mut()).unwrap();
+        assert_labels_are_the_teachers(&data, &cfg, i, &run);
         assert_eq!(data.final_fidelity[i], run.final_fidelity() as f32);
     }
     // The constant driver applies 1.5 throughout; the greedy labels vary.
@@ -191,31 +203,14 @@ fn explored_datasets_label_the_explored_path_with_the_teacher() {
         let spec = cfg.spec(i as u64, cfg.initial_bloch(i as u64)).unwrap();
         let mut alone = policies::Explored::new(build(&teacher), explore).unwrap();
         let run = run_episode(&spec, &mut alone).unwrap();
-        let mut plain = build(&teacher);
-        plain.reset(&spec).unwrap();
-        let mut lambda = spec.initial_control;
-        for k in 0..t {
-            assert_eq!(data.dr[i * t + k], run.dr[k][0] as f32);
-            assert_eq!(data.applied[i * t + k], run.controls[k] as f32);
-            let label = plain
-                .act(&Observation {
-                    step: k as u64,
-                    dr: &run.dr[k],
-                    applied: lambda,
-                })
-                .unwrap();
-            assert_eq!(
-                data.control[i * t + k],
-                label as f32,
-                "trajectory {i} step {k}"
-            );
-            if k >= 4 {
-                let decision = k - (k + 1) % 5;
-                assert_eq!(data.control[i * t + k], data.control[i * t + decision]);
-            }
-            departures += usize::from(data.applied[i * t + k] != data.control[i * t + k]);
-            lambda = run.controls[k];
+        assert_labels_are_the_teachers(&data, &cfg, i, &run);
+        for k in 4..t {
+            let decision = k - (k + 1) % 5;
+            assert_eq!(data.control[i * t + k], data.control[i * t + decision]);
         }
+        departures += (0..t)
+            .filter(|&k| data.applied[i * t + k] != data.control[i * t + k])
+            .count();
     }
     assert!(departures > 0, "some decisions explore at p = 0.4");
     let dir = std::env::temp_dir().join(format!("qloop-explored-test-{}", std::process::id()));
