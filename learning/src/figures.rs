@@ -177,3 +177,60 @@ pub fn dataset_figures(trajectories: usize) -> Result<Vec<Figure>> {
         ),
     ])
 }
+
+/// Open-loop label episodes of the decision transformer per second on one core, on the
+/// paper's chain (N = 8, collective measurement, 2000 steps): `episodes` random knot strings
+/// played on the batched path (eight episodes side by side, `dt_label_episodes_per_s`) and
+/// the same episodes simulated alone (`dt_label_episodes_one_by_one_per_s`), same run; the
+/// rollouts are checked equal.
+pub fn label_figures(episodes: usize) -> Result<Vec<Figure>> {
+    use crate::refine::{Actor, IsingTask, random_strings, rollouts_with};
+    let task = IsingTask {
+        params: physics::models::IsingParams {
+            n: 8,
+            ..Default::default()
+        },
+        ..IsingTask::default()
+    };
+    let eps = task.episodes()?;
+    let cfg = crate::DtConfig::default();
+    let strings = random_strings(&cfg, 1, episodes);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| crate::LearningError::Config(format!("cannot build a pool: {e}")))?;
+    let timed = |batched| {
+        pool.install(|| {
+            let start = Instant::now();
+            let runs = rollouts_with(&eps, &cfg, Actor::Fixed(&strings), 3, 0, episodes, batched)?;
+            Ok::<_, crate::LearningError>((episodes as f64 / start.elapsed().as_secs_f64(), runs))
+        })
+    };
+    let (batched, a) = timed(true)?;
+    let (alone, b) = timed(false)?;
+    if a != b {
+        return Err(crate::LearningError::Config(
+            "the batched label episodes differ from the episodes simulated alone".into(),
+        ));
+    }
+    Ok(vec![
+        figure(
+            "dt_label_episodes_per_s",
+            batched,
+            "episodes/s",
+            &format!(
+                "decision-transformer label episodes (open-loop knot strings), Ising N = 8, {} steps, 1 core, 8 episodes side by side",
+                task.steps
+            ),
+        ),
+        figure(
+            "dt_label_episodes_one_by_one_per_s",
+            alone,
+            "episodes/s",
+            &format!(
+                "the same {episodes} episodes simulated alone, same run (identical rollouts); batched / alone {:.2}x",
+                batched / alone
+            ),
+        ),
+    ])
+}

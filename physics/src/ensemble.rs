@@ -10,6 +10,7 @@ use crate::models::Model;
 use crate::noise::WienerNoise;
 use crate::qubit_batch::{Entries2, LANES, LaneNoise, QubitBatch, QubitLanes};
 use crate::sparse::SparseOp;
+use crate::sparse_batch::{LaneColumns, SparseBatch};
 use crate::state::State;
 use crate::stepper::Stepper;
 use nalgebra::DVector;
@@ -409,41 +410,153 @@ impl<'a> BatchedQubit<'a> {
         n: usize,
         acc: &mut Accumulator,
     ) -> Result<()> {
-        let (batch, probe, lanes) = (&self.batch, self.probe, &self.lanes);
-        let OpenLoop {
-            init,
-            lambda,
-            steps,
-            seed,
-            dt,
-        } = run;
-        let k = lanes.columns;
-        if n > LANES || acc.len != (steps + 1) * k {
-            return Err(PhysicsError::Numerical(format!(
-                "at most {LANES} trajectories into rows of {} numbers",
-                (steps + 1) * k
-            )));
+        let mut state = QubitLanes::of_state(run.init)?;
+        open_loop_block(
+            self.probe,
+            self.lanes.columns,
+            1,
+            run,
+            first,
+            n,
+            acc,
+            |control, dw, dr, cols| {
+                self.batch.simulate(&mut state, control, &dw[0], &mut dr[0]);
+                self.observe(&state, cols);
+            },
+        )
+    }
+}
+
+/// The open-loop block driver shared by the batched paths: the initial row, then per step
+/// the lanes' noise (one increment per channel), `step(control, dw, dr, cols)` (advance and
+/// observe every lane) and the first `n` lanes' columns added to `acc` in trajectory order.
+#[allow(clippy::too_many_arguments)]
+fn open_loop_block(
+    probe: &Probe,
+    columns: usize,
+    channels: usize,
+    run: OpenLoop<'_>,
+    first: u64,
+    n: usize,
+    acc: &mut Accumulator,
+    mut step: impl FnMut(&[f64; LANES], &[[f64; LANES]], &mut [[f64; LANES]], &mut [[f64; LANES]]),
+) -> Result<()> {
+    let OpenLoop {
+        init,
+        lambda,
+        steps,
+        seed,
+        dt,
+    } = run;
+    let k = columns;
+    if n > LANES || acc.len != (steps + 1) * k {
+        return Err(PhysicsError::Numerical(format!(
+            "at most {LANES} trajectories into rows of {} numbers",
+            (steps + 1) * k
+        )));
+    }
+    let mut first_row = vec![0.0; k];
+    probe.measure(init, &mut first_row);
+    for (j, &v) in first_row.iter().enumerate() {
+        acc.add_lanes(j, &[v; LANES], n);
+    }
+    let mut noise = LaneNoise::new(seed, first, dt);
+    let control = [lambda; LANES];
+    let mut dw = vec![[0.0; LANES]; channels];
+    let mut dr = vec![[0.0; LANES]; channels];
+    let mut cols = vec![[0.0; LANES]; k];
+    for s in 1..=steps {
+        noise.fill_channels(&mut dw);
+        step(&control, &dw, &mut dr, &mut cols);
+        for (j, c) in cols.iter().enumerate() {
+            acc.add_lanes(s * k + j, c, n);
         }
-        let mut state = QubitLanes::of_state(init)?;
-        let mut first_row = vec![0.0; k];
-        probe.measure(init, &mut first_row);
-        for (j, &v) in first_row.iter().enumerate() {
-            acc.add_lanes(j, &[v; LANES], n);
-        }
-        let mut noise = LaneNoise::new(seed, first, dt);
-        let control = [lambda; LANES];
-        let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
-        let mut cols = vec![[0.0; LANES]; k];
-        for step in 1..=steps {
-            noise.fill(&mut dw);
-            batch.simulate(&mut state, &control, &dw, &mut dr);
-            self.observe(&state, &mut cols);
-            for (j, c) in cols.iter().enumerate() {
-                acc.add_lanes(step * k + j, c, n);
-            }
-        }
-        acc.count_added(n);
-        Ok(())
+    }
+    acc.count_added(n);
+    Ok(())
+}
+
+/// The batched path of a model without a fixed-size kernel (the cavity, the Ising chain):
+/// the stepper's [`SparseBatch`] (Rouchon or SSE) and the probe's [`LaneColumns`].
+#[derive(Clone, Debug)]
+pub struct BatchedSparse<'a> {
+    /// The batched stepper ([`crate::Stepper::sparse_batch`]).
+    pub batch: SparseBatch,
+    /// The probe.
+    pub probe: &'a Probe,
+    /// Its lane-wise columns.
+    pub columns: LaneColumns,
+}
+
+impl<'a> BatchedSparse<'a> {
+    /// The batched path of `stepper` and `probe`, where both have one (a pure-state target of
+    /// density matrices has none).
+    pub fn of(stepper: &crate::Stepper, probe: &'a Probe) -> Option<Self> {
+        let batch = stepper.sparse_batch()?;
+        let pure = stepper.scheme() == crate::Scheme::Sse;
+        let columns = LaneColumns::new(&probe.ops, probe.target.as_ref(), &probe.energy, pure)?;
+        Some(Self {
+            batch,
+            probe,
+            columns,
+        })
+    }
+
+    /// Runs `traj` trajectories of `run` in blocks of [`LANES`] on `threads` threads: the
+    /// accumulator [`run_parallel`] over [`open_loop_trajectory`] gives, bit for bit.
+    pub fn ensemble(
+        &self,
+        run: OpenLoop<'_>,
+        traj: usize,
+        threads: usize,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<Accumulator> {
+        run_parallel_blocks(
+            traj,
+            (run.steps + 1) * self.columns.len(),
+            LANES,
+            threads,
+            || self.batch.clone(),
+            |batch, first, n, acc| self.block_with(batch, run, first as u64, n, acc),
+            progress,
+        )
+    }
+
+    /// [`BatchedQubit::block`] for this path: trajectories `first..first + LANES` side by side,
+    /// the rows of the first `n` added to `acc`.
+    pub fn block(
+        &self,
+        run: OpenLoop<'_>,
+        first: u64,
+        n: usize,
+        acc: &mut Accumulator,
+    ) -> Result<()> {
+        self.block_with(&mut self.batch.clone(), run, first, n, acc)
+    }
+
+    fn block_with(
+        &self,
+        batch: &mut SparseBatch,
+        run: OpenLoop<'_>,
+        first: u64,
+        n: usize,
+        acc: &mut Accumulator,
+    ) -> Result<()> {
+        let mut state = batch.lanes_of(run.init)?;
+        let channels = batch.channels();
+        open_loop_block(
+            self.probe,
+            self.columns.len(),
+            channels,
+            run,
+            first,
+            n,
+            acc,
+            |control, dw, dr, cols| {
+                batch.simulate(&mut state, control, dw, dr);
+                self.columns.observe(&state, cols);
+            },
+        )
     }
 }
 

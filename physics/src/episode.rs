@@ -9,6 +9,8 @@ use crate::ensemble::{Probe, Target};
 use crate::error::{PhysicsError, Result, check};
 use crate::models::{Model, ModelSpec};
 use crate::noise::WienerNoise;
+use crate::qubit_batch::LANES;
+use crate::sparse_batch::{SparseBatch, StateLanes};
 use crate::state::State;
 use crate::stepper::{Scheme, Stepper};
 use nalgebra::{DMatrix, DVector};
@@ -435,6 +437,120 @@ impl Simulator {
     /// The true state (for tests and evaluation only).
     pub fn state(&self) -> &State {
         &self.state
+    }
+}
+
+/// Up to [`LANES`] episodes of one spec, differing only in their noise (`seed`, `episode`),
+/// simulated side by side on the batched sparse path ([`SparseBatch`]): lane `l` is, bit for
+/// bit, the [`Simulator`] of `specs[l]` (`physics/tests/sparse_batch.rs`). Lanes past the
+/// given specs repeat the last one and are to be ignored.
+#[derive(Debug)]
+pub struct SimulatorBlock {
+    specs: Vec<EpisodeSpec>,
+    batch: SparseBatch,
+    state: StateLanes,
+    noise: Vec<WienerNoise>,
+    probe: Probe,
+    dw: Vec<[f64; LANES]>,
+    dr: Vec<[f64; LANES]>,
+    step: usize,
+}
+
+impl SimulatorBlock {
+    /// The block of `specs` (1..=[`LANES`] of them, equal but for `seed` and `episode`), or
+    /// `None` where the model and scheme have no batched sparse path (the qubit, which has its
+    /// own, and Euler).
+    pub fn new(specs: &[EpisodeSpec]) -> Result<Option<Self>> {
+        let Some(first) = specs.first() else {
+            return Err(PhysicsError::Numerical("a block of no episodes".into()));
+        };
+        if specs.len() > LANES {
+            return Err(PhysicsError::Numerical(format!(
+                "{} episodes in a block of {LANES}",
+                specs.len()
+            )));
+        }
+        let same = |s: &EpisodeSpec| {
+            EpisodeSpec {
+                seed: first.seed,
+                episode: first.episode,
+                ..s.clone()
+            } == *first
+        };
+        if !specs.iter().all(same) {
+            return Err(PhysicsError::Numerical(
+                "the episodes of a block may differ only in their seed and episode".into(),
+            ));
+        }
+        let sim = Simulator::new(first.clone())?;
+        let Some(batch) = sim.stepper.sparse_batch() else {
+            return Ok(None);
+        };
+        let state = batch.lanes_of(&sim.state)?;
+        let last = specs.len() - 1;
+        let noise = (0..LANES)
+            .map(|l| {
+                let s = &specs[l.min(last)];
+                WienerNoise::new(s.seed, s.episode, s.dt)
+            })
+            .collect();
+        let n = batch.channels();
+        Ok(Some(Self {
+            specs: specs.to_vec(),
+            batch,
+            state,
+            noise,
+            probe: sim.probe,
+            dw: vec![[0.0; LANES]; n],
+            dr: vec![[0.0; LANES]; n],
+            step: 0,
+        }))
+    }
+
+    /// Integrates the next interval of every lane under its held control `lambda[l]` and
+    /// returns the record increments `dr[j][l]` (channel `j`, lane `l`), or `None` once all
+    /// steps are done ([`Simulator::advance`] of each lane).
+    pub fn advance(&mut self, lambda: &[f64; LANES]) -> Result<Option<&[[f64; LANES]]>> {
+        if self.step >= self.specs[0].steps {
+            return Ok(None);
+        }
+        for (l, noise) in self.noise.iter_mut().enumerate() {
+            for d in self.dw.iter_mut() {
+                noise.fill(std::slice::from_mut(&mut d[l]));
+            }
+        }
+        self.batch
+            .simulate(&mut self.state, lambda, &self.dw, &mut self.dr);
+        self.step += 1;
+        Ok(Some(&self.dr))
+    }
+
+    /// Number of episodes given (the lanes that count).
+    pub fn len(&self) -> usize {
+        self.specs.len()
+    }
+
+    /// Whether the block holds no episodes (never: [`SimulatorBlock::new`] refuses that).
+    pub fn is_empty(&self) -> bool {
+        self.specs.is_empty()
+    }
+
+    /// The spec of lane `l`.
+    pub fn spec(&self, l: usize) -> &EpisodeSpec {
+        &self.specs[l]
+    }
+
+    /// The evaluation numbers of lane `l`'s true state ([`Simulator::truth`]).
+    pub fn truth(&self, l: usize) -> Truth {
+        let state = self.state.lane(l);
+        let mut row = vec![0.0; self.probe.names().len()];
+        self.probe.measure(&state, &mut row);
+        Truth {
+            bloch: [row[0], row[1], row[2]],
+            fidelity: row[3],
+            energy: row[4],
+            purity: state.purity(),
+        }
     }
 }
 

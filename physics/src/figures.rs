@@ -91,6 +91,45 @@ pub fn batched_ns_per_step(
     Ok((ns, batch.uses_avx2()))
 }
 
+/// ns per trajectory step of a model's batched sparse path ([`crate::SparseBatch`]: noise
+/// draws, records and updates of [`LANES`] trajectories side by side) on one core, over `steps`
+/// block steps, and whether it ran the AVX2 instantiation.
+pub fn sparse_batched_ns_per_step(
+    model: &dyn Model,
+    scheme: Scheme,
+    init: &State,
+    dt: f64,
+    steps: usize,
+) -> Result<(f64, bool)> {
+    let stepper = Stepper::new(model, scheme, dt)?;
+    let mut batch = stepper.sparse_batch().ok_or_else(|| {
+        crate::PhysicsError::Numerical(format!("{} has no batched sparse path", model.name()))
+    })?;
+    let start = batch.lanes_of(init)?;
+    let channels = batch.channels();
+    let ns = best_ns_per_call(steps * LANES, || {
+        let mut state = start.clone();
+        let mut noise = LaneNoise::new(1, 0, dt);
+        let (mut dw, mut dr) = (vec![[0.0; LANES]; channels], vec![[0.0; LANES]; channels]);
+        for _ in 0..steps {
+            noise.fill_channels(&mut dw);
+            batch.simulate(&mut state, &[0.7; LANES], &dw, &mut dr);
+        }
+        std::hint::black_box(&state);
+    });
+    Ok((ns, batch.uses_avx2()))
+}
+
+/// The note of a batched figure: the lanes, the instruction set and the ratio to the
+/// one-trajectory figure of the same run.
+fn batched_note(what: &str, avx2: bool, alone: f64, batched: f64, goal: &str) -> String {
+    format!(
+        "{what}: per trajectory step, {LANES} trajectories side by side (AVX2 {}), incl. noise, one core{goal}; alone / batched {:.2}x, same run",
+        if avx2 { "on" } else { "off" },
+        alone / batched
+    )
+}
+
 /// A [`Figure`].
 pub fn figure(name: &str, value: f64, unit: &str, note: &str) -> Figure {
     Figure {
@@ -125,11 +164,7 @@ pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
         "qubit_rouchon_batched_ns_per_step",
         batched,
         "ns",
-        &format!(
-            "per trajectory step, {LANES} trajectories side by side (AVX2 {}), incl. noise, one core; alone / batched {:.2}x, same run",
-            if avx2 { "on" } else { "off" },
-            alone / batched
-        ),
+        &batched_note("qubit", avx2, alone, batched, ""),
     ));
     let cavity = QubitCavity::new(QubitCavityParams::default())?;
     let c0 = State::from_bloch([0.0, 0.0, 1.0])?
@@ -137,6 +172,7 @@ pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
         .into_density();
     for (scheme, goal) in [(Scheme::Euler, ""), (Scheme::Rouchon, "; goal <= 2000 ns")] {
         let ns = ns_per_step(&cavity, scheme, &c0, 0.03, sized(2e5))?;
+        alone = ns;
         out.push(figure(
             &format!("cavity_d6_{}_ns_per_step", scheme.name()),
             ns,
@@ -144,23 +180,45 @@ pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
             &format!("qubit + cavity mode d = 6 (dim 12), one core{goal}"),
         ));
     }
+    let (batched, avx2) = sparse_batched_ns_per_step(
+        &cavity,
+        Scheme::Rouchon,
+        &c0,
+        0.03,
+        sized(2e5 / LANES as f64),
+    )?;
+    out.push(figure(
+        "cavity_d6_rouchon_batched_ns_per_step",
+        batched,
+        "ns",
+        &batched_note(
+            "qubit + cavity d = 6, Rouchon",
+            avx2,
+            alone,
+            batched,
+            "; goal <= 600 ns",
+        ),
+    ));
     let chain = IsingChain::new(IsingParams {
         n: 8,
         ..Default::default()
     })?;
     let i0 = State::Pure(spectrum::ground_state(&chain, chain.params().lambda_0)?.ground_state);
-    let ns = ns_per_step(
-        &chain,
-        Scheme::Sse,
-        &i0,
-        chain.params().duration / 2000.0,
-        sized(2e4),
-    )?;
+    let dt = chain.params().duration / 2000.0;
+    let ns = ns_per_step(&chain, Scheme::Sse, &i0, dt, sized(2e4))?;
     out.push(figure(
         "ising_n8_sse_ns_per_step",
         ns,
         "ns",
         "Ising chain N = 8 (dim 256), pure state, one core; goal <= 20000 ns",
+    ));
+    let (batched, avx2) =
+        sparse_batched_ns_per_step(&chain, Scheme::Sse, &i0, dt, sized(2e4 / LANES as f64))?;
+    out.push(figure(
+        "ising_n8_sse_batched_ns_per_step",
+        batched,
+        "ns",
+        &batched_note("Ising N = 8, SSE", avx2, ns, batched, "; goal <= 2500 ns"),
     ));
 
     Ok(out)

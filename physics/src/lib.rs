@@ -27,12 +27,15 @@ pub mod presets;
 pub mod qubit_batch;
 mod qubit_kernel;
 pub mod sparse;
+pub mod sparse_batch;
 pub mod spectrum;
 mod state;
 pub mod stats;
 mod stepper;
 
-pub use episode::{BadControl, EpisodeSpec, MAX_STEPS, Simulator, StateData, TargetSpec, Truth};
+pub use episode::{
+    BadControl, EpisodeSpec, MAX_STEPS, Simulator, SimulatorBlock, StateData, TargetSpec, Truth,
+};
 pub use error::{PhysicsError, Result};
 pub use filter::Filter;
 pub use lindblad::Lindblad;
@@ -41,5 +44,6 @@ pub use noise::WienerNoise;
 pub use qubit_batch::{LANES, QubitBatch, QubitLanes};
 pub use qubit_kernel::{Mat2, QubitKernel};
 pub use sparse::SparseOp;
+pub use sparse_batch::{SparseBatch, StateLanes};
 pub use state::{Keep, STATE_TOLERANCE, State, partial_trace};
 pub use stepper::{Scheme, Stepper};

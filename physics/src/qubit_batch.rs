@@ -104,6 +104,16 @@ impl LaneNoise {
             n.fill(std::slice::from_mut(d));
         }
     }
+
+    /// One increment per channel and lane, `dw[j][l]`: lane `l` draws its channels in order,
+    /// as trajectory `first + l` alone fills one increment per channel.
+    pub fn fill_channels(&mut self, dw: &mut [[f64; LANES]]) {
+        for (l, n) in self.0.iter_mut().enumerate() {
+            for d in dw.iter_mut() {
+                n.fill(std::slice::from_mut(&mut d[l]));
+            }
+        }
+    }
 }
 
 /// A 2x2 operator's stored entries in the order [`SparseOp::trace_with`] visits them (row by

@@ -112,6 +112,22 @@ impl SparseOp {
         self.vals.len()
     }
 
+    /// Row `r`'s entries are `row_ptr[r]..row_ptr[r + 1]` of [`SparseOp::cols`] and
+    /// [`SparseOp::vals`].
+    pub fn row_ptr(&self) -> &[usize] {
+        &self.row_ptr
+    }
+
+    /// The column of each stored entry, row by row.
+    pub fn cols(&self) -> &[usize] {
+        &self.cols
+    }
+
+    /// The value of each stored entry, row by row.
+    pub fn vals(&self) -> &[Complex64] {
+        &self.vals
+    }
+
     /// Iterates over the stored `(row, col, value)` entries in row-major order.
     pub fn triplets(&self) -> impl Iterator<Item = (usize, usize, Complex64)> + '_ {
         (0..self.dim).flat_map(move |r| {
@@ -316,6 +332,16 @@ impl SparseCombination {
             pattern: union,
             terms,
         }
+    }
+
+    /// The union pattern (its values are those of the last [`SparseCombination::evaluate`]).
+    pub fn pattern(&self) -> &SparseOp {
+        &self.pattern
+    }
+
+    /// Each term's `(slots, values)`: the pattern entries it touches and its values there.
+    pub fn terms(&self) -> &[(Vec<usize>, Vec<Complex64>)] {
+        &self.terms
     }
 
     /// Writes `sum_t coefs[t] * op_t` into the pattern and returns it.

@@ -18,6 +18,7 @@ use crate::models::Model;
 use crate::qubit_batch::QubitBatch;
 use crate::qubit_kernel::{Mat2, QubitKernel};
 use crate::sparse::{SparseCombination, SparseOp, adjoint_into};
+use crate::sparse_batch::SparseBatch;
 use crate::state::State;
 use nalgebra::{DMatrix, DVector};
 use num_complex::Complex64;
@@ -231,6 +232,23 @@ impl Stepper {
                 Some(QubitBatch::new((**q).clone(), &self.record_ops[0]))
             }
             _ => None,
+        }
+    }
+
+    /// The batched form of this stepper for models without a fixed-size kernel
+    /// ([`SparseBatch`]: [`crate::LANES`] trajectories side by side, each bit-identical to
+    /// [`Stepper::simulate`] on its own), under the Rouchon and SSE schemes.
+    pub fn sparse_batch(&self) -> Option<SparseBatch> {
+        match &self.kernel {
+            Kernel::Sparse(k) => SparseBatch::new(
+                self.scheme,
+                self.dt,
+                &k.combo,
+                &k.jumps,
+                &self.etas,
+                &self.record_ops,
+            ),
+            Kernel::Qubit(_) => None,
         }
     }
 

@@ -117,6 +117,9 @@ pub fn figures(scale: f64, only: &[String]) -> Result<Vec<Figure>> {
         out.extend(learning::figures::dataset_figures(dataset_trajectories(
             scale,
         ))?);
+        out.extend(learning::figures::label_figures(
+            ((32.0 * scale) as usize).max(8),
+        )?);
     }
     if want("train") {
         out.extend(training::training_figures(((40.0 * scale) as u64).max(3))?);

@@ -8,7 +8,9 @@ use crate::states::{initial_state, target};
 use crate::{flags, footprint, limits};
 use anyhow::{Context, Result};
 use clap::Args;
-use physics::ensemble::{BatchedQubit, OpenLoop, Probe, open_loop_trajectory, run_parallel};
+use physics::ensemble::{
+    BatchedQubit, BatchedSparse, OpenLoop, Probe, open_loop_trajectory, run_parallel,
+};
 use physics::{ModelSpec, Scheme, State, Stepper, WienerNoise};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
@@ -40,8 +42,9 @@ pub struct EnsembleArgs {
     #[arg(long)]
     #[serde(default)]
     pub json: bool,
-    /// Step every trajectory alone instead of eight side by side on the batched qubit path
-    /// (the numbers are the same, bit for bit; for timing comparisons).
+    /// Step every trajectory alone instead of eight side by side on the batched path (the
+    /// qubit's, or the sparse one of the cavity and the chain under rouchon or sse; the numbers
+    /// are the same, bit for bit; for timing comparisons).
     #[arg(long)]
     #[serde(default)]
     pub one_by_one: bool,
@@ -146,25 +149,31 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let probe = Probe::new(model.as_ref(), Some(target), lambda)?;
     let k = probe.names().len();
     let bar = progress_bar(traj as u64, "trajectories", show_progress);
-    let batched = match (BatchedQubit::of(&stepper, &probe), &init) {
-        (Some(b), State::Density(_)) if !args.one_by_one => Some(b),
-        _ => None,
+    let run = OpenLoop {
+        init: &init,
+        lambda,
+        steps,
+        seed,
+        dt,
+    };
+    let progress = |done: usize| bar.inc(done as u64);
+    // Eight trajectories side by side, each bit-identical to the one-trajectory path below:
+    // the qubit's fixed-size kernel, or the sparse kernel of the other models.
+    let batched = if args.one_by_one {
+        None
+    } else if let Some(b) =
+        BatchedQubit::of(&stepper, &probe).filter(|_| matches!(init, State::Density(_)))
+    {
+        Some(b.ensemble(run, traj, threads, &progress)?)
+    } else if let Some(b) =
+        BatchedSparse::of(&stepper, &probe).filter(|b| b.batch.lanes_of(&init).is_ok())
+    {
+        Some(b.ensemble(run, traj, threads, &progress)?)
+    } else {
+        None
     };
     let acc = match batched {
-        // Qubit under Rouchon: eight trajectories side by side, each bit-identical to the
-        // one-trajectory path below.
-        Some(b) => b.ensemble(
-            OpenLoop {
-                init: &init,
-                lambda,
-                steps,
-                seed,
-                dt,
-            },
-            traj,
-            threads,
-            &|done| bar.inc(done as u64),
-        )?,
+        Some(acc) => acc,
         None => run_parallel(
             traj,
             (steps + 1) * k,
@@ -174,7 +183,7 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
                 let mut noise = WienerNoise::new(seed, idx as u64, dt);
                 open_loop_trajectory(stepper, &init, lambda, steps, &mut noise, &probe, row)
             },
-            &|done| bar.inc(done as u64),
+            &progress,
         )?,
     };
     bar.finish_and_clear();

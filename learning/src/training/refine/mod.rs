@@ -43,7 +43,7 @@ mod tests;
 
 pub use buffer::{Buffer, Trainer, batch_of, mean_sem};
 pub use labels::{label_open_loop, label_seed};
-pub use rollout::{Actor, Rollout, random_strings, rollouts};
+pub use rollout::{Actor, Rollout, random_strings, rollouts, rollouts_with};
 pub use run::{IterationReport, RefineConfig, RefineReport, Refined, refine, save_refined};
 pub use search::{Mutation, mutants};
 pub use task::{IsingEpisodes, IsingTask};

@@ -5,7 +5,7 @@
 use super::task::IsingEpisodes;
 use crate::decision::{Decode, DtConfig, DtEpisode, DtNet, choose, decode_rng};
 use crate::error::{LearningError, Result};
-use physics::Simulator;
+use physics::{LANES, Simulator, SimulatorBlock};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -50,31 +50,124 @@ pub struct Rollout {
     pub reached: f64,
 }
 
-struct Worker {
-    sim: Simulator,
-    ep: DtEpisode,
-    rng: ChaCha8Rng,
-    next: usize,
+/// The simulator of a group of episodes: one alone, or up to [`LANES`] side by side on the
+/// batched path (bit-identical to each alone).
+enum Engine {
+    Alone(Box<Simulator>),
+    Block(Box<SimulatorBlock>),
 }
 
-impl Worker {
-    /// Integrates up to the next decision; returns whether one is due.
+/// A group of episodes stepped together to their next decision.
+struct Group {
+    engine: Engine,
+    eps: Vec<DtEpisode>,
+    next: usize,
+    steps: usize,
+}
+
+impl Group {
+    /// Integrates up to the next decision; returns whether one is due (it is due on every
+    /// episode of the group at once: they share the schedule).
     fn run_to_decision(&mut self) -> Result<bool> {
-        let steps = self.sim.spec().steps;
-        while self.next < steps {
+        let ended = |j| LearningError::Config(format!("simulator ended at step {j}"));
+        while self.next < self.steps {
             let j = self.next;
-            let dr = self
-                .sim
-                .advance(self.ep.control(j))?
-                .and_then(|d| d.first().copied())
-                .ok_or_else(|| LearningError::Config(format!("simulator ended at step {j}")))?;
+            let mut due = None;
+            match &mut self.engine {
+                Engine::Alone(sim) => {
+                    let dr = sim
+                        .advance(self.eps[0].control(j))?
+                        .and_then(|d| d.first().copied())
+                        .ok_or_else(|| ended(j))?;
+                    due = Some(self.eps[0].observe(j, dr));
+                }
+                Engine::Block(block) => {
+                    let mut lambda = [0.0; LANES];
+                    for (l, lam) in lambda.iter_mut().enumerate() {
+                        *lam = self.eps[l.min(self.eps.len() - 1)].control(j);
+                    }
+                    let dr = block
+                        .advance(&lambda)?
+                        .and_then(|d| d.first().copied())
+                        .ok_or_else(|| ended(j))?;
+                    for (ep, &d) in self.eps.iter_mut().zip(&dr) {
+                        let now = ep.observe(j, d);
+                        if due.is_some_and(|was| was != now) {
+                            return Err(LearningError::Config(
+                                "episodes of one block reached different decisions".into(),
+                            ));
+                        }
+                        due = Some(now);
+                    }
+                }
+            }
             self.next += 1;
-            if self.ep.observe(j, dr) {
+            if due == Some(true) {
                 return Ok(true);
             }
         }
         Ok(false)
     }
+
+    /// The final energy of episode `l` of the group, with its episode index.
+    fn energy(&self, l: usize) -> (u64, f64) {
+        match &self.engine {
+            Engine::Alone(sim) => (sim.spec().episode, sim.truth().energy),
+            Engine::Block(block) => (block.spec(l).episode, block.truth(l).energy),
+        }
+    }
+}
+
+/// The groups of episodes `first..first + count` of `seed`: blocks of [`LANES`] where the
+/// model has the batched path and `batched` is set, else one by one.
+fn groups(
+    eps: &IsingEpisodes,
+    cfg: &DtConfig,
+    seed: u64,
+    first: u64,
+    count: usize,
+    batched: bool,
+) -> Result<Vec<Group>> {
+    let specs: Vec<_> = (0..count as u64)
+        .map(|b| eps.spec(seed, first + b))
+        .collect();
+    let size = if batched { LANES } else { 1 };
+    specs
+        .chunks(size)
+        .map(|chunk| {
+            let episodes = chunk
+                .iter()
+                .map(|s| DtEpisode::new(s, cfg))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            let block = if batched {
+                SimulatorBlock::new(chunk)?
+            } else {
+                None
+            };
+            let steps = chunk[0].steps;
+            match block {
+                Some(b) => Ok(vec![Group {
+                    engine: Engine::Block(Box::new(b)),
+                    eps: episodes,
+                    next: 0,
+                    steps,
+                }]),
+                None => chunk
+                    .iter()
+                    .zip(episodes)
+                    .map(|(s, ep)| {
+                        Ok(Group {
+                            engine: Engine::Alone(Box::new(Simulator::new(s.clone())?)),
+                            eps: vec![ep],
+                            next: 0,
+                            steps,
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>(),
+            }
+        })
+        .collect::<Result<Vec<Vec<Group>>>>()
+        .map(|g| g.into_iter().flatten().collect())
 }
 
 /// Runs episodes `first..first + count` of noise seed `seed` under `actor` on `threads`
@@ -103,6 +196,21 @@ pub(super) fn rollouts_in_pool(
     first: u64,
     count: usize,
 ) -> Result<Vec<Rollout>> {
+    rollouts_with(eps, cfg, actor, seed, first, count, true)
+}
+
+/// [`rollouts`] on the current rayon pool, on the batched path (`batched`, where the model has
+/// it: eight episodes side by side) or with every episode simulated alone: the same rollouts,
+/// bit for bit.
+pub fn rollouts_with(
+    eps: &IsingEpisodes,
+    cfg: &DtConfig,
+    actor: Actor<'_>,
+    seed: u64,
+    first: u64,
+    count: usize,
+    batched: bool,
+) -> Result<Vec<Rollout>> {
     if let Actor::Fixed(s) = actor
         && (s.len() != count || s.iter().any(|a| a.len() != cfg.decisions()))
     {
@@ -115,21 +223,14 @@ pub(super) fn rollouts_in_pool(
         Actor::Net { seed, .. } => seed,
         Actor::Fixed(_) => 0,
     };
-    let mut workers: Vec<Worker> = (0..count as u64)
-        .map(|b| {
-            let spec = eps.spec(seed, first + b);
-            Ok(Worker {
-                ep: DtEpisode::new(&spec, cfg)?,
-                rng: decode_rng(policy_seed, seed, first + b),
-                sim: Simulator::new(spec)?,
-                next: 0,
-            })
-        })
-        .collect::<Result<_>>()?;
+    let mut groups = groups(eps, cfg, seed, first, count, batched)?;
+    let mut rngs: Vec<ChaCha8Rng> = (0..count as u64)
+        .map(|b| decode_rng(policy_seed, seed, first + b))
+        .collect();
     loop {
-        let due: Vec<bool> = workers
+        let due: Vec<bool> = groups
             .par_iter_mut()
-            .map(Worker::run_to_decision)
+            .map(Group::run_to_decision)
             .collect::<Result<_>>()?;
         if !due.iter().any(|&d| d) {
             break;
@@ -139,11 +240,13 @@ pub(super) fn rollouts_in_pool(
                 "episodes of one batch reached different decisions".into(),
             ));
         }
-        let k = workers[0].ep.actions.len();
+        let mut episodes: Vec<&mut DtEpisode> =
+            groups.iter_mut().flat_map(|g| g.eps.iter_mut()).collect();
+        let k = episodes[0].actions.len();
         match actor {
             Actor::Fixed(strings) => {
-                for (w, s) in workers.iter_mut().zip(strings) {
-                    w.ep.decide(s[k]);
+                for (ep, s) in episodes.iter_mut().zip(strings) {
+                    ep.decide(s[k]);
                 }
             }
             Actor::Net {
@@ -154,35 +257,38 @@ pub(super) fn rollouts_in_pool(
             } => {
                 let r = ((target_return - cfg.rtg_shift) / cfg.rtg_scale) as f32;
                 let rtg = vec![vec![r; k + 1]; count];
-                let rec: Vec<Vec<f32>> = workers.iter().map(|w| w.ep.records.clone()).collect();
-                let prev: Vec<Vec<u32>> = workers
+                let rec: Vec<Vec<f32>> = episodes.iter().map(|ep| ep.records.clone()).collect();
+                let prev: Vec<Vec<u32>> = episodes
                     .iter()
-                    .map(|w| {
+                    .map(|ep| {
                         std::iter::once(cfg.bins.count as u32)
-                            .chain(w.ep.actions.iter().copied())
+                            .chain(ep.actions.iter().copied())
                             .collect()
                     })
                     .collect();
                 let logits = net.last_logits(&rtg, &rec, &prev)?;
-                for (w, l) in workers.iter_mut().zip(&logits) {
-                    let bin = choose(l, decode, &mut w.rng);
-                    w.ep.decide(bin);
+                for ((ep, l), rng) in episodes.iter_mut().zip(&logits).zip(&mut rngs) {
+                    let bin = choose(l, decode, rng);
+                    ep.decide(bin);
                 }
             }
         }
     }
-    Ok(workers
+    Ok(groups
         .into_iter()
-        .map(|w| {
-            let energy = w.sim.truth().energy;
-            Rollout {
-                seed,
-                episode: w.sim.spec().episode,
-                energy,
-                reached: energy,
-                records: w.ep.records,
-                actions: w.ep.actions,
-            }
+        .flat_map(|g| {
+            let ends: Vec<(u64, f64)> = (0..g.eps.len()).map(|l| g.energy(l)).collect();
+            g.eps
+                .into_iter()
+                .zip(ends)
+                .map(move |(ep, (episode, energy))| Rollout {
+                    seed,
+                    episode,
+                    energy,
+                    reached: energy,
+                    records: ep.records,
+                    actions: ep.actions,
+                })
         })
         .collect())
 }
