@@ -198,25 +198,57 @@ struct LaneOp {
 /// `o += w x` for a weight of one [`Slot`]'s kind (the weight of a lane slot given per lane).
 #[inline(always)]
 fn add_weighted(o: &mut Lanes, w: Slot, lane_w: &Lanes, x: &Lanes) {
+    add_weighted_to::<false>(o, w, lane_w, x);
+}
+
+/// `o += w x`, or with `CONJ` `o += w conj(x)` written as the one-trajectory kernel's
+/// `o += w a` with `a = conj(x)` copied out comes to, bit for bit: `w.im * (-x.im)` is
+/// `-(w.im * x.im)` exactly, and `p - (-q)` is `p + q`, `(-p) + q` is `q - p` in IEEE
+/// arithmetic.
+#[inline(always)]
+fn add_weighted_to<const CONJ: bool>(o: &mut Lanes, w: Slot, lane_w: &Lanes, x: &Lanes) {
     match w {
         Slot::Real(wr) => {
             for l in 0..LANES {
                 o.re[l] += wr * x.re[l];
             }
             for l in 0..LANES {
-                o.im[l] += wr * x.im[l];
+                if CONJ {
+                    o.im[l] -= wr * x.im[l];
+                } else {
+                    o.im[l] += wr * x.im[l];
+                }
             }
         }
         Slot::Imag(wi) => {
             for l in 0..LANES {
-                o.re[l] -= wi * x.im[l];
+                if CONJ {
+                    o.re[l] += wi * x.im[l];
+                } else {
+                    o.re[l] -= wi * x.im[l];
+                }
             }
             for l in 0..LANES {
                 o.im[l] += wi * x.re[l];
             }
         }
-        Slot::Complex(w) => o.add_product(&Lanes::splat(w), x),
-        Slot::Lane(_) => o.add_product(lane_w, x),
+        Slot::Complex(z) => add_product_to::<CONJ>(o, &Lanes::splat(z), x),
+        Slot::Lane(_) => add_product_to::<CONJ>(o, lane_w, x),
+    }
+}
+
+/// `o += w x` (or `w conj(x)`, see [`add_weighted_to`]) with per-lane `w`.
+#[inline(always)]
+fn add_product_to<const CONJ: bool>(o: &mut Lanes, w: &Lanes, x: &Lanes) {
+    if CONJ {
+        for l in 0..LANES {
+            o.re[l] += w.re[l] * x.re[l] + w.im[l] * x.im[l];
+        }
+        for l in 0..LANES {
+            o.im[l] += w.im[l] * x.re[l] - w.re[l] * x.im[l];
+        }
+    } else {
+        o.add_product(w, x);
     }
 }
 
@@ -271,7 +303,7 @@ impl LaneOp {
     /// (`assign`) or added, all of it or its upper triangle: [`SparseOp::mul_adjoint_right_into`].
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn mul_adjoint_right(
+    fn mul_adjoint_right<const ADJOINT: bool>(
         &self,
         n: usize,
         x: &[Lanes],
@@ -281,6 +313,8 @@ impl LaneOp {
         upper_only: bool,
         out: &mut [Lanes],
     ) {
+        // Element (i, c) of x, or (conjugated in the product) of x^dag when `ADJOINT`.
+        let index = |i: usize, c: usize| if ADJOINT { i * n + c } else { c * n + i };
         for (j, ocol) in out.chunks_exact_mut(n).enumerate() {
             let rows = if upper_only { j + 1 } else { n };
             let ocol = &mut ocol[..rows];
@@ -291,18 +325,13 @@ impl LaneOp {
             for p in start..end {
                 let (slot, w) = self.conj_scaled(p, lane_vals, s);
                 let c = self.cols[p];
-                let xcol = &x[c * n..c * n + rows];
-                if assign && p == start {
-                    // The product added to a zero element, without reading it.
-                    for (o, xv) in ocol.iter_mut().zip(xcol) {
-                        let mut t = Lanes::ZERO;
-                        add_weighted(&mut t, slot, &w, xv);
-                        *o = t;
+                // The first product of an assigned column is added to a zero element.
+                let first = assign && p == start;
+                for (i, o) in ocol.iter_mut().enumerate() {
+                    if first {
+                        *o = Lanes::ZERO;
                     }
-                } else {
-                    for (o, xv) in ocol.iter_mut().zip(xcol) {
-                        add_weighted(o, slot, &w, xv);
-                    }
+                    add_weighted_to::<ADJOINT>(o, slot, &w, &x[index(i, c)]);
                 }
             }
         }
@@ -384,7 +413,6 @@ pub struct SparseBatch {
     first: Vec<(usize, C)>,
     lane_vals: Vec<Lanes>,
     coefs: Vec<L>,
-    a: Vec<Lanes>,
     b: Vec<Lanes>,
     out: Vec<Lanes>,
     simd: bool,
@@ -464,7 +492,6 @@ impl SparseBatch {
             first,
             lane_vals: vec![Lanes::ZERO; count],
             coefs: vec![[0.0; LANES]; terms.len()],
-            a: vec![Lanes::ZERO; dense],
             b: vec![Lanes::ZERO; dense],
             out: vec![Lanes::ZERO; dense],
             simd: avx2(),
@@ -631,16 +658,15 @@ impl SparseBatch {
             jumps,
             etas,
             lane_vals,
-            a,
             b,
             out,
             dt,
             ..
         } = self;
-        sandwich_upper(kraus, n, rho, lane_vals, 1.0, true, a, b, out);
+        sandwich_upper(kraus, n, rho, lane_vals, 1.0, true, b, out);
         for (c, &eta) in jumps.iter().zip(etas.iter()) {
             if eta < 1.0 {
-                sandwich_upper(c, n, rho, &[], (1.0 - eta) * *dt, false, a, b, out);
+                sandwich_upper(c, n, rho, &[], (1.0 - eta) * *dt, false, b, out);
             }
         }
         let mut trace = [-0.0; LANES];
@@ -699,8 +725,9 @@ impl SparseBatch {
     }
 }
 
-/// Upper triangle of `out (+)= s op rho op^dag` on every lane: `b = rho op^dag`, `a = b^dag`,
-/// `out = a op^dag` (the one-trajectory `sandwich_upper`).
+/// Upper triangle of `out (+)= s op rho op^dag` on every lane: `b = rho op^dag`, then
+/// `out = b^dag op^dag` with `b^dag` read in place (the one-trajectory `sandwich_upper`, which
+/// copies `b^dag` out first: the same numbers).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn sandwich_upper(
@@ -710,22 +737,11 @@ fn sandwich_upper(
     lane_vals: &[Lanes],
     s: f64,
     assign: bool,
-    a: &mut [Lanes],
     b: &mut [Lanes],
     out: &mut [Lanes],
 ) {
-    op.mul_adjoint_right(n, rho, lane_vals, 1.0, true, false, b);
-    for j in 0..n {
-        for i in 0..n {
-            let src = &b[j * n + i];
-            let d = &mut a[i * n + j];
-            for l in 0..LANES {
-                d.re[l] = src.re[l];
-                d.im[l] = -src.im[l];
-            }
-        }
-    }
-    op.mul_adjoint_right(n, a, lane_vals, s, assign, true, out);
+    op.mul_adjoint_right::<false>(n, rho, lane_vals, 1.0, true, false, b);
+    op.mul_adjoint_right::<true>(n, b, lane_vals, s, assign, true, out);
 }
 
 /// Whether the CPU runs AVX2.
