@@ -157,8 +157,9 @@ pub struct TrajectoryArgs {
     /// Seed of the noise (trajectory or episode k uses ChaCha8 stream k) [default: 0].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: Option<u64>,
-    /// Integrator of the true state: euler, rouchon or sse (pure states, eta = 1) [default:
-    /// rouchon; ising sse at eta = 1].
+    /// Integrator of the true state: euler, rouchon, sse (pure states, eta = 1) or sse-split
+    /// (the sse with an exact unitary and measurement map, for the chain's diagonal measurement;
+    /// far fewer steps for the same error) [default: rouchon; ising sse at eta = 1].
     #[arg(long)]
     pub scheme: Option<Scheme>,
     /// Initial state: qubit Bloch vector x,y,z (cavity in vacuum; every spin of a chain) or

@@ -47,10 +47,11 @@ pub fn initial_state(
         }
     };
     Ok(match (scheme, state) {
-        (Scheme::Sse, s @ State::Pure(_)) => s,
-        (Scheme::Sse, State::Density(_)) => {
-            bail!("the sse scheme needs a pure initial state (a unit Bloch vector or ground)")
-        }
+        (scheme, s @ State::Pure(_)) if scheme.pure_states() => s,
+        (scheme, State::Density(_)) if scheme.pure_states() => bail!(
+            "the {} scheme needs a pure initial state (a unit Bloch vector or ground)",
+            scheme.name()
+        ),
         (_, s) => s.into_density(),
     })
 }

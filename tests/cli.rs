@@ -248,6 +248,8 @@ fn bench_json_lists_every_figure() {
         "ising_n8_sse_ns_per_step",
         "cavity_d6_rouchon_batched_ns_per_step",
         "ising_n8_sse_batched_ns_per_step",
+        "ising_n8_sse_2048_steps_infidelity",
+        "ising_n8_sse_split_256_steps_infidelity",
         "dt_label_episodes_per_s",
         "dt_label_episodes_one_by_one_per_s",
         "ensemble_qubit_steps_per_s_all_threads",

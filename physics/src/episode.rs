@@ -362,17 +362,15 @@ impl Simulator {
                 got: initial.dim(),
             });
         }
-        let state = match spec.scheme {
-            Scheme::Sse => match initial {
-                s @ State::Pure(_) => s,
-                State::Density(_) => {
-                    return Err(PhysicsError::StateKind {
-                        scheme: "sse",
-                        kind: "density",
-                    });
-                }
-            },
-            _ => initial.into_density(),
+        let state = match (spec.scheme.pure_states(), initial) {
+            (true, s @ State::Pure(_)) => s,
+            (true, State::Density(_)) => {
+                return Err(PhysicsError::StateKind {
+                    scheme: spec.scheme.name(),
+                    kind: "density",
+                });
+            }
+            (false, s) => s.into_density(),
         };
         let probe = Probe::new(
             model.as_ref(),

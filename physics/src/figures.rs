@@ -220,6 +220,90 @@ pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
         "ns",
         &batched_note("Ising N = 8, SSE", avx2, ns, batched, "; goal <= 2500 ns"),
     ));
+    out.extend(split_figures(
+        &chain,
+        ((4.0 * scale).round() as u64).max(1),
+    )?);
 
     Ok(out)
+}
+
+/// The strong error of the Ising chain's final state (infidelity against the SSE on `2^15`
+/// steps, on the record that reference produced, `lambda_T` held over `T`, mean over `paths`
+/// records) and the time per episode: the first-order map at 2048 steps (the paper's step)
+/// against the split scheme at 128 and 256, same run.
+pub fn split_figures(chain: &IsingChain, paths: u64) -> Result<Vec<Figure>> {
+    const FINE: usize = 1 << 15;
+    let p = chain.params();
+    let (t, lambda) = (p.duration, p.lambda_t);
+    let init = State::Pure(spectrum::ground_state(chain, p.lambda_0)?.ground_state);
+    let runs = [
+        (Scheme::Sse, 2048),
+        (Scheme::SseSplit, 128),
+        (Scheme::SseSplit, 256),
+    ];
+    let (mut err, mut secs) = ([0.0; 3], [0.0; 3]);
+    for path in 0..paths {
+        let fdt = t / FINE as f64;
+        let mut noise = WienerNoise::new(5, path, fdt);
+        let mut reference = Stepper::new(chain, Scheme::Sse, fdt)?;
+        let mut truth = init.clone();
+        let mut record = vec![0.0; FINE];
+        let (mut dw, mut dr) = ([0.0], [0.0]);
+        for r in record.iter_mut() {
+            noise.fill(&mut dw);
+            reference.simulate(&mut truth, lambda, &dw, &mut dr)?;
+            *r = dr[0];
+        }
+        let State::Pure(want) = &truth else {
+            unreachable!("the SSE integrates state vectors")
+        };
+        for (k, &(scheme, steps)) in runs.iter().enumerate() {
+            let mut stepper = Stepper::new(chain, scheme, t / steps as f64)?;
+            let mut s = init.clone();
+            let start = Instant::now();
+            for chunk in record.chunks(FINE / steps) {
+                stepper.step(&mut s, lambda, &[chunk.iter().sum()])?;
+            }
+            secs[k] += start.elapsed().as_secs_f64() / paths as f64;
+            let State::Pure(got) = &s else {
+                unreachable!("the SSE integrates state vectors")
+            };
+            err[k] += (1.0 - want.dotc(got).norm_sqr()) / paths as f64;
+        }
+    }
+    let ms = secs.map(|s| s * 1e3);
+    Ok(vec![
+        figure(
+            "ising_n8_sse_2048_steps_infidelity",
+            err[0],
+            "",
+            &format!(
+                "Ising N = {}, first-order map at 2048 steps: final-state infidelity against the SSE on 2^15 steps on the same record ({paths} records), {:.1} ms per episode",
+                p.n, ms[0]
+            ),
+        ),
+        figure(
+            "ising_n8_sse_split_128_steps_infidelity",
+            err[1],
+            "",
+            &format!(
+                "the same with sse-split at 128 steps, {:.1} ms per episode: map / split error {:.1}x at {:.2}x the time, same run",
+                ms[1],
+                err[0] / err[1],
+                ms[1] / ms[0]
+            ),
+        ),
+        figure(
+            "ising_n8_sse_split_256_steps_infidelity",
+            err[2],
+            "",
+            &format!(
+                "the same with sse-split at 256 steps, {:.1} ms per episode: map / split error {:.1}x at {:.2}x the time, same run",
+                ms[2],
+                err[0] / err[2],
+                ms[2] / ms[0]
+            ),
+        ),
+    ])
 }

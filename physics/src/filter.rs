@@ -26,11 +26,12 @@ impl Filter {
                 got: initial.dim(),
             });
         }
-        let state = match scheme {
-            Scheme::Sse => initial,
-            Scheme::Euler | Scheme::Rouchon => initial.into_density(),
+        let state = if scheme.pure_states() {
+            initial
+        } else {
+            initial.into_density()
         };
-        if let (Scheme::Sse, State::Density(_)) = (scheme, &state) {
+        if let (true, State::Density(_)) = (scheme.pure_states(), &state) {
             return Err(PhysicsError::StateKind {
                 scheme: scheme.name(),
                 kind: state.kind(),
@@ -60,9 +61,10 @@ impl Filter {
                 got: initial.dim(),
             });
         }
-        self.state = match self.stepper.scheme() {
-            Scheme::Sse => initial,
-            _ => initial.into_density(),
+        self.state = if self.stepper.scheme().pure_states() {
+            initial
+        } else {
+            initial.into_density()
         };
         Ok(())
     }

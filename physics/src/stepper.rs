@@ -42,6 +42,12 @@ pub enum Scheme {
     /// Stochastic Schroedinger equation for pure states at `eta = 1`: the same Kraus operator on
     /// the state vector, `psi' = M psi / |M psi|`.
     Sse,
+    /// The SSE split into its unitary and its measurement part, for diagonal measurement
+    /// operators (the Ising chain's collective `sz`): `psi' = K(dy) exp(-i H dt) psi / |...|`,
+    /// the unitary by a Taylor series on substeps of `||H||_1 dt <= 1` (to 1e-10 relative) and
+    /// `K = exp(sum_j [c_j dy_j - (c_j^dag c_j + c_j^2) dt / 2])` exactly, so the step is not
+    /// limited by `||H|| dt` as the first-order Kraus map is (docs/physics.md).
+    SseSplit,
 }
 
 impl Scheme {
@@ -51,7 +57,13 @@ impl Scheme {
             Scheme::Euler => "euler",
             Scheme::Rouchon => "rouchon",
             Scheme::Sse => "sse",
+            Scheme::SseSplit => "sse-split",
         }
+    }
+
+    /// Whether the scheme integrates state vectors (pure states at `eta = 1`).
+    pub fn pure_states(self) -> bool {
+        matches!(self, Scheme::Sse | Scheme::SseSplit)
     }
 }
 
@@ -62,8 +74,9 @@ impl std::str::FromStr for Scheme {
             "euler" => Ok(Scheme::Euler),
             "rouchon" => Ok(Scheme::Rouchon),
             "sse" => Ok(Scheme::Sse),
+            "sse-split" => Ok(Scheme::SseSplit),
             other => Err(format!(
-                "unknown scheme {other:?} (expected euler, rouchon or sse)"
+                "unknown scheme {other:?} (expected euler, rouchon, sse or sse-split)"
             )),
         }
     }
@@ -87,6 +100,107 @@ struct SparseKernel {
 enum Kernel {
     Qubit(Box<QubitKernel>),
     Sparse(Box<SparseKernel>),
+    Split(Box<SplitKernel>),
+}
+
+/// Substeps of the split scheme's unitary keep `||H||_1 h` at most this.
+const SPLIT_THETA: f64 = 1.0;
+
+/// The split scheme's Taylor series stops once a term is below this, relative to the sum.
+const SPLIT_TOLERANCE: f64 = 1e-10;
+
+/// The most Taylor terms of one substep (never reached at `||H||_1 h <= 1` and the tolerance).
+const SPLIT_MAX_TERMS: usize = 40;
+
+/// The split scheme's kernel: `H(lambda)` on a fixed pattern, its norm bounds, and the
+/// diagonals of the measurement operators.
+#[derive(Clone, Debug)]
+struct SplitKernel {
+    hamiltonian: SparseCombination,
+    norm_drift: f64,
+    norm_control: f64,
+    /// `c_j`'s diagonal, per channel.
+    diagonals: Vec<Vec<C>>,
+    /// `sum_j (|c_j|^2 + c_j^2) / 2` on the diagonal.
+    correction: Vec<C>,
+    term: DVector<C>,
+    next: DVector<C>,
+}
+
+impl SplitKernel {
+    fn new(model: &dyn Model) -> Result<Self> {
+        let dim = model.dim();
+        let mut diagonals = Vec::new();
+        let mut correction = vec![C::new(0.0, 0.0); dim];
+        for ch in model.channels() {
+            if ch.op.triplets().any(|(r, c, _)| r != c) {
+                return Err(PhysicsError::InvalidState(format!(
+                    "the sse-split scheme needs diagonal measurement operators; {}'s are not \
+                     (use sse or rouchon)",
+                    model.name()
+                )));
+            }
+            let mut d = vec![C::new(0.0, 0.0); dim];
+            for (r, _, v) in ch.op.triplets() {
+                d[r] = v;
+            }
+            for (g, c) in correction.iter_mut().zip(&d) {
+                *g += (c.norm_sqr() + c * c) * 0.5;
+            }
+            diagonals.push(d);
+        }
+        let norm1 = |op: &SparseOp| {
+            let mut cols = vec![0.0; dim];
+            for (_, c, v) in op.triplets() {
+                cols[c] += v.norm();
+            }
+            cols.into_iter().fold(0.0, f64::max)
+        };
+        Ok(Self {
+            hamiltonian: SparseCombination::new(&[model.h_drift(), model.h_control()]),
+            norm_drift: norm1(model.h_drift()),
+            norm_control: norm1(model.h_control()),
+            diagonals,
+            correction,
+            term: DVector::zeros(dim),
+            next: DVector::zeros(dim),
+        })
+    }
+
+    /// `psi <- K(dy) exp(-i H(lambda) dt) psi`, normalised, with `dy_j = sqrt(eta_j) dr_j`.
+    fn step(&mut self, psi: &mut DVector<C>, lambda: f64, dr: &[f64], sqrt_etas: &[f64], dt: f64) {
+        let h = self
+            .hamiltonian
+            .evaluate(&[C::new(1.0, 0.0), C::new(lambda, 0.0)]);
+        let bound = (self.norm_drift + lambda.abs() * self.norm_control) * dt;
+        let substeps = ((bound / SPLIT_THETA).ceil() as usize).max(1);
+        let tau = dt / substeps as f64;
+        for _ in 0..substeps {
+            // psi <- sum_k (-i tau H)^k psi / k!
+            self.term.copy_from(psi);
+            for k in 1..=SPLIT_MAX_TERMS {
+                h.mul_vec_into(self.term.as_slice(), self.next.as_mut_slice());
+                let f = C::new(0.0, -tau / k as f64);
+                self.next.iter_mut().for_each(|z| *z *= f);
+                std::mem::swap(&mut self.term, &mut self.next);
+                *psi += &self.term;
+                if self.term.norm_squared()
+                    <= SPLIT_TOLERANCE * SPLIT_TOLERANCE * psi.norm_squared()
+                {
+                    break;
+                }
+            }
+        }
+        for (i, z) in psi.iter_mut().enumerate() {
+            let mut e = -self.correction[i] * dt;
+            for ((d, r), s) in self.diagonals.iter().zip(dr).zip(sqrt_etas) {
+                e += d[i] * (s * r);
+            }
+            *z *= e.exp();
+        }
+        let norm = psi.norm();
+        psi.unscale_mut(norm);
+    }
 }
 
 /// Integrates one model's SME (or SSE) with a fixed scheme and time step, in place and without
@@ -110,7 +224,7 @@ impl Stepper {
         check("dt", dt, dt > 0.0, "time step must be finite and positive")?;
         let channels = model.channels();
         if let Some(ch) = channels.iter().find(|ch| ch.eta != 1.0)
-            && scheme == Scheme::Sse
+            && scheme.pure_states()
         {
             return Err(PhysicsError::InvalidParameter {
                 name: "eta",
@@ -125,7 +239,9 @@ impl Stepper {
             .iter()
             .map(|ch| ch.op.add_scaled(&ch.op.adjoint(), C::new(1.0, 0.0)))
             .collect();
-        let kernel = if dim == 2 && channels.len() == 1 && scheme != Scheme::Sse {
+        let kernel = if scheme == Scheme::SseSplit {
+            Kernel::Split(Box::new(SplitKernel::new(model)?))
+        } else if dim == 2 && channels.len() == 1 && scheme != Scheme::Sse {
             Kernel::Qubit(Box::new(QubitKernel::new(
                 model.h_drift(),
                 model.h_control(),
@@ -162,7 +278,7 @@ impl Stepper {
         let g1 = model.h_control().scaled(minus_i);
         let mut ops: Vec<SparseOp> = Vec::new();
         match scheme {
-            Scheme::Rouchon | Scheme::Sse => {
+            Scheme::Rouchon | Scheme::Sse | Scheme::SseSplit => {
                 // M = [1 + dt G0] + lambda [dt G1] + sum_j dy_j [sqrt(eta_j) c_j]
                 //   + sum_{j<=k} q_jk [K3_jk], q_jj = dy_j^2 - dt, q_jk = dy_j dy_k,
                 //   K3_jj = eta_j c_j^2 / 2, K3_jk = sqrt(eta_j eta_k) (c_j c_k + c_k c_j) / 2.
@@ -248,7 +364,7 @@ impl Stepper {
                 &self.etas,
                 &self.record_ops,
             ),
-            Kernel::Qubit(_) => None,
+            Kernel::Qubit(_) | Kernel::Split(_) => None,
         }
     }
 
@@ -311,6 +427,13 @@ impl Stepper {
                 std::mem::swap(psi, &mut k.v);
                 Ok(())
             }
+            (Scheme::SseSplit, State::Pure(psi)) => {
+                let Kernel::Split(k) = &mut self.kernel else {
+                    unreachable!("sse-split always uses the split kernel")
+                };
+                k.step(psi, lambda, dr, &self.sqrt_etas, self.dt);
+                Ok(())
+            }
             (scheme @ (Scheme::Rouchon | Scheme::Euler), State::Density(rho)) => {
                 match &mut self.kernel {
                     Kernel::Qubit(q) => {
@@ -325,6 +448,7 @@ impl Stepper {
                         let [a00, a01, a10, a11] = next.0;
                         s.copy_from_slice(&[a00, a10, a01, a11]);
                     }
+                    Kernel::Split(_) => unreachable!("the split kernel integrates sse-split"),
                     Kernel::Sparse(k) => {
                         if scheme == Scheme::Rouchon {
                             Self::kraus_coefs(&mut k.coefs, &self.sqrt_etas, lambda, dr, self.dt);

@@ -98,9 +98,10 @@ pub(crate) fn new_filter(model: &dyn Model, spec: &EpisodeSpec) -> Result<Filter
 /// Restarts `filter` from `spec`'s announced initial state (same model, scheme and step).
 pub(crate) fn restart_filter(filter: &mut Filter, spec: &EpisodeSpec) -> Result<()> {
     let initial = spec.initial.to_state()?;
-    if let (Scheme::Sse, State::Density(_)) = (filter.stepper().scheme(), &initial) {
+    let scheme = filter.stepper().scheme();
+    if let (true, State::Density(_)) = (scheme.pure_states(), &initial) {
         return Err(physics::PhysicsError::StateKind {
-            scheme: Scheme::Sse.name(),
+            scheme: scheme.name(),
             kind: "density",
         }
         .into());

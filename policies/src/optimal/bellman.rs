@@ -132,7 +132,7 @@ impl Problem {
     pub fn step(&self, rho: &Mat2, a: f64, dr: f64) -> Mat2 {
         match self.scheme {
             Scheme::Euler => self.kernel.euler(rho, a, dr),
-            Scheme::Rouchon | Scheme::Sse => self.kernel.rouchon(rho, a, dr),
+            Scheme::Rouchon | Scheme::Sse | Scheme::SseSplit => self.kernel.rouchon(rho, a, dr),
         }
     }
 
