@@ -438,10 +438,10 @@ impl Simulator {
     }
 }
 
-/// Up to [`LANES`] episodes of one spec, differing only in their noise (`seed`, `episode`),
-/// simulated side by side on the batched sparse path ([`SparseBatch`]): lane `l` is, bit for
-/// bit, the [`Simulator`] of `specs[l]` (`physics/tests/sparse_batch.rs`). Lanes past the
-/// given specs repeat the last one and are to be ignored.
+/// Up to [`LANES`] episodes of one spec, differing only in their noise (`seed`, `episode`) and
+/// initial state, simulated side by side on the batched sparse path ([`SparseBatch`]): lane
+/// `l` is, bit for bit, the [`Simulator`] of `specs[l]` (`physics/tests/sparse_batch.rs`).
+/// Lanes past the given specs repeat the last one and are to be ignored.
 #[derive(Debug)]
 pub struct SimulatorBlock {
     specs: Vec<EpisodeSpec>,
@@ -455,7 +455,8 @@ pub struct SimulatorBlock {
 }
 
 impl SimulatorBlock {
-    /// The block of `specs` (1..=[`LANES`] of them, equal but for `seed` and `episode`), or
+    /// The block of `specs` (1..=[`LANES`] of them, equal but for `seed`, `episode` and
+    /// `initial`), or
     /// `None` where the model and scheme have no batched sparse path (the qubit, which has its
     /// own, and Euler).
     pub fn new(specs: &[EpisodeSpec]) -> Result<Option<Self>> {
@@ -472,20 +473,27 @@ impl SimulatorBlock {
             EpisodeSpec {
                 seed: first.seed,
                 episode: first.episode,
+                initial: first.initial.clone(),
                 ..s.clone()
             } == *first
         };
         if !specs.iter().all(same) {
             return Err(PhysicsError::Numerical(
-                "the episodes of a block may differ only in their seed and episode".into(),
+                "the episodes of a block may differ only in their seed, episode and initial state"
+                    .into(),
             ));
         }
         let sim = Simulator::new(first.clone())?;
         let Some(batch) = sim.stepper.sparse_batch() else {
             return Ok(None);
         };
-        let state = batch.lanes_of(&sim.state)?;
+        let mut state = batch.lanes_of(&sim.state)?;
         let last = specs.len() - 1;
+        for l in 1..LANES {
+            // Each lane's initial state as its simulator prepares it.
+            let own = Simulator::new(specs[l.min(last)].clone())?;
+            state.set(l, &own.state)?;
+        }
         let noise = (0..LANES)
             .map(|l| {
                 let s = &specs[l.min(last)];
@@ -536,6 +544,11 @@ impl SimulatorBlock {
     /// The spec of lane `l`.
     pub fn spec(&self, l: usize) -> &EpisodeSpec {
         &self.specs[l]
+    }
+
+    /// Lane `l`'s true state.
+    pub fn state(&self, l: usize) -> State {
+        self.state.lane(l)
     }
 
     /// The evaluation numbers of lane `l`'s true state ([`Simulator::truth`]).

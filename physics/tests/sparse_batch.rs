@@ -343,10 +343,16 @@ fn a_simulator_block_is_its_episodes_simulated_alone() {
         steps: 120,
         ..presets::CAVITY.spec(presets::PAPER_INITIAL_BLOCH).unwrap()
     };
+    let other_start = presets::CAVITY.spec([0.0, 0.6, 0.8]).unwrap().initial;
     let specs: Vec<EpisodeSpec> = (0..5)
         .map(|e| EpisodeSpec {
             episode: 3 + e,
             seed: if e == 2 { 9 } else { base.seed },
+            initial: if e == 3 {
+                other_start.clone()
+            } else {
+                base.initial.clone()
+            },
             ..base.clone()
         })
         .collect();
@@ -368,6 +374,7 @@ fn a_simulator_block_is_its_episodes_simulated_alone() {
     assert!(block.advance(&[0.0; LANES]).unwrap().is_none());
     for (l, sim) in alone.iter().enumerate() {
         assert_eq!(block.truth(l), sim.truth());
+        assert_eq!(&block.state(l), sim.state());
         assert_eq!(block.spec(l), sim.spec());
     }
     // Episodes of different specs, too many episodes, or none, are refused.

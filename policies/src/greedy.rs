@@ -227,14 +227,62 @@ impl Policy for Greedy {
             return Err(PolicyError::NotReset(self.name.clone()));
         };
         p.filter.update(obs.applied, obs.dr)?;
-        if !(obs.step + 1).is_multiple_of(self.config.hold as u64) {
-            return Ok(self.held.unwrap_or(obs.applied));
+        self.decide(obs.step, obs.applied, None)
+    }
+}
+
+impl Greedy {
+    /// Whether its filter integrates the episode's own model from the spec's initial state (no
+    /// assumed bias), so that in the episode it drives its filter's state is the true state,
+    /// bit for bit, and a caller holding the true state may skip the filter
+    /// ([`Greedy::act_on_state`]).
+    pub fn filters_the_truth(&self) -> bool {
+        self.config.assume_eps.is_none()
+    }
+
+    /// [`Policy::act`] at step `step` under the held control `applied`, with the filter's
+    /// update replaced by `state`: the state the filter would hold after this step's record
+    /// (the true state, where [`Greedy::filters_the_truth`] and the episode is its own). The
+    /// filter is left as it is; `state` is called only at the steps where a decision is due.
+    pub fn act_on_state(
+        &mut self,
+        step: u64,
+        applied: f64,
+        state: &dyn Fn() -> State,
+    ) -> Result<f64> {
+        if !self.ready || self.prepared.is_none() {
+            return Err(PolicyError::NotReset(self.name.clone()));
         }
+        self.decide(step, applied, Some(state))
+    }
+
+    /// The control after step `step`: the held decision between decisions, else the rule on
+    /// `given()` or, without it, on the filter's state.
+    fn decide(
+        &mut self,
+        step: u64,
+        applied: f64,
+        given: Option<&dyn Fn() -> State>,
+    ) -> Result<f64> {
+        let Some(p) = self.prepared.as_mut().filter(|_| self.ready) else {
+            return Err(PolicyError::NotReset(self.name.clone()));
+        };
+        if !(step + 1).is_multiple_of(self.config.hold as u64) {
+            return Ok(self.held.unwrap_or(applied));
+        }
+        let owned;
+        let state = match given {
+            Some(f) => {
+                owned = f();
+                &owned
+            }
+            None => p.filter.state(),
+        };
         let (tmin, tmax) = p.bounds.theta();
         let theta = match &mut p.solver {
-            Solver::Bloch(b) => b.best_angle(qubit_bloch(p.filter.state()), tmin, tmax),
+            Solver::Bloch(b) => b.best_angle(qubit_bloch(state), tmin, tmax),
             Solver::Numeric(s) => {
-                s.load(p.filter.state());
+                s.load(state);
                 s.maximise(tmin, tmax)
             }
         };

@@ -12,8 +12,8 @@ use crate::error::{LearningError, Result};
 use indicatif::ProgressBar;
 use physics::ensemble::{BatchedQubit, Probe};
 use physics::qubit_batch::LaneNoise;
-use physics::{LANES, QubitLanes, State, Stepper};
-use policies::{GreedyLanes, PolicyConfig};
+use physics::{LANES, QubitLanes, SimulatorBlock, State, Stepper};
+use policies::{Greedy, GreedyLanes, Policy, PolicyConfig};
 use rayon::prelude::*;
 
 /// The dataset of `cfg` on the batched path, written in place block by block, or `None`
@@ -44,6 +44,22 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
         .iter()
         .position(|&n| n == "fidelity")
         .ok_or_else(|| LearningError::Config("the probe has no fidelity column".into()))?;
+    let run = Run {
+        cfg,
+        batched: &batched,
+        greedy: &greedy,
+        fidelity,
+    };
+    in_blocks(cfg, bar, |first, block| run.block(first, block)).map(Some)
+}
+
+/// The dataset of `cfg` with its rows written block by block, in parallel, by `block(first,
+/// rows)` (trajectories `first..first + rows.fid.len()`); the teacher applied its own labels.
+fn in_blocks(
+    cfg: &DatasetConfig,
+    bar: &ProgressBar,
+    block: impl Fn(usize, Block<'_>) -> Result<()> + Sync,
+) -> Result<Dataset> {
     let (n, t) = (cfg.trajectories, cfg.steps);
     let mut out = Dataset {
         config: cfg.clone(),
@@ -55,12 +71,6 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
         final_fidelity: vec![0.0; n],
         applied: Vec::new(),
     };
-    let run = Run {
-        cfg,
-        batched: &batched,
-        greedy: &greedy,
-        fidelity,
-    };
     out.rho0
         .par_chunks_mut(LANES * 8)
         .zip(out.dr.par_chunks_mut(LANES * t))
@@ -69,7 +79,8 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
         .zip(out.final_fidelity.par_chunks_mut(LANES))
         .enumerate()
         .try_for_each(|(b, ((((rho0, dr), control), bin), fid))| {
-            run.block(
+            let done = fid.len() as u64;
+            block(
                 b * LANES,
                 Block {
                     rho0,
@@ -79,12 +90,84 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
                     fid,
                 },
             )?;
-            bar.inc(fid.len() as u64);
+            bar.inc(done);
             Ok::<_, LearningError>(())
         })?;
-    // The teacher applied its own labels.
     out.applied = out.control.clone();
-    Ok(Some(out))
+    Ok(out)
+}
+
+/// The dataset of `cfg` for a model with a batched sparse path (the cavity) under a greedy
+/// teacher whose filter is the truth ([`Greedy::filters_the_truth`]): the episodes stepped
+/// eight side by side ([`SimulatorBlock`]), each lane's teacher deciding on the lane's true
+/// state, which is its filter's state bit for bit. `None` where it does not serve.
+pub(super) fn sparse_dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<Dataset>> {
+    let PolicyConfig::Greedy(g) = &cfg.teacher else {
+        return Ok(None);
+    };
+    if cfg.driven() || !Greedy::new(g.clone()).filters_the_truth() {
+        return Ok(None);
+    }
+    let spec = cfg.spec(0, cfg.initial_bloch(0))?;
+    if SimulatorBlock::new(std::slice::from_ref(&spec))?.is_none() {
+        return Ok(None);
+    }
+    in_blocks(cfg, bar, |first, out| sparse_block(cfg, g, first, out)).map(Some)
+}
+
+/// Trajectories `first..first + out.fid.len()` of [`sparse_dataset`] into `out`.
+fn sparse_block(
+    cfg: &DatasetConfig,
+    g: &policies::GreedyConfig,
+    first: usize,
+    out: Block<'_>,
+) -> Result<()> {
+    let (steps, keep) = (cfg.steps, out.fid.len());
+    let mut specs = Vec::with_capacity(keep);
+    for l in 0..keep {
+        let i = (first + l) as u64;
+        let r = cfg.initial_bloch(i);
+        specs.push(cfg.spec(i, r)?);
+        out.rho0[l * 8..(l + 1) * 8].copy_from_slice(&rho_features(&State::from_bloch(r)?)?);
+    }
+    let mut block = SimulatorBlock::new(&specs)?
+        .ok_or_else(|| LearningError::Config("the model has no batched path".into()))?;
+    let mut teachers = Vec::with_capacity(keep);
+    for spec in &specs {
+        let mut t = Greedy::new(g.clone());
+        t.reset(spec)?;
+        teachers.push(t);
+    }
+    let mut lambda = [0.0; LANES];
+    for (l, lam) in lambda.iter_mut().enumerate() {
+        *lam = specs[l.min(keep - 1)].initial_control;
+    }
+    for k in 0..steps {
+        let dr = block
+            .advance(&lambda)?
+            .and_then(|d| d.first().copied())
+            .ok_or_else(|| LearningError::Config(format!("the block ended at step {k}")))?;
+        let mut next = lambda;
+        for (l, teacher) in teachers.iter_mut().enumerate() {
+            let step = k as u64;
+            let state = || block.state(l);
+            let c = teacher.act_on_state(step, lambda[l], &state)?;
+            next[l] = policies::episode::check_control(&specs[l], teacher.name(), step, c)?;
+            let at = l * steps + k;
+            out.dr[at] = dr[l] as f32;
+            out.control[at] = next[l] as f32;
+            out.bin[at] = cfg.bins.index(next[l]) as u32;
+        }
+        // Lanes past the block's trajectories follow its last one.
+        for l in keep..LANES {
+            next[l] = next[keep - 1];
+        }
+        lambda = next;
+    }
+    for (l, f) in out.fid.iter_mut().enumerate() {
+        *f = block.truth(l).fidelity as f32;
+    }
+    Ok(())
 }
 
 /// What every block shares.

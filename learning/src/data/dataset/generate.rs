@@ -98,7 +98,8 @@ pub fn generate(cfg: &DatasetConfig, progress: bool) -> Result<Dataset> {
 }
 
 /// [`generate_driven`] with every trajectory stepped alone, never on the batched path (which
-/// gives the same data, faster, where it serves: the bare qubit under the greedy teacher).
+/// gives the same data, faster, where it serves: the bare qubit or the cavity under the greedy
+/// teacher).
 pub fn generate_one_by_one(
     cfg: &DatasetConfig,
     driver: Option<&DriverFactory<'_>>,
@@ -160,9 +161,15 @@ fn generate_with(
     } else {
         ProgressBar::hidden()
     };
-    if batched && let Some(data) = super::batched::dataset(cfg, &bar)? {
-        bar.finish_and_clear();
-        return Ok(data);
+    if batched {
+        let data = match super::batched::dataset(cfg, &bar)? {
+            Some(data) => Some(data),
+            None => super::batched::sparse_dataset(cfg, &bar)?,
+        };
+        if let Some(data) = data {
+            bar.finish_and_clear();
+            return Ok(data);
+        }
     }
     let trajs: Vec<Trajectory> = (0..n)
         .into_par_iter()

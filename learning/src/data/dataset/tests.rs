@@ -122,6 +122,39 @@ fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
     }
 }
 
+/// The cavity's batched path (eight episodes side by side, each lane's greedy teacher deciding
+/// on the lane's true state) gives the one-by-one data bit for bit: 13 trajectories (a partial
+/// block), one and two threads, the teacher deciding every step and once per 3 steps, and a
+/// teacher whose filter assumes another bias, which the path refuses (it runs one by one).
+#[test]
+fn the_batched_cavity_dataset_is_the_one_by_one_dataset() {
+    let cavity = Some(super::CavityMode {
+        d: 4,
+        ..Default::default()
+    });
+    let greedy = |text: &str| text.parse::<PolicyConfig>().unwrap();
+    for teacher in ["greedy", "greedy=hold:3", "greedy=eps:0.3"] {
+        let cfg = DatasetConfig {
+            trajectories: 13,
+            steps: 24,
+            cavity: cavity.clone(),
+            teacher: greedy(teacher),
+            ..small()
+        };
+        let alone = generate_one_by_one(&cfg, None, false).unwrap();
+        for threads in [1, 2] {
+            let batched = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| generate(&cfg, false))
+                .unwrap();
+            assert_eq!(batched, alone, "{teacher}, {threads} threads");
+        }
+        assert!(alone.control.iter().any(|&c| c.abs() > 0.1), "{teacher}");
+    }
+}
+
 /// A driven dataset applies the driver's controls and labels each step with what the
 /// teacher computes from the same record and those controls: replaying the driver alone
 /// (same seed, so the same record) and feeding a fresh teacher its observations gives the
