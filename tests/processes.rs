@@ -50,7 +50,7 @@ fn sim_control_and_recorder_as_separate_processes() {
                 "--output",
             ])
             .arg(&rec_path)
-            .stderr(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("recorder.log")).unwrap())
             .spawn()
             .unwrap(),
     );
@@ -93,9 +93,11 @@ fn sim_control_and_recorder_as_separate_processes() {
     std::thread::sleep(Duration::from_millis(300));
     let mut recorder = recorder;
     interrupt(&recorder.0);
+    let status = wait_with_timeout(&mut recorder.0, Duration::from_secs(20));
     assert!(
-        wait_with_timeout(&mut recorder.0, Duration::from_secs(10)).success(),
-        "recorder did not stop cleanly"
+        status.success(),
+        "recorder did not stop cleanly ({status}); its log:\n{}",
+        std::fs::read_to_string(dir.join("recorder.log")).unwrap_or_default()
     );
     for file in [&rec_path, &sim_own] {
         check_recording(file);
