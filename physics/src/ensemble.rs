@@ -488,13 +488,22 @@ pub struct BatchedSparse<'a> {
     pub columns: LaneColumns,
 }
 
+impl Probe {
+    /// Its columns on blocks of the sparse batched path ([`LaneColumns`], the same numbers as
+    /// [`Probe::measure`]), where they have a lane-wise form (`pure`: the lanes are state
+    /// vectors).
+    pub fn lane_columns(&self, pure: bool) -> Option<LaneColumns> {
+        LaneColumns::new(&self.ops, self.target.as_ref(), &self.energy, pure)
+    }
+}
+
 impl<'a> BatchedSparse<'a> {
     /// The batched path of `stepper` and `probe`, where both have one (a pure-state target of
     /// density matrices has none).
     pub fn of(stepper: &crate::Stepper, probe: &'a Probe) -> Option<Self> {
         let batch = stepper.sparse_batch()?;
         let pure = stepper.scheme() == crate::Scheme::Sse;
-        let columns = LaneColumns::new(&probe.ops, probe.target.as_ref(), &probe.energy, pure)?;
+        let columns = probe.lane_columns(pure)?;
         Some(Self {
             batch,
             probe,

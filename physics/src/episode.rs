@@ -10,7 +10,7 @@ use crate::error::{PhysicsError, Result, check};
 use crate::models::{Model, ModelSpec};
 use crate::noise::WienerNoise;
 use crate::qubit_batch::LANES;
-use crate::sparse_batch::{SparseBatch, StateLanes};
+use crate::sparse_batch::{LaneColumns, SparseBatch, StateLanes};
 use crate::state::State;
 use crate::stepper::{Scheme, Stepper};
 use nalgebra::{DMatrix, DVector};
@@ -449,6 +449,8 @@ pub struct SimulatorBlock {
     state: StateLanes,
     noise: Vec<WienerNoise>,
     probe: Probe,
+    columns: Option<LaneColumns>,
+    cols: Vec<[f64; LANES]>,
     dw: Vec<[f64; LANES]>,
     dr: Vec<[f64; LANES]>,
     step: usize,
@@ -501,11 +503,14 @@ impl SimulatorBlock {
             })
             .collect();
         let n = batch.channels();
+        let columns = sim.probe.lane_columns(first.scheme.pure_states());
         Ok(Some(Self {
             specs: specs.to_vec(),
             batch,
             state,
             noise,
+            cols: vec![[0.0; LANES]; sim.probe.names().len()],
+            columns,
             probe: sim.probe,
             dw: vec![[0.0; LANES]; n],
             dr: vec![[0.0; LANES]; n],
@@ -549,6 +554,25 @@ impl SimulatorBlock {
     /// Lane `l`'s true state.
     pub fn state(&self, l: usize) -> State {
         self.state.lane(l)
+    }
+
+    /// The fidelity and the energy of every lane's true state, those of [`Simulator::truth`]
+    /// bit for bit (side by side where the probe has a lane-wise form).
+    pub fn fidelity_energy(&mut self) -> ([f64; LANES], [f64; LANES]) {
+        match &self.columns {
+            Some(c) => {
+                c.observe(&self.state, &mut self.cols);
+                (self.cols[3], self.cols[4])
+            }
+            None => {
+                let (mut f, mut e) = ([0.0; LANES], [0.0; LANES]);
+                for l in 0..LANES {
+                    let t = self.truth(l);
+                    (f[l], e[l]) = (t.fidelity, t.energy);
+                }
+                (f, e)
+            }
+        }
     }
 
     /// The evaluation numbers of lane `l`'s true state ([`Simulator::truth`]).

@@ -8,8 +8,8 @@
 //! interval.
 
 use crate::{Observation, Policy, PolicyError, Result};
-use physics::ensemble::run_parallel;
-use physics::{EpisodeSpec, PhysicsError, Simulator};
+use physics::ensemble::run_parallel_blocks;
+use physics::{EpisodeSpec, LANES, PhysicsError, Simulator, SimulatorBlock};
 use serde::{Deserialize, Serialize};
 use std::sync::Mutex;
 
@@ -100,6 +100,73 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn Policy) -> Result<Episod
         run.dr.push(dr);
     }
     Ok(run)
+}
+
+/// Runs the episodes of `specs` (1..=[`LANES`] of them, equal but for their noise and initial
+/// state), episode `l` under `policies[l]` (each reset first), side by side on the batched
+/// path ([`SimulatorBlock`]): each run is [`run_episode`]'s, bit for bit (the same true
+/// states, records and truths, and each policy sees what it would alone). `None` where the
+/// model has no batched path or the specs differ in more.
+pub fn run_episode_block(
+    specs: &[EpisodeSpec],
+    policies: &mut [Box<dyn Policy>],
+) -> Result<Option<Vec<EpisodeRun>>> {
+    if specs.is_empty() || specs.len() > LANES || policies.len() < specs.len() {
+        return Ok(None);
+    }
+    let Ok(Some(mut block)) = SimulatorBlock::new(specs) else {
+        return Ok(None);
+    };
+    let n = specs.len();
+    let steps = specs[0].steps;
+    let mut runs: Vec<EpisodeRun> = (0..n)
+        .map(|_| EpisodeRun {
+            dr: Vec::with_capacity(steps),
+            controls: Vec::with_capacity(steps),
+            fidelity: Vec::with_capacity(steps + 1),
+            energy: Vec::with_capacity(steps + 1),
+        })
+        .collect();
+    let (f0, e0) = block.fidelity_energy();
+    for (l, (policy, run)) in policies.iter_mut().zip(&mut runs).enumerate() {
+        policy.reset(&specs[l])?;
+        run.fidelity.push(f0[l]);
+        run.energy.push(e0[l]);
+    }
+    let mut lambda = [0.0; LANES];
+    for (l, lam) in lambda.iter_mut().enumerate() {
+        *lam = specs[l.min(n - 1)].initial_control;
+    }
+    for k in 0..steps {
+        let dr: Vec<[f64; LANES]> = block
+            .advance(&lambda)?
+            .ok_or_else(|| {
+                PhysicsError::Numerical(format!("simulator ended after {k} of {steps} steps"))
+            })?
+            .to_vec();
+        let step = k as u64;
+        let mut next = lambda;
+        let (fidelity, energy) = block.fidelity_energy();
+        for (l, (policy, run)) in policies.iter_mut().zip(&mut runs).enumerate() {
+            run.fidelity.push(fidelity[l]);
+            run.energy.push(energy[l]);
+            let own: Vec<f64> = dr.iter().map(|d| d[l]).collect();
+            let c = policy.act(&Observation {
+                step,
+                dr: &own,
+                applied: lambda[l],
+            })?;
+            next[l] = check_control(&specs[l], policy.name(), step, c)?;
+            run.controls.push(next[l]);
+            run.dr.push(own);
+        }
+        // Lanes past the episodes follow the last one.
+        for l in n..LANES {
+            next[l] = next[n - 1];
+        }
+        lambda = next;
+    }
+    Ok(Some(runs))
 }
 
 /// A per-step mean with its standard error.
@@ -244,31 +311,73 @@ pub fn run_ensemble(
         }
         PhysicsError::Numerical(format!("episode {k}: {msg}"))
     };
-    let acc = run_parallel(
+    // Eight episodes side by side where the model has the batched path (the cavity, the
+    // chain), each run bit-identical to its episode alone; else one by one.
+    let batched = SimulatorBlock::new(std::slice::from_ref(&first))
+        .ok()
+        .flatten()
+        .is_some();
+    let block = if batched { LANES } else { 1 };
+    let record = |k: usize, run: &EpisodeRun, row: &mut [f64]| {
+        if let Ok(mut r) = returns.lock() {
+            r[k] = Returns::of(&run.fidelity);
+        }
+        row[..=steps].copy_from_slice(&run.fidelity);
+        row[steps + 1..2 * steps + 2].copy_from_slice(&run.energy);
+        row[2 * steps + 2..].copy_from_slice(&run.controls);
+    };
+    let acc = run_parallel_blocks(
         traj,
         row_len,
+        block,
         threads,
-        &make_policy,
-        |policy, k, row| {
-            let spec = spec_for_episode(k as u64);
-            if spec.steps != steps || spec.dt != dt {
-                return Err(fail(
-                    k,
-                    PhysicsError::InvalidParameter {
-                        name: "steps",
-                        value: spec.steps as f64,
-                        reason: "every episode of an ensemble needs the same steps and dt",
+        || {
+            (
+                (0..block).map(|_| make_policy()).collect::<Vec<_>>(),
+                vec![0.0; row_len],
+            )
+        },
+        |(policies, row), first_k, n, acc| {
+            let specs: Vec<EpisodeSpec> = (first_k..first_k + n)
+                .map(|k| spec_for_episode(k as u64))
+                .collect();
+            for (j, spec) in specs.iter().enumerate() {
+                if spec.steps != steps || spec.dt != dt {
+                    return Err(fail(
+                        first_k + j,
+                        PhysicsError::InvalidParameter {
+                            name: "steps",
+                            value: spec.steps as f64,
+                            reason: "every episode of an ensemble needs the same steps and dt",
+                        }
+                        .into(),
+                    ));
+                }
+            }
+            // A failure side by side is run again one by one, which names the
+            // lowest-numbered failing episode as the sequential loop does.
+            let together = if n > 1 {
+                run_episode_block(&specs, policies).ok().flatten()
+            } else {
+                None
+            };
+            match together {
+                Some(runs) => {
+                    for (j, run) in runs.iter().enumerate() {
+                        record(first_k + j, run, row);
+                        acc.add(row);
                     }
-                    .into(),
-                ));
+                }
+                None => {
+                    for (j, spec) in specs.iter().enumerate() {
+                        let k = first_k + j;
+                        let run =
+                            run_episode(spec, policies[j].as_mut()).map_err(|e| fail(k, e))?;
+                        record(k, &run, row);
+                        acc.add(row);
+                    }
+                }
             }
-            let run = run_episode(&spec, policy.as_mut()).map_err(|e| fail(k, e))?;
-            if let Ok(mut r) = returns.lock() {
-                r[k] = Returns::of(&run.fidelity);
-            }
-            row[..=steps].copy_from_slice(&run.fidelity);
-            row[steps + 1..2 * steps + 2].copy_from_slice(&run.energy);
-            row[2 * steps + 2..].copy_from_slice(&run.controls);
             Ok(())
         },
         &|_| {},
@@ -438,5 +547,77 @@ mod tests {
             ),
             "{err}"
         );
+    }
+
+    /// Cavity episodes side by side (a partial block, two initial states, a policy that fails
+    /// in one lane only) against the same episodes one by one: the same runs, bit for bit;
+    /// and `run_ensemble` on the batched path against a sequential loop, on 1 and 2 threads.
+    #[test]
+    fn episodes_side_by_side_are_the_episodes_alone() {
+        use physics::presets;
+        let base = EpisodeSpec {
+            steps: 40,
+            ..presets::CAVITY.spec(presets::PAPER_INITIAL_BLOCH).unwrap()
+        };
+        let other = presets::CAVITY.spec([0.0, 0.0, 1.0]).unwrap().initial;
+        let spec_for = |k: u64| EpisodeSpec {
+            episode: k,
+            initial: if k % 3 == 1 {
+                other.clone()
+            } else {
+                base.initial.clone()
+            },
+            ..base.clone()
+        };
+        let greedy = || -> Box<dyn Policy> {
+            Box::new(crate::Greedy::new(crate::GreedyConfig {
+                hold: 3,
+                ..Default::default()
+            }))
+        };
+        let specs: Vec<EpisodeSpec> = (0..5).map(spec_for).collect();
+        let mut policies: Vec<Box<dyn Policy>> = (0..LANES).map(|_| greedy()).collect();
+        let together = run_episode_block(&specs, &mut policies).unwrap().unwrap();
+        for (spec, run) in specs.iter().zip(&together) {
+            let alone = run_episode(spec, greedy().as_mut()).unwrap();
+            assert_eq!(run, &alone, "episode {}", spec.episode);
+        }
+        // A policy failing in one lane fails the block.
+        let mut failing: Vec<Box<dyn Policy>> = (0..LANES)
+            .map(|l| -> Box<dyn Policy> {
+                if l == 2 {
+                    Box::new(Script {
+                        answers: vec![f64::NAN; 40],
+                        seen: Vec::new(),
+                    })
+                } else {
+                    Box::new(Zero::new())
+                }
+            })
+            .collect();
+        assert!(run_episode_block(&specs, &mut failing).is_err());
+        let traj = 19;
+        let mut sequential = physics::ensemble::Accumulator::new(3 * 40 + 2);
+        let mut returns = Vec::new();
+        for k in 0..traj {
+            let run = run_episode(&spec_for(k), greedy().as_mut()).unwrap();
+            let row: Vec<f64> = run
+                .fidelity
+                .iter()
+                .chain(&run.energy)
+                .chain(&run.controls)
+                .copied()
+                .collect();
+            sequential.add(&row);
+            returns.push(Returns::of(&run.fidelity));
+        }
+        for threads in [1, 2] {
+            let e = run_ensemble(spec_for, traj, greedy, threads).unwrap();
+            assert_eq!(e.returns, returns, "{threads} threads");
+            let (mean, sem) = (sequential.mean(), sequential.sem());
+            assert_eq!(e.fidelity.mean, mean[..41].to_vec());
+            assert_eq!(e.fidelity.sem, sem[..41].to_vec());
+            assert_eq!(e.controls.mean, mean[82..].to_vec());
+        }
     }
 }
