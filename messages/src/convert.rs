@@ -197,7 +197,7 @@ mod tests {
     use physics::State;
 
     #[test]
-    fn episode_specs_round_trip_for_every_model() {
+    fn episode_specs_round_trip_for_every_model_and_scheme() {
         let models = [
             ModelSpec::Qubit(QubitParams {
                 eps: 0.5,
@@ -213,10 +213,19 @@ mod tests {
                 ..Default::default()
             }),
         ];
-        for model in models {
+        let schemes = [
+            Scheme::Euler,
+            Scheme::Rouchon,
+            Scheme::Sse,
+            Scheme::SseSplit,
+        ];
+        for (model, scheme) in models
+            .into_iter()
+            .flat_map(|m| schemes.map(|s| (m.clone(), s)))
+        {
             let spec = EpisodeSpec {
                 model,
-                scheme: Scheme::Euler,
+                scheme,
                 dt: 0.01,
                 steps: 20,
                 seed: 9,
