@@ -271,7 +271,7 @@ impl QubitBatch {
 }
 
 /// Whether the CPU runs AVX2.
-fn avx2() -> bool {
+pub(crate) fn avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx2")

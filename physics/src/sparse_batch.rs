@@ -21,7 +21,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::error::{PhysicsError, Result};
-use crate::qubit_batch::LANES;
+use crate::qubit_batch::{LANES, avx2};
 use crate::sparse::{SparseCombination, SparseOp};
 use crate::state::State;
 use crate::stepper::Scheme;
@@ -742,18 +742,6 @@ fn sandwich_upper(
 ) {
     op.mul_adjoint_right::<false>(n, rho, lane_vals, 1.0, true, false, b);
     op.mul_adjoint_right::<true>(n, b, lane_vals, s, assign, true, out);
-}
-
-/// Whether the CPU runs AVX2.
-fn avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 #[cfg(target_arch = "x86_64")]
