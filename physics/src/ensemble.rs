@@ -313,6 +313,15 @@ pub struct LaneProbe {
     columns: usize,
 }
 
+impl LaneProbe {
+    /// The columns of every lane of `s` into `cols` (one array of lanes per column,
+    /// [`Probe::names`] in order), stepped by `batch`: [`Probe::measure`] of each lane, bit for
+    /// bit.
+    pub fn observe(&self, batch: &QubitBatch, s: &QubitLanes, cols: &mut [[f64; LANES]]) {
+        batch.observe(&self.ops, self.target, &self.energy, s, cols);
+    }
+}
+
 impl Probe {
     /// Its lane-wise form, where it has one: 2x2 operators and no pure-state target.
     pub fn lanes(&self) -> Option<LaneProbe> {
@@ -374,8 +383,7 @@ impl<'a> BatchedQubit<'a> {
     /// The probe's columns of every lane of `s` into `cols` (one array of lanes per column,
     /// [`Probe::names`] in order): [`Probe::measure`] of each lane, bit for bit.
     pub fn observe(&self, s: &QubitLanes, cols: &mut [[f64; LANES]]) {
-        let l = &self.lanes;
-        self.batch.observe(&l.ops, l.target, &l.energy, s, cols);
+        self.lanes.observe(&self.batch, s, cols);
     }
 
     /// Runs `traj` trajectories of `run` in blocks of [`LANES`] on `threads` threads

@@ -5,11 +5,11 @@
 //! holds over interval `k + 1` (zero-order hold). Interval 0 uses `initial_control`.
 //! Episode `e` of seed `s` draws its noise from ChaCha8 stream `e` of seed `s`.
 
-use crate::ensemble::{Probe, Target};
+use crate::ensemble::{LaneProbe, Probe, Target};
 use crate::error::{PhysicsError, Result, check};
 use crate::models::{Model, ModelSpec};
 use crate::noise::WienerNoise;
-use crate::qubit_batch::LANES;
+use crate::qubit_batch::{LANES, QubitBatch, QubitLanes};
 use crate::sparse_batch::{LaneColumns, SparseBatch, StateLanes};
 use crate::state::State;
 use crate::stepper::{Scheme, Stepper};
@@ -439,28 +439,43 @@ impl Simulator {
 }
 
 /// Up to [`LANES`] episodes of one spec, differing only in their noise (`seed`, `episode`) and
-/// initial state, simulated side by side on the batched sparse path ([`SparseBatch`]): lane
-/// `l` is, bit for bit, the [`Simulator`] of `specs[l]` (`physics/tests/sparse_batch.rs`).
-/// Lanes past the given specs repeat the last one and are to be ignored.
+/// initial state, simulated side by side on a batched path (the qubit's [`QubitBatch`] under
+/// Rouchon, every other model's [`SparseBatch`] under Rouchon or SSE): lane `l` is, bit for
+/// bit, the [`Simulator`] of `specs[l]` (`physics/tests/sparse_batch.rs`). Lanes past the given
+/// specs repeat the last one and are to be ignored.
 #[derive(Debug)]
 pub struct SimulatorBlock {
     specs: Vec<EpisodeSpec>,
-    batch: SparseBatch,
-    state: StateLanes,
+    engine: Engine,
+    /// Each lane's initial state as its simulator holds it (the truth before the first step).
+    initial: Vec<State>,
     noise: Vec<WienerNoise>,
     probe: Probe,
-    columns: Option<LaneColumns>,
     cols: Vec<[f64; LANES]>,
     dw: Vec<[f64; LANES]>,
     dr: Vec<[f64; LANES]>,
     step: usize,
 }
 
+/// The batched stepper of a block and its lanes.
+#[derive(Debug)]
+enum Engine {
+    Sparse {
+        batch: SparseBatch,
+        state: StateLanes,
+        columns: Option<LaneColumns>,
+    },
+    Qubit {
+        batch: QubitBatch,
+        state: QubitLanes,
+        columns: Option<LaneProbe>,
+    },
+}
+
 impl SimulatorBlock {
     /// The block of `specs` (1..=[`LANES`] of them, equal but for `seed`, `episode` and
-    /// `initial`), or
-    /// `None` where the model and scheme have no batched sparse path (the qubit, which has its
-    /// own, and Euler).
+    /// `initial`), or `None` where the model and scheme have no batched path (Euler,
+    /// `sse-split`).
     pub fn new(specs: &[EpisodeSpec]) -> Result<Option<Self>> {
         let Some(first) = specs.first() else {
             return Err(PhysicsError::Numerical("a block of no episodes".into()));
@@ -485,32 +500,48 @@ impl SimulatorBlock {
                     .into(),
             ));
         }
+        let last = specs.len() - 1;
+        // Each lane's initial state as its simulator prepares it.
+        let initial = (0..LANES)
+            .map(|l| Ok(Simulator::new(specs[l.min(last)].clone())?.state))
+            .collect::<Result<Vec<State>>>()?;
         let sim = Simulator::new(first.clone())?;
-        let Some(batch) = sim.stepper.sparse_batch() else {
+        let engine = if let Some(batch) = sim.stepper.sparse_batch() {
+            let mut state = batch.lanes_of(&initial[0])?;
+            for (l, s) in initial.iter().enumerate().skip(1) {
+                state.set(l, s)?;
+            }
+            Engine::Sparse {
+                batch,
+                state,
+                columns: sim.probe.lane_columns(first.scheme.pure_states()),
+            }
+        } else if let (Some(batch), State::Density(_)) = (sim.stepper.qubit_batch(), &sim.state) {
+            let mut state = QubitLanes::of_state(&initial[0])?;
+            for (l, s) in initial.iter().enumerate().skip(1) {
+                state.set(l, s)?;
+            }
+            Engine::Qubit {
+                batch,
+                state,
+                columns: sim.probe.lanes(),
+            }
+        } else {
             return Ok(None);
         };
-        let mut state = batch.lanes_of(&sim.state)?;
-        let last = specs.len() - 1;
-        for l in 1..LANES {
-            // Each lane's initial state as its simulator prepares it.
-            let own = Simulator::new(specs[l.min(last)].clone())?;
-            state.set(l, &own.state)?;
-        }
         let noise = (0..LANES)
             .map(|l| {
                 let s = &specs[l.min(last)];
                 WienerNoise::new(s.seed, s.episode, s.dt)
             })
             .collect();
-        let n = batch.channels();
-        let columns = sim.probe.lane_columns(first.scheme.pure_states());
+        let n = sim.stepper.channels();
         Ok(Some(Self {
             specs: specs.to_vec(),
-            batch,
-            state,
+            engine,
+            initial,
             noise,
             cols: vec![[0.0; LANES]; sim.probe.names().len()],
-            columns,
             probe: sim.probe,
             dw: vec![[0.0; LANES]; n],
             dr: vec![[0.0; LANES]; n],
@@ -530,8 +561,14 @@ impl SimulatorBlock {
                 noise.fill(std::slice::from_mut(&mut d[l]));
             }
         }
-        self.batch
-            .simulate(&mut self.state, lambda, &self.dw, &mut self.dr);
+        match &mut self.engine {
+            Engine::Sparse { batch, state, .. } => {
+                batch.simulate(state, lambda, &self.dw, &mut self.dr)
+            }
+            Engine::Qubit { batch, state, .. } => {
+                batch.simulate(state, lambda, &self.dw[0], &mut self.dr[0])
+            }
+        }
         self.step += 1;
         Ok(Some(&self.dr))
     }
@@ -539,6 +576,13 @@ impl SimulatorBlock {
     /// Number of episodes given (the lanes that count).
     pub fn len(&self) -> usize {
         self.specs.len()
+    }
+
+    /// Whether the block runs the sparse kernel (the cavity, the chain), whose step costs far
+    /// more than the qubit's: callers whose per-lane work dominates a qubit step (policies
+    /// with their own filters) gain from a block only there.
+    pub fn is_sparse(&self) -> bool {
+        matches!(self.engine, Engine::Sparse { .. })
     }
 
     /// Whether the block holds no episodes (never: [`SimulatorBlock::new`] refuses that).
@@ -551,33 +595,65 @@ impl SimulatorBlock {
         &self.specs[l]
     }
 
-    /// Lane `l`'s true state.
+    /// Lane `l`'s true state (as its simulator holds it).
     pub fn state(&self, l: usize) -> State {
-        self.state.lane(l)
-    }
-
-    /// The fidelity and the energy of every lane's true state, those of [`Simulator::truth`]
-    /// bit for bit (side by side where the probe has a lane-wise form).
-    pub fn fidelity_energy(&mut self) -> ([f64; LANES], [f64; LANES]) {
-        match &self.columns {
-            Some(c) => {
-                c.observe(&self.state, &mut self.cols);
-                (self.cols[3], self.cols[4])
-            }
-            None => {
-                let (mut f, mut e) = ([0.0; LANES], [0.0; LANES]);
-                for l in 0..LANES {
-                    let t = self.truth(l);
-                    (f[l], e[l]) = (t.fidelity, t.energy);
-                }
-                (f, e)
+        if self.step == 0 {
+            return self.initial[l].clone();
+        }
+        match &self.engine {
+            Engine::Sparse { state, .. } => state.lane(l),
+            Engine::Qubit { state, .. } => {
+                // Mat2 is row-major, nalgebra column-major.
+                let [a00, a01, a10, a11] = state.lane(l).0;
+                State::Density(DMatrix::from_column_slice(2, 2, &[a00, a10, a01, a11]))
             }
         }
     }
 
+    /// The fidelity and the energy of every lane's true state, those of [`Simulator::truth`]
+    /// bit for bit (side by side where the probe has a lane-wise form; the initial states, as
+    /// given, lane by lane).
+    pub fn fidelity_energy(&mut self) -> ([f64; LANES], [f64; LANES]) {
+        let observed = match (&self.engine, self.step) {
+            (_, 0) => false,
+            (
+                Engine::Sparse {
+                    state,
+                    columns: Some(c),
+                    ..
+                },
+                _,
+            ) => {
+                c.observe(state, &mut self.cols);
+                true
+            }
+            (
+                Engine::Qubit {
+                    batch,
+                    state,
+                    columns: Some(c),
+                },
+                _,
+            ) => {
+                c.observe(batch, state, &mut self.cols);
+                true
+            }
+            _ => false,
+        };
+        if observed {
+            return (self.cols[3], self.cols[4]);
+        }
+        let (mut f, mut e) = ([0.0; LANES], [0.0; LANES]);
+        for l in 0..LANES {
+            let t = self.truth(l);
+            (f[l], e[l]) = (t.fidelity, t.energy);
+        }
+        (f, e)
+    }
+
     /// The evaluation numbers of lane `l`'s true state ([`Simulator::truth`]).
     pub fn truth(&self, l: usize) -> Truth {
-        let state = self.state.lane(l);
+        let state = self.state(l);
         let mut row = vec![0.0; self.probe.names().len()];
         self.probe.measure(&state, &mut row);
         Truth {

@@ -377,6 +377,42 @@ fn a_simulator_block_is_its_episodes_simulated_alone() {
         assert_eq!(&block.state(l), sim.state());
         assert_eq!(block.spec(l), sim.spec());
     }
+    // The bare qubit's block, on its own kernel.
+    let q = EpisodeSpec {
+        steps: 80,
+        ..presets::FIG2.spec()
+    };
+    let qspecs: Vec<EpisodeSpec> = (0..3)
+        .map(|e| EpisodeSpec {
+            episode: e,
+            ..q.clone()
+        })
+        .collect();
+    let mut qblock = SimulatorBlock::new(&qspecs)
+        .unwrap()
+        .expect("the qubit has a block");
+    let mut qalone: Vec<Simulator> = qspecs
+        .iter()
+        .map(|s| Simulator::new(s.clone()).unwrap())
+        .collect();
+    for step in 0..q.steps {
+        let (f, e) = qblock.fidelity_energy();
+        let lambda: [f64; LANES] = std::array::from_fn(|l| ((step + l) % 5) as f64 - 2.0);
+        for (l, sim) in qalone.iter().enumerate() {
+            let t = sim.truth();
+            assert_eq!(
+                (f[l], e[l]),
+                (t.fidelity, t.energy),
+                "step {step}, lane {l}"
+            );
+            assert_eq!(&qblock.state(l), sim.state());
+        }
+        let dr = qblock.advance(&lambda).unwrap().unwrap()[0];
+        for (l, sim) in qalone.iter_mut().enumerate() {
+            let want = sim.advance(lambda[l]).unwrap().unwrap()[0];
+            assert_eq!(dr[l].to_bits(), want.to_bits(), "step {step}, lane {l}");
+        }
+    }
     // Episodes of different specs, too many episodes, or none, are refused.
     let mut other = specs.clone();
     other[1].steps = 7;

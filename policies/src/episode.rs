@@ -311,12 +311,13 @@ pub fn run_ensemble(
         }
         PhysicsError::Numerical(format!("episode {k}: {msg}"))
     };
-    // Eight episodes side by side where the model has the batched path (the cavity, the
-    // chain), each run bit-identical to its episode alone; else one by one.
+    // Eight episodes side by side where the model has the sparse batched path (the cavity,
+    // the chain), each run bit-identical to its episode alone; else one by one (the qubit's
+    // step is too cheap beside its policies' for a block to pay: measured slower).
     let batched = SimulatorBlock::new(std::slice::from_ref(&first))
         .ok()
         .flatten()
-        .is_some();
+        .is_some_and(|b| b.is_sparse());
     let block = if batched { LANES } else { 1 };
     let record = |k: usize, run: &EpisodeRun, row: &mut [f64]| {
         if let Ok(mut r) = returns.lock() {
@@ -581,6 +582,21 @@ mod tests {
         for (spec, run) in specs.iter().zip(&together) {
             let alone = run_episode(spec, greedy().as_mut()).unwrap();
             assert_eq!(run, &alone, "episode {}", spec.episode);
+        }
+        // The bare qubit's block (its own batched kernel), under greedy and PaQS.
+        let qubit = |k: u64| EpisodeSpec {
+            episode: k,
+            steps: 60,
+            ..presets::FIG2.spec()
+        };
+        let qspecs: Vec<EpisodeSpec> = (0..7).map(qubit).collect();
+        for name in ["greedy", "paqs"] {
+            let make = || crate::build(&name.parse::<crate::PolicyConfig>().unwrap());
+            let mut lanes: Vec<Box<dyn Policy>> = (0..LANES).map(|_| make()).collect();
+            let together = run_episode_block(&qspecs, &mut lanes).unwrap().unwrap();
+            for (spec, run) in qspecs.iter().zip(&together) {
+                assert_eq!(run, &run_episode(spec, make().as_mut()).unwrap(), "{name}");
+            }
         }
         // A policy failing in one lane fails the block.
         let mut failing: Vec<Box<dyn Policy>> = (0..LANES)

@@ -125,7 +125,8 @@ fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
 /// The cavity's batched path (eight episodes side by side, each lane's greedy teacher deciding
 /// on the lane's true state) gives the one-by-one data bit for bit: 13 trajectories (a partial
 /// block), one and two threads, the teacher deciding every step and once per 3 steps, and a
-/// teacher whose filter assumes another bias, which the path refuses (it runs one by one).
+/// teacher whose filter assumes another bias, which the path refuses (it runs one by one); and
+/// the bare qubit under a held teacher, on the qubit's block.
 #[test]
 fn the_batched_cavity_dataset_is_the_one_by_one_dataset() {
     let cavity = Some(super::CavityMode {
@@ -133,11 +134,18 @@ fn the_batched_cavity_dataset_is_the_one_by_one_dataset() {
         ..Default::default()
     });
     let greedy = |text: &str| text.parse::<PolicyConfig>().unwrap();
-    for teacher in ["greedy", "greedy=hold:3", "greedy=eps:0.3"] {
+    let cases = [
+        ("greedy", cavity.clone()),
+        ("greedy=hold:3", cavity.clone()),
+        ("greedy=eps:0.3", cavity.clone()),
+        // The bare qubit where its lane rule does not serve: the block on the qubit's kernel.
+        ("greedy=hold:3", None),
+    ];
+    for (teacher, cavity) in cases {
         let cfg = DatasetConfig {
             trajectories: 13,
             steps: 24,
-            cavity: cavity.clone(),
+            cavity,
             teacher: greedy(teacher),
             ..small()
         };
