@@ -461,13 +461,13 @@ pub struct SimulatorBlock {
 #[derive(Debug)]
 enum Engine {
     Sparse {
-        batch: SparseBatch,
+        batch: Box<SparseBatch>,
         state: StateLanes,
         columns: Option<LaneColumns>,
     },
     Qubit {
-        batch: QubitBatch,
-        state: QubitLanes,
+        batch: Box<QubitBatch>,
+        state: Box<QubitLanes>,
         columns: Option<LaneProbe>,
     },
 }
@@ -512,7 +512,7 @@ impl SimulatorBlock {
                 state.set(l, s)?;
             }
             Engine::Sparse {
-                batch,
+                batch: Box::new(batch),
                 state,
                 columns: sim.probe.lane_columns(first.scheme.pure_states()),
             }
@@ -522,8 +522,8 @@ impl SimulatorBlock {
                 state.set(l, s)?;
             }
             Engine::Qubit {
-                batch,
-                state,
+                batch: Box::new(batch),
+                state: Box::new(state),
                 columns: sim.probe.lanes(),
             }
         } else {
