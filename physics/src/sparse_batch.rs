@@ -187,12 +187,53 @@ impl Slot {
     }
 }
 
-/// A sparse operator's entries row by row, each a shared value or a lane-varying one.
+/// A sparse operator's entries row by row, each a shared value or a lane-varying one, with
+/// each row cut into runs of entries of one kind (so that a row's sum dispatches per run, not
+/// per entry).
 #[derive(Clone, Debug)]
 struct LaneOp {
     row_ptr: Vec<usize>,
     cols: Vec<usize>,
     slots: Vec<Slot>,
+    /// The real or imaginary value of a purely real or imaginary entry (else 0).
+    parts: Vec<f64>,
+    /// `(start, end)` of each run of one kind, row by row.
+    runs: Vec<(usize, usize)>,
+    /// Row `r`'s runs are `runs[row_runs[r]..row_runs[r + 1]]`.
+    row_runs: Vec<usize>,
+}
+
+impl LaneOp {
+    fn new(row_ptr: Vec<usize>, cols: Vec<usize>, slots: Vec<Slot>) -> Self {
+        let kind = |s: &Slot| std::mem::discriminant(s);
+        let mut runs = Vec::new();
+        let mut row_runs = vec![0];
+        for w in row_ptr.windows(2) {
+            let mut start = w[0];
+            for p in w[0]..w[1] {
+                if p + 1 == w[1] || kind(&slots[p + 1]) != kind(&slots[start]) {
+                    runs.push((start, p + 1));
+                    start = p + 1;
+                }
+            }
+            row_runs.push(runs.len());
+        }
+        let parts = slots
+            .iter()
+            .map(|s| match s {
+                Slot::Real(v) | Slot::Imag(v) => *v,
+                _ => 0.0,
+            })
+            .collect();
+        Self {
+            row_ptr,
+            cols,
+            slots,
+            parts,
+            runs,
+            row_runs,
+        }
+    }
 }
 
 /// `o += w x` for a weight of one [`Slot`]'s kind (the weight of a lane slot given per lane).
@@ -255,11 +296,11 @@ fn add_product_to<const CONJ: bool>(o: &mut Lanes, w: &Lanes, x: &Lanes) {
 impl LaneOp {
     /// `op` with every entry shared.
     fn shared(op: &SparseOp) -> Self {
-        Self {
-            row_ptr: op.row_ptr().to_vec(),
-            cols: op.cols().to_vec(),
-            slots: op.vals().iter().map(|&v| Slot::shared(v)).collect(),
-        }
+        Self::new(
+            op.row_ptr().to_vec(),
+            op.cols().to_vec(),
+            op.vals().iter().map(|&v| Slot::shared(v)).collect(),
+        )
     }
 
     /// `w = conj(v) * s` of entry `p` (num-complex's conjugate, then the real scaling), as a
@@ -295,6 +336,49 @@ impl LaneOp {
                 _ => Lanes::ZERO,
             };
             add_weighted(&mut acc, slot, &v, &x[self.cols[p]]);
+        }
+        acc
+    }
+
+    /// [`LaneOp::row_dot`] run by run: the same sum, dispatching on the kind once per run
+    /// (for long rows of one kind, the chain's Kraus operator).
+    #[inline(always)]
+    fn row_dot_by_runs(&self, r: usize, x: &[Lanes], lane_vals: &[Lanes]) -> Lanes {
+        let mut acc = Lanes::ZERO;
+        for &(start, end) in &self.runs[self.row_runs[r]..self.row_runs[r + 1]] {
+            let entries = start..end;
+            match self.slots[start] {
+                Slot::Real(_) => {
+                    for p in entries {
+                        add_weighted(
+                            &mut acc,
+                            Slot::Real(self.parts[p]),
+                            &Lanes::ZERO,
+                            &x[self.cols[p]],
+                        );
+                    }
+                }
+                Slot::Imag(_) => {
+                    for p in entries {
+                        add_weighted(
+                            &mut acc,
+                            Slot::Imag(self.parts[p]),
+                            &Lanes::ZERO,
+                            &x[self.cols[p]],
+                        );
+                    }
+                }
+                _ => {
+                    for p in entries {
+                        let slot = self.slots[p];
+                        let v = match slot {
+                            Slot::Lane(i) => lane_vals[i],
+                            _ => Lanes::ZERO,
+                        };
+                        add_weighted(&mut acc, slot, &v, &x[self.cols[p]]);
+                    }
+                }
+            }
         }
         acc
     }
@@ -458,16 +542,16 @@ impl SparseBatch {
                 None => shared[slot] += one * v,
             }
         }
-        let kraus = LaneOp {
-            row_ptr: pattern.row_ptr().to_vec(),
-            cols: pattern.cols().to_vec(),
-            slots: (0..pattern.nnz())
+        let kraus = LaneOp::new(
+            pattern.row_ptr().to_vec(),
+            pattern.cols().to_vec(),
+            (0..pattern.nnz())
                 .map(|p| match varying[p] {
                     Some(i) => Slot::Lane(i),
                     None => Slot::shared(shared[p]),
                 })
                 .collect(),
-        };
+        );
         let lane_terms = terms[1..]
             .iter()
             .map(|(slots, vals)| {
@@ -557,17 +641,35 @@ impl SparseBatch {
             self.n,
             self.etas.len()
         );
+        // One instantiation per kind of state, so that each is compiled on its own.
+        let pure = s.kind == Kind::Pure;
         #[cfg(target_arch = "x86_64")]
         if self.simd {
             // SAFETY: `simd` is set only where the CPU reports AVX2.
-            unsafe { simulate_avx2(self, s, lambda, dw, dr) };
+            unsafe {
+                if pure {
+                    simulate_avx2::<true>(self, s, lambda, dw, dr)
+                } else {
+                    simulate_avx2::<false>(self, s, lambda, dw, dr)
+                }
+            };
             return;
         }
-        self.simulate_lanes(s, lambda, dw, dr);
+        if pure {
+            self.simulate_lanes::<true>(s, lambda, dw, dr);
+        } else {
+            self.simulate_lanes::<false>(s, lambda, dw, dr);
+        }
     }
 
     #[inline(always)]
-    fn simulate_lanes(&mut self, s: &mut StateLanes, lambda: &L, dw: &[L], dr: &mut [L]) {
+    fn simulate_lanes<const PURE: bool>(
+        &mut self,
+        s: &mut StateLanes,
+        lambda: &L,
+        dw: &[L],
+        dr: &mut [L],
+    ) {
         for (j, rec) in self.records.iter().enumerate() {
             let mean = rec.expect_re(s);
             for l in 0..LANES {
@@ -576,9 +678,10 @@ impl SparseBatch {
         }
         self.kraus_coefs(lambda, dr);
         self.evaluate();
-        match s.kind {
-            Kind::Density => self.rouchon(&mut s.entries),
-            Kind::Pure => self.sse(&mut s.entries),
+        if PURE {
+            self.sse(&mut s.entries);
+        } else {
+            self.rouchon(&mut s.entries);
         }
     }
 
@@ -710,7 +813,7 @@ impl SparseBatch {
             ..
         } = self;
         for (r, o) in out.iter_mut().enumerate() {
-            *o = kraus.row_dot(r, psi, lane_vals);
+            *o = kraus.row_dot_by_runs(r, psi, lane_vals);
         }
         let sq = dotc(out, out);
         let norm: L = std::array::from_fn(|l| (0.0 + sq.re[l]).sqrt());
@@ -746,14 +849,14 @@ fn sandwich_upper(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn simulate_avx2(
+unsafe fn simulate_avx2<const PURE: bool>(
     b: &mut SparseBatch,
     s: &mut StateLanes,
     lambda: &L,
     dw: &[L],
     dr: &mut [L],
 ) {
-    b.simulate_lanes(s, lambda, dw, dr);
+    b.simulate_lanes::<PURE>(s, lambda, dw, dr);
 }
 
 /// The probe's columns on a block: observables, fidelity and energy per lane, with the
