@@ -9,7 +9,7 @@ use crate::ensemble::{LaneProbe, Probe, Target};
 use crate::error::{PhysicsError, Result, check};
 use crate::models::{Model, ModelSpec};
 use crate::noise::WienerNoise;
-use crate::qubit_batch::{LANES, QubitBatch, QubitLanes};
+use crate::qubit_batch::{LANES, LaneNoise, QubitBatch, QubitLanes};
 use crate::sparse_batch::{LaneColumns, SparseBatch, StateLanes};
 use crate::state::State;
 use crate::stepper::{Scheme, Stepper};
@@ -355,23 +355,7 @@ impl Simulator {
         spec.validate()?;
         let model = spec.model.build()?;
         let stepper = Stepper::new(model.as_ref(), spec.scheme, spec.dt)?;
-        let initial = spec.initial.to_state()?;
-        if initial.dim() != model.dim() {
-            return Err(PhysicsError::DimensionMismatch {
-                expected: model.dim(),
-                got: initial.dim(),
-            });
-        }
-        let state = match (spec.scheme.pure_states(), initial) {
-            (true, s @ State::Pure(_)) => s,
-            (true, State::Density(_)) => {
-                return Err(PhysicsError::StateKind {
-                    scheme: spec.scheme.name(),
-                    kind: "density",
-                });
-            }
-            (false, s) => s.into_density(),
-        };
+        let state = Self::initial_state(&spec, model.dim())?;
         let probe = Probe::new(
             model.as_ref(),
             Some(spec.target.to_target()),
@@ -389,6 +373,27 @@ impl Simulator {
             dr: vec![0.0; n],
             step: 0,
         })
+    }
+
+    /// `spec`'s initial state as the simulator holds it: checked against the model's
+    /// dimension `dim`, a state vector for the pure-state schemes (a density matrix refused),
+    /// else a density matrix.
+    fn initial_state(spec: &EpisodeSpec, dim: usize) -> Result<State> {
+        let initial = spec.initial.to_state()?;
+        if initial.dim() != dim {
+            return Err(PhysicsError::DimensionMismatch {
+                expected: dim,
+                got: initial.dim(),
+            });
+        }
+        match (spec.scheme.pure_states(), initial) {
+            (true, s @ State::Pure(_)) => Ok(s),
+            (true, State::Density(_)) => Err(PhysicsError::StateKind {
+                scheme: spec.scheme.name(),
+                kind: "density",
+            }),
+            (false, s) => Ok(s.into_density()),
+        }
     }
 
     /// Integrates the next interval under the held control `lambda` and returns its record
@@ -449,7 +454,7 @@ pub struct SimulatorBlock {
     engine: Engine,
     /// Each lane's initial state as its simulator holds it (the truth before the first step).
     initial: Vec<State>,
-    noise: Vec<WienerNoise>,
+    noise: LaneNoise,
     probe: Probe,
     cols: Vec<[f64; LANES]>,
     dw: Vec<[f64; LANES]>,
@@ -500,12 +505,12 @@ impl SimulatorBlock {
                     .into(),
             ));
         }
-        let last = specs.len() - 1;
-        // Each lane's initial state as its simulator prepares it.
-        let initial = (0..LANES)
-            .map(|l| Ok(Simulator::new(specs[l.min(last)].clone())?.state))
-            .collect::<Result<Vec<State>>>()?;
         let sim = Simulator::new(first.clone())?;
+        let last = specs.len() - 1;
+        // Each lane's initial state as its simulator prepares it (the model is the first's).
+        let initial = (0..LANES)
+            .map(|l| Simulator::initial_state(&specs[l.min(last)], sim.state.dim()))
+            .collect::<Result<Vec<State>>>()?;
         let engine = if let Some(batch) = sim.stepper.sparse_batch() {
             let mut state = batch.lanes_of(&initial[0])?;
             for (l, s) in initial.iter().enumerate().skip(1) {
@@ -529,12 +534,10 @@ impl SimulatorBlock {
         } else {
             return Ok(None);
         };
-        let noise = (0..LANES)
-            .map(|l| {
-                let s = &specs[l.min(last)];
-                WienerNoise::new(s.seed, s.episode, s.dt)
-            })
-            .collect();
+        let noise = LaneNoise::of((0..LANES).map(|l| {
+            let s = &specs[l.min(last)];
+            WienerNoise::new(s.seed, s.episode, s.dt)
+        }));
         let n = sim.stepper.channels();
         Ok(Some(Self {
             specs: specs.to_vec(),
@@ -556,11 +559,7 @@ impl SimulatorBlock {
         if self.step >= self.specs[0].steps {
             return Ok(None);
         }
-        for (l, noise) in self.noise.iter_mut().enumerate() {
-            for d in self.dw.iter_mut() {
-                noise.fill(std::slice::from_mut(&mut d[l]));
-            }
-        }
+        self.noise.fill_channels(&mut self.dw);
         match &mut self.engine {
             Engine::Sparse { batch, state, .. } => {
                 batch.simulate(state, lambda, &self.dw, &mut self.dr)

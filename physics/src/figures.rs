@@ -228,27 +228,27 @@ pub fn stepper_figures(scale: f64) -> Result<Vec<Figure>> {
     Ok(out)
 }
 
-/// The strong error of the Ising chain's final state (infidelity against the SSE on `2^15`
-/// steps, on the record that reference produced, `lambda_T` held over `T`, mean over `paths`
-/// records) and the time per episode: the first-order map at 2048 steps (the paper's step)
-/// against the split scheme at 128 and 256, same run.
-pub fn split_figures(chain: &IsingChain, paths: u64) -> Result<Vec<Figure>> {
-    const FINE: usize = 1 << 15;
+/// For each `(scheme, steps)` of `runs` (`steps` dividing `2^fine`): the mean over `paths`
+/// records of the final state's infidelity against a reference SSE on `2^fine` steps, on the
+/// record that reference produced (each scheme filters it at its own step), and the mean
+/// seconds per episode. `lambda_T` is held over `T` from the ground state of `H(lambda_0)`.
+pub fn strong_errors(
+    chain: &IsingChain,
+    runs: &[(Scheme, usize)],
+    fine: u32,
+    paths: u64,
+) -> Result<Vec<(f64, f64)>> {
+    let fine_steps = 1usize << fine;
     let p = chain.params();
     let (t, lambda) = (p.duration, p.lambda_t);
     let init = State::Pure(spectrum::ground_state(chain, p.lambda_0)?.ground_state);
-    let runs = [
-        (Scheme::Sse, 2048),
-        (Scheme::SseSplit, 128),
-        (Scheme::SseSplit, 256),
-    ];
-    let (mut err, mut secs) = ([0.0; 3], [0.0; 3]);
+    let mut out = vec![(0.0, 0.0); runs.len()];
     for path in 0..paths {
-        let fdt = t / FINE as f64;
+        let fdt = t / fine_steps as f64;
         let mut noise = WienerNoise::new(5, path, fdt);
         let mut reference = Stepper::new(chain, Scheme::Sse, fdt)?;
         let mut truth = init.clone();
-        let mut record = vec![0.0; FINE];
+        let mut record = vec![0.0; fine_steps];
         let (mut dw, mut dr) = ([0.0], [0.0]);
         for r in record.iter_mut() {
             noise.fill(&mut dw);
@@ -258,20 +258,37 @@ pub fn split_figures(chain: &IsingChain, paths: u64) -> Result<Vec<Figure>> {
         let State::Pure(want) = &truth else {
             unreachable!("the SSE integrates state vectors")
         };
-        for (k, &(scheme, steps)) in runs.iter().enumerate() {
+        for ((err, secs), &(scheme, steps)) in out.iter_mut().zip(runs) {
             let mut stepper = Stepper::new(chain, scheme, t / steps as f64)?;
             let mut s = init.clone();
             let start = Instant::now();
-            for chunk in record.chunks(FINE / steps) {
+            for chunk in record.chunks(fine_steps / steps) {
                 stepper.step(&mut s, lambda, &[chunk.iter().sum()])?;
             }
-            secs[k] += start.elapsed().as_secs_f64() / paths as f64;
+            *secs += start.elapsed().as_secs_f64() / paths as f64;
             let State::Pure(got) = &s else {
-                unreachable!("the SSE integrates state vectors")
+                unreachable!("a pure-state scheme integrates state vectors")
             };
-            err[k] += (1.0 - want.dotc(got).norm_sqr()) / paths as f64;
+            *err += (1.0 - want.dotc(got).norm_sqr()) / paths as f64;
         }
     }
+    Ok(out)
+}
+
+/// The strong error of the Ising chain's final state (infidelity against the SSE on `2^15`
+/// steps, on the record that reference produced, `lambda_T` held over `T`, mean over `paths`
+/// records) and the time per episode: the first-order map at 2048 steps (the paper's step)
+/// against the split scheme at 128 and 256, same run.
+pub fn split_figures(chain: &IsingChain, paths: u64) -> Result<Vec<Figure>> {
+    let p = chain.params();
+    let runs = [
+        (Scheme::Sse, 2048),
+        (Scheme::SseSplit, 128),
+        (Scheme::SseSplit, 256),
+    ];
+    let measured = strong_errors(chain, &runs, 15, paths)?;
+    let err: [f64; 3] = std::array::from_fn(|k| measured[k].0);
+    let secs: [f64; 3] = std::array::from_fn(|k| measured[k].1);
     let ms = secs.map(|s| s * 1e3);
     Ok(vec![
         figure(

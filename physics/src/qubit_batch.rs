@@ -98,6 +98,14 @@ impl LaneNoise {
         )
     }
 
+    /// The noise of [`LANES`] given streams, lane by lane (for lanes of other seeds or
+    /// streams than `first..first + LANES`).
+    pub fn of(streams: impl IntoIterator<Item = WienerNoise>) -> Self {
+        let noise: Vec<WienerNoise> = streams.into_iter().collect();
+        assert_eq!(noise.len(), LANES, "one noise stream per lane");
+        Self(noise)
+    }
+
     /// One increment per lane, each lane's next draw.
     pub fn fill(&mut self, dw: &mut [f64; LANES]) {
         for (d, n) in dw.iter_mut().zip(&mut self.0) {

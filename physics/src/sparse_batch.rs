@@ -330,14 +330,20 @@ impl LaneOp {
     fn row_dot(&self, r: usize, x: &[Lanes], lane_vals: &[Lanes]) -> Lanes {
         let mut acc = Lanes::ZERO;
         for p in self.row_ptr[r]..self.row_ptr[r + 1] {
-            let slot = self.slots[p];
-            let v = match slot {
-                Slot::Lane(i) => lane_vals[i],
-                _ => Lanes::ZERO,
-            };
-            add_weighted(&mut acc, slot, &v, &x[self.cols[p]]);
+            self.add_entry(&mut acc, p, x, lane_vals);
         }
         acc
+    }
+
+    /// `acc += v_p x[cols_p]` for entry `p`, whatever its kind.
+    #[inline(always)]
+    fn add_entry(&self, acc: &mut Lanes, p: usize, x: &[Lanes], lane_vals: &[Lanes]) {
+        let slot = self.slots[p];
+        let v = match slot {
+            Slot::Lane(i) => lane_vals[i],
+            _ => Lanes::ZERO,
+        };
+        add_weighted(acc, slot, &v, &x[self.cols[p]]);
     }
 
     /// [`LaneOp::row_dot`] run by run: the same sum, dispatching on the kind once per run
@@ -370,12 +376,7 @@ impl LaneOp {
                 }
                 _ => {
                     for p in entries {
-                        let slot = self.slots[p];
-                        let v = match slot {
-                            Slot::Lane(i) => lane_vals[i],
-                            _ => Lanes::ZERO,
-                        };
-                        add_weighted(&mut acc, slot, &v, &x[self.cols[p]]);
+                        self.add_entry(&mut acc, p, x, lane_vals);
                     }
                 }
             }

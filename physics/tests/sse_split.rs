@@ -8,7 +8,7 @@ mod common;
 use nalgebra::{DMatrix, DVector};
 use num_complex::Complex64;
 use physics::models::{IsingChain, IsingParams, MeasurementNorm, Qubit, QubitParams};
-use physics::{Model, Scheme, State, Stepper, WienerNoise, spectrum};
+use physics::{Model, Scheme, State, Stepper, spectrum};
 
 type C = Complex64;
 
@@ -122,40 +122,6 @@ fn its_ensemble_mean_is_lindblad() {
     eprintln!("ising sse-split: largest deviation {worst:.2} of its bound");
 }
 
-/// Mean infidelity of the final state against a reference on `2^fine` steps, on the record
-/// the reference produced, over `paths` records, for each `(scheme, steps)`.
-fn strong_errors(m: &IsingChain, runs: &[(Scheme, usize)], fine: u32, paths: u64) -> Vec<f64> {
-    let p = m.params();
-    let (t, lambda) = (p.duration, p.lambda_t);
-    let init = ground(m);
-    let fine_steps = 1usize << fine;
-    let mut err = vec![0.0; runs.len()];
-    for path in 0..paths {
-        let fdt = t / fine_steps as f64;
-        let mut noise = WienerNoise::new(5, path, fdt);
-        let mut reference = Stepper::new(m, Scheme::Sse, fdt).unwrap();
-        let mut truth = init.clone();
-        let mut record = vec![0.0; fine_steps];
-        let (mut dw, mut dr) = ([0.0], [0.0]);
-        for r in record.iter_mut() {
-            noise.fill(&mut dw);
-            reference
-                .simulate(&mut truth, lambda, &dw, &mut dr)
-                .unwrap();
-            *r = dr[0];
-        }
-        for (e, &(scheme, steps)) in err.iter_mut().zip(runs) {
-            let mut st = Stepper::new(m, scheme, t / steps as f64).unwrap();
-            let mut s = init.clone();
-            for chunk in record.chunks(fine_steps / steps) {
-                st.step(&mut s, lambda, &[chunk.iter().sum()]).unwrap();
-            }
-            *e += infidelity(&s, &truth) / paths as f64;
-        }
-    }
-    err
-}
-
 #[test]
 fn an_eighth_of_the_steps_beats_the_first_order_map() {
     // The paper's chain (N = 4, collective measurement, lambda_T held over T): the first-order
@@ -169,7 +135,11 @@ fn an_eighth_of_the_steps_beats_the_first_order_map() {
         (Scheme::SseSplit, 256),
         (Scheme::SseSplit, 512),
     ];
-    let e = strong_errors(&m, &runs, 15, 6);
+    let e: Vec<f64> = physics::figures::strong_errors(&m, &runs, 15, 6)
+        .unwrap()
+        .into_iter()
+        .map(|(err, _)| err)
+        .collect();
     eprintln!(
         "infidelities: sse 2048 {:.2e}, split 128 {:.2e}, 256 {:.2e}, 512 {:.2e}",
         e[0], e[1], e[2], e[3]

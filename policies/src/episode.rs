@@ -137,13 +137,13 @@ pub fn run_episode_block(
     for (l, lam) in lambda.iter_mut().enumerate() {
         *lam = specs[l.min(n - 1)].initial_control;
     }
+    let mut dr: Vec<[f64; LANES]> = Vec::new();
     for k in 0..steps {
-        let dr: Vec<[f64; LANES]> = block
-            .advance(&lambda)?
-            .ok_or_else(|| {
-                PhysicsError::Numerical(format!("simulator ended after {k} of {steps} steps"))
-            })?
-            .to_vec();
+        // Copied out: the truth is read from the block below.
+        dr.clear();
+        dr.extend_from_slice(block.advance(&lambda)?.ok_or_else(|| {
+            PhysicsError::Numerical(format!("simulator ended after {k} of {steps} steps"))
+        })?);
         let step = k as u64;
         let mut next = lambda;
         let (fidelity, energy) = block.fidelity_energy();

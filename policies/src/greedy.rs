@@ -250,9 +250,6 @@ impl Greedy {
         applied: f64,
         state: &dyn Fn() -> State,
     ) -> Result<f64> {
-        if !self.ready || self.prepared.is_none() {
-            return Err(PolicyError::NotReset(self.name.clone()));
-        }
         self.decide(step, applied, Some(state))
     }
 
