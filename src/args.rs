@@ -7,6 +7,7 @@ pub use crate::flags::parse_bloch;
 use anyhow::{Context, Result};
 use clap::Args;
 use messages::keys::RunKeys;
+use physics::model_file::ModelFile;
 use physics::{EpisodeSpec, MAX_STEPS, ModelSpec, Scheme, StateData, TargetSpec, presets};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -184,10 +185,11 @@ pub struct EpisodeArgs {
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
     /// Control bound L >= 0: controls lie in [-L, L] [default: 4, the paper's code; ising
-    /// max(|lambda_0|, |lambda_T|) + 6].
+    /// max(|lambda_0|, |lambda_T|) + 6; a model file's control.min and control.max].
     #[arg(long = "lambda-max", allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_max: Option<f64>,
-    /// Control held over the first interval, in [-L, L] [default: 0; ising lambda_0].
+    /// Control held over the first interval, within the bounds [default: 0; ising lambda_0; a
+    /// model file's control.initial].
     #[arg(long = "initial-control", allow_hyphen_values = true, value_parser = flags::finite)]
     pub initial_control: Option<f64>,
 }
@@ -200,9 +202,20 @@ impl std::ops::Deref for EpisodeArgs {
     }
 }
 
-/// Steps and time step of a model's runs: the given values, else 100 steps of 0.03 (the paper's
-/// code), or for the chain 2000 steps over its duration `T`.
-pub fn steps_and_dt(spec: &ModelSpec, steps: Option<usize>, dt: Option<f64>) -> (usize, f64) {
+/// Steps and time step of a model's runs: the given values, else a model file's, else 100
+/// steps of 0.03 (the paper's code), or for the chain 2000 steps over its duration `T`.
+pub fn steps_and_dt(
+    spec: &ModelSpec,
+    file: Option<&ModelFile>,
+    steps: Option<usize>,
+    dt: Option<f64>,
+) -> (usize, f64) {
+    if let Some(f) = file {
+        return (
+            steps.or(f.steps).unwrap_or(presets::QUBIT_STEPS),
+            dt.or(f.dt).unwrap_or(presets::QUBIT_DT),
+        );
+    }
     match spec {
         ModelSpec::Ising(p) => {
             let steps = steps.unwrap_or(presets::ISING_TABLE2.steps);
@@ -215,8 +228,12 @@ pub fn steps_and_dt(spec: &ModelSpec, steps: Option<usize>, dt: Option<f64>) -> 
     }
 }
 
-/// The default scheme of a model: SSE for a chain at unit efficiency, else Rouchon.
-pub fn default_scheme(spec: &ModelSpec) -> Scheme {
+/// The default scheme of a model: a model file's, SSE for a chain at unit efficiency, else
+/// Rouchon.
+pub fn default_scheme(spec: &ModelSpec, file: Option<&ModelFile>) -> Scheme {
+    if let Some(s) = file.and_then(|f| f.scheme) {
+        return s;
+    }
     match spec {
         ModelSpec::Ising(p) if p.eta == 1.0 => Scheme::Sse,
         _ => Scheme::Rouchon,
@@ -287,8 +304,8 @@ impl EpisodeArgs {
     pub fn episodes(&self, default_episodes: u64) -> Result<Episodes> {
         let count = self.episodes.unwrap_or(default_episodes);
         flags::count("episodes", count, 1, u64::from(u32::MAX), UINT32_WIRE)?;
-        let model_spec = self.model.spec(self.model.single_n()?)?;
-        let (steps, dt) = steps_and_dt(&model_spec, self.steps, self.dt);
+        let (model_spec, file) = self.model.spec_and_file(self.model.single_n()?)?;
+        let (steps, dt) = steps_and_dt(&model_spec, file.as_ref(), self.steps, self.dt);
         flags::count("steps", steps as u64, 1, MAX_STEPS as u64, UINT32_WIRE)?;
         flags::positive("dt", dt)?;
         flags::float(
@@ -298,47 +315,61 @@ impl EpisodeArgs {
             "the episode's duration steps x dt must be finite",
         )?;
         let model = model_spec.build()?;
-        let scheme = self.scheme.unwrap_or(default_scheme(&model_spec));
+        let scheme = self
+            .scheme
+            .unwrap_or(default_scheme(&model_spec, file.as_ref()));
         // The chain's protocol runs from lambda_0 to lambda_T: its default bound covers both
         // with the decision transformer's margin, and interval 0 holds lambda_0.
-        let (default_l, default_initial) = match &model_spec {
-            ModelSpec::Ising(p) => (
-                p.lambda_0.abs().max(p.lambda_t.abs())
-                    + learning::refine::IsingTask::default().margin,
-                p.lambda_0,
+        // A model file gives its own bounds and first control.
+        let (default_bounds, default_initial) = match (&file, &model_spec) {
+            (Some(f), _) => (
+                (f.control_min, f.control_max),
+                f.initial_control
+                    .unwrap_or(0.0_f64.clamp(f.control_min, f.control_max)),
             ),
-            _ => (4.0, 0.0),
+            (None, ModelSpec::Ising(p)) => {
+                let l = p.lambda_0.abs().max(p.lambda_t.abs())
+                    + learning::refine::IsingTask::default().margin;
+                ((-l, l), p.lambda_0)
+            }
+            _ => ((-4.0, 4.0), 0.0),
         };
-        let l = self.lambda_max.unwrap_or(default_l);
-        flags::non_negative("lambda-max", l)?;
+        if let Some(l) = self.lambda_max {
+            flags::non_negative("lambda-max", l)?;
+        }
+        let (lambda_min, lambda_max) = self.lambda_max.map_or(default_bounds, |l| (-l, l));
         let initial_control = self.initial_control.unwrap_or(default_initial);
         flags::float(
             "initial-control",
             initial_control,
-            initial_control.abs() <= l,
+            (lambda_min..=lambda_max).contains(&initial_control),
             &format!(
-                "must lie within [-L, L] = [{}, {l}] (L from --lambda-max)",
-                -l
+                "must lie within the control bounds [{lambda_min}, {lambda_max}] (--lambda-max, or the model file's)"
             ),
         )?;
         let init = crate::states::initial_state(
             &model_spec,
+            file.as_ref(),
             model.as_ref(),
             self.init.as_deref(),
             initial_control,
             scheme,
         )
         .with_context(|| state_flag("init", self.init.as_deref()))?;
-        let target =
-            match crate::states::target(&model_spec, model.as_ref(), self.target.as_deref())
-                .with_context(|| state_flag("target", self.target.as_deref()))?
-            {
-                physics::ensemble::Target::Bloch(n) => TargetSpec::Bloch(n),
-                physics::ensemble::Target::Pure(v) => TargetSpec::Pure {
-                    re: v.iter().map(|z| z.re).collect(),
-                    im: v.iter().map(|z| z.im).collect(),
-                },
-            };
+        let target = match crate::states::target(
+            &model_spec,
+            file.as_ref(),
+            model.as_ref(),
+            self.target.as_deref(),
+        )
+        .with_context(|| state_flag("target", self.target.as_deref()))?
+        {
+            physics::ensemble::Target::Bloch(n) => TargetSpec::Bloch(n),
+            physics::ensemble::Target::Pure(v) => TargetSpec::Pure {
+                re: v.iter().map(|z| z.re).collect(),
+                im: v.iter().map(|z| z.im).collect(),
+            },
+        };
         let first = EpisodeSpec {
             model: model_spec,
             scheme,
@@ -348,8 +379,8 @@ impl EpisodeArgs {
             episode: 0,
             initial: StateData::from_state(&init),
             target,
-            lambda_min: -l,
-            lambda_max: l,
+            lambda_min,
+            lambda_max,
             initial_control,
         };
         first.validate().map_err(flag_error)?;

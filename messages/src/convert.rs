@@ -2,8 +2,12 @@
 
 use crate::v1;
 use crate::{MessageError, Result};
-use physics::models::{IsingParams, MeasurementNorm, QubitCavityParams, QubitParams};
+use physics::models::{
+    ChannelData, CustomSpec, IsingParams, MeasurementNorm, ObservableData, OpData,
+    QubitCavityParams, QubitParams,
+};
 use physics::{EpisodeSpec, ModelSpec, Scheme, StateData, TargetSpec};
+use std::sync::Arc;
 
 fn invalid(reason: impl Into<String>) -> MessageError {
     MessageError::Invalid {
@@ -47,6 +51,7 @@ pub fn model_to_wire(m: &ModelSpec) -> v1::ModelSpec {
             lambda_t: p.lambda_t,
             duration: p.duration,
         }),
+        ModelSpec::Custom(c) => Model::Custom(custom_to_wire(c)),
     };
     v1::ModelSpec { model: Some(model) }
 }
@@ -88,6 +93,88 @@ pub fn model_from_wire(m: &v1::ModelSpec) -> Result<ModelSpec> {
             lambda_t: p.lambda_t,
             duration: p.duration,
         }),
+        Model::Custom(c) => ModelSpec::Custom(Arc::new(custom_from_wire(c)?)),
+    })
+}
+
+fn op_to_wire(o: &OpData) -> v1::SparseOperator {
+    v1::SparseOperator {
+        rows: o.rows.clone(),
+        cols: o.cols.clone(),
+        re: o.re.clone(),
+        im: o.im.clone(),
+    }
+}
+
+fn op_from_wire(o: Option<&v1::SparseOperator>) -> OpData {
+    o.map(|o| OpData {
+        rows: o.rows.clone(),
+        cols: o.cols.clone(),
+        re: o.re.clone(),
+        im: o.im.clone(),
+    })
+    .unwrap_or_default()
+}
+
+fn custom_to_wire(c: &CustomSpec) -> v1::CustomModel {
+    v1::CustomModel {
+        name: c.name.clone(),
+        dim: c.dim as u32,
+        h_drift: Some(op_to_wire(&c.h_drift)),
+        h_control: Some(op_to_wire(&c.h_control)),
+        channels: c
+            .channels
+            .iter()
+            .map(|ch| v1::MeasuredChannel {
+                op: Some(op_to_wire(&ch.op)),
+                eta: ch.eta,
+            })
+            .collect(),
+        observables: c
+            .observables
+            .iter()
+            .map(|o| v1::NamedObservable {
+                name: o.name.clone(),
+                op: Some(op_to_wire(&o.op)),
+            })
+            .collect(),
+        energy_control: c.energy_control,
+        qubit: c.qubit,
+    }
+}
+
+/// The custom model of a wire message. Only the shape is taken here (an absent operator is
+/// the zero operator); [`CustomSpec::validate`] checks the rest when the model is built.
+fn custom_from_wire(c: &v1::CustomModel) -> Result<CustomSpec> {
+    Ok(CustomSpec {
+        name: c.name.clone(),
+        dim: c.dim as usize,
+        h_drift: op_from_wire(c.h_drift.as_ref()),
+        h_control: op_from_wire(c.h_control.as_ref()),
+        channels: c
+            .channels
+            .iter()
+            .map(|ch| {
+                Ok(ChannelData {
+                    op: op_from_wire(Some(
+                        ch.op
+                            .as_ref()
+                            .ok_or_else(|| invalid("a channel without its operator"))?,
+                    )),
+                    eta: ch.eta,
+                })
+            })
+            .collect::<Result<_>>()?,
+        observables: c
+            .observables
+            .iter()
+            .map(|o| ObservableData {
+                name: o.name.clone(),
+                op: op_from_wire(o.op.as_ref()),
+            })
+            .collect(),
+        energy_control: c.energy_control,
+        qubit: c.qubit,
     })
 }
 
@@ -212,6 +299,16 @@ mod tests {
                 norm: MeasurementNorm::Mean,
                 ..Default::default()
             }),
+            ModelSpec::Custom(Arc::new(physics::models::CustomModel::spec_of(
+                &physics::models::IsingChain::new(IsingParams {
+                    n: 2,
+                    phi: 0.3,
+                    eta: 0.6,
+                    ..Default::default()
+                })
+                .unwrap(),
+                "chain-as-data",
+            ))),
         ];
         let schemes = [
             Scheme::Euler,
@@ -265,5 +362,56 @@ mod tests {
         w.dt = 0.03;
         w.scheme = 42;
         assert!(episode_from_wire(&w).is_err());
+    }
+
+    /// A spec whose model is given by its operators is refused, with the reason, when an
+    /// operator is damaged: a position outside the space, a non-Hermitian Hamiltonian, a
+    /// non-finite entry, a channel without its operator.
+    #[test]
+    fn damaged_custom_models_are_rejected_with_the_reason() {
+        let q = physics::models::Qubit::new(QubitParams::default()).unwrap();
+        let spec = EpisodeSpec {
+            model: ModelSpec::Custom(Arc::new(physics::models::CustomModel::spec_of(&q, "q"))),
+            scheme: Scheme::Rouchon,
+            dt: 0.03,
+            steps: 10,
+            seed: 1,
+            episode: 0,
+            initial: StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap()),
+            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+            lambda_min: -4.0,
+            lambda_max: 4.0,
+            initial_control: 0.0,
+        };
+        let good = episode_to_wire(&spec);
+        assert_eq!(episode_from_wire(&good).unwrap(), spec);
+        fn custom(w: &mut v1::EpisodeSpec) -> &mut v1::CustomModel {
+            match w.model.as_mut().and_then(|m| m.model.as_mut()) {
+                Some(v1::model_spec::Model::Custom(c)) => c,
+                _ => unreachable!("a custom model"),
+            }
+        }
+        let damages: [(&dyn Fn(&mut v1::CustomModel), &str); 5] = [
+            (
+                &|c| c.h_control.as_mut().unwrap().rows[0] = 9,
+                "outside a 2x2",
+            ),
+            (
+                &|c| c.h_control.as_mut().unwrap().im[0] = 1.0,
+                "not Hermitian",
+            ),
+            (
+                &|c| c.h_control.as_mut().unwrap().re[1] = f64::NAN,
+                "not finite",
+            ),
+            (&|c| c.channels[0].op = None, "without its operator"),
+            (&|c| c.dim = 1 << 20, "dimension"),
+        ];
+        for (damage, needle) in damages {
+            let mut w = good.clone();
+            damage(custom(&mut w));
+            let err = episode_from_wire(&w).unwrap_err().to_string();
+            assert!(err.contains(needle), "{needle}: {err}");
+        }
     }
 }

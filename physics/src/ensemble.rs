@@ -29,7 +29,7 @@ pub enum Target {
 /// Computes the per-step observables of one model.
 #[derive(Clone, Debug)]
 pub struct Probe {
-    names: Vec<&'static str>,
+    names: Vec<String>,
     ops: Vec<SparseOp>,
     target: Option<Target>,
     energy: SparseOp,
@@ -62,12 +62,12 @@ impl Probe {
             }
             Some(Target::Pure(_)) | None => {}
         }
-        let mut names: Vec<&'static str> = model.observables().iter().map(|(n, _)| *n).collect();
+        let mut names: Vec<String> = model.observables().iter().map(|(n, _)| n.clone()).collect();
         let ops = model.observables().iter().map(|(_, o)| o.clone()).collect();
         if target.is_some() {
-            names.push("fidelity");
+            names.push("fidelity".into());
         }
-        names.push("energy");
+        names.push("energy".into());
         let energy = model.hamiltonian(model.energy_control().unwrap_or(applied_lambda));
         Ok(Self {
             names,
@@ -77,8 +77,14 @@ impl Probe {
         })
     }
 
+    /// How many of the columns are the model's observables (the fidelity, if any, and the
+    /// energy follow them).
+    pub fn observable_count(&self) -> usize {
+        self.ops.len()
+    }
+
     /// Names of the columns [`Probe::measure`] writes.
-    pub fn names(&self) -> &[&'static str] {
+    pub fn names(&self) -> &[String] {
         &self.names
     }
 

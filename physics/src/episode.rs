@@ -349,6 +349,17 @@ pub struct Simulator {
     step: usize,
 }
 
+/// The truth in a probe's row: the observables (the first three are the Bloch vector), then
+/// the fidelity and the energy.
+fn truth_of_row(row: &[f64], observables: usize, purity: f64) -> Truth {
+    Truth {
+        bloch: [row[0], row[1], row[2]],
+        fidelity: row[observables],
+        energy: row[observables + 1],
+        purity,
+    }
+}
+
 impl Simulator {
     /// Validates `spec` and prepares step 0.
     pub fn new(spec: EpisodeSpec) -> Result<Self> {
@@ -418,13 +429,7 @@ impl Simulator {
     pub fn truth(&self) -> Truth {
         let mut row = vec![0.0; self.probe.names().len()];
         self.probe.measure(&self.state, &mut row);
-        // Probe columns: sx, sy, sz, fidelity, energy.
-        Truth {
-            bloch: [row[0], row[1], row[2]],
-            fidelity: row[3],
-            energy: row[4],
-            purity: self.state.purity(),
-        }
+        truth_of_row(&row, self.probe.observable_count(), self.state.purity())
     }
 
     /// The spec.
@@ -640,7 +645,8 @@ impl SimulatorBlock {
             _ => false,
         };
         if observed {
-            return (self.cols[3], self.cols[4]);
+            let k = self.probe.observable_count();
+            return (self.cols[k], self.cols[k + 1]);
         }
         let (mut f, mut e) = ([0.0; LANES], [0.0; LANES]);
         for l in 0..LANES {
@@ -655,12 +661,7 @@ impl SimulatorBlock {
         let state = self.state(l);
         let mut row = vec![0.0; self.probe.names().len()];
         self.probe.measure(&state, &mut row);
-        Truth {
-            bloch: [row[0], row[1], row[2]],
-            fidelity: row[3],
-            energy: row[4],
-            purity: state.purity(),
-        }
+        truth_of_row(&row, self.probe.observable_count(), state.purity())
     }
 }
 

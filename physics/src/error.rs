@@ -42,6 +42,10 @@ pub enum PhysicsError {
         /// Increments given.
         got: usize,
     },
+    /// A model given by its operators (a model file, or a spec from the network) is not one
+    /// qloop can integrate; the text says what and where.
+    #[error("invalid model: {0}")]
+    InvalidModel(String),
     /// A numerical procedure failed (e.g. an eigen-solver did not converge).
     #[error("numerical failure: {0}")]
     Numerical(String),

@@ -20,6 +20,7 @@ pub mod figures;
 mod filter;
 pub mod hash;
 mod lindblad;
+pub mod model_file;
 pub mod models;
 mod noise;
 pub mod operators;

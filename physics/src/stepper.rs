@@ -264,6 +264,17 @@ impl Stepper {
         })
     }
 
+    /// As [`Stepper::new`], but on the general sparse kernel even where the qubit's fixed-size
+    /// kernel would serve: the cross-check of a model given by its operators against the
+    /// hand-written kernel (the same equations, rounded differently).
+    pub fn general(model: &dyn Model, scheme: Scheme, dt: f64) -> Result<Self> {
+        let mut s = Self::new(model, scheme, dt)?;
+        if matches!(s.kernel, Kernel::Qubit(_)) {
+            s.kernel = Kernel::Sparse(Box::new(Self::sparse_kernel(model, scheme, dt)));
+        }
+        Ok(s)
+    }
+
     fn sparse_kernel(model: &dyn Model, scheme: Scheme, dt: f64) -> SparseKernel {
         let dim = model.dim();
         let channels = model.channels();

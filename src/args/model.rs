@@ -4,9 +4,12 @@
 use crate::flags;
 use anyhow::{Result, anyhow, bail};
 use clap::{Args, ValueEnum};
+use physics::model_file::{ModelFile, parse_override};
 use physics::models::{IsingParams, MeasurementNorm, QubitCavityParams, QubitParams};
 use physics::{ModelSpec, PhysicsError};
 use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::sync::Arc;
 
 /// Which physical system.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize, Deserialize, Default)]
@@ -52,6 +55,15 @@ pub struct ModelArgs {
     /// System: qubit, qubit-cavity or ising [default: qubit].
     #[arg(long, value_enum)]
     pub model: Option<ModelKind>,
+    /// A model file (TOML, docs/models.md) instead of --model: your own system as data.
+    /// systems/ holds the three built-in models and two lab-shaped ones as files.
+    #[arg(long = "model-file", value_name = "FILE", conflicts_with = "model")]
+    #[serde(default)]
+    pub model_file: Option<PathBuf>,
+    /// Set a model file's parameter, NAME=VALUE (repeatable; --model-file only).
+    #[arg(long = "param", value_name = "NAME=VALUE", value_parser = parse_override)]
+    #[serde(default)]
+    pub params: Vec<(String, f64)>,
     /// The measured channel, every model's.
     #[command(flatten)]
     #[serde(flatten)]
@@ -238,9 +250,39 @@ impl ModelArgs {
         Ok(())
     }
 
+    /// The model file of `--model-file`, read and evaluated with the `--param`s (`None`
+    /// without one). The built-in models' flags are refused beside it.
+    pub fn file(&self) -> Result<Option<ModelFile>> {
+        let Some(path) = &self.model_file else {
+            if let Some((k, _)) = self.params.first() {
+                bail!("--param {k}=... sets a model file's parameter: give --model-file");
+            }
+            return Ok(None);
+        };
+        for (flags, _) in self.groups() {
+            if let Some((name, _)) = flags.iter().find(|(_, given)| *given) {
+                bail!(
+                    "--{name} is a parameter of the built-in models; set a model file's parameters with --param NAME=VALUE"
+                );
+            }
+        }
+        Ok(Some(ModelFile::read(path, &self.params)?))
+    }
+
+    /// The model spec and, under `--model-file`, the file it comes from.
+    pub fn spec_and_file(&self, n: usize) -> Result<(ModelSpec, Option<ModelFile>)> {
+        match self.file()? {
+            Some(f) => Ok((ModelSpec::Custom(Arc::new(f.spec.clone())), Some(f))),
+            None => Ok((self.spec(n)?, None)),
+        }
+    }
+
     /// The model spec, with chain length `n` for the Ising chain, every parameter checked
-    /// (an error names the flag).
+    /// (an error names the flag); a model file's under `--model-file`.
     pub fn spec(&self, n: usize) -> Result<ModelSpec> {
+        if self.model_file.is_some() {
+            return Ok(self.spec_and_file(n)?.0);
+        }
         self.reject_foreign(self.kind())?;
         let spec = self.unchecked_spec(n);
         spec.validate().map_err(flag_error)?;

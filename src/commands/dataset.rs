@@ -214,6 +214,11 @@ pub fn run(args: DatasetArgs) -> Result<()> {
             };
             ((p.eta, p.eps, p.kappa), Some(mode))
         }
+        ModelSpec::Custom(_) => {
+            bail!(
+                "qloop dataset makes the teacher datasets of the built-in qubit models; a model file is not one of them"
+            )
+        }
         ModelSpec::Ising(_) => {
             bail!(
                 "unknown --model \"ising\" for qloop dataset (expected qubit or qubit-cavity; the chain's decision transformer makes its own data: qloop train --policy decision-transformer)"

@@ -64,7 +64,7 @@ pub struct EnsembleReport {
     /// Times `t_k = k dt`, `k = 0..=steps`.
     pub t: Vec<f64>,
     /// Observable names, in column order.
-    pub names: Vec<&'static str>,
+    pub names: Vec<String>,
     /// Means, `mean[k][j]` for time `k` and observable `j`.
     pub mean: Vec<Vec<f64>>,
     /// Standard errors of the means, same layout.
@@ -123,11 +123,12 @@ fn check_memory(traj: usize, steps: usize, columns: usize, threads: usize) -> Re
 /// Runs the ensemble described by `args` (already merged with its config file).
 pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleReport> {
     let n = args.model.single_n()?;
-    let spec = args.model.spec(n)?;
+    let (spec, file) = args.model.spec_and_file(n)?;
+    let file = file.as_ref();
     let model = spec.build()?;
     let lambda = args.lambda.unwrap_or(0.0);
-    let (steps, dt) = steps_and_dt(&spec, args.steps, args.dt);
-    let scheme = args.scheme.unwrap_or(default_scheme(&spec));
+    let (steps, dt) = steps_and_dt(&spec, file, args.steps, args.dt);
+    let scheme = args.scheme.unwrap_or(default_scheme(&spec, file));
     let traj = args.traj.unwrap_or(1000);
     flags::at_least("traj", traj as u64, 1)?;
     flags::at_least("steps", steps as u64, 1)?;
@@ -142,9 +143,16 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     check_memory(traj, steps, model.observables().len() + 2, threads)?;
     let seed = args.seed.unwrap_or(0);
     let stepper = Stepper::new(model.as_ref(), scheme, dt)?;
-    let init = initial_state(&spec, model.as_ref(), args.init.as_deref(), lambda, scheme)
-        .with_context(|| state_flag("init", args.init.as_deref()))?;
-    let target = target(&spec, model.as_ref(), args.target.as_deref())
+    let init = initial_state(
+        &spec,
+        file,
+        model.as_ref(),
+        args.init.as_deref(),
+        lambda,
+        scheme,
+    )
+    .with_context(|| state_flag("init", args.init.as_deref()))?;
+    let target = target(&spec, file, model.as_ref(), args.target.as_deref())
         .with_context(|| state_flag("target", args.target.as_deref()))?;
     let probe = Probe::new(model.as_ref(), Some(target), lambda)?;
     let k = probe.names().len();

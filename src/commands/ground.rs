@@ -34,7 +34,7 @@ pub struct GroundArgs {
 #[derive(Clone, Debug, Serialize)]
 pub struct GroundRow {
     /// Model name.
-    pub model: &'static str,
+    pub model: String,
     /// Chain length (ising only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub n: Option<usize>,
@@ -70,7 +70,7 @@ pub fn compute(args: &GroundArgs) -> Result<Vec<GroundRow>> {
         let start = Instant::now();
         let s = spectrum::ground_state(model.as_ref(), lambda)?;
         rows.push(GroundRow {
-            model: spec.name(),
+            model: spec.name().to_string(),
             n,
             dim: model.dim(),
             lambda,

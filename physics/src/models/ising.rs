@@ -115,7 +115,7 @@ pub struct IsingChain {
     h_drift: SparseOp,
     h_control: SparseOp,
     channels: Vec<Channel>,
-    observables: Vec<(&'static str, SparseOp)>,
+    observables: Vec<(String, SparseOp)>,
 }
 
 fn real(v: f64) -> Complex64 {
@@ -174,7 +174,11 @@ impl IsingChain {
                 op,
                 eta: params.eta,
             }],
-            observables: vec![("sx", mean_sx), ("sy", mean_sy), ("sz", mean_sz)],
+            observables: vec![
+                ("sx".into(), mean_sx),
+                ("sy".into(), mean_sy),
+                ("sz".into(), mean_sz),
+            ],
             params,
         })
     }
@@ -186,7 +190,7 @@ impl IsingChain {
 }
 
 impl Model for IsingChain {
-    fn name(&self) -> &'static str {
+    fn name(&self) -> &str {
         "ising"
     }
     fn dim(&self) -> usize {
@@ -201,7 +205,7 @@ impl Model for IsingChain {
     fn channels(&self) -> &[Channel] {
         &self.channels
     }
-    fn observables(&self) -> &[(&'static str, SparseOp)] {
+    fn observables(&self) -> &[(String, SparseOp)] {
         &self.observables
     }
     fn energy_control(&self) -> Option<f64> {

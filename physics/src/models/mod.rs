@@ -4,10 +4,15 @@
 //! and diffusive measurement channels `(c, eta)` where `c` already carries the local-oscillator
 //! phase (`c e^{-i phi}`). One file per system.
 
+mod custom;
 mod ising;
 mod qubit;
 mod qubit_cavity;
 
+pub use custom::{
+    ChannelData, CustomModel, CustomSpec, MAX_CHANNELS, MAX_CUSTOM_DIM, MAX_OBSERVABLES,
+    ObservableData, OpData,
+};
 pub use ising::{IsingChain, IsingParams, MAX_SPINS, MeasurementNorm, PAPER_G};
 pub use qubit::{Qubit, QubitParams};
 pub use qubit_cavity::{MAX_MODE_DIM, QubitCavity, QubitCavityParams};
@@ -16,6 +21,7 @@ use crate::error::{Result, check};
 use crate::sparse::SparseOp;
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 /// One diffusive measurement channel: `dr = Tr[(c + c^dag) rho] dt + dW / sqrt(eta)`.
 #[derive(Clone, Debug, PartialEq)]
@@ -28,8 +34,8 @@ pub struct Channel {
 
 /// A continuously measured quantum system with a scalar control `lambda`.
 pub trait Model: Send + Sync + std::fmt::Debug {
-    /// Short name (`qubit`, `qubit-cavity`, `ising`).
-    fn name(&self) -> &'static str;
+    /// Short name (`qubit`, `qubit-cavity`, `ising`, or a model file's name).
+    fn name(&self) -> &str;
     /// Hilbert-space dimension.
     fn dim(&self) -> usize;
     /// `H(0)`.
@@ -40,7 +46,7 @@ pub trait Model: Send + Sync + std::fmt::Debug {
     fn channels(&self) -> &[Channel];
     /// Named Hermitian observables reported per step: `sx`, `sy`, `sz` of the qubit (of the
     /// reduced qubit for the cavity model; averaged over sites for a chain).
-    fn observables(&self) -> &[(&'static str, SparseOp)];
+    fn observables(&self) -> &[(String, SparseOp)];
     /// The control value whose Hamiltonian defines the reported energy, if the model has a
     /// fixed one (the Ising chain's `lambda_T`); `None` means the applied control.
     fn energy_control(&self) -> Option<f64> {
@@ -68,15 +74,19 @@ pub enum ModelSpec {
     QubitCavity(QubitCavityParams),
     /// The mixed-field Ising chain with a collective measurement.
     Ising(IsingParams),
+    /// A model given by its operators (a model file's; shared, since specs are cloned per
+    /// episode).
+    Custom(Arc<CustomSpec>),
 }
 
 impl ModelSpec {
-    /// The model's short name (`qubit`, `qubit-cavity`, `ising`).
-    pub fn name(&self) -> &'static str {
+    /// The model's short name (`qubit`, `qubit-cavity`, `ising`, or a custom model's own).
+    pub fn name(&self) -> &str {
         match self {
             ModelSpec::Qubit(_) => "qubit",
             ModelSpec::QubitCavity(_) => "qubit-cavity",
             ModelSpec::Ising(_) => "ising",
+            ModelSpec::Custom(c) => &c.name,
         }
     }
 
@@ -86,6 +96,7 @@ impl ModelSpec {
             ModelSpec::Qubit(p) => p.validate(),
             ModelSpec::QubitCavity(p) => p.validate(),
             ModelSpec::Ising(p) => p.validate(),
+            ModelSpec::Custom(c) => c.validate(),
         }
     }
 
@@ -95,6 +106,7 @@ impl ModelSpec {
             ModelSpec::Qubit(p) => Box::new(Qubit::new(p.clone())?),
             ModelSpec::QubitCavity(p) => Box::new(QubitCavity::new(p.clone())?),
             ModelSpec::Ising(p) => Box::new(IsingChain::new(p.clone())?),
+            ModelSpec::Custom(c) => Box::new(CustomModel::new(c)?),
         })
     }
 }

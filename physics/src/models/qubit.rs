@@ -51,7 +51,7 @@ pub struct Qubit {
     h_drift: SparseOp,
     h_control: SparseOp,
     channels: Vec<Channel>,
-    observables: Vec<(&'static str, SparseOp)>,
+    observables: Vec<(String, SparseOp)>,
 }
 
 impl Qubit {
@@ -66,7 +66,11 @@ impl Qubit {
                 op: sigma_minus().scaled(channel_prefactor(params.kappa, params.phi)),
                 eta: params.eta,
             }],
-            observables: vec![("sx", sigma_x()), ("sy", sigma_y()), ("sz", sigma_z())],
+            observables: vec![
+                ("sx".into(), sigma_x()),
+                ("sy".into(), sigma_y()),
+                ("sz".into(), sigma_z()),
+            ],
             params,
         })
     }
@@ -78,7 +82,7 @@ impl Qubit {
 }
 
 impl Model for Qubit {
-    fn name(&self) -> &'static str {
+    fn name(&self) -> &str {
         "qubit"
     }
     fn dim(&self) -> usize {
@@ -93,7 +97,7 @@ impl Model for Qubit {
     fn channels(&self) -> &[Channel] {
         &self.channels
     }
-    fn observables(&self) -> &[(&'static str, SparseOp)] {
+    fn observables(&self) -> &[(String, SparseOp)] {
         &self.observables
     }
 }

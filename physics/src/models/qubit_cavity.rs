@@ -77,7 +77,7 @@ pub struct QubitCavity {
     h_drift: SparseOp,
     h_control: SparseOp,
     channels: Vec<Channel>,
-    observables: Vec<(&'static str, SparseOp)>,
+    observables: Vec<(String, SparseOp)>,
 }
 
 impl QubitCavity {
@@ -105,9 +105,9 @@ impl QubitCavity {
                 eta: params.eta,
             }],
             observables: vec![
-                ("sx", sigma_x().kron(&im)),
-                ("sy", sigma_y().kron(&im)),
-                ("sz", sigma_z().kron(&im)),
+                ("sx".into(), sigma_x().kron(&im)),
+                ("sy".into(), sigma_y().kron(&im)),
+                ("sz".into(), sigma_z().kron(&im)),
             ],
             params,
         })
@@ -120,7 +120,7 @@ impl QubitCavity {
 }
 
 impl Model for QubitCavity {
-    fn name(&self) -> &'static str {
+    fn name(&self) -> &str {
         "qubit-cavity"
     }
     fn dim(&self) -> usize {
@@ -135,7 +135,7 @@ impl Model for QubitCavity {
     fn channels(&self) -> &[Channel] {
         &self.channels
     }
-    fn observables(&self) -> &[(&'static str, SparseOp)] {
+    fn observables(&self) -> &[(String, SparseOp)] {
         &self.observables
     }
 }

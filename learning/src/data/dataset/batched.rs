@@ -42,7 +42,7 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
     let fidelity = probe
         .names()
         .iter()
-        .position(|&n| n == "fidelity")
+        .position(|n| n == "fidelity")
         .ok_or_else(|| LearningError::Config("the probe has no fidelity column".into()))?;
     let run = Run {
         cfg,

@@ -1,0 +1,147 @@
+//! `--model-file` as a user runs it: a model that is not built in (two record channels) served
+//! by `qloop sim` and controlled by `qloop control` as separate processes on loopback, the
+//! recording resimulated and replayed bit for bit; `qloop ensemble` of a shipped file equal to
+//! the built-in model's; clear errors for flags that do not belong and for damaged files.
+
+mod common;
+use common::{Guard, fails_with, json, qloop, wait_with_timeout};
+
+use std::process::Stdio;
+use std::time::Duration;
+
+fn system(name: &str) -> String {
+    format!("{}/systems/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn a_model_file_runs_over_zenoh_and_its_recording_replays_bit_for_bit() {
+    let port = transport::free_loopback_port().unwrap();
+    let endpoint = transport::loopback_endpoint(port);
+    let dir = std::env::temp_dir().join(format!("qloop-model-file-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let rec = dir.join("heterodyne.mcap");
+    let model = system("qubit-heterodyne.toml");
+    let mut sim = Guard(
+        qloop()
+            .args(["sim", "--model-file", &model, "--listen", &endpoint])
+            .args(["--run", "mf", "--episodes", "2", "--steps", "30", "--json"])
+            .arg("--record")
+            .arg(&rec)
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    // The controller has no model file: it builds its filter from the spec's operators.
+    let mut control = Guard(
+        qloop()
+            .args(["control", "--connect", &endpoint, "--run", "mf"])
+            .args(["--policy", "greedy", "--episodes", "2", "--json"])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_with_timeout(&mut sim.0, Duration::from_secs(60)).success());
+    assert!(wait_with_timeout(&mut control.0, Duration::from_secs(30)).success());
+    let mut out = String::new();
+    std::io::Read::read_to_string(sim.0.stdout.as_mut().unwrap(), &mut out).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let outcomes = v["outcomes"].as_array().unwrap();
+    assert_eq!(outcomes.len(), 2);
+    for o in outcomes {
+        assert_eq!(o["missing"], 0, "{o}");
+        assert_eq!(o["rejected"], 0, "{o}");
+        assert!(o["final_fidelity"].as_f64().unwrap() > 0.0);
+    }
+    let rec = rec.to_str().unwrap();
+    // 2 episodes x 30 steps x (two record increments and the truth's fidelity).
+    let resim = json(&["resim", rec, "--json"]);
+    assert_eq!(resim["compared"], 180, "{resim}");
+    assert!(resim["divergence"].is_null(), "{resim}");
+    let out = qloop()
+        .args(["replay", rec, "--policy", "greedy"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && text.contains("60 controls identical"),
+        "{text}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_shipped_qubit_file_gives_the_built_in_qubits_ensemble() {
+    let common = ["--traj", "64", "--steps", "40", "--seed", "3", "--json"];
+    let file = json(
+        &[
+            &[
+                "ensemble",
+                "--model-file",
+                &system("qubit.toml"),
+                "--param",
+                "eta=0.6",
+            ][..],
+            &common[..],
+        ]
+        .concat(),
+    );
+    let builtin = json(
+        &[
+            &["ensemble", "--model", "qubit", "--eta", "0.6"][..],
+            &common[..],
+        ]
+        .concat(),
+    );
+    for name in ["sx", "sy", "sz", "fidelity"] {
+        let a = file["observables"][name]["mean"].as_array().unwrap();
+        let b = builtin["observables"][name]["mean"].as_array().unwrap();
+        assert_eq!(a.len(), 41);
+        for (x, y) in a.iter().zip(b) {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!((x - y).abs() < 1e-12, "{name}: {x} vs {y}");
+        }
+    }
+}
+
+#[test]
+fn flags_that_do_not_belong_and_damaged_files_are_refused() {
+    let qubit = system("qubit.toml");
+    fails_with(
+        &["ensemble", "--model-file", &qubit, "--eta", "0.5"],
+        "--eta is a parameter of the built-in models",
+    );
+    fails_with(
+        &["ensemble", "--model", "qubit", "--param", "eta=0.5"],
+        "give --model-file",
+    );
+    fails_with(
+        &["ensemble", "--model-file", &qubit, "--param", "zeta=1"],
+        "no parameter \"zeta\"",
+    );
+    fails_with(
+        &["ensemble", "--model-file", &qubit, "--model", "qubit"],
+        "cannot be used with",
+    );
+    fails_with(
+        &["ensemble", "--model-file", "/nonexistent.toml"],
+        "cannot read",
+    );
+    let dir = std::env::temp_dir().join(format!("qloop-bad-model-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.toml");
+    let text = std::fs::read_to_string(&qubit)
+        .unwrap()
+        .replace("eps / 2 * sz", "eps / 2 * sz + sx * sy");
+    std::fs::write(&bad, text).unwrap();
+    fails_with(
+        &["sim", "--model-file", bad.to_str().unwrap()],
+        "not Hermitian",
+    );
+    std::fs::write(&bad, b"\xff\xfe garbage").unwrap();
+    fails_with(
+        &["ensemble", "--model-file", bad.to_str().unwrap()],
+        "invalid model",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
