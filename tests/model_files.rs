@@ -145,3 +145,35 @@ fn flags_that_do_not_belong_and_damaged_files_are_refused() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `qloop ensemble --lindblad` on a model that is not built in: the means follow the Lindblad
+/// equation within the bound at a small step, and the check says so when they do not (Euler at
+/// a step too large for the Rabi drive).
+#[test]
+fn the_ensemble_of_a_model_file_follows_its_lindblad_equation() {
+    let model = system("qubit-dispersive.toml");
+    let run = |extra: &[&str]| {
+        let args = [
+            &["ensemble", "--model-file", &model, "--lindblad", "--json"][..],
+            &["--traj", "2000", "--lambda", "0.7"][..],
+            extra,
+        ]
+        .concat();
+        json(&args)["lindblad_check"]["worst"].as_f64().unwrap()
+    };
+    let good = run(&[]);
+    assert!(good <= 1.0, "rouchon at dt 0.01: {good}");
+    let coarse = run(&["--scheme", "euler", "--dt", "0.05", "--steps", "60"]);
+    assert!(coarse > 1.0, "euler at dt 0.05 passed the check: {coarse}");
+    fails_with(
+        &[
+            "ensemble",
+            "--model-file",
+            &system("ising.toml"),
+            "--param",
+            "n=7",
+            "--lindblad",
+        ],
+        "dimension <= 64",
+    );
+}

@@ -54,6 +54,35 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     physics::stats::percentile(sorted, p).unwrap_or(0.0)
 }
 
+/// Policies built, in the order of their names.
+type Built = Vec<Box<dyn policies::Policy>>;
+
+/// The policies that can serve `spec` (a model file's, say): with the default list
+/// (`defaults`), the others are left out with a note; a policy the user named that cannot
+/// serve it is an error, before any node starts.
+fn servable(
+    names: Vec<String>,
+    built: Vec<Box<dyn policies::Policy>>,
+    spec: &physics::EpisodeSpec,
+    defaults: bool,
+) -> Result<(Vec<String>, Built)> {
+    let (mut keep_names, mut keep) = (Vec::new(), Vec::new());
+    for (name, mut policy) in names.into_iter().zip(built) {
+        match policy.reset(spec) {
+            Ok(()) => {
+                keep_names.push(name);
+                keep.push(policy);
+            }
+            Err(e) if defaults => eprintln!("note: {name} is left out: {e}"),
+            Err(e) => anyhow::bail!("--policy {name}: {e}"),
+        }
+    }
+    if keep.is_empty() {
+        anyhow::bail!("none of the policies can serve these episodes");
+    }
+    Ok((keep_names, keep))
+}
+
 /// Runs the demo and returns each policy's reports (also used by tests).
 pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<Vec<PolicyResult>> {
     let policies = policies::registry::or_compared(&args.policy);
@@ -76,6 +105,7 @@ pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<
             learning::policy_by_name(p, weights).map_err(anyhow::Error::from)
         })
         .collect::<Result<_>>()?;
+    let (policies, built) = servable(policies, built, &specs[0], args.policy.is_empty())?;
     let port = free_loopback_port()?;
     let endpoint = loopback_endpoint(port);
     let sim_session = ZenohOptions::listening(&endpoint).open()?;

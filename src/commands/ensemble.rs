@@ -48,6 +48,27 @@ pub struct EnsembleArgs {
     #[arg(long)]
     #[serde(default)]
     pub one_by_one: bool,
+    /// Also integrate the Lindblad equation (the ensemble mean's deterministic law; RK4, four
+    /// substeps per step, models of dimension <= 64) and report every column beside it, with
+    /// the largest deviation as a fraction of 5 standard errors plus 2 dt (the schemes' weak
+    /// O(dt) error at rates of order 1).
+    #[arg(long)]
+    #[serde(default)]
+    pub lindblad: bool,
+}
+
+/// Largest dimension `--lindblad` integrates (dense matrices, cubic cost per step).
+const MAX_LINDBLAD_DIM: usize = 64;
+
+/// How far the ensemble means lie from the Lindblad solution.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LindbladCheck {
+    /// The Lindblad solution's value of every column, same layout as the means.
+    pub exact: Vec<Vec<f64>>,
+    /// The largest `|mean - exact| / (5 sem + 2 dt)`.
+    pub worst: f64,
+    /// Where it is: the column's name and the time.
+    pub at: (String, f64),
 }
 
 impl std::ops::Deref for EnsembleArgs {
@@ -75,6 +96,8 @@ pub struct EnsembleReport {
     pub spec: ModelSpec,
     /// The scheme used.
     pub scheme: Scheme,
+    /// The Lindblad comparison, under `--lindblad`.
+    pub lindblad: Option<LindbladCheck>,
 }
 
 impl EnsembleReport {
@@ -82,21 +105,31 @@ impl EnsembleReport {
     pub fn to_json(&self) -> Value {
         let mut obs = serde_json::Map::new();
         for (j, name) in self.names.iter().enumerate() {
-            obs.insert(
-                (*name).to_string(),
-                json!({
-                    "mean": self.mean.iter().map(|r| r[j]).collect::<Vec<_>>(),
-                    "sem": self.sem.iter().map(|r| r[j]).collect::<Vec<_>>(),
-                }),
-            );
+            let mut o = json!({
+                "mean": self.mean.iter().map(|r| r[j]).collect::<Vec<_>>(),
+                "sem": self.sem.iter().map(|r| r[j]).collect::<Vec<_>>(),
+            });
+            if let Some(l) = &self.lindblad {
+                o["lindblad"] = json!(l.exact.iter().map(|r| r[j]).collect::<Vec<_>>());
+            }
+            obs.insert((*name).to_string(), o);
         }
-        json!({
+        let mut out = json!({
             "t": self.t,
             "observables": obs,
             "traj": self.traj,
             "scheme": self.scheme.name(),
             "spec": self.spec,
-        })
+        });
+        if let Some(l) = &self.lindblad {
+            out["lindblad_check"] = json!({
+                "worst": l.worst,
+                "column": l.at.0,
+                "t": l.at.1,
+                "bound": "5 sem + 2 dt",
+            });
+        }
+        out
     }
 }
 
@@ -141,6 +174,12 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     )?;
     let threads = crate::limits::threads("threads", args.threads.unwrap_or(0))?;
     check_memory(traj, steps, model.observables().len() + 2, threads)?;
+    if args.lindblad && model.dim() > MAX_LINDBLAD_DIM {
+        anyhow::bail!(
+            "--lindblad integrates dense matrices: models of dimension <= {MAX_LINDBLAD_DIM}, this one has {}",
+            model.dim()
+        );
+    }
     let seed = args.seed.unwrap_or(0);
     let stepper = Stepper::new(model.as_ref(), scheme, dt)?;
     let init = initial_state(
@@ -196,15 +235,69 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     };
     bar.finish_and_clear();
     let (mean, sem) = (acc.mean(), acc.sem());
+    let mean: Vec<Vec<f64>> = mean.chunks(k).map(<[f64]>::to_vec).collect();
+    let sem: Vec<Vec<f64>> = sem.chunks(k).map(<[f64]>::to_vec).collect();
+    let lindblad = args.lindblad.then(|| {
+        let exact = lindblad_columns(model.as_ref(), &init, lambda, steps, dt, &probe);
+        compare(&exact, &mean, &sem, probe.names(), dt)
+    });
     Ok(EnsembleReport {
         t: (0..=steps).map(|s| s as f64 * dt).collect(),
         names: probe.names().to_vec(),
-        mean: mean.chunks(k).map(<[f64]>::to_vec).collect(),
-        sem: sem.chunks(k).map(<[f64]>::to_vec).collect(),
+        mean,
+        sem,
         traj,
         spec,
         scheme,
+        lindblad,
     })
+}
+
+/// The probe's columns on the Lindblad solution from `init` under `lambda`, at every step.
+fn lindblad_columns(
+    model: &dyn physics::Model,
+    init: &State,
+    lambda: f64,
+    steps: usize,
+    dt: f64,
+    probe: &Probe,
+) -> Vec<Vec<f64>> {
+    let l = physics::Lindblad::new(model);
+    let mut rho = init.to_density();
+    let mut rows = Vec::with_capacity(steps + 1);
+    for step in 0..=steps {
+        if step > 0 {
+            rho = l.evolve(&rho, lambda, dt, 4);
+        }
+        let mut row = vec![0.0; probe.names().len()];
+        probe.measure(&State::Density(rho.clone()), &mut row);
+        rows.push(row);
+    }
+    rows
+}
+
+/// The largest deviation of the means from `exact`, as a fraction of `5 sem + 2 dt`.
+fn compare(
+    exact: &[Vec<f64>],
+    mean: &[Vec<f64>],
+    sem: &[Vec<f64>],
+    names: &[String],
+    dt: f64,
+) -> LindbladCheck {
+    let mut worst = (0.0, (names[0].clone(), 0.0));
+    for (k, (e, (m, s))) in exact.iter().zip(mean.iter().zip(sem)).enumerate() {
+        for j in 0..e.len() {
+            let r = (m[j] - e[j]).abs() / (5.0 * s[j] + 2.0 * dt);
+            if r > worst.0 {
+                worst = (r, (names[j].clone(), k as f64 * dt));
+            }
+        }
+    }
+    LindbladCheck {
+        exact: exact.to_vec(),
+        worst: worst.0,
+        at: worst.1,
+    }
 }
 
 /// Entry point of `qloop ensemble`.
@@ -240,6 +333,26 @@ pub fn run(args: EnsembleArgs) -> Result<()> {
             print!("  {:>11.5} ± {:<7.5}", report.mean[k][j], report.sem[k][j]);
         }
         println!();
+        if let Some(l) = &report.lindblad {
+            print!("{:>9}", "lindblad");
+            for v in &l.exact[k] {
+                print!("  {v:>11.5}{:9}", "");
+            }
+            println!();
+        }
+    }
+    if let Some(l) = &report.lindblad {
+        println!(
+            "Lindblad check: the largest deviation is {:.2} of 5 s.e. + 2 dt ({} at t = {:.4}): {}",
+            l.worst,
+            l.at.0,
+            l.at.1,
+            if l.worst <= 1.0 {
+                "the ensemble mean follows the Lindblad equation"
+            } else {
+                "OUTSIDE the bound (more trajectories, a smaller dt, or a model the scheme integrates poorly)"
+            }
+        );
     }
     Ok(())
 }

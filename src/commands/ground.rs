@@ -65,7 +65,12 @@ pub fn compute(args: &GroundArgs) -> Result<Vec<GroundRow>> {
         let model = spec.build()?;
         let (lambda, g, n) = match &spec {
             ModelSpec::Ising(p) => (args.lambda.unwrap_or(p.lambda_t), Some(p.g), Some(p.n)),
-            _ => (args.lambda.unwrap_or(0.0), None, None),
+            // A model file's target control (its [target] ground), else 0.
+            _ => (
+                args.lambda.unwrap_or(model.energy_control().unwrap_or(0.0)),
+                None,
+                None,
+            ),
         };
         let start = Instant::now();
         let s = spectrum::ground_state(model.as_ref(), lambda)?;
