@@ -192,6 +192,11 @@ pub struct EpisodeArgs {
     /// model file's control.initial].
     #[arg(long = "initial-control", allow_hyphen_values = true, value_parser = flags::finite)]
     pub initial_control: Option<f64>,
+    /// Loop delay K in intervals, 0..=1048576: control k, computed from the record up to
+    /// interval k, is held over interval k + 1 + K (intervals 0..=K hold the initial control);
+    /// carried in the spec, so filters, replay and resim know it [default: 0].
+    #[arg(long = "delay-steps", allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
+    pub delay_steps: Option<usize>,
 }
 
 impl std::ops::Deref for EpisodeArgs {
@@ -382,6 +387,7 @@ impl EpisodeArgs {
             lambda_min,
             lambda_max,
             initial_control,
+            delay_steps: self.delay_steps.unwrap_or(0),
         };
         first.validate().map_err(flag_error)?;
         Ok(Episodes {

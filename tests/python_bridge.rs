@@ -303,6 +303,7 @@ fn python_qubit_model_matches_the_rust_simulator() {
         lambda_min: -4.0,
         lambda_max: 4.0,
         initial_control: 0.0,
+        delay_steps: 0,
     };
     let mut sim = Simulator::new(spec.clone()).unwrap();
     let mut rows = Vec::new();
@@ -586,6 +587,7 @@ fn session_spec(
         lambda_min: -2.0,
         lambda_max: 2.0,
         initial_control,
+        delay_steps: 0,
     };
     let mut wire = messages::convert::episode_to_wire(&spec);
     wire.run = run.to_string();

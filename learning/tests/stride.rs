@@ -34,6 +34,7 @@ fn spec() -> EpisodeSpec {
         lambda_min: -4.0,
         lambda_max: 4.0,
         initial_control: 0.5,
+        delay_steps: 0,
     }
 }
 

@@ -231,6 +231,7 @@ pub fn episode_to_wire(spec: &EpisodeSpec) -> v1::EpisodeSpec {
         lambda_min: spec.lambda_min,
         lambda_max: spec.lambda_max,
         initial_control: spec.initial_control,
+        delay_steps: spec.delay_steps as u32,
         ..Default::default()
     }
 }
@@ -273,6 +274,7 @@ pub fn episode_from_wire(w: &v1::EpisodeSpec) -> Result<EpisodeSpec> {
         lambda_min: w.lambda_min,
         lambda_max: w.lambda_max,
         initial_control: w.initial_control,
+        delay_steps: w.delay_steps as usize,
     };
     spec.validate().map_err(|e| invalid(e.to_string()))?;
     Ok(spec)
@@ -335,6 +337,7 @@ mod tests {
                 lambda_min: -2.0,
                 lambda_max: 3.0,
                 initial_control: 0.5,
+                delay_steps: 3,
             };
             assert_eq!(episode_from_wire(&episode_to_wire(&spec)).unwrap(), spec);
         }
@@ -355,6 +358,7 @@ mod tests {
             lambda_min: -4.0,
             lambda_max: 4.0,
             initial_control: 0.0,
+            delay_steps: 0,
         });
         assert!(episode_from_wire(&w).is_ok());
         w.dt = -1.0;
@@ -382,6 +386,7 @@ mod tests {
             lambda_min: -4.0,
             lambda_max: 4.0,
             initial_control: 0.0,
+            delay_steps: 0,
         };
         let good = episode_to_wire(&spec);
         assert_eq!(episode_from_wire(&good).unwrap(), spec);

@@ -222,10 +222,53 @@ pub struct EpisodeSpec {
     pub lambda_max: f64,
     /// Control held over interval 0.
     pub initial_control: f64,
+    /// Loop delay `K` in intervals: control `k` (the answer to measurement `k`) is held over
+    /// interval `k + 1 + K`, and intervals `0..=K` hold `initial_control` (docs/physics.md,
+    /// "Loop delay"). 0: the next interval.
+    #[serde(default)]
+    pub delay_steps: usize,
 }
 
 /// The most steps an episode may have: the protocol carries step counts as `uint32`.
 pub const MAX_STEPS: usize = u32::MAX as usize;
+
+/// The longest loop delay, in intervals.
+pub const MAX_DELAY_STEPS: usize = 1 << 20;
+
+/// The controls on their way to the system under a loop delay: each answer is held over the
+/// interval `delay_steps` after the next ([`EpisodeSpec::delay_steps`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DelayLine {
+    queue: std::collections::VecDeque<f64>,
+}
+
+impl DelayLine {
+    /// The line of `spec` at the start of an episode: `delay_steps` intervals of the initial
+    /// control still to come.
+    pub fn new(spec: &EpisodeSpec) -> Self {
+        Self {
+            queue: std::iter::repeat_n(spec.initial_control, spec.delay_steps).collect(),
+        }
+    }
+
+    /// Takes the answer to the newest measurement and returns the control held over the next
+    /// interval (the answer itself without a delay).
+    pub fn push(&mut self, answer: f64) -> f64 {
+        match self.queue.pop_front() {
+            Some(next) => {
+                self.queue.push_back(answer);
+                next
+            }
+            None => answer,
+        }
+    }
+
+    /// The controls already on their way, in the order they will be held over the next
+    /// `delay_steps` intervals (the next answer acts after them).
+    pub fn pending(&self) -> impl Iterator<Item = f64> + '_ {
+        self.queue.iter().copied()
+    }
+}
 
 impl EpisodeSpec {
     /// Checks everything a simulator or controller needs before it allocates or steps: the
@@ -267,8 +310,25 @@ impl EpisodeSpec {
             self.initial_control >= self.lambda_min && self.initial_control <= self.lambda_max,
             "must lie within [lambda_min, lambda_max]",
         )?;
+        if self.delay_steps > MAX_DELAY_STEPS {
+            return Err(PhysicsError::InvalidParameter {
+                name: "delay_steps",
+                value: self.delay_steps as f64,
+                reason: "a loop delay of at most 1048576 intervals",
+            });
+        }
         self.initial.validate()?;
         self.target.validate()
+    }
+
+    /// The control held over interval `k` when `answers[j]` answered measurement `j`: the
+    /// initial control for `k <= delay_steps`, else answer `k - 1 - delay_steps`.
+    pub fn applied(&self, answers: &[f64], k: usize) -> Option<f64> {
+        if k <= self.delay_steps {
+            Some(self.initial_control)
+        } else {
+            answers.get(k - 1 - self.delay_steps).copied()
+        }
     }
 
     /// Clips a control to the episode's bounds.
@@ -683,6 +743,7 @@ mod tests {
             lambda_min: -4.0,
             lambda_max: 4.0,
             initial_control: 0.0,
+            delay_steps: 0,
         }
     }
 

@@ -35,7 +35,8 @@ pub mod stats;
 mod stepper;
 
 pub use episode::{
-    BadControl, EpisodeSpec, MAX_STEPS, Simulator, SimulatorBlock, StateData, TargetSpec, Truth,
+    BadControl, DelayLine, EpisodeSpec, MAX_DELAY_STEPS, MAX_STEPS, Simulator, SimulatorBlock,
+    StateData, TargetSpec, Truth,
 };
 pub use error::{PhysicsError, Result};
 pub use filter::Filter;

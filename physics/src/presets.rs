@@ -119,6 +119,7 @@ impl Preset {
             lambda_min: -QUBIT_LAMBDA_MAX,
             lambda_max: QUBIT_LAMBDA_MAX,
             initial_control: 0.0,
+            delay_steps: 0,
         }
     }
 }

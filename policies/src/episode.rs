@@ -9,7 +9,7 @@
 
 use crate::{Observation, Policy, PolicyError, Result};
 use physics::ensemble::run_parallel_blocks;
-use physics::{EpisodeSpec, LANES, PhysicsError, Simulator, SimulatorBlock};
+use physics::{DelayLine, EpisodeSpec, LANES, PhysicsError, Simulator, SimulatorBlock};
 use serde::{Deserialize, Serialize};
 use std::sync::Mutex;
 
@@ -39,12 +39,10 @@ impl EpisodeRun {
     }
 
     /// The control held over interval `k`: the initial control for `k = 0`, else control
-    /// `k - 1`.
+    /// `k - 1` (under a loop delay `K`, the initial control up to `k = K`, else control
+    /// `k - 1 - K`).
     pub fn applied(&self, spec: &EpisodeSpec, k: usize) -> Option<f64> {
-        match k {
-            0 => Some(spec.initial_control),
-            _ => self.controls.get(k - 1).copied(),
-        }
+        spec.applied(&self.controls, k)
     }
 }
 
@@ -79,6 +77,7 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn Policy) -> Result<Episod
     run.fidelity.push(t0.fidelity);
     run.energy.push(t0.energy);
     let mut lambda = spec.initial_control;
+    let mut line = DelayLine::new(spec);
     for k in 0..steps {
         let dr = sim
             .advance(lambda)?
@@ -95,8 +94,9 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn Policy) -> Result<Episod
             dr: &dr,
             applied: lambda,
         })?;
-        lambda = check_control(spec, policy.name(), step, next)?;
-        run.controls.push(lambda);
+        let answer = check_control(spec, policy.name(), step, next)?;
+        run.controls.push(answer);
+        lambda = line.push(answer);
         run.dr.push(dr);
     }
     Ok(run)
@@ -137,6 +137,7 @@ pub fn run_episode_block(
     for (l, lam) in lambda.iter_mut().enumerate() {
         *lam = specs[l.min(n - 1)].initial_control;
     }
+    let mut lines: Vec<DelayLine> = specs.iter().map(DelayLine::new).collect();
     let mut dr: Vec<[f64; LANES]> = Vec::new();
     for k in 0..steps {
         // Copied out: the truth is read from the block below.
@@ -156,8 +157,9 @@ pub fn run_episode_block(
                 dr: &own,
                 applied: lambda[l],
             })?;
-            next[l] = check_control(&specs[l], policy.name(), step, c)?;
-            run.controls.push(next[l]);
+            let answer = check_control(&specs[l], policy.name(), step, c)?;
+            run.controls.push(answer);
+            next[l] = lines[l].push(answer);
             run.dr.push(own);
         }
         // Lanes past the episodes follow the last one.
@@ -429,6 +431,7 @@ mod tests {
             lambda_min: -4.0,
             lambda_max: 4.0,
             initial_control: 0.7,
+            delay_steps: 0,
         }
     }
 
@@ -534,6 +537,7 @@ mod tests {
         let make = |e: u64| EpisodeSpec {
             episode: e,
             initial_control: if e >= 40 { 9.0 + e as f64 } else { 0.0 },
+            delay_steps: 0,
             ..spec(5)
         };
         let err = run_ensemble(make, 100, || Box::new(Zero::new()), 4).unwrap_err();

@@ -47,7 +47,7 @@ use super::common::{
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
-use physics::{EpisodeSpec, Filter, State};
+use physics::{DelayLine, EpisodeSpec, Filter, Lindblad, State};
 use serde::{Deserialize, Serialize};
 
 /// Largest number of grid points of the numeric search.
@@ -78,6 +78,12 @@ pub struct GreedyConfig {
     /// under the timing of a network that decides once per `S` steps (`qloop train --stride
     /// S`), and so measures what that stride costs. Default 1 (every interval).
     pub hold: usize,
+    /// Under a loop delay (`EpisodeSpec::delay_steps`), decide on the filter state predicted
+    /// forward through the intervals its earlier answers are still on their way to (the
+    /// Lindblad evolution under them; docs/physics.md, "Loop delay"). `false`
+    /// (`greedy=uncompensated`): on the filter state itself, as if there were no delay.
+    /// Default `true`.
+    pub compensate: bool,
 }
 
 impl Default for GreedyConfig {
@@ -88,6 +94,7 @@ impl Default for GreedyConfig {
             grid: 33,
             assume_eps: None,
             hold: 1,
+            compensate: true,
         }
     }
 }
@@ -101,6 +108,8 @@ pub struct Greedy {
     ready: bool,
     /// The last decision of a `hold` policy (`None` before the first).
     held: Option<f64>,
+    /// Its answers still on their way to the system under a loop delay.
+    line: Option<DelayLine>,
 }
 
 /// What one setup (model, scheme, step, target, bounds) fixes; ensembles reuse it.
@@ -110,6 +119,9 @@ struct Prepared {
     bounds: Bounds,
     solver: Solver,
     filter: Filter,
+    /// The predictor of a compensated rule under a loop delay: the Lindblad evolution and the
+    /// interval it evolves over.
+    predictor: Option<(Lindblad, f64)>,
 }
 
 #[derive(Debug)]
@@ -131,6 +143,7 @@ impl Greedy {
             prepared: None,
             ready: false,
             held: None,
+            line: None,
         }
     }
 
@@ -174,11 +187,14 @@ impl Greedy {
                 tmax - tmin,
             )?))
         };
+        let predictor = (spec.delay_steps > 0 && self.config.compensate)
+            .then(|| (Lindblad::new(model.as_ref()), spec.dt));
         Ok(Prepared {
             setup: Setup::of(spec),
             bounds,
             solver,
             filter: new_filter(model.as_ref(), spec)?,
+            predictor,
         })
     }
 }
@@ -198,6 +214,7 @@ impl Policy for Greedy {
         self.ready = false;
         self.held = None;
         spec.validate()?;
+        self.line = Some(DelayLine::new(spec));
         let spec = &assumed(spec, self.config.assume_eps, &self.name)?;
         if self.config.hold == 0 {
             return Err(PolicyError::InvalidName(
@@ -253,14 +270,25 @@ impl Greedy {
         self.decide(step, applied, Some(state))
     }
 
-    /// The control after step `step`: the held decision between decisions, else the rule on
-    /// `given()` or, without it, on the filter's state.
+    /// The control after step `step` (see [`Greedy::rule`]), remembered as on its way under a
+    /// loop delay.
     fn decide(
         &mut self,
         step: u64,
         applied: f64,
         given: Option<&dyn Fn() -> State>,
     ) -> Result<f64> {
+        let control = self.rule(step, applied, given)?;
+        if let Some(line) = &mut self.line {
+            line.push(control);
+        }
+        Ok(control)
+    }
+
+    /// The held decision between decisions, else the rule on `given()` or, without it, on the
+    /// filter's state; under a compensated loop delay on that state predicted through the
+    /// intervals the earlier answers will be held over.
+    fn rule(&mut self, step: u64, applied: f64, given: Option<&dyn Fn() -> State>) -> Result<f64> {
         let Some(p) = self.prepared.as_mut().filter(|_| self.ready) else {
             return Err(PolicyError::NotReset(self.name.clone()));
         };
@@ -274,6 +302,18 @@ impl Greedy {
                 &owned
             }
             None => p.filter.state(),
+        };
+        let predicted;
+        let state = match (&p.predictor, &self.line) {
+            (Some((lindblad, dt)), Some(line)) => {
+                let mut rho = state.to_density();
+                for lambda in line.pending() {
+                    rho = lindblad.evolve(&rho, lambda, *dt, 4);
+                }
+                predicted = State::Density(rho);
+                &predicted
+            }
+            _ => state,
         };
         let (tmin, tmax) = p.bounds.theta();
         let theta = match &mut p.solver {
@@ -652,6 +692,7 @@ impl crate::registry::Analytic for Greedy {
             match part {
                 "reduced" => c.reduced = true,
                 "joint" => c.reduced = false,
+                "uncompensated" => c.compensate = false,
                 v if v.starts_with("eps:") => {
                     c.assume_eps = Some(crate::registry::finite("the assumed eps", &v[4..])?);
                 }
@@ -668,7 +709,7 @@ impl crate::registry::Analytic for Greedy {
                 }
                 v => {
                     return Err(format!(
-                        "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum), eps:<value> (the detuning its filter assumes) or hold:<intervals> (decide once per that many intervals), joined by '+' (e.g. joint+hold:10), got {v:?}"
+                        "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum), eps:<value> (the detuning its filter assumes) hold:<intervals> (decide once per that many intervals) or uncompensated (under a loop delay, decide on the filter state as if there were none), joined by '+' (e.g. joint+hold:10), got {v:?}"
                     ));
                 }
             }
@@ -685,6 +726,9 @@ impl crate::registry::Analytic for Greedy {
         }
         if config.hold > 1 {
             parts.push(format!("hold:{}", config.hold));
+        }
+        if !config.compensate {
+            parts.push("uncompensated".to_string());
         }
         (!parts.is_empty()).then(|| parts.join("+"))
     }

@@ -122,6 +122,7 @@ mod tests {
             lambda_min: -4.0,
             lambda_max: 4.0,
             initial_control: 0.0,
+            delay_steps: 0,
         };
         let mut p = Linear::new(LinearConfig { gain: 2.0 });
         p.reset(&spec).unwrap();

@@ -136,6 +136,7 @@ mod tests {
             lambda_min: -20.0,
             lambda_max: 20.0,
             initial_control: p.lambda_0,
+            delay_steps: 0,
         };
         let run = run_episode(&spec, &mut Sweep::new()).unwrap();
         let mut noise = WienerNoise::new(4, 2, dt);
@@ -178,6 +179,7 @@ mod tests {
             lambda_min: -4.0,
             lambda_max: 4.0,
             initial_control: 0.0,
+            delay_steps: 0,
         };
         assert!(Sweep::new().reset(&spec).is_err());
     }

@@ -72,6 +72,7 @@ fn ising_spec() -> EpisodeSpec {
         lambda_min: -2.0 * p.g,
         lambda_max: 2.0 * p.g,
         initial_control: p.lambda_0,
+        delay_steps: 0,
     }
 }
 

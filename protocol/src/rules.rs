@@ -36,6 +36,7 @@ mod tests {
             lambda_min: -1.0,
             lambda_max: 2.0,
             initial_control: 0.0,
+            delay_steps: 0,
         }
     }
 

@@ -24,6 +24,7 @@ fn spec(episode: u64) -> EpisodeSpec {
         lambda_min: -4.0,
         lambda_max: 4.0,
         initial_control: 0.0,
+        delay_steps: 0,
     }
 }
 

@@ -78,24 +78,28 @@ impl RecordedEpisode {
         if let Some(t) = self.truth.get(&k) {
             return Some(t.lambda);
         }
-        if k == 0 {
+        // Under a loop delay K interval k holds control k - 1 - K (the initial one before).
+        let delay = self.spec.delay_steps as u64;
+        if k <= delay {
             return Some(self.spec.initial_control);
         }
-        self.accepted_control(k - 1).map(|c| c.lambda[0])
+        self.accepted_control(k - 1 - delay).map(|c| c.lambda[0])
     }
 
     /// The control of step `k` that the simulator applied: the first recorded control for this
     /// episode and step, from the controller that measurement `k` names as active (any sender
     /// when it names none), that passes [`protocol::control_value`]; where the truth of
-    /// interval `k + 1` is recorded, its value must be the one applied there (otherwise the
-    /// control came too late and the step ran on the fallback).
+    /// interval `k + 1` (`k + 1 + K` under a loop delay `K`) is recorded, its value must be the
+    /// one applied there (otherwise the control came too late and the step ran on the
+    /// fallback).
     pub fn accepted_control(&self, k: u64) -> Option<&v1::Control> {
         let active = self
             .measurements
             .get(&k)
             .map(|m| m.active.as_str())
             .filter(|a| !a.is_empty());
-        let applied_next = self.truth.get(&(k + 1)).map(|t| t.lambda);
+        let acts_on = k + 1 + self.spec.delay_steps as u64;
+        let applied_next = self.truth.get(&acts_on).map(|t| t.lambda);
         self.controls.iter().find(|c| {
             c.episode == self.spec.episode
                 && c.step == k

@@ -47,6 +47,9 @@ impl Episode<'_> {
     pub(crate) fn run(&self, sim: &mut Simulator) -> Result<Trace> {
         let spec = sim.spec().clone();
         let mut lambda = spec.initial_control;
+        // Under a loop delay each accepted answer waits its turn (docs/physics.md).
+        let mut line = physics::DelayLine::new(&spec);
+        let mut answer = spec.initial_control;
         let mut trace = Trace::default();
         let start = Instant::now();
         for k in 0..spec.steps as u64 {
@@ -68,7 +71,8 @@ impl Episode<'_> {
                 ClockMode::Lockstep { timeout } => sent + timeout,
                 ClockMode::Realtime { period } => start + period * (k as u32 + 2),
             };
-            lambda = self.await_control(k, sent, deadline, lambda, &mut trace)?;
+            answer = self.await_control(k, sent, deadline, answer, &mut trace)?;
+            lambda = line.push(answer);
         }
         Ok(trace)
     }

@@ -132,6 +132,7 @@ mod tests {
             lambda_min: -4.0,
             lambda_max: 4.0,
             initial_control: 0.0,
+            delay_steps: 0,
         }
     }
 

@@ -104,6 +104,10 @@ impl GreedyLanes {
         if config.force_numeric || config.assume_eps.is_some() || config.hold != 1 {
             return Ok(None);
         }
+        // The lane rule knows no loop delay: its compensation is the one-trajectory policy's.
+        if spec.delay_steps > 0 && config.compensate {
+            return Ok(None);
+        }
         spec.validate()?;
         let model = spec.model.build()?;
         if model.dim() != 2 {
@@ -191,6 +195,7 @@ mod tests {
             lambda_min,
             lambda_max,
             initial_control: lambda_min.max(0.0),
+            delay_steps: 0,
             target: physics::TargetSpec::Bloch(target),
             ..presets::FIG2.spec()
         };

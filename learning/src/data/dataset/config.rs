@@ -189,6 +189,7 @@ impl DatasetConfig {
             lambda_min: -self.lambda_max,
             lambda_max: self.lambda_max,
             initial_control: 0.0,
+            delay_steps: 0,
         })
     }
 

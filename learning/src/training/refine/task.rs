@@ -78,6 +78,7 @@ impl IsingTask {
             lambda_min: -l,
             lambda_max: l,
             initial_control: p.lambda_0,
+            delay_steps: 0,
         };
         base.validate()?;
         Ok(IsingEpisodes {

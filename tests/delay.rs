@@ -1,0 +1,62 @@
+//! The loop delay as a user runs it: `qloop sim --delay-steps 3` and `qloop control` as
+//! separate processes on loopback; the recording resimulates bit for bit, replays through the
+//! compensated greedy rule control for control, and the uncompensated rule is told apart.
+
+mod common;
+use common::{Guard, json, qloop, wait_with_timeout};
+
+use std::process::Stdio;
+use std::time::Duration;
+
+#[test]
+fn a_delayed_loop_over_zenoh_records_replays_and_resimulates() {
+    let port = transport::free_loopback_port().unwrap();
+    let endpoint = transport::loopback_endpoint(port);
+    let dir = std::env::temp_dir().join(format!("qloop-delay-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let rec = dir.join("delay.mcap");
+    let mut sim = Guard(
+        qloop()
+            .args([
+                "sim",
+                "--listen",
+                &endpoint,
+                "--run",
+                "delay",
+                "--delay-steps",
+                "3",
+            ])
+            .args(["--episodes", "2", "--steps", "40", "--json", "--record"])
+            .arg(&rec)
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let mut control = Guard(
+        qloop()
+            .args(["control", "--connect", &endpoint, "--run", "delay"])
+            .args(["--policy", "greedy", "--episodes", "2"])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(wait_with_timeout(&mut sim.0, Duration::from_secs(60)).success());
+    assert!(wait_with_timeout(&mut control.0, Duration::from_secs(30)).success());
+    let rec = rec.to_str().unwrap();
+    let resim = json(&["resim", rec, "--json"]);
+    assert!(resim["divergence"].is_null(), "{resim}");
+    assert_eq!(resim["compared"], 160, "{resim}");
+    let replay = json(&["replay", rec, "--policy", "greedy", "--json"]);
+    assert!(replay["divergence"].is_null(), "{replay}");
+    assert_eq!(replay["compared"], 80, "{replay}");
+    let out = qloop()
+        .args(["replay", rec, "--policy", "greedy=uncompensated"])
+        .output()
+        .unwrap();
+    assert!(
+        !out.status.success(),
+        "the uncompensated rule replayed the compensated one"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
