@@ -52,7 +52,7 @@ use super::common::{
     Bounds, C, Observable, Setup, commutator, new_filter, restart_filter, target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
-use physics::{EpisodeSpec, Filter, State};
+use physics::{DelayLine, EpisodeSpec, Filter, Lindblad, State};
 use serde::{Deserialize, Serialize};
 
 /// Configuration of the PaQS policy.
@@ -83,6 +83,8 @@ pub struct Paqs {
     name: String,
     prepared: Option<Prepared>,
     ready: bool,
+    /// Its answers still on their way to the system under a loop delay.
+    line: Option<DelayLine>,
 }
 
 /// The operators one setup fixes, as observables: `F1 = <G1>`, `F2 = <G2>`,
@@ -99,6 +101,9 @@ struct Prepared {
     j: Observable,
     record: Observable,
     sqrt_eta: f64,
+    /// Under a loop delay: the Lindblad evolution that predicts the filter state through the
+    /// answers still on their way, and the interval.
+    predictor: Option<(Lindblad, f64)>,
 }
 
 /// The terms of one step's angle (before clipping).
@@ -131,6 +136,7 @@ impl Paqs {
             name,
             prepared: None,
             ready: false,
+            line: None,
         }
     }
 
@@ -195,6 +201,7 @@ impl Paqs {
             j: Observable::new(&j),
             record: Observable::new(&record),
             sqrt_eta: channels[0].eta.sqrt(),
+            predictor: (spec.delay_steps > 0).then(|| (Lindblad::new(model.as_ref()), spec.dt)),
         })
     }
 }
@@ -239,6 +246,7 @@ impl Policy for Paqs {
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
         self.ready = false;
         spec.validate()?;
+        self.line = Some(DelayLine::new(spec));
         let eps = self.config.epsilon;
         if !(eps.is_finite() && eps > 0.0) {
             return Err(PolicyError::InvalidName(
@@ -268,7 +276,25 @@ impl Policy for Paqs {
             }
             .into());
         }
-        let theta = p.terms(obs, self.config.epsilon).theta;
+        let theta = match (&p.predictor, &self.line) {
+            // Under a loop delay: the stationarity step on the filter state predicted through
+            // the answers still on their way (docs/physics.md, "Loop delay"), the newest record
+            // included.
+            (Some((lindblad, dt)), Some(line)) => {
+                p.filter.update(obs.applied, obs.dr)?;
+                let mut rho = p.filter.state().to_density();
+                for lambda in line.pending() {
+                    rho = lindblad.evolve(&rho, lambda, *dt, 4);
+                }
+                let predicted = State::Density(rho);
+                p.g1.expect(&predicted) / (-p.g2.expect(&predicted)).max(self.config.epsilon)
+            }
+            _ => {
+                let theta = p.terms(obs, self.config.epsilon).theta;
+                p.filter.update(obs.applied, obs.dr)?;
+                theta
+            }
+        };
         if theta.is_nan() {
             return Err(physics::PhysicsError::Numerical(format!(
                 "policy {} computed a NaN angle (filter state or record not finite)",
@@ -276,9 +302,12 @@ impl Policy for Paqs {
             ))
             .into());
         }
-        p.filter.update(obs.applied, obs.dr)?;
         let (tmin, tmax) = p.bounds.theta();
-        p.bounds.control(theta.clamp(tmin, tmax), &self.name)
+        let control = p.bounds.control(theta.clamp(tmin, tmax), &self.name)?;
+        if let Some(line) = &mut self.line {
+            line.push(control);
+        }
+        Ok(control)
     }
 }
 

@@ -59,16 +59,23 @@ fn infidelity(policy: &str, delay_steps: usize, episodes: u64) -> (f64, f64) {
 
 #[test]
 fn delay_costs_fidelity_linearly_in_k_tau() {
-    println!("K   law        compensated           uncompensated");
+    println!("K   law        greedy                uncompensated         paqs");
     for delay in [0usize, 1, 2, 4, 8] {
         let law = K_RATE * (delay as f64 + 1.0) * DT / 2.0;
         let (m, se) = infidelity("greedy", delay, 48);
+        let (q, qse) = infidelity("paqs", delay, 16);
         let (u, use_) = if delay > 0 {
             infidelity("greedy=uncompensated", delay, 16)
         } else {
             (m, se)
         };
-        println!("{delay:<3} {law:.5}    {m:.5} ± {se:.5}    {u:.5} ± {use_:.5}");
+        println!(
+            "{delay:<3} {law:.5}    {m:.5} ± {se:.5}    {u:.5} ± {use_:.5}    {q:.5} ± {qse:.5}"
+        );
+        assert!(
+            (q - law).abs() <= 0.15 * law + 4.0 * qse,
+            "K = {delay}: paqs 1 - F = {q} ± {qse}, the law gives {law}"
+        );
         // First order in k tau: the higher orders grow with the delay (about 4% of the law at
         // K = 8, where k (tau + dt) = 0.018).
         assert!(
