@@ -2,8 +2,8 @@
 
 use clap::{Parser, Subcommand};
 use qloop::commands::{
-    bench, certs, control, dataset, demo, ensemble, eval, ground, inspect, optimal, play, record,
-    replay, resim, router, schema, sim, swap, train,
+    bench, certs, control, dataset, demo, ensemble, eval, ground, inspect, model, optimal, play,
+    record, replay, resim, router, schema, sim, swap, train,
 };
 use std::process::ExitCode;
 
@@ -41,6 +41,8 @@ enum Command {
     Ensemble(ensemble::EnsembleArgs),
     /// Exact ground energies and gaps of a model's H(lambda).
     Ground(ground::GroundArgs),
+    /// Check a model (a model file or a built-in one) and summarise it; --spec-out writes the spec a lab bridge can serve.
+    Model(Box<model::ModelArgs>),
     /// Teacher trajectories (greedy or PaQS) for training, as safetensors shards.
     Dataset(dataset::DatasetArgs),
     /// Train a policy: the transformer on a teacher dataset, or the Ising chain's decision transformer (--policy decision-transformer --model ising).
@@ -107,6 +109,7 @@ fn main() -> ExitCode {
         Command::Schema(a) => schema::run(a),
         Command::Ensemble(a) => ensemble::run(a),
         Command::Ground(a) => ground::run(a),
+        Command::Model(a) => model::run(*a),
         Command::Bench(a) => bench::run(a),
         Command::Dataset(a) => dataset::run(a),
         Command::Train(a) => train::run(*a),

@@ -1582,3 +1582,152 @@ fn bridge_hands_the_run_to_a_ready_controller_when_the_named_one_stays_away() {
     assert_eq!(report(&mut c)["controls"], 30);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+// ---------------------------------------------------------------------------------------------
+// A model given by its operators (a model file's), served by the bridge
+
+/// `qloop model --model-file systems/<file> --spec-out DIR/spec.pb` with `extra` flags: the
+/// spec's bytes and its physics form.
+fn model_spec(dir: &Path, file: &str, extra: &[&str]) -> (PathBuf, EpisodeSpec) {
+    let path = dir.join("spec.pb");
+    let model = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("systems")
+        .join(file);
+    let out = qloop()
+        .arg("model")
+        .arg("--model-file")
+        .arg(&model)
+        .arg("--spec-out")
+        .arg(&path)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let wire = v1::EpisodeSpec::decode(std::fs::read(&path).unwrap().as_slice()).unwrap();
+    (path, messages::convert::episode_from_wire(&wire).unwrap())
+}
+
+/// The bridge's `OperatorModel`, built from a spec's operators alone, integrates the two-channel
+/// heterodyne model as the Rust simulator does (the same records in, the same states out).
+#[test]
+fn python_operator_model_matches_the_rust_simulator() {
+    if !python_has("google.protobuf") {
+        eprintln!("SKIP python_operator_model_matches_the_rust_simulator: no python3 protobuf");
+        return;
+    }
+    let dir = temp_dir("operators");
+    let schema = schema(&dir);
+    let (spec_path, spec) = model_spec(&dir, "qubit-heterodyne.toml", &["--steps", "80"]);
+    let mut sim = Simulator::new(spec.clone()).unwrap();
+    let mut rows = Vec::new();
+    for k in 0..spec.steps {
+        let lambda = 3.0 * (k as f64 * 0.7).sin();
+        let dr = sim.advance(lambda).unwrap().unwrap().to_vec();
+        assert_eq!(dr.len(), 2);
+        let t = sim.truth();
+        rows.push(json!({"lambda": lambda, "dr": dr, "bloch": t.bloch, "fidelity": t.fidelity, "purity": t.purity}));
+    }
+    let data = dir.join("rows.json");
+    std::fs::write(&data, serde_json::to_string(&rows).unwrap()).unwrap();
+    let script = r#"
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import qloop_bridge as qb
+from qloop_protocol import Messages
+m = Messages(sys.argv[2])
+spec = qb.read_spec_file(m, sys.argv[3])
+model = qb.model_of(spec, rng=None)
+worst = 0.0
+for row in json.load(open(sys.argv[4])):
+    model.step(row["lambda"], row["dr"])
+    f, _, r, purity = model.truth(spec.target, 0.0)
+    worst = max([worst, abs(f - row["fidelity"]), abs(purity - row["purity"])] + [abs(a - b) for a, b in zip(r, row["bloch"])])
+print(worst)
+"#;
+    let out = Command::new("python3")
+        .env("PYTHONDONTWRITEBYTECODE", "1")
+        .args(["-c", script])
+        .arg(example(""))
+        .arg(&schema)
+        .arg(&spec_path)
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let worst: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    assert!(
+        worst < 1e-12,
+        "the Python operator model departs by {worst}"
+    );
+    let last = rows.last().unwrap()["bloch"][2].as_f64().unwrap();
+    assert!((last - spec.initial.to_state().unwrap().bloch_vector().unwrap()[2]).abs() > 0.1);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The bridge serves a model file's two-channel system, under a loop delay, to `qloop control`
+/// over Zenoh; `qloop replay` of the recording gives the controller's controls again.
+#[test]
+fn the_bridge_serves_a_two_channel_model_file_to_qloop_control() {
+    if skip_without_packages("the_bridge_serves_a_two_channel_model_file_to_qloop_control") {
+        return;
+    }
+    let _serial = one_at_a_time();
+    let dir = temp_dir("model-file");
+    let schema = schema(&dir);
+    let (spec_path, _) = model_spec(
+        &dir,
+        "qubit-heterodyne.toml",
+        &["--steps", "40", "--delay-steps", "2"],
+    );
+    let port = transport::free_loopback_port().unwrap();
+    let endpoint = transport::loopback_endpoint(port);
+    let (mut b, log) = bridge(
+        &dir,
+        &schema,
+        &endpoint,
+        "het",
+        &[
+            "--spec",
+            spec_path.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--timeout-ms",
+            "5000",
+        ],
+    );
+    let mcap = dir.join("het.mcap");
+    let rec = recorder(&endpoint, "het", &mcap);
+    let mut c = control(&endpoint, "het", "greedy", 2, &[]);
+    wait_with_timeout(&mut b, Duration::from_secs(40), "bridge (model file)");
+    wait_with_timeout(
+        &mut c,
+        Duration::from_secs(10),
+        "qloop control (model file)",
+    );
+    stop_recorder(rec);
+    let summary = read_json(&dir.join("het.json"), &log);
+    for e in summary["episodes"].as_array().unwrap() {
+        assert_eq!(e["controls"], 40, "{e}");
+        assert_eq!(e["missing"], 0, "{e}");
+        assert_eq!(e["rejected"], 0, "{e}");
+    }
+    let out = qloop()
+        .args(["replay", mcap.to_str().unwrap(), "--policy", "greedy"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && text.contains("80 controls identical"),
+        "{text} {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

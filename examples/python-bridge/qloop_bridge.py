@@ -19,11 +19,14 @@ the step where the change takes effect; the change is announced on <prefix>/run/
 when it takes effect at a measurement. At the end of an episode it publishes the Outcome and the
 LoopStats.
 
-The measurement record comes from one of two sources:
+The measurement record comes from one of three sources:
 
 - the built-in model (default): docs/physics.md, system 1, the driven qubit
   H = eps/2 sz + lambda/2 sx measured on c = sqrt(kappa) e^{-i phi} sigma_-, integrated with the
   Rouchon-Ralph Kraus map in pure Python (no numpy);
+- the system of a spec file (--spec F.pb, from `qloop model --spec-out`): a model given by its
+  operators, any number of record channels, integrated by the same map (OperatorModel), with
+  the spec's loop delay;
 - a file (--replay F.csv): recorded dr values played back as they are (the controls are
   received, validated and reported, but cannot change a recorded record).
 
@@ -47,6 +50,7 @@ import random
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from qloop_protocol import Messages, SchemaError, SimSession, valid_chunk
@@ -140,6 +144,153 @@ class QubitModel:
         fidelity = 0.5 * (1.0 + sum(a * b for a, b in zip(target, r)))
         energy = 0.5 * self.eps * r[2] + 0.5 * energy_lambda * r[0]
         purity = 0.5 * (1.0 + sum(a * a for a in r))
+        return fidelity, energy, r, purity
+
+
+# ---------------------------------------------------------------------------------------------
+# Any model given by its operators (a spec's `custom` model, e.g. from a model file)
+
+
+def _matmul(a, b):
+    n, m, p = len(a), len(b), len(b[0])
+    out = [[0j] * p for _ in range(n)]
+    for i in range(n):
+        row, ai = out[i], a[i]
+        for k in range(m):
+            v = ai[k]
+            if v != 0:
+                bk = b[k]
+                for j in range(p):
+                    row[j] += v * bk[j]
+    return out
+
+
+def _adjoint(a):
+    return [[a[j][i].conjugate() for j in range(len(a))] for i in range(len(a[0]))]
+
+
+def _add(a, b, s=1.0):
+    return [[x + s * y for x, y in zip(ra, rb)] for ra, rb in zip(a, b)]
+
+
+def _trace_with(op, rho):
+    """Tr[op rho]."""
+    n = len(rho)
+    return sum(op[i][k] * rho[k][i] for i in range(n) for k in range(n))
+
+
+def dense_of(sparse, dim):
+    """The dense matrix of a qloop.v1.SparseOperator (entries at one position summed)."""
+    if not (len(sparse.rows) == len(sparse.cols) == len(sparse.re) == len(sparse.im)):
+        raise BridgeError("a SparseOperator's four lists differ in length")
+    m = [[0j] * dim for _ in range(dim)]
+    for r, c, re, im in zip(sparse.rows, sparse.cols, sparse.re, sparse.im):
+        if r >= dim or c >= dim:
+            raise BridgeError(f"operator entry ({r}, {c}) outside dimension {dim}")
+        m[r][c] += complex(re, im)
+    return m
+
+
+def density_of(state):
+    """The density matrix of a qloop.v1.StateData (a vector or a row-major matrix)."""
+    n = state.dim
+    if state.pure:
+        v = [complex(a, b) for a, b in zip(state.re, state.im)]
+        return [[v[i] * v[j].conjugate() for j in range(n)] for i in range(n)]
+    return [[complex(state.re[i * n + j], state.im[i * n + j]) for j in range(n)] for i in range(n)]
+
+
+class OperatorModel:
+    """The true state of a model given by its operators (docs/protocol.md, `CustomModel`):
+    H(lambda) = h_drift + lambda h_control, channels (c_j, eta_j) in record order, integrated
+    with the Rouchon-Ralph map of docs/physics.md for several channels,
+
+    dy_j = sqrt(eta_j) dr_j,
+    M = 1 - (iH + sum c^dag c / 2) dt + sum_j sqrt(eta_j) c_j dy_j + sum_{j<=k} q_jk K_jk,
+    q_jj = dy_j^2 - dt, K_jj = eta_j c_j^2 / 2, q_jk = dy_j dy_k,
+    K_jk = sqrt(eta_j eta_k) (c_j c_k + c_k c_j) / 2,
+    rho' = [M rho M^dag + sum_j (1 - eta_j) c_j rho c_j^dag dt] / Tr[...],
+
+    each record increment dr_j = Tr[(c_j + c_j^dag) rho] dt + dW_j / sqrt(eta_j). Dense and in
+    pure Python: for the small systems a bridge example serves.
+    """
+
+    def __init__(self, custom, dt, initial, rng):
+        n = custom.dim
+        if not 1 <= n <= 64:
+            raise BridgeError(f"the example bridge integrates models of dimension <= 64, not {n}")
+        if not custom.channels:
+            raise BridgeError("the model has no measured channel")
+        self.dim, self.dt, self.rng = n, dt, rng
+        self.h0 = dense_of(custom.h_drift, n)
+        self.h1 = dense_of(custom.h_control, n)
+        self.c = [dense_of(ch.op, n) for ch in custom.channels]
+        self.etas = [ch.eta for ch in custom.channels]
+        self.cd = [_adjoint(c) for c in self.c]
+        self.record_ops = [_add(c, cd) for c, cd in zip(self.c, self.cd)]
+        cdc = [[0j] * n for _ in range(n)]
+        for c, cd in zip(self.c, self.cd):
+            cdc = _add(cdc, _matmul(cd, c))
+        self.cdc = cdc
+        self.k = {}
+        for j in range(len(self.c)):
+            for k in range(j, len(self.c)):
+                s = math.sqrt(self.etas[j] * self.etas[k]) / 2.0
+                sym = _matmul(self.c[j], self.c[j]) if j == k else _add(_matmul(self.c[j], self.c[k]), _matmul(self.c[k], self.c[j]))
+                self.k[(j, k)] = [[s * v for v in row] for row in sym]
+        self.observables = [dense_of(o.op, n) for o in custom.observables[:3]]
+        self.qubit = custom.qubit
+        self.energy_control = custom.energy_control if custom.HasField("energy_control") else None
+        if initial.dim != n:
+            raise BridgeError(f"the initial state has dimension {initial.dim}, the model {n}")
+        self.rho = density_of(initial)
+
+    def record_mean(self):
+        """Tr[(c_j + c_j^dag) rho] for every channel: the expected dr_j / dt."""
+        return [_trace_with(r, self.rho).real for r in self.record_ops]
+
+    def advance(self, lam):
+        """Integrates one interval under `lam`; returns its record increments (one per channel)."""
+        means = self.record_mean()
+        dr = [m * self.dt + self.rng.gauss(0.0, math.sqrt(self.dt)) / math.sqrt(eta) for m, eta in zip(means, self.etas)]
+        self.step(lam, dr)
+        return dr
+
+    def step(self, lam, dr):
+        """One Rouchon-Ralph step under `lam` given the increments `dr`."""
+        n, dt = self.dim, self.dt
+        dy = [math.sqrt(eta) * d for eta, d in zip(self.etas, dr)]
+        m = [[(1.0 if i == j else 0.0) - (1j * (self.h0[i][j] + lam * self.h1[i][j]) + 0.5 * self.cdc[i][j]) * dt for j in range(n)] for i in range(n)]
+        for j, c in enumerate(self.c):
+            m = _add(m, c, math.sqrt(self.etas[j]) * dy[j])
+        for (j, k), kk in self.k.items():
+            q = dy[j] * dy[j] - dt if j == k else dy[j] * dy[k]
+            m = _add(m, kk, q)
+        out = _matmul(_matmul(m, self.rho), _adjoint(m))
+        for c, cd, eta in zip(self.c, self.cd, self.etas):
+            if eta < 1.0:
+                out = _add(out, _matmul(_matmul(c, self.rho), cd), (1.0 - eta) * dt)
+        tr = sum(out[i][i] for i in range(n)).real
+        self.rho = [[v / tr for v in row] for row in out]
+
+    def truth(self, target, energy_lambda):
+        """Fidelity to `target` (a qloop.v1.Target: the reduced first qubit's for a Bloch one),
+        <H(lambda)> at the model's energy control (else `energy_lambda`), the first three
+        observables and the purity."""
+        n = self.dim
+        r = tuple(_trace_with(o, self.rho).real for o in self.observables)
+        if target.WhichOneof("target") == "bloch":
+            half = n // 2
+            q = [[sum(self.rho[a * half + i][b * half + i] for i in range(half)) for b in range(2)] for a in range(2)]
+            nb = (target.bloch.x, target.bloch.y, target.bloch.z)
+            fidelity = 0.5 * (1.0 + sum(a * b for a, b in zip(nb, bloch_of(q))))
+        else:
+            v = [complex(a, b) for a, b in zip(target.pure.re, target.pure.im)]
+            fidelity = sum(v[i].conjugate() * self.rho[i][j] * v[j] for i in range(n) for j in range(n)).real
+        lam = self.energy_control if self.energy_control is not None else energy_lambda
+        h = _add(self.h0, self.h1, lam)
+        energy = _trace_with(h, self.rho).real
+        purity = sum((self.rho[i][j] * self.rho[j][i]).real for i in range(n) for j in range(n))
         return fidelity, energy, r, purity
 
 
@@ -400,17 +551,24 @@ class Bridge:
         a = self.args
         realtime = a.clock == "realtime"
         period = a.period_us / 1e6
-        target = (spec.target.bloch.x, spec.target.bloch.y, spec.target.bloch.z)
+        if isinstance(model, OperatorModel):
+            target = spec.target
+        else:
+            target = (spec.target.bloch.x, spec.target.bloch.y, spec.target.bloch.z)
         trace = EpisodeTrace()
-        lam = spec.initial_control
+        lam = spec.initial_control  # the newest accepted answer (or fallback)
+        applied = lam  # the control held over the interval
+        # A loop delay K: each answer is held over the interval K after the next (docs/physics.md).
+        pending = deque([spec.initial_control] * spec.delay_steps)
         start = time.monotonic()
         for k in range(spec.steps):
-            dr = source.advance(lam)
+            dr = source.advance(applied)
+            drs = dr if isinstance(dr, list) else [dr]
             t = (k + 1) * spec.dt
             if realtime:
                 time.sleep(max(0.0, start + period * (k + 1) - time.monotonic()))
             with self.lock:
-                meas, announce = self.session.measurement(k, t, [dr], lam)
+                meas, announce = self.session.measurement(k, t, drs, applied)
                 # In the history before it goes out: a controller that sees it and asks finds it.
                 self.history.measurements.append(meas)
             if announce is not None:
@@ -421,7 +579,7 @@ class Bridge:
             sent = time.monotonic()
             self.pubs["measurement"].put(meas.SerializeToString(), attachment=self._timing())
             if writer is not None:
-                writer.writerow([spec.episode, k, repr(t), repr(dr), repr(lam)])
+                writer.writerow([spec.episode, k, repr(t), ";".join(repr(d) for d in drs), repr(applied)])
             if model is not None:
                 fidelity, trace.energy, r, purity = model.truth(target, spec.initial_control)
                 trace.fidelities.append(fidelity)
@@ -429,7 +587,7 @@ class Bridge:
                     episode=spec.episode, step=k, t=t, fidelity=fidelity, energy=trace.energy, purity=purity
                 )
                 truth.bloch.x, truth.bloch.y, truth.bloch.z = r
-                setattr(truth, "lambda", lam)  # `lambda` is a Python keyword
+                setattr(truth, "lambda", applied)  # `lambda` is a Python keyword
                 self.pubs["truth"].put(truth.SerializeToString())
             deadline = start + period * (k + 2) if realtime else sent + a.timeout_ms / 1e3
             while True:
@@ -461,6 +619,11 @@ class Bridge:
                 if not self.session.answered():
                     lam = self.session.missing()
                     log.warning("no control for step %d in time; fallback %s applied", k, a.fallback)
+            if pending:
+                pending.append(lam)
+                applied = pending.popleft()
+            else:
+                applied = lam
         return trace
 
     def finish_episode(self, spec, trace):
@@ -497,6 +660,49 @@ class Bridge:
             "latency_p50_us": stats.latency_p50_us,
             "latency_p99_us": stats.latency_p99_us,
         }
+
+
+def read_spec_file(m: Messages, path):
+    """The EpisodeSpec in `path` (written by `qloop model --spec-out`): its model must be one this
+    bridge integrates (`custom`, given by its operators, or `qubit`)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise BridgeError(f"cannot read the spec {path}: {e.strerror}") from e
+    spec = m.decode(m.EpisodeSpec, data)
+    if spec is None:
+        raise BridgeError(f"{path} is not an encoded qloop.v1.EpisodeSpec (write it with `qloop model --spec-out`)")
+    which = spec.model.WhichOneof("model")
+    if which not in ("custom", "qubit"):
+        raise BridgeError(
+            f"{path}: the bridge integrates models given by their operators (or the qubit), not {which}; "
+            "write the spec from a model file (`qloop model --model-file systems/... --spec-out`)"
+        )
+    if spec.steps < 1 or not spec.dt > 0:
+        raise BridgeError(f"{path}: the spec needs steps >= 1 and dt > 0")
+    return spec
+
+
+def spec_from_file(m: Messages, a, base, episode, steps, n_episodes):
+    """Episode `episode` of the spec file `base`: its model, timing, states, bounds and delay;
+    the run, the episode count, the clock and the fallback from the command line."""
+    spec = m.EpisodeSpec()
+    spec.CopyFrom(base)
+    spec.run, spec.episode, spec.episodes, spec.steps = a.run, episode, n_episodes, steps
+    spec.clock = 1 if a.clock == "realtime" else 0
+    spec.fallback = 1 if a.fallback == "zero" else 0
+    spec.period_us = a.period_us if a.clock == "realtime" else 0
+    spec.timeout_us = 0 if a.clock == "realtime" else a.timeout_ms * 1000
+    return spec
+
+
+def model_of(spec, rng):
+    """The simulated system of `spec` (from a spec file)."""
+    if spec.model.WhichOneof("model") == "custom":
+        return OperatorModel(spec.model.custom, spec.dt, spec.initial, rng)
+    q = spec.model.qubit
+    return QubitModel(q.eps, q.kappa, q.eta, q.phi, spec.dt, bloch_of(density_of(spec.initial)), rng)
 
 
 def make_spec(m: Messages, a, episode, steps, n_episodes):
@@ -606,6 +812,7 @@ def parse_args(argv):
     g.add_argument("--lambda-max", type=positive(float), default=4.0, help="controls lie in [-L, L] [default: 4]")
     g.add_argument("--initial-control", type=finite, default=0.0, help="control held over interval 0 [default: 0]")
     g.add_argument("--replay", metavar="F.csv", help="play this record back instead of running the model")
+    g.add_argument("--spec", metavar="F.pb", help="serve the system of this spec (`qloop model --model-file M --spec-out F.pb`): its model (any model given by its operators, several record channels included), dt, steps, states, bounds and loop delay; the model flags above are then not used")
     g = p.add_argument_group("clock")
     g.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep", help="[default: lockstep]")
     g.add_argument("--timeout-ms", type=positive(int), default=1000, help="lockstep: wait for one control [default: 1000]")
@@ -636,7 +843,8 @@ def parse_args(argv):
 def serve(a):
     """Runs the bridge; returns the summary."""
     msgs = Messages(a.schema)
-    records = read_record(a.replay, a.steps) if a.replay else None
+    base = read_spec_file(msgs, a.spec) if a.spec else None
+    records = read_record(a.replay, base.steps if base else a.steps) if a.replay else None
     if importlib.util.find_spec("zenoh") is None:
         raise BridgeError("the eclipse-zenoh package is missing; pip install eclipse-zenoh==1.10.2")
     n_episodes = len(records) if records is not None else a.episodes
@@ -658,8 +866,11 @@ def serve(a):
     try:
         for i in range(n_episodes):
             episode = a.first_episode + i
-            steps = len(records[i]) if records is not None else a.steps
-            spec = make_spec(msgs, a, episode, steps, n_episodes)
+            steps = len(records[i]) if records is not None else (base.steps if base else a.steps)
+            if base is not None:
+                spec = spec_from_file(msgs, a, base, episode, steps, n_episodes)
+            else:
+                spec = make_spec(msgs, a, episode, steps, n_episodes)
             if not bridge.wait_until_ready(spec, spec.SerializeToString()):
                 raise BridgeError(
                     f"no controller ready for run {a.run} episode {episode} within {a.start_timeout_s} s "
@@ -669,7 +880,10 @@ def serve(a):
                 source, model = ReplaySource(records[i]), None
             else:
                 rng = random.Random(f"qloop-bridge/{a.seed}/{episode}")
-                model = QubitModel(a.eps, a.kappa, a.eta, a.phi, a.dt, a.init, rng)
+                if base is not None:
+                    model = model_of(spec, rng)
+                else:
+                    model = QubitModel(a.eps, a.kappa, a.eta, a.phi, a.dt, a.init, rng)
                 source = model
             trace = bridge.run_episode(spec, source, model, writer)
             row = bridge.finish_episode(spec, trace)

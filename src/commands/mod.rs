@@ -10,6 +10,7 @@ pub mod eval;
 pub mod eval_ising;
 pub mod ground;
 pub mod inspect;
+pub mod model;
 pub mod optimal;
 pub mod play;
 pub mod record;
