@@ -209,7 +209,8 @@ class OperatorModel:
     M = 1 - (iH + sum c^dag c / 2) dt + sum_j sqrt(eta_j) c_j dy_j + sum_{j<=k} q_jk K_jk,
     q_jj = dy_j^2 - dt, K_jj = eta_j c_j^2 / 2, q_jk = dy_j dy_k,
     K_jk = sqrt(eta_j eta_k) (c_j c_k + c_k c_j) / 2,
-    rho' = [M rho M^dag + sum_j (1 - eta_j) c_j rho c_j^dag dt] / Tr[...],
+    rho' = [M rho M^dag + sum_j (1 - eta_j) c_j rho c_j^dag dt + sum_L L rho L^dag dt] / Tr[...]
+    (the unmeasured dissipators L also enter M through sum L^dag L / 2),
 
     each record increment dr_j = Tr[(c_j + c_j^dag) rho] dt + dW_j / sqrt(eta_j). Dense and in
     pure Python: for the small systems a bridge example serves.
@@ -228,8 +229,11 @@ class OperatorModel:
         self.etas = [ch.eta for ch in custom.channels]
         self.cd = [_adjoint(c) for c in self.c]
         self.record_ops = [_add(c, cd) for c, cd in zip(self.c, self.cd)]
+        # Unmeasured dissipators L: D[L] rho, no record.
+        self.l = [dense_of(d, n) for d in custom.dissipators]
+        self.ld = [_adjoint(l) for l in self.l]
         cdc = [[0j] * n for _ in range(n)]
-        for c, cd in zip(self.c, self.cd):
+        for c, cd in zip(self.c + self.l, self.cd + self.ld):
             cdc = _add(cdc, _matmul(cd, c))
         self.cdc = cdc
         self.k = {}
@@ -270,6 +274,8 @@ class OperatorModel:
         for c, cd, eta in zip(self.c, self.cd, self.etas):
             if eta < 1.0:
                 out = _add(out, _matmul(_matmul(c, self.rho), cd), (1.0 - eta) * dt)
+        for l, ld in zip(self.l, self.ld):
+            out = _add(out, _matmul(_matmul(l, self.rho), ld), dt)
         tr = sum(out[i][i] for i in range(n)).real
         self.rho = [[v / tr for v in row] for row in out]
 

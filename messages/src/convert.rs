@@ -140,6 +140,7 @@ fn custom_to_wire(c: &CustomSpec) -> v1::CustomModel {
             .collect(),
         energy_control: c.energy_control,
         qubit: c.qubit,
+        dissipators: c.dissipators.iter().map(op_to_wire).collect(),
     }
 }
 
@@ -165,6 +166,11 @@ fn custom_from_wire(c: &v1::CustomModel) -> Result<CustomSpec> {
                 })
             })
             .collect::<Result<_>>()?,
+        dissipators: c
+            .dissipators
+            .iter()
+            .map(|d| op_from_wire(Some(d)))
+            .collect(),
         observables: c
             .observables
             .iter()
@@ -311,6 +317,13 @@ mod tests {
                 .unwrap(),
                 "chain-as-data",
             ))),
+            ModelSpec::Custom(Arc::new({
+                let q = physics::models::Qubit::new(QubitParams::default()).unwrap();
+                let mut c = physics::models::CustomModel::spec_of(&q, "qubit-with-t1");
+                c.dissipators
+                    .push(OpData::from_op(&physics::operators::sigma_minus()));
+                c
+            })),
         ];
         let schemes = [
             Scheme::Euler,

@@ -22,7 +22,13 @@ impl Lindblad {
         Self {
             h0: model.h_drift().to_dense(),
             h1: model.h_control().to_dense(),
-            jumps: model.channels().iter().map(|ch| ch.op.to_dense()).collect(),
+            jumps: model
+                .channels()
+                .iter()
+                .map(|ch| &ch.op)
+                .chain(model.dissipators())
+                .map(|op| op.to_dense())
+                .collect(),
         }
     }
 

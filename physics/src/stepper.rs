@@ -90,6 +90,8 @@ struct SparseKernel {
     combo: SparseCombination,
     coefs: Vec<C>,
     jumps: Vec<SparseOp>,
+    /// The unmeasured dissipators `L`: `L rho L^dag dt` in every step.
+    dissipators: Vec<SparseOp>,
     a: DMatrix<C>,
     b: DMatrix<C>,
     out: DMatrix<C>,
@@ -232,6 +234,13 @@ impl Stepper {
                 reason: "the sse scheme (pure states) needs eta = 1; use rouchon or euler",
             });
         }
+        if scheme.pure_states() && !model.dissipators().is_empty() {
+            return Err(PhysicsError::InvalidModel(format!(
+                "the {} scheme integrates pure states; {} has unmeasured dissipators (use rouchon or euler)",
+                scheme.name(),
+                model.name()
+            )));
+        }
         let dim = model.dim();
         let etas: Vec<f64> = channels.iter().map(|ch| ch.eta).collect();
         let sqrt_etas: Vec<f64> = etas.iter().map(|e| e.sqrt()).collect();
@@ -241,7 +250,11 @@ impl Stepper {
             .collect();
         let kernel = if scheme == Scheme::SseSplit {
             Kernel::Split(Box::new(SplitKernel::new(model)?))
-        } else if dim == 2 && channels.len() == 1 && scheme != Scheme::Sse {
+        } else if dim == 2
+            && channels.len() == 1
+            && model.dissipators().is_empty()
+            && scheme != Scheme::Sse
+        {
             Kernel::Qubit(Box::new(QubitKernel::new(
                 model.h_drift(),
                 model.h_control(),
@@ -281,9 +294,13 @@ impl Stepper {
         let id = SparseOp::identity(dim);
         let minus_i = C::new(0.0, -1.0);
         let re = |v: f64| C::new(v, 0.0);
-        let cdc = channels.iter().fold(SparseOp::zeros(dim), |acc, ch| {
-            acc.add_scaled(&ch.op.adjoint().mul(&ch.op), re(1.0))
-        });
+        let cdc = channels
+            .iter()
+            .map(|ch| &ch.op)
+            .chain(model.dissipators())
+            .fold(SparseOp::zeros(dim), |acc, op| {
+                acc.add_scaled(&op.adjoint().mul(op), re(1.0))
+            });
         // G = -i H_drift - sum c^dag c / 2 and the control part -i H_control.
         let g0 = model.h_drift().scaled(minus_i).add_scaled(&cdc, re(-0.5));
         let g1 = model.h_control().scaled(minus_i);
@@ -328,6 +345,7 @@ impl Stepper {
             coefs: vec![C::new(0.0, 0.0); ops.len()],
             combo,
             jumps: channels.iter().map(|ch| ch.op.clone()).collect(),
+            dissipators: model.dissipators().to_vec(),
             a: DMatrix::zeros(dense_dim, dense_dim),
             b: DMatrix::zeros(dense_dim, dense_dim),
             out: DMatrix::zeros(dense_dim, dense_dim),
@@ -367,6 +385,8 @@ impl Stepper {
     /// [`Stepper::simulate`] on its own), under the Rouchon and SSE schemes.
     pub fn sparse_batch(&self) -> Option<SparseBatch> {
         match &self.kernel {
+            // The batched kernel has no unmeasured dissipators: such models step one by one.
+            Kernel::Sparse(k) if !k.dissipators.is_empty() => None,
             Kernel::Sparse(k) => SparseBatch::new(
                 self.scheme,
                 self.dt,
@@ -563,6 +583,9 @@ fn rouchon_dense(k: &mut SparseKernel, rho: &mut DMatrix<C>, etas: &[f64], dt: f
             );
         }
     }
+    for l in &k.dissipators {
+        sandwich_upper(l, rho, dt, false, &mut k.a, &mut k.b, &mut k.out);
+    }
     let n = rho.nrows();
     let inv = 1.0 / (0..n).map(|i| k.out[(i, i)].re).sum::<f64>();
     mirror_upper(&k.out, inv, rho);
@@ -578,7 +601,7 @@ fn euler_dense(k: &mut SparseKernel, rho: &mut DMatrix<C>, dt: f64) {
             k.out[(i, j)] = k.b[(i, j)] + k.b[(j, i)].conj();
         }
     }
-    for c in &k.jumps {
+    for c in k.jumps.iter().chain(&k.dissipators) {
         sandwich_upper(c, rho, dt, false, &mut k.a, &mut k.b, &mut k.out);
     }
     mirror_upper(&k.out, 1.0, rho);

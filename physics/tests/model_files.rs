@@ -212,6 +212,48 @@ fn models_not_built_in_obey_the_lindblad_equation_on_average() {
     }
     let heterodyne = read("qubit-heterodyne.toml", &[]).model().unwrap();
     assert_eq!(heterodyne.channels().len(), 2);
+    // The dispersive file's T1 and dephasing are unmeasured dissipators: part of the Lindblad
+    // check above, refused by the pure-state schemes.
+    let dispersive = read("qubit-dispersive.toml", &[("eta", 1.0)])
+        .model()
+        .unwrap();
+    assert_eq!(dispersive.dissipators().len(), 2);
+    let err = Stepper::new(&dispersive, Scheme::Sse, 0.01)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("unmeasured dissipators"), "{err}");
+}
+
+/// An unmeasured dissipator does what the master equation says: T1 decay of the excited state,
+/// `rho_11(t) = e^{-gamma1 t}`, with the measurement switched off (`k = 0`: the record is pure
+/// noise and moves nothing), so that one trajectory is the ensemble.
+#[test]
+fn an_unmeasured_t1_decays_the_populations_at_its_rate() {
+    let file = read(
+        "qubit-dispersive.toml",
+        &[
+            ("omega", 0.0),
+            ("gamma1", 0.8),
+            ("gamma_phi", 0.3),
+            ("k", 0.0),
+        ],
+    );
+    let model = file.model().unwrap();
+    let (dt, steps) = (0.005, 400);
+    let mut stepper = Stepper::new(&model, Scheme::Rouchon, dt).unwrap();
+    let mut noise = WienerNoise::new(5, 0, dt);
+    let mut s = State::from_bloch([0.0, 0.0, -1.0]).unwrap();
+    let (mut dw, mut dr) = ([0.0], [0.0]);
+    for _ in 0..steps {
+        noise.fill(&mut dw);
+        stepper.simulate(&mut s, 0.0, &dw, &mut dr).unwrap();
+    }
+    let p1 = s.to_density()[(1, 1)].re;
+    let exact = (-0.8 * dt * steps as f64).exp();
+    assert!(
+        (p1 - exact).abs() < 2.0 * 0.8 * dt,
+        "rho_11 = {p1}, e^(-gamma1 t) = {exact}"
+    );
 }
 
 #[test]

@@ -185,8 +185,15 @@ impl Paqs {
         let ph = commutator(&p, &hf);
         let g1 = &ph * (-i);
         let g2 = -commutator(&ph, &hf);
-        let k0 = commutator(&h0, &g1) * i + &cd * &g1 * &c
+        let mut k0 = commutator(&h0, &g1) * i + &cd * &g1 * &c
             - (&cdc * &g1 + &g1 * &cdc) * C::new(0.5, 0.0);
+        // The unmeasured dissipators' part of the adjoint generator.
+        for l in model.dissipators() {
+            let l = l.to_dense();
+            let ld = l.adjoint();
+            let ldl = &ld * &l;
+            k0 += &ld * &g1 * &l - (&ldl * &g1 + &g1 * &ldl) * C::new(0.5, 0.0);
+        }
         let k1 = commutator(&hf, &g1) * i;
         let j = &g1 * &c + &cd * &g1;
         let record = &c + &cd;

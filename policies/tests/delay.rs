@@ -21,7 +21,14 @@ fn spec(delay_steps: usize, episode: u64) -> EpisodeSpec {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../systems/qubit-dispersive.toml");
     let file = ModelFile::read(
         &path,
-        &overrides(&[("omega", 0.0), ("delta", 0.0), ("eta", 1.0), ("k", K_RATE)]),
+        &overrides(&[
+            ("omega", 0.0),
+            ("delta", 0.0),
+            ("eta", 1.0),
+            ("k", K_RATE),
+            ("gamma1", 0.0),
+            ("gamma_phi", 0.0),
+        ]),
     )
     .unwrap();
     EpisodeSpec {

@@ -141,6 +141,8 @@ struct FileToml {
     control: ControlToml,
     channels: Vec<ChannelToml>,
     #[serde(default)]
+    dissipators: Vec<DissipatorToml>,
+    #[serde(default)]
     observables: Vec<ObservableToml>,
     #[serde(default)]
     initial: Option<StateToml>,
@@ -178,6 +180,12 @@ struct ChannelToml {
     eta: Number,
     #[serde(default)]
     phase: Option<Number>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DissipatorToml {
+    op: String,
 }
 
 #[derive(Debug, Deserialize)]
@@ -628,6 +636,18 @@ impl ModelFile {
                 eta,
             });
         }
+        let dissipators = raw
+            .dissipators
+            .iter()
+            .enumerate()
+            .map(|(j, d)| {
+                Ok(OpData::from_op(&operator(
+                    &d.op,
+                    &scope,
+                    &format!("dissipators[{j}].op"),
+                )?))
+            })
+            .collect::<Result<Vec<_>>>()?;
         let (observables, qubit) = if raw.observables.is_empty() {
             default_observables(&scope)?
         } else {
@@ -693,6 +713,7 @@ impl ModelFile {
             h_drift: OpData::from_op(&h_drift),
             h_control: OpData::from_op(&h_control),
             channels,
+            dissipators,
             observables,
             energy_control,
             qubit,

@@ -134,6 +134,9 @@ pub struct CustomSpec {
     pub h_control: OpData,
     /// The measured channels, `1..=`[`MAX_CHANNELS`].
     pub channels: Vec<ChannelData>,
+    /// Unmeasured dissipators, at most [`MAX_CHANNELS`].
+    #[serde(default)]
+    pub dissipators: Vec<OpData>,
     /// The reported observables, at least three (the first three are reported as the Bloch
     /// vector), at most [`MAX_OBSERVABLES`].
     pub observables: Vec<ObservableData>,
@@ -184,6 +187,7 @@ pub struct CustomModel {
     h_drift: SparseOp,
     h_control: SparseOp,
     channels: Vec<Channel>,
+    dissipators: Vec<SparseOp>,
     observables: Vec<(String, SparseOp)>,
     energy_control: Option<f64>,
     qubit: bool,
@@ -221,6 +225,18 @@ impl CustomModel {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        if spec.dissipators.len() > MAX_CHANNELS {
+            return Err(invalid(format!(
+                "{} dissipators (at most {MAX_CHANNELS})",
+                spec.dissipators.len()
+            )));
+        }
+        let dissipators = spec
+            .dissipators
+            .iter()
+            .enumerate()
+            .map(|(j, d)| d.to_op(dim, &format!("dissipator {j}")))
+            .collect::<Result<Vec<_>>>()?;
         if spec.observables.len() < 3 || spec.observables.len() > MAX_OBSERVABLES {
             return Err(invalid(format!(
                 "{} observables (3 to {MAX_OBSERVABLES}: the first three are reported as the Bloch vector)",
@@ -257,6 +273,7 @@ impl CustomModel {
             h_drift,
             h_control,
             channels,
+            dissipators,
             observables,
             energy_control: spec.energy_control,
             qubit: spec.qubit,
@@ -278,6 +295,7 @@ impl CustomModel {
                     eta: ch.eta,
                 })
                 .collect(),
+            dissipators: model.dissipators().iter().map(OpData::from_op).collect(),
             observables: model
                 .observables()
                 .iter()
@@ -307,6 +325,9 @@ impl Model for CustomModel {
     }
     fn channels(&self) -> &[Channel] {
         &self.channels
+    }
+    fn dissipators(&self) -> &[SparseOp] {
+        &self.dissipators
     }
     fn observables(&self) -> &[(String, SparseOp)] {
         &self.observables

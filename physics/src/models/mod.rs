@@ -44,6 +44,11 @@ pub trait Model: Send + Sync + std::fmt::Debug {
     fn h_control(&self) -> &SparseOp;
     /// The measurement channels.
     fn channels(&self) -> &[Channel];
+    /// Unmeasured dissipators `L` (each adds `D[L] rho` to the master equation and nothing to
+    /// the record): a qubit's T1 and T2, a mode's losses that nobody detects. None by default.
+    fn dissipators(&self) -> &[SparseOp] {
+        &[]
+    }
     /// Named Hermitian observables reported per step: `sx`, `sy`, `sz` of the qubit (of the
     /// reduced qubit for the cavity model; averaged over sites for a chain).
     fn observables(&self) -> &[(String, SparseOp)];
