@@ -177,3 +177,69 @@ fn the_ensemble_of_a_model_file_follows_its_lindblad_equation() {
         "dimension <= 64",
     );
 }
+
+/// `qloop eval --model-file` on the shipped qubit file gives the built-in Fig. 2 scenario's
+/// numbers for greedy (the same system, episodes and noise); on the two-channel file it leaves
+/// PaQS (one channel only) out of its defaults, and refuses it when named.
+#[test]
+fn eval_of_a_model_file_is_the_scenario_it_writes_down() {
+    let common = ["--policy", "greedy", "--trajectories", "60", "--json"];
+    let file = json(
+        &[
+            &["eval", "--model-file", &system("qubit.toml")][..],
+            &common[..],
+        ]
+        .concat(),
+    );
+    let out = std::env::temp_dir().join(format!("qloop-eval-file-{}", std::process::id()));
+    let builtin = json(
+        &[
+            &[
+                "eval",
+                "--scenario",
+                "fig2",
+                "--timing-episodes",
+                "0",
+                "--out",
+            ][..],
+            &[out.to_str().unwrap()][..],
+            &common[..],
+        ]
+        .concat(),
+    );
+    let b = &builtin["scenarios"][0]["policies"][0];
+    let f = &file["policies"][0];
+    for what in ["final_fidelity", "average_fidelity"] {
+        let (x, y) = (
+            f[what]["mean"].as_f64().unwrap(),
+            b[what]["mean"].as_f64().unwrap(),
+        );
+        assert!((x - y).abs() < 1e-9, "{what}: file {x}, built-in {y}");
+    }
+    let het = json(&[
+        "eval",
+        "--model-file",
+        &system("qubit-heterodyne.toml"),
+        "--trajectories",
+        "40",
+        "--json",
+    ]);
+    let names: Vec<&str> = het["policies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["policy"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["greedy", "random", "zero"]);
+    fails_with(
+        &[
+            "eval",
+            "--model-file",
+            &system("qubit-heterodyne.toml"),
+            "--policy",
+            "paqs",
+        ],
+        "exactly one measurement channel",
+    );
+    std::fs::remove_dir_all(&out).ok();
+}

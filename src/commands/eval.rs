@@ -71,6 +71,14 @@ pub struct EvalArgs {
     /// `--model ising`: the Ising chain's Table II instead (see [`super::eval_ising`]).
     #[command(flatten)]
     pub ising: super::eval_ising::IsingEvalArgs,
+    /// A model file (docs/models.md) instead of the paper's scenarios: the policies that can
+    /// serve its system on its episode (default greedy, paqs, random, zero), time-averaged and
+    /// final fidelity, paired over the same noise.
+    #[arg(long = "model-file", value_name = "FILE", conflicts_with = "scenario")]
+    pub model_file: Option<PathBuf>,
+    /// Set a model file's parameter, NAME=VALUE (repeatable; --model-file only).
+    #[arg(long = "param", value_name = "NAME=VALUE", value_parser = physics::model_file::parse_override, requires = "model_file")]
+    pub params: Vec<(String, f64)>,
 }
 
 /// The whole report (`eval.json`).
@@ -169,6 +177,21 @@ fn print_tables(report: &Report) {
 
 /// Entry point of `qloop eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
+    if let Some(model_file) = &args.model_file {
+        if args.ising.model.is_some() {
+            bail!("--model-file evaluates the file's system; leave out --model");
+        }
+        return super::eval_file::run(super::eval_file::FileEval {
+            model_file,
+            params: &args.params,
+            policies: &args.policy,
+            trajectories: args.trajectories,
+            seed: args.seed,
+            threads: crate::limits::threads("threads", args.threads)?,
+            paired_with: args.paired_with.as_deref(),
+            json: args.json,
+        });
+    }
     if args.ising.model == Some(crate::args::ModelKind::Ising) {
         return super::eval_ising::run(super::eval_ising::IsingEval {
             ising: &args.ising,

@@ -7,6 +7,7 @@ pub mod dataset;
 pub mod demo;
 pub mod ensemble;
 pub mod eval;
+pub mod eval_file;
 pub mod eval_ising;
 pub mod ground;
 pub mod inspect;

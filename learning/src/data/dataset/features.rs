@@ -17,6 +17,12 @@ pub fn episode_features(spec: &EpisodeSpec) -> Result<[f32; 8]> {
             p.d,
             physics::Keep::First,
         )?),
+        ModelSpec::Custom(c) => {
+            return Err(LearningError::Config(format!(
+                "the networks are trained on the built-in qubit models, not on {} (a model given by its operators)",
+                c.name
+            )));
+        }
         other => {
             return Err(LearningError::Config(format!(
                 "trained for a qubit, not the {} model",
