@@ -43,7 +43,8 @@
 //! the instantaneous-rotation form of docs/physics.md.
 
 use super::common::{
-    Bounds, C, Setup, assumed, new_filter, qubit_bloch, restart_filter, target_projector,
+    Bounds, C, Setup, assumed, delay_predictor, new_filter, qubit_bloch, restart_filter,
+    target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
@@ -187,8 +188,11 @@ impl Greedy {
                 tmax - tmin,
             )?))
         };
-        let predictor = (spec.delay_steps > 0 && self.config.compensate)
-            .then(|| (Lindblad::new(model.as_ref()), spec.dt));
+        let predictor = if self.config.compensate {
+            delay_predictor(model.as_ref(), spec, &self.name)?
+        } else {
+            None
+        };
         Ok(Prepared {
             setup: Setup::of(spec),
             bounds,

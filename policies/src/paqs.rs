@@ -49,7 +49,8 @@
 //! filter incorporates `dr`. One measurement channel is supported.
 
 use super::common::{
-    Bounds, C, Observable, Setup, commutator, new_filter, restart_filter, target_projector,
+    Bounds, C, Observable, Setup, commutator, delay_predictor, new_filter, restart_filter,
+    target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use physics::{DelayLine, EpisodeSpec, Filter, Lindblad, State};
@@ -208,7 +209,7 @@ impl Paqs {
             j: Observable::new(&j),
             record: Observable::new(&record),
             sqrt_eta: channels[0].eta.sqrt(),
-            predictor: (spec.delay_steps > 0).then(|| (Lindblad::new(model.as_ref()), spec.dt)),
+            predictor: delay_predictor(model.as_ref(), spec, &self.name)?,
         })
     }
 }

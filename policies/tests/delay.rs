@@ -115,3 +115,33 @@ fn a_delayed_control_acts_on_the_interval_k_plus_one_plus_delay() {
         assert_eq!(run.applied(&s, k), Some(expected), "interval {k}");
     }
 }
+
+/// Compensation predicts with dense matrices: refused, with the reason, above dimension 64,
+/// where the uncompensated rule still serves.
+#[test]
+fn compensation_is_refused_on_large_models() {
+    let chain = physics::models::IsingParams {
+        n: 7,
+        ..Default::default()
+    };
+    let model = ModelSpec::Ising(chain.clone()).build().unwrap();
+    let ground = physics::spectrum::ground_state(model.as_ref(), chain.lambda_0)
+        .unwrap()
+        .ground_state;
+    let spec = EpisodeSpec {
+        model: ModelSpec::Ising(chain),
+        scheme: Scheme::Sse,
+        initial: StateData::from_state(&State::Pure(ground.clone())),
+        target: TargetSpec::Pure {
+            re: ground.iter().map(|z| z.re).collect(),
+            im: ground.iter().map(|z| z.im).collect(),
+        },
+        steps: 10,
+        ..spec(2, 0)
+    };
+    let mut g = build(&"greedy".parse::<PolicyConfig>().unwrap());
+    let err = g.reset(&spec).unwrap_err().to_string();
+    assert!(err.contains("up to dimension 64"), "{err}");
+    let mut u = build(&"greedy=uncompensated".parse::<PolicyConfig>().unwrap());
+    assert!(u.reset(&spec).is_ok());
+}

@@ -21,6 +21,10 @@ pub const MAX_CHANNELS: usize = 8;
 /// Most reported observables of a model given by its operators.
 pub const MAX_OBSERVABLES: usize = 16;
 
+/// Most entries of one operator given as data (a spec from the network must not make its
+/// reader allocate without bound; a 12-spin chain's Hamiltonian has about 10^5).
+pub const MAX_ENTRIES: usize = 1 << 20;
+
 /// Longest model or observable name.
 pub(crate) const MAX_NAME: usize = 64;
 
@@ -68,9 +72,10 @@ impl OpData {
                 self.im.len()
             )));
         }
-        if n > dim.saturating_mul(dim).saturating_mul(4) {
+        if n > MAX_ENTRIES.min(dim.saturating_mul(dim).saturating_mul(4)) {
             return Err(invalid(format!(
-                "{what}: {n} entries for a {dim}x{dim} operator"
+                "{what}: {n} entries for a {dim}x{dim} operator (at most {})",
+                MAX_ENTRIES.min(dim.saturating_mul(dim).saturating_mul(4))
             )));
         }
         for k in 0..n {
@@ -381,6 +386,17 @@ mod tests {
             "as many",
         );
         refuse(&|s| s.h_control.im[0] = 0.5, "not Hermitian");
+        refuse(
+            &|s| {
+                s.h_control = OpData {
+                    rows: vec![0; 17],
+                    cols: vec![0; 17],
+                    re: vec![0.0; 17],
+                    im: vec![0.0; 17],
+                }
+            },
+            "at most 16",
+        );
         refuse(&|s| s.channels.clear(), "0 measured channels");
         refuse(&|s| s.channels[0].eta = 1.5, "eta");
         refuse(&|s| s.observables.truncate(2), "2 observables");

@@ -10,8 +10,8 @@ mod qubit;
 mod qubit_cavity;
 
 pub use custom::{
-    ChannelData, CustomModel, CustomSpec, MAX_CHANNELS, MAX_CUSTOM_DIM, MAX_OBSERVABLES,
-    ObservableData, OpData,
+    ChannelData, CustomModel, CustomSpec, MAX_CHANNELS, MAX_CUSTOM_DIM, MAX_ENTRIES,
+    MAX_OBSERVABLES, ObservableData, OpData,
 };
 pub use ising::{IsingChain, IsingParams, MAX_SPINS, MeasurementNorm, PAPER_G};
 pub use qubit::{Qubit, QubitParams};
