@@ -197,6 +197,12 @@ pub struct EpisodeArgs {
     /// carried in the spec, so filters, replay and resim know it [default: 0].
     #[arg(long = "delay-steps", allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub delay_steps: Option<usize>,
+    /// Bandwidth B of the simulated detector, >= 0 (an angular rate in the model's units): the
+    /// published record is the true one through a one-pole low-pass, y_k = a y_(k-1) + (1 - a)
+    /// dr_k with a = exp(-B dt); carried in the spec, so filters undo it [default: 0, an ideal
+    /// detector].
+    #[arg(long = "bandwidth", allow_hyphen_values = true, value_parser = flags::finite)]
+    pub bandwidth: Option<f64>,
 }
 
 impl std::ops::Deref for EpisodeArgs {
@@ -388,6 +394,7 @@ impl EpisodeArgs {
             lambda_max,
             initial_control,
             delay_steps: self.delay_steps.unwrap_or(0),
+            detector_bandwidth: self.bandwidth.unwrap_or(0.0),
         };
         first.validate().map_err(flag_error)?;
         Ok(Episodes {

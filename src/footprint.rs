@@ -131,6 +131,7 @@ mod tests {
             lambda_max: 4.0,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         }
     }
 

@@ -1,6 +1,7 @@
-//! The loop delay as a user runs it: `qloop sim --delay-steps 3` and `qloop control` as
-//! separate processes on loopback; the recording resimulates bit for bit, replays through the
-//! compensated greedy rule control for control, and the uncompensated rule is told apart.
+//! The loop delay and a slow detector as a user runs them: `qloop sim --delay-steps 3
+//! --bandwidth 5` and `qloop control` as separate processes on loopback; the recording
+//! resimulates bit for bit, replays through the compensated greedy rule (whose filter undoes
+//! the detector) control for control, and the uncompensated rule is told apart.
 
 mod common;
 use common::{Guard, json, qloop, wait_with_timeout};
@@ -9,7 +10,7 @@ use std::process::Stdio;
 use std::time::Duration;
 
 #[test]
-fn a_delayed_loop_over_zenoh_records_replays_and_resimulates() {
+fn a_delayed_loop_through_a_slow_detector_records_replays_and_resimulates() {
     let port = transport::free_loopback_port().unwrap();
     let endpoint = transport::loopback_endpoint(port);
     let dir = std::env::temp_dir().join(format!("qloop-delay-{}", std::process::id()));
@@ -25,6 +26,8 @@ fn a_delayed_loop_over_zenoh_records_replays_and_resimulates() {
                 "delay",
                 "--delay-steps",
                 "3",
+                "--bandwidth",
+                "5",
             ])
             .args(["--episodes", "2", "--steps", "40", "--json", "--record"])
             .arg(&rec)

@@ -304,6 +304,7 @@ fn python_qubit_model_matches_the_rust_simulator() {
         lambda_max: 4.0,
         initial_control: 0.0,
         delay_steps: 0,
+        detector_bandwidth: 0.0,
     };
     let mut sim = Simulator::new(spec.clone()).unwrap();
     let mut rows = Vec::new();
@@ -588,6 +589,7 @@ fn session_spec(
         lambda_max: 2.0,
         initial_control,
         delay_steps: 0,
+        detector_bandwidth: 0.0,
     };
     let mut wire = messages::convert::episode_to_wire(&spec);
     wire.run = run.to_string();
@@ -1672,8 +1674,9 @@ print(worst)
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The bridge serves a model file's two-channel system, under a loop delay, to `qloop control`
-/// over Zenoh; `qloop replay` of the recording gives the controller's controls again.
+/// The bridge serves a model file's two-channel system, under a loop delay and through a slow
+/// detector, to `qloop control` over Zenoh; `qloop replay` of the recording gives the
+/// controller's controls again.
 #[test]
 fn the_bridge_serves_a_two_channel_model_file_to_qloop_control() {
     if skip_without_packages("the_bridge_serves_a_two_channel_model_file_to_qloop_control") {
@@ -1685,7 +1688,7 @@ fn the_bridge_serves_a_two_channel_model_file_to_qloop_control() {
     let (spec_path, _) = model_spec(
         &dir,
         "qubit-heterodyne.toml",
-        &["--steps", "40", "--delay-steps", "2"],
+        &["--steps", "40", "--delay-steps", "2", "--bandwidth", "5"],
     );
     let port = transport::free_loopback_port().unwrap();
     let endpoint = transport::loopback_endpoint(port);

@@ -566,10 +566,17 @@ class Bridge:
         applied = lam  # the control held over the interval
         # A loop delay K: each answer is held over the interval K after the next (docs/physics.md).
         pending = deque([spec.initial_control] * spec.delay_steps)
+        # A detector of finite bandwidth publishes y_k = a y_{k-1} + (1 - a) dr_k (docs/protocol.md).
+        pole = math.exp(-spec.detector_bandwidth * spec.dt) if spec.detector_bandwidth > 0 else None
+        published = None
         start = time.monotonic()
         for k in range(spec.steps):
             dr = source.advance(applied)
             drs = dr if isinstance(dr, list) else [dr]
+            if pole is not None:
+                last = published or [0.0] * len(drs)
+                published = [pole * y + (1.0 - pole) * d for y, d in zip(last, drs)]
+                drs = published
             t = (k + 1) * spec.dt
             if realtime:
                 time.sleep(max(0.0, start + period * (k + 1) - time.monotonic()))

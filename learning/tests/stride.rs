@@ -35,6 +35,7 @@ fn spec() -> EpisodeSpec {
         lambda_max: 4.0,
         initial_control: 0.5,
         delay_steps: 0,
+        detector_bandwidth: 0.0,
     }
 }
 

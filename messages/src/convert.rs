@@ -238,6 +238,7 @@ pub fn episode_to_wire(spec: &EpisodeSpec) -> v1::EpisodeSpec {
         lambda_max: spec.lambda_max,
         initial_control: spec.initial_control,
         delay_steps: spec.delay_steps as u32,
+        detector_bandwidth: spec.detector_bandwidth,
         ..Default::default()
     }
 }
@@ -281,6 +282,7 @@ pub fn episode_from_wire(w: &v1::EpisodeSpec) -> Result<EpisodeSpec> {
         lambda_max: w.lambda_max,
         initial_control: w.initial_control,
         delay_steps: w.delay_steps as usize,
+        detector_bandwidth: w.detector_bandwidth,
     };
     spec.validate().map_err(|e| invalid(e.to_string()))?;
     Ok(spec)
@@ -351,6 +353,7 @@ mod tests {
                 lambda_max: 3.0,
                 initial_control: 0.5,
                 delay_steps: 3,
+                detector_bandwidth: 25.0,
             };
             assert_eq!(episode_from_wire(&episode_to_wire(&spec)).unwrap(), spec);
         }
@@ -372,6 +375,7 @@ mod tests {
             lambda_max: 4.0,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         });
         assert!(episode_from_wire(&w).is_ok());
         w.dt = -1.0;
@@ -400,6 +404,7 @@ mod tests {
             lambda_max: 4.0,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         };
         let good = episode_to_wire(&spec);
         assert_eq!(episode_from_wire(&good).unwrap(), spec);

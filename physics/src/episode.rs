@@ -5,6 +5,7 @@
 //! holds over interval `k + 1` (zero-order hold). Interval 0 uses `initial_control`.
 //! Episode `e` of seed `s` draws its noise from ChaCha8 stream `e` of seed `s`.
 
+use crate::detector::Detector;
 use crate::ensemble::{LaneProbe, Probe, Target};
 use crate::error::{PhysicsError, Result, check};
 use crate::models::{Model, ModelSpec};
@@ -227,6 +228,11 @@ pub struct EpisodeSpec {
     /// "Loop delay"). 0: the next interval.
     #[serde(default)]
     pub delay_steps: usize,
+    /// Bandwidth `B` of the detector that publishes the record (a one-pole low-pass,
+    /// [`crate::Detector`]; an angular rate in the model's units): measurement `k` carries
+    /// `y_k = a y_{k-1} + (1 - a) dr_k`, `a = exp(-B dt)`. 0: an ideal detector, `y = dr`.
+    #[serde(default)]
+    pub detector_bandwidth: f64,
 }
 
 /// The most steps an episode may have: the protocol carries step counts as `uint32`.
@@ -309,6 +315,12 @@ impl EpisodeSpec {
             self.initial_control,
             self.initial_control >= self.lambda_min && self.initial_control <= self.lambda_max,
             "must lie within [lambda_min, lambda_max]",
+        )?;
+        check(
+            "detector_bandwidth",
+            self.detector_bandwidth,
+            self.detector_bandwidth >= 0.0,
+            "must be finite and >= 0 (0: an ideal detector)",
         )?;
         if self.delay_steps > MAX_DELAY_STEPS {
             return Err(PhysicsError::InvalidParameter {
@@ -406,6 +418,8 @@ pub struct Simulator {
     probe: Probe,
     dw: Vec<f64>,
     dr: Vec<f64>,
+    /// The detector of finite bandwidth and what it publishes (`None`: an ideal detector).
+    detector: Option<(Detector, Vec<f64>)>,
     step: usize,
 }
 
@@ -433,6 +447,7 @@ impl Simulator {
             spec.initial_control,
         )?;
         let n = stepper.channels();
+        let detector = Detector::of(&spec, n).map(|d| (d, vec![0.0; n]));
         Ok(Self {
             noise: WienerNoise::new(spec.seed, spec.episode, spec.dt),
             spec,
@@ -442,6 +457,7 @@ impl Simulator {
             probe,
             dw: vec![0.0; n],
             dr: vec![0.0; n],
+            detector,
             step: 0,
         })
     }
@@ -468,7 +484,8 @@ impl Simulator {
     }
 
     /// Integrates the next interval under the held control `lambda` and returns its record
-    /// increments `dr`, or `None` once all steps are done.
+    /// increments `dr` as the detector publishes them (the record itself for an ideal one), or
+    /// `None` once all steps are done.
     pub fn advance(&mut self, lambda: f64) -> Result<Option<&[f64]>> {
         if self.step >= self.spec.steps {
             return Ok(None);
@@ -477,7 +494,13 @@ impl Simulator {
         self.stepper
             .simulate(&mut self.state, lambda, &self.dw, &mut self.dr)?;
         self.step += 1;
-        Ok(Some(&self.dr))
+        match &mut self.detector {
+            Some((d, y)) => {
+                d.output(&self.dr, y);
+                Ok(Some(y))
+            }
+            None => Ok(Some(&self.dr)),
+        }
     }
 
     /// Number of intervals integrated so far.
@@ -569,6 +592,10 @@ impl SimulatorBlock {
                 "the episodes of a block may differ only in their seed, episode and initial state"
                     .into(),
             ));
+        }
+        // The block publishes the record itself: a detector of finite bandwidth steps alone.
+        if first.detector_bandwidth > 0.0 {
+            return Ok(None);
         }
         let sim = Simulator::new(first.clone())?;
         let last = specs.len() - 1;
@@ -744,6 +771,7 @@ mod tests {
             lambda_max: 4.0,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         }
     }
 

@@ -4,6 +4,7 @@
 //! `sqrt(eta) (dr - Tr[(c + c^dag) rho_f] dt)`, starting from the announced initial state. With
 //! a correct model and initial state it reproduces the true conditional state.
 
+use crate::detector::Detector;
 use crate::error::{PhysicsError, Result};
 use crate::models::Model;
 use crate::state::State;
@@ -14,6 +15,9 @@ use crate::stepper::{Scheme, Stepper};
 pub struct Filter {
     stepper: Stepper,
     state: State,
+    /// The detector whose output the filter reads (its inverse recovers the record), and the
+    /// recovered record.
+    detector: Option<(Detector, Vec<f64>)>,
 }
 
 impl Filter {
@@ -40,12 +44,33 @@ impl Filter {
         Ok(Self {
             stepper: Stepper::new(model, scheme, dt)?,
             state,
+            detector: None,
         })
+    }
+
+    /// The filter reading the record through the detector of `spec` (its bandwidth), which
+    /// it undoes before each update; an ideal detector changes nothing.
+    pub fn reading_through(mut self, spec: &crate::EpisodeSpec) -> Self {
+        let n = self.stepper.channels();
+        self.detector = Detector::of(spec, n).map(|d| (d, vec![0.0; n]));
+        self
     }
 
     /// Incorporates the record increments `dr` of one interval under the held control `lambda`.
     pub fn update(&mut self, lambda: f64, dr: &[f64]) -> Result<()> {
-        self.stepper.step(&mut self.state, lambda, dr)
+        match &mut self.detector {
+            Some((d, record)) => {
+                if dr.len() != record.len() {
+                    return Err(PhysicsError::RecordLength {
+                        expected: record.len(),
+                        got: dr.len(),
+                    });
+                }
+                d.recover(dr, record);
+                self.stepper.step(&mut self.state, lambda, record)
+            }
+            None => self.stepper.step(&mut self.state, lambda, dr),
+        }
     }
 
     /// The current estimate.
@@ -66,6 +91,9 @@ impl Filter {
         } else {
             initial.into_density()
         };
+        if let Some((d, _)) = &mut self.detector {
+            d.reset();
+        }
         Ok(())
     }
 

@@ -120,6 +120,7 @@ impl Preset {
             lambda_max: QUBIT_LAMBDA_MAX,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         }
     }
 }

@@ -89,3 +89,46 @@ fn filter_rejects_states_of_the_wrong_dimension() {
     let mut f = Filter::new(&q, Scheme::Rouchon, 0.01, State::maximally_mixed(2)).unwrap();
     assert!(f.update(0.0, &[0.1, 0.2]).is_err());
 }
+
+/// Through a detector of finite bandwidth (the spec's), the simulator publishes the low-passed
+/// record; a filter that reads through the same detector recovers the record and equals the
+/// truth to rounding, while one that takes the published values for the record drifts away.
+#[test]
+fn a_filter_reading_through_the_detector_undoes_its_bandwidth() {
+    let spec = physics::EpisodeSpec {
+        detector_bandwidth: 5.0,
+        steps: 100,
+        ..physics::presets::FIG2.spec()
+    };
+    let model = spec.model.build().unwrap();
+    let mut sim = physics::Simulator::new(spec.clone()).unwrap();
+    let initial = spec.initial.to_state().unwrap();
+    let mut knows = Filter::new(model.as_ref(), spec.scheme, spec.dt, initial.clone())
+        .unwrap()
+        .reading_through(&spec);
+    let mut naive = Filter::new(model.as_ref(), spec.scheme, spec.dt, initial).unwrap();
+    let (mut d_knows, mut d_naive): (f64, f64) = (0.0, 0.0);
+    for k in 0..spec.steps {
+        let lambda = 3.0 * (0.3 * k as f64).sin();
+        let y = sim.advance(lambda).unwrap().unwrap().to_vec();
+        knows.update(lambda, &y).unwrap();
+        naive.update(lambda, &y).unwrap();
+        let t = sim.state().to_density();
+        d_knows = d_knows.max(dist(&knows.state().to_density(), &t));
+        d_naive = d_naive.max(dist(&naive.state().to_density(), &t));
+    }
+    assert!(
+        d_knows < 1e-10,
+        "the detector-aware filter is {d_knows} off"
+    );
+    assert!(d_naive > 0.05, "the naive filter is at most {d_naive} off");
+    // Restarting the filter restarts its detector.
+    knows.reset(spec.initial.to_state().unwrap()).unwrap();
+    let mut sim = physics::Simulator::new(spec.clone()).unwrap();
+    for k in 0..spec.steps {
+        let lambda = 3.0 * (0.3 * k as f64).sin();
+        let y = sim.advance(lambda).unwrap().unwrap().to_vec();
+        knows.update(lambda, &y).unwrap();
+    }
+    assert!(dist(&knows.state().to_density(), &sim.state().to_density()) < 1e-10);
+}

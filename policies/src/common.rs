@@ -20,6 +20,8 @@ pub(crate) struct Setup {
     target: TargetSpec,
     lambda_min: f64,
     lambda_max: f64,
+    delay_steps: usize,
+    detector_bandwidth: f64,
 }
 
 impl Setup {
@@ -31,6 +33,8 @@ impl Setup {
             target: spec.target.clone(),
             lambda_min: spec.lambda_min,
             lambda_max: spec.lambda_max,
+            delay_steps: spec.delay_steps,
+            detector_bandwidth: spec.detector_bandwidth,
         }
     }
 }
@@ -87,12 +91,7 @@ pub(crate) fn target_projector(
 /// The controller's filter of `spec`: its scheme, from the announced initial state (a density
 /// matrix unless the scheme is SSE).
 pub(crate) fn new_filter(model: &dyn Model, spec: &EpisodeSpec) -> Result<Filter> {
-    Ok(Filter::new(
-        model,
-        spec.scheme,
-        spec.dt,
-        spec.initial.to_state()?,
-    )?)
+    Ok(Filter::new(model, spec.scheme, spec.dt, spec.initial.to_state()?)?.reading_through(spec))
 }
 
 /// Restarts `filter` from `spec`'s announced initial state (same model, scheme and step).

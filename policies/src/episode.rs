@@ -432,6 +432,7 @@ mod tests {
             lambda_max: 4.0,
             initial_control: 0.7,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         }
     }
 
@@ -538,6 +539,7 @@ mod tests {
             episode: e,
             initial_control: if e >= 40 { 9.0 + e as f64 } else { 0.0 },
             delay_steps: 0,
+            detector_bandwidth: 0.0,
             ..spec(5)
         };
         let err = run_ensemble(make, 100, || Box::new(Zero::new()), 4).unwrap_err();

@@ -137,6 +137,7 @@ mod tests {
             lambda_max: 20.0,
             initial_control: p.lambda_0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         };
         let run = run_episode(&spec, &mut Sweep::new()).unwrap();
         let mut noise = WienerNoise::new(4, 2, dt);
@@ -180,6 +181,7 @@ mod tests {
             lambda_max: 4.0,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         };
         assert!(Sweep::new().reset(&spec).is_err());
     }

@@ -44,6 +44,7 @@ fn spec(delay_steps: usize, episode: u64) -> EpisodeSpec {
         lambda_max: 300.0,
         initial_control: 0.0,
         delay_steps,
+        detector_bandwidth: 0.0,
     }
 }
 

@@ -73,6 +73,7 @@ fn ising_spec() -> EpisodeSpec {
         lambda_max: 2.0 * p.g,
         initial_control: p.lambda_0,
         delay_steps: 0,
+        detector_bandwidth: 0.0,
     }
 }
 

@@ -37,6 +37,7 @@ mod tests {
             lambda_max: 2.0,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         }
     }
 

@@ -25,6 +25,7 @@ fn spec(episode: u64) -> EpisodeSpec {
         lambda_max: 4.0,
         initial_control: 0.0,
         delay_steps: 0,
+        detector_bandwidth: 0.0,
     }
 }
 

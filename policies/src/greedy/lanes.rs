@@ -196,6 +196,7 @@ mod tests {
             lambda_max,
             initial_control: lambda_min.max(0.0),
             delay_steps: 0,
+            detector_bandwidth: 0.0,
             target: physics::TargetSpec::Bloch(target),
             ..presets::FIG2.spec()
         };

@@ -190,6 +190,7 @@ impl DatasetConfig {
             lambda_max: self.lambda_max,
             initial_control: 0.0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         })
     }
 

@@ -79,6 +79,7 @@ impl IsingTask {
             lambda_max: l,
             initial_control: p.lambda_0,
             delay_steps: 0,
+            detector_bandwidth: 0.0,
         };
         base.validate()?;
         Ok(IsingEpisodes {
