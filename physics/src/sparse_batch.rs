@@ -490,6 +490,8 @@ pub struct SparseBatch {
     sqrt_etas: Vec<f64>,
     records: Vec<LaneOp>,
     jumps: Vec<LaneOp>,
+    /// The unmeasured dissipators `L`: `L rho L^dag dt` after the channels' jump terms.
+    dissipators: Vec<LaneOp>,
     /// The Kraus operator on the combination's pattern.
     kraus: LaneOp,
     /// For each term after the constant first one: its lane-varying entries `(index, value)`.
@@ -506,8 +508,8 @@ pub struct SparseBatch {
 impl SparseBatch {
     /// The batch of a stepper's sparse kernel: `combo` the Kraus operator's combination (its
     /// first term has the constant coefficient 1), `jumps` the channels' operators with their
-    /// efficiencies `etas`, `records` their record operators `c + c^dag`. Only the Rouchon and
-    /// SSE schemes have one.
+    /// efficiencies `etas`, `records` their record operators `c + c^dag`, `dissipators` the
+    /// unmeasured ones (density matrices only). Only the Rouchon and SSE schemes have one.
     pub(crate) fn new(
         scheme: Scheme,
         dt: f64,
@@ -515,6 +517,7 @@ impl SparseBatch {
         jumps: &[SparseOp],
         etas: &[f64],
         records: &[SparseOp],
+        dissipators: &[SparseOp],
     ) -> Option<Self> {
         if !matches!(scheme, Scheme::Rouchon | Scheme::Sse) {
             return None;
@@ -572,6 +575,7 @@ impl SparseBatch {
             sqrt_etas: etas.iter().map(|e| e.sqrt()).collect(),
             records: records.iter().map(LaneOp::shared).collect(),
             jumps: jumps.iter().map(LaneOp::shared).collect(),
+            dissipators: dissipators.iter().map(LaneOp::shared).collect(),
             kraus,
             terms: lane_terms,
             first,
@@ -752,7 +756,8 @@ impl SparseBatch {
         }
     }
 
-    /// `rho' = [M rho M^dag + sum_j (1 - eta_j) dt c_j rho c_j^dag] / Tr[...]` on every lane,
+    /// `rho' = [M rho M^dag + sum_j (1 - eta_j) dt c_j rho c_j^dag + sum_L dt L rho L^dag] /
+    /// Tr[...]` on every lane,
     /// upper triangle first, then mirrored (the one-trajectory `rouchon_dense`).
     #[inline(always)]
     fn rouchon(&mut self, rho: &mut [Lanes]) {
@@ -760,6 +765,7 @@ impl SparseBatch {
         let Self {
             kraus,
             jumps,
+            dissipators,
             etas,
             lane_vals,
             b,
@@ -772,6 +778,9 @@ impl SparseBatch {
             if eta < 1.0 {
                 sandwich_upper(c, n, rho, &[], (1.0 - eta) * *dt, false, b, out);
             }
+        }
+        for l in dissipators.iter() {
+            sandwich_upper(l, n, rho, &[], *dt, false, b, out);
         }
         let mut trace = [-0.0; LANES];
         for i in 0..n {

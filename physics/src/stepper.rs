@@ -385,8 +385,6 @@ impl Stepper {
     /// [`Stepper::simulate`] on its own), under the Rouchon and SSE schemes.
     pub fn sparse_batch(&self) -> Option<SparseBatch> {
         match &self.kernel {
-            // The batched kernel has no unmeasured dissipators: such models step one by one.
-            Kernel::Sparse(k) if !k.dissipators.is_empty() => None,
             Kernel::Sparse(k) => SparseBatch::new(
                 self.scheme,
                 self.dt,
@@ -394,6 +392,7 @@ impl Stepper {
                 &k.jumps,
                 &self.etas,
                 &self.record_ops,
+                &k.dissipators,
             ),
             Kernel::Qubit(_) | Kernel::Split(_) => None,
         }

@@ -118,6 +118,20 @@ fn cavity_lanes_are_the_trajectories_stepped_alone_bit_for_bit() {
     }
 }
 
+/// A model file's qubit with unmeasured T1 and dephasing (no fixed-size kernel serves it) and a
+/// cavity with an undetected loss: the batched lanes step as the trajectories alone.
+#[test]
+fn lanes_with_unmeasured_dissipators_are_the_trajectories_alone_bit_for_bit() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../systems/qubit-dispersive.toml");
+    let file = physics::model_file::ModelFile::read(&path, &[]).unwrap();
+    let model = file.model().unwrap();
+    assert_eq!(model.dissipators().len(), 2);
+    let init = State::from_bloch([0.0, 0.0, 1.0]).unwrap();
+    let target = Some(Target::Bloch([0.0, 1.0, 0.0]));
+    assert_lanes_are_trajectories(&model, Scheme::Rouchon, &init, target, 0.7, 0.01, 150);
+}
+
 #[test]
 fn ising_lanes_are_the_trajectories_stepped_alone_bit_for_bit() {
     // Dimensions 4, 8 and 16: nalgebra's norm sums in blocks of eight, then the tail.
