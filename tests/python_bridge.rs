@@ -97,6 +97,24 @@ fn temp_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// Runs the Python `script` with the example's folder and then `args` as its arguments, which
+/// must succeed; its standard output.
+fn python_script(script: &str, args: &[&std::ffi::OsStr]) -> Vec<u8> {
+    let out = Command::new("python3")
+        .env("PYTHONDONTWRITEBYTECODE", "1")
+        .args(["-c", script])
+        .arg(example(""))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout
+}
+
 /// `qloop schema -o DIR/qloop.pb`: the message classes of the Python side come from it.
 fn schema(dir: &Path) -> PathBuf {
     let path = dir.join("qloop.pb");
@@ -331,20 +349,9 @@ for row in json.load(open(sys.argv[2])):
 print(worst)
 "#;
     let p = serde_json::json!({"eps": params.eps, "kappa": params.kappa, "eta": params.eta, "phi": params.phi, "dt": spec.dt, "init": init});
-    let out = Command::new("python3")
-        .env("PYTHONDONTWRITEBYTECODE", "1")
-        .args(["-c", script])
-        .arg(example(""))
-        .arg(&data)
-        .arg(p.to_string())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let worst: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    let p = p.to_string();
+    let out = python_script(script, &[data.as_os_str(), p.as_ref()]);
+    let worst: f64 = String::from_utf8_lossy(&out).trim().parse().unwrap();
     // Same formula, different operation order: 80 steps of a contraction agree to ~1e-15.
     assert!(
         worst < 1e-12,
@@ -889,20 +896,8 @@ for op in json.load(open(sys.argv[3])):
     out.append(r)
 json.dump(out, sys.stdout)
 "#;
-    let out = Command::new("python3")
-        .env("PYTHONDONTWRITEBYTECODE", "1")
-        .args(["-c", script])
-        .arg(example(""))
-        .arg(schema)
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    let out = python_script(script, &[schema.as_os_str(), path.as_os_str()]);
+    serde_json::from_slice(&out).unwrap()
 }
 
 /// The bridge's `qloop_protocol.SimSession` decides as the Rust `protocol::SimSession` that
@@ -1650,21 +1645,11 @@ for row in json.load(open(sys.argv[4])):
     worst = max([worst, abs(f - row["fidelity"]), abs(purity - row["purity"])] + [abs(a - b) for a, b in zip(r, row["bloch"])])
 print(worst)
 "#;
-    let out = Command::new("python3")
-        .env("PYTHONDONTWRITEBYTECODE", "1")
-        .args(["-c", script])
-        .arg(example(""))
-        .arg(&schema)
-        .arg(&spec_path)
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = python_script(
+        script,
+        &[schema.as_os_str(), spec_path.as_os_str(), data.as_os_str()],
     );
-    let worst: f64 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    let worst: f64 = String::from_utf8_lossy(&out).trim().parse().unwrap();
     assert!(
         worst < 1e-12,
         "the Python operator model departs by {worst}"
