@@ -43,8 +43,8 @@
 //! the instantaneous-rotation form of docs/physics.md.
 
 use super::common::{
-    Bounds, C, Setup, assumed, delay_predictor, new_filter, qubit_bloch, restart_filter,
-    target_projector,
+    Bounds, C, MAX_PREDICTED_DIM, Setup, assumed, delay_predictor, new_filter, qubit_bloch,
+    restart_filter, target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
@@ -85,6 +85,13 @@ pub struct GreedyConfig {
     /// (`greedy=uncompensated`): on the filter state itself, as if there were no delay.
     /// Default `true`.
     pub compensate: bool,
+    /// Maximise the fidelity at the end of the interval the control acts on, under the whole
+    /// dynamics (drift and dissipation, the Lindblad evolution of the filter state under each
+    /// candidate control; `greedy=lookahead`), rather than right after the instantaneous
+    /// rotation: the locally optimal rule where a drift competes with the control (a Rabi
+    /// drive). A grid over the bounds ([`GreedyConfig::grid`] points) refined by
+    /// golden-section search; models of dimension <= 64. Default `false`.
+    pub lookahead: bool,
 }
 
 impl Default for GreedyConfig {
@@ -96,6 +103,7 @@ impl Default for GreedyConfig {
             assume_eps: None,
             hold: 1,
             compensate: true,
+            lookahead: false,
         }
     }
 }
@@ -123,6 +131,8 @@ struct Prepared {
     /// The predictor of a compensated rule under a loop delay: the Lindblad evolution and the
     /// interval it evolves over.
     predictor: Option<(Lindblad, f64)>,
+    /// A lookahead rule's evolution over one interval and its target projector.
+    lookahead: Option<(Lindblad, DMatrix<C>)>,
 }
 
 #[derive(Debug)]
@@ -193,12 +203,28 @@ impl Greedy {
         } else {
             None
         };
+        let lookahead = if self.config.lookahead {
+            if model.dim() > MAX_PREDICTED_DIM {
+                return Err(PolicyError::Unsupported {
+                    policy: self.name.clone(),
+                    reason: format!(
+                        "lookahead evolves dense matrices, up to dimension {MAX_PREDICTED_DIM}; {} has {}",
+                        model.name(),
+                        model.dim()
+                    ),
+                });
+            }
+            Some((Lindblad::new(model.as_ref()), p.clone()))
+        } else {
+            None
+        };
         Ok(Prepared {
             setup: Setup::of(spec),
             bounds,
             solver,
             filter: new_filter(model.as_ref(), spec)?,
             predictor,
+            lookahead,
         })
     }
 }
@@ -320,9 +346,18 @@ impl Greedy {
             _ => state,
         };
         let (tmin, tmax) = p.bounds.theta();
-        let theta = match &mut p.solver {
-            Solver::Bloch(b) => b.best_angle(qubit_bloch(state), tmin, tmax),
-            Solver::Numeric(s) => {
+        let theta = match (&p.lookahead, &mut p.solver) {
+            (Some((lindblad, projector)), _) => {
+                let rho = state.to_density();
+                let dt = p.bounds.dt();
+                let fidelity = |theta: f64| {
+                    let end = lindblad.evolve(&rho, theta / dt, dt, 4);
+                    (projector * end).trace().re
+                };
+                maximise_on_grid(fidelity, tmin, tmax, self.config.grid)
+            }
+            (None, Solver::Bloch(b)) => b.best_angle(qubit_bloch(state), tmin, tmax),
+            (None, Solver::Numeric(s)) => {
                 s.load(state);
                 s.maximise(tmin, tmax)
             }
@@ -331,6 +366,43 @@ impl Greedy {
         self.held = Some(control);
         Ok(control)
     }
+}
+
+/// The maximiser of `f` on `[lo, hi]`: the best of `grid` evenly spaced points, refined by
+/// golden-section search between its neighbours (to 1e-10 of the interval).
+fn maximise_on_grid(f: impl Fn(f64) -> f64, lo: f64, hi: f64, grid: usize) -> f64 {
+    if hi <= lo {
+        return lo;
+    }
+    let n = grid.max(2);
+    let at = |i: usize| lo + (hi - lo) * i as f64 / (n - 1) as f64;
+    let best = (0..n)
+        .map(|i| (i, f(at(i))))
+        .fold(
+            (0, f64::NEG_INFINITY),
+            |b, (i, v)| if v > b.1 { (i, v) } else { b },
+        );
+    let (mut a, mut b) = (at(best.0.saturating_sub(1)), at((best.0 + 1).min(n - 1)));
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
+    let (mut fc, mut fd) = (f(c), f(d));
+    while b - a > 1e-10 * (hi - lo) {
+        if fc >= fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - g * (b - a);
+            fc = f(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + g * (b - a);
+            fd = f(d);
+        }
+    }
+    let x = 0.5 * (a + b);
+    if f(x) >= best.1 { x } else { at(best.0) }
 }
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -697,6 +769,7 @@ impl crate::registry::Analytic for Greedy {
                 "reduced" => c.reduced = true,
                 "joint" => c.reduced = false,
                 "uncompensated" => c.compensate = false,
+                "lookahead" => c.lookahead = true,
                 v if v.starts_with("eps:") => {
                     c.assume_eps = Some(crate::registry::finite("the assumed eps", &v[4..])?);
                 }
@@ -713,7 +786,7 @@ impl crate::registry::Analytic for Greedy {
                 }
                 v => {
                     return Err(format!(
-                        "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum), eps:<value> (the detuning its filter assumes) hold:<intervals> (decide once per that many intervals) or uncompensated (under a loop delay, decide on the filter state as if there were none), joined by '+' (e.g. joint+hold:10), got {v:?}"
+                        "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum), eps:<value> (the detuning its filter assumes) hold:<intervals> (decide once per that many intervals) uncompensated (under a loop delay, decide on the filter state as if there were none) or lookahead (the fidelity at the end of the acting interval under the whole dynamics), joined by '+' (e.g. joint+hold:10), got {v:?}"
                     ));
                 }
             }
@@ -733,6 +806,9 @@ impl crate::registry::Analytic for Greedy {
         }
         if !config.compensate {
             parts.push("uncompensated".to_string());
+        }
+        if config.lookahead {
+            parts.push("lookahead".to_string());
         }
         (!parts.is_empty()).then(|| parts.join("+"))
     }

@@ -101,7 +101,11 @@ impl GreedyLanes {
     /// the one-trajectory policy would: a qubit model, the spec's own detuning, a decision every
     /// interval (`None` otherwise: run the one-trajectory policy).
     pub fn of(config: &GreedyConfig, spec: &EpisodeSpec) -> Result<Option<Self>> {
-        if config.force_numeric || config.assume_eps.is_some() || config.hold != 1 {
+        if config.force_numeric
+            || config.assume_eps.is_some()
+            || config.hold != 1
+            || config.lookahead
+        {
             return Ok(None);
         }
         // The lane rule knows no loop delay: its compensation is the one-trajectory policy's.

@@ -1,0 +1,50 @@
+//! `greedy=lookahead`: on a Rabi-driven qubit (`systems/qubit-dispersive.toml`), where the drive
+//! competes with the control, deciding on the fidelity at the end of the acting interval under
+//! the whole dynamics beats the instantaneous rule, paired over the same noise.
+
+use physics::model_file::ModelFile;
+use physics::{EpisodeSpec, ModelSpec, Scheme, State, StateData, TargetSpec};
+use policies::episode::run_ensemble;
+use policies::registry::{PolicyConfig, build};
+use std::sync::Arc;
+
+fn spec(episode: u64) -> EpisodeSpec {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../systems/qubit-dispersive.toml");
+    let file = ModelFile::read(&path, &[]).unwrap();
+    EpisodeSpec {
+        model: ModelSpec::Custom(Arc::new(file.spec.clone())),
+        scheme: Scheme::Rouchon,
+        dt: file.dt.unwrap(),
+        steps: 200,
+        seed: 3,
+        episode,
+        initial: StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap()),
+        target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
+        lambda_min: file.control_min,
+        lambda_max: file.control_max,
+        initial_control: 0.0,
+        delay_steps: 0,
+        detector_bandwidth: 0.0,
+    }
+}
+
+#[test]
+fn lookahead_beats_the_instantaneous_rule_against_a_drive() {
+    let run = |name: &str| {
+        let cfg: PolicyConfig = name.parse().unwrap();
+        run_ensemble(spec, 96, || build(&cfg), 0).unwrap()
+    };
+    let (greedy, ahead, zero) = (run("greedy"), run("greedy=lookahead"), run("zero"));
+    let gain = ahead.paired(&greedy, |r| r.average).unwrap();
+    eprintln!(
+        "time-averaged fidelity: lookahead {:.4}, greedy {:.4}, zero {:.4}; paired gain {:+.4} ± {:.4}",
+        ahead.average_fidelity().mean,
+        greedy.average_fidelity().mean,
+        zero.average_fidelity().mean,
+        gain.mean,
+        gain.sem
+    );
+    assert!(gain.mean > 3.0 * gain.sem, "no gain: {gain:?}");
+    assert!(greedy.average_fidelity().mean > zero.average_fidelity().mean + 0.2);
+}
