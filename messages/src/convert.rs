@@ -414,7 +414,8 @@ mod tests {
                 _ => unreachable!("a custom model"),
             }
         }
-        let damages: [(&dyn Fn(&mut v1::CustomModel), &str); 5] = [
+        type Damage<'a> = (&'a dyn Fn(&mut v1::CustomModel), &'a str);
+        let damages: [Damage<'_>; 5] = [
             (
                 &|c| c.h_control.as_mut().unwrap().rows[0] = 9,
                 "outside a 2x2",

@@ -232,6 +232,34 @@ pub(crate) fn assumed(spec: &EpisodeSpec, eps: Option<f64>, name: &str) -> Resul
     Ok(out)
 }
 
+/// Largest dimension whose loop-delay compensation (the dense Lindblad prediction) the
+/// filter-based rules run.
+pub(crate) const MAX_PREDICTED_DIM: usize = 64;
+
+/// The predictor of a rule that compensates the loop delay of `spec` (docs/physics.md, "Loop
+/// delay"): the Lindblad evolution of `model` and the interval it evolves over; `None` without
+/// a delay. Refused above [`MAX_PREDICTED_DIM`].
+pub(crate) fn delay_predictor(
+    model: &dyn physics::Model,
+    spec: &EpisodeSpec,
+    policy: &str,
+) -> Result<Option<(physics::Lindblad, f64)>> {
+    if spec.delay_steps == 0 {
+        return Ok(None);
+    }
+    if model.dim() > MAX_PREDICTED_DIM {
+        return Err(PolicyError::Unsupported {
+            policy: policy.to_string(),
+            reason: format!(
+                "compensating a loop delay predicts with dense matrices, up to dimension {MAX_PREDICTED_DIM}; {} has {}",
+                model.name(),
+                model.dim()
+            ),
+        });
+    }
+    Ok(Some((physics::Lindblad::new(model), spec.dt)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -264,32 +292,4 @@ mod tests {
         let b = Observable::new(&p).expect(&psi.clone().into_density());
         assert!((a - b).abs() < 1e-14 && (a - 0.5).abs() < 1e-14, "{a} {b}");
     }
-}
-
-/// Largest dimension whose loop-delay compensation (the dense Lindblad prediction) the
-/// filter-based rules run.
-pub(crate) const MAX_PREDICTED_DIM: usize = 64;
-
-/// The predictor of a rule that compensates the loop delay of `spec` (docs/physics.md, "Loop
-/// delay"): the Lindblad evolution of `model` and the interval it evolves over; `None` without
-/// a delay. Refused above [`MAX_PREDICTED_DIM`].
-pub(crate) fn delay_predictor(
-    model: &dyn physics::Model,
-    spec: &EpisodeSpec,
-    policy: &str,
-) -> Result<Option<(physics::Lindblad, f64)>> {
-    if spec.delay_steps == 0 {
-        return Ok(None);
-    }
-    if model.dim() > MAX_PREDICTED_DIM {
-        return Err(PolicyError::Unsupported {
-            policy: policy.to_string(),
-            reason: format!(
-                "compensating a loop delay predicts with dense matrices, up to dimension {MAX_PREDICTED_DIM}; {} has {}",
-                model.name(),
-                model.dim()
-            ),
-        });
-    }
-    Ok(Some((physics::Lindblad::new(model), spec.dt)))
 }
