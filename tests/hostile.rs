@@ -286,6 +286,28 @@ fn invalid_and_conflicting_specs_mid_episode_are_refused_whole() {
                     });
                     put(&s, &keys.spec(), w.encode_to_vec());
                 }
+                // Models given by their operators, damaged: a non-Hermitian Hamiltonian and a
+                // NaN entry.
+                for (episode, damage) in [(0u64, 0usize), (1, 1)] {
+                    let q = physics::models::Qubit::new(Default::default()).unwrap();
+                    let custom = physics::models::CustomModel::spec_of(&q, "intruder");
+                    let mut w = episode_to_wire(&EpisodeSpec {
+                        episode,
+                        model: physics::ModelSpec::Custom(std::sync::Arc::new(custom)),
+                        ..spec0.clone()
+                    });
+                    w.run = "h-bad-spec".into();
+                    if let Some(v1::model_spec::Model::Custom(c)) =
+                        w.model.as_mut().and_then(|m| m.model.as_mut())
+                    {
+                        let h = c.h_control.as_mut().unwrap();
+                        match damage {
+                            0 => h.im[0] = 0.5,
+                            _ => h.re[0] = f64::NAN,
+                        }
+                    }
+                    put(&s, &keys.spec(), w.encode_to_vec());
+                }
                 let mut other = episode_to_wire(&EpisodeSpec {
                     dt: 0.01,
                     ..spec0.clone()
@@ -299,7 +321,7 @@ fn invalid_and_conflicting_specs_mid_episode_are_refused_whole() {
     });
     assert_clean_physics(&specs, &attacked);
     let c = &attacked.controller;
-    assert_eq!(refused(c, "invalid-spec"), 2, "{:?}", c.refused);
+    assert_eq!(refused(c, "invalid-spec"), 4, "{:?}", c.refused);
     assert_eq!(refused(c, "conflicting-spec"), 1, "{:?}", c.refused);
     assert_eq!(c.policy_errors, 0);
 }
