@@ -42,7 +42,7 @@ pub use episode::{
 };
 pub use error::{PhysicsError, Result};
 pub use filter::Filter;
-pub use lindblad::Lindblad;
+pub use lindblad::{Lindblad, MAX_SUPEROPERATOR_DIM, Propagator};
 pub use models::{Model, ModelSpec};
 pub use noise::WienerNoise;
 pub use qubit_batch::{LANES, QubitBatch, QubitLanes};

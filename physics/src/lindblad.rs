@@ -60,6 +60,95 @@ impl Lindblad {
     }
 }
 
+/// Largest dimension a [`Propagator`] integrates as superoperators (`dim^4` entries each);
+/// above it, it integrates the matrices ([`Lindblad::evolve`]).
+pub const MAX_SUPEROPERATOR_DIM: usize = 16;
+
+/// The Lindblad evolution for predicting a small system's state many times per step (a policy's
+/// delay compensation, its lookahead): up to [`MAX_SUPEROPERATOR_DIM`] as superoperators on
+/// `vec(rho)` (column-major), `L(lambda) = L0 + lambda L1`, RK4 on vectors of length `dim^2`
+/// without allocating; above it on the matrices.
+#[derive(Clone, Debug)]
+pub struct Propagator {
+    lindblad: Lindblad,
+    superop: Option<Superoperator>,
+}
+
+impl Propagator {
+    /// The propagator of `lindblad`.
+    pub fn new(lindblad: Lindblad) -> Self {
+        let superop =
+            (lindblad.h0.nrows() <= MAX_SUPEROPERATOR_DIM).then(|| Superoperator::new(&lindblad));
+        Self { lindblad, superop }
+    }
+
+    /// Evolves `rho` in place for time `t` under constant `lambda` with `substeps` RK4 steps.
+    pub fn evolve(&mut self, rho: &mut DMatrix<C>, lambda: f64, t: f64, substeps: usize) {
+        match &mut self.superop {
+            Some(s) => s.evolve(rho, lambda, t, substeps),
+            None => *rho = self.lindblad.evolve(rho, lambda, t, substeps),
+        }
+    }
+}
+
+/// The superoperator form of a [`Lindblad`] generator with its scratch.
+#[derive(Clone, Debug)]
+struct Superoperator {
+    l0: DMatrix<C>,
+    l1: DMatrix<C>,
+    l: DMatrix<C>,
+    k: [nalgebra::DVector<C>; 4],
+    tmp: nalgebra::DVector<C>,
+}
+
+impl Superoperator {
+    fn new(lindblad: &Lindblad) -> Self {
+        let d = lindblad.h0.nrows();
+        let n = d * d;
+        let mut l0 = DMatrix::zeros(n, n);
+        let mut l1 = DMatrix::zeros(n, n);
+        let minus_i = C::new(0.0, -1.0);
+        for k in 0..n {
+            let mut e = DMatrix::<C>::zeros(d, d);
+            e[k] = C::new(1.0, 0.0);
+            let r0 = lindblad.rhs(&e, 0.0);
+            let r1 = (&lindblad.h1 * &e - &e * &lindblad.h1) * minus_i;
+            l0.column_mut(k).copy_from_slice(r0.as_slice());
+            l1.column_mut(k).copy_from_slice(r1.as_slice());
+        }
+        let zero = nalgebra::DVector::zeros(n);
+        Self {
+            l: l0.clone(),
+            l0,
+            l1,
+            k: [zero.clone(), zero.clone(), zero.clone(), zero.clone()],
+            tmp: zero,
+        }
+    }
+
+    fn evolve(&mut self, rho: &mut DMatrix<C>, lambda: f64, t: f64, substeps: usize) {
+        let lam = C::new(lambda, 0.0);
+        self.l
+            .zip_zip_apply(&self.l0, &self.l1, |l, a, b| *l = a + lam * b);
+        let h = t / substeps as f64;
+        let v = rho.as_mut_slice();
+        let Self { l, k, tmp, .. } = self;
+        for _ in 0..substeps {
+            for (s, stage) in [0.0, 0.5, 0.5, 1.0].into_iter().enumerate() {
+                tmp.as_mut_slice().copy_from_slice(v);
+                let (done, rest) = k.split_at_mut(s);
+                if let Some(prev) = done.last() {
+                    tmp.axpy(C::new(stage * h, 0.0), prev, C::new(1.0, 0.0));
+                }
+                l.mul_to(tmp, &mut rest[0]);
+            }
+            for (i, x) in v.iter_mut().enumerate() {
+                *x += (k[0][i] + k[1][i] * 2.0 + k[2][i] * 2.0 + k[3][i]) * (h / 6.0);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -84,5 +173,27 @@ mod tests {
         assert!((r[(1, 1)].re - 0.9 * (-kappa * t).exp()).abs() < 1e-11);
         assert!((r[(1, 0)].re - 0.3 * (-kappa * t / 2.0).exp()).abs() < 1e-11);
         assert!((r.trace().re - 1.0).abs() < 1e-13);
+    }
+
+    /// The superoperator form integrates the same equation as the matrix form.
+    #[test]
+    fn the_propagator_is_the_matrix_evolution() {
+        let q = Qubit::new(QubitParams {
+            eps: 0.4,
+            eta: 0.6,
+            phi: 0.3,
+            ..Default::default()
+        })
+        .unwrap();
+        let l = Lindblad::new(&q);
+        let rho0 = State::from_bloch([0.3, -0.2, 0.5]).unwrap().to_density();
+        let mut p = Propagator::new(l.clone());
+        assert!(p.superop.is_some());
+        let mut rho = rho0.clone();
+        for lambda in [1.5, -0.7] {
+            p.evolve(&mut rho, lambda, 0.3, 20);
+        }
+        let want = l.evolve(&l.evolve(&rho0, 1.5, 0.3, 20), -0.7, 0.3, 20);
+        assert!((&rho - &want).norm() < 1e-13, "{}", (&rho - &want).norm());
     }
 }

@@ -243,7 +243,7 @@ pub(crate) fn delay_predictor(
     model: &dyn physics::Model,
     spec: &EpisodeSpec,
     policy: &str,
-) -> Result<Option<(physics::Lindblad, f64)>> {
+) -> Result<Option<(physics::Propagator, f64)>> {
     if spec.delay_steps == 0 {
         return Ok(None);
     }
@@ -257,7 +257,10 @@ pub(crate) fn delay_predictor(
             ),
         });
     }
-    Ok(Some((physics::Lindblad::new(model), spec.dt)))
+    Ok(Some((
+        physics::Propagator::new(physics::Lindblad::new(model)),
+        spec.dt,
+    )))
 }
 
 #[cfg(test)]

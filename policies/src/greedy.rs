@@ -48,7 +48,7 @@ use super::common::{
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
-use physics::{DelayLine, EpisodeSpec, Filter, Lindblad, State};
+use physics::{DelayLine, EpisodeSpec, Filter, Lindblad, Propagator, State};
 use serde::{Deserialize, Serialize};
 
 /// Largest number of grid points of the numeric search.
@@ -130,9 +130,9 @@ struct Prepared {
     filter: Filter,
     /// The predictor of a compensated rule under a loop delay: the Lindblad evolution and the
     /// interval it evolves over.
-    predictor: Option<(Lindblad, f64)>,
+    predictor: Option<(Propagator, f64)>,
     /// A lookahead rule's evolution over one interval and its target projector.
-    lookahead: Option<(Lindblad, DMatrix<C>)>,
+    lookahead: Option<(Propagator, DMatrix<C>)>,
 }
 
 #[derive(Debug)]
@@ -214,7 +214,7 @@ impl Greedy {
                     ),
                 });
             }
-            Some((Lindblad::new(model.as_ref()), p.clone()))
+            Some((Propagator::new(Lindblad::new(model.as_ref())), p.clone()))
         } else {
             None
         };
@@ -334,11 +334,11 @@ impl Greedy {
             None => p.filter.state(),
         };
         let predicted;
-        let state = match (&p.predictor, &self.line) {
-            (Some((lindblad, dt)), Some(line)) => {
+        let state = match (&mut p.predictor, &self.line) {
+            (Some((propagator, dt)), Some(line)) => {
                 let mut rho = state.to_density();
                 for lambda in line.pending() {
-                    rho = lindblad.evolve(&rho, lambda, *dt, 4);
+                    propagator.evolve(&mut rho, lambda, *dt, 4);
                 }
                 predicted = State::Density(rho);
                 &predicted
@@ -346,15 +346,21 @@ impl Greedy {
             _ => state,
         };
         let (tmin, tmax) = p.bounds.theta();
-        let theta = match (&p.lookahead, &mut p.solver) {
-            (Some((lindblad, projector)), _) => {
+        let theta = match (&mut p.lookahead, &mut p.solver) {
+            (Some((propagator, projector)), _) => {
                 let rho = state.to_density();
                 let dt = p.bounds.dt();
-                let fidelity = |theta: f64| {
-                    let end = lindblad.evolve(&rho, theta / dt, dt, 4);
-                    (projector * end).trace().re
+                let mut end = rho.clone();
+                let mut fidelity = |theta: f64| {
+                    end.copy_from(&rho);
+                    propagator.evolve(&mut end, theta / dt, dt, 4);
+                    projector
+                        .iter()
+                        .zip(end.transpose().iter())
+                        .map(|(a, b)| (a * b).re)
+                        .sum::<f64>()
                 };
-                maximise_on_grid(fidelity, tmin, tmax, self.config.grid)
+                maximise_on_grid(&mut fidelity, tmin, tmax, self.config.grid)
             }
             (None, Solver::Bloch(b)) => b.best_angle(qubit_bloch(state), tmin, tmax),
             (None, Solver::Numeric(s)) => {
@@ -370,7 +376,7 @@ impl Greedy {
 
 /// The maximiser of `f` on `[lo, hi]`: the best of `grid` evenly spaced points, refined by
 /// golden-section search between its neighbours (to 1e-10 of the interval).
-fn maximise_on_grid(f: impl Fn(f64) -> f64, lo: f64, hi: f64, grid: usize) -> f64 {
+fn maximise_on_grid(f: &mut impl FnMut(f64) -> f64, lo: f64, hi: f64, grid: usize) -> f64 {
     if hi <= lo {
         return lo;
     }

@@ -53,7 +53,7 @@ use super::common::{
     target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
-use physics::{DelayLine, EpisodeSpec, Filter, Lindblad, State};
+use physics::{DelayLine, EpisodeSpec, Filter, State};
 use serde::{Deserialize, Serialize};
 
 /// Configuration of the PaQS policy.
@@ -104,7 +104,7 @@ struct Prepared {
     sqrt_eta: f64,
     /// Under a loop delay: the Lindblad evolution that predicts the filter state through the
     /// answers still on their way, and the interval.
-    predictor: Option<(Lindblad, f64)>,
+    predictor: Option<(physics::Propagator, f64)>,
 }
 
 /// The terms of one step's angle (before clipping).
@@ -284,15 +284,15 @@ impl Policy for Paqs {
             }
             .into());
         }
-        let theta = match (&p.predictor, &self.line) {
+        let theta = match (&mut p.predictor, &self.line) {
             // Under a loop delay: the stationarity step on the filter state predicted through
             // the answers still on their way (docs/physics.md, "Loop delay"), the newest record
             // included.
-            (Some((lindblad, dt)), Some(line)) => {
+            (Some((propagator, dt)), Some(line)) => {
                 p.filter.update(obs.applied, obs.dr)?;
                 let mut rho = p.filter.state().to_density();
                 for lambda in line.pending() {
-                    rho = lindblad.evolve(&rho, lambda, *dt, 4);
+                    propagator.evolve(&mut rho, lambda, *dt, 4);
                 }
                 let predicted = State::Density(rho);
                 p.g1.expect(&predicted) / (-p.g2.expect(&predicted)).max(self.config.epsilon)
