@@ -393,8 +393,28 @@ fn scalar_fn(name: &str, args: &[Value]) -> Option<Result<Value, String>> {
     })
 }
 
+/// Most expression nodes one evaluation visits (nested sums multiply: a file must not hang
+/// its reader).
+const MAX_EVALUATIONS: u64 = 1 << 22;
+
 /// Evaluates `e` in `scope`.
 pub(crate) fn eval(e: &Expr, scope: &dyn Scope) -> Result<Value, String> {
+    eval_within(e, scope, &std::cell::Cell::new(MAX_EVALUATIONS))
+}
+
+fn eval_within(
+    e: &Expr,
+    scope: &dyn Scope,
+    budget: &std::cell::Cell<u64>,
+) -> Result<Value, String> {
+    match budget.get().checked_sub(1) {
+        Some(left) => budget.set(left),
+        None => {
+            return Err(format!(
+                "the expression takes more than {MAX_EVALUATIONS} steps to evaluate (nested sums?)"
+            ));
+        }
+    }
     let dim = scope.dim();
     match e {
         Expr::Number(v) => Ok(Value::Scalar(*v)),
@@ -403,9 +423,15 @@ pub(crate) fn eval(e: &Expr, scope: &dyn Scope) -> Result<Value, String> {
             None if scope.is_operator(n) => scope.operator(n, None, None),
             None => Err(format!("unknown name {n:?}")),
         },
-        Expr::Neg(a) => Ok(mul(Value::Scalar(C::new(-1.0, 0.0)), eval(a, scope)?)),
+        Expr::Neg(a) => Ok(mul(
+            Value::Scalar(C::new(-1.0, 0.0)),
+            eval_within(a, scope, budget)?,
+        )),
         Expr::Binary(op, a, b) => {
-            let (x, y) = (eval(a, scope)?, eval(b, scope)?);
+            let (x, y) = (
+                eval_within(a, scope, budget)?,
+                eval_within(b, scope, budget)?,
+            );
             match op {
                 '+' => Ok(add(x, y, 1.0, dim)),
                 '-' => Ok(add(x, y, -1.0, dim)),
@@ -450,8 +476,8 @@ pub(crate) fn eval(e: &Expr, scope: &dyn Scope) -> Result<Value, String> {
             let [Expr::Name(var), lo, hi, body] = args.as_slice() else {
                 return Err("sum takes (index, first, last, expression)".into());
             };
-            let lo = as_integer(&eval(lo, scope)?, "a sum's first index")?;
-            let hi = as_integer(&eval(hi, scope)?, "a sum's last index")?;
+            let lo = as_integer(&eval_within(lo, scope, budget)?, "a sum's first index")?;
+            let hi = as_integer(&eval_within(hi, scope, budget)?, "a sum's last index")?;
             if hi - lo + 1 > MAX_SUM_TERMS {
                 return Err(format!(
                     "sum over {} terms (at most {MAX_SUM_TERMS})",
@@ -465,12 +491,12 @@ pub(crate) fn eval(e: &Expr, scope: &dyn Scope) -> Result<Value, String> {
                     value: k as f64,
                     outer: scope,
                 };
-                acc = add(acc, eval(body, &inner)?, 1.0, dim);
+                acc = add(acc, eval_within(body, &inner, budget)?, 1.0, dim);
             }
             Ok(acc)
         }
         Expr::Call(name, args) if name == "dag" => match args.as_slice() {
-            [a] => Ok(match eval(a, scope)? {
+            [a] => Ok(match eval_within(a, scope, budget)? {
                 Value::Scalar(z) => Value::Scalar(z.conj()),
                 Value::Op(o) => Value::Op(o.adjoint()),
             }),
@@ -486,7 +512,7 @@ pub(crate) fn eval(e: &Expr, scope: &dyn Scope) -> Result<Value, String> {
             };
             let index = match rest {
                 [] => None,
-                [e] => Some(as_integer(&eval(e, scope)?, "a site index")?),
+                [e] => Some(as_integer(&eval_within(e, scope, budget)?, "a site index")?),
                 _ => {
                     return Err(format!("{name} takes a subsystem and a site index at most"));
                 }
@@ -496,7 +522,7 @@ pub(crate) fn eval(e: &Expr, scope: &dyn Scope) -> Result<Value, String> {
         Expr::Call(name, args) => {
             let vals = args
                 .iter()
-                .map(|a| eval(a, scope))
+                .map(|a| eval_within(a, scope, budget))
                 .collect::<Result<Vec<_>, _>>()?;
             match scalar_fn(name, &vals) {
                 Some(v) => v,
@@ -560,6 +586,7 @@ mod tests {
             ("h", "unknown name"),
             ("1 / 0", "division by zero"),
             ("sum(i, 0, 1e9, i)", "at most"),
+            ("sum(i, 0, 60000, sum(j, 0, 60000, i * j))", "more than"),
             ("foo(1)", "unknown function"),
         ] {
             let err = parse(src).and_then(|e| eval(&e, &Numbers).map(|_| ()));
