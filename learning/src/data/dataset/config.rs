@@ -256,6 +256,19 @@ impl DatasetConfig {
                 self.dt, spec.dt
             ));
         }
+        // The teachers' episodes run the ideal loop.
+        if spec.delay_steps > 0 {
+            return Some(format!(
+                "trained on a loop without delay, the episode's controls act {} intervals late",
+                spec.delay_steps
+            ));
+        }
+        if spec.detector_bandwidth > 0.0 {
+            return Some(format!(
+                "trained on an ideal detector, the episode's record comes through a detector of bandwidth {}",
+                spec.detector_bandwidth
+            ));
+        }
         None
     }
 }
