@@ -243,7 +243,7 @@ pub(crate) fn delay_predictor(
     model: &dyn physics::Model,
     spec: &EpisodeSpec,
     policy: &str,
-) -> Result<Option<(physics::Propagator, f64)>> {
+) -> Result<Option<DelayPredictor>> {
     if spec.delay_steps == 0 {
         return Ok(None);
     }
@@ -257,10 +257,29 @@ pub(crate) fn delay_predictor(
             ),
         });
     }
-    Ok(Some((
-        physics::Propagator::new(physics::Lindblad::new(model)),
-        spec.dt,
-    )))
+    Ok(Some(DelayPredictor {
+        propagator: physics::Propagator::new(physics::Lindblad::new(model)),
+        dt: spec.dt,
+    }))
+}
+
+/// What a compensating rule predicts with: the Lindblad evolution over one interval.
+#[derive(Clone, Debug)]
+pub(crate) struct DelayPredictor {
+    propagator: physics::Propagator,
+    dt: f64,
+}
+
+impl DelayPredictor {
+    /// `state` carried through the intervals the answers on their way in `line` will be held
+    /// over (the expected state, without the records still to come).
+    pub(crate) fn predict(&mut self, state: &State, line: &physics::DelayLine) -> State {
+        let mut rho = state.to_density();
+        for lambda in line.pending() {
+            self.propagator.evolve(&mut rho, lambda, self.dt, 4);
+        }
+        State::Density(rho)
+    }
 }
 
 #[cfg(test)]

@@ -43,8 +43,8 @@
 //! the instantaneous-rotation form of docs/physics.md.
 
 use super::common::{
-    Bounds, C, MAX_PREDICTED_DIM, Setup, assumed, delay_predictor, new_filter, qubit_bloch,
-    restart_filter, target_projector,
+    Bounds, C, DelayPredictor, MAX_PREDICTED_DIM, Setup, assumed, delay_predictor, new_filter,
+    qubit_bloch, restart_filter, target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
@@ -130,7 +130,7 @@ struct Prepared {
     filter: Filter,
     /// The predictor of a compensated rule under a loop delay: the Lindblad evolution and the
     /// interval it evolves over.
-    predictor: Option<(Propagator, f64)>,
+    predictor: Option<DelayPredictor>,
     /// A lookahead rule's evolution over one interval and its target projector.
     lookahead: Option<(Propagator, DMatrix<C>)>,
 }
@@ -335,12 +335,8 @@ impl Greedy {
         };
         let predicted;
         let state = match (&mut p.predictor, &self.line) {
-            (Some((propagator, dt)), Some(line)) => {
-                let mut rho = state.to_density();
-                for lambda in line.pending() {
-                    propagator.evolve(&mut rho, lambda, *dt, 4);
-                }
-                predicted = State::Density(rho);
+            (Some(predictor), Some(line)) => {
+                predicted = predictor.predict(state, line);
                 &predicted
             }
             _ => state,
@@ -351,7 +347,7 @@ impl Greedy {
                 let rho = state.to_density();
                 let dt = p.bounds.dt();
                 let mut end = rho.clone();
-                let mut fidelity = |theta: f64| {
+                let fidelity = |theta: f64| {
                     end.copy_from(&rho);
                     propagator.evolve(&mut end, theta / dt, dt, 4);
                     projector
@@ -360,7 +356,7 @@ impl Greedy {
                         .map(|(a, b)| (a * b).re)
                         .sum::<f64>()
                 };
-                maximise_on_grid(&mut fidelity, tmin, tmax, self.config.grid)
+                maximise_on_grid(fidelity, tmin, tmax, self.config.grid)
             }
             (None, Solver::Bloch(b)) => b.best_angle(qubit_bloch(state), tmin, tmax),
             (None, Solver::Numeric(s)) => {
@@ -374,25 +370,31 @@ impl Greedy {
     }
 }
 
-/// The maximiser of `f` on `[lo, hi]`: the best of `grid` evenly spaced points, refined by
-/// golden-section search between its neighbours (to 1e-10 of the interval).
-fn maximise_on_grid(f: &mut impl FnMut(f64) -> f64, lo: f64, hi: f64, grid: usize) -> f64 {
+/// The maximiser of `f` on `[lo, hi]`: the best of `n >= 2` evenly spaced points, refined by
+/// golden-section search between its neighbours (the numeric rule's search and the lookahead's).
+fn maximise_on_grid(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, n: usize) -> f64 {
     if hi <= lo {
         return lo;
     }
-    let n = grid.max(2);
-    let at = |i: usize| lo + (hi - lo) * i as f64 / (n - 1) as f64;
-    let best = (0..n)
-        .map(|i| (i, f(at(i))))
-        .fold(
-            (0, f64::NEG_INFINITY),
-            |b, (i, v)| if v > b.1 { (i, v) } else { b },
-        );
-    let (mut a, mut b) = (at(best.0.saturating_sub(1)), at((best.0 + 1).min(n - 1)));
-    let g = (5f64.sqrt() - 1.0) / 2.0;
-    let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
+    let h = (hi - lo) / (n - 1) as f64;
+    let at = |i: usize| if i + 1 == n { hi } else { lo + i as f64 * h };
+    let (mut best_i, mut best_f) = (0, f64::NEG_INFINITY);
+    for i in 0..n {
+        let v = f(at(i));
+        if v > best_f {
+            best_f = v;
+            best_i = i;
+        }
+    }
+    let (mut a, mut b) = (at(best_i.saturating_sub(1)), at((best_i + 1).min(n - 1)));
+    let g = 0.5 * (5.0_f64.sqrt() - 1.0);
+    let mut c = b - g * (b - a);
+    let mut d = a + g * (b - a);
     let (mut fc, mut fd) = (f(c), f(d));
-    while b - a > 1e-10 * (hi - lo) {
+    for _ in 0..200 {
+        if b - a <= 1e-12 * (1.0 + a.abs().max(b.abs())) {
+            break;
+        }
         if fc >= fd {
             b = d;
             d = c;
@@ -407,8 +409,8 @@ fn maximise_on_grid(f: &mut impl FnMut(f64) -> f64, lo: f64, hi: f64, grid: usiz
             fd = f(d);
         }
     }
-    let x = 0.5 * (a + b);
-    if f(x) >= best.1 { x } else { at(best.0) }
+    let t = 0.5 * (a + b);
+    if f(t) > best_f { t } else { at(best_i) }
 }
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -709,49 +711,7 @@ impl NumericSearch {
 
     /// The `theta` in `[lo, hi]` of largest `F` (grid search, then golden section).
     pub(crate) fn maximise(&self, lo: f64, hi: f64) -> f64 {
-        if hi <= lo {
-            return lo;
-        }
-        let n = self.grid;
-        let h = (hi - lo) / (n - 1) as f64;
-        let at = |i: usize| if i + 1 == n { hi } else { lo + i as f64 * h };
-        let (mut best_i, mut best_f) = (0, f64::NEG_INFINITY);
-        for i in 0..n {
-            let f = self.fidelity(at(i));
-            if f > best_f {
-                best_f = f;
-                best_i = i;
-            }
-        }
-        let (mut a, mut b) = (at(best_i.saturating_sub(1)), at((best_i + 1).min(n - 1)));
-        let g = 0.5 * (5.0_f64.sqrt() - 1.0);
-        let mut c = b - g * (b - a);
-        let mut d = a + g * (b - a);
-        let (mut fc, mut fd) = (self.fidelity(c), self.fidelity(d));
-        for _ in 0..200 {
-            if b - a <= 1e-12 * (1.0 + a.abs().max(b.abs())) {
-                break;
-            }
-            if fc >= fd {
-                b = d;
-                d = c;
-                fd = fc;
-                c = b - g * (b - a);
-                fc = self.fidelity(c);
-            } else {
-                a = c;
-                c = d;
-                fc = fd;
-                d = a + g * (b - a);
-                fd = self.fidelity(d);
-            }
-        }
-        let t = 0.5 * (a + b);
-        if self.fidelity(t) > best_f {
-            t
-        } else {
-            at(best_i)
-        }
+        maximise_on_grid(|theta| self.fidelity(theta), lo, hi, self.grid)
     }
 
     /// Number of grid points used.

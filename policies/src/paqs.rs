@@ -49,8 +49,8 @@
 //! filter incorporates `dr`. One measurement channel is supported.
 
 use super::common::{
-    Bounds, C, Observable, Setup, commutator, delay_predictor, new_filter, restart_filter,
-    target_projector,
+    Bounds, C, DelayPredictor, Observable, Setup, commutator, delay_predictor, new_filter,
+    restart_filter, target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use physics::{DelayLine, EpisodeSpec, Filter, State};
@@ -104,7 +104,7 @@ struct Prepared {
     sqrt_eta: f64,
     /// Under a loop delay: the Lindblad evolution that predicts the filter state through the
     /// answers still on their way, and the interval.
-    predictor: Option<(physics::Propagator, f64)>,
+    predictor: Option<DelayPredictor>,
 }
 
 /// The terms of one step's angle (before clipping).
@@ -288,13 +288,9 @@ impl Policy for Paqs {
             // Under a loop delay: the stationarity step on the filter state predicted through
             // the answers still on their way (docs/physics.md, "Loop delay"), the newest record
             // included.
-            (Some((propagator, dt)), Some(line)) => {
+            (Some(predictor), Some(line)) => {
                 p.filter.update(obs.applied, obs.dr)?;
-                let mut rho = p.filter.state().to_density();
-                for lambda in line.pending() {
-                    propagator.evolve(&mut rho, lambda, *dt, 4);
-                }
-                let predicted = State::Density(rho);
+                let predicted = predictor.predict(p.filter.state(), line);
                 p.g1.expect(&predicted) / (-p.g2.expect(&predicted)).max(self.config.epsilon)
             }
             _ => {
