@@ -638,8 +638,8 @@ mod tests {
         for scheme in [Scheme::Rouchon, Scheme::Euler] {
             let mut fast = Stepper::new(&q, scheme, 0.02).unwrap();
             assert!(matches!(fast.kernel, Kernel::Qubit(_)));
-            let mut general = fast.clone();
-            general.kernel = Kernel::Sparse(Box::new(Stepper::sparse_kernel(&q, scheme, 0.02)));
+            let mut general = Stepper::general(&q, scheme, 0.02).unwrap();
+            assert!(matches!(general.kernel, Kernel::Sparse(_)));
             let mut a = State::from_bloch([0.2, -0.5, 0.1]).unwrap();
             let mut b = a.clone();
             let mut noise = WienerNoise::new(1, 2, 0.02);

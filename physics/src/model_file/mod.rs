@@ -718,7 +718,8 @@ impl ModelFile {
             energy_control,
             qubit,
         };
-        spec.validate()?;
+        // Building the model is its validation; the states it names are checked on it below.
+        let model = CustomModel::new(&spec)?;
         let file = Self {
             spec,
             description: raw.description,
@@ -734,7 +735,6 @@ impl ModelFile {
             scheme,
         };
         // A state the file names must be one: checked now, not at the first episode.
-        let model = file.model()?;
         for choice in [&file.initial, &file.target].into_iter().flatten() {
             file.state(&model, choice)?;
         }
