@@ -359,11 +359,10 @@ mod tests {
         }
     }
 
-    #[test]
-    fn incomplete_or_invalid_specs_are_rejected() {
-        assert!(episode_from_wire(&v1::EpisodeSpec::default()).is_err());
-        let mut w = episode_to_wire(&EpisodeSpec {
-            model: ModelSpec::Qubit(QubitParams::default()),
+    /// A valid 10-step qubit episode of `model`.
+    fn small_spec(model: ModelSpec) -> EpisodeSpec {
+        EpisodeSpec {
+            model,
             scheme: Scheme::Rouchon,
             dt: 0.03,
             steps: 10,
@@ -376,7 +375,13 @@ mod tests {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
-        });
+        }
+    }
+
+    #[test]
+    fn incomplete_or_invalid_specs_are_rejected() {
+        assert!(episode_from_wire(&v1::EpisodeSpec::default()).is_err());
+        let mut w = episode_to_wire(&small_spec(ModelSpec::Qubit(QubitParams::default())));
         assert!(episode_from_wire(&w).is_ok());
         w.dt = -1.0;
         assert!(episode_from_wire(&w).is_err());
@@ -391,21 +396,9 @@ mod tests {
     #[test]
     fn damaged_custom_models_are_rejected_with_the_reason() {
         let q = physics::models::Qubit::new(QubitParams::default()).unwrap();
-        let spec = EpisodeSpec {
-            model: ModelSpec::Custom(Arc::new(physics::models::CustomModel::spec_of(&q, "q"))),
-            scheme: Scheme::Rouchon,
-            dt: 0.03,
-            steps: 10,
-            seed: 1,
-            episode: 0,
-            initial: StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap()),
-            target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
-            lambda_min: -4.0,
-            lambda_max: 4.0,
-            initial_control: 0.0,
-            delay_steps: 0,
-            detector_bandwidth: 0.0,
-        };
+        let spec = small_spec(ModelSpec::Custom(Arc::new(
+            physics::models::CustomModel::spec_of(&q, "q"),
+        )));
         let good = episode_to_wire(&spec);
         assert_eq!(episode_from_wire(&good).unwrap(), spec);
         fn custom(w: &mut v1::EpisodeSpec) -> &mut v1::CustomModel {
