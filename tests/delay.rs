@@ -5,48 +5,15 @@
 //! trained on the ideal loop, refuse both.
 
 mod common;
-use common::{Guard, json, qloop, wait_with_timeout};
-
-use std::process::Stdio;
-use std::time::Duration;
+use common::{json, qloop, sim_and_control};
 
 #[test]
 fn a_delayed_loop_through_a_slow_detector_records_replays_and_resimulates() {
-    let port = transport::free_loopback_port().unwrap();
-    let endpoint = transport::loopback_endpoint(port);
     let dir = std::env::temp_dir().join(format!("qloop-delay-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let rec = dir.join("delay.mcap");
-    let mut sim = Guard(
-        qloop()
-            .args([
-                "sim",
-                "--listen",
-                &endpoint,
-                "--run",
-                "delay",
-                "--delay-steps",
-                "3",
-                "--bandwidth",
-                "5",
-            ])
-            .args(["--episodes", "2", "--steps", "40", "--json", "--record"])
-            .arg(&rec)
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
-    std::thread::sleep(Duration::from_millis(300));
-    let mut control = Guard(
-        qloop()
-            .args(["control", "--connect", &endpoint, "--run", "delay"])
-            .args(["--policy", "greedy", "--episodes", "2"])
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    assert!(wait_with_timeout(&mut sim.0, Duration::from_secs(60)).success());
-    assert!(wait_with_timeout(&mut control.0, Duration::from_secs(30)).success());
+    let sim_args = ["--delay-steps", "3", "--bandwidth", "5", "--steps", "40"];
+    sim_and_control("delay", &sim_args, "greedy", 2, &rec);
     let rec = rec.to_str().unwrap();
     let resim = json(&["resim", rec, "--json"]);
     assert!(resim["divergence"].is_null(), "{resim}");

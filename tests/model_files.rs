@@ -4,10 +4,7 @@
 //! the built-in model's; clear errors for flags that do not belong and for damaged files.
 
 mod common;
-use common::{Guard, fails_with, json, qloop, wait_with_timeout};
-
-use std::process::Stdio;
-use std::time::Duration;
+use common::{fails_with, json, qloop, sim_and_control};
 
 fn system(name: &str) -> String {
     format!("{}/systems/{name}", env!("CARGO_MANIFEST_DIR"))
@@ -15,37 +12,18 @@ fn system(name: &str) -> String {
 
 #[test]
 fn a_model_file_runs_over_zenoh_and_its_recording_replays_bit_for_bit() {
-    let port = transport::free_loopback_port().unwrap();
-    let endpoint = transport::loopback_endpoint(port);
     let dir = std::env::temp_dir().join(format!("qloop-model-file-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let rec = dir.join("heterodyne.mcap");
     let model = system("qubit-heterodyne.toml");
-    let mut sim = Guard(
-        qloop()
-            .args(["sim", "--model-file", &model, "--listen", &endpoint])
-            .args(["--run", "mf", "--episodes", "2", "--steps", "30", "--json"])
-            .arg("--record")
-            .arg(&rec)
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
-    std::thread::sleep(Duration::from_millis(300));
     // The controller has no model file: it builds its filter from the spec's operators.
-    let mut control = Guard(
-        qloop()
-            .args(["control", "--connect", &endpoint, "--run", "mf"])
-            .args(["--policy", "greedy", "--episodes", "2", "--json"])
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
+    let v = sim_and_control(
+        "mf",
+        &["--model-file", &model, "--steps", "30"],
+        "greedy",
+        2,
+        &rec,
     );
-    assert!(wait_with_timeout(&mut sim.0, Duration::from_secs(60)).success());
-    assert!(wait_with_timeout(&mut control.0, Duration::from_secs(30)).success());
-    let mut out = String::new();
-    std::io::Read::read_to_string(sim.0.stdout.as_mut().unwrap(), &mut out).unwrap();
-    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let outcomes = v["outcomes"].as_array().unwrap();
     assert_eq!(outcomes.len(), 2);
     for o in outcomes {

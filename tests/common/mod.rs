@@ -61,6 +61,51 @@ pub(crate) fn wait_with_timeout(child: &mut Child, limit: Duration) -> ExitStatu
     }
 }
 
+/// `qloop sim` with `sim_args` on a free loopback port (run `run`, `episodes` episodes,
+/// recording to `record`) and `qloop control --policy policy` connected to it, as separate
+/// processes in the default topology; both must succeed. The simulator's `--json` report.
+pub(crate) fn sim_and_control(
+    run: &str,
+    sim_args: &[&str],
+    policy: &str,
+    episodes: u64,
+    record: &Path,
+) -> serde_json::Value {
+    let endpoint = transport::loopback_endpoint(transport::free_loopback_port().unwrap());
+    let episodes = episodes.to_string();
+    let mut sim = Guard(
+        qloop()
+            .args(["sim", "--listen", &endpoint, "--run", run, "--json"])
+            .args(["--episodes", &episodes])
+            .args(sim_args)
+            .arg("--record")
+            .arg(record)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let mut control = Guard(
+        qloop()
+            .args(["control", "--connect", &endpoint, "--run", run])
+            .args(["--policy", policy, "--episodes", &episodes])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(
+        wait_with_timeout(&mut sim.0, Duration::from_secs(60)).success(),
+        "sim failed"
+    );
+    assert!(
+        wait_with_timeout(&mut control.0, Duration::from_secs(30)).success(),
+        "controller failed"
+    );
+    let mut out = String::new();
+    std::io::Read::read_to_string(sim.0.stdout.as_mut().unwrap(), &mut out).unwrap();
+    serde_json::from_str(&out).unwrap()
+}
+
 /// Sends SIGINT (Ctrl-C) to `child`.
 pub(crate) fn interrupt(child: &Child) {
     // SAFETY: sending SIGINT to our own child process.
