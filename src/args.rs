@@ -261,6 +261,8 @@ pub struct Episodes {
     pub count: u64,
     /// Record channels of the model (numbers per measurement).
     pub channels: usize,
+    /// The model file the episodes come from, under `--model-file` (read once, here).
+    pub file: Option<ModelFile>,
 }
 
 impl Episodes {
@@ -401,6 +403,7 @@ impl EpisodeArgs {
             first,
             count,
             channels: model.channels().len(),
+            file,
         })
     }
 

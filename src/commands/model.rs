@@ -35,9 +35,8 @@ fn largest(op: &physics::SparseOp) -> f64 {
 
 /// Entry point of `qloop model`.
 pub fn run(args: ModelArgs) -> Result<()> {
-    let file = args.episode.model.file()?;
     let episodes = args.episode.episodes(1)?;
-    let spec = &episodes.first;
+    let (spec, file) = (&episodes.first, &episodes.file);
     let model = spec.model.build()?;
     let ground = (model.dim() <= 4096)
         .then(|| spectrum::ground_state(model.as_ref(), spec.initial_control).ok())
@@ -67,7 +66,7 @@ pub fn run(args: ModelArgs) -> Result<()> {
             "episode": spec,
             "ground_energy": ground.as_ref().map(|g| g.ground_energy),
         });
-        if let Some(f) = &file {
+        if let Some(f) = file {
             out["parameters"] = json!(f.parameters);
             out["description"] = json!(f.description);
         }
@@ -75,7 +74,7 @@ pub fn run(args: ModelArgs) -> Result<()> {
         return Ok(());
     }
     println!("model {} (dimension {})", model.name(), model.dim());
-    if let Some(f) = &file {
+    if let Some(f) = file {
         if let Some(d) = &f.description {
             println!("  {d}");
         }
