@@ -7,6 +7,7 @@ pub use crate::flags::parse_bloch;
 use anyhow::{Context, Result};
 use clap::Args;
 use messages::keys::RunKeys;
+use physics::episode::ControlAxis;
 use physics::model_file::ModelFile;
 use physics::{EpisodeSpec, MAX_STEPS, ModelSpec, Scheme, StateData, TargetSpec, presets};
 use serde::{Deserialize, Serialize};
@@ -184,12 +185,13 @@ pub struct EpisodeArgs {
     /// Number of episodes, 1..=4294967295 (episode k uses noise stream k of the seed).
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub episodes: Option<u64>,
-    /// Control bound L >= 0: controls lie in [-L, L] [default: 4, the paper's code; ising
-    /// max(|lambda_0|, |lambda_T|) + 6; a model file's control.min and control.max].
+    /// Control bound L >= 0: controls lie in [-L, L] (every control, of a model file with
+    /// several) [default: 4, the paper's code; ising max(|lambda_0|, |lambda_T|) + 6; a model
+    /// file's min and max].
     #[arg(long = "lambda-max", allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_max: Option<f64>,
-    /// Control held over the first interval, within the bounds [default: 0; ising lambda_0; a
-    /// model file's control.initial].
+    /// Control held over the first interval, within the bounds (every control, of a model
+    /// file with several) [default: 0; ising lambda_0; a model file's initial].
     #[arg(long = "initial-control", allow_hyphen_values = true, value_parser = flags::finite)]
     pub initial_control: Option<f64>,
     /// Loop delay K in intervals, 0..=1048576: control k, computed from the record up to
@@ -336,9 +338,8 @@ impl EpisodeArgs {
         // A model file gives its own bounds and first control.
         let (default_bounds, default_initial) = match (&file, &model_spec) {
             (Some(f), _) => (
-                (f.control_min, f.control_max),
-                f.initial_control
-                    .unwrap_or(0.0_f64.clamp(f.control_min, f.control_max)),
+                (f.controls[0].min, f.controls[0].max),
+                f.controls[0].initial_or_default(),
             ),
             (None, ModelSpec::Ising(p)) => {
                 let l = p.lambda_0.abs().max(p.lambda_t.abs())
@@ -397,6 +398,7 @@ impl EpisodeArgs {
             initial_control,
             delay_steps: self.delay_steps.unwrap_or(0),
             detector_bandwidth: self.bandwidth.unwrap_or(0.0),
+            more_controls: self.more_controls(file.as_ref())?,
         };
         first.validate().map_err(flag_error)?;
         Ok(Episodes {
@@ -405,6 +407,32 @@ impl EpisodeArgs {
             channels: model.channels().len(),
             file,
         })
+    }
+
+    /// The bounds and initial values of controls 2.. of a model file with several: the file's,
+    /// with `--lambda-max` and `--initial-control` applied to every control.
+    fn more_controls(&self, file: Option<&ModelFile>) -> Result<Vec<ControlAxis>> {
+        let Some(f) = file else {
+            return Ok(Vec::new());
+        };
+        f.controls[1..]
+            .iter()
+            .enumerate()
+            .map(|(k, c)| {
+                let (min, max) = self.lambda_max.map_or((c.min, c.max), |l| (-l, l));
+                let initial = self.initial_control.unwrap_or(c.initial_or_default());
+                flags::float(
+                    "initial-control",
+                    initial,
+                    (min..=max).contains(&initial),
+                    &format!(
+                        "must lie within control {}'s bounds [{min}, {max}] (--lambda-max, or the model file's)",
+                        k + 2
+                    ),
+                )?;
+                Ok(ControlAxis { min, max, initial })
+            })
+            .collect()
     }
 
     /// Every episode's spec (see [`EpisodeArgs::episodes`]), once they and one simulator's

@@ -195,6 +195,10 @@ fn nan_malformed_and_stale_measurements_are_refused_and_counted() {
                         applied: Some(99.0),
                         ..next(vec![0.01])
                     },
+                    v1::Measurement {
+                        more_applied: vec![0.5],
+                        ..next(vec![0.01])
+                    },
                     next(vec![0.01, 0.02]),
                     v1::Measurement {
                         step: 3,

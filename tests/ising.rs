@@ -106,7 +106,7 @@ fn the_outcome_energy_is_the_final_energy_of_h_lambda_t() {
                 .act(&policies::Observation {
                     step: k as u64,
                     dr: &dr,
-                    applied: lambda,
+                    applied: lambda.into(),
                 })
                 .unwrap();
         }

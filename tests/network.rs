@@ -239,7 +239,7 @@ fn adversarial_controller(
                 .act(&policies::Observation {
                     step: m.step,
                     dr: &m.dr,
-                    applied,
+                    applied: applied.into(),
                 })
                 .unwrap();
             applied = lambda;

@@ -15,7 +15,7 @@ use common::{Guard, qloop};
 
 use messages::{Wire, v1};
 use physics::models::QubitParams;
-use physics::{EpisodeSpec, ModelSpec, Scheme, Simulator, State, StateData, TargetSpec};
+use physics::{Controls, EpisodeSpec, ModelSpec, Scheme, Simulator, State, StateData, TargetSpec};
 use prost::Message;
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, BTreeSet};
@@ -323,6 +323,7 @@ fn python_qubit_model_matches_the_rust_simulator() {
         initial_control: 0.0,
         delay_steps: 0,
         detector_bandwidth: 0.0,
+        more_controls: Vec::new(),
     };
     let mut sim = Simulator::new(spec.clone()).unwrap();
     let mut rows = Vec::new();
@@ -403,6 +404,11 @@ fn hex(bytes: &[u8]) -> String {
 /// A float's bits in hex: decisions are compared exactly (JSON numbers need not round-trip).
 fn bits(x: f64) -> String {
     format!("{:016x}", x.to_bits())
+}
+
+/// The bits of every value of a control.
+fn all_bits(c: &[f64]) -> Vec<String> {
+    c.iter().map(|x| bits(*x)).collect()
 }
 
 /// Odd payloads, for every message type the session decodes: not protobuf; field 1 with the
@@ -486,14 +492,16 @@ impl Script {
                 step,
                 lambda,
                 controller,
-            } => json!(["accepted", step, bits(*lambda), controller, ""]),
+            } => json!(["accepted", step, all_bits(lambda), controller, ""]),
             protocol::ControlEvent::Late { step, lambda } => {
-                json!(["late", step, bits(*lambda), "", ""])
+                json!(["late", step, all_bits(lambda), "", ""])
             }
             protocol::ControlEvent::Rejected(why) => {
-                json!(["rejected", 0, bits(0.0), "", why.name()])
+                json!(["rejected", 0, all_bits(&[0.0]), "", why.name()])
             }
-            protocol::ControlEvent::OutsideEpisode => json!(["outside", 0, bits(0.0), "", ""]),
+            protocol::ControlEvent::OutsideEpisode => {
+                json!(["outside", 0, all_bits(&[0.0]), "", ""])
+            }
         };
         self.push(json!({"op": "control", "payload": hex(&payload)}), out);
         e
@@ -508,10 +516,10 @@ impl Script {
         reply
     }
 
-    fn measurement(&mut self, step: u64, t: f64, dr: f64, applied: f64) -> Option<v1::Active> {
+    fn measurement(&mut self, step: u64, t: f64, dr: f64, applied: Controls) -> Option<v1::Active> {
         let (m, announce) = self.s().measurement(step, t, vec![dr], applied);
         self.push(
-            json!({"op": "measurement", "step": step, "t": t, "dr": [dr], "applied": applied}),
+            json!({"op": "measurement", "step": step, "t": t, "dr": [dr], "applied": &applied[..]}),
             json!([
                 hex(&m.encode_to_vec()),
                 announce.as_ref().map(|a| hex(&a.encode_to_vec()))
@@ -543,15 +551,15 @@ impl Script {
         yes
     }
 
-    fn missing(&mut self) -> f64 {
+    fn missing(&mut self) -> Controls {
         let held = self.s().missing();
-        self.push(json!({"op": "missing"}), json!(bits(held)));
+        self.push(json!({"op": "missing"}), json!(all_bits(&held)));
         held
     }
 
-    fn held(&mut self) -> f64 {
+    fn held(&mut self) -> Controls {
         let held = self.s().held();
-        self.push(json!({"op": "held"}), json!(bits(held)));
+        self.push(json!({"op": "held"}), json!(all_bits(&held)));
         held
     }
 
@@ -570,21 +578,39 @@ impl Script {
     }
 }
 
-/// The spec of episode `episode` of run `run` (the qubit, `steps` steps, bounds +-2) and its
-/// wire bytes.
+/// The spec of episode `episode` of run `run` (the qubit, `steps` steps, bounds +-2; with
+/// `two_controls` the qubit driven about x and y, the second control in [-1, 3] from 0.5) and
+/// its wire bytes.
 fn session_spec(
     run: &str,
     episode: u64,
     steps: usize,
     initial_control: f64,
+    two_controls: bool,
 ) -> (EpisodeSpec, Vec<u8>) {
+    let qubit = QubitParams {
+        eps: 0.0,
+        kappa: 1.0,
+        eta: 0.7,
+        phi: 0.0,
+    };
+    let (model, more_controls) = if two_controls {
+        let q = physics::models::Qubit::new(qubit).unwrap();
+        let mut custom = physics::models::CustomModel::spec_of(&q, "qubit-xy");
+        custom.more_controls = vec![physics::models::OpData::from_op(
+            &physics::operators::sigma_y().scaled(num_complex::Complex64::new(0.5, 0.0)),
+        )];
+        let axis = physics::episode::ControlAxis {
+            min: -1.0,
+            max: 3.0,
+            initial: 0.5,
+        };
+        (ModelSpec::Custom(Arc::new(custom)), vec![axis])
+    } else {
+        (ModelSpec::Qubit(qubit), Vec::new())
+    };
     let spec = EpisodeSpec {
-        model: ModelSpec::Qubit(QubitParams {
-            eps: 0.0,
-            kappa: 1.0,
-            eta: 0.7,
-            phi: 0.0,
-        }),
+        model,
         scheme: Scheme::Rouchon,
         dt: 0.03,
         steps,
@@ -597,6 +623,7 @@ fn session_spec(
         initial_control,
         delay_steps: 0,
         detector_bandwidth: 0.0,
+        more_controls,
     };
     let mut wire = messages::convert::episode_to_wire(&spec);
     wire.run = run.to_string();
@@ -610,7 +637,9 @@ struct Scene<'a> {
     episode: u64,
     digest: u64,
     /// The values accepted per (step, controller), to send repeats and conflicts.
-    accepted: std::collections::BTreeMap<(u64, String), f64>,
+    accepted: std::collections::BTreeMap<(u64, String), Controls>,
+    /// Values per control.
+    controls: usize,
 }
 
 const IDS: [&str; 4] = ["a", "b", "c", "zz"];
@@ -685,15 +714,29 @@ fn random_control(
         _ => scene.episode,
     };
     let first = scene.accepted.get(&(step, controller.clone())).copied();
+    let n = scene.controls;
+    let values = |rng: &mut Rng| (0..n).map(|_| rng.uniform(-1.0, 2.0)).collect::<Vec<f64>>();
     let lambda = match (rng.below(20), first) {
         (0, _) => vec![],
-        (1, _) => vec![0.5, 0.5],
-        (2, _) => vec![f64::NAN],
-        (3, _) => vec![f64::INFINITY],
-        (4, _) => vec![3.5],
-        (5..=8, Some(v)) => vec![v],
-        (9, Some(v)) => vec![-v + 0.25],
-        _ => vec![rng.uniform(-2.0, 2.0)],
+        (1, _) => vec![0.5; n + 1],
+        (2, _) => {
+            let mut v = values(rng);
+            v[n - 1] = f64::NAN;
+            v
+        }
+        (3, _) => {
+            let mut v = values(rng);
+            v[0] = f64::INFINITY;
+            v
+        }
+        (4, _) => {
+            let mut v = values(rng);
+            v[n - 1] = 3.5;
+            v
+        }
+        (5..=8, Some(v)) => v.to_vec(),
+        (9, Some(v)) => v.iter().map(|x| -x + 0.25).collect(),
+        _ => values(rng),
     };
     v1::Control {
         episode,
@@ -729,6 +772,7 @@ fn generated_script() -> Script {
             episode: 0,
             digest: 0,
             accepted: Default::default(),
+            controls: 1,
         };
         sc.status(random_status(&mut rng, &nothing));
         sc.control(random_control(&mut rng, &nothing, named, 0, 5));
@@ -736,12 +780,15 @@ fn generated_script() -> Script {
         for e in 0..6u64 {
             let episode = e + 10 * case as u64;
             let steps = 8 + rng.below(8) as usize;
-            let (spec, wire) = session_spec(run, episode, steps, rng.uniform(-1.0, 1.0));
+            // Every third episode drives two controls.
+            let two = e % 3 == 2;
+            let (spec, wire) = session_spec(run, episode, steps, rng.uniform(-1.0, 1.0), two);
             let mut scene = Scene {
                 run,
                 episode,
                 digest: protocol::spec_digest(&wire),
                 accepted: Default::default(),
+                controls: spec.controls(),
             };
             sc.begin(&spec, wire);
             for _ in 0..rng.below(10) {
@@ -775,7 +822,7 @@ fn generated_script() -> Script {
             }
             assert!(sc.can_start(), "the script must start every episode");
             sc.start();
-            let mut applied = spec.initial_control;
+            let mut applied = spec.initial_controls();
             for k in 0..steps as u64 {
                 sc.measurement(k, (k + 1) as f64 * spec.dt, rng.uniform(-0.3, 0.3), applied);
                 let active = sc.active();
@@ -869,7 +916,7 @@ for op in json.load(open(sys.argv[3])):
         r = [e.kind, e.id, e.became_active]
     elif kind == "control":
         e = s.on_control(bytes.fromhex(op["payload"]))
-        r = [e.kind, e.step, bits(e.lam), e.controller, e.reason]
+        r = [e.kind, e.step, [bits(x) for x in e.lam], e.controller, e.reason]
     elif kind == "swap":
         r = h(s.on_swap(bytes.fromhex(op["payload"])))
     elif kind == "measurement":
@@ -886,9 +933,9 @@ for op in json.load(open(sys.argv[3])):
     elif kind == "answered":
         r = s.answered()
     elif kind == "missing":
-        r = bits(s.missing())
+        r = [bits(x) for x in s.missing()]
     elif kind == "held":
-        r = bits(s.held())
+        r = [bits(x) for x in s.held()]
     elif kind == "active":
         r = s.active
     else:

@@ -5,6 +5,7 @@
 use crate::config::{ControllerConfig, NodeError, NodeReport};
 use crate::outlets::Outlets;
 use messages::{Wire, v1};
+use physics::Controls;
 use policies::{Observation, Policy};
 use prost::Message;
 use protocol::{ControllerSession, MeasurementEvent, Role, SpecEvent, StepToServe};
@@ -138,7 +139,9 @@ impl Context {
         match st.session.on_spec(payload) {
             SpecEvent::Prepare(p) => {
                 st.last_activity = Instant::now();
-                match st.policy.reset(&p.spec) {
+                match policies::check_controls(st.policy.as_ref(), &p.spec)
+                    .and_then(|()| st.policy.reset(&p.spec))
+                {
                     Ok(()) => {
                         st.session.prepared(p.digest);
                         st.report.prepared += 1;
@@ -230,7 +233,9 @@ impl Context {
 
     /// Resets the policy for the simulator's spec of a step; whether it can serve it.
     fn reset(&self, st: &mut State, p: &protocol::Prepared) -> bool {
-        match st.policy.reset(&p.spec) {
+        match policies::check_controls(st.policy.as_ref(), &p.spec)
+            .and_then(|()| st.policy.reset(&p.spec))
+        {
             Ok(()) => {
                 st.session.prepared(p.digest);
                 st.report.prepared += 1;
@@ -248,7 +253,7 @@ impl Context {
     /// Asks the policy for the step's control and publishes it when `publish`.
     fn act(&self, st: &mut State, s: &StepToServe, publish: bool) {
         let started = Instant::now();
-        let result = st.policy.act(&Observation {
+        let result = st.policy.act_controls(&Observation {
             step: s.step,
             dr: &s.dr,
             applied: s.applied,
@@ -272,11 +277,11 @@ impl Context {
     }
 
     /// Publishes a control on the key of the step's role.
-    fn publish(&self, st: &mut State, s: &StepToServe, lambda: f64, compute_ns: u64) {
+    fn publish(&self, st: &mut State, s: &StepToServe, lambda: Controls, compute_ns: u64) {
         let control = v1::Control {
             episode: s.episode,
             step: s.step,
-            lambda: vec![lambda],
+            lambda: lambda.to_vec(),
             controller: self.id.clone(),
         }
         .encode_to_vec();

@@ -166,11 +166,11 @@ class ControlEvent:
     """What a Control meant: `kind` is "accepted" (the awaited control: hold `lam` over the next
     interval), "late" (realtime: an earlier unanswered step's control, applied from now on),
     "rejected" (counted, `reason` from REJECTIONS) or "outside" (before the episode started or
-    after it ended: ignored, not counted)."""
+    after it ended: ignored, not counted). `lam` is a tuple, one value per control Hamiltonian."""
 
     kind: str
     step: int = 0
-    lam: float = 0.0
+    lam: tuple = (0.0,)
     controller: str = ""
     reason: str = ""
 
@@ -185,7 +185,7 @@ class _Episode:
     spec: object
     wire: bytes
     digest: int
-    held: float
+    held: tuple  # one value per control Hamiltonian
     ready: list = field(default_factory=list)
     previous: list = field(default_factory=list)  # ready for the previous episode
     started: bool = False
@@ -209,8 +209,22 @@ class _Episode:
         self.rejections[reason] = self.rejections.get(reason, 0) + 1
         return ControlEvent("rejected", reason=reason)
 
-    def in_bounds(self, lam):
-        return math.isfinite(lam) and self.spec.lambda_min <= lam <= self.spec.lambda_max
+    def axes(self):
+        """Every control's (min, max): lambda_min and lambda_max, then `more_controls`."""
+        return [(self.spec.lambda_min, self.spec.lambda_max)] + [(a.min, a.max) for a in self.spec.more_controls]
+
+    def check(self, values):
+        """The acceptance rule (Rust `EpisodeSpec::check_controls`): one value per control, each
+        finite and within its bounds; (values, None) or (None, reason)."""
+        axes = self.axes()
+        if len(values) != len(axes):
+            return None, "arity"
+        for v, (lo, hi) in zip(values, axes):
+            if not math.isfinite(v):
+                return None, "non-finite"
+            if not lo <= v <= hi:
+                return None, "out-of-bounds"
+        return tuple(values), None
 
     def remember(self, step, lam, controller):
         self.accepted.append((step, lam, controller))
@@ -244,8 +258,8 @@ class SimSession:
         if self.pending is not None:
             self.active, self.pending = self.pending, None
         previous = self.episode.ready if self.episode is not None else []
-        self.episode = _Episode(spec=spec, wire=wire, digest=spec_digest(wire), held=spec.initial_control,
-                                previous=list(previous))
+        held = (spec.initial_control,) + tuple(a.initial for a in spec.more_controls)
+        self.episode = _Episode(spec=spec, wire=wire, digest=spec_digest(wire), held=held, previous=list(previous))
 
     def spec_bytes(self) -> bytes:
         """The encoded spec being served (empty before the first episode)."""
@@ -297,10 +311,10 @@ class SimSession:
             if self.active is not None:
                 ep.roles.append((0, self.active))
 
-    def measurement(self, step: int, t: float, dr, applied: float):
+    def measurement(self, step: int, t: float, dr, applied):
         """The Measurement of interval `step` (to be published next), naming the controller whose
         control `step` is accepted and the spec's digest, and the Active announcement when a
-        pending swap takes effect here (else None)."""
+        pending swap takes effect here (else None). `applied` holds one value per control."""
         announce = None
         ep = self.episode
         if self.pending is not None:
@@ -321,7 +335,8 @@ class SimSession:
             step=step,
             t=t,
             dr=list(dr),
-            applied=applied,
+            applied=applied[0],
+            more_applied=list(applied[1:]),
             active=self.active or "",
             spec_digest=ep.digest if ep else 0,
         )
@@ -344,21 +359,14 @@ class SimSession:
         values = list(getattr(c, "lambda"))  # `lambda` is a Python keyword
 
         def value():
-            if len(values) != 1:
-                return None, "arity"
-            lam = values[0]
-            if not math.isfinite(lam):
-                return None, "non-finite"
-            if not ep.in_bounds(lam):
-                return None, "out-of-bounds"
-            return lam, None
+            return ep.check(values)
 
         if c.step > awaited:
             return ep.reject("future-step")
         if c.step < awaited or answered:
             for step, first, who in ep.accepted:
                 if step == c.step and who == c.controller:
-                    same = len(values) == 1 and values[0] == first
+                    same = tuple(values) == first
                     return ep.reject("repeated-step" if same else "conflicting")
             unanswered = ep.last_answered is None or c.step > ep.last_answered
             if not (self.realtime and unanswered and c.step < awaited):
@@ -385,20 +393,20 @@ class SimSession:
         ep = self.episode
         return ep is not None and ep.awaited is not None and ep.awaited[1]
 
-    def missing(self) -> float:
+    def missing(self) -> tuple:
         """No control came in time for the awaited step: counts it missing and returns the
-        fallback now held."""
+        fallback now held (every control 0, clipped to its bounds, under the zero rule)."""
         ep = self.episode
         if ep is None:
-            return 0.0
+            return (0.0,)
         ep.missing += 1
         if self.fallback == "zero":
-            ep.held = min(max(0.0, ep.spec.lambda_min), ep.spec.lambda_max)
+            ep.held = tuple(min(max(0.0, lo), hi) for lo, hi in ep.axes())
         return ep.held
 
-    def held(self) -> float:
-        """The control held over the next interval."""
-        return self.episode.held if self.episode else 0.0
+    def held(self) -> tuple:
+        """The controls held over the next interval."""
+        return self.episode.held if self.episode else (0.0,)
 
     def on_swap(self, payload: bytes):
         """Handles a SwapRequest payload and returns the SwapReply. Accepted only for a

@@ -56,7 +56,7 @@ fn main() -> anyhow::Result<()> {
             let obs = Observation {
                 step: k as u64,
                 dr: &run.dr[k],
-                applied,
+                applied: applied.into(),
             };
             let t0 = Instant::now();
             let lambda = policy.act(&obs)?;

@@ -36,6 +36,7 @@ fn spec() -> EpisodeSpec {
         initial_control: 0.5,
         delay_steps: 0,
         detector_bandwidth: 0.0,
+        more_controls: Vec::new(),
     }
 }
 
@@ -66,7 +67,7 @@ fn strided_policy_equals_the_forward_pass_on_summed_tokens() {
             .act(&Observation {
                 step: k as u64,
                 dr: &[d],
-                applied,
+                applied: applied.into(),
             })
             .unwrap();
         if (k + 1) % STRIDE != 0 {
@@ -114,7 +115,7 @@ fn strided_policy_equals_the_forward_pass_on_summed_tokens() {
             .act(&Observation {
                 step: 3,
                 dr: &[0.0],
-                applied
+                applied: applied.into(),
             })
             .is_err()
     );

@@ -2,6 +2,7 @@
 
 use crate::v1;
 use crate::{MessageError, Result};
+use physics::episode::ControlAxis;
 use physics::models::{
     ChannelData, CustomSpec, IsingParams, MeasurementNorm, ObservableData, OpData,
     QubitCavityParams, QubitParams,
@@ -141,6 +142,7 @@ fn custom_to_wire(c: &CustomSpec) -> v1::CustomModel {
         energy_control: c.energy_control,
         qubit: c.qubit,
         dissipators: c.dissipators.iter().map(op_to_wire).collect(),
+        more_controls: c.more_controls.iter().map(op_to_wire).collect(),
     }
 }
 
@@ -152,6 +154,11 @@ fn custom_from_wire(c: &v1::CustomModel) -> Result<CustomSpec> {
         dim: c.dim as usize,
         h_drift: op_from_wire(c.h_drift.as_ref()),
         h_control: op_from_wire(c.h_control.as_ref()),
+        more_controls: c
+            .more_controls
+            .iter()
+            .map(|h| op_from_wire(Some(h)))
+            .collect(),
         channels: c
             .channels
             .iter()
@@ -239,6 +246,15 @@ pub fn episode_to_wire(spec: &EpisodeSpec) -> v1::EpisodeSpec {
         initial_control: spec.initial_control,
         delay_steps: spec.delay_steps as u32,
         detector_bandwidth: spec.detector_bandwidth,
+        more_controls: spec
+            .more_controls
+            .iter()
+            .map(|a| v1::ControlAxis {
+                min: a.min,
+                max: a.max,
+                initial: a.initial,
+            })
+            .collect(),
         ..Default::default()
     }
 }
@@ -283,6 +299,15 @@ pub fn episode_from_wire(w: &v1::EpisodeSpec) -> Result<EpisodeSpec> {
         initial_control: w.initial_control,
         delay_steps: w.delay_steps as usize,
         detector_bandwidth: w.detector_bandwidth,
+        more_controls: w
+            .more_controls
+            .iter()
+            .map(|a| ControlAxis {
+                min: a.min,
+                max: a.max,
+                initial: a.initial,
+            })
+            .collect(),
     };
     spec.validate().map_err(|e| invalid(e.to_string()))?;
     Ok(spec)
@@ -354,6 +379,7 @@ mod tests {
                 initial_control: 0.5,
                 delay_steps: 3,
                 detector_bandwidth: 25.0,
+                more_controls: Vec::new(),
             };
             assert_eq!(episode_from_wire(&episode_to_wire(&spec)).unwrap(), spec);
         }
@@ -375,6 +401,7 @@ mod tests {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         }
     }
 

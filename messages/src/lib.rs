@@ -94,6 +94,7 @@ mod tests {
             t: 0.24,
             dr: vec![0.01, -0.2],
             applied: Some(1.5),
+            more_applied: vec![-0.5],
             active: "greedy".into(),
             spec_digest: 0xfeed_beef,
         };

@@ -37,8 +37,9 @@ pub struct Probe {
 
 impl Probe {
     /// A probe of `model`'s observables, the fidelity to `target` (if any) and the energy
-    /// `<H(lambda_E)>`, where `lambda_E` is the model's energy control or `applied_lambda`.
-    pub fn new(model: &dyn Model, target: Option<Target>, applied_lambda: f64) -> Result<Self> {
+    /// `<H(lambda_E)>`, where `lambda_E` is the model's energy control or `applied` (one value
+    /// per control Hamiltonian).
+    pub fn new(model: &dyn Model, target: Option<Target>, applied: &[f64]) -> Result<Self> {
         match &target {
             Some(Target::Bloch(n)) => {
                 if !model.has_qubit() {
@@ -68,7 +69,10 @@ impl Probe {
             names.push("fidelity".into());
         }
         names.push("energy".into());
-        let energy = model.hamiltonian(model.energy_control().unwrap_or(applied_lambda));
+        let energy = match model.energy_control() {
+            Some(l) => model.hamiltonian(l),
+            None => model.hamiltonian_of(applied),
+        };
         Ok(Self {
             names,
             ops,
@@ -115,7 +119,7 @@ impl Probe {
 pub fn open_loop_trajectory(
     stepper: &mut Stepper,
     init: &State,
-    lambda: f64,
+    lambda: &[f64],
     steps: usize,
     noise: &mut WienerNoise,
     probe: &Probe,
@@ -130,7 +134,7 @@ pub fn open_loop_trajectory(
     probe.measure(&state, &mut out[..k]);
     for s in 1..=steps {
         noise.fill(&mut dw);
-        stepper.simulate(&mut state, lambda, &dw, &mut dr)?;
+        stepper.simulate_controls(&mut state, lambda, &dw, &mut dr)?;
         probe.measure(&state, &mut out[s * k..(s + 1) * k]);
     }
     Ok(())
@@ -354,8 +358,9 @@ impl Probe {
 pub struct OpenLoop<'a> {
     /// Every trajectory's initial state.
     pub init: &'a State,
-    /// The control held over every step.
-    pub lambda: f64,
+    /// The controls held over every step (the batched paths, of one-control models, hold the
+    /// first).
+    pub lambda: crate::Controls,
     /// Steps per trajectory.
     pub steps: usize,
     /// Noise seed.
@@ -475,7 +480,7 @@ fn open_loop_block(
         acc.add_lanes(j, &[v; LANES], n);
     }
     let mut noise = LaneNoise::new(seed, first, dt);
-    let control = [lambda; LANES];
+    let control = [lambda.first(); LANES];
     let mut dw = vec![[0.0; LANES]; channels];
     let mut dr = vec![[0.0; LANES]; channels];
     let mut cols = vec![[0.0; LANES]; k];
@@ -605,7 +610,7 @@ mod tests {
         use crate::models::{Qubit, QubitParams};
         use crate::stepper::Scheme;
         let q = Qubit::new(QubitParams::default()).unwrap();
-        let probe = Probe::new(&q, Some(Target::Bloch([0.0, 1.0, 0.0])), 0.0).unwrap();
+        let probe = Probe::new(&q, Some(Target::Bloch([0.0, 1.0, 0.0])), &[0.0]).unwrap();
         let init = State::from_bloch([0.0, 0.0, 1.0]).unwrap();
         let steps = 50;
         let row = (steps + 1) * probe.names().len();
@@ -617,7 +622,7 @@ mod tests {
                 || Stepper::new(&q, Scheme::Rouchon, 0.03).unwrap(),
                 |stepper, k, out| {
                     let mut noise = WienerNoise::new(9, k as u64, 0.03);
-                    open_loop_trajectory(stepper, &init, 1.0, steps, &mut noise, &probe, out)
+                    open_loop_trajectory(stepper, &init, &[1.0], steps, &mut noise, &probe, out)
                 },
                 &|_| {},
             )

@@ -5,6 +5,7 @@
 //! holds over interval `k + 1` (zero-order hold). Interval 0 uses `initial_control`.
 //! Episode `e` of seed `s` draws its noise from ChaCha8 stream `e` of seed `s`.
 
+use crate::controls::Controls;
 use crate::detector::Detector;
 use crate::ensemble::{LaneProbe, Probe, Target};
 use crate::error::{PhysicsError, Result, check};
@@ -233,6 +234,23 @@ pub struct EpisodeSpec {
     /// `y_k = a y_{k-1} + (1 - a) dr_k`, `a = exp(-B dt)`. 0: an ideal detector, `y = dr`.
     #[serde(default)]
     pub detector_bandwidth: f64,
+    /// The bounds and initial values of controls 2.. of a model with several control
+    /// Hamiltonians ([`crate::Model::more_controls`]), one per extra control; control 1's are
+    /// `lambda_min`, `lambda_max` and `initial_control`. Empty for a one-control model.
+    #[serde(default)]
+    pub more_controls: Vec<ControlAxis>,
+}
+
+/// The bounds of one control and its value over the first intervals.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlAxis {
+    /// Smallest allowed value.
+    pub min: f64,
+    /// Largest allowed value.
+    pub max: f64,
+    /// The value held before the first answer acts.
+    pub initial: f64,
 }
 
 /// The most steps an episode may have: the protocol carries step counts as `uint32`.
@@ -245,21 +263,26 @@ pub const MAX_DELAY_STEPS: usize = 1 << 20;
 /// interval `delay_steps` after the next ([`EpisodeSpec::delay_steps`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct DelayLine {
-    queue: std::collections::VecDeque<f64>,
+    queue: std::collections::VecDeque<Controls>,
 }
 
 impl DelayLine {
     /// The line of `spec` at the start of an episode: `delay_steps` intervals of the initial
-    /// control still to come.
+    /// controls still to come.
     pub fn new(spec: &EpisodeSpec) -> Self {
         Self {
-            queue: std::iter::repeat_n(spec.initial_control, spec.delay_steps).collect(),
+            queue: std::iter::repeat_n(spec.initial_controls(), spec.delay_steps).collect(),
         }
     }
 
     /// Takes the answer to the newest measurement and returns the control held over the next
     /// interval (the answer itself without a delay).
     pub fn push(&mut self, answer: f64) -> f64 {
+        self.push_controls(Controls::one(answer)).first()
+    }
+
+    /// [`DelayLine::push`] for every control of a model with several.
+    pub fn push_controls(&mut self, answer: Controls) -> Controls {
         match self.queue.pop_front() {
             Some(next) => {
                 self.queue.push_back(answer);
@@ -269,9 +292,14 @@ impl DelayLine {
         }
     }
 
-    /// The controls already on their way, in the order they will be held over the next
+    /// The (first) controls already on their way, in the order they will be held over the next
     /// `delay_steps` intervals (the next answer acts after them).
     pub fn pending(&self) -> impl Iterator<Item = f64> + '_ {
+        self.queue.iter().map(Controls::first)
+    }
+
+    /// Every control already on its way ([`DelayLine::pending`] of all controls).
+    pub fn pending_controls(&self) -> impl Iterator<Item = Controls> + '_ {
         self.queue.iter().copied()
     }
 }
@@ -322,6 +350,28 @@ impl EpisodeSpec {
             self.detector_bandwidth >= 0.0,
             "must be finite and >= 0 (0: an ideal detector)",
         )?;
+        if self.controls() != self.model.controls() {
+            return Err(PhysicsError::InvalidParameter {
+                name: "more_controls",
+                value: self.more_controls.len() as f64,
+                reason: "the bounds of controls 2.. must be given once per extra control Hamiltonian of the model",
+            });
+        }
+        for a in &self.more_controls {
+            check("control max", a.max, true, "must be finite")?;
+            check(
+                "control min",
+                a.min,
+                a.min <= a.max,
+                "must not exceed its max",
+            )?;
+            check(
+                "control initial",
+                a.initial,
+                a.initial >= a.min && a.initial <= a.max,
+                "must lie within its bounds",
+            )?;
+        }
         if self.delay_steps > MAX_DELAY_STEPS {
             return Err(PhysicsError::InvalidParameter {
                 name: "delay_steps",
@@ -333,14 +383,83 @@ impl EpisodeSpec {
         self.target.validate()
     }
 
-    /// The control held over interval `k` when `answers[j]` answered measurement `j`: the
-    /// initial control for `k <= delay_steps`, else answer `k - 1 - delay_steps`.
+    /// The (first) control held over interval `k` when `answers` answered measurements `0, 1,
+    /// ...` ([`EpisodeSpec::applied_controls`]).
     pub fn applied(&self, answers: &[f64], k: usize) -> Option<f64> {
-        if k <= self.delay_steps {
-            Some(self.initial_control)
-        } else {
-            answers.get(k - 1 - self.delay_steps).copied()
+        self.applied_controls(answers, k).map(|c| c.first())
+    }
+
+    /// How many controls an answer of this episode carries (one per control Hamiltonian).
+    pub fn controls(&self) -> usize {
+        1 + self.more_controls.len()
+    }
+
+    /// Control `k`'s bounds and initial value (`k = 0` is `lambda_min`, `lambda_max`,
+    /// `initial_control`), `None` past the last.
+    pub fn axis(&self, k: usize) -> Option<ControlAxis> {
+        match k {
+            0 => Some(ControlAxis {
+                min: self.lambda_min,
+                max: self.lambda_max,
+                initial: self.initial_control,
+            }),
+            k => self.more_controls.get(k - 1).copied(),
         }
+    }
+
+    /// Every control's bounds, in order.
+    pub fn axes(&self) -> impl Iterator<Item = ControlAxis> + '_ {
+        (0..self.controls()).filter_map(|k| self.axis(k))
+    }
+
+    /// The controls held before the first answer acts.
+    pub fn initial_controls(&self) -> Controls {
+        let mut c = Controls::splat(0.0, self.controls());
+        for (v, a) in c.iter_mut().zip(self.axes()) {
+            *v = a.initial;
+        }
+        c
+    }
+
+    /// The controls held over interval `k` when `answers` holds the answers to measurements
+    /// `0, 1, ...`, [`EpisodeSpec::controls`] values each, row-major: the initial controls for
+    /// `k <= delay_steps`, else answer `k - 1 - delay_steps`.
+    pub fn applied_controls(&self, answers: &[f64], k: usize) -> Option<Controls> {
+        if k <= self.delay_steps {
+            return Some(self.initial_controls());
+        }
+        let n = self.controls();
+        let j = k - 1 - self.delay_steps;
+        answers
+            .get(j * n..(j + 1) * n)
+            .and_then(Controls::from_slice)
+    }
+
+    /// Clips every control to its bounds.
+    pub fn clip_controls(&self, mut lambda: Controls) -> Controls {
+        for (v, a) in lambda.iter_mut().zip(self.axes()) {
+            *v = v.clamp(a.min, a.max);
+        }
+        lambda
+    }
+
+    /// The acceptance rule of an answer of this episode: exactly [`EpisodeSpec::controls`]
+    /// values, each finite and within its bounds; never clipped. [`EpisodeSpec::control_value`]
+    /// is its one-control form.
+    pub fn check_controls(&self, lambda: &[f64]) -> std::result::Result<Controls, BadControl> {
+        if lambda.len() != self.controls() {
+            return Err(BadControl::Arity);
+        }
+        let c = Controls::from_slice(lambda).ok_or(BadControl::Arity)?;
+        for (v, a) in c.iter().zip(self.axes()) {
+            if !v.is_finite() {
+                return Err(BadControl::NonFinite);
+            }
+            if *v < a.min || *v > a.max {
+                return Err(BadControl::OutOfBounds);
+            }
+        }
+        Ok(c)
     }
 
     /// Clips a control to the episode's bounds.
@@ -358,16 +477,7 @@ impl EpisodeSpec {
     /// simulator applies it to every control it receives (`protocol`), the in-process loop to
     /// every answer of a local policy, and replay to every recorded control.
     pub fn control_value(&self, lambda: &[f64]) -> std::result::Result<f64, BadControl> {
-        let [lambda] = lambda else {
-            return Err(BadControl::Arity);
-        };
-        if !lambda.is_finite() {
-            return Err(BadControl::NonFinite);
-        }
-        if !self.in_bounds(*lambda) {
-            return Err(BadControl::OutOfBounds);
-        }
-        Ok(*lambda)
+        self.check_controls(lambda).map(|c| c.first())
     }
 }
 
@@ -444,7 +554,7 @@ impl Simulator {
         let probe = Probe::new(
             model.as_ref(),
             Some(spec.target.to_target()),
-            spec.initial_control,
+            &spec.initial_controls(),
         )?;
         let n = stepper.channels();
         let detector = Detector::of(&spec, n).map(|d| (d, vec![0.0; n]));
@@ -483,16 +593,21 @@ impl Simulator {
         }
     }
 
-    /// Integrates the next interval under the held control `lambda` and returns its record
-    /// increments `dr` as the detector publishes them (the record itself for an ideal one), or
-    /// `None` once all steps are done.
+    /// Integrates the next interval under the held control `lambda` (a one-control model's)
+    /// and returns its record increments `dr` as the detector publishes them (the record itself
+    /// for an ideal one), or `None` once all steps are done.
     pub fn advance(&mut self, lambda: f64) -> Result<Option<&[f64]>> {
+        self.advance_controls(&[lambda])
+    }
+
+    /// [`Simulator::advance`] under one value per control Hamiltonian.
+    pub fn advance_controls(&mut self, lambda: &[f64]) -> Result<Option<&[f64]>> {
         if self.step >= self.spec.steps {
             return Ok(None);
         }
         self.noise.fill(&mut self.dw);
         self.stepper
-            .simulate(&mut self.state, lambda, &self.dw, &mut self.dr)?;
+            .simulate_controls(&mut self.state, lambda, &self.dw, &mut self.dr)?;
         self.step += 1;
         match &mut self.detector {
             Some((d, y)) => {
@@ -595,6 +710,10 @@ impl SimulatorBlock {
         }
         // The block publishes the record itself: a detector of finite bandwidth steps alone.
         if first.detector_bandwidth > 0.0 {
+            return Ok(None);
+        }
+        // The batched kernels hold one control per lane.
+        if first.controls() > 1 {
             return Ok(None);
         }
         let sim = Simulator::new(first.clone())?;
@@ -772,6 +891,7 @@ mod tests {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         }
     }
 

@@ -42,6 +42,14 @@ pub enum PhysicsError {
         /// Increments given.
         got: usize,
     },
+    /// The number of control values does not match the model's control Hamiltonians.
+    #[error("expected {expected} control values (one per control Hamiltonian), got {got}")]
+    ControlArity {
+        /// Control Hamiltonians of the model.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
     /// A model given by its operators (a model file, or a spec from the network) is not one
     /// qloop can integrate; the text says what and where.
     #[error("invalid model: {0}")]

@@ -56,8 +56,9 @@ impl Filter {
         self
     }
 
-    /// Incorporates the record increments `dr` of one interval under the held control `lambda`.
-    pub fn update(&mut self, lambda: f64, dr: &[f64]) -> Result<()> {
+    /// Incorporates the record increments `dr` of one interval under the held control `lambda`
+    /// (one value per control Hamiltonian).
+    pub fn update(&mut self, lambda: &[f64], dr: &[f64]) -> Result<()> {
         match &mut self.detector {
             Some((d, record)) => {
                 if dr.len() != record.len() {
@@ -67,9 +68,9 @@ impl Filter {
                     });
                 }
                 d.recover(dr, record);
-                self.stepper.step(&mut self.state, lambda, record)
+                self.stepper.step_controls(&mut self.state, lambda, record)
             }
-            None => self.stepper.step(&mut self.state, lambda, dr),
+            None => self.stepper.step_controls(&mut self.state, lambda, dr),
         }
     }
 

@@ -13,6 +13,7 @@
 //! Conventions (docs/physics.md): hbar = 1; basis |0>, |1> with `sz = |0><0| - |1><1|` and
 //! `sigma_- = |0><1|`; Bloch vector `(<sx>, <sy>, <sz>)`; Ito form with `Var dW = dt`.
 
+mod controls;
 pub mod detector;
 pub mod ensemble;
 pub mod episode;
@@ -35,6 +36,7 @@ mod state;
 pub mod stats;
 mod stepper;
 
+pub use controls::{Controls, MAX_CONTROLS};
 pub use detector::Detector;
 pub use episode::{
     BadControl, DelayLine, EpisodeSpec, MAX_DELAY_STEPS, MAX_STEPS, Simulator, SimulatorBlock,

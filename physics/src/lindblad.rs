@@ -12,7 +12,8 @@ type C = Complex64;
 #[derive(Clone, Debug)]
 pub struct Lindblad {
     h0: DMatrix<C>,
-    h1: DMatrix<C>,
+    /// The control Hamiltonians, `H_control` first.
+    h1: Vec<DMatrix<C>>,
     jumps: Vec<DMatrix<C>>,
 }
 
@@ -21,7 +22,10 @@ impl Lindblad {
     pub fn new(model: &dyn Model) -> Self {
         Self {
             h0: model.h_drift().to_dense(),
-            h1: model.h_control().to_dense(),
+            h1: std::iter::once(model.h_control())
+                .chain(model.more_controls())
+                .map(|h| h.to_dense())
+                .collect(),
             jumps: model
                 .channels()
                 .iter()
@@ -32,9 +36,18 @@ impl Lindblad {
         }
     }
 
-    /// The right-hand side `L(rho)` under control `lambda`.
+    /// The right-hand side `L(rho)` under control `lambda` (the first control; any others 0).
     pub fn rhs(&self, rho: &DMatrix<C>, lambda: f64) -> DMatrix<C> {
-        let h = &self.h0 + &self.h1 * C::new(lambda, 0.0);
+        self.rhs_controls(rho, &[lambda])
+    }
+
+    /// The right-hand side `L(rho)` under one value per control Hamiltonian (controls past the
+    /// given ones are 0).
+    pub fn rhs_controls(&self, rho: &DMatrix<C>, lambda: &[f64]) -> DMatrix<C> {
+        let mut h = self.h0.clone();
+        for (hk, l) in self.h1.iter().zip(lambda) {
+            h += hk * C::new(*l, 0.0);
+        }
         let minus_i = C::new(0.0, -1.0);
         let mut out = (&h * rho - rho * &h) * minus_i;
         for c in &self.jumps {
@@ -47,13 +60,24 @@ impl Lindblad {
 
     /// Evolves `rho` for time `t` under constant `lambda` with `substeps` RK4 steps.
     pub fn evolve(&self, rho: &DMatrix<C>, lambda: f64, t: f64, substeps: usize) -> DMatrix<C> {
+        self.evolve_controls(rho, &[lambda], t, substeps)
+    }
+
+    /// [`Lindblad::evolve`] under one value per control Hamiltonian.
+    pub fn evolve_controls(
+        &self,
+        rho: &DMatrix<C>,
+        lambda: &[f64],
+        t: f64,
+        substeps: usize,
+    ) -> DMatrix<C> {
         let h = t / substeps as f64;
         let mut r = rho.clone();
         for _ in 0..substeps {
-            let k1 = self.rhs(&r, lambda);
-            let k2 = self.rhs(&(&r + &k1 * C::new(h / 2.0, 0.0)), lambda);
-            let k3 = self.rhs(&(&r + &k2 * C::new(h / 2.0, 0.0)), lambda);
-            let k4 = self.rhs(&(&r + &k3 * C::new(h, 0.0)), lambda);
+            let k1 = self.rhs_controls(&r, lambda);
+            let k2 = self.rhs_controls(&(&r + &k1 * C::new(h / 2.0, 0.0)), lambda);
+            let k3 = self.rhs_controls(&(&r + &k2 * C::new(h / 2.0, 0.0)), lambda);
+            let k4 = self.rhs_controls(&(&r + &k3 * C::new(h, 0.0)), lambda);
             r += (k1 + k2 * C::new(2.0, 0.0) + k3 * C::new(2.0, 0.0) + k4) * C::new(h / 6.0, 0.0);
         }
         r
@@ -84,9 +108,21 @@ impl Propagator {
 
     /// Evolves `rho` in place for time `t` under constant `lambda` with `substeps` RK4 steps.
     pub fn evolve(&mut self, rho: &mut DMatrix<C>, lambda: f64, t: f64, substeps: usize) {
+        self.evolve_controls(rho, &[lambda], t, substeps)
+    }
+
+    /// [`Propagator::evolve`] under one value per control Hamiltonian (controls past the given
+    /// ones are 0).
+    pub fn evolve_controls(
+        &mut self,
+        rho: &mut DMatrix<C>,
+        lambda: &[f64],
+        t: f64,
+        substeps: usize,
+    ) {
         match &mut self.superop {
             Some(s) => s.evolve(rho, lambda, t, substeps),
-            None => *rho = self.lindblad.evolve(rho, lambda, t, substeps),
+            None => *rho = self.lindblad.evolve_controls(rho, lambda, t, substeps),
         }
     }
 }
@@ -95,7 +131,8 @@ impl Propagator {
 #[derive(Clone, Debug)]
 struct Superoperator {
     l0: DMatrix<C>,
-    l1: DMatrix<C>,
+    /// Per control Hamiltonian, `-i[H_k, .]`.
+    l1: Vec<DMatrix<C>>,
     l: DMatrix<C>,
     k: [nalgebra::DVector<C>; 4],
     tmp: nalgebra::DVector<C>,
@@ -106,15 +143,17 @@ impl Superoperator {
         let d = lindblad.h0.nrows();
         let n = d * d;
         let mut l0 = DMatrix::zeros(n, n);
-        let mut l1 = DMatrix::zeros(n, n);
+        let mut l1 = vec![DMatrix::zeros(n, n); lindblad.h1.len()];
         let minus_i = C::new(0.0, -1.0);
         for k in 0..n {
             let mut e = DMatrix::<C>::zeros(d, d);
             e[k] = C::new(1.0, 0.0);
-            let r0 = lindblad.rhs(&e, 0.0);
-            let r1 = (&lindblad.h1 * &e - &e * &lindblad.h1) * minus_i;
+            let r0 = lindblad.rhs_controls(&e, &[]);
             l0.column_mut(k).copy_from_slice(r0.as_slice());
-            l1.column_mut(k).copy_from_slice(r1.as_slice());
+            for (l, h) in l1.iter_mut().zip(&lindblad.h1) {
+                let r1 = (h * &e - &e * h) * minus_i;
+                l.column_mut(k).copy_from_slice(r1.as_slice());
+            }
         }
         let zero = nalgebra::DVector::zeros(n);
         Self {
@@ -126,10 +165,12 @@ impl Superoperator {
         }
     }
 
-    fn evolve(&mut self, rho: &mut DMatrix<C>, lambda: f64, t: f64, substeps: usize) {
-        let lam = C::new(lambda, 0.0);
-        self.l
-            .zip_zip_apply(&self.l0, &self.l1, |l, a, b| *l = a + lam * b);
+    fn evolve(&mut self, rho: &mut DMatrix<C>, lambda: &[f64], t: f64, substeps: usize) {
+        self.l.copy_from(&self.l0);
+        for (lk, v) in self.l1.iter().zip(lambda) {
+            let lam = C::new(*v, 0.0);
+            self.l.zip_apply(lk, |l, b| *l += lam * b);
+        }
         let h = t / substeps as f64;
         let v = rho.as_mut_slice();
         let Self { l, k, tmp, .. } = self;

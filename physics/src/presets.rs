@@ -121,6 +121,7 @@ impl Preset {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         }
     }
 }

@@ -120,7 +120,9 @@ const SPLIT_MAX_TERMS: usize = 40;
 struct SplitKernel {
     hamiltonian: SparseCombination,
     norm_drift: f64,
-    norm_control: f64,
+    norm_controls: Vec<f64>,
+    /// `[1, lambda_1, lambda_2, ...]`, the Hamiltonian's coefficients.
+    coefs: Vec<C>,
     /// `c_j`'s diagonal, per channel.
     diagonals: Vec<Vec<C>>,
     /// `sum_j (|c_j|^2 + c_j^2) / 2` on the diagonal.
@@ -159,9 +161,14 @@ impl SplitKernel {
             cols.into_iter().fold(0.0, f64::max)
         };
         Ok(Self {
-            hamiltonian: SparseCombination::new(&[model.h_drift(), model.h_control()]),
+            hamiltonian: SparseCombination::new(
+                &std::iter::once(model.h_drift())
+                    .chain(control_ops(model))
+                    .collect::<Vec<_>>(),
+            ),
             norm_drift: norm1(model.h_drift()),
-            norm_control: norm1(model.h_control()),
+            norm_controls: control_ops(model).map(norm1).collect(),
+            coefs: vec![C::new(1.0, 0.0); 1 + model.controls()],
             diagonals,
             correction,
             term: DVector::zeros(dim),
@@ -169,12 +176,26 @@ impl SplitKernel {
         })
     }
 
-    /// `psi <- K(dy) exp(-i H(lambda) dt) psi`, normalised, with `dy_j = sqrt(eta_j) dr_j`.
-    fn step(&mut self, psi: &mut DVector<C>, lambda: f64, dr: &[f64], sqrt_etas: &[f64], dt: f64) {
-        let h = self
-            .hamiltonian
-            .evaluate(&[C::new(1.0, 0.0), C::new(lambda, 0.0)]);
-        let bound = (self.norm_drift + lambda.abs() * self.norm_control) * dt;
+    /// `psi <- K(dy) exp(-i H(lambda) dt) psi` (`lambda` one value per control), normalised, with `dy_j = sqrt(eta_j) dr_j`.
+    fn step(
+        &mut self,
+        psi: &mut DVector<C>,
+        lambda: &[f64],
+        dr: &[f64],
+        sqrt_etas: &[f64],
+        dt: f64,
+    ) {
+        let mut bound = self.norm_drift;
+        for ((c, l), n) in self.coefs[1..]
+            .iter_mut()
+            .zip(lambda)
+            .zip(&self.norm_controls)
+        {
+            *c = C::new(*l, 0.0);
+            bound += l.abs() * n;
+        }
+        let h = self.hamiltonian.evaluate(&self.coefs);
+        let bound = bound * dt;
         let substeps = ((bound / SPLIT_THETA).ceil() as usize).max(1);
         let tau = dt / substeps as f64;
         for _ in 0..substeps {
@@ -216,7 +237,14 @@ pub struct Stepper {
     sqrt_etas: Vec<f64>,
     record_ops: Vec<SparseOp>,
     means: Vec<f64>,
+    /// Control Hamiltonians of the model: values per control.
+    controls: usize,
     kernel: Kernel,
+}
+
+/// The model's control Hamiltonians, `H_control` first.
+fn control_ops(model: &dyn Model) -> impl Iterator<Item = &SparseOp> {
+    std::iter::once(model.h_control()).chain(model.more_controls())
 }
 
 impl Stepper {
@@ -252,6 +280,7 @@ impl Stepper {
             Kernel::Split(Box::new(SplitKernel::new(model)?))
         } else if dim == 2
             && channels.len() == 1
+            && model.controls() == 1
             && model.dissipators().is_empty()
             && scheme != Scheme::Sse
         {
@@ -270,6 +299,7 @@ impl Stepper {
             dt,
             dim,
             means: vec![0.0; etas.len()],
+            controls: model.controls(),
             etas,
             sqrt_etas,
             record_ops,
@@ -308,7 +338,8 @@ impl Stepper {
         match scheme {
             Scheme::Rouchon | Scheme::Sse | Scheme::SseSplit => {
                 // M = [1 + dt G0] + lambda [dt G1] + sum_j dy_j [sqrt(eta_j) c_j]
-                //   + sum_{j<=k} q_jk [K3_jk], q_jj = dy_j^2 - dt, q_jk = dy_j dy_k,
+                //   + sum_{j<=k} q_jk [K3_jk] + sum_{m>=2} lambda_m [-i dt H_m],
+                //   q_jj = dy_j^2 - dt, q_jk = dy_j dy_k,
                 //   K3_jj = eta_j c_j^2 / 2, K3_jk = sqrt(eta_j eta_k) (c_j c_k + c_k c_j) / 2.
                 ops.push(id.add_scaled(&g0, re(dt)));
                 ops.push(g1.scaled(re(dt)));
@@ -326,15 +357,23 @@ impl Stepper {
                         ops.push(sym.scaled(re(s)));
                     }
                 }
+                // Controls 2.. last, so that a one-control model's layout is SparseBatch's.
+                for h in model.more_controls() {
+                    ops.push(h.scaled(minus_i * dt));
+                }
             }
             Scheme::Euler => {
-                // Y = a0 1 + dt G0 + dt lambda G1 + sum_j sqrt(eta_j) dW_j c_j, with
+                // Y = a0 1 + dt G0 + dt lambda G1 + sum_j sqrt(eta_j) dW_j c_j
+                //   + sum_{m>=2} dt lambda_m [-i H_m], with
                 // a0 = (1 - sum_j sqrt(eta_j) dW_j m_j) / 2; rho' = Y rho + rho Y^dag + dt sum c rho c^dag.
                 ops.push(id);
                 ops.push(g0);
                 ops.push(g1);
                 for ch in channels {
                     ops.push(ch.op.clone());
+                }
+                for h in model.more_controls() {
+                    ops.push(h.scaled(minus_i));
                 }
             }
         }
@@ -382,8 +421,11 @@ impl Stepper {
 
     /// The batched form of this stepper for models without a fixed-size kernel
     /// ([`SparseBatch`]: [`crate::LANES`] trajectories side by side, each bit-identical to
-    /// [`Stepper::simulate`] on its own), under the Rouchon and SSE schemes.
+    /// [`Stepper::simulate`] on its own), under the Rouchon and SSE schemes, for one control.
     pub fn sparse_batch(&self) -> Option<SparseBatch> {
+        if self.controls > 1 {
+            return None;
+        }
         match &self.kernel {
             Kernel::Sparse(k) => SparseBatch::new(
                 self.scheme,
@@ -414,14 +456,41 @@ impl Stepper {
         dw: &[f64],
         dr: &mut [f64],
     ) -> Result<()> {
+        self.simulate_controls(state, &[lambda], dw, dr)
+    }
+
+    /// [`Stepper::simulate`] under one value per control Hamiltonian.
+    pub fn simulate_controls(
+        &mut self,
+        state: &mut State,
+        lambda: &[f64],
+        dw: &[f64],
+        dr: &mut [f64],
+    ) -> Result<()> {
         self.check_lengths(state, dw.len())?;
+        self.check_controls(lambda)?;
         let mut means = std::mem::take(&mut self.means);
         self.record_mean(state, &mut means);
         for j in 0..dw.len() {
             dr[j] = means[j] * self.dt + dw[j] / self.sqrt_etas[j];
         }
         self.means = means;
-        self.step(state, lambda, dr)
+        self.step_controls(state, lambda, dr)
+    }
+
+    /// Number of control Hamiltonians (values per control).
+    pub fn controls(&self) -> usize {
+        self.controls
+    }
+
+    fn check_controls(&self, lambda: &[f64]) -> Result<()> {
+        if lambda.len() != self.controls {
+            return Err(PhysicsError::ControlArity {
+                expected: self.controls,
+                got: lambda.len(),
+            });
+        }
+        Ok(())
     }
 
     fn check_lengths(&self, state: &State, record: usize) -> Result<()> {
@@ -443,7 +512,13 @@ impl Stepper {
     /// Advances `state` by one step under the held control `lambda`, given the record
     /// increments `dr` of this interval (one per channel).
     pub fn step(&mut self, state: &mut State, lambda: f64, dr: &[f64]) -> Result<()> {
+        self.step_controls(state, &[lambda], dr)
+    }
+
+    /// [`Stepper::step`] under one value per control Hamiltonian.
+    pub fn step_controls(&mut self, state: &mut State, lambda: &[f64], dr: &[f64]) -> Result<()> {
         self.check_lengths(state, dr.len())?;
+        self.check_controls(lambda)?;
         match (self.scheme, state) {
             (Scheme::Sse, State::Pure(psi)) => {
                 let Kernel::Sparse(k) = &mut self.kernel else {
@@ -471,9 +546,9 @@ impl Stepper {
                         // nalgebra is column-major: [a00, a10, a01, a11].
                         let m = Mat2([s[0], s[2], s[1], s[3]]);
                         let next = if scheme == Scheme::Rouchon {
-                            q.rouchon(&m, lambda, dr[0])
+                            q.rouchon(&m, lambda[0], dr[0])
                         } else {
-                            q.euler(&m, lambda, dr[0])
+                            q.euler(&m, lambda[0], dr[0])
                         };
                         let [a00, a01, a10, a11] = next.0;
                         s.copy_from_slice(&[a00, a10, a01, a11]);
@@ -510,10 +585,14 @@ impl Stepper {
     }
 
     /// Coefficients of the Kraus operator over the fixed operators (see `sparse_kernel`).
-    fn kraus_coefs(coefs: &mut [C], sqrt_etas: &[f64], lambda: f64, dr: &[f64], dt: f64) {
+    fn kraus_coefs(coefs: &mut [C], sqrt_etas: &[f64], lambda: &[f64], dr: &[f64], dt: f64) {
         let n = dr.len();
         coefs[0] = C::new(1.0, 0.0);
-        coefs[1] = C::new(lambda, 0.0);
+        coefs[1] = C::new(lambda[0], 0.0);
+        let more = coefs.len() - (lambda.len() - 1);
+        for (c, l) in coefs[more..].iter_mut().zip(&lambda[1..]) {
+            *c = C::new(*l, 0.0);
+        }
         let mut p = 2;
         for j in 0..n {
             coefs[p] = C::new(sqrt_etas[j] * dr[j], 0.0);
@@ -534,10 +613,14 @@ fn euler_coefs(
     coefs: &mut [C],
     sqrt_etas: &[f64],
     means: &[f64],
-    lambda: f64,
+    lambda: &[f64],
     dr: &[f64],
     dt: f64,
 ) {
+    let more = coefs.len() - (lambda.len() - 1);
+    for (c, l) in coefs[more..].iter_mut().zip(&lambda[1..]) {
+        *c = C::new(dt * l, 0.0);
+    }
     let mut a0 = 1.0;
     for j in 0..dr.len() {
         let dw = sqrt_etas[j] * (dr[j] - means[j] * dt);
@@ -546,7 +629,7 @@ fn euler_coefs(
     }
     coefs[0] = C::new(0.5 * a0, 0.0);
     coefs[1] = C::new(dt, 0.0);
-    coefs[2] = C::new(dt * lambda, 0.0);
+    coefs[2] = C::new(dt * lambda[0], 0.0);
 }
 
 /// Upper triangle of `out (+)= s * op rho op^dag` with scratch `a`, `b`: `b = rho op^dag`,

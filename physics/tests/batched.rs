@@ -37,13 +37,13 @@ fn both_paths(
 ) -> (Vec<Accumulator>, Vec<Accumulator>) {
     let dt = 0.01;
     let mut stepper = Stepper::new(model, Scheme::Rouchon, dt).unwrap();
-    let probe = Probe::new(model, Some(Target::Bloch([0.0, 1.0, 0.0])), lambda).unwrap();
+    let probe = Probe::new(model, Some(Target::Bloch([0.0, 1.0, 0.0])), &[lambda]).unwrap();
     let path = BatchedQubit::of(&stepper, &probe).expect("a qubit under rouchon has a batch");
     let len = (steps + 1) * probe.names().len();
     let init = paper_initial_state();
     let run = OpenLoop {
         init: &init,
-        lambda,
+        lambda: lambda.into(),
         steps,
         seed: 7,
         dt,
@@ -63,7 +63,7 @@ fn both_paths(
             open_loop_trajectory(
                 &mut stepper,
                 &init,
-                lambda,
+                &[lambda],
                 steps,
                 &mut noise,
                 &probe,
@@ -138,7 +138,7 @@ fn batched_ensembles_equal_the_one_trajectory_ensembles_on_any_thread_count() {
     let dt = 0.03;
     let steps = 60;
     let stepper = Stepper::new(&model, Scheme::Rouchon, dt).unwrap();
-    let probe = Probe::new(&model, Some(Target::Bloch([0.0, 1.0, 0.0])), 0.5).unwrap();
+    let probe = Probe::new(&model, Some(Target::Bloch([0.0, 1.0, 0.0])), &[0.5]).unwrap();
     let path = BatchedQubit::of(&stepper, &probe).unwrap();
     let init = paper_initial_state();
     let row = (steps + 1) * probe.names().len();
@@ -151,7 +151,7 @@ fn batched_ensembles_equal_the_one_trajectory_ensembles_on_any_thread_count() {
         || stepper.clone(),
         |st, k, out| {
             let mut noise = WienerNoise::new(5, k as u64, dt);
-            open_loop_trajectory(st, &init, 0.5, steps, &mut noise, &probe, out)
+            open_loop_trajectory(st, &init, &[0.5], steps, &mut noise, &probe, out)
         },
         &|_| {},
     )
@@ -159,7 +159,7 @@ fn batched_ensembles_equal_the_one_trajectory_ensembles_on_any_thread_count() {
     for threads in [1, 2] {
         let run = OpenLoop {
             init: &init,
-            lambda: 0.5,
+            lambda: 0.5.into(),
             steps,
             seed: 5,
             dt,
@@ -178,13 +178,13 @@ fn the_batched_ensemble_mean_is_lindblad() {
     let model = qubit(0.7, 0.5);
     let (dt, steps, lambda) = (0.005, 400, 1.3);
     let stepper = Stepper::new(&model, Scheme::Rouchon, dt).unwrap();
-    let probe = Probe::new(&model, None, lambda).unwrap();
+    let probe = Probe::new(&model, None, &[lambda]).unwrap();
     let path = BatchedQubit::of(&stepper, &probe).unwrap();
     let k = probe.names().len();
     let init = paper_initial_state();
     let run = OpenLoop {
         init: &init,
-        lambda,
+        lambda: lambda.into(),
         steps,
         seed: 2024,
         dt,

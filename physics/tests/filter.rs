@@ -29,7 +29,7 @@ fn track(
     for k in 0..steps {
         noise.fill(&mut dw);
         sim.simulate(&mut truth, lambda(k), &dw, &mut dr).unwrap();
-        filter.update(lambda(k), &dr).unwrap();
+        filter.update(&[lambda(k)], &dr).unwrap();
         mean = l.evolve(&mean, lambda(k), dt, 1);
     }
     let t = truth.to_density();
@@ -87,7 +87,8 @@ fn filter_rejects_states_of_the_wrong_dimension() {
     let q = Qubit::new(QubitParams::default()).unwrap();
     assert!(Filter::new(&q, Scheme::Rouchon, 0.01, State::maximally_mixed(3)).is_err());
     let mut f = Filter::new(&q, Scheme::Rouchon, 0.01, State::maximally_mixed(2)).unwrap();
-    assert!(f.update(0.0, &[0.1, 0.2]).is_err());
+    assert!(f.update(&[0.0], &[0.1, 0.2]).is_err());
+    assert!(f.update(&[0.0, 1.0], &[0.1]).is_err());
 }
 
 /// Through a detector of finite bandwidth (the spec's), the simulator publishes the low-passed
@@ -97,6 +98,7 @@ fn filter_rejects_states_of_the_wrong_dimension() {
 fn a_filter_reading_through_the_detector_undoes_its_bandwidth() {
     let spec = physics::EpisodeSpec {
         detector_bandwidth: 5.0,
+        more_controls: Vec::new(),
         steps: 100,
         ..physics::presets::FIG2.spec()
     };
@@ -111,8 +113,8 @@ fn a_filter_reading_through_the_detector_undoes_its_bandwidth() {
     for k in 0..spec.steps {
         let lambda = 3.0 * (0.3 * k as f64).sin();
         let y = sim.advance(lambda).unwrap().unwrap().to_vec();
-        knows.update(lambda, &y).unwrap();
-        naive.update(lambda, &y).unwrap();
+        knows.update(&[lambda], &y).unwrap();
+        naive.update(&[lambda], &y).unwrap();
         let t = sim.state().to_density();
         d_knows = d_knows.max(dist(&knows.state().to_density(), &t));
         d_naive = d_naive.max(dist(&naive.state().to_density(), &t));
@@ -128,7 +130,7 @@ fn a_filter_reading_through_the_detector_undoes_its_bandwidth() {
     for k in 0..spec.steps {
         let lambda = 3.0 * (0.3 * k as f64).sin();
         let y = sim.advance(lambda).unwrap().unwrap().to_vec();
-        knows.update(lambda, &y).unwrap();
+        knows.update(&[lambda], &y).unwrap();
     }
     assert!(dist(&knows.state().to_density(), &sim.state().to_density()) < 1e-10);
 }

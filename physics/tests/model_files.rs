@@ -78,7 +78,12 @@ fn the_qubit_file_is_the_qubit_model() {
         assert_eq!(file.initial, Some(StateChoice::Bloch(PAPER_INITIAL_BLOCH)));
         assert_eq!(file.target, Some(StateChoice::Bloch([0.0, 1.0, 0.0])));
         assert_eq!(
-            (file.dt, file.steps, file.control_min, file.control_max),
+            (
+                file.dt,
+                file.steps,
+                file.controls[0].min,
+                file.controls[0].max
+            ),
             (Some(0.03), Some(100), -4.0, 4.0)
         );
         let init = State::from_bloch(PAPER_INITIAL_BLOCH).unwrap();
@@ -152,9 +157,12 @@ fn the_ising_file_is_the_ising_chain() {
     assert_eq!(file.scheme, Some(Scheme::Sse));
     assert_eq!(file.steps, Some(2000));
     assert!((file.dt.unwrap() - params.duration / 2000.0).abs() < 1e-18);
-    assert_eq!(file.initial_control, Some(params.lambda_0));
+    assert_eq!(file.controls[0].initial, Some(params.lambda_0));
     let bound = params.lambda_0.abs().max(params.lambda_t.abs()) + 6.0;
-    assert_eq!((file.control_min, file.control_max), (-bound, bound));
+    assert_eq!(
+        (file.controls[0].min, file.controls[0].max),
+        (-bound, bound)
+    );
     let init = file.state(&model, file.initial.as_ref().unwrap()).unwrap();
     let ground = spectrum::ground_state(&builtin, params.lambda_0)
         .unwrap()

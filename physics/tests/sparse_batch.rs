@@ -57,12 +57,12 @@ fn assert_lanes_are_trajectories(
     steps: usize,
 ) {
     let mut stepper = Stepper::new(model, scheme, dt).unwrap();
-    let probe = Probe::new(model, target, lambda).unwrap();
+    let probe = Probe::new(model, target, &[lambda]).unwrap();
     let path = BatchedSparse::of(&stepper, &probe).expect("a batched path");
     let len = (steps + 1) * probe.names().len();
     let run = OpenLoop {
         init,
-        lambda,
+        lambda: lambda.into(),
         steps,
         seed: 7,
         dt,
@@ -76,7 +76,7 @@ fn assert_lanes_are_trajectories(
                 open_loop_trajectory(
                     &mut stepper,
                     init,
-                    lambda,
+                    &[lambda],
                     steps,
                     &mut noise,
                     &probe,
@@ -159,7 +159,7 @@ fn ising_lanes_are_the_trajectories_stepped_alone_bit_for_bit() {
     assert_lanes_are_trajectories(&m, Scheme::Rouchon, &init, None, 1.0, 0.002, 150);
     let stepper = Stepper::new(&m, Scheme::Rouchon, 0.002).unwrap();
     let ground = spectrum::ground_state(&m, 0.0).unwrap().ground_state;
-    let pure_target = Probe::new(&m, Some(Target::Pure(ground)), 0.0);
+    let pure_target = Probe::new(&m, Some(Target::Pure(ground)), &[0.0]);
     assert!(BatchedSparse::of(&stepper, &pure_target.unwrap()).is_none());
     // Euler has no batched form.
     assert!(
@@ -232,7 +232,7 @@ fn batched_ensembles_equal_the_one_trajectory_ensembles_on_any_thread_count() {
     let m = cavity(0.7, 4);
     let (dt, steps, lambda) = (0.01, 40, 0.5);
     let stepper = Stepper::new(&m, Scheme::Rouchon, dt).unwrap();
-    let probe = Probe::new(&m, Some(Target::Bloch([0.0, 1.0, 0.0])), lambda).unwrap();
+    let probe = Probe::new(&m, Some(Target::Bloch([0.0, 1.0, 0.0])), &[lambda]).unwrap();
     let path = BatchedSparse::of(&stepper, &probe).unwrap();
     let init = cavity_init(4);
     let row = (steps + 1) * probe.names().len();
@@ -244,14 +244,14 @@ fn batched_ensembles_equal_the_one_trajectory_ensembles_on_any_thread_count() {
         || stepper.clone(),
         |st, k, out| {
             let mut noise = WienerNoise::new(5, k as u64, dt);
-            open_loop_trajectory(st, &init, lambda, steps, &mut noise, &probe, out)
+            open_loop_trajectory(st, &init, &[lambda], steps, &mut noise, &probe, out)
         },
         &|_| {},
     )
     .unwrap();
     let run = OpenLoop {
         init: &init,
-        lambda,
+        lambda: lambda.into(),
         steps,
         seed: 5,
         dt,

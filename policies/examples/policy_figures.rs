@@ -78,7 +78,7 @@ fn ns_per_act(spec: &EpisodeSpec, name: &str, repeats: usize) -> f64 {
                 .act(&Observation {
                     step: k as u64,
                     dr,
-                    applied: lambda,
+                    applied: lambda.into(),
                 })
                 .expect("act");
         }

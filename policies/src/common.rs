@@ -6,6 +6,7 @@
 use crate::{PolicyError, Result};
 use nalgebra::DMatrix;
 use num_complex::Complex64;
+use physics::episode::ControlAxis;
 use physics::{EpisodeSpec, Filter, Model, ModelSpec, Scheme, State, TargetSpec};
 
 pub(crate) type C = Complex64;
@@ -22,6 +23,7 @@ pub(crate) struct Setup {
     lambda_max: f64,
     delay_steps: usize,
     detector_bandwidth: f64,
+    more_controls: Vec<ControlAxis>,
 }
 
 impl Setup {
@@ -35,6 +37,7 @@ impl Setup {
             lambda_max: spec.lambda_max,
             delay_steps: spec.delay_steps,
             detector_bandwidth: spec.detector_bandwidth,
+            more_controls: spec.more_controls.clone(),
         }
     }
 }
@@ -275,8 +278,9 @@ impl DelayPredictor {
     /// over (the expected state, without the records still to come).
     pub(crate) fn predict(&mut self, state: &State, line: &physics::DelayLine) -> State {
         let mut rho = state.to_density();
-        for lambda in line.pending() {
-            self.propagator.evolve(&mut rho, lambda, self.dt, 4);
+        for lambda in line.pending_controls() {
+            self.propagator
+                .evolve_controls(&mut rho, &lambda, self.dt, 4);
         }
         State::Density(rho)
     }

@@ -1,7 +1,8 @@
-//! Constant control, the open-loop drive `lambda(t) = lambda_c` (clipped to the bounds).
+//! Constant control, the open-loop drive `lambda(t) = lambda_c` (clipped to the bounds; every
+//! control of a model with several holds `lambda_c`, each clipped to its own bounds).
 
 use crate::{Observation, Policy, PolicyError, Result};
-use physics::EpisodeSpec;
+use physics::{Controls, EpisodeSpec};
 use serde::{Deserialize, Serialize};
 
 /// Configuration of the constant policy.
@@ -17,7 +18,7 @@ pub struct ConstantConfig {
 pub struct Constant {
     config: ConstantConfig,
     name: String,
-    control: Option<f64>,
+    control: Option<Controls>,
 }
 
 impl Constant {
@@ -45,13 +46,22 @@ impl Policy for Constant {
                 "the constant control must be finite".into(),
             ));
         }
-        self.control = Some(spec.clip(self.config.lambda));
+        self.control =
+            Some(spec.clip_controls(Controls::splat(self.config.lambda, spec.controls())));
         Ok(())
     }
 
-    fn act(&mut self, _obs: &Observation<'_>) -> Result<f64> {
+    fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+        self.act_controls(obs).map(|c| c.first())
+    }
+
+    fn act_controls(&mut self, _obs: &Observation<'_>) -> Result<Controls> {
         self.control
             .ok_or_else(|| PolicyError::NotReset(self.name.clone()))
+    }
+
+    fn several_controls(&self) -> bool {
+        true
     }
 }
 

@@ -7,9 +7,9 @@
 //! control acts on. The control answered to the last measurement is recorded but acts on no
 //! interval.
 
-use crate::{Observation, Policy, PolicyError, Result};
+use crate::{Observation, Policy, PolicyError, Result, check_controls};
 use physics::ensemble::run_parallel_blocks;
-use physics::{DelayLine, EpisodeSpec, LANES, PhysicsError, Simulator, SimulatorBlock};
+use physics::{Controls, DelayLine, EpisodeSpec, LANES, PhysicsError, Simulator, SimulatorBlock};
 use serde::{Deserialize, Serialize};
 use std::sync::Mutex;
 
@@ -19,7 +19,8 @@ pub struct EpisodeRun {
     /// `dr[k]`: the record increments of interval `k` (one per channel), `k = 0..steps`.
     pub dr: Vec<Vec<f64>>,
     /// `controls[k]`: control `k`, the policy's answer to measurement `k`, held over interval
-    /// `k + 1` (the last acts on no interval).
+    /// `k + 1` (the last acts on no interval); for a model with several control Hamiltonians,
+    /// [`EpisodeSpec::controls`] values per answer, row-major.
     pub controls: Vec<f64>,
     /// Fidelity of the true state at `t_k = k dt`, `k = 0..=steps` (`[0]` is the initial state).
     pub fidelity: Vec<f64>,
@@ -44,27 +45,54 @@ impl EpisodeRun {
     pub fn applied(&self, spec: &EpisodeSpec, k: usize) -> Option<f64> {
         spec.applied(&self.controls, k)
     }
+
+    /// Every control held over interval `k` ([`EpisodeRun::applied`] of each).
+    pub fn applied_controls(&self, spec: &EpisodeSpec, k: usize) -> Option<Controls> {
+        spec.applied_controls(&self.controls, k)
+    }
 }
 
 /// Accepts `lambda` as control `step` of `spec` by the simulator's own rule
-/// ([`EpisodeSpec::control_value`]); else [`PolicyError::BadControl`] with the simulator's
+/// ([`EpisodeSpec::check_controls`]); else [`PolicyError::BadControl`] with the simulator's
 /// reason. A control is never clipped silently.
-pub fn check_control(spec: &EpisodeSpec, policy: &str, step: u64, lambda: f64) -> Result<f64> {
-    spec.control_value(&[lambda])
+pub fn check_control(
+    spec: &EpisodeSpec,
+    policy: &str,
+    step: u64,
+    lambda: Controls,
+) -> Result<Controls> {
+    spec.check_controls(&lambda)
         .map_err(|why| PolicyError::BadControl {
             policy: policy.to_string(),
             reason: why.name(),
             step,
-            lambda,
-            lambda_min: spec.lambda_min,
-            lambda_max: spec.lambda_max,
+            lambda: lambda.to_string(),
+            bounds: bounds_text(spec),
         })
+}
+
+/// What an episode accepts as a control, in words: "one finite value in [a, b]", or the count
+/// and every control's bounds.
+pub fn bounds_text(spec: &EpisodeSpec) -> String {
+    let ranges: Vec<String> = spec
+        .axes()
+        .map(|a| format!("[{}, {}]", a.min, a.max))
+        .collect();
+    match ranges.as_slice() {
+        [one] => format!("a control is one finite value in {one}"),
+        all => format!(
+            "a control is {} finite values, in {}",
+            all.len(),
+            all.join(", ")
+        ),
+    }
 }
 
 /// Runs one episode of `spec` under `policy` (which is reset first) and returns its record,
 /// controls, and the true state's fidelity and energy at every step.
 pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn Policy) -> Result<EpisodeRun> {
     let mut sim = Simulator::new(spec.clone())?;
+    check_controls(policy, spec)?;
     policy.reset(spec)?;
     let steps = spec.steps;
     let mut run = EpisodeRun {
@@ -76,11 +104,11 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn Policy) -> Result<Episod
     let t0 = sim.truth();
     run.fidelity.push(t0.fidelity);
     run.energy.push(t0.energy);
-    let mut lambda = spec.initial_control;
+    let mut lambda = spec.initial_controls();
     let mut line = DelayLine::new(spec);
     for k in 0..steps {
         let dr = sim
-            .advance(lambda)?
+            .advance_controls(&lambda)?
             .ok_or_else(|| {
                 PhysicsError::Numerical(format!("simulator ended after {k} of {steps} steps"))
             })?
@@ -89,14 +117,14 @@ pub fn run_episode(spec: &EpisodeSpec, policy: &mut dyn Policy) -> Result<Episod
         run.fidelity.push(truth.fidelity);
         run.energy.push(truth.energy);
         let step = k as u64;
-        let next = policy.act(&Observation {
+        let next = policy.act_controls(&Observation {
             step,
             dr: &dr,
             applied: lambda,
         })?;
         let answer = check_control(spec, policy.name(), step, next)?;
-        run.controls.push(answer);
-        lambda = line.push(answer);
+        run.controls.extend_from_slice(&answer);
+        lambda = line.push_controls(answer);
         run.dr.push(dr);
     }
     Ok(run)
@@ -152,14 +180,14 @@ pub fn run_episode_block(
             run.fidelity.push(fidelity[l]);
             run.energy.push(energy[l]);
             let own: Vec<f64> = dr.iter().map(|d| d[l]).collect();
-            let c = policy.act(&Observation {
+            let c = policy.act_controls(&Observation {
                 step,
                 dr: &own,
-                applied: lambda[l],
+                applied: Controls::one(lambda[l]),
             })?;
             let answer = check_control(&specs[l], policy.name(), step, c)?;
-            run.controls.push(answer);
-            next[l] = lines[l].push(answer);
+            run.controls.push(answer.first());
+            next[l] = lines[l].push(answer.first());
             run.dr.push(own);
         }
         // Lanes past the episodes follow the last one.
@@ -433,6 +461,7 @@ mod tests {
             initial_control: 0.7,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         }
     }
 
@@ -451,7 +480,7 @@ mod tests {
             Ok(())
         }
         fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
-            self.seen.push((obs.step, obs.dr[0], obs.applied));
+            self.seen.push((obs.step, obs.dr[0], obs.applied.first()));
             Ok(self.answers[obs.step as usize])
         }
     }
@@ -540,6 +569,7 @@ mod tests {
             initial_control: if e >= 40 { 9.0 + e as f64 } else { 0.0 },
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
             ..spec(5)
         };
         let err = run_ensemble(make, 100, || Box::new(Zero::new()), 4).unwrap_err();

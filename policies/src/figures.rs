@@ -33,7 +33,7 @@ pub fn policy_ns_per_step(
             let lambda = policy.act(&Observation {
                 step: k as u64,
                 dr,
-                applied: applied[k],
+                applied: applied[k].into(),
             })?;
             if check && lambda.to_bits() != run.controls[k].to_bits() {
                 return Err(PolicyError::Unsupported {
@@ -61,7 +61,7 @@ pub fn policy_ns_per_step(
                 let lambda = policy.act(&Observation {
                     step: k as u64,
                     dr,
-                    applied: applied[k],
+                    applied: applied[k].into(),
                 })?;
                 std::hint::black_box(lambda);
             }

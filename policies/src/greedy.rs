@@ -48,7 +48,7 @@ use super::common::{
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
-use physics::{DelayLine, EpisodeSpec, Filter, Lindblad, Propagator, State};
+use physics::{Controls, DelayLine, EpisodeSpec, Filter, Lindblad, Propagator, State};
 use serde::{Deserialize, Serialize};
 
 /// Largest number of grid points of the numeric search.
@@ -119,6 +119,19 @@ pub struct Greedy {
     held: Option<f64>,
     /// Its answers still on their way to the system under a loop delay.
     line: Option<DelayLine>,
+    /// The episode's rule where its model has several control Hamiltonians.
+    several: Option<Several>,
+}
+
+/// What one setup of a several-control episode fixes, and the episode's filter.
+#[derive(Debug)]
+struct Several {
+    setup: Setup,
+    rule: several::SeveralRule,
+    filter: Filter,
+    predictor: Option<DelayPredictor>,
+    /// The last decision of a `hold` policy.
+    held: Option<Controls>,
 }
 
 /// What one setup (model, scheme, step, target, bounds) fixes; ensembles reuse it.
@@ -155,6 +168,7 @@ impl Greedy {
             ready: false,
             held: None,
             line: None,
+            several: None,
         }
     }
 
@@ -229,6 +243,39 @@ impl Greedy {
     }
 }
 
+impl Greedy {
+    fn prepare_several(&self, spec: &EpisodeSpec) -> Result<Several> {
+        let model = spec.model.build()?;
+        let projector = target_projector(
+            model.as_ref(),
+            &spec.target,
+            self.config.reduced,
+            &self.name,
+        )?;
+        let rule = several::SeveralRule::new(
+            model.as_ref(),
+            projector,
+            spec.axes().map(|a| (a.min, a.max)).collect(),
+            spec.dt,
+            self.config.grid,
+            self.config.lookahead,
+            &self.name,
+        )?;
+        let predictor = if self.config.compensate {
+            delay_predictor(model.as_ref(), spec, &self.name)?
+        } else {
+            None
+        };
+        Ok(Several {
+            setup: Setup::of(spec),
+            rule,
+            filter: new_filter(model.as_ref(), spec)?,
+            predictor,
+            held: None,
+        })
+    }
+}
+
 impl Default for Greedy {
     fn default() -> Self {
         Self::new(GreedyConfig::default())
@@ -258,6 +305,21 @@ impl Policy for Greedy {
                 format!("grid needs at least 2 points, got {}", self.config.grid),
             ));
         }
+        if spec.controls() > 1 {
+            match &mut self.several {
+                Some(p) if p.setup == Setup::of(spec) => {
+                    restart_filter(&mut p.filter, spec)?;
+                    p.held = None;
+                }
+                _ => {
+                    self.several = None;
+                    self.several = Some(self.prepare_several(spec)?);
+                }
+            }
+            self.ready = true;
+            return Ok(());
+        }
+        self.several = None;
         match &mut self.prepared {
             Some(p) if p.setup == Setup::of(spec) => restart_filter(&mut p.filter, spec)?,
             _ => {
@@ -270,11 +332,40 @@ impl Policy for Greedy {
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+        if self.several.is_some() {
+            return self.act_controls(obs).map(|c| c.first());
+        }
         let Some(p) = self.prepared.as_mut().filter(|_| self.ready) else {
             return Err(PolicyError::NotReset(self.name.clone()));
         };
-        p.filter.update(obs.applied, obs.dr)?;
-        self.decide(obs.step, obs.applied, None)
+        p.filter.update(&obs.applied, obs.dr)?;
+        self.decide(obs.step, obs.applied.first(), None)
+    }
+
+    fn act_controls(&mut self, obs: &Observation<'_>) -> Result<Controls> {
+        let Some(p) = self.several.as_mut().filter(|_| self.ready) else {
+            return self.act(obs).map(Controls::one);
+        };
+        p.filter.update(&obs.applied, obs.dr)?;
+        let control = if (obs.step + 1).is_multiple_of(self.config.hold as u64) {
+            let predictor = match (&mut p.predictor, &self.line) {
+                (Some(pr), Some(line)) => Some((pr, line)),
+                _ => None,
+            };
+            let c = p.rule.decide(p.filter.state(), predictor);
+            p.held = Some(c);
+            c
+        } else {
+            p.held.unwrap_or(obs.applied)
+        };
+        if let Some(line) = &mut self.line {
+            line.push_controls(control);
+        }
+        Ok(control)
+    }
+
+    fn several_controls(&self) -> bool {
+        true
     }
 }
 
@@ -784,6 +875,7 @@ impl crate::registry::Analytic for Greedy {
 }
 
 pub mod lanes;
+mod several;
 
 pub use lanes::GreedyLanes;
 

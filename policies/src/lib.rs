@@ -32,7 +32,7 @@ pub use linear::{Linear, LinearConfig};
 pub use optimal::{Optimal, OptimalConfig};
 pub use paqs::{Paqs, PaqsConfig, PaqsTerms};
 pub use park::Park;
-pub use policy::{Observation, Policy, PolicyError, Result};
+pub use policy::{Observation, Policy, PolicyError, Result, check_controls};
 pub use random::{Random, RandomConfig};
 pub use registry::{NAMES, PolicyConfig, build};
 pub use sweep::Sweep;

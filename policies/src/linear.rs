@@ -124,6 +124,7 @@ mod tests {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         };
         let mut p = Linear::new(LinearConfig { gain: 2.0 });
         p.reset(&spec).unwrap();
@@ -131,7 +132,7 @@ mod tests {
             p.act(&Observation {
                 step: 0,
                 dr: &[dr],
-                applied: 0.0,
+                applied: (0.0).into(),
             })
         };
         assert!((act(&mut p, 0.01).unwrap() - 1.0).abs() < 1e-15);
@@ -142,7 +143,7 @@ mod tests {
             p.act(&Observation {
                 step: 0,
                 dr: &[],
-                applied: 0.0
+                applied: (0.0).into()
             })
             .is_err()
         );

@@ -222,7 +222,7 @@ impl Prepared {
         let f2 = self.g2.expect(rho);
         let mean = self.record.expect(rho);
         let f1_h = self.j.expect(rho) - mean * f1;
-        let f1_l = self.k0.expect(rho) + obs.applied * self.k1.expect(rho);
+        let f1_l = self.k0.expect(rho) + obs.applied.first() * self.k1.expect(rho);
         let dr = obs.dr.first().copied().unwrap_or(f64::NAN);
         let dw = self.sqrt_eta * (dr - mean * dt);
         // theta = -(F1 + sqrt(eta) F1_H dW + F1_L dt) / F2_reg with F2_reg = -max(-F2, eps); the
@@ -289,13 +289,13 @@ impl Policy for Paqs {
             // the answers still on their way (docs/physics.md, "Loop delay"), the newest record
             // included.
             (Some(predictor), Some(line)) => {
-                p.filter.update(obs.applied, obs.dr)?;
+                p.filter.update(&obs.applied, obs.dr)?;
                 let predicted = predictor.predict(p.filter.state(), line);
                 p.g1.expect(&predicted) / (-p.g2.expect(&predicted)).max(self.config.epsilon)
             }
             _ => {
                 let theta = p.terms(obs, self.config.epsilon).theta;
-                p.filter.update(obs.applied, obs.dr)?;
+                p.filter.update(&obs.applied, obs.dr)?;
                 theta
             }
         };
@@ -364,6 +364,7 @@ mod tests {
             initial_control: 0.3,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         }
     }
 
@@ -425,7 +426,7 @@ mod tests {
             let obs = Observation {
                 step: 0,
                 dr: &dr,
-                applied: 0.3,
+                applied: (0.3).into(),
             };
             let t = policy.terms(&obs).unwrap();
             assert!((t.f1 - f1(&rho)).abs() < 1e-13, "{} vs {}", t.f1, f1(&rho));
@@ -454,7 +455,7 @@ mod tests {
             .terms(&Observation {
                 step: 0,
                 dr: &[0.0],
-                applied: 0.0,
+                applied: (0.0).into(),
             })
             .unwrap();
         let (a, b) = (r[1], r[2]);
@@ -481,7 +482,7 @@ mod tests {
             let obs = Observation {
                 step: k,
                 dr: &dr,
-                applied: lambda,
+                applied: lambda.into(),
             };
             let t = policy.terms(&obs).unwrap();
             let next = policy.act(&obs).unwrap();
@@ -524,7 +525,7 @@ mod tests {
                     .act(&Observation {
                         step: k as u64,
                         dr: &dr,
-                        applied: lambda,
+                        applied: lambda.into(),
                     })
                     .unwrap();
                 assert!(s.in_bounds(next), "eta {eta}, eps {epsilon}: {next}");

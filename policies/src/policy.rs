@@ -3,7 +3,7 @@
 //! A policy is a plain struct: it never touches the network or a clock, so it runs the same
 //! in process (ensembles, training data, evaluation) and behind a Zenoh node.
 
-use physics::{EpisodeSpec, PhysicsError};
+use physics::{Controls, EpisodeSpec, PhysicsError};
 use thiserror::Error;
 
 /// Errors of policies.
@@ -34,24 +34,20 @@ pub enum PolicyError {
     /// A policy name or option could not be parsed, or an option value is out of range.
     #[error("invalid policy {0:?}: {1}")]
     InvalidName(String, String),
-    /// A policy returned a control that the simulator would refuse (`EpisodeSpec::control_value`):
-    /// not finite, or outside the episode's bounds.
-    #[error(
-        "policy {policy} returned control {lambda} at step {step}: {reason} (a control is one finite value in [{lambda_min}, {lambda_max}])"
-    )]
+    /// A policy returned a control that the simulator would refuse (`EpisodeSpec::check_controls`):
+    /// not one value per control Hamiltonian, not finite, or outside the episode's bounds.
+    #[error("policy {policy} returned control [{lambda}] at step {step}: {reason} ({bounds})")]
     BadControl {
         /// Policy name.
         policy: String,
-        /// The simulator's name for the refusal (`non-finite`, `out-of-bounds`).
+        /// The simulator's name for the refusal (`arity`, `non-finite`, `out-of-bounds`).
         reason: &'static str,
         /// The step whose control it is.
         step: u64,
-        /// The rejected value.
-        lambda: f64,
-        /// The episode's smallest allowed control.
-        lambda_min: f64,
-        /// The episode's largest allowed control.
-        lambda_max: f64,
+        /// The rejected values.
+        lambda: String,
+        /// What the episode accepts: the count and each control's bounds.
+        bounds: String,
     },
 }
 
@@ -59,7 +55,7 @@ pub enum PolicyError {
 pub type Result<T> = std::result::Result<T, PolicyError>;
 
 /// What a policy sees at step `step`: the record increments `dr` of interval `step` and the
-/// control `applied` that the simulator held over that interval (the policy's own previous
+/// controls `applied` that the simulator held over that interval (the policy's own previous
 /// output when it is the active controller; another controller's when it shadows one).
 #[derive(Clone, Copy, Debug)]
 pub struct Observation<'a> {
@@ -67,8 +63,8 @@ pub struct Observation<'a> {
     pub step: u64,
     /// Record increments of the interval, one per channel.
     pub dr: &'a [f64],
-    /// The control held over the interval.
-    pub applied: f64,
+    /// The controls held over the interval, one per control Hamiltonian.
+    pub applied: Controls,
 }
 
 /// A feedback policy. Deterministic given its inputs (a random policy owns its seeded RNG).
@@ -77,6 +73,36 @@ pub trait Policy: Send {
     fn name(&self) -> &str;
     /// Prepares for a new episode (resets filters, RNG streams, caches).
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<()>;
-    /// The control for interval `obs.step + 1`, within the spec's bounds.
+    /// The control for interval `obs.step + 1`, within the spec's bounds (of a one-control
+    /// model; see [`Policy::act_controls`]).
     fn act(&mut self, obs: &Observation<'_>) -> Result<f64>;
+    /// The controls for interval `obs.step + 1`, one per control Hamiltonian of the episode's
+    /// model, each within its bounds. A policy for models with several controls overrides it;
+    /// the default answers [`Policy::act`]'s one value, which is what every caller asks
+    /// through this method (the loop, the controller node, replay).
+    fn act_controls(&mut self, obs: &Observation<'_>) -> Result<Controls> {
+        self.act(obs).map(Controls::one)
+    }
+    /// Whether [`Policy::act_controls`] answers every control of a model with several (zero,
+    /// constant, random, greedy); `false` by default: one control only.
+    fn several_controls(&self) -> bool {
+        false
+    }
+}
+
+/// Refuses, before an episode starts, a policy that answers one control for a model with
+/// several ([`Policy::several_controls`]): what the loop, the controller node and replay check
+/// before [`Policy::reset`].
+pub fn check_controls(policy: &dyn Policy, spec: &EpisodeSpec) -> Result<()> {
+    if spec.controls() > 1 && !policy.several_controls() {
+        return Err(PolicyError::Unsupported {
+            policy: policy.name().to_string(),
+            reason: format!(
+                "{} has {} control Hamiltonians and this policy answers one (zero, constant, random and greedy answer several)",
+                spec.model.name(),
+                spec.controls()
+            ),
+        });
+    }
+    Ok(())
 }

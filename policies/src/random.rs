@@ -3,7 +3,8 @@
 //! every episode's controls are reproducible on their own and independent of its noise.
 
 use crate::{Observation, Policy, PolicyError, Result};
-use physics::EpisodeSpec;
+use physics::episode::ControlAxis;
+use physics::{Controls, EpisodeSpec};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -21,7 +22,7 @@ pub struct RandomConfig {
 pub struct Random {
     config: RandomConfig,
     name: String,
-    episode: Option<(ChaCha8Rng, f64, f64)>,
+    episode: Option<(ChaCha8Rng, Vec<ControlAxis>)>,
 }
 
 /// SplitMix64's finaliser: a bijective mixing of 64 bits.
@@ -69,19 +70,31 @@ impl Policy for Random {
         spec.validate()?;
         self.episode = Some((
             episode_rng(self.config.seed, spec.seed, spec.episode),
-            spec.lambda_min,
-            spec.lambda_max,
+            spec.axes().collect(),
         ));
         Ok(())
     }
 
-    fn act(&mut self, _obs: &Observation<'_>) -> Result<f64> {
-        let (rng, lo, hi) = self
+    fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+        self.act_controls(obs).map(|c| c.first())
+    }
+
+    /// One uniform draw per control, in order, from the episode's one stream.
+    fn act_controls(&mut self, _obs: &Observation<'_>) -> Result<Controls> {
+        let (rng, axes) = self
             .episode
             .as_mut()
             .ok_or_else(|| PolicyError::NotReset(self.name.clone()))?;
-        let u: f64 = rng.random();
-        Ok((*lo + u * (*hi - *lo)).clamp(*lo, *hi))
+        let mut c = Controls::splat(0.0, axes.len());
+        for (v, a) in c.iter_mut().zip(axes.iter()) {
+            let u: f64 = rng.random();
+            *v = (a.min + u * (a.max - a.min)).clamp(a.min, a.max);
+        }
+        Ok(c)
+    }
+
+    fn several_controls(&self) -> bool {
+        true
     }
 }
 

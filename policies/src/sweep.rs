@@ -138,6 +138,7 @@ mod tests {
             initial_control: p.lambda_0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         };
         let run = run_episode(&spec, &mut Sweep::new()).unwrap();
         let mut noise = WienerNoise::new(4, 2, dt);
@@ -182,6 +183,7 @@ mod tests {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         };
         assert!(Sweep::new().reset(&spec).is_err());
     }

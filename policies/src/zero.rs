@@ -1,13 +1,13 @@
 //! Zero control, the open-loop baseline: `lambda = 0` (clipped to the bounds, so an episode whose
-//! bounds exclude 0 gets the nearest allowed value).
+//! bounds exclude 0 gets the nearest allowed value), every control of a model with several.
 
 use crate::{Observation, Policy, PolicyError, Result};
-use physics::EpisodeSpec;
+use physics::{Controls, EpisodeSpec};
 
 /// Always `0`, clipped to the episode's bounds.
 #[derive(Clone, Debug, Default)]
 pub struct Zero {
-    control: Option<f64>,
+    control: Option<Controls>,
 }
 
 impl Zero {
@@ -25,13 +25,21 @@ impl Policy for Zero {
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
         self.control = None;
         spec.validate()?;
-        self.control = Some(spec.clip(0.0));
+        self.control = Some(spec.clip_controls(Controls::splat(0.0, spec.controls())));
         Ok(())
     }
 
-    fn act(&mut self, _obs: &Observation<'_>) -> Result<f64> {
+    fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+        self.act_controls(obs).map(|c| c.first())
+    }
+
+    fn act_controls(&mut self, _obs: &Observation<'_>) -> Result<Controls> {
         self.control
             .ok_or_else(|| PolicyError::NotReset(self.name().to_string()))
+    }
+
+    fn several_controls(&self) -> bool {
+        true
     }
 }
 
@@ -71,11 +79,12 @@ mod tests {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         };
         let obs = Observation {
             step: 0,
             dr: &[0.1],
-            applied: 0.0,
+            applied: (0.0).into(),
         };
         let mut z = Zero::new();
         assert!(matches!(z.act(&obs), Err(PolicyError::NotReset(_))));

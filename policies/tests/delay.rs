@@ -45,6 +45,7 @@ fn spec(delay_steps: usize, episode: u64) -> EpisodeSpec {
         initial_control: 0.0,
         delay_steps,
         detector_bandwidth: 0.0,
+        more_controls: Vec::new(),
     }
 }
 

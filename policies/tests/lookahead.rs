@@ -21,11 +21,12 @@ fn spec(episode: u64) -> EpisodeSpec {
         episode,
         initial: StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap()),
         target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
-        lambda_min: file.control_min,
-        lambda_max: file.control_max,
+        lambda_min: file.controls[0].min,
+        lambda_max: file.controls[0].max,
         initial_control: 0.0,
         delay_steps: 0,
         detector_bandwidth: 0.0,
+        more_controls: Vec::new(),
     }
 }
 

@@ -74,6 +74,7 @@ fn ising_spec() -> EpisodeSpec {
         initial_control: p.lambda_0,
         delay_steps: 0,
         detector_bandwidth: 0.0,
+        more_controls: Vec::new(),
     }
 }
 
@@ -252,7 +253,7 @@ fn assert_filter_tracks_truth<P: Policy>(
             .act(&Observation {
                 step: k as u64,
                 dr: &dr,
-                applied: lambda,
+                applied: lambda.into(),
             })
             .unwrap();
         let f = filter(policy);

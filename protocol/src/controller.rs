@@ -5,7 +5,7 @@ use crate::digest::spec_digest;
 use messages::convert::episode_from_wire;
 use messages::keys::valid_chunk;
 use messages::{Wire, v1};
-use physics::{EpisodeSpec, Simulator};
+use physics::{BadControl, Controls, EpisodeSpec, Simulator};
 use std::collections::{BTreeMap, VecDeque};
 
 /// How many specs a controller keeps for episodes it has not started (a hostile peer cannot
@@ -26,7 +26,7 @@ pub enum InputRejection {
     WrongSpec,
     /// A measurement for a step already served.
     StaleStep,
-    /// `dr` does not have one value per measured channel.
+    /// `dr` does not have one value per measured channel, or `applied` one per control.
     Arity,
     /// A NaN or infinite `dr`, `t` or `applied`.
     NonFinite,
@@ -96,8 +96,8 @@ pub struct StepToServe {
     pub step: u64,
     /// The record increments.
     pub dr: Vec<f64>,
-    /// The control held over the interval, as the simulator applied it.
-    pub applied: f64,
+    /// The controls held over the interval, as the simulator applied them.
+    pub applied: Controls,
     /// Publish on the control key (active) or the shadow key.
     pub role: Role,
     /// The role differs from the previous step's.
@@ -125,7 +125,7 @@ struct Served {
     digest: u64,
     channels: usize,
     next_step: u64,
-    own_last: f64,
+    own_last: Controls,
 }
 
 #[derive(Clone, Debug)]
@@ -347,7 +347,7 @@ impl ControllerSession {
                 });
             }
             self.served = Some(Served {
-                own_last: c.spec.initial_control,
+                own_last: c.spec.initial_controls(),
                 spec: c.spec,
                 digest: c.digest,
                 channels: c.channels,
@@ -370,7 +370,7 @@ impl ControllerSession {
             episode: m.episode,
             step: m.step,
             dr: m.dr.clone(),
-            applied: m.applied.unwrap_or(s.own_last),
+            applied: applied_of(m).unwrap_or(s.own_last),
             role,
             role_changed,
             last: s.next_step >= s.spec.steps as u64,
@@ -379,7 +379,7 @@ impl ControllerSession {
     }
 
     /// The policy answered the step just served with `lambda` (`None`: it failed).
-    pub fn acted(&mut self, lambda: Option<f64>) {
+    pub fn acted(&mut self, lambda: Option<Controls>) {
         if let (Some(s), Some(l)) = (self.served.as_mut(), lambda) {
             s.own_last = l;
         }
@@ -434,13 +434,27 @@ fn check_values(
     if !m.t.is_finite() || m.dr.iter().any(|x| !x.is_finite()) {
         return Err(InputRejection::NonFinite);
     }
-    if let Some(a) = m.applied {
-        if !a.is_finite() {
-            return Err(InputRejection::NonFinite);
+    match m.applied {
+        Some(a) => {
+            let all: Vec<f64> = std::iter::once(a)
+                .chain(m.more_applied.iter().copied())
+                .collect();
+            spec.check_controls(&all).map_err(|why| match why {
+                BadControl::Arity => InputRejection::Arity,
+                BadControl::NonFinite => InputRejection::NonFinite,
+                BadControl::OutOfBounds => InputRejection::OutOfBounds,
+            })?;
         }
-        if !spec.in_bounds(a) {
-            return Err(InputRejection::OutOfBounds);
-        }
+        None if !m.more_applied.is_empty() => return Err(InputRejection::Arity),
+        None => {}
     }
     Ok(())
+}
+
+/// The controls a (checked) measurement says were applied, if it says.
+fn applied_of(m: &v1::Measurement) -> Option<Controls> {
+    let all: Vec<f64> = std::iter::once(m.applied?)
+        .chain(m.more_applied.iter().copied())
+        .collect();
+    Controls::from_slice(&all)
 }

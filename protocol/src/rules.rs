@@ -4,13 +4,14 @@
 //! and replay to every recorded control when it finds the one that was applied.
 
 use crate::rejection::Rejection;
-use physics::{BadControl, EpisodeSpec};
+use physics::{BadControl, Controls, EpisodeSpec};
 
-/// The value of a control carrying `lambda` for an episode of `spec`: exactly one value,
-/// finite, within `[lambda_min, lambda_max]`. A control is never clipped: anything else is
-/// refused with its reason.
-pub fn control_value(spec: &EpisodeSpec, lambda: &[f64]) -> Result<f64, Rejection> {
-    spec.control_value(lambda).map_err(|why| match why {
+/// The values of a control carrying `lambda` for an episode of `spec`: exactly one value per
+/// control Hamiltonian of the model, each finite, within its bounds (`[lambda_min,
+/// lambda_max]` for the first). A control is never clipped: anything else is refused with its
+/// reason.
+pub fn control_value(spec: &EpisodeSpec, lambda: &[f64]) -> Result<Controls, Rejection> {
+    spec.check_controls(lambda).map_err(|why| match why {
         BadControl::Arity => Rejection::Arity,
         BadControl::NonFinite => Rejection::NonFinite,
         BadControl::OutOfBounds => Rejection::OutOfBounds,
@@ -38,15 +39,16 @@ mod tests {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         }
     }
 
     #[test]
     fn accepts_one_finite_value_within_the_bounds_inclusive() {
         let s = spec();
-        assert_eq!(control_value(&s, &[-1.0]), Ok(-1.0));
-        assert_eq!(control_value(&s, &[2.0]), Ok(2.0));
-        assert_eq!(control_value(&s, &[0.5]), Ok(0.5));
+        assert_eq!(control_value(&s, &[-1.0]), Ok(Controls::one(-1.0)));
+        assert_eq!(control_value(&s, &[2.0]), Ok(Controls::one(2.0)));
+        assert_eq!(control_value(&s, &[0.5]), Ok(Controls::one(0.5)));
     }
 
     #[test]

@@ -5,7 +5,7 @@ use crate::rejection::Rejection;
 use crate::rules::control_value;
 use messages::keys::valid_chunk;
 use messages::{Wire, v1};
-use physics::EpisodeSpec;
+use physics::{Controls, EpisodeSpec};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 /// What a missing control becomes.
@@ -46,8 +46,8 @@ pub enum ControlEvent {
     Accepted {
         /// Its step.
         step: u64,
-        /// The value.
-        lambda: f64,
+        /// The values, one per control Hamiltonian.
+        lambda: Controls,
         /// Its sender.
         controller: String,
     },
@@ -55,8 +55,8 @@ pub enum ControlEvent {
     Late {
         /// Its step.
         step: u64,
-        /// The value.
-        lambda: f64,
+        /// The values, one per control Hamiltonian.
+        lambda: Controls,
     },
     /// Rejected and counted.
     Rejected(Rejection),
@@ -83,10 +83,10 @@ struct Episode {
     awaited: Option<(u64, bool)>,
     last_answered: Option<u64>,
     /// Recently accepted controls by step: (value, sender), to tell repeats from conflicts.
-    accepted: VecDeque<(u64, f64, String)>,
+    accepted: VecDeque<(u64, Controls, String)>,
     /// Who is active from which step on.
     roles: Vec<(u64, String)>,
-    held: f64,
+    held: Controls,
     rejections: BTreeMap<Rejection, u32>,
     late: u32,
     missing: u32,
@@ -152,7 +152,7 @@ impl SimSession {
         let previous = self.episode.take().map(|e| e.ready).unwrap_or_default();
         self.episode = Some(Episode {
             previous,
-            held: spec.initial_control,
+            held: spec.initial_controls(),
             digest: spec_digest(&wire),
             spec,
             wire,
@@ -259,7 +259,7 @@ impl SimSession {
         step: u64,
         t: f64,
         dr: Vec<f64>,
-        applied: f64,
+        applied: Controls,
     ) -> (v1::Measurement, Option<v1::Active>) {
         let mut announce = None;
         if let Some(next) = self.pending.take() {
@@ -291,7 +291,8 @@ impl SimSession {
             step,
             t,
             dr,
-            applied: Some(applied),
+            applied: Some(applied.first()),
+            more_applied: applied[1..].to_vec(),
             active: self.active.clone().unwrap_or_default(),
             spec_digest: digest,
         };
@@ -327,7 +328,7 @@ impl SimSession {
                 .iter()
                 .find(|(s, _, id)| *s == c.step && *id == c.controller)
             {
-                let same = c.lambda.as_slice() == [*first];
+                let same = c.lambda.as_slice() == &first[..];
                 return ep.reject(if same {
                     Rejection::RepeatedStep
                 } else {
@@ -380,22 +381,24 @@ impl SimSession {
     }
 
     /// No control came in time for the awaited step: counts it missing and returns the
-    /// fallback now held.
-    pub fn missing(&mut self) -> f64 {
+    /// fallback now held (every control 0, clipped to its bounds, under the zero rule).
+    pub fn missing(&mut self) -> Controls {
         let fallback = self.fallback;
         let Some(ep) = self.episode.as_mut() else {
-            return 0.0;
+            return Controls::one(0.0);
         };
         ep.missing += 1;
         if fallback == FallbackRule::Zero {
-            ep.held = ep.spec.clip(0.0);
+            ep.held = ep
+                .spec
+                .clip_controls(Controls::splat(0.0, ep.spec.controls()));
         }
         ep.held
     }
 
-    /// The control held over the next interval.
-    pub fn held(&self) -> f64 {
-        self.episode.as_ref().map_or(0.0, |e| e.held)
+    /// The controls held over the next interval.
+    pub fn held(&self) -> Controls {
+        self.episode.as_ref().map_or(Controls::one(0.0), |e| e.held)
     }
 
     /// Handles a `SwapRequest` payload and returns the reply. A swap is accepted only to a
@@ -494,7 +497,7 @@ impl SimSession {
 /// sender under one id that lags further behind is counted as `repeated-step`.
 pub const ACCEPTED_KEPT: usize = 1024;
 
-fn trim(accepted: &mut VecDeque<(u64, f64, String)>) {
+fn trim(accepted: &mut VecDeque<(u64, Controls, String)>) {
     while accepted.len() > ACCEPTED_KEPT {
         accepted.pop_front();
     }

@@ -4,7 +4,7 @@
 use messages::convert::episode_to_wire;
 use messages::v1;
 use physics::models::QubitParams;
-use physics::{EpisodeSpec, ModelSpec, Scheme, State, StateData, TargetSpec};
+use physics::{Controls, EpisodeSpec, ModelSpec, Scheme, State, StateData, TargetSpec};
 use prost::Message;
 use protocol::{
     ControlEvent, ControllerSession, FallbackRule, InputRejection, MeasurementEvent, Rejection,
@@ -26,6 +26,7 @@ fn spec(episode: u64) -> EpisodeSpec {
         initial_control: 0.0,
         delay_steps: 0,
         detector_bandwidth: 0.0,
+        more_controls: Vec::new(),
     }
 }
 
@@ -116,17 +117,17 @@ fn the_simulator_counts_a_controller_ready_only_for_its_own_spec() {
 #[test]
 fn every_kind_of_bad_control_is_named_and_counted() {
     let (mut s, _) = started();
-    let (m, _) = s.measurement(0, 0.03, vec![0.1], 0.0);
+    let (m, _) = s.measurement(0, 0.03, vec![0.1], (0.0).into());
     assert_eq!(m.active, "a");
     assert_eq!(
         s.on_control(&control("a", 2, 0, &[1.0])),
         ControlEvent::Accepted {
             step: 0,
-            lambda: 1.0,
+            lambda: Controls::one(1.0),
             controller: "a".into()
         }
     );
-    let _ = s.measurement(1, 0.06, vec![0.1], 1.0);
+    let _ = s.measurement(1, 0.06, vec![0.1], (1.0).into());
     let cases: [(Vec<u8>, Rejection); 10] = [
         (vec![0xff, 0xff, 0xff], Rejection::Malformed),
         (control("b", 2, 1, &[1.0]), Rejection::InactiveController),
@@ -149,7 +150,7 @@ fn every_kind_of_bad_control_is_named_and_counted() {
     assert!(!s.answered());
     assert_eq!(
         s.held(),
-        1.0,
+        Controls::one(1.0),
         "a rejected control never changes the held one"
     );
     assert!(matches!(
@@ -161,7 +162,7 @@ fn every_kind_of_bad_control_is_named_and_counted() {
         s.on_control(&control("a", 2, 1, &[3.0])),
         ControlEvent::Rejected(Rejection::Conflicting)
     );
-    assert_eq!(s.held(), -1.0);
+    assert_eq!(s.held(), Controls::one(-1.0));
     let outcome = s.finish(0.5, 0.0);
     assert_eq!(outcome.rejected, cases.len() as u32 + 1);
     let names: Vec<&str> = outcome
@@ -193,7 +194,7 @@ fn every_kind_of_bad_control_is_named_and_counted() {
 #[test]
 fn a_swap_lands_at_the_step_the_simulator_names_and_only_to_a_ready_controller() {
     let (mut s, _) = started();
-    let (_, first) = s.measurement(0, 0.03, vec![0.0], 0.0);
+    let (_, first) = s.measurement(0, 0.03, vec![0.0], (0.0).into());
     assert_eq!(
         first.map(|a| a.controller),
         Some("a".into()),
@@ -221,7 +222,7 @@ fn a_swap_lands_at_the_step_the_simulator_names_and_only_to_a_ready_controller()
         }
     }
     // Measurement 0 named a; control 0 was a's. From measurement 1 on, b answers.
-    let (m1, announce) = s.measurement(1, 0.06, vec![0.0], 1.0);
+    let (m1, announce) = s.measurement(1, 0.06, vec![0.0], (1.0).into());
     assert_eq!(m1.active, "b");
     assert_eq!(
         announce,
@@ -251,14 +252,14 @@ fn realtime_applies_a_late_control_once_and_the_fallback_counts_missing() {
     s.begin(spec(0), w);
     s.on_status(&status("a", 0, d, true));
     s.start();
-    let _ = s.measurement(0, 0.03, vec![0.0], 0.0);
-    assert_eq!(s.missing(), 0.0);
-    let _ = s.measurement(1, 0.06, vec![0.0], 0.0);
+    let _ = s.measurement(0, 0.03, vec![0.0], (0.0).into());
+    assert_eq!(s.missing(), Controls::one(0.0));
+    let _ = s.measurement(1, 0.06, vec![0.0], (0.0).into());
     assert_eq!(
         s.on_control(&control("a", 0, 0, &[2.0])),
         ControlEvent::Late {
             step: 0,
-            lambda: 2.0
+            lambda: Controls::one(2.0)
         }
     );
     assert_eq!(
@@ -276,6 +277,7 @@ fn measurement(episode: u64, step: u64, digest: u64, active: &str, dr: &[f64]) -
         t: (step + 1) as f64 * 0.03,
         dr: dr.to_vec(),
         applied: Some(0.0),
+        more_applied: Vec::new(),
         active: active.into(),
         spec_digest: digest,
     }

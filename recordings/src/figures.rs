@@ -20,6 +20,7 @@ pub fn measurement_bytes(step: u64, dr: f64) -> Vec<u8> {
         t: (step + 1) as f64 * 0.03,
         dr: vec![dr],
         applied: Some(0.0),
+        more_applied: Vec::new(),
         active: BENCH_CONTROLLER.into(),
         spec_digest: 0x5eed_5eed_5eed_5eed,
     }

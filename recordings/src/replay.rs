@@ -15,7 +15,7 @@
 use crate::Recording;
 use messages::convert::episode_from_wire;
 use messages::{Wire, v1};
-use physics::{EpisodeSpec, Simulator};
+use physics::{Controls, EpisodeSpec, Simulator};
 use policies::{Observation, Policy, PolicyError};
 use protocol::{ControllerSession, MeasurementEvent, Role, SpecEvent, control_value, spec_digest};
 use serde::Serialize;
@@ -72,25 +72,26 @@ pub struct RecordedEpisode {
 }
 
 impl RecordedEpisode {
-    /// The control held over interval `k`: the recorded truth's, else interval 0's initial
-    /// control or the accepted control of step `k - 1`.
-    pub fn applied(&self, k: u64) -> Option<f64> {
+    /// The controls held over interval `k`: the recorded truth's, else interval 0's initial
+    /// controls or the accepted control of step `k - 1`.
+    pub fn applied(&self, k: u64) -> Option<Controls> {
         if let Some(t) = self.truth.get(&k) {
-            return Some(t.lambda);
+            return truth_controls(t);
         }
         // Under a loop delay K interval k holds control k - 1 - K (the initial one before).
         let delay = self.spec.delay_steps as u64;
         if k <= delay {
-            return Some(self.spec.initial_control);
+            return Some(self.spec.initial_controls());
         }
-        self.accepted_control(k - 1 - delay).map(|c| c.lambda[0])
+        self.accepted_control(k - 1 - delay)
+            .and_then(|c| Controls::from_slice(&c.lambda))
     }
 
     /// The control of step `k` that the simulator applied: the first recorded control for this
     /// episode and step, from the controller that measurement `k` names as active (any sender
     /// when it names none), that passes [`protocol::control_value`]; where the truth of
-    /// interval `k + 1` (`k + 1 + K` under a loop delay `K`) is recorded, its value must be the
-    /// one applied there (otherwise the control came too late and the step ran on the
+    /// interval `k + 1` (`k + 1 + K` under a loop delay `K`) is recorded, its values must be
+    /// the ones applied there (otherwise the control came too late and the step ran on the
     /// fallback).
     pub fn accepted_control(&self, k: u64) -> Option<&v1::Control> {
         let active = self
@@ -99,15 +100,29 @@ impl RecordedEpisode {
             .map(|m| m.active.as_str())
             .filter(|a| !a.is_empty());
         let acts_on = k + 1 + self.spec.delay_steps as u64;
-        let applied_next = self.truth.get(&acts_on).map(|t| t.lambda);
+        let applied_next = self.truth.get(&acts_on).map(truth_controls);
         self.controls.iter().find(|c| {
             c.episode == self.spec.episode
                 && c.step == k
                 && active.is_none_or(|a| a == c.controller)
-                && control_value(&self.spec, &c.lambda)
-                    .is_ok_and(|v| applied_next.is_none_or(|a| a.to_bits() == v.to_bits()))
+                && control_value(&self.spec, &c.lambda).is_ok_and(|v| {
+                    applied_next.is_none_or(|a| a.is_some_and(|a| same_bits(&a, &v)))
+                })
         })
     }
+}
+
+/// The controls a truth message says were held over its interval.
+fn truth_controls(t: &v1::Truth) -> Option<Controls> {
+    let all: Vec<f64> = std::iter::once(t.lambda)
+        .chain(t.more_lambda.iter().copied())
+        .collect();
+    Controls::from_slice(&all)
+}
+
+/// Whether two lists of values are equal bit for bit.
+fn same_bits(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
 /// A recording's episodes and what was left out of them.
@@ -264,7 +279,7 @@ pub fn read_run(rec: &Recording) -> Result<RecordedRun> {
         } else if leaf.starts_with("shadow/") {
             if let Ok(x) = v1::Control::decode_bytes(&m.data)
                 && let Some(i) = find(&mut out, x.episode)
-                && let [lambda] = x.lambda[..]
+                && let Some(&lambda) = x.lambda.first()
             {
                 out[i]
                     .shadow
@@ -422,6 +437,7 @@ pub fn replay(
         let mut session = ControllerSession::new(&first.controller, &ep.run, Role::Active);
         match session.on_spec(&ep.spec_bytes) {
             SpecEvent::Prepare(prepared) => {
+                policies::check_controls(p.as_ref(), &prepared.spec)?;
                 p.reset(&prepared.spec)?;
                 session.prepared(prepared.digest);
             }
@@ -453,7 +469,7 @@ pub fn replay(
                     bail!("{}: the measurement names a spec not recorded", at(ep, k))
                 }
             };
-            let got = p.act(&Observation {
+            let got = p.act_controls(&Observation {
                 step: serve.step,
                 dr: &serve.dr,
                 applied: serve.applied,
@@ -462,14 +478,30 @@ pub fn replay(
             let Some(rec_ctrl) = ep.accepted_control(k) else {
                 continue;
             };
-            let want = rec_ctrl.lambda[0];
             compared += 1;
-            let same = if tolerance == 0.0 {
-                got.to_bits() == want.to_bits()
-            } else {
-                (got - want).abs() <= tolerance
+            let differs = |(g, w): &(f64, f64)| {
+                if tolerance == 0.0 {
+                    g.to_bits() != w.to_bits()
+                } else {
+                    !((g - w).abs() <= tolerance)
+                }
             };
-            if !same {
+            let pairs: Vec<(f64, f64)> = got
+                .iter()
+                .copied()
+                .zip(rec_ctrl.lambda.iter().copied())
+                .collect();
+            let first_diff = pairs.iter().position(differs).or_else(|| {
+                (got.len() != rec_ctrl.lambda.len()).then_some(pairs.len().min(got.len() - 1))
+            });
+            if let Some(j) = first_diff {
+                let want = rec_ctrl.lambda.get(j).copied().unwrap_or(f64::NAN);
+                let got = got.get(j).copied().unwrap_or(f64::NAN);
+                let what = if rec_ctrl.lambda.len() > 1 || j > 0 {
+                    format!("control {} of {cfg}", j + 1)
+                } else {
+                    format!("control of {cfg}")
+                };
                 return Ok(Comparison {
                     episodes: eps.len(),
                     compared,
@@ -477,7 +509,7 @@ pub fn replay(
                         run: ep.run.clone(),
                         episode: ep.spec.episode,
                         step: k,
-                        what: format!("control of {cfg}"),
+                        what,
                         recorded: want,
                         computed: got,
                     }),
@@ -518,7 +550,7 @@ pub fn resim(rec: &Recording) -> Result<Comparison> {
                     ep.spec.episode
                 ))
             })?;
-            let Some(dr) = sim.advance(lambda)? else {
+            let Some(dr) = sim.advance_controls(&lambda)? else {
                 bail!("episode {}: more measurements than steps", ep.spec.episode)
             };
             for (j, (a, b)) in m.dr.iter().zip(dr.iter()).enumerate() {

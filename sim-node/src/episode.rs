@@ -4,7 +4,7 @@
 use crate::wiring::{History, Inbound, Shared, Wiring, lock, zerr};
 use crate::{ClockMode, Result, SimConfig, SimError};
 use messages::{Wire, v1};
-use physics::Simulator;
+use physics::{Controls, Simulator};
 use prost::Message;
 use protocol::ControlEvent;
 use recordings::OwnLog;
@@ -16,7 +16,7 @@ use std::time::Instant;
 pub(crate) struct Trace {
     /// Fidelity after each interval.
     pub(crate) fidelity: Vec<f64>,
-    /// Control applied over each interval.
+    /// Control applied over each interval (the first, of several).
     pub(crate) applied: Vec<f64>,
     /// Record increments of each interval.
     pub(crate) dr: Vec<Vec<f64>>,
@@ -46,14 +46,14 @@ impl Episode<'_> {
     /// Runs the episode's steps on `sim`.
     pub(crate) fn run(&self, sim: &mut Simulator) -> Result<Trace> {
         let spec = sim.spec().clone();
-        let mut lambda = spec.initial_control;
+        let mut lambda = spec.initial_controls();
         // Under a loop delay each accepted answer waits its turn (docs/physics.md).
         let mut line = physics::DelayLine::new(&spec);
-        let mut answer = spec.initial_control;
+        let mut answer = lambda;
         let mut trace = Trace::default();
         let start = Instant::now();
         for k in 0..spec.steps as u64 {
-            let Some(dr) = sim.advance(lambda)? else {
+            let Some(dr) = sim.advance_controls(&lambda)? else {
                 break;
             };
             let dr = dr.to_vec();
@@ -65,14 +65,14 @@ impl Episode<'_> {
             }
             let (sent, fidelity) = self.publish_step(sim, &mut trace, k, t, &dr, lambda)?;
             trace.fidelity.push(fidelity);
-            trace.applied.push(lambda);
+            trace.applied.push(lambda.first());
             trace.dr.push(dr);
             let deadline = match self.cfg.clock {
                 ClockMode::Lockstep { timeout } => sent + timeout,
                 ClockMode::Realtime { period } => start + period * (k as u32 + 2),
             };
             answer = self.await_control(k, sent, deadline, answer, &mut trace)?;
-            lambda = line.push(answer);
+            lambda = line.push_controls(answer);
         }
         Ok(trace)
     }
@@ -86,7 +86,7 @@ impl Episode<'_> {
         k: u64,
         t: f64,
         dr: &[f64],
-        lambda: f64,
+        lambda: Controls,
     ) -> Result<(Instant, f64)> {
         let (measurement, announce) = lock(self.session)?.measurement(k, t, dr.to_vec(), lambda);
         if let Some(active) = announce {
@@ -128,9 +128,9 @@ impl Episode<'_> {
         k: u64,
         sent: Instant,
         deadline: Instant,
-        mut lambda: f64,
+        mut lambda: Controls,
         trace: &mut Trace,
-    ) -> Result<f64> {
+    ) -> Result<Controls> {
         loop {
             let wait = deadline.saturating_duration_since(Instant::now());
             let (payload, sent_ns, received, received_ns) = match self.rx.recv_timeout(wait) {
@@ -184,7 +184,13 @@ impl Episode<'_> {
 }
 
 /// The truth of step `k`, after its interval.
-fn truth_message(episode: u64, truth: &physics::Truth, k: u64, t: f64, lambda: f64) -> v1::Truth {
+fn truth_message(
+    episode: u64,
+    truth: &physics::Truth,
+    k: u64,
+    t: f64,
+    lambda: Controls,
+) -> v1::Truth {
     v1::Truth {
         episode,
         step: k,
@@ -197,6 +203,7 @@ fn truth_message(episode: u64, truth: &physics::Truth, k: u64, t: f64, lambda: f
             z: truth.bloch[2],
         }),
         purity: truth.purity,
-        lambda,
+        lambda: lambda.first(),
+        more_lambda: lambda[1..].to_vec(),
     }
 }

@@ -27,7 +27,8 @@ pub struct EnsembleArgs {
     #[command(flatten)]
     #[serde(flatten)]
     pub trajectory: TrajectoryArgs,
-    /// Constant control lambda held over the whole run [default: 0].
+    /// Constant control lambda held over the whole run (by every control, of a model file with
+    /// several) [default: 0].
     #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda: Option<f64>,
     /// Number of trajectories, >= 1 (with --steps, as many as fit in the available memory:
@@ -159,7 +160,7 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let (spec, file) = args.model.spec_and_file(n)?;
     let file = file.as_ref();
     let model = spec.build()?;
-    let lambda = args.lambda.unwrap_or(0.0);
+    let lambda = physics::Controls::splat(args.lambda.unwrap_or(0.0), model.controls());
     let (steps, dt) = steps_and_dt(&spec, file, args.steps, args.dt);
     let scheme = args.scheme.unwrap_or(default_scheme(&spec, file));
     let traj = args.traj.unwrap_or(1000);
@@ -187,13 +188,13 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
         file,
         model.as_ref(),
         args.init.as_deref(),
-        lambda,
+        lambda.first(),
         scheme,
     )
     .with_context(|| state_flag("init", args.init.as_deref()))?;
     let target = target(&spec, file, model.as_ref(), args.target.as_deref())
         .with_context(|| state_flag("target", args.target.as_deref()))?;
-    let probe = Probe::new(model.as_ref(), Some(target), lambda)?;
+    let probe = Probe::new(model.as_ref(), Some(target), &lambda)?;
     let k = probe.names().len();
     let bar = progress_bar(traj as u64, "trajectories", show_progress);
     let run = OpenLoop {
@@ -228,7 +229,7 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
             || stepper.clone(),
             |stepper, idx, row| {
                 let mut noise = WienerNoise::new(seed, idx as u64, dt);
-                open_loop_trajectory(stepper, &init, lambda, steps, &mut noise, &probe, row)
+                open_loop_trajectory(stepper, &init, &lambda, steps, &mut noise, &probe, row)
             },
             &progress,
         )?,
@@ -238,7 +239,7 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
     let mean: Vec<Vec<f64>> = mean.chunks(k).map(<[f64]>::to_vec).collect();
     let sem: Vec<Vec<f64>> = sem.chunks(k).map(<[f64]>::to_vec).collect();
     let lindblad = args.lindblad.then(|| {
-        let exact = lindblad_columns(model.as_ref(), &init, lambda, steps, dt, &probe);
+        let exact = lindblad_columns(model.as_ref(), &init, &lambda, steps, dt, &probe);
         compare(&exact, &mean, &sem, probe.names(), dt)
     });
     Ok(EnsembleReport {
@@ -257,7 +258,7 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
 fn lindblad_columns(
     model: &dyn physics::Model,
     init: &State,
-    lambda: f64,
+    lambda: &[f64],
     steps: usize,
     dt: f64,
     probe: &Probe,
@@ -267,7 +268,7 @@ fn lindblad_columns(
     let mut rows = Vec::with_capacity(steps + 1);
     for step in 0..=steps {
         if step > 0 {
-            rho = l.evolve(&rho, lambda, dt, 4);
+            rho = l.evolve_controls(&rho, lambda, dt, 4);
         }
         let mut row = vec![0.0; probe.names().len()];
         probe.measure(&State::Density(rho.clone()), &mut row);

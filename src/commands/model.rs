@@ -50,6 +50,16 @@ pub fn run(args: ModelArgs) -> Result<()> {
         .iter()
         .map(|c| json!({"eta": c.eta, "entries": c.op.nnz(), "largest": largest(&c.op)}))
         .collect();
+    let controls: Vec<&physics::SparseOp> = std::iter::once(model.h_control())
+        .chain(model.more_controls())
+        .collect();
+    let control_json: Vec<_> = controls
+        .iter()
+        .zip(spec.axes())
+        .map(|(h, a)| {
+            json!({"entries": h.nnz(), "largest": largest(h), "min": a.min, "max": a.max, "initial": a.initial})
+        })
+        .collect();
     let observables: Vec<&str> = model
         .observables()
         .iter()
@@ -61,6 +71,7 @@ pub fn run(args: ModelArgs) -> Result<()> {
             "dim": model.dim(),
             "h_drift": {"entries": model.h_drift().nnz(), "largest": largest(model.h_drift())},
             "h_control": {"entries": model.h_control().nnz(), "largest": largest(model.h_control())},
+            "controls": control_json,
             "channels": channels,
             "observables": observables,
             "episode": spec,
@@ -98,12 +109,22 @@ pub fn run(args: ModelArgs) -> Result<()> {
         println!("(given by its operators)");
     }
     println!(
-        "H_drift: {} entries (largest {:.4}); H_control: {} entries (largest {:.4})",
+        "H_drift: {} entries (largest {:.4})",
         model.h_drift().nnz(),
         largest(model.h_drift()),
-        model.h_control().nnz(),
-        largest(model.h_control())
     );
+    for (k, (h, a)) in controls.iter().zip(spec.axes()).enumerate() {
+        println!(
+            "control {}: H_{}: {} entries (largest {:.4}), in [{}, {}] from {}",
+            k + 1,
+            k + 1,
+            h.nnz(),
+            largest(h),
+            a.min,
+            a.max,
+            a.initial
+        );
+    }
     for (j, c) in model.channels().iter().enumerate() {
         println!(
             "channel {j}: eta {}, {} entries (largest {:.4})",
@@ -114,13 +135,10 @@ pub fn run(args: ModelArgs) -> Result<()> {
     }
     println!("observables: {}", observables.join(", "));
     println!(
-        "episode: {} steps of dt = {}, scheme {}, controls in [{}, {}] from {}{}",
+        "episode: {} steps of dt = {}, scheme {}{}",
         spec.steps,
         spec.dt,
         spec.scheme.name(),
-        spec.lambda_min,
-        spec.lambda_max,
-        spec.initial_control,
         if spec.delay_steps > 0 {
             format!(", loop delay {} intervals", spec.delay_steps)
         } else {

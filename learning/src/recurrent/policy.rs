@@ -139,9 +139,11 @@ impl Policy for RecurrentPolicy {
             )));
         }
         let (bins, readout) = (self.net.config().bins, self.readout);
-        let logits = self
-            .net
-            .step(&mut self.state, obs.dr[0] as f32, obs.applied as f32);
+        let logits = self.net.step(
+            &mut self.state,
+            obs.dr[0] as f32,
+            obs.applied.first() as f32,
+        );
         Ok(bins.read(logits, readout).clamp(lo, hi))
     }
 }

@@ -65,7 +65,7 @@ pub fn walk(
         } else {
             data.applied[i * t_len + t - 1] as f64
         };
-        filter.update(applied, &[data.dr[i * t_len + t] as f64])?;
+        filter.update(&[applied], &[data.dr[i * t_len + t] as f64])?;
         visit(t, filter.state())?;
     }
     Ok(())

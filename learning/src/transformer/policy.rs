@@ -199,7 +199,7 @@ impl Policy for TransformerPolicy {
         let prev = if self.net.steps(&state) == 0 {
             bins.count as u32
         } else {
-            bins.index(obs.applied) as u32
+            bins.index(obs.applied.first()) as u32
         };
         let state = match &self.server {
             Some(server) => server

@@ -101,12 +101,9 @@ pub struct ModelFile {
     pub subsystems: Vec<Subsystem>,
     /// Every parameter's value, after overrides.
     pub parameters: BTreeMap<String, f64>,
-    /// The control's bounds `[min, max]`.
-    pub control_min: f64,
-    /// Upper bound of the control.
-    pub control_max: f64,
-    /// The control held over the first interval (`None`: 0 clipped to the bounds).
-    pub initial_control: Option<f64>,
+    /// Each control's bounds and initial value, in the order of its Hamiltonian (`[control]`,
+    /// or `[[controls]]` for several).
+    pub controls: Vec<ControlRange>,
     /// The initial state (`None`: the caller's default).
     pub initial: Option<StateChoice>,
     /// The target (`None`: the caller's default).
@@ -117,6 +114,24 @@ pub struct ModelFile {
     pub steps: Option<usize>,
     /// Integration scheme.
     pub scheme: Option<Scheme>,
+}
+
+/// One control's range in a model file.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ControlRange {
+    /// Lower bound.
+    pub min: f64,
+    /// Upper bound.
+    pub max: f64,
+    /// The value held over the first interval (`None`: 0 clipped to the bounds).
+    pub initial: Option<f64>,
+}
+
+impl ControlRange {
+    /// The initial value: the file's, else 0 clipped to the bounds.
+    pub fn initial_or_default(&self) -> f64 {
+        self.initial.unwrap_or(0.0_f64.clamp(self.min, self.max))
+    }
 }
 
 /// A number or an expression over the parameters.
@@ -138,7 +153,10 @@ struct FileToml {
     parameters: BTreeMap<String, Number>,
     subsystems: Vec<SubsystemToml>,
     hamiltonian: String,
-    control: ControlToml,
+    #[serde(default)]
+    control: Option<ControlToml>,
+    #[serde(default)]
+    controls: Vec<ControlToml>,
     channels: Vec<ChannelToml>,
     #[serde(default)]
     dissipators: Vec<DissipatorToml>,
@@ -596,26 +614,58 @@ impl ModelFile {
             dim,
         };
         let h_drift = operator(&raw.hamiltonian, &scope, "hamiltonian")?;
-        let h_control = operator(&raw.control.hamiltonian, &scope, "control.hamiltonian")?;
-        let control_min = number(&raw.control.min, &scope, "control.min")?;
-        let control_max = number(&raw.control.max, &scope, "control.max")?;
-        if control_min > control_max {
-            return Err(invalid(format!(
-                "control.min {control_min} above control.max {control_max}"
-            )));
-        }
-        let initial_control = raw
-            .control
-            .initial
-            .as_ref()
-            .map(|n| number(n, &scope, "control.initial"))
-            .transpose()?;
-        if let Some(l) = initial_control
-            && !(control_min..=control_max).contains(&l)
-        {
-            return Err(invalid(format!(
-                "control.initial {l} outside [{control_min}, {control_max}]"
-            )));
+        let (tables, key) = match (&raw.control, raw.controls.as_slice()) {
+            (Some(one), []) => (std::slice::from_ref(one), "control"),
+            (None, []) => {
+                return Err(invalid(
+                    "no control: give [control] (hamiltonian, min, max), or [[controls]] for several".to_string(),
+                ));
+            }
+            (None, many) if many.len() <= crate::MAX_CONTROLS => (many, "controls"),
+            (None, many) => {
+                return Err(invalid(format!(
+                    "{} [[controls]] (at most {})",
+                    many.len(),
+                    crate::MAX_CONTROLS
+                )));
+            }
+            (Some(_), _) => {
+                return Err(invalid(
+                    "both [control] and [[controls]]: give one of them".to_string(),
+                ));
+            }
+        };
+        let mut control_ops = Vec::new();
+        let mut controls = Vec::new();
+        for (k, c) in tables.iter().enumerate() {
+            let what = if key == "control" {
+                key.to_string()
+            } else {
+                format!("controls[{k}]")
+            };
+            control_ops.push(operator(
+                &c.hamiltonian,
+                &scope,
+                &format!("{what}.hamiltonian"),
+            )?);
+            let min = number(&c.min, &scope, &format!("{what}.min"))?;
+            let max = number(&c.max, &scope, &format!("{what}.max"))?;
+            if min > max {
+                return Err(invalid(format!("{what}.min {min} above {what}.max {max}")));
+            }
+            let initial = c
+                .initial
+                .as_ref()
+                .map(|n| number(n, &scope, &format!("{what}.initial")))
+                .transpose()?;
+            if let Some(l) = initial
+                && !(min..=max).contains(&l)
+            {
+                return Err(invalid(format!(
+                    "{what}.initial {l} outside [{min}, {max}]"
+                )));
+            }
+            controls.push(ControlRange { min, max, initial });
         }
         let mut channels = Vec::new();
         for (j, ch) in raw.channels.iter().enumerate() {
@@ -711,7 +761,8 @@ impl ModelFile {
             name: raw.name,
             dim,
             h_drift: OpData::from_op(&h_drift),
-            h_control: OpData::from_op(&h_control),
+            h_control: OpData::from_op(&control_ops[0]),
+            more_controls: control_ops[1..].iter().map(OpData::from_op).collect(),
             channels,
             dissipators,
             observables,
@@ -725,9 +776,7 @@ impl ModelFile {
             description: raw.description,
             subsystems,
             parameters,
-            control_min,
-            control_max,
-            initial_control,
+            controls,
             initial,
             target,
             dt,

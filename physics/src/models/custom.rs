@@ -137,6 +137,10 @@ pub struct CustomSpec {
     pub h_drift: OpData,
     /// `dH / dlambda`, Hermitian.
     pub h_control: OpData,
+    /// The Hamiltonians of controls 2.. (`dH / dlambda_k`), Hermitian, at most
+    /// [`crate::MAX_CONTROLS`]` - 1`: a model with several controls.
+    #[serde(default)]
+    pub more_controls: Vec<OpData>,
     /// The measured channels, `1..=`[`MAX_CHANNELS`].
     pub channels: Vec<ChannelData>,
     /// Unmeasured dissipators, at most [`MAX_CHANNELS`].
@@ -191,6 +195,7 @@ pub struct CustomModel {
     dim: usize,
     h_drift: SparseOp,
     h_control: SparseOp,
+    more_controls: Vec<SparseOp>,
     channels: Vec<Channel>,
     dissipators: Vec<SparseOp>,
     observables: Vec<(String, SparseOp)>,
@@ -212,6 +217,24 @@ impl CustomModel {
         check_hermitian(&h_drift, "the drift Hamiltonian")?;
         let h_control = spec.h_control.to_op(dim, "the control Hamiltonian")?;
         check_hermitian(&h_control, "the control Hamiltonian")?;
+        if spec.more_controls.len() >= crate::MAX_CONTROLS {
+            return Err(invalid(format!(
+                "{} control Hamiltonians (at most {})",
+                spec.more_controls.len() + 1,
+                crate::MAX_CONTROLS
+            )));
+        }
+        let more_controls = spec
+            .more_controls
+            .iter()
+            .enumerate()
+            .map(|(k, h)| {
+                let what = format!("control Hamiltonian {}", k + 2);
+                let op = h.to_op(dim, &what)?;
+                check_hermitian(&op, &what)?;
+                Ok(op)
+            })
+            .collect::<Result<Vec<_>>>()?;
         if spec.channels.is_empty() || spec.channels.len() > MAX_CHANNELS {
             return Err(invalid(format!(
                 "{} measured channels (1 to {MAX_CHANNELS})",
@@ -277,6 +300,7 @@ impl CustomModel {
             dim,
             h_drift,
             h_control,
+            more_controls,
             channels,
             dissipators,
             observables,
@@ -292,6 +316,7 @@ impl CustomModel {
             dim: model.dim(),
             h_drift: OpData::from_op(model.h_drift()),
             h_control: OpData::from_op(model.h_control()),
+            more_controls: model.more_controls().iter().map(OpData::from_op).collect(),
             channels: model
                 .channels()
                 .iter()
@@ -327,6 +352,9 @@ impl Model for CustomModel {
     }
     fn h_control(&self) -> &SparseOp {
         &self.h_control
+    }
+    fn more_controls(&self) -> &[SparseOp] {
+        &self.more_controls
     }
     fn channels(&self) -> &[Channel] {
         &self.channels
@@ -398,6 +426,18 @@ mod tests {
             "at most 16",
         );
         refuse(&|s| s.channels.clear(), "0 measured channels");
+        refuse(
+            &|s| s.more_controls = vec![s.h_control.clone(); crate::MAX_CONTROLS],
+            "control Hamiltonians (at most",
+        );
+        refuse(
+            &|s| {
+                let mut h = s.h_control.clone();
+                h.im[0] = 0.5;
+                s.more_controls = vec![h];
+            },
+            "control Hamiltonian 2 is not Hermitian",
+        );
         refuse(&|s| s.channels[0].eta = 1.5, "eta");
         refuse(&|s| s.observables.truncate(2), "2 observables");
         refuse(&|s| s.observables[1].name = "sx".into(), "named twice");

@@ -32,7 +32,8 @@ pub struct Channel {
     pub eta: f64,
 }
 
-/// A continuously measured quantum system with a scalar control `lambda`.
+/// A continuously measured quantum system with a control `lambda` (one value per control
+/// Hamiltonian; most models have one).
 pub trait Model: Send + Sync + std::fmt::Debug {
     /// Short name (`qubit`, `qubit-cavity`, `ising`, or a model file's name).
     fn name(&self) -> &str;
@@ -62,10 +63,28 @@ pub trait Model: Send + Sync + std::fmt::Debug {
     fn has_qubit(&self) -> bool {
         true
     }
+    /// The Hamiltonians of controls 2.. of a model with several (`H = H_drift + lambda_1
+    /// H_control + sum_k lambda_k H_k`). None by default: one control.
+    fn more_controls(&self) -> &[SparseOp] {
+        &[]
+    }
+    /// How many control Hamiltonians the model has, `1..=`[`crate::MAX_CONTROLS`].
+    fn controls(&self) -> usize {
+        1 + self.more_controls().len()
+    }
     /// `H(lambda) = H_drift + lambda H_control`.
     fn hamiltonian(&self, lambda: f64) -> SparseOp {
         self.h_drift()
             .add_scaled(self.h_control(), Complex64::new(lambda, 0.0))
+    }
+    /// `H = H_drift + sum_k lambda_k H_k` over the control Hamiltonians (`H_control` first);
+    /// controls past the given ones are 0.
+    fn hamiltonian_of(&self, lambda: &[f64]) -> SparseOp {
+        let mut h = self.hamiltonian(lambda.first().copied().unwrap_or(0.0));
+        for (hk, l) in self.more_controls().iter().zip(lambda.iter().skip(1)) {
+            h = h.add_scaled(hk, Complex64::new(*l, 0.0));
+        }
+        h
     }
 }
 
@@ -92,6 +111,14 @@ impl ModelSpec {
             ModelSpec::QubitCavity(_) => "qubit-cavity",
             ModelSpec::Ising(_) => "ising",
             ModelSpec::Custom(c) => &c.name,
+        }
+    }
+
+    /// How many control Hamiltonians the model has.
+    pub fn controls(&self) -> usize {
+        match self {
+            ModelSpec::Custom(c) => 1 + c.more_controls.len(),
+            _ => 1,
         }
     }
 

@@ -201,6 +201,7 @@ mod tests {
             initial_control: lambda_min.max(0.0),
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
             target: physics::TargetSpec::Bloch(target),
             ..presets::FIG2.spec()
         };

@@ -252,7 +252,7 @@ fn forced_numeric_policy_matches_closed_form_policy() {
         let obs = Observation {
             step: k as u64,
             dr: &dr,
-            applied: lambda,
+            applied: lambda.into(),
         };
         let a = closed.act(&obs).unwrap();
         let b = numeric.act(&obs).unwrap();
@@ -268,7 +268,7 @@ fn act_before_reset_is_an_error() {
         .act(&Observation {
             step: 0,
             dr: &[0.0],
-            applied: 0.0,
+            applied: (0.0).into(),
         })
         .unwrap_err();
     assert!(matches!(err, PolicyError::NotReset(_)));
@@ -330,14 +330,14 @@ fn greedy_with_hold_decides_once_per_hold_intervals_on_the_same_filter() {
     held.reset(&spec).unwrap();
     every.reset(&spec).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let mut applied = 0.0;
+    let mut applied = 0.0_f64;
     let mut decided = 0;
     for step in 0..30u64 {
         let dr = [0.3 * (rng.random::<f64>() - 0.5)];
         let obs = Observation {
             step,
             dr: &dr,
-            applied,
+            applied: applied.into(),
         };
         let h = held.act(&obs).unwrap();
         // Plain greedy on the same observations: the same filter, so the same rule.

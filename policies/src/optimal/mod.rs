@@ -348,7 +348,7 @@ impl Policy for Optimal {
         if !self.ready {
             return Err(PolicyError::NotReset(self.name.clone()));
         }
-        filter.update(obs.applied, obs.dr)?;
+        filter.update(&obs.applied, obs.dr)?;
         // The filter now holds rho_{k+1}; the control is held over interval k + 1, which
         // leads to rho_{k+2}. After the last interval nothing is held: any valid value.
         let next = obs.step + 2;

@@ -197,7 +197,7 @@ fn other_models_and_bad_sizes_are_refused() {
     let obs = Observation {
         step: 0,
         dr: &[0.0],
-        applied: 0.0,
+        applied: (0.0).into(),
     };
     assert!(matches!(p.act(&obs), Err(PolicyError::NotReset(_))));
     // A spec whose table would not fit is refused before anything is allocated.

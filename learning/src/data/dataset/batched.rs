@@ -34,7 +34,7 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
     let probe = Probe::new(
         model.as_ref(),
         Some(spec.target.to_target()),
-        spec.initial_control,
+        &spec.initial_controls(),
     )?;
     let Some(batched) = BatchedQubit::of(&stepper, &probe) else {
         return Ok(None);
@@ -152,7 +152,8 @@ fn sparse_block(
             let step = k as u64;
             let state = || block.state(l);
             let c = teacher.act_on_state(step, lambda[l], &state)?;
-            next[l] = policies::episode::check_control(&specs[l], teacher.name(), step, c)?;
+            next[l] = policies::episode::check_control(&specs[l], teacher.name(), step, c.into())?
+                .first();
             let at = l * steps + k;
             out.dr[at] = dr[l] as f32;
             out.control[at] = next[l] as f32;

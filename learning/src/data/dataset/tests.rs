@@ -70,7 +70,7 @@ fn assert_labels_are_the_teachers(
             .act(&Observation {
                 step: k as u64,
                 dr: &run.dr[k],
-                applied: lambda,
+                applied: lambda.into(),
             })
             .unwrap();
         assert_eq!(

@@ -80,6 +80,7 @@ impl IsingTask {
             initial_control: p.lambda_0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
         };
         base.validate()?;
         Ok(IsingEpisodes {

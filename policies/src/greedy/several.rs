@@ -1,0 +1,289 @@
+//! The greedy rule for a model with several control Hamiltonians, `H = H_drift + sum_k lambda_k
+//! H_k` (docs/physics.md, "Several controls"): the controls in the box of their bounds that
+//! maximise the filter state's fidelity after the interval they act on.
+//!
+//! - By default (the instantaneous rotation, as for one control): `Tr[P U rho U^dag]` with
+//!   `U = exp(-i dt sum_k lambda_k H_k)`. On a two-level system in closed form: each `H_k =
+//!   delta_k I + h_k . sigma`, so `U` rotates the Bloch vector `r` by the angle `|w|` about
+//!   `w = 2 dt sum_k lambda_k h_k` (right-handed, Rodrigues' formula) and `F = (1 + n . R r) / 2`;
+//!   above two levels by the eigendecomposition of `sum_k lambda_k H_k`.
+//! - `greedy=lookahead`: the fidelity at the end of the interval under the whole Lindblad
+//!   evolution (drift and dissipation) of the filter state under the candidate controls.
+//!
+//! The search: a product grid over the box (at least 9 points per control and at least
+//! [`super::GreedyConfig::grid`] in all), then coordinate-wise refinement about the best point
+//! (a grid and golden-section search along each control in turn, at halving widths), each move
+//! kept only where it raises the fidelity.
+
+use super::maximise_on_grid;
+use crate::common::{C, DelayPredictor, MAX_PREDICTED_DIM, qubit_bloch};
+use crate::{PolicyError, Result};
+use nalgebra::{DMatrix, SymmetricEigen};
+use physics::{Controls, DelayLine, Lindblad, Model, Propagator, State};
+
+/// The fewest grid points per control of the box search.
+const MIN_POINTS_PER_CONTROL: usize = 9;
+
+/// Sweeps of the coordinate-wise refinement.
+const SWEEPS: usize = 3;
+
+/// The objective the rule maximises over the controls.
+#[derive(Debug)]
+enum Objective {
+    /// The instantaneous rotation of a two-level system: each control's `h_k` (the Pauli part
+    /// of `H_k`) and the target's Bloch vector.
+    Bloch { h: Vec<[f64; 3]>, n: [f64; 3] },
+    /// The instantaneous rotation, any dimension: the dense control Hamiltonians and the
+    /// target projector.
+    Rotation {
+        hs: Vec<DMatrix<C>>,
+        projector: DMatrix<C>,
+    },
+    /// The Lindblad evolution over the interval and the target projector.
+    Lookahead {
+        propagator: Box<Propagator>,
+        projector: DMatrix<C>,
+    },
+}
+
+/// What one setup of a several-control episode fixes: the objective, the bounds and the grid.
+#[derive(Debug)]
+pub(super) struct SeveralRule {
+    objective: Objective,
+    axes: Vec<(f64, f64)>,
+    dt: f64,
+    grid: usize,
+}
+
+/// The Pauli part `h` of a 2x2 Hermitian `H = delta I + h . sigma`.
+fn pauli_part(h: &DMatrix<C>) -> [f64; 3] {
+    [h[(1, 0)].re, h[(1, 0)].im, 0.5 * (h[(0, 0)] - h[(1, 1)]).re]
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// `Tr[A B]` of two dense matrices.
+fn trace_product(a: &DMatrix<C>, b: &DMatrix<C>) -> f64 {
+    a.iter()
+        .zip(b.transpose().iter())
+        .map(|(x, y)| (x * y).re)
+        .sum()
+}
+
+impl SeveralRule {
+    /// The rule of `model` (every control Hamiltonian) for the target projector `projector`,
+    /// the bounds `axes` of the controls, the time step and the least grid.
+    pub(super) fn new(
+        model: &dyn Model,
+        projector: DMatrix<C>,
+        axes: Vec<(f64, f64)>,
+        dt: f64,
+        grid: usize,
+        lookahead: bool,
+        policy: &str,
+    ) -> Result<Self> {
+        if model.dim() > MAX_PREDICTED_DIM {
+            return Err(PolicyError::Unsupported {
+                policy: policy.to_string(),
+                reason: format!(
+                    "the rule for several controls works on dense matrices, up to dimension {MAX_PREDICTED_DIM}; {} has {}",
+                    model.name(),
+                    model.dim()
+                ),
+            });
+        }
+        let hs: Vec<DMatrix<C>> = std::iter::once(model.h_control())
+            .chain(model.more_controls())
+            .map(|h| h.to_dense())
+            .collect();
+        let objective = if lookahead {
+            Objective::Lookahead {
+                propagator: Box::new(Propagator::new(Lindblad::new(model))),
+                projector,
+            }
+        } else if model.dim() == 2 {
+            Objective::Bloch {
+                h: hs.iter().map(pauli_part).collect(),
+                n: [
+                    2.0 * projector[(1, 0)].re,
+                    2.0 * projector[(1, 0)].im,
+                    (projector[(0, 0)] - projector[(1, 1)]).re,
+                ],
+            }
+        } else {
+            Objective::Rotation { hs, projector }
+        };
+        Ok(Self {
+            objective,
+            axes,
+            dt,
+            grid,
+        })
+    }
+
+    /// The controls that maximise the objective for `state`, predicted forward through `line`
+    /// by `predictor` where the rule compensates a loop delay.
+    pub(super) fn decide(
+        &mut self,
+        state: &State,
+        predictor: Option<(&mut DelayPredictor, &DelayLine)>,
+    ) -> Controls {
+        let predicted;
+        let state = match predictor {
+            Some((p, line)) => {
+                predicted = p.predict(state, line);
+                &predicted
+            }
+            None => state,
+        };
+        let dt = self.dt;
+        match &mut self.objective {
+            Objective::Bloch { h, n } => {
+                let (h, n) = (h.as_slice(), *n);
+                let r = qubit_bloch(state);
+                search(&self.axes, self.grid, |lambda| {
+                    let mut w = [0.0; 3];
+                    for (hk, l) in h.iter().zip(lambda) {
+                        for i in 0..3 {
+                            w[i] += 2.0 * dt * l * hk[i];
+                        }
+                    }
+                    let phi = dot(w, w).sqrt();
+                    let rotated = if phi > 0.0 {
+                        let u = [w[0] / phi, w[1] / phi, w[2] / phi];
+                        let (c, s) = (phi.cos(), phi.sin());
+                        let ur = dot(u, r);
+                        let uxr = cross(u, r);
+                        [0, 1, 2].map(|i| r[i] * c + uxr[i] * s + u[i] * ur * (1.0 - c))
+                    } else {
+                        r
+                    };
+                    0.5 * (1.0 + dot(n, rotated))
+                })
+            }
+            Objective::Rotation { hs, projector } => {
+                let rho = state.to_density();
+                let dim = rho.nrows();
+                search(&self.axes, self.grid, |lambda| {
+                    let mut h = DMatrix::<C>::zeros(dim, dim);
+                    for (hk, l) in hs.iter().zip(lambda) {
+                        h += hk * C::new(*l, 0.0);
+                    }
+                    let eig = SymmetricEigen::new(h);
+                    let phases = DMatrix::from_diagonal(
+                        &eig.eigenvalues.map(|e| C::from_polar(1.0, -e * dt)),
+                    );
+                    let u = &eig.eigenvectors * phases * eig.eigenvectors.adjoint();
+                    trace_product(projector, &(&u * &rho * u.adjoint()))
+                })
+            }
+            Objective::Lookahead {
+                propagator,
+                projector,
+            } => {
+                let rho = state.to_density();
+                let mut end = rho.clone();
+                search(&self.axes, self.grid, |lambda| {
+                    end.copy_from(&rho);
+                    propagator.evolve_controls(&mut end, lambda, dt, 4);
+                    trace_product(projector, &end)
+                })
+            }
+        }
+    }
+}
+
+/// The maximiser of `f` over the box `axes`: the best point of a product grid, refined control
+/// by control (see the module documentation).
+fn search(axes: &[(f64, f64)], grid: usize, mut f: impl FnMut(&[f64]) -> f64) -> Controls {
+    let n = axes.len();
+    let mut points = MIN_POINTS_PER_CONTROL;
+    while points.saturating_pow(n as u32) < grid {
+        points += 1;
+    }
+    let at = |k: usize, i: usize| {
+        let (lo, hi) = axes[k];
+        if i + 1 == points {
+            hi
+        } else {
+            lo + (hi - lo) * i as f64 / (points - 1) as f64
+        }
+    };
+    let mut best = Controls::splat(0.0, n);
+    let mut best_f = f64::NEG_INFINITY;
+    let mut x = best;
+    let mut index = vec![0usize; n];
+    'grid: loop {
+        for (k, i) in index.iter().enumerate() {
+            x[k] = at(k, *i);
+        }
+        let v = f(&x);
+        if v > best_f {
+            best_f = v;
+            best = x;
+        }
+        for k in 0..n {
+            index[k] += 1;
+            if index[k] < points {
+                continue 'grid;
+            }
+            index[k] = 0;
+        }
+        break;
+    }
+    let mut widths: Vec<f64> = axes
+        .iter()
+        .map(|(lo, hi)| (hi - lo) / (points - 1) as f64)
+        .collect();
+    for _ in 0..SWEEPS {
+        for k in 0..n {
+            let (lo, hi) = axes[k];
+            let (a, b) = ((best[k] - widths[k]).max(lo), (best[k] + widths[k]).min(hi));
+            let mut trial = best;
+            let t = maximise_on_grid(
+                |t| {
+                    trial[k] = t;
+                    f(&trial)
+                },
+                a,
+                b,
+                5,
+            );
+            trial[k] = t;
+            let v = f(&trial);
+            if v > best_f {
+                best_f = v;
+                best = trial;
+            }
+            widths[k] *= 0.5;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_box_search_finds_an_interior_maximum_and_a_corner() {
+        let axes = [(-2.0, 2.0), (-1.0, 3.0)];
+        let peak = search(&axes, 33, |x| -(x[0] - 0.3).powi(2) - (x[1] - 1.7).powi(2));
+        assert!(
+            (peak[0] - 0.3).abs() < 1e-6 && (peak[1] - 1.7).abs() < 1e-6,
+            "{peak:?}"
+        );
+        let corner = search(&axes, 33, |x| x[0] - x[1]);
+        assert_eq!(&*corner, &[2.0, -1.0]);
+    }
+}
