@@ -1,4 +1,5 @@
-//! `--model-file` as a user runs it: a model that is not built in (two record channels) served
+//! `--model-file` as a user runs it: a model that is not built in (two record channels, two
+//! controls) served
 //! by `qloop sim` and controlled by `qloop control` as separate processes on loopback, the
 //! recording resimulated and replayed bit for bit; `qloop ensemble` of a shipped file equal to
 //! the built-in model's; clear errors for flags that do not belong and for damaged files.
@@ -31,6 +32,18 @@ fn a_model_file_runs_over_zenoh_and_its_recording_replays_bit_for_bit() {
         assert_eq!(o["rejected"], 0, "{o}");
         assert!(o["final_fidelity"].as_f64().unwrap() > 0.0);
     }
+    // Two controls per answer (the drives about x and y), both used; the truth and the
+    // measurements carry both as applied.
+    let recording = recordings::read_recording(&rec).unwrap();
+    let controls: Vec<(String, messages::v1::Control)> = recording.decode_leaf("control").unwrap();
+    assert_eq!(controls.len(), 60);
+    assert!(controls.iter().all(|(_, c)| c.lambda.len() == 2));
+    assert!(controls.iter().any(|(_, c)| c.lambda[0] != c.lambda[1]));
+    let truth: Vec<(String, messages::v1::Truth)> = recording.decode_leaf("truth").unwrap();
+    assert!(truth.iter().all(|(_, t)| t.more_lambda.len() == 1));
+    let measurements: Vec<(String, messages::v1::Measurement)> =
+        recording.decode_leaf("measurement").unwrap();
+    assert!(measurements.iter().all(|(_, m)| m.more_applied.len() == 1));
     let rec = rec.to_str().unwrap();
     // 2 episodes x 30 steps x (two record increments and the truth's fidelity).
     let resim = json(&["resim", rec, "--json"]);
@@ -143,6 +156,31 @@ fn the_ensemble_of_a_model_file_follows_its_lindblad_equation() {
     assert!(good <= 1.0, "rouchon at dt 0.01: {good}");
     let coarse = run(&["--scheme", "euler", "--dt", "0.05", "--steps", "60"]);
     assert!(coarse > 1.0, "euler at dt 0.05 passed the check: {coarse}");
+    // Both drives of the heterodyne file held at --lambda.
+    let two = json(&[
+        "ensemble",
+        "--model-file",
+        &system("qubit-heterodyne.toml"),
+        "--lindblad",
+        "--json",
+        "--traj",
+        "2000",
+        "--lambda",
+        "1.5",
+    ]);
+    let worst = two["lindblad_check"]["worst"].as_f64().unwrap();
+    assert!(worst <= 1.0, "heterodyne, two drives: {worst}");
+    let last = two["observables"]["sx"]["mean"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .as_f64()
+        .unwrap();
+    assert!(
+        last.abs() > 0.05,
+        "the y drive moved no x component: {last}"
+    );
     fails_with(
         &[
             "ensemble",

@@ -195,8 +195,9 @@ fn the_ising_file_is_the_ising_chain() {
 #[test]
 fn models_not_built_in_obey_the_lindblad_equation_on_average() {
     for (name, lambda) in [
-        ("qubit-dispersive.toml", 0.7),
-        ("qubit-heterodyne.toml", 1.3),
+        ("qubit-dispersive.toml", &[0.7][..]),
+        // Both drives on: the sum of the two control Hamiltonians is in the equation.
+        ("qubit-heterodyne.toml", &[1.3, -0.9][..]),
     ] {
         let file = read(name, &[]);
         let model = file.model().unwrap();
@@ -220,6 +221,7 @@ fn models_not_built_in_obey_the_lindblad_equation_on_average() {
     }
     let heterodyne = read("qubit-heterodyne.toml", &[]).model().unwrap();
     assert_eq!(heterodyne.channels().len(), 2);
+    assert_eq!(heterodyne.controls(), 2);
     // The dispersive file's T1 and dephasing are unmeasured dissipators: part of the Lindblad
     // check above, refused by the pure-state schemes.
     let dispersive = read("qubit-dispersive.toml", &[("eta", 1.0)])

@@ -111,7 +111,7 @@ fn its_ensemble_mean_is_lindblad() {
         &m,
         Scheme::SseSplit,
         &init,
-        0.4,
+        &[0.4],
         0.005,
         400,
         1500,

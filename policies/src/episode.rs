@@ -238,7 +238,7 @@ pub struct EnsembleSummary {
     pub fidelity: Curve,
     /// Energy at `t_0..t_steps`.
     pub energy: Curve,
-    /// Control `k`, `k = 0..steps`.
+    /// Control `k`, `k = 0..steps` (the first, of a model with several).
     pub controls: Curve,
     /// Each episode's returns, by episode index (for paired comparisons over common noise;
     /// not serialised).
@@ -349,13 +349,20 @@ pub fn run_ensemble(
         .flatten()
         .is_some_and(|b| b.is_sparse());
     let block = if batched { LANES } else { 1 };
+    let width = first.controls();
     let record = |k: usize, run: &EpisodeRun, row: &mut [f64]| {
         if let Ok(mut r) = returns.lock() {
             r[k] = Returns::of(&run.fidelity);
         }
         row[..=steps].copy_from_slice(&run.fidelity);
         row[steps + 1..2 * steps + 2].copy_from_slice(&run.energy);
-        row[2 * steps + 2..].copy_from_slice(&run.controls);
+        // The first control of each answer (one per control Hamiltonian).
+        for (to, c) in row[2 * steps + 2..]
+            .iter_mut()
+            .zip(run.controls.iter().step_by(width))
+        {
+            *to = *c;
+        }
     };
     let acc = run_parallel_blocks(
         traj,

@@ -259,6 +259,7 @@ impl Greedy {
             spec.dt,
             self.config.grid,
             self.config.lookahead,
+            self.config.force_numeric,
             &self.name,
         )?;
         let predictor = if self.config.compensate {

@@ -431,3 +431,113 @@ fn the_controller_refuses_bad_specs_and_measurements_whole() {
     );
     assert_eq!(c.refused().values().sum::<u64>(), 3 + 6 + 1);
 }
+
+/// The qubit driven about x and about y: control 1 in [-4, 4] from 0, control 2 in [-1, 3]
+/// from 0.5.
+fn two_control_spec(episode: u64) -> EpisodeSpec {
+    let q = physics::models::Qubit::new(QubitParams::default()).unwrap();
+    let mut custom = physics::models::CustomModel::spec_of(&q, "qubit-xy");
+    custom.more_controls = vec![physics::models::OpData::from_op(
+        &physics::operators::sigma_y().scaled(num_complex::Complex64::new(0.5, 0.0)),
+    )];
+    EpisodeSpec {
+        model: ModelSpec::Custom(std::sync::Arc::new(custom)),
+        more_controls: vec![physics::episode::ControlAxis {
+            min: -1.0,
+            max: 3.0,
+            initial: 0.5,
+        }],
+        ..spec(episode)
+    }
+}
+
+/// A model with two control Hamiltonians: the simulator takes exactly one value per control,
+/// each within its own bounds, publishes both as applied, and falls back on both; the
+/// controller serves both and refuses a measurement whose applied controls do not fit.
+#[test]
+fn both_sessions_hold_one_value_per_control() {
+    let mut s = SimSession::new("r", Some("a".into()), FallbackRule::Zero, false);
+    let spec2 = two_control_spec(2);
+    let w = wire(&spec2);
+    let d = spec_digest(&w);
+    s.begin(spec2.clone(), w.clone());
+    assert!(matches!(
+        s.on_status(&status("a", 2, d, true)),
+        StatusEvent::Ready { .. }
+    ));
+    s.start();
+    assert_eq!(&*s.held(), &[0.0, 0.5]);
+    let (m, _) = s.measurement(0, 0.03, vec![0.1], s.held());
+    assert_eq!((m.applied, m.more_applied.clone()), (Some(0.0), vec![0.5]));
+    for (lambda, why) in [
+        (&[1.0][..], Rejection::Arity),
+        (&[1.0, 0.0, 0.0][..], Rejection::Arity),
+        (&[1.0, 3.5][..], Rejection::OutOfBounds),
+        (&[-4.5, 0.0][..], Rejection::OutOfBounds),
+        (&[1.0, f64::NAN][..], Rejection::NonFinite),
+    ] {
+        assert_eq!(
+            s.on_control(&control("a", 2, 0, lambda)),
+            ControlEvent::Rejected(why),
+            "{lambda:?}"
+        );
+    }
+    let both = Controls::from_slice(&[-2.0, 2.5]).unwrap();
+    assert_eq!(
+        s.on_control(&control("a", 2, 0, &both)),
+        ControlEvent::Accepted {
+            step: 0,
+            lambda: both,
+            controller: "a".into()
+        }
+    );
+    assert_eq!(s.held(), both);
+    // The same step again: a repeat with the same values, a conflict with others.
+    assert_eq!(
+        s.on_control(&control("a", 2, 0, &both)),
+        ControlEvent::Rejected(Rejection::RepeatedStep)
+    );
+    assert_eq!(
+        s.on_control(&control("a", 2, 0, &[-2.0, 2.0])),
+        ControlEvent::Rejected(Rejection::Conflicting)
+    );
+    let _ = s.measurement(1, 0.06, vec![0.1], s.held());
+    // The zero fallback clips each control to its own bounds: 0 lies in both.
+    assert_eq!(&*s.missing(), &[0.0, 0.0]);
+
+    let mut c = ControllerSession::new("a", "r", Role::Active);
+    let SpecEvent::Prepare(p) = c.on_spec(&w) else {
+        panic!("a valid two-control spec is prepared")
+    };
+    c.prepared(p.digest);
+    let with = |applied: Option<f64>, more: Vec<f64>| v1::Measurement {
+        applied,
+        more_applied: more,
+        ..measurement(2, 0, d, "a", &[0.1])
+    };
+    for (m, want) in [
+        (with(Some(0.0), vec![]), InputRejection::Arity),
+        (with(Some(0.0), vec![0.5, 0.5]), InputRejection::Arity),
+        (with(Some(0.0), vec![3.5]), InputRejection::OutOfBounds),
+        (
+            with(Some(0.0), vec![f64::INFINITY]),
+            InputRejection::NonFinite,
+        ),
+        (with(None, vec![0.5]), InputRejection::Arity),
+    ] {
+        assert_eq!(c.on_decoded(&m), MeasurementEvent::Refused(want), "{m:?}");
+    }
+    let MeasurementEvent::Serve(served) = c.on_decoded(&with(Some(1.0), vec![2.0])) else {
+        panic!("a measurement with both controls is served")
+    };
+    assert_eq!(&*served.applied, &[1.0, 2.0]);
+    // A spec whose bounds do not match the model's controls is refused whole.
+    let mut short = episode_to_wire(&spec2);
+    short.run = "r".into();
+    short.episode = 3;
+    short.more_controls.clear();
+    assert!(matches!(
+        c.on_spec(&short.encode_to_vec()),
+        SpecEvent::Refused(InputRejection::InvalidSpec, _)
+    ));
+}

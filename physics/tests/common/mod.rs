@@ -20,7 +20,7 @@ pub(crate) fn assert_ensemble_matches_lindblad(
     model: &dyn Model,
     scheme: Scheme,
     init: &State,
-    lambda: f64,
+    lambda: &[f64],
     dt: f64,
     steps: usize,
     traj: usize,
@@ -41,7 +41,9 @@ pub(crate) fn assert_ensemble_matches_lindblad(
         let mut s = init.clone();
         for step in 1..=steps {
             noise.fill(&mut dw);
-            stepper.simulate(&mut s, lambda, &dw, &mut dr).unwrap();
+            stepper
+                .simulate_controls(&mut s, lambda, &dw, &mut dr)
+                .unwrap();
             if step % every == 0 && step / every <= checkpoints {
                 let c = step / every - 1;
                 assert!(
@@ -67,7 +69,7 @@ pub(crate) fn assert_ensemble_matches_lindblad(
     let mut worst: f64 = 0.0;
     for c in 0..checkpoints {
         let t = ((c + 1) * every) as f64 * dt;
-        let exact = l.evolve(&rho0, lambda, t, ((c + 1) * every) * 4);
+        let exact = l.evolve_controls(&rho0, lambda, t, ((c + 1) * every) * 4);
         for i in 0..dim {
             for j in 0..dim {
                 let mean = sum[c][(i, j)] / n;

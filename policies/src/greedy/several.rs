@@ -82,7 +82,8 @@ fn trace_product(a: &DMatrix<C>, b: &DMatrix<C>) -> f64 {
 
 impl SeveralRule {
     /// The rule of `model` (every control Hamiltonian) for the target projector `projector`,
-    /// the bounds `axes` of the controls, the time step and the least grid.
+    /// the bounds `axes` of the controls, the time step and the least grid; `force_numeric`
+    /// takes the eigendecomposition even for two levels (the closed form's cross-check).
     pub(super) fn new(
         model: &dyn Model,
         projector: DMatrix<C>,
@@ -90,6 +91,7 @@ impl SeveralRule {
         dt: f64,
         grid: usize,
         lookahead: bool,
+        force_numeric: bool,
         policy: &str,
     ) -> Result<Self> {
         if model.dim() > MAX_PREDICTED_DIM {
@@ -111,7 +113,7 @@ impl SeveralRule {
                 propagator: Box::new(Propagator::new(Lindblad::new(model))),
                 projector,
             }
-        } else if model.dim() == 2 {
+        } else if model.dim() == 2 && !force_numeric {
             Objective::Bloch {
                 h: hs.iter().map(pauli_part).collect(),
                 n: [
@@ -146,60 +148,80 @@ impl SeveralRule {
             }
             None => state,
         };
-        let dt = self.dt;
-        match &mut self.objective {
-            Objective::Bloch { h, n } => {
-                let (h, n) = (h.as_slice(), *n);
-                let r = qubit_bloch(state);
-                search(&self.axes, self.grid, |lambda| {
-                    let mut w = [0.0; 3];
-                    for (hk, l) in h.iter().zip(lambda) {
-                        for i in 0..3 {
-                            w[i] += 2.0 * dt * l * hk[i];
-                        }
-                    }
-                    let phi = dot(w, w).sqrt();
-                    let rotated = if phi > 0.0 {
-                        let u = [w[0] / phi, w[1] / phi, w[2] / phi];
-                        let (c, s) = (phi.cos(), phi.sin());
-                        let ur = dot(u, r);
-                        let uxr = cross(u, r);
-                        [0, 1, 2].map(|i| r[i] * c + uxr[i] * s + u[i] * ur * (1.0 - c))
-                    } else {
-                        r
-                    };
-                    0.5 * (1.0 + dot(n, rotated))
-                })
+        let loaded = self.load(state);
+        let Self {
+            objective,
+            axes,
+            dt,
+            grid,
+        } = self;
+        search(axes, *grid, |lambda| value(objective, *dt, &loaded, lambda))
+    }
+
+    /// What the objective needs of `state`: its Bloch vector on two levels, else its density
+    /// matrix.
+    fn load(&self, state: &State) -> Loaded {
+        match self.objective {
+            Objective::Bloch { .. } => Loaded::Bloch(qubit_bloch(state)),
+            _ => Loaded::Density(state.to_density()),
+        }
+    }
+}
+
+/// A state as an objective reads it.
+#[derive(Debug)]
+enum Loaded {
+    Bloch([f64; 3]),
+    Density(DMatrix<C>),
+}
+
+/// The objective at the controls `lambda` for the loaded state.
+fn value(objective: &mut Objective, dt: f64, state: &Loaded, lambda: &[f64]) -> f64 {
+    match (objective, state) {
+        (Objective::Bloch { h, n }, Loaded::Bloch(r)) => {
+            let r = *r;
+            let mut w = [0.0; 3];
+            for (hk, l) in h.iter().zip(lambda) {
+                for i in 0..3 {
+                    w[i] += 2.0 * dt * l * hk[i];
+                }
             }
-            Objective::Rotation { hs, projector } => {
-                let rho = state.to_density();
-                let dim = rho.nrows();
-                search(&self.axes, self.grid, |lambda| {
-                    let mut h = DMatrix::<C>::zeros(dim, dim);
-                    for (hk, l) in hs.iter().zip(lambda) {
-                        h += hk * C::new(*l, 0.0);
-                    }
-                    let eig = SymmetricEigen::new(h);
-                    let phases = DMatrix::from_diagonal(
-                        &eig.eigenvalues.map(|e| C::from_polar(1.0, -e * dt)),
-                    );
-                    let u = &eig.eigenvectors * phases * eig.eigenvectors.adjoint();
-                    trace_product(projector, &(&u * &rho * u.adjoint()))
-                })
+            let phi = dot(w, w).sqrt();
+            let rotated = if phi > 0.0 {
+                let u = [w[0] / phi, w[1] / phi, w[2] / phi];
+                let (c, s) = (phi.cos(), phi.sin());
+                let ur = dot(u, r);
+                let uxr = cross(u, r);
+                [0, 1, 2].map(|i| r[i] * c + uxr[i] * s + u[i] * ur * (1.0 - c))
+            } else {
+                r
+            };
+            0.5 * (1.0 + dot(*n, rotated))
+        }
+        (Objective::Rotation { hs, projector }, Loaded::Density(rho)) => {
+            let dim = rho.nrows();
+            let mut h = DMatrix::<C>::zeros(dim, dim);
+            for (hk, l) in hs.iter().zip(lambda) {
+                h += hk * C::new(*l, 0.0);
             }
+            let eig = SymmetricEigen::new(h);
+            let phases =
+                DMatrix::from_diagonal(&eig.eigenvalues.map(|e| C::from_polar(1.0, -e * dt)));
+            let u = &eig.eigenvectors * phases * eig.eigenvectors.adjoint();
+            trace_product(projector, &(&u * rho * u.adjoint()))
+        }
+        (
             Objective::Lookahead {
                 propagator,
                 projector,
-            } => {
-                let rho = state.to_density();
-                let mut end = rho.clone();
-                search(&self.axes, self.grid, |lambda| {
-                    end.copy_from(&rho);
-                    propagator.evolve_controls(&mut end, lambda, dt, 4);
-                    trace_product(projector, &end)
-                })
-            }
+            },
+            Loaded::Density(rho),
+        ) => {
+            let mut end = rho.clone();
+            propagator.evolve_controls(&mut end, lambda, dt, 4);
+            trace_product(projector, &end)
         }
+        _ => unreachable!("a state is loaded for its own objective (SeveralRule::load)"),
     }
 }
 
@@ -274,6 +296,71 @@ fn search(axes: &[(f64, f64)], grid: usize, mut f: impl FnMut(&[f64]) -> f64) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+    use physics::models::{Qubit, QubitParams};
+    use physics::operators::{sigma_x, sigma_y};
+
+    /// The two-level closed form is the eigendecomposition's rotation, for drives about x and
+    /// y (on a detuned qubit, so the Hamiltonians are not all there is).
+    #[test]
+    fn the_closed_form_is_the_rotation() {
+        let q = Qubit::new(QubitParams {
+            eps: 0.3,
+            ..Default::default()
+        })
+        .unwrap();
+        let mut spec = physics::models::CustomModel::spec_of(&q, "xy");
+        let half = C::new(0.5, 0.0);
+        spec.h_control = physics::models::OpData::from_op(&sigma_x().scaled(half));
+        spec.more_controls = vec![physics::models::OpData::from_op(&sigma_y().scaled(half))];
+        let model = physics::models::CustomModel::new(&spec).unwrap();
+        let target = State::pure_from_bloch([0.6, 0.0, 0.8])
+            .unwrap()
+            .to_density();
+        let axes = vec![(-4.0, 4.0), (-4.0, 4.0)];
+        let rule = |numeric| {
+            SeveralRule::new(
+                &model,
+                target.clone(),
+                axes.clone(),
+                0.07,
+                33,
+                false,
+                numeric,
+                "g",
+            )
+            .unwrap()
+        };
+        let (mut closed, mut numeric) = (rule(false), rule(true));
+        assert!(matches!(closed.objective, Objective::Bloch { .. }));
+        assert!(matches!(numeric.objective, Objective::Rotation { .. }));
+        let mut worst: f64 = 0.0;
+        for (k, r) in [
+            [0.1, 0.2, 0.3],
+            [0.0, 0.0, 1.0],
+            [-0.5, 0.7, 0.1],
+            [0.6, 0.0, 0.8],
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let s = State::from_bloch(r).unwrap();
+            let (a, b) = (closed.load(&s), numeric.load(&s));
+            for lambda in [[0.0, 0.0], [1.0, -2.0], [4.0, 4.0], [-3.3, 0.2 * k as f64]] {
+                let x = value(&mut closed.objective, 0.07, &a, &lambda);
+                let y = value(&mut numeric.objective, 0.07, &b, &lambda);
+                worst = worst.max((x - y).abs());
+            }
+        }
+        assert!(
+            worst < 1e-14,
+            "closed form and rotation differ by {worst:e}"
+        );
+        // At rest the fidelity is the overlap itself; a drive changes it.
+        let s = State::from_bloch([0.0, 0.0, 1.0]).unwrap();
+        let a = closed.load(&s);
+        assert!((value(&mut closed.objective, 0.07, &a, &[0.0, 0.0]) - 0.9).abs() < 1e-14);
+        assert!(value(&mut closed.objective, 0.07, &a, &[0.0, 4.0]) > 0.9);
+    }
 
     #[test]
     fn the_box_search_finds_an_interior_maximum_and_a_corner() {
