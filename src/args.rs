@@ -399,6 +399,7 @@ impl EpisodeArgs {
             delay_steps: self.delay_steps.unwrap_or(0),
             detector_bandwidth: self.bandwidth.unwrap_or(0.0),
             more_controls: self.more_controls(file.as_ref())?,
+            target_follows_drift: file.as_ref().is_some_and(|f| f.target_follows_drift),
         };
         first.validate().map_err(flag_error)?;
         Ok(Episodes {

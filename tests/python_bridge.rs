@@ -1,5 +1,6 @@
 //! The Python example lab bridge (`examples/python-bridge/`) in place of `qloop sim`, as a lab
-//! would run it: its built-in qubit against the Rust simulator's physics, its protocol session
+//! would run it: its built-in qubit and its operator model (a model file's, with two record
+//! channels and two controls) against the Rust simulator's physics, its protocol session
 //! (`qloop_protocol.py`) against the Rust `protocol::SimSession` input for input, its episodes
 //! against `qloop control`, `qloop record` and `qloop swap` (Zenoh clients of the bridge's
 //! listening peer) in separate processes on a loopback port, and its validation of bad controls
@@ -7,7 +8,7 @@
 //! `eclipse-zenoh` or `protobuf` packages they need.
 //!
 //! Why this file is long: each test starts the Python bridge as a process and shares its
-//! launcher, its skip logic and the generated session inputs (3,605 of them) with the others;
+//! launcher, its skip logic and the generated session inputs (3,695 of them) with the others;
 //! the differential test's input generator is most of the length.
 
 mod common;
@@ -324,6 +325,7 @@ fn python_qubit_model_matches_the_rust_simulator() {
         delay_steps: 0,
         detector_bandwidth: 0.0,
         more_controls: Vec::new(),
+        target_follows_drift: false,
     };
     let mut sim = Simulator::new(spec.clone()).unwrap();
     let mut rows = Vec::new();
@@ -344,8 +346,8 @@ p = json.loads(sys.argv[3])
 m = qb.QubitModel(p["eps"], p["kappa"], p["eta"], p["phi"], p["dt"], tuple(p["init"]), rng=None)
 worst = 0.0
 for row in json.load(open(sys.argv[2])):
-    m.step(row["lambda"], row["dr"])
-    f, _, r, purity = m.truth((0.0, 1.0, 0.0), 0.0)
+    m.step((row["lambda"],), row["dr"])
+    f, _, r, purity = m.truth((0.0, 1.0, 0.0), (0.0,))
     worst = max([worst, abs(f - row["fidelity"]), abs(purity - row["purity"])] + [abs(a - b) for a, b in zip(r, row["bloch"])])
 print(worst)
 "#;
@@ -624,6 +626,7 @@ fn session_spec(
         delay_steps: 0,
         detector_bandwidth: 0.0,
         more_controls,
+        target_follows_drift: false,
     };
     let mut wire = messages::convert::episode_to_wire(&spec);
     wire.run = run.to_string();
@@ -1227,7 +1230,9 @@ fn bridge_serves_qloop_control_records_and_replays() {
 
 /// Per step one control of each bad kind, a conflicting control and a repeat, and skipped
 /// steps: the bridge rejects and counts exactly as `qloop sim` does (its outcome, read from its
-/// own recording).
+/// own recording), on the built-in qubit and on the two-control heterodyne model file (where
+/// the control of one value is `arity`, and the NaN and the value out of bounds are the second
+/// control's).
 #[test]
 fn bridge_rejects_bad_controls_like_qloop_sim() {
     if skip_without_packages("bridge_rejects_bad_controls_like_qloop_sim") {
@@ -1237,6 +1242,31 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
     let dir = temp_dir("bad");
     let schema = schema(&dir);
     let endpoint = transport::loopback_endpoint(transport::free_loopback_port().unwrap());
+    bad_controls_on_both(&dir, &schema, &endpoint, "bad", &[], &[]);
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("systems/qubit-heterodyne.toml");
+    let (spec, _) = model_spec(&dir, "qubit-heterodyne.toml", &["--steps", "20"]);
+    bad_controls_on_both(
+        &dir,
+        &schema,
+        &endpoint,
+        "bad-xy",
+        &["--model-file", model.to_str().unwrap()],
+        &["--spec", spec.to_str().unwrap()],
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The misbehaving controller against `qloop sim` (with `sim_model`'s flags) and then against
+/// the bridge (with `bridge_model`'s), run `run` on `endpoint`: the same counts, the expected
+/// ones, and the Outcome's reasons in the simulator's order.
+fn bad_controls_on_both(
+    dir: &Path,
+    schema: &Path,
+    endpoint: &str,
+    run: &str,
+    sim_model: &[&str],
+    bridge_model: &[&str],
+) {
     // A skipped step waits out the timeout; a valid control that came later than it (a starved
     // process on a loaded machine) would count as missing on one side only, so it is long.
     let episodes = ["--episodes", "2", "--steps", "20", "--timeout-ms", "1500"];
@@ -1244,25 +1274,27 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
         spawn(
             python("misbehaving_controller.py")
                 .arg("--schema")
-                .arg(&schema)
-                .args(["--connect", &endpoint, "--run", "bad", "--episodes", "2"])
+                .arg(schema)
+                .args(["--connect", endpoint, "--run", run, "--episodes", "2"])
                 .args(["--skip-every", "7"])
                 .stdout(Stdio::null()),
         )
     };
+    let outcome = format!("qloop/run/{run}/outcome");
 
-    let sim_rec = dir.join("sim.mcap");
+    let sim_rec = dir.join(format!("{run}-sim.mcap"));
     let mut sim = spawn(
         qloop()
-            .args(["sim", "--listen", &endpoint, "--run", "bad"])
+            .args(["sim", "--listen", endpoint, "--run", run])
             .args(episodes)
+            .args(sim_model)
             .arg("--record")
             .arg(&sim_rec)
             .stdout(Stdio::null())
             .stderr(Stdio::null()),
     );
     // The misbehaving controller is a Zenoh client: it gives up if nobody listens yet.
-    wait_until_listening(&endpoint);
+    wait_until_listening(endpoint);
     let mut c = bad();
     wait_with_timeout(&mut sim, Duration::from_secs(40), "qloop sim");
     wait_with_timeout(&mut c, Duration::from_secs(10), "misbehaving controller");
@@ -1297,20 +1329,26 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
         .collect();
     let sim_order: Vec<Vec<String>> = recordings::read_recording(&sim_rec)
         .unwrap()
-        .decode_topic::<v1::Outcome>("qloop/run/bad/outcome")
+        .decode_topic::<v1::Outcome>(&outcome)
         .unwrap()
         .iter()
         .map(|o| o.rejections.iter().map(|r| r.reason.clone()).collect())
         .collect();
 
-    let (mut b, log) = bridge(&dir, &schema, &endpoint, "bad", &episodes);
-    let mcap = dir.join("bridge.mcap");
-    let rec = recorder(&endpoint, "bad", &mcap);
+    let (mut b, log) = bridge(
+        dir,
+        schema,
+        endpoint,
+        run,
+        &[&episodes, bridge_model].concat(),
+    );
+    let mcap = dir.join(format!("{run}-bridge.mcap"));
+    let rec = recorder(endpoint, run, &mcap);
     let mut c = bad();
     wait_with_timeout(&mut b, Duration::from_secs(40), "bridge");
     wait_with_timeout(&mut c, Duration::from_secs(10), "misbehaving controller");
     stop_recorder(rec);
-    let summary = read_json(&dir.join("bad.json"), &log);
+    let summary = read_json(&dir.join(format!("{run}.json")), &log);
     let bridge_counts: Vec<(u64, u64, Value)> = summary["episodes"]
         .as_array()
         .unwrap()
@@ -1323,7 +1361,7 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
             )
         })
         .collect();
-    assert_eq!(bridge_counts, sim_counts);
+    assert_eq!(bridge_counts, sim_counts, "{run}");
     // Steps 6 and 13 of 20 are skipped: 18 answered steps, each with seven bad controls, and a
     // conflicting control and a repeat of each answered step but the last (the simulator reads
     // them at the next step; the last step's are left over when the episode ends).
@@ -1341,11 +1379,15 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
     }
     want.insert("repeated-step".into(), 17.into());
     want.insert("conflicting".into(), 17.into());
-    assert_eq!(bridge_counts, vec![(2, 160, Value::Object(want)); 2]);
+    assert_eq!(
+        bridge_counts,
+        vec![(2, 160, Value::Object(want)); 2],
+        "{run}"
+    );
     // The Outcome lists the reasons in the simulator's order.
     let bridge_order: Vec<Vec<String>> = recordings::read_recording(&mcap)
         .unwrap()
-        .decode_topic::<v1::Outcome>("qloop/run/bad/outcome")
+        .decode_topic::<v1::Outcome>(&outcome)
         .unwrap()
         .iter()
         .map(|o| o.rejections.iter().map(|r| r.reason.clone()).collect())
@@ -1356,7 +1398,6 @@ fn bridge_rejects_bad_controls_like_qloop_sim() {
         .collect();
     assert_eq!(bridge_order, vec![order; 2]);
     assert_eq!(bridge_order, sim_order);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The last measurement (episode, step) a watcher has seen.
@@ -1655,8 +1696,9 @@ fn model_spec(dir: &Path, file: &str, extra: &[&str]) -> (PathBuf, EpisodeSpec) 
     (path, messages::convert::episode_from_wire(&wire).unwrap())
 }
 
-/// The bridge's `OperatorModel`, built from a spec's operators alone, integrates the two-channel
-/// heterodyne model as the Rust simulator does (the same records in, the same states out).
+/// The bridge's `OperatorModel`, built from a spec's operators alone, integrates the two-channel,
+/// two-control heterodyne model as the Rust simulator does (the same records and the two drives
+/// in, the same states and energies out).
 #[test]
 fn python_operator_model_matches_the_rust_simulator() {
     if !python_has("google.protobuf") {
@@ -1665,15 +1707,31 @@ fn python_operator_model_matches_the_rust_simulator() {
     }
     let dir = temp_dir("operators");
     let schema = schema(&dir);
-    let (spec_path, spec) = model_spec(&dir, "qubit-heterodyne.toml", &["--steps", "80"]);
+    // A detuning and non-zero initial drives, so that the energy <H(initial controls)> is not 0.
+    let (spec_path, spec) = model_spec(
+        &dir,
+        "qubit-heterodyne.toml",
+        &[
+            "--steps",
+            "80",
+            "--param",
+            "delta=0.3",
+            "--initial-control",
+            "0.5",
+        ],
+    );
+    assert_eq!(spec.controls(), 2);
     let mut sim = Simulator::new(spec.clone()).unwrap();
     let mut rows = Vec::new();
     for k in 0..spec.steps {
-        let lambda = 3.0 * (k as f64 * 0.7).sin();
-        let dr = sim.advance(lambda).unwrap().unwrap().to_vec();
+        let lambda = [
+            3.0 * (k as f64 * 0.7).sin(),
+            2.5 * (k as f64 * 0.3 + 1.0).cos(),
+        ];
+        let dr = sim.advance_controls(&lambda).unwrap().unwrap().to_vec();
         assert_eq!(dr.len(), 2);
         let t = sim.truth();
-        rows.push(json!({"lambda": lambda, "dr": dr, "bloch": t.bloch, "fidelity": t.fidelity, "purity": t.purity}));
+        rows.push(json!({"lambda": lambda, "dr": dr, "bloch": t.bloch, "fidelity": t.fidelity, "energy": t.energy, "purity": t.purity}));
     }
     let data = dir.join("rows.json");
     std::fs::write(&data, serde_json::to_string(&rows).unwrap()).unwrap();
@@ -1685,11 +1743,12 @@ from qloop_protocol import Messages
 m = Messages(sys.argv[2])
 spec = qb.read_spec_file(m, sys.argv[3])
 model = qb.model_of(spec, rng=None)
+initial = (spec.initial_control,) + tuple(a.initial for a in spec.more_controls)
 worst = 0.0
 for row in json.load(open(sys.argv[4])):
-    model.step(row["lambda"], row["dr"])
-    f, _, r, purity = model.truth(spec.target, 0.0)
-    worst = max([worst, abs(f - row["fidelity"]), abs(purity - row["purity"])] + [abs(a - b) for a, b in zip(r, row["bloch"])])
+    model.step(tuple(row["lambda"]), row["dr"])
+    f, energy, r, purity = model.truth(spec.target, initial)
+    worst = max([worst, abs(f - row["fidelity"]), abs(energy - row["energy"]), abs(purity - row["purity"])] + [abs(a - b) for a, b in zip(r, row["bloch"])])
 print(worst)
 "#;
     let out = python_script(
@@ -1701,27 +1760,43 @@ print(worst)
         worst < 1e-12,
         "the Python operator model departs by {worst}"
     );
-    let last = rows.last().unwrap()["bloch"][2].as_f64().unwrap();
-    assert!((last - spec.initial.to_state().unwrap().bloch_vector().unwrap()[2]).abs() > 0.1);
+    // The check has teeth: the drives turned the state far from where it started.
+    let init = spec.initial.to_state().unwrap().bloch_vector().unwrap();
+    let moved = rows
+        .iter()
+        .map(|r| {
+            (0..3)
+                .map(|i| (r["bloch"][i].as_f64().unwrap() - init[i]).abs())
+                .sum::<f64>()
+        })
+        .fold(0.0, f64::max);
+    assert!(moved > 0.5, "the test trajectory barely moved ({moved})");
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The bridge serves a model file's two-channel system, under a loop delay and through a slow
-/// detector, to `qloop control` over Zenoh; `qloop replay` of the recording gives the
-/// controller's controls again.
+/// The Python bridge drives `qloop control` on a two-channel, two-control model: the heterodyne
+/// model file's system (two record channels, drives about x and y), under a loop delay and
+/// through a slow detector, over Zenoh. Every step gets its control; each recorded control
+/// carries two values (not always equal), each measurement and truth the two values held over
+/// its interval (the controls two intervals late, the initial ones before); `qloop replay` of the
+/// recording gives the controller's controls again. (`qloop resim` is for `qloop sim`'s
+/// recordings: the bridge's noise is Python's, not the Rust simulator's seeded streams.)
 #[test]
-fn the_bridge_serves_a_two_channel_model_file_to_qloop_control() {
-    if skip_without_packages("the_bridge_serves_a_two_channel_model_file_to_qloop_control") {
+fn the_bridge_serves_a_two_channel_two_control_model_file_to_qloop_control() {
+    if skip_without_packages(
+        "the_bridge_serves_a_two_channel_two_control_model_file_to_qloop_control",
+    ) {
         return;
     }
     let _serial = one_at_a_time();
     let dir = temp_dir("model-file");
     let schema = schema(&dir);
-    let (spec_path, _) = model_spec(
+    let (spec_path, spec) = model_spec(
         &dir,
         "qubit-heterodyne.toml",
         &["--steps", "40", "--delay-steps", "2", "--bandwidth", "5"],
     );
+    assert_eq!(spec.controls(), 2);
     let port = transport::free_loopback_port().unwrap();
     let endpoint = transport::loopback_endpoint(port);
     let (mut b, log) = bridge(
@@ -1754,6 +1829,53 @@ fn the_bridge_serves_a_two_channel_model_file_to_qloop_control() {
         assert_eq!(e["missing"], 0, "{e}");
         assert_eq!(e["rejected"], 0, "{e}");
     }
+
+    // The recording: two values per control, and the delay line holds both.
+    let recording = recordings::read_recording(&mcap).unwrap();
+    let controls = recording
+        .decode_topic::<v1::Control>("qloop/run/het/control")
+        .unwrap();
+    assert_eq!(controls.len(), 80);
+    assert!(controls.iter().all(|c| c.lambda.len() == 2), "{controls:?}");
+    assert!(
+        controls.iter().any(|c| c.lambda[0] != c.lambda[1]),
+        "the two drives were always equal: {controls:?}"
+    );
+    let sent: BTreeMap<(u64, u64), Vec<f64>> = controls
+        .into_iter()
+        .map(|c| ((c.episode, c.step), c.lambda))
+        .collect();
+    let initial = spec.initial_controls().to_vec();
+    let held = |episode: u64, k: u64| -> Vec<f64> {
+        match k.checked_sub(1 + spec.delay_steps as u64) {
+            Some(j) => sent[&(episode, j)].clone(),
+            None => initial.clone(),
+        }
+    };
+    let measurements = recording
+        .decode_topic::<v1::Measurement>("qloop/run/het/measurement")
+        .unwrap();
+    assert_eq!(measurements.len(), 80);
+    for m in &measurements {
+        assert_eq!(m.dr.len(), 2, "{m:?}");
+        let applied: Vec<f64> = m
+            .applied
+            .into_iter()
+            .chain(m.more_applied.clone())
+            .collect();
+        assert_eq!(applied, held(m.episode, m.step), "{m:?}");
+    }
+    let truths = recording
+        .decode_topic::<v1::Truth>("qloop/run/het/truth")
+        .unwrap();
+    assert_eq!(truths.len(), 80);
+    for t in &truths {
+        let lambda: Vec<f64> = std::iter::once(t.lambda)
+            .chain(t.more_lambda.clone())
+            .collect();
+        assert_eq!(lambda, held(t.episode, t.step), "{t:?}");
+    }
+
     let out = qloop()
         .args(["replay", mcap.to_str().unwrap(), "--policy", "greedy"])
         .output()

@@ -5,10 +5,12 @@ It announces itself ready (and active) for each episode's spec by the spec's dig
 `qloop control` does, and serves only measurements that name that digest. For each
 measurement (episode e, step k) it answers, in this order on the run's control key: garbage
 bytes (malformed), a control from another controller id (inactive-controller), episode e + 1
-(wrong-episode), step k + 1 (future-step), no value (arity), NaN (non-finite), a value above
-the bound (out-of-bounds), then the valid control, then another value for step k under its own
-id (conflicting, seen at the next step), then the valid control again (repeated-step, likewise).
-Every --skip-every-th step it sends nothing (missing).
+(wrong-episode), step k + 1 (future-step), one value fewer than the spec's controls (arity: no
+value for a one-control model, one for a two-control one), the last control NaN (non-finite),
+the last control above its bound (out-of-bounds), then the valid control (one value per
+control), then other values for step k under its own id (conflicting, seen at the next step),
+then the valid control again (repeated-step, likewise). Every --skip-every-th step it sends
+nothing (missing).
 
 Run it in place of `qloop control` against `qloop sim` and against a bridge: their Outcome
 rejection counts must agree (docs/protocol.md, "Validation"). Like the connecting qloop nodes it
@@ -79,7 +81,7 @@ def main(argv=None):
             session.declare_subscriber(f"{base}/measurement", lambda s: inbound.put(("measurement", s.payload.to_bytes()))),
             session.declare_subscriber(f"{base}/spec", lambda s: inbound.put(("spec", s.payload.to_bytes()))),
         ]
-        episode, digest, steps, bound, done = None, None, 0, 0.0, 0
+        episode, digest, steps, axes, done = None, None, 0, [], 0
         while done < a.episodes:
             try:
                 kind, payload = inbound.get(timeout=a.idle_s)
@@ -90,7 +92,9 @@ def main(argv=None):
                 spec = msgs.decode(msgs.EpisodeSpec, payload)
                 if spec is None or spec.run != a.run or spec.episode == episode:
                     continue
-                episode, digest, steps, bound = spec.episode, qp.spec_digest(payload), spec.steps, spec.lambda_max
+                episode, digest, steps = spec.episode, qp.spec_digest(payload), spec.steps
+                # Every control's (min, max), control 1 first.
+                axes = [(spec.lambda_min, spec.lambda_max)] + [(x.min, x.max) for x in spec.more_controls]
                 st = msgs.ControllerStatus(
                     id=a.id, policy="misbehaving", run=a.run, active=True, episode=episode, step=0, spec_digest=digest
                 )
@@ -104,9 +108,11 @@ def main(argv=None):
                 done += 1
             if a.skip_every > 0 and k % a.skip_every == a.skip_every - 1:
                 continue
-            valid = 0.5 if k % 2 else -0.5
+            v = 0.5 if k % 2 else -0.5
+            valid = tuple(min(max(v, lo), hi) for lo, hi in axes)
+            other = tuple(min(max(-v, lo), hi) for lo, hi in axes)
 
-            def put(ep=episode, step=k, values=(valid,), who=a.id):
+            def put(ep=episode, step=k, values=valid, who=a.id):
                 c = msgs.Control(episode=ep, step=step, controller=who)
                 getattr(c, "lambda").extend(values)
                 control.put(c.SerializeToString())
@@ -115,11 +121,11 @@ def main(argv=None):
             put(who=a.id + "-intruder")
             put(ep=episode + 1)
             put(step=k + 1)
-            put(values=())
-            put(values=(math.nan,))
-            put(values=(bound + 1.0,))
+            put(values=valid[:-1])
+            put(values=valid[:-1] + (math.nan,))
+            put(values=valid[:-1] + (axes[-1][1] + 1.0,))
             put()
-            put(values=(-valid,))
+            put(values=other)
             put()
         time.sleep(0.2)  # let the last puts leave before the session closes
         del subscribers

@@ -25,8 +25,9 @@ The measurement record comes from one of three sources:
   H = eps/2 sz + lambda/2 sx measured on c = sqrt(kappa) e^{-i phi} sigma_-, integrated with the
   Rouchon-Ralph Kraus map in pure Python (no numpy);
 - the system of a spec file (--spec F.pb, from `qloop model --spec-out`): a model given by its
-  operators, any number of record channels, integrated by the same map (OperatorModel), with
-  the spec's loop delay;
+  operators, any number of record channels and of control Hamiltonians (a Control then carries
+  one value per control, in the model file's [[controls]] order), integrated by the same map
+  (OperatorModel), with the spec's loop delay;
 - a file (--replay F.csv): recorded dr values played back as they are (the controls are
   received, validated and reported, but cannot change a recorded record).
 
@@ -117,18 +118,21 @@ class QubitModel:
         return 2.0 * (self.s * self.rho[1][0]).real
 
     def advance(self, lam):
-        """Integrates one interval under the held control `lam`; returns its record increment."""
+        """Integrates one interval under the held controls `lam` (a tuple of one value); returns
+        its record increment."""
         dw = self.rng.gauss(0.0, math.sqrt(self.dt))
         dr = self.record_mean() * self.dt + dw / math.sqrt(self.eta)
         self.step(lam, dr)
         return dr
 
     def step(self, lam, dr):
-        """One Rouchon-Ralph step of rho under `lam`, given the record increment `dr`."""
+        """One Rouchon-Ralph step of rho under the controls `lam` (one value: the qubit has one
+        control), given the record increment `dr`."""
+        x = lam[0]
         dt, eta, s, k = self.dt, self.eta, self.s, self.kappa
         dy = math.sqrt(eta) * dr
         # G = i H + c^dag c / 2, with c^dag c = kappa |1><1|.
-        g = [[0.5j * self.eps, 0.5j * lam], [0.5j * lam, -0.5j * self.eps + 0.5 * k]]
+        g = [[0.5j * self.eps, 0.5j * x], [0.5j * x, -0.5j * self.eps + 0.5 * k]]
         c = [[0j, s], [0j, 0j]]
         m = [[(i == j) - g[i][j] * dt + math.sqrt(eta) * c[i][j] * dy for j in range(2)] for i in range(2)]
         out = _mul(_mul(m, self.rho), _dag(m))
@@ -138,11 +142,11 @@ class QubitModel:
         self.rho = [[v / tr for v in row] for row in out]
 
     def truth(self, target, energy_lambda):
-        """Fidelity (1 + n.r)/2 to the pure target with Bloch vector n, <H(energy_lambda)>,
-        the Bloch vector and the purity (1 + |r|^2)/2."""
+        """Fidelity (1 + n.r)/2 to the pure target with Bloch vector n, <H(energy_lambda)>
+        (`energy_lambda`: a tuple of one value), the Bloch vector and the purity (1 + |r|^2)/2."""
         r = bloch_of(self.rho)
         fidelity = 0.5 * (1.0 + sum(a * b for a, b in zip(target, r)))
-        energy = 0.5 * self.eps * r[2] + 0.5 * energy_lambda * r[0]
+        energy = 0.5 * self.eps * r[2] + 0.5 * energy_lambda[0] * r[0]
         purity = 0.5 * (1.0 + sum(a * a for a in r))
         return fidelity, energy, r, purity
 
@@ -202,7 +206,8 @@ def density_of(state):
 
 class OperatorModel:
     """The true state of a model given by its operators (docs/protocol.md, `CustomModel`):
-    H(lambda) = h_drift + lambda h_control, channels (c_j, eta_j) in record order, integrated
+    H(lambda) = h_drift + lambda_1 h_control + sum_k lambda_k more_controls[k - 2] (one value
+    per control Hamiltonian), channels (c_j, eta_j) in record order, integrated
     with the Rouchon-Ralph map of docs/physics.md for several channels,
 
     dy_j = sqrt(eta_j) dr_j,
@@ -224,7 +229,8 @@ class OperatorModel:
             raise BridgeError("the model has no measured channel")
         self.dim, self.dt, self.rng = n, dt, rng
         self.h0 = dense_of(custom.h_drift, n)
-        self.h1 = dense_of(custom.h_control, n)
+        # The control Hamiltonians, control 1 first.
+        self.hs = [dense_of(h, n) for h in [custom.h_control, *custom.more_controls]]
         self.c = [dense_of(ch.op, n) for ch in custom.channels]
         self.etas = [ch.eta for ch in custom.channels]
         self.cd = [_adjoint(c) for c in self.c]
@@ -253,18 +259,29 @@ class OperatorModel:
         """Tr[(c_j + c_j^dag) rho] for every channel: the expected dr_j / dt."""
         return [_trace_with(r, self.rho).real for r in self.record_ops]
 
+    def hamiltonian(self, lam):
+        """H(lambda) = h_drift + sum_k lambda_k H_k, `lam` holding one value per control."""
+        if len(lam) != len(self.hs):
+            raise BridgeError(f"{len(lam)} control values for a model of {len(self.hs)} controls")
+        h = self.h0
+        for v, hk in zip(lam, self.hs):
+            h = _add(h, hk, v)
+        return h
+
     def advance(self, lam):
-        """Integrates one interval under `lam`; returns its record increments (one per channel)."""
+        """Integrates one interval under the controls `lam` (a tuple, one value per control);
+        returns its record increments (one per channel)."""
         means = self.record_mean()
         dr = [m * self.dt + self.rng.gauss(0.0, math.sqrt(self.dt)) / math.sqrt(eta) for m, eta in zip(means, self.etas)]
         self.step(lam, dr)
         return dr
 
     def step(self, lam, dr):
-        """One Rouchon-Ralph step under `lam` given the increments `dr`."""
+        """One Rouchon-Ralph step under the controls `lam` given the increments `dr`."""
         n, dt = self.dim, self.dt
         dy = [math.sqrt(eta) * d for eta, d in zip(self.etas, dr)]
-        m = [[(1.0 if i == j else 0.0) - (1j * (self.h0[i][j] + lam * self.h1[i][j]) + 0.5 * self.cdc[i][j]) * dt for j in range(n)] for i in range(n)]
+        h = self.hamiltonian(lam)
+        m = [[(1.0 if i == j else 0.0) - (1j * h[i][j] + 0.5 * self.cdc[i][j]) * dt for j in range(n)] for i in range(n)]
         for j, c in enumerate(self.c):
             m = _add(m, c, math.sqrt(self.etas[j]) * dy[j])
         for (j, k), kk in self.k.items():
@@ -281,8 +298,9 @@ class OperatorModel:
 
     def truth(self, target, energy_lambda):
         """Fidelity to `target` (a qloop.v1.Target: the reduced first qubit's for a Bloch one),
-        <H(lambda)> at the model's energy control (else `energy_lambda`), the first three
-        observables and the purity."""
+        <H(lambda)> at the model's energy control (the first control's value, the others 0) or
+        else at `energy_lambda` (one value per control), the first three observables and the
+        purity."""
         n = self.dim
         r = tuple(_trace_with(o, self.rho).real for o in self.observables)
         if target.WhichOneof("target") == "bloch":
@@ -293,8 +311,10 @@ class OperatorModel:
         else:
             v = [complex(a, b) for a, b in zip(target.pure.re, target.pure.im)]
             fidelity = sum(v[i].conjugate() * self.rho[i][j] * v[j] for i in range(n) for j in range(n)).real
-        lam = self.energy_control if self.energy_control is not None else energy_lambda
-        h = _add(self.h0, self.h1, lam)
+        if self.energy_control is not None:
+            h = _add(self.h0, self.hs[0], self.energy_control)
+        else:
+            h = self.hamiltonian(energy_lambda)
         energy = _trace_with(h, self.rho).real
         purity = sum((self.rho[i][j] * self.rho[j][i]).real for i in range(n) for j in range(n))
         return fidelity, energy, r, purity
@@ -369,7 +389,8 @@ class ReplaySource:
         self.k = 0
 
     def advance(self, lam):
-        """The next recorded dr (`lam` is what the lab would apply; a file cannot react)."""
+        """The next recorded dr (`lam`, the held controls, is what the lab would apply; a file
+        cannot react)."""
         dr = self.drs[self.k]
         self.k += 1
         return dr
@@ -562,10 +583,12 @@ class Bridge:
         else:
             target = (spec.target.bloch.x, spec.target.bloch.y, spec.target.bloch.z)
         trace = EpisodeTrace()
-        lam = spec.initial_control  # the newest accepted answer (or fallback)
-        applied = lam  # the control held over the interval
+        # Controls are tuples, one value per control Hamiltonian (control 1 first).
+        initial = (spec.initial_control,) + tuple(a.initial for a in spec.more_controls)
+        lam = initial  # the newest accepted answer (or fallback)
+        applied = lam  # the controls held over the interval
         # A loop delay K: each answer is held over the interval K after the next (docs/physics.md).
-        pending = deque([spec.initial_control] * spec.delay_steps)
+        pending = deque([initial] * spec.delay_steps)
         # A detector of finite bandwidth publishes y_k = a y_{k-1} + (1 - a) dr_k (docs/protocol.md).
         pole = math.exp(-spec.detector_bandwidth * spec.dt) if spec.detector_bandwidth > 0 else None
         published = None
@@ -592,15 +615,17 @@ class Bridge:
             sent = time.monotonic()
             self.pubs["measurement"].put(meas.SerializeToString(), attachment=self._timing())
             if writer is not None:
-                writer.writerow([spec.episode, k, repr(t), ";".join(repr(d) for d in drs), repr(applied)])
+                writer.writerow([spec.episode, k, repr(t), ";".join(repr(d) for d in drs), ";".join(repr(v) for v in applied)])
             if model is not None:
-                fidelity, trace.energy, r, purity = model.truth(target, spec.initial_control)
+                # The energy at the initial controls, as the Rust simulator's probe reports it.
+                fidelity, trace.energy, r, purity = model.truth(target, initial)
                 trace.fidelities.append(fidelity)
                 truth = self.m.Truth(
                     episode=spec.episode, step=k, t=t, fidelity=fidelity, energy=trace.energy, purity=purity
                 )
                 truth.bloch.x, truth.bloch.y, truth.bloch.z = r
-                setattr(truth, "lambda", applied)  # `lambda` is a Python keyword
+                setattr(truth, "lambda", applied[0])  # `lambda` is a Python keyword
+                truth.more_lambda.extend(applied[1:])
                 self.pubs["truth"].put(truth.SerializeToString())
             deadline = start + period * (k + 2) if realtime else sent + a.timeout_ms / 1e3
             while True:
@@ -694,6 +719,11 @@ def read_spec_file(m: Messages, path):
         )
     if spec.steps < 1 or not spec.dt > 0:
         raise BridgeError(f"{path}: the spec needs steps >= 1 and dt > 0")
+    hamiltonians = len(spec.model.custom.more_controls) if which == "custom" else 0
+    if len(spec.more_controls) != hamiltonians:
+        raise BridgeError(
+            f"{path}: the spec bounds {1 + len(spec.more_controls)} controls, its model has {1 + hamiltonians}"
+        )
     return spec
 
 
@@ -834,7 +864,7 @@ def parse_args(argv):
     g.add_argument("--controller", help="the active controller's id at start [default: the first ready one whose status says it is active]")
     g.add_argument("--start-timeout-s", type=positive(float), default=30.0, help="wait for the active controller to be ready, per episode; after half of it (at most 5 s) the first ready controller takes over [default: 30]")
     g = p.add_argument_group("output")
-    g.add_argument("--write-record", metavar="F.csv", help="write episode,step,t,dr,applied of every step")
+    g.add_argument("--write-record", metavar="F.csv", help="write episode,step,t,dr,applied of every step (several channels' dr and several controls' values joined by ';')")
     g.add_argument("--summary", metavar="F.json", help="write the JSON summary to this file")
     g.add_argument("--json", action="store_true", help="print the JSON summary on stdout")
     g.add_argument("-v", "--verbose", action="store_true", help="debug logging")

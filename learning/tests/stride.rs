@@ -37,6 +37,7 @@ fn spec() -> EpisodeSpec {
         delay_steps: 0,
         detector_bandwidth: 0.0,
         more_controls: Vec::new(),
+        target_follows_drift: false,
     }
 }
 

@@ -255,6 +255,7 @@ pub fn episode_to_wire(spec: &EpisodeSpec) -> v1::EpisodeSpec {
                 initial: a.initial,
             })
             .collect(),
+        target_follows_drift: spec.target_follows_drift,
         ..Default::default()
     }
 }
@@ -308,6 +309,7 @@ pub fn episode_from_wire(w: &v1::EpisodeSpec) -> Result<EpisodeSpec> {
                 initial: a.initial,
             })
             .collect(),
+        target_follows_drift: w.target_follows_drift,
     };
     spec.validate().map_err(|e| invalid(e.to_string()))?;
     Ok(spec)
@@ -380,9 +382,25 @@ mod tests {
                 delay_steps: 3,
                 detector_bandwidth: 25.0,
                 more_controls: Vec::new(),
+                target_follows_drift: false,
             };
             assert_eq!(episode_from_wire(&episode_to_wire(&spec)).unwrap(), spec);
         }
+        // Two controls, and a target that follows the drift.
+        let q = physics::models::Qubit::new(QubitParams::default()).unwrap();
+        let mut c = physics::models::CustomModel::spec_of(&q, "qubit-xy");
+        c.more_controls
+            .push(OpData::from_op(&physics::operators::sigma_y()));
+        let spec = EpisodeSpec {
+            more_controls: vec![ControlAxis {
+                min: -1.0,
+                max: 2.0,
+                initial: 0.25,
+            }],
+            target_follows_drift: true,
+            ..small_spec(ModelSpec::Custom(Arc::new(c)))
+        };
+        assert_eq!(episode_from_wire(&episode_to_wire(&spec)).unwrap(), spec);
     }
 
     /// A valid 10-step qubit episode of `model`.
@@ -402,6 +420,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         }
     }
 

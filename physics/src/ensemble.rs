@@ -5,6 +5,7 @@
 //! split into the same chunks gives bit-identical means on any number of threads.
 //! [`run_parallel`] runs an ensemble that way on a rayon pool.
 
+use crate::drift_frame::DriftFrame;
 use crate::error::{PhysicsError, Result};
 use crate::models::Model;
 use crate::noise::WienerNoise;
@@ -33,6 +34,8 @@ pub struct Probe {
     ops: Vec<SparseOp>,
     target: Option<Target>,
     energy: SparseOp,
+    /// The drift that carries the target, where it follows it.
+    frame: Option<DriftFrame>,
 }
 
 impl Probe {
@@ -78,6 +81,7 @@ impl Probe {
             ops,
             target,
             energy,
+            frame: None,
         })
     }
 
@@ -92,23 +96,56 @@ impl Probe {
         &self.names
     }
 
-    /// Writes one row of observables of `state` into `out` (length `names().len()`).
+    /// The probe with its target carried by `model`'s drift ([`DriftFrame`]): the fidelity at
+    /// time `t` is to `exp(-i H_drift t)` of the target ([`Probe::measure_at`]). A Bloch-vector
+    /// target follows the drift of a bare qubit only.
+    pub fn following_drift(mut self, model: &dyn Model) -> Result<Self> {
+        let frame = DriftFrame::of(model)?;
+        if let Some(Target::Bloch(n)) = &self.target {
+            frame.carry_bloch(*n, 0.0)?;
+        }
+        self.frame = Some(frame);
+        Ok(self)
+    }
+
+    /// Whether the target follows the drift (the fidelity depends on the time).
+    pub fn follows_drift(&self) -> bool {
+        self.frame.is_some()
+    }
+
+    /// Writes one row of observables of `state` into `out` (length `names().len()`), the
+    /// fidelity to the target as it stands at time 0.
     pub fn measure(&self, state: &State, out: &mut [f64]) {
+        self.measure_at(state, 0.0, out)
+    }
+
+    /// [`Probe::measure`] at time `t`: the fidelity to the target carried by the drift to `t`
+    /// where it follows the drift ([`Probe::following_drift`]), else to the target itself.
+    pub fn measure_at(&self, state: &State, t: f64, out: &mut [f64]) {
         let k = self.ops.len();
         for (o, op) in out.iter_mut().zip(&self.ops) {
             *o = state.expect(op).re;
         }
         let mut col = k;
-        match &self.target {
-            Some(Target::Bloch(n)) => {
+        match (&self.target, &self.frame) {
+            (Some(Target::Bloch(n)), frame) => {
+                // Checked carryable by `following_drift`.
+                let n = match frame {
+                    Some(f) => f.carry_bloch(*n, t).unwrap_or(*n),
+                    None => *n,
+                };
                 out[col] = 0.5 * (1.0 + n[0] * out[0] + n[1] * out[1] + n[2] * out[2]);
                 col += 1;
             }
-            Some(Target::Pure(v)) => {
+            (Some(Target::Pure(v)), Some(f)) => {
+                out[col] = state.fidelity_pure(&f.carry(v, t));
+                col += 1;
+            }
+            (Some(Target::Pure(v)), None) => {
                 out[col] = state.fidelity_pure(v);
                 col += 1;
             }
-            None => {}
+            (None, _) => {}
         }
         out[col] = state.expect(&self.energy).re;
     }
@@ -135,7 +172,11 @@ pub fn open_loop_trajectory(
     for s in 1..=steps {
         noise.fill(&mut dw);
         stepper.simulate_controls(&mut state, lambda, &dw, &mut dr)?;
-        probe.measure(&state, &mut out[s * k..(s + 1) * k]);
+        probe.measure_at(
+            &state,
+            s as f64 * stepper.dt(),
+            &mut out[s * k..(s + 1) * k],
+        );
     }
     Ok(())
 }
@@ -335,7 +376,7 @@ impl LaneProbe {
 impl Probe {
     /// Its lane-wise form, where it has one: 2x2 operators and no pure-state target.
     pub fn lanes(&self) -> Option<LaneProbe> {
-        if self.energy.dim() != 2 || self.ops.iter().any(|o| o.dim() != 2) {
+        if self.frame.is_some() || self.energy.dim() != 2 || self.ops.iter().any(|o| o.dim() != 2) {
             return None;
         }
         let target = match &self.target {
@@ -512,6 +553,9 @@ impl Probe {
     /// [`Probe::measure`]), where they have a lane-wise form (`pure`: the lanes are state
     /// vectors).
     pub fn lane_columns(&self, pure: bool) -> Option<LaneColumns> {
+        if self.frame.is_some() {
+            return None;
+        }
         LaneColumns::new(&self.ops, self.target.as_ref(), &self.energy, pure)
     }
 }

@@ -239,6 +239,11 @@ pub struct EpisodeSpec {
     /// `lambda_min`, `lambda_max` and `initial_control`. Empty for a one-control model.
     #[serde(default)]
     pub more_controls: Vec<ControlAxis>,
+    /// The target follows the drift: the fidelity at time `t` is to `exp(-i H_drift t)` of
+    /// the target ([`crate::DriftFrame`]; models of dimension <= 64, a Bloch-vector target on a
+    /// bare qubit): the clock a driven system is to stay in phase with.
+    #[serde(default)]
+    pub target_follows_drift: bool,
 }
 
 /// The bounds of one control and its value over the first intervals.
@@ -551,11 +556,14 @@ impl Simulator {
         let model = spec.model.build()?;
         let stepper = Stepper::new(model.as_ref(), spec.scheme, spec.dt)?;
         let state = Self::initial_state(&spec, model.dim())?;
-        let probe = Probe::new(
+        let mut probe = Probe::new(
             model.as_ref(),
             Some(spec.target.to_target()),
             &spec.initial_controls(),
         )?;
+        if spec.target_follows_drift {
+            probe = probe.following_drift(model.as_ref())?;
+        }
         let n = stepper.channels();
         let detector = Detector::of(&spec, n).map(|d| (d, vec![0.0; n]));
         Ok(Self {
@@ -626,7 +634,8 @@ impl Simulator {
     /// The evaluation numbers of the current true state.
     pub fn truth(&self) -> Truth {
         let mut row = vec![0.0; self.probe.names().len()];
-        self.probe.measure(&self.state, &mut row);
+        let t = self.step as f64 * self.spec.dt;
+        self.probe.measure_at(&self.state, t, &mut row);
         truth_of_row(&row, self.probe.observable_count(), self.state.purity())
     }
 
@@ -712,8 +721,8 @@ impl SimulatorBlock {
         if first.detector_bandwidth > 0.0 {
             return Ok(None);
         }
-        // The batched kernels hold one control per lane.
-        if first.controls() > 1 {
+        // The batched kernels hold one control per lane and measure a fixed target.
+        if first.controls() > 1 || first.target_follows_drift {
             return Ok(None);
         }
         let sim = Simulator::new(first.clone())?;
@@ -892,6 +901,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         }
     }
 

@@ -15,6 +15,7 @@
 
 mod controls;
 pub mod detector;
+pub mod drift_frame;
 pub mod ensemble;
 pub mod episode;
 mod error;
@@ -38,6 +39,7 @@ mod stepper;
 
 pub use controls::{Controls, MAX_CONTROLS};
 pub use detector::Detector;
+pub use drift_frame::DriftFrame;
 pub use episode::{
     BadControl, DelayLine, EpisodeSpec, MAX_DELAY_STEPS, MAX_STEPS, Simulator, SimulatorBlock,
     StateData, TargetSpec, Truth,

@@ -99,6 +99,7 @@ fn a_filter_reading_through_the_detector_undoes_its_bandwidth() {
     let spec = physics::EpisodeSpec {
         detector_bandwidth: 5.0,
         more_controls: Vec::new(),
+        target_follows_drift: false,
         steps: 100,
         ..physics::presets::FIG2.spec()
     };

@@ -159,6 +159,7 @@ fn two_control_spec() -> EpisodeSpec {
             max: 3.0,
             initial: 2.0,
         }],
+        target_follows_drift: false,
     }
 }
 

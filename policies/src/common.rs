@@ -24,6 +24,7 @@ pub(crate) struct Setup {
     delay_steps: usize,
     detector_bandwidth: f64,
     more_controls: Vec<ControlAxis>,
+    target_follows_drift: bool,
 }
 
 impl Setup {
@@ -38,6 +39,7 @@ impl Setup {
             delay_steps: spec.delay_steps,
             detector_bandwidth: spec.detector_bandwidth,
             more_controls: spec.more_controls.clone(),
+            target_follows_drift: spec.target_follows_drift,
         }
     }
 }
@@ -89,6 +91,49 @@ pub(crate) fn target_projector(
             Ok(&v * v.adjoint())
         }
     }
+}
+
+/// A target that follows the drift ([`EpisodeSpec::target_follows_drift`]): its state at time
+/// 0 and the drift that carries it.
+#[derive(Clone, Debug)]
+pub(crate) struct MovingTarget {
+    psi: nalgebra::DVector<C>,
+    frame: physics::DriftFrame,
+}
+
+impl MovingTarget {
+    /// The moving target of `spec` on `model`, `None` for a fixed target. A Bloch-vector target
+    /// moves on a bare qubit only.
+    pub(crate) fn of(model: &dyn Model, spec: &EpisodeSpec) -> Result<Option<Self>> {
+        if !spec.target_follows_drift {
+            return Ok(None);
+        }
+        let frame = physics::DriftFrame::of(model)?;
+        if let TargetSpec::Bloch(n) = &spec.target {
+            frame.carry_bloch(*n, 0.0)?;
+        }
+        Ok(Some(Self {
+            psi: spec.target.to_vector(model.dim())?,
+            frame,
+        }))
+    }
+
+    /// The projector on the target as it stands at time `t`.
+    pub(crate) fn projector_at(&self, t: f64) -> DMatrix<C> {
+        let v = self.frame.carry(&self.psi, t);
+        &v * v.adjoint()
+    }
+}
+
+/// Refuses a target that follows the drift, for a rule that holds a fixed one.
+pub(crate) fn fixed_target_only(spec: &EpisodeSpec, policy: &str, instead: &str) -> Result<()> {
+    if spec.target_follows_drift {
+        return Err(PolicyError::Unsupported {
+            policy: policy.to_string(),
+            reason: format!("its target is fixed; this episode's follows the drift ({instead})"),
+        });
+    }
+    Ok(())
 }
 
 /// The controller's filter of `spec`: its scheme, from the announced initial state (a density

@@ -469,6 +469,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         }
     }
 
@@ -577,6 +578,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
             ..spec(5)
         };
         let err = run_ensemble(make, 100, || Box::new(Zero::new()), 4).unwrap_err();

@@ -43,8 +43,8 @@
 //! the instantaneous-rotation form of docs/physics.md.
 
 use super::common::{
-    Bounds, C, DelayPredictor, MAX_PREDICTED_DIM, Setup, assumed, delay_predictor, new_filter,
-    qubit_bloch, restart_filter, target_projector,
+    Bounds, C, DelayPredictor, MAX_PREDICTED_DIM, MovingTarget, Setup, assumed, delay_predictor,
+    new_filter, qubit_bloch, restart_filter, target_projector,
 };
 use crate::{Observation, Policy, PolicyError, Result};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
@@ -130,6 +130,11 @@ struct Several {
     rule: several::SeveralRule,
     filter: Filter,
     predictor: Option<DelayPredictor>,
+    /// The target, where it follows the drift.
+    moving: Option<MovingTarget>,
+    /// Time step and loop delay: when the decided control's interval ends.
+    dt: f64,
+    delay: u64,
     /// The last decision of a `hold` policy.
     held: Option<Controls>,
 }
@@ -146,6 +151,10 @@ struct Prepared {
     predictor: Option<DelayPredictor>,
     /// A lookahead rule's evolution over one interval and its target projector.
     lookahead: Option<(Propagator, DMatrix<C>)>,
+    /// The target, where it follows the drift (a lookahead rule's).
+    moving: Option<MovingTarget>,
+    /// When a decided control's interval ends, after the decision's step: `(2 + K) dt`.
+    acts_until: (u64, f64),
 }
 
 #[derive(Debug)]
@@ -232,6 +241,13 @@ impl Greedy {
         } else {
             None
         };
+        let moving = MovingTarget::of(model.as_ref(), spec)?;
+        if moving.is_some() && lookahead.is_none() {
+            return Err(PolicyError::Unsupported {
+                policy: self.name.clone(),
+                reason: "the episode's target follows the drift: the rule must look ahead to it (greedy=lookahead)".into(),
+            });
+        }
         Ok(Prepared {
             setup: Setup::of(spec),
             bounds,
@@ -239,6 +255,8 @@ impl Greedy {
             filter: new_filter(model.as_ref(), spec)?,
             predictor,
             lookahead,
+            moving,
+            acts_until: (2 + spec.delay_steps as u64, spec.dt),
         })
     }
 }
@@ -257,9 +275,7 @@ impl Greedy {
             projector,
             spec.axes().map(|a| (a.min, a.max)).collect(),
             spec.dt,
-            self.config.grid,
-            self.config.lookahead,
-            self.config.force_numeric,
+            &self.config,
             &self.name,
         )?;
         let predictor = if self.config.compensate {
@@ -272,6 +288,9 @@ impl Greedy {
             rule,
             filter: new_filter(model.as_ref(), spec)?,
             predictor,
+            moving: MovingTarget::of(model.as_ref(), spec)?,
+            dt: spec.dt,
+            delay: spec.delay_steps as u64,
             held: None,
         })
     }
@@ -349,6 +368,11 @@ impl Policy for Greedy {
         };
         p.filter.update(&obs.applied, obs.dr)?;
         let control = if (obs.step + 1).is_multiple_of(self.config.hold as u64) {
+            if let Some(m) = &p.moving {
+                // The interval the answer acts on ends at t_(k + 2 + K).
+                p.rule
+                    .aim(m.projector_at((obs.step + 2 + p.delay) as f64 * p.dt));
+            }
             let predictor = match (&mut p.predictor, &self.line) {
                 (Some(pr), Some(line)) => Some((pr, line)),
                 _ => None,
@@ -436,6 +460,10 @@ impl Greedy {
         let (tmin, tmax) = p.bounds.theta();
         let theta = match (&mut p.lookahead, &mut p.solver) {
             (Some((propagator, projector)), _) => {
+                if let Some(m) = &p.moving {
+                    let (ahead, dt) = p.acts_until;
+                    *projector = m.projector_at((step + ahead) as f64 * dt);
+                }
                 let rho = state.to_density();
                 let dt = p.bounds.dt();
                 let mut end = rho.clone();

@@ -125,6 +125,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         };
         let mut p = Linear::new(LinearConfig { gain: 2.0 });
         p.reset(&spec).unwrap();

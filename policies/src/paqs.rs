@@ -254,6 +254,7 @@ impl Policy for Paqs {
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
         self.ready = false;
         spec.validate()?;
+        crate::common::fixed_target_only(spec, &self.name, "greedy=lookahead follows it")?;
         self.line = Some(DelayLine::new(spec));
         let eps = self.config.epsilon;
         if !(eps.is_finite() && eps > 0.0) {
@@ -365,6 +366,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         }
     }
 

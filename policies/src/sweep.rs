@@ -139,6 +139,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         };
         let run = run_episode(&spec, &mut Sweep::new()).unwrap();
         let mut noise = WienerNoise::new(4, 2, dt);
@@ -184,6 +185,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         };
         assert!(Sweep::new().reset(&spec).is_err());
     }

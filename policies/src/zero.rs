@@ -80,6 +80,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         };
         let obs = Observation {
             step: 0,

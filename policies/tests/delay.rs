@@ -46,6 +46,7 @@ fn spec(delay_steps: usize, episode: u64) -> EpisodeSpec {
         delay_steps,
         detector_bandwidth: 0.0,
         more_controls: Vec::new(),
+        target_follows_drift: false,
     }
 }
 

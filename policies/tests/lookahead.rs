@@ -27,6 +27,7 @@ fn spec(episode: u64) -> EpisodeSpec {
         delay_steps: 0,
         detector_bandwidth: 0.0,
         more_controls: Vec::new(),
+        target_follows_drift: false,
     }
 }
 

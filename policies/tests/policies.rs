@@ -75,6 +75,7 @@ fn ising_spec() -> EpisodeSpec {
         delay_steps: 0,
         detector_bandwidth: 0.0,
         more_controls: Vec::new(),
+        target_follows_drift: false,
     }
 }
 

@@ -8,7 +8,7 @@ use physics::model_file::{ModelFile, overrides};
 use physics::{EpisodeSpec, ModelSpec, Scheme, StateData, TargetSpec};
 use policies::episode::{run_ensemble, run_episode};
 use policies::registry::{PolicyConfig, build};
-use policies::{Greedy, GreedyConfig, Policy};
+use policies::{Greedy, GreedyConfig};
 use std::sync::Arc;
 
 /// Episode `episode` of the heterodyne file with `params` overridden.
@@ -46,6 +46,7 @@ fn spec(params: &[(&str, f64)], episode: u64) -> EpisodeSpec {
                 initial: c.initial_or_default(),
             })
             .collect(),
+        target_follows_drift: false,
     }
 }
 

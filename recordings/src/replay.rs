@@ -479,25 +479,22 @@ pub fn replay(
                 continue;
             };
             compared += 1;
-            let differs = |(g, w): &(f64, f64)| {
+            let same = |g: f64, w: f64| {
                 if tolerance == 0.0 {
-                    g.to_bits() != w.to_bits()
+                    g.to_bits() == w.to_bits()
                 } else {
-                    !((g - w).abs() <= tolerance)
+                    (g - w).abs() <= tolerance
                 }
             };
-            let pairs: Vec<(f64, f64)> = got
-                .iter()
-                .copied()
-                .zip(rec_ctrl.lambda.iter().copied())
-                .collect();
-            let first_diff = pairs.iter().position(differs).or_else(|| {
-                (got.len() != rec_ctrl.lambda.len()).then_some(pairs.len().min(got.len() - 1))
-            });
+            let want = &rec_ctrl.lambda;
+            // The first control that differs (or that one side lacks).
+            let first_diff =
+                (0..got.len().max(want.len())).find(|&j| match (got.get(j), want.get(j)) {
+                    (Some(g), Some(w)) => !same(*g, *w),
+                    _ => true,
+                });
             if let Some(j) = first_diff {
-                let want = rec_ctrl.lambda.get(j).copied().unwrap_or(f64::NAN);
-                let got = got.get(j).copied().unwrap_or(f64::NAN);
-                let what = if rec_ctrl.lambda.len() > 1 || j > 0 {
+                let what = if want.len() > 1 || j > 0 {
                     format!("control {} of {cfg}", j + 1)
                 } else {
                     format!("control of {cfg}")
@@ -510,8 +507,8 @@ pub fn replay(
                         episode: ep.spec.episode,
                         step: k,
                         what,
-                        recorded: want,
-                        computed: got,
+                        recorded: want.get(j).copied().unwrap_or(f64::NAN),
+                        computed: got.get(j).copied().unwrap_or(f64::NAN),
                     }),
                     ignored,
                 });

@@ -181,9 +181,24 @@ pub fn run(args: EvalArgs) -> Result<()> {
         if args.ising.model.is_some() {
             bail!("--model-file evaluates the file's system; leave out --model");
         }
+        let i = &args.ising;
+        for (given, flag) in [
+            (!i.n.is_empty(), "--n"),
+            (!i.norm.is_empty(), "--norm"),
+            (i.eval_episodes.is_some(), "--eval-episodes"),
+            (i.best_of.is_some(), "--best-of"),
+            (i.train_seed.is_some(), "--train-seed"),
+        ] {
+            if given {
+                bail!(
+                    "{flag} belongs to --model ising; a model file's evaluation takes --trajectories, --steps, --param and --policy"
+                );
+            }
+        }
         return super::eval_file::run(super::eval_file::FileEval {
             model_file,
             params: &args.params,
+            steps: i.dt.steps,
             policies: &args.policy,
             trajectories: args.trajectories,
             seed: args.seed,

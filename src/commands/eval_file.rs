@@ -10,8 +10,9 @@ use policies::episode::{EnsembleSummary, Estimate, run_ensemble};
 use serde_json::json;
 use std::path::PathBuf;
 
-/// The policies compared on a model file by default: the filter-based rules and the baselines.
-pub const FILE_COMPARED: &[&str] = &["greedy", "paqs", "random", "zero"];
+/// The policies compared on a model file by default: the filter-based rules and the baselines
+/// (those that cannot serve the file's system are left out with a note).
+pub const FILE_COMPARED: &[&str] = &["greedy", "greedy=lookahead", "paqs", "random", "zero"];
 
 /// What `qloop eval --model-file` needs of the command line.
 pub struct FileEval<'a> {
@@ -19,6 +20,8 @@ pub struct FileEval<'a> {
     pub model_file: &'a PathBuf,
     /// `--param`.
     pub params: &'a [(String, f64)],
+    /// `--steps` (default: the file's).
+    pub steps: Option<usize>,
     /// `--policy` (empty: [`FILE_COMPARED`], leaving out those that cannot serve the model).
     pub policies: &'a [String],
     /// `--trajectories` (default 500).
@@ -53,6 +56,7 @@ pub fn run(e: FileEval<'_>) -> Result<()> {
                 ..ModelArgs::default()
             },
             seed: Some(e.seed),
+            steps: e.steps,
             ..Default::default()
         },
         ..Default::default()

@@ -57,7 +57,8 @@ pub struct DtTrainArgs {
     /// Decision transformer: largest offset from the linear sweep, > 0 [default: 4].
     #[arg(long = "max-offset", allow_hyphen_values = true, value_parser = crate::flags::finite)]
     pub max_offset: Option<f64>,
-    /// SSE steps per episode of the chain, 1..=4294967295 [default: 2000].
+    /// SSE steps per episode of the chain, 1..=4294967295 [default: 2000] (with `qloop eval
+    /// --model-file`, the file's episode length [default: the file's]).
     #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::whole::<usize>)]
     pub steps: Option<usize>,
     /// Decision transformer: sampling temperature of the refinement rollouts, >= 0 [default: 0.2].

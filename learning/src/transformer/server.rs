@@ -135,6 +135,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         }
     }
 

@@ -108,6 +108,9 @@ pub struct ModelFile {
     pub initial: Option<StateChoice>,
     /// The target (`None`: the caller's default).
     pub target: Option<StateChoice>,
+    /// The target follows the drift (`[target] follows_drift = true`):
+    /// [`crate::EpisodeSpec::target_follows_drift`].
+    pub target_follows_drift: bool,
     /// Time step of an episode.
     pub dt: Option<f64>,
     /// Steps of an episode.
@@ -224,6 +227,8 @@ struct StateToml {
     re: Option<Vec<f64>>,
     #[serde(default)]
     im: Option<Vec<f64>>,
+    #[serde(default)]
+    follows_drift: Option<bool>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -727,6 +732,26 @@ impl ModelFile {
             .as_ref()
             .map(|s| state_choice(s, &scope, "target"))
             .transpose()?;
+        if raw
+            .initial
+            .as_ref()
+            .is_some_and(|s| s.follows_drift.is_some())
+        {
+            return Err(invalid(
+                "initial.follows_drift: only the target follows the drift".to_string(),
+            ));
+        }
+        let target_follows_drift = raw
+            .target
+            .as_ref()
+            .and_then(|s| s.follows_drift)
+            .unwrap_or(false);
+        if target_follows_drift && matches!(target, Some(StateChoice::Ground(_))) {
+            return Err(invalid(
+                "target.follows_drift: a ground state is a fixed target (give bloch or amplitudes)"
+                    .to_string(),
+            ));
+        }
         let energy_control = match target {
             Some(StateChoice::Ground(l)) => Some(l),
             _ => None,
@@ -779,6 +804,7 @@ impl ModelFile {
             controls,
             initial,
             target,
+            target_follows_drift,
             dt,
             steps,
             scheme,

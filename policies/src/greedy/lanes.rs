@@ -202,6 +202,7 @@ mod tests {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
             target: physics::TargetSpec::Bloch(target),
             ..presets::FIG2.spec()
         };

@@ -15,7 +15,7 @@
 //! (a grid and golden-section search along each control in turn, at halving widths), each move
 //! kept only where it raises the fidelity.
 
-use super::maximise_on_grid;
+use super::{GreedyConfig, maximise_on_grid};
 use crate::common::{C, DelayPredictor, MAX_PREDICTED_DIM, qubit_bloch};
 use crate::{PolicyError, Result};
 use nalgebra::{DMatrix, SymmetricEigen};
@@ -55,6 +55,15 @@ pub(super) struct SeveralRule {
     grid: usize,
 }
 
+/// The Bloch vector of a two-level projector `P = (1 + n . sigma) / 2`.
+fn bloch_of_projector(p: &DMatrix<C>) -> [f64; 3] {
+    [
+        2.0 * p[(1, 0)].re,
+        2.0 * p[(1, 0)].im,
+        (p[(0, 0)] - p[(1, 1)]).re,
+    ]
+}
+
 /// The Pauli part `h` of a 2x2 Hermitian `H = delta I + h . sigma`.
 fn pauli_part(h: &DMatrix<C>) -> [f64; 3] {
     [h[(1, 0)].re, h[(1, 0)].im, 0.5 * (h[(0, 0)] - h[(1, 1)]).re]
@@ -82,18 +91,19 @@ fn trace_product(a: &DMatrix<C>, b: &DMatrix<C>) -> f64 {
 
 impl SeveralRule {
     /// The rule of `model` (every control Hamiltonian) for the target projector `projector`,
-    /// the bounds `axes` of the controls, the time step and the least grid; `force_numeric`
-    /// takes the eigendecomposition even for two levels (the closed form's cross-check).
+    /// the bounds `axes` of the controls and the time step, with `config`'s least grid and
+    /// lookahead; `force_numeric` takes the eigendecomposition even for two levels (the closed
+    /// form's cross-check).
     pub(super) fn new(
         model: &dyn Model,
         projector: DMatrix<C>,
         axes: Vec<(f64, f64)>,
         dt: f64,
-        grid: usize,
-        lookahead: bool,
-        force_numeric: bool,
+        config: &GreedyConfig,
         policy: &str,
     ) -> Result<Self> {
+        let (grid, lookahead, force_numeric) =
+            (config.grid, config.lookahead, config.force_numeric);
         if model.dim() > MAX_PREDICTED_DIM {
             return Err(PolicyError::Unsupported {
                 policy: policy.to_string(),
@@ -116,11 +126,7 @@ impl SeveralRule {
         } else if model.dim() == 2 && !force_numeric {
             Objective::Bloch {
                 h: hs.iter().map(pauli_part).collect(),
-                n: [
-                    2.0 * projector[(1, 0)].re,
-                    2.0 * projector[(1, 0)].im,
-                    (projector[(0, 0)] - projector[(1, 1)]).re,
-                ],
+                n: bloch_of_projector(&projector),
             }
         } else {
             Objective::Rotation { hs, projector }
@@ -156,6 +162,16 @@ impl SeveralRule {
             grid,
         } = self;
         search(axes, *grid, |lambda| value(objective, *dt, &loaded, lambda))
+    }
+
+    /// Aims at the target projector `p` from now on (a target that follows the drift).
+    pub(super) fn aim(&mut self, p: DMatrix<C>) {
+        match &mut self.objective {
+            Objective::Bloch { n, .. } => *n = bloch_of_projector(&p),
+            Objective::Rotation { projector, .. } | Objective::Lookahead { projector, .. } => {
+                *projector = p
+            }
+        }
     }
 
     /// What the objective needs of `state`: its Bloch vector on two levels, else its density
@@ -254,12 +270,12 @@ fn search(axes: &[(f64, f64)], grid: usize, mut f: impl FnMut(&[f64]) -> f64) ->
             best_f = v;
             best = x;
         }
-        for k in 0..n {
-            index[k] += 1;
-            if index[k] < points {
+        for i in index.iter_mut() {
+            *i += 1;
+            if *i < points {
                 continue 'grid;
             }
-            index[k] = 0;
+            *i = 0;
         }
         break;
     }
@@ -318,17 +334,11 @@ mod tests {
             .to_density();
         let axes = vec![(-4.0, 4.0), (-4.0, 4.0)];
         let rule = |numeric| {
-            SeveralRule::new(
-                &model,
-                target.clone(),
-                axes.clone(),
-                0.07,
-                33,
-                false,
-                numeric,
-                "g",
-            )
-            .unwrap()
+            let config = GreedyConfig {
+                force_numeric: numeric,
+                ..GreedyConfig::default()
+            };
+            SeveralRule::new(&model, target.clone(), axes.clone(), 0.07, &config, "g").unwrap()
         };
         let (mut closed, mut numeric) = (rule(false), rule(true));
         assert!(matches!(closed.objective, Objective::Bloch { .. }));

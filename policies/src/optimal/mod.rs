@@ -319,6 +319,7 @@ impl Policy for Optimal {
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
         self.ready = false;
         spec.validate()?;
+        crate::common::fixed_target_only(spec, &self.name, "greedy=lookahead follows it")?;
         self.config.validate(&self.name)?;
         self.solved = Some(solved(spec, &self.config, &self.name)?);
         self.online = control_grid(

@@ -192,6 +192,7 @@ impl DatasetConfig {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         })
     }
 
@@ -256,6 +257,11 @@ impl DatasetConfig {
                 "trained at dt = {}, the episode has dt = {}",
                 self.dt, spec.dt
             ));
+        }
+        if spec.target_follows_drift {
+            return Some(
+                "trained for a fixed target, the episode's target follows the drift".into(),
+            );
         }
         // The teachers' episodes run the ideal loop.
         if spec.delay_steps > 0 {

@@ -81,6 +81,7 @@ impl IsingTask {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
+            target_follows_drift: false,
         };
         base.validate()?;
         Ok(IsingEpisodes {
