@@ -218,7 +218,7 @@ fn nan_malformed_and_stale_measurements_are_refused_and_counted() {
     // Each bad step-11 measurement is refused for its defect, or as stale when it arrives after
     // the real step 11; the old step 3 is stale; the garbage is malformed.
     let total: u64 = c.refused.values().sum();
-    assert_eq!(total, 6, "{:?}", c.refused);
+    assert_eq!(total, 7, "{:?}", c.refused);
     assert_eq!(refused(c, "malformed"), 1, "{:?}", c.refused);
     assert!(refused(c, "stale-step") >= 1, "{:?}", c.refused);
 }

@@ -11,6 +11,24 @@ fn system(name: &str) -> String {
     format!("{}/systems/{name}", env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `qloop resim` of the recording `rec` compares `values` numbers without a divergence, and
+/// `qloop replay --policy policy` finds its `controls` controls identical.
+fn assert_resim_and_replay(rec: &std::path::Path, values: u64, policy: &str, controls: u64) {
+    let rec = rec.to_str().unwrap();
+    let resim = json(&["resim", rec, "--json"]);
+    assert_eq!(resim["compared"], values, "{resim}");
+    assert!(resim["divergence"].is_null(), "{resim}");
+    let out = qloop()
+        .args(["replay", rec, "--policy", policy])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && text.contains(&format!("{controls} controls identical")),
+        "{text}"
+    );
+}
+
 #[test]
 fn a_model_file_runs_over_zenoh_and_its_recording_replays_bit_for_bit() {
     let dir = std::env::temp_dir().join(format!("qloop-model-file-{}", std::process::id()));
@@ -44,20 +62,36 @@ fn a_model_file_runs_over_zenoh_and_its_recording_replays_bit_for_bit() {
     let measurements: Vec<(String, messages::v1::Measurement)> =
         recording.decode_leaf("measurement").unwrap();
     assert!(measurements.iter().all(|(_, m)| m.more_applied.len() == 1));
-    let rec = rec.to_str().unwrap();
     // 2 episodes x 30 steps x (two record increments and the truth's fidelity).
-    let resim = json(&["resim", rec, "--json"]);
-    assert_eq!(resim["compared"], 180, "{resim}");
-    assert!(resim["divergence"].is_null(), "{resim}");
-    let out = qloop()
-        .args(["replay", rec, "--policy", "greedy"])
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success() && text.contains("60 controls identical"),
-        "{text}"
+    assert_resim_and_replay(&rec, 180, "greedy", 60);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The Rabi example over Zenoh: the dispersive file's target follows the drive, the spec says
+/// so, and the controller's lookahead aims at it; the recording resimulates (the truth's
+/// fidelity to the moving target included) and replays bit for bit.
+#[test]
+fn the_rabi_example_runs_over_zenoh_and_replays_bit_for_bit() {
+    let dir = std::env::temp_dir().join(format!("qloop-rabi-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let rec = dir.join("rabi.mcap");
+    let model = system("qubit-dispersive.toml");
+    let v = sim_and_control(
+        "rabi",
+        &["--model-file", &model, "--steps", "60"],
+        "greedy=lookahead",
+        2,
+        &rec,
     );
+    for o in v["outcomes"].as_array().unwrap() {
+        assert_eq!(o["missing"], 0, "{o}");
+        assert_eq!(o["rejected"], 0, "{o}");
+    }
+    let recording = recordings::read_recording(&rec).unwrap();
+    let specs: Vec<(String, messages::v1::EpisodeSpec)> = recording.decode_leaf("spec").unwrap();
+    assert!(specs.iter().all(|(_, s)| s.target_follows_drift));
+    // 2 episodes x 60 steps x (one record increment and the truth's fidelity).
+    assert_resim_and_replay(&rec, 240, "greedy=lookahead", 120);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -195,8 +229,8 @@ fn the_ensemble_of_a_model_file_follows_its_lindblad_equation() {
 }
 
 /// `qloop eval --model-file` on the shipped qubit file gives the built-in Fig. 2 scenario's
-/// numbers for greedy (the same system, episodes and noise); on the two-channel file it leaves
-/// PaQS (one channel only) out of its defaults, and refuses it when named.
+/// numbers for greedy (the same system, episodes and noise); on the two-channel, two-control file it leaves
+/// PaQS (one control, one channel) out of its defaults, and refuses it when named.
 #[test]
 fn eval_of_a_model_file_is_the_scenario_it_writes_down() {
     let common = ["--policy", "greedy", "--trajectories", "60", "--json"];
@@ -246,7 +280,7 @@ fn eval_of_a_model_file_is_the_scenario_it_writes_down() {
         .iter()
         .map(|p| p["policy"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["greedy", "random", "zero"]);
+    assert_eq!(names, ["greedy", "greedy=lookahead", "random", "zero"]);
     fails_with(
         &[
             "eval",
@@ -255,7 +289,7 @@ fn eval_of_a_model_file_is_the_scenario_it_writes_down() {
             "--policy",
             "paqs",
         ],
-        "exactly one measurement channel",
+        "this policy answers one",
     );
     std::fs::remove_dir_all(&out).ok();
 }

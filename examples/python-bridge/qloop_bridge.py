@@ -724,6 +724,11 @@ def read_spec_file(m: Messages, path):
         raise BridgeError(
             f"{path}: the spec bounds {1 + len(spec.more_controls)} controls, its model has {1 + hamiltonians}"
         )
+    if spec.target_follows_drift:
+        raise BridgeError(
+            f"{path}: the spec's target follows the drift; this bridge reports the fidelity to a fixed target "
+            "(serve it with `qloop sim --model-file`)"
+        )
     return spec
 
 

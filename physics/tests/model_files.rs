@@ -319,3 +319,86 @@ fn damaged_model_files_are_refused_with_the_reason() {
     );
     assert!(ModelFile::parse("\u{0}garbage", &[]).is_err());
 }
+
+/// The dispersive file's target follows the drift: with the measurement and the dissipation
+/// off, the Rabi drive alone carries |0> exactly along the target, so the simulator reports
+/// fidelity 1 at every step; with the measurement on, the phase diffuses and the fidelity of a
+/// trajectory wanders off. Stopped (omega = 0) the target is fixed and equals the start.
+#[test]
+fn a_target_that_follows_the_drift_is_where_the_drive_alone_carries_the_state() {
+    let spec_of = |params: &[(&str, f64)]| {
+        let file = read("qubit-dispersive.toml", params);
+        assert!(file.target_follows_drift);
+        let model = file.model().unwrap();
+        let init = file.state(&model, file.initial.as_ref().unwrap()).unwrap();
+        let StateChoice::Bloch(n) = file.target.clone().unwrap() else {
+            panic!("the dispersive file's target is a Bloch vector")
+        };
+        physics::EpisodeSpec {
+            model: physics::ModelSpec::Custom(std::sync::Arc::new(file.spec.clone())),
+            scheme: Scheme::Rouchon,
+            dt: 0.01,
+            steps: 400,
+            seed: 2,
+            episode: 0,
+            initial: physics::StateData::from_state(&init),
+            target: physics::TargetSpec::Bloch(n),
+            lambda_min: -10.0,
+            lambda_max: 10.0,
+            initial_control: 0.0,
+            delay_steps: 0,
+            detector_bandwidth: 0.0,
+            more_controls: Vec::new(),
+            target_follows_drift: true,
+        }
+    };
+    let worst_at = |params: &[(&str, f64)], dt: f64| {
+        let mut spec = spec_of(params);
+        spec.steps = (4.0 / dt).round() as usize;
+        spec.dt = dt;
+        let mut sim = physics::Simulator::new(spec).unwrap();
+        let mut lowest: f64 = 1.0;
+        let mut z_moved: f64 = 0.0;
+        while sim.advance(0.0).unwrap().is_some() {
+            let t = sim.truth();
+            lowest = lowest.min(t.fidelity);
+            z_moved = z_moved.max(1.0 - t.bloch[2]);
+        }
+        (lowest, z_moved)
+    };
+    // Rouchon's first-order Kraus map rotates by atan(omega dt / 2) * 2 per step: the gap
+    // is the scheme's, and shrinks as dt^2 (a frame turning at the wrong rate would not).
+    let off = [("k", 0.0), ("gamma1", 0.0), ("gamma_phi", 0.0)];
+    let (coarse, z_moved) = worst_at(&off, 0.01);
+    let (fine, _) = worst_at(&off, 0.005);
+    assert!(
+        1.0 - coarse < 1e-3,
+        "the drive alone left the target: F = {coarse}"
+    );
+    assert!(
+        (1.0 - coarse) > 3.0 * (1.0 - fine),
+        "no convergence: 1 - F = {} at dt, {} at dt / 2",
+        1.0 - coarse,
+        1.0 - fine
+    );
+    assert!(
+        z_moved > 1.5,
+        "the drive did not rotate the qubit ({z_moved})"
+    );
+    let (measured, _) = worst_at(&[("gamma1", 0.0), ("gamma_phi", 0.0)], 0.01);
+    assert!(
+        measured < 0.9,
+        "the measurement moved nothing: F >= {measured}"
+    );
+    // A fixed target is held where the drive is stopped.
+    let mut spec = spec_of(&[
+        ("omega", 0.0),
+        ("k", 0.0),
+        ("gamma1", 0.0),
+        ("gamma_phi", 0.0),
+    ]);
+    spec.target_follows_drift = false;
+    let mut sim = physics::Simulator::new(spec).unwrap();
+    sim.advance(0.0).unwrap();
+    assert!((sim.truth().fidelity - 1.0).abs() < 1e-12);
+}

@@ -4,8 +4,8 @@ use crate::episode::run_episode;
 use crate::{
     GreedyConfig, Observation, PaqsConfig, Policy, PolicyConfig, PolicyError, Result, build,
 };
-use physics::EpisodeSpec;
 use physics::figures::{Figure, figure};
+use physics::{Controls, EpisodeSpec};
 use std::time::{Duration, Instant};
 
 /// ns per `act` call of the policy `make()` builds on a recorded paper-qubit episode: the
@@ -16,31 +16,49 @@ pub fn policy_ns_per_step(
     make: &dyn Fn() -> Box<dyn Policy>,
     calls: usize,
 ) -> Result<f64> {
-    let steps = 100;
     let spec = EpisodeSpec {
-        steps,
+        steps: 100,
         seed: 7,
         ..physics::presets::FIG2.spec()
     };
+    policy_ns_per_step_on(&spec, name, make, calls)
+}
+
+/// [`policy_ns_per_step`] on the episode `spec` (any model; every control of each answer).
+pub fn policy_ns_per_step_on(
+    spec: &EpisodeSpec,
+    name: &str,
+    make: &dyn Fn() -> Box<dyn Policy>,
+    calls: usize,
+) -> Result<f64> {
+    let steps = spec.steps;
+    let width = spec.controls();
     let mut policy = make();
-    let run = run_episode(&spec, policy.as_mut())?;
-    let applied: Vec<f64> = (0..steps)
-        .map(|k| run.applied(&spec, k).unwrap_or(spec.initial_control))
+    let run = run_episode(spec, policy.as_mut())?;
+    let applied: Vec<Controls> = (0..steps)
+        .map(|k| {
+            run.applied_controls(spec, k)
+                .unwrap_or(spec.initial_controls())
+        })
         .collect();
     let pass = |policy: &mut dyn Policy, check: bool| -> Result<()> {
-        policy.reset(&spec)?;
+        policy.reset(spec)?;
         for (k, dr) in run.dr.iter().enumerate() {
-            let lambda = policy.act(&Observation {
+            let lambda = policy.act_controls(&Observation {
                 step: k as u64,
                 dr,
-                applied: applied[k].into(),
+                applied: applied[k],
             })?;
-            if check && lambda.to_bits() != run.controls[k].to_bits() {
+            let recorded = &run.controls[k * width..(k + 1) * width];
+            let same = lambda
+                .iter()
+                .zip(recorded)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            if check && !same {
                 return Err(PolicyError::Unsupported {
                     policy: name.to_string(),
                     reason: format!(
-                        "replayed control {lambda} at step {k} differs from the episode's {}",
-                        run.controls[k]
+                        "replayed control [{lambda}] at step {k} differs from the episode's {recorded:?}"
                     ),
                 });
             }
@@ -55,13 +73,13 @@ pub fn policy_ns_per_step(
     for _ in 0..3 {
         let mut total = Duration::ZERO;
         for _ in 0..passes {
-            policy.reset(&spec)?;
+            policy.reset(spec)?;
             let start = Instant::now();
             for (k, dr) in run.dr.iter().enumerate() {
-                let lambda = policy.act(&Observation {
+                let lambda = policy.act_controls(&Observation {
                     step: k as u64,
                     dr,
-                    applied: applied[k].into(),
+                    applied: applied[k],
                 })?;
                 std::hint::black_box(lambda);
             }
@@ -70,6 +88,41 @@ pub fn policy_ns_per_step(
         best = best.min(total.as_nanos() as f64 / (passes * steps) as f64);
     }
     Ok(best)
+}
+
+/// The shipped heterodyne file (`systems/qubit-heterodyne.toml`): two channels, two drives.
+const HETERODYNE: &str = include_str!("../../systems/qubit-heterodyne.toml");
+
+/// `greedy_two_drives_ns_per_step`: one act of greedy over both drives of the heterodyne file
+/// (the closed form on the box), and with `lookahead`.
+pub fn several_control_figures(scale: f64) -> Result<Vec<Figure>> {
+    let calls = ((5e4 * scale) as usize).max(100);
+    let file = physics::model_file::ModelFile::parse(HETERODYNE, &[])?;
+    let spec = EpisodeSpec {
+        seed: 7,
+        ..file.episode()?
+    };
+    let mut out = Vec::new();
+    for (name, lookahead) in [
+        ("greedy_two_drives", false),
+        ("greedy_two_drives_lookahead", true),
+    ] {
+        let cfg = PolicyConfig::Greedy(GreedyConfig {
+            lookahead,
+            ..GreedyConfig::default()
+        });
+        let ns = policy_ns_per_step_on(&spec, name, &|| build(&cfg), calls)?;
+        out.push(figure(
+            &format!("{name}_ns_per_step"),
+            ns,
+            "ns",
+            &format!(
+                "one greedy{} act over the drives about x and y (filter update, a 9 x 9 grid and 3 sweeps of golden-section refinement) on a recorded episode of systems/qubit-heterodyne.toml",
+                if lookahead { "=lookahead" } else { "" }
+            ),
+        ));
+    }
+    Ok(out)
 }
 
 /// `greedy_ns_per_step`, `paqs_ns_per_step` and `optimal_ns_per_step`: one act on a recorded

@@ -492,7 +492,19 @@ impl Greedy {
 
 /// The maximiser of `f` on `[lo, hi]`: the best of `n >= 2` evenly spaced points, refined by
 /// golden-section search between its neighbours (the numeric rule's search and the lookahead's).
-fn maximise_on_grid(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, n: usize) -> f64 {
+fn maximise_on_grid(f: impl FnMut(f64) -> f64, lo: f64, hi: f64, n: usize) -> f64 {
+    maximise_on_grid_to(f, lo, hi, n, 1e-12)
+}
+
+/// [`maximise_on_grid`] with the golden-section search stopped at the relative width
+/// `tolerance`.
+fn maximise_on_grid_to(
+    mut f: impl FnMut(f64) -> f64,
+    lo: f64,
+    hi: f64,
+    n: usize,
+    tolerance: f64,
+) -> f64 {
     if hi <= lo {
         return lo;
     }
@@ -512,7 +524,7 @@ fn maximise_on_grid(mut f: impl FnMut(f64) -> f64, lo: f64, hi: f64, n: usize) -
     let mut d = a + g * (b - a);
     let (mut fc, mut fd) = (f(c), f(d));
     for _ in 0..200 {
-        if b - a <= 1e-12 * (1.0 + a.abs().max(b.abs())) {
+        if b - a <= tolerance * (1.0 + a.abs().max(b.abs())) {
             break;
         }
         if fc >= fd {

@@ -3,50 +3,21 @@
 //! two-drive rule beats the same rule with the y drive held at 0, paired over the same noise;
 //! every answer lies in its box; one-control policies refuse the model.
 
-use physics::episode::ControlAxis;
+use physics::EpisodeSpec;
 use physics::model_file::{ModelFile, overrides};
-use physics::{EpisodeSpec, ModelSpec, Scheme, StateData, TargetSpec};
 use policies::episode::{run_ensemble, run_episode};
 use policies::registry::{PolicyConfig, build};
 use policies::{Greedy, GreedyConfig};
-use std::sync::Arc;
 
 /// Episode `episode` of the heterodyne file with `params` overridden.
 fn spec(params: &[(&str, f64)], episode: u64) -> EpisodeSpec {
     let path =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../systems/qubit-heterodyne.toml");
     let file = ModelFile::read(&path, &overrides(params)).unwrap();
-    let model = file.model().unwrap();
-    let [first, rest @ ..] = file.controls.as_slice() else {
-        panic!("a model file has a control");
-    };
-    let init = file.state(&model, file.initial.as_ref().unwrap()).unwrap();
-    let physics::model_file::StateChoice::Bloch(n) = file.target.clone().unwrap() else {
-        panic!("the heterodyne file's target is a Bloch vector");
-    };
     EpisodeSpec {
-        model: ModelSpec::Custom(Arc::new(file.spec.clone())),
-        scheme: Scheme::Rouchon,
-        dt: file.dt.unwrap(),
-        steps: file.steps.unwrap(),
         seed: 8,
         episode,
-        initial: StateData::from_state(&init),
-        target: TargetSpec::Bloch(n),
-        lambda_min: first.min,
-        lambda_max: first.max,
-        initial_control: first.initial_or_default(),
-        delay_steps: 0,
-        detector_bandwidth: 0.0,
-        more_controls: rest
-            .iter()
-            .map(|c| ControlAxis {
-                min: c.min,
-                max: c.max,
-                initial: c.initial_or_default(),
-            })
-            .collect(),
-        target_follows_drift: false,
+        ..file.episode().unwrap()
     }
 }
 

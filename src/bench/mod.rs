@@ -179,6 +179,7 @@ fn paper_qubit_spec(steps: usize, seed: u64, episode: u64) -> Result<EpisodeSpec
 /// paper's timing comparison) and the recurrent baselines'.
 fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
     let (mut out, paqs_ns) = policies::figures::analytic_figures(scale)?;
+    out.extend(policies::figures::several_control_figures(scale)?);
     out.extend(learning::figures::transformer_figures(scale, paqs_ns)?);
     out.extend(learning::figures::recurrent_figures(scale)?);
     Ok(out)

@@ -24,7 +24,8 @@ pub struct DemoArgs {
     /// The episodes (model flags, --steps, --seed, ...): the paper's qubit example by default.
     #[command(flatten)]
     pub episode: EpisodeArgs,
-    /// Policies to compare, comma-separated [default: transformer,greedy,paqs,random,zero].
+    /// Policies to compare, comma-separated [default: transformer,greedy,paqs,random,zero; with
+    /// --model-file greedy,greedy=lookahead,paqs,random,zero, less those that cannot serve it].
     #[arg(long, value_delimiter = ',')]
     pub policy: Vec<String>,
     /// Weights of the transformer: a folder written by `qloop train` or a shipped model
@@ -68,7 +69,7 @@ fn servable(
 ) -> Result<(Vec<String>, Built)> {
     let (mut keep_names, mut keep) = (Vec::new(), Vec::new());
     for (name, mut policy) in names.into_iter().zip(built) {
-        match policy.reset(spec) {
+        match policies::check_controls(policy.as_ref(), spec).and_then(|()| policy.reset(spec)) {
             Ok(()) => {
                 keep_names.push(name);
                 keep.push(policy);
@@ -85,8 +86,15 @@ fn servable(
 
 /// Runs the demo and returns each policy's reports (also used by tests).
 pub fn run_demo(args: &DemoArgs, recording: Option<&std::path::Path>) -> Result<Vec<PolicyResult>> {
-    let policies = policies::registry::or_compared(&args.policy);
     let episodes = args.episode.episodes(200)?;
+    // A model file's system is compared as `qloop eval --model-file` compares it.
+    let policies = match (&episodes.file, args.policy.is_empty()) {
+        (Some(_), true) => super::eval_file::FILE_COMPARED
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+        _ => policies::registry::or_compared(&args.policy),
+    };
     episodes.check_memory(policies.len() as u64, "qloop demo")?;
     let specs = episodes.specs();
     // Every policy is built (and its weights loaded) before any node starts.
@@ -242,10 +250,20 @@ pub fn run(args: DemoArgs) -> Result<()> {
     curves_png(
         &png,
         &format!(
-            "mean fidelity to the target, {} episodes per policy",
+            "{}: mean fidelity to the {}, {} episodes per policy",
+            episodes.first.model.name(),
+            if episodes.first.target_follows_drift {
+                "moving reference"
+            } else {
+                "target"
+            },
             episodes.count
         ),
-        "t (1/kappa)",
+        if episodes.file.is_some() {
+            "t (the model's time unit)"
+        } else {
+            "t (1/kappa)"
+        },
         "fidelity",
         &curves,
     )?;

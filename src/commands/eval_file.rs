@@ -74,7 +74,9 @@ pub fn run(e: FileEval<'_>) -> Result<()> {
     for name in &names {
         let make = || learning::policy_by_name(name, None);
         let mut probe = make()?;
-        if let Err(err) = probe.reset(&first) {
+        if let Err(err) =
+            policies::check_controls(probe.as_ref(), &first).and_then(|()| probe.reset(&first))
+        {
             if defaults {
                 eprintln!("note: {name} is left out: {err}");
                 continue;

@@ -858,6 +858,57 @@ impl ModelFile {
         }
     }
 
+    /// The episode the file writes down, as `qloop sim --model-file` serves it without other
+    /// flags (seed 0, episode 0, its scheme or Rouchon): the file must give `[episode]`'s `dt`
+    /// and `steps`, `[initial]` and `[target]` (the command line supplies defaults for the
+    /// ones a file leaves out).
+    pub fn episode(&self) -> Result<crate::EpisodeSpec> {
+        let model = self.model()?;
+        let missing = |what: &str| invalid(format!("the file gives no {what}"));
+        let initial = self.state(
+            &model,
+            self.initial.as_ref().ok_or_else(|| missing("[initial]"))?,
+        )?;
+        let target = self.target_spec(
+            &model,
+            self.target.as_ref().ok_or_else(|| missing("[target]"))?,
+        )?;
+        let [first, rest @ ..] = self.controls.as_slice() else {
+            return Err(missing("control"));
+        };
+        let scheme = self.scheme.unwrap_or_default();
+        let spec = crate::EpisodeSpec {
+            model: crate::ModelSpec::Custom(std::sync::Arc::new(self.spec.clone())),
+            scheme,
+            dt: self.dt.ok_or_else(|| missing("episode.dt"))?,
+            steps: self.steps.ok_or_else(|| missing("episode.steps"))?,
+            seed: 0,
+            episode: 0,
+            initial: crate::StateData::from_state(&if scheme.pure_states() {
+                initial
+            } else {
+                initial.into_density()
+            }),
+            target,
+            lambda_min: first.min,
+            lambda_max: first.max,
+            initial_control: first.initial_or_default(),
+            delay_steps: 0,
+            detector_bandwidth: 0.0,
+            more_controls: rest
+                .iter()
+                .map(|c| crate::episode::ControlAxis {
+                    min: c.min,
+                    max: c.max,
+                    initial: c.initial_or_default(),
+                })
+                .collect(),
+            target_follows_drift: self.target_follows_drift,
+        };
+        spec.validate()?;
+        Ok(spec)
+    }
+
     /// The target `choice` names, as an episode's target: a Bloch target on a model whose
     /// first factor is a qubit, else the pure state (a mixed state is refused).
     pub fn target_spec(&self, model: &dyn Model, choice: &StateChoice) -> Result<TargetSpec> {

@@ -12,10 +12,10 @@
 //!
 //! The search: a product grid over the box (at least 9 points per control and at least
 //! [`super::GreedyConfig::grid`] in all), then coordinate-wise refinement about the best point
-//! (a grid and golden-section search along each control in turn, at halving widths), each move
-//! kept only where it raises the fidelity.
+//! (a grid and golden-section search along each control in turn, at halving widths, to 1e-9),
+//! each move kept only where it raises the fidelity.
 
-use super::{GreedyConfig, maximise_on_grid};
+use super::{GreedyConfig, cross, dot, maximise_on_grid_to};
 use crate::common::{C, DelayPredictor, MAX_PREDICTED_DIM, qubit_bloch};
 use crate::{PolicyError, Result};
 use nalgebra::{DMatrix, SymmetricEigen};
@@ -26,6 +26,10 @@ const MIN_POINTS_PER_CONTROL: usize = 9;
 
 /// Sweeps of the coordinate-wise refinement.
 const SWEEPS: usize = 3;
+
+/// Relative width at which each line search of the refinement stops (the controls' precision,
+/// far below what a record's noise resolves).
+const LINE_TOLERANCE: f64 = 1e-9;
 
 /// The objective the rule maximises over the controls.
 #[derive(Debug)]
@@ -69,24 +73,16 @@ fn pauli_part(h: &DMatrix<C>) -> [f64; 3] {
     [h[(1, 0)].re, h[(1, 0)].im, 0.5 * (h[(0, 0)] - h[(1, 1)]).re]
 }
 
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
 /// `Tr[A B]` of two dense matrices.
 fn trace_product(a: &DMatrix<C>, b: &DMatrix<C>) -> f64 {
-    a.iter()
-        .zip(b.transpose().iter())
-        .map(|(x, y)| (x * y).re)
-        .sum()
+    let n = a.nrows();
+    let mut sum = 0.0;
+    for i in 0..n {
+        for j in 0..n {
+            sum += (a[(i, j)] * b[(j, i)]).re;
+        }
+    }
+    sum
 }
 
 impl SeveralRule {
@@ -288,7 +284,7 @@ fn search(axes: &[(f64, f64)], grid: usize, mut f: impl FnMut(&[f64]) -> f64) ->
             let (lo, hi) = axes[k];
             let (a, b) = ((best[k] - widths[k]).max(lo), (best[k] + widths[k]).min(hi));
             let mut trial = best;
-            let t = maximise_on_grid(
+            let t = maximise_on_grid_to(
                 |t| {
                     trial[k] = t;
                     f(&trial)
@@ -296,6 +292,7 @@ fn search(axes: &[(f64, f64)], grid: usize, mut f: impl FnMut(&[f64]) -> f64) ->
                 a,
                 b,
                 5,
+                LINE_TOLERANCE,
             );
             trial[k] = t;
             let v = f(&trial);
