@@ -1811,6 +1811,8 @@ fn the_bridge_serves_a_two_channel_two_control_model_file_to_qloop_control() {
             "2",
             "--timeout-ms",
             "5000",
+            "--write-record",
+            dir.join("het.csv").to_str().unwrap(),
         ],
     );
     let mcap = dir.join("het.mcap");
@@ -1885,6 +1887,52 @@ fn the_bridge_serves_a_two_channel_two_control_model_file_to_qloop_control() {
         out.status.success() && text.contains("80 controls identical"),
         "{text} {}",
         String::from_utf8_lossy(&out.stderr)
+    );
+    // The bridge's own record (two values per dr and per applied cell) played back through the
+    // same spec: greedy answers alike, so the second record is the first, byte for byte (the
+    // published values are sent as they are, not filtered by the detector a second time).
+    let csv = dir.join("het.csv");
+    let replayed = dir.join("het-replayed.csv");
+    let (mut b, log) = bridge(
+        &dir,
+        &schema,
+        &endpoint,
+        "het-file",
+        &[
+            "--spec",
+            spec_path.to_str().unwrap(),
+            "--replay",
+            csv.to_str().unwrap(),
+            "--timeout-ms",
+            "5000",
+            "--write-record",
+            replayed.to_str().unwrap(),
+        ],
+    );
+    let mut c = control(&endpoint, "het-file", "greedy", 2, &[]);
+    wait_with_timeout(
+        &mut b,
+        Duration::from_secs(40),
+        "bridge (two-channel replay)",
+    );
+    wait_with_timeout(
+        &mut c,
+        Duration::from_secs(10),
+        "qloop control (two-channel replay)",
+    );
+    let file = read_json(&dir.join("het-file.json"), &log);
+    assert_eq!(file["source"], "replay", "{file}");
+    let first = std::fs::read_to_string(&csv).unwrap();
+    assert!(
+        first
+            .lines()
+            .nth(1)
+            .is_some_and(|l| l.matches(';').count() == 2),
+        "{first}"
+    );
+    assert!(
+        first == std::fs::read_to_string(&replayed).unwrap(),
+        "replaying the two-channel record gave other controls"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -324,10 +324,12 @@ class OperatorModel:
 # Recorded measurement records
 
 
-def read_record(path, steps):
+def read_record(path, steps, channels=1):
     """Episodes of dr values from a file: a CSV with a header naming a `dr` column (and
     optionally an `episode` column that groups rows), or one number per line, cut into blocks
-    of `steps`. Lines starting with '#' are skipped."""
+    of `steps`. Lines starting with '#' are skipped. With several record channels each `dr`
+    cell holds one value per channel joined by ';' (what --write-record writes), and each step's
+    dr is then a list."""
     try:
         with open(path, newline="") as f:
             lines = [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
@@ -353,6 +355,10 @@ def read_record(path, steps):
         headerless = False
     groups: list[list[float]] = []
     if headerless:
+        if channels != 1:
+            raise BridgeError(
+                f"{path}: one number per line is a one-channel record; the spec has {channels} channels (write a CSV with a dr column, values joined by ';')"
+            )
         values = [number(ln.strip(), f"line {i + 1}") for i, ln in enumerate(lines)]
         if len(values) % steps:
             raise BridgeError(f"{path}: {len(values)} values are not a whole number of episodes of --steps {steps}")
@@ -365,7 +371,13 @@ def read_record(path, steps):
         current = None
         for i, row in enumerate(reader):
             where = f"row {i + 2}"
-            v = number((row.get("dr") or "").strip(), where)
+            cells = (row.get("dr") or "").strip().split(";")
+            if len(cells) != channels:
+                raise BridgeError(
+                    f"{path}: {where}: {len(cells)} dr values, the spec has {channels} record channels"
+                )
+            values = [number(c.strip(), where) for c in cells]
+            v = values[0] if channels == 1 else values
             if by_episode:
                 ep = (row.get("episode") or "").strip()
                 if ep != current:
@@ -590,7 +602,9 @@ class Bridge:
         # A loop delay K: each answer is held over the interval K after the next (docs/physics.md).
         pending = deque([initial] * spec.delay_steps)
         # A detector of finite bandwidth publishes y_k = a y_{k-1} + (1 - a) dr_k (docs/protocol.md).
-        pole = math.exp(-spec.detector_bandwidth * spec.dt) if spec.detector_bandwidth > 0 else None
+        # A replayed record is what was published already: it is sent as it is.
+        filtered = spec.detector_bandwidth > 0 and not isinstance(source, ReplaySource)
+        pole = math.exp(-spec.detector_bandwidth * spec.dt) if filtered else None
         published = None
         start = time.monotonic()
         for k in range(spec.steps):
@@ -892,7 +906,8 @@ def serve(a):
     """Runs the bridge; returns the summary."""
     msgs = Messages(a.schema)
     base = read_spec_file(msgs, a.spec) if a.spec else None
-    records = read_record(a.replay, base.steps if base else a.steps) if a.replay else None
+    channels = len(base.model.custom.channels) if base is not None and base.model.WhichOneof("model") == "custom" else 1
+    records = read_record(a.replay, base.steps if base else a.steps, channels) if a.replay else None
     if importlib.util.find_spec("zenoh") is None:
         raise BridgeError("the eclipse-zenoh package is missing; pip install eclipse-zenoh==1.10.2")
     n_episodes = len(records) if records is not None else a.episodes
