@@ -596,7 +596,7 @@ class Bridge:
             target = (spec.target.bloch.x, spec.target.bloch.y, spec.target.bloch.z)
         trace = EpisodeTrace()
         # Controls are tuples, one value per control Hamiltonian (control 1 first).
-        initial = (spec.initial_control,) + tuple(a.initial for a in spec.more_controls)
+        initial = (spec.initial_control,) + tuple(axis.initial for axis in spec.more_controls)
         lam = initial  # the newest accepted answer (or fallback)
         applied = lam  # the controls held over the interval
         # A loop delay K: each answer is held over the interval K after the next (docs/physics.md).
