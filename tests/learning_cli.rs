@@ -574,3 +574,94 @@ fn a_transformer_fine_tunes_on_the_regret_over_its_own_episodes() {
     assert!(tuned.join("model.safetensors").exists());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A model file's two-level system through the learning chain: `qloop dataset --model-file`
+/// (the Rabi example, its moving reference, the lookahead teacher) writes the file's model
+/// into the data, a tiny transformer trained on them serves that model in `qloop eval
+/// --model-file` (`transformer@<folder>`) and refuses another; the two-channel, two-control
+/// heterodyne file is refused by the dataset with the reason.
+#[test]
+fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
+    let dir = std::env::temp_dir().join(format!("qloop-learn-file-{}", std::process::id()));
+    let (data, model) = (dir.join("data"), dir.join("model"));
+    let system = |f: &str| format!("{}/systems/{f}", env!("CARGO_MANIFEST_DIR"));
+    let d = json(&[
+        "dataset",
+        "--model-file",
+        &system("qubit-dispersive.toml"),
+        "--teacher",
+        "greedy=lookahead",
+        "--out",
+        data.to_str().unwrap(),
+        "--trajectories",
+        "48",
+        "--steps",
+        "30",
+        "--json",
+    ]);
+    assert_eq!(d["trajectories"], 48);
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("metadata.json")).unwrap()).unwrap();
+    let text = meta.to_string();
+    assert!(text.contains("qubit-dispersive"), "{text}");
+    assert!(text.contains("\"target_follows_drift\":true"), "{text}");
+    let t = json(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--max-steps",
+        "30",
+        "--batch",
+        "8",
+        "--lr",
+        "3e-3",
+        "--json",
+    ]);
+    assert!(t["best_val_loss"].as_f64().unwrap() < t["initial_val_loss"].as_f64().unwrap());
+    let served = format!("transformer@{}", model.display());
+    let e = json(&[
+        "eval",
+        "--model-file",
+        &system("qubit-dispersive.toml"),
+        "--steps",
+        "30",
+        "--policy",
+        &format!("{served},zero"),
+        "--trajectories",
+        "16",
+        "--json",
+    ]);
+    let rows = e["policies"].as_array().unwrap();
+    assert_eq!(rows[0]["policy"], served.as_str());
+    assert!(
+        rows[0]["final_fidelity"]["mean"]
+            .as_f64()
+            .unwrap()
+            .is_finite()
+    );
+    fails_with(
+        &[
+            "eval",
+            "--model-file",
+            &system("qubit.toml"),
+            "--policy",
+            &served,
+        ],
+        "trained for the qubit-dispersive model, not qubit",
+    );
+    fails_with(
+        &[
+            "dataset",
+            "--model-file",
+            &system("qubit-heterodyne.toml"),
+            "--out",
+            dir.join("het").to_str().unwrap(),
+        ],
+        "2 channels and 2 controls",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,4 +1,5 @@
-//! `qloop dataset`: teacher trajectories on the qubit or the qubit + cavity model for training
+//! `qloop dataset`: teacher trajectories on the qubit, the qubit + cavity model or a model
+//! file's two-level system for training
 //! (safetensors shards + JSON); with `--driver` a trained policy drives the episodes and the
 //! teacher labels them (DAgger data, [`learning::dataset`]).
 
@@ -8,11 +9,13 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use learning::dataset::{CavityMode, Driver};
 use learning::{Bins, DatasetConfig, dataset};
-use physics::ModelSpec;
+use physics::model_file::ModelFile;
 use physics::{MAX_STEPS, presets};
+use physics::{ModelSpec, TargetSpec};
 use policies::{Draw, ExploreConfig, PolicyConfig};
 use serde_json::json;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Options of `qloop dataset`.
@@ -23,7 +26,9 @@ pub struct DatasetArgs {
     pub out: PathBuf,
     /// Model and parameters: `--model qubit` or `qubit-cavity` (the qubit coupled to a damped
     /// cavity mode that starts in vacuum; the record is the cavity output's), with the model
-    /// flags of every command (`--eta`, `--eps`, `--kappa`; `--omega`, `--g`, `--d`).
+    /// flags of every command (`--eta`, `--eps`, `--kappa`; `--omega`, `--g`, `--d`); or
+    /// `--model-file F` (with `--param`): a two-level system with one record channel and one
+    /// control, its episode's dt, steps, bound and target the defaults.
     #[command(flatten)]
     pub model: ModelArgs,
     /// Teacher policy: greedy (maximises the qubit's reduced fidelity), greedy=joint (the
@@ -67,12 +72,13 @@ pub struct DatasetArgs {
     /// Steps per trajectory, 1..=4294967295 [default: qubit 100, qubit-cavity 2000].
     #[arg(long, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub steps: Option<usize>,
-    /// Time step, > 0.
-    #[arg(long, default_value_t = presets::QUBIT_DT, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub dt: f64,
-    /// Control bound L > 0 (controls in [-L, L]).
-    #[arg(long = "lambda-max", default_value_t = presets::QUBIT_LAMBDA_MAX, allow_hyphen_values = true, value_parser = flags::finite)]
-    pub lambda_max: f64,
+    /// Time step, > 0 [default: 0.03; a model file's episode.dt].
+    #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
+    pub dt: Option<f64>,
+    /// Control bound L > 0 (controls in [-L, L]) [default: 4; a model file's bound, which
+    /// must then be symmetric].
+    #[arg(long = "lambda-max", allow_hyphen_values = true, value_parser = flags::finite)]
+    pub lambda_max: Option<f64>,
     /// Number of control bins over [-L, L], >= 2.
     #[arg(long, default_value_t = 51, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub bins: usize,
@@ -80,9 +86,10 @@ pub struct DatasetArgs {
     /// sphere).
     #[arg(long = "mixed-fraction", default_value_t = 0.5, allow_hyphen_values = true, value_parser = flags::finite)]
     pub mixed_fraction: f64,
-    /// Target state as a unit Bloch vector `x,y,z` [default: 0,1,0, i.e. (|0> + i|1>)/sqrt2].
-    #[arg(long, default_value = "0,1,0", allow_hyphen_values = true)]
-    pub target: String,
+    /// Target state as a unit Bloch vector `x,y,z` [default: 0,1,0, i.e. (|0> + i|1>)/sqrt2;
+    /// a model file's target].
+    #[arg(long, allow_hyphen_values = true)]
+    pub target: Option<String>,
     /// Seed.
     #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
@@ -180,6 +187,53 @@ fn explore(args: &DatasetArgs, teacher: &PolicyConfig) -> Result<Option<ExploreC
     }))
 }
 
+/// What a model file gives a dataset: its episode's step, length, symmetric control bound and
+/// Bloch target.
+struct FileDefaults {
+    dt: f64,
+    steps: usize,
+    lambda_max: f64,
+    target: [f64; 3],
+    follows_drift: bool,
+}
+
+impl FileDefaults {
+    /// The defaults of `file`, if there is one; a file whose episode cannot make a dataset
+    /// for the networks is refused with the reason (asymmetric bounds unless `--lambda-max`
+    /// replaces them, `bound_given`).
+    fn of(file: Option<&ModelFile>, bound_given: bool) -> Result<Option<Self>> {
+        let Some(f) = file else {
+            return Ok(None);
+        };
+        let spec = f.episode().context("--model-file")?;
+        let model = spec.model.build()?;
+        let (dim, channels, controls) = (model.dim(), model.channels().len(), model.controls());
+        if dim != 2 || channels != 1 || controls != 1 {
+            bail!(
+                "--model-file: the networks read a two-level system's one record channel and answer one control; {} has dimension {dim}, {channels} channels and {controls} controls",
+                model.name()
+            );
+        }
+        if spec.lambda_min != -spec.lambda_max && !bound_given {
+            bail!(
+                "--model-file: the networks' bins cover [-L, L]; the file's control lies in [{}, {}] (give --lambda-max)",
+                spec.lambda_min,
+                spec.lambda_max
+            );
+        }
+        let TargetSpec::Bloch(target) = spec.target else {
+            bail!("--model-file: the networks are trained for a qubit's Bloch-vector target");
+        };
+        Ok(Some(Self {
+            dt: spec.dt,
+            steps: spec.steps,
+            lambda_max: spec.lambda_max,
+            target,
+            follows_drift: spec.target_follows_drift,
+        }))
+    }
+}
+
 /// `--explore-draw`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum ExploreDraw {
@@ -196,7 +250,8 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         bail!("--phi: qloop dataset records the x quadrature only (phi = 0)");
     }
     // (eta, eps, kappa) of the measured channel, and the cavity mode if there is one.
-    let (params, cavity) = match args.model.spec(1)? {
+    let (spec, file) = args.model.spec_and_file(1)?;
+    let (params, cavity) = match spec {
         ModelSpec::Qubit(p) => {
             if matches!(teacher, PolicyConfig::Greedy(ref g) if !g.reduced) {
                 bail!("--teacher greedy=joint needs --model qubit-cavity");
@@ -214,21 +269,28 @@ pub fn run(args: DatasetArgs) -> Result<()> {
             };
             ((p.eta, p.eps, p.kappa), Some(mode))
         }
-        ModelSpec::Custom(_) => {
-            bail!(
-                "qloop dataset makes the teacher datasets of the built-in qubit models; a model file is not one of them"
-            )
-        }
+        // A model file's system: its operators, with its episode's defaults below.
+        ModelSpec::Custom(_) => ((0.0, 0.0, 0.0), None),
         ModelSpec::Ising(_) => {
             bail!(
                 "unknown --model \"ising\" for qloop dataset (expected qubit or qubit-cavity; the chain's decision transformer makes its own data: qloop train --policy decision-transformer)"
             )
         }
     };
-    let default_steps = if cavity.is_some() {
-        presets::CAVITY_STEPS
-    } else {
-        presets::QUBIT_STEPS
+    let from_file = FileDefaults::of(file.as_ref(), args.lambda_max.is_some())?;
+    let default_steps = match (&from_file, &cavity) {
+        (Some(f), _) => f.steps,
+        (None, Some(_)) => presets::CAVITY_STEPS,
+        (None, None) => presets::QUBIT_STEPS,
+    };
+    let lambda_max = args
+        .lambda_max
+        .or(from_file.as_ref().map(|f| f.lambda_max))
+        .unwrap_or(presets::QUBIT_LAMBDA_MAX);
+    let target = match (&args.target, &from_file) {
+        (Some(t), _) => parse_bloch(t).context("--target")?,
+        (None, Some(f)) => f.target,
+        (None, None) => DatasetConfig::default().target,
     };
     let cfg = DatasetConfig {
         teacher,
@@ -236,20 +298,27 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         eps: params.1,
         kappa: params.2,
         cavity,
-        dt: args.dt,
+        dt: args
+            .dt
+            .or(from_file.as_ref().map(|f| f.dt))
+            .unwrap_or(presets::QUBIT_DT),
         steps: args.steps.unwrap_or(default_steps),
-        lambda_max: args.lambda_max,
+        lambda_max,
         trajectories: args.trajectories,
         mixed_fraction: args.mixed_fraction,
         seed: args.seed,
-        target: parse_bloch(&args.target).context("--target")?,
+        target,
         bins: Bins {
             count: args.bins,
-            min: -args.lambda_max,
-            max: args.lambda_max,
+            min: -lambda_max,
+            max: lambda_max,
         },
+        custom: file.as_ref().map(|f| Arc::new(f.spec.clone())),
+        target_follows_drift: from_file.as_ref().is_some_and(|f| f.follows_drift),
         ..DatasetConfig::default()
     };
+    cfg.validate()
+        .map_err(|e| anyhow::anyhow!("--model-file: {e}"))?;
     check(&cfg)?;
     if args.driver_weights.is_some() && args.driver.is_none() {
         bail!("--driver-weights needs --driver");

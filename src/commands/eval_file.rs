@@ -72,7 +72,12 @@ pub fn run(e: FileEval<'_>) -> Result<()> {
     };
     let mut rows = Vec::new();
     for name in &names {
-        let make = || learning::policy_by_name(name, None);
+        // `<network>@<weights>`: a learned policy with those weights (a `qloop train` folder).
+        let (base, weights) = match name.split_once('@') {
+            Some((p, w)) => (p, Some(w)),
+            None => (name.as_str(), None),
+        };
+        let make = || learning::policy_by_name(base, weights);
         let mut probe = make()?;
         if let Err(err) =
             policies::check_controls(probe.as_ref(), &first).and_then(|()| probe.reset(&first))

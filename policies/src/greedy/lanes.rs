@@ -112,6 +112,11 @@ impl GreedyLanes {
         if spec.delay_steps > 0 && config.compensate {
             return Ok(None);
         }
+        // Nor a moving target, nor several controls (the one-trajectory policy refuses or
+        // serves those).
+        if spec.target_follows_drift || spec.controls() > 1 {
+            return Ok(None);
+        }
         spec.validate()?;
         let model = spec.model.build()?;
         if model.dim() != 2 {

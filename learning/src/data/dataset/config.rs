@@ -5,13 +5,15 @@
 
 use crate::data::bins::Bins;
 use crate::error::{LearningError, Result};
-use physics::models::{ModelSpec, QubitCavityParams, QubitParams};
+use physics::Model;
+use physics::models::{CustomModel, CustomSpec, ModelSpec, QubitCavityParams, QubitParams};
 use physics::presets;
 use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
 use policies::{ExploreConfig, GreedyConfig, Policy, PolicyConfig};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 /// The cavity mode of a dataset on the qubit + cavity model (`docs/physics.md`,
 /// system 2). The mode starts in vacuum; the dataset's `kappa` is then the cavity's decay
@@ -79,6 +81,13 @@ pub struct DatasetConfig {
     /// decisions a uniform random control with the given probability ([`policies::explored`]);
     /// `None` (the default): none.
     pub explore: Option<ExploreConfig>,
+    /// A model given by its operators (a model file's) in place of the qubit: a two-level
+    /// system with one record channel and one control, whose `eta`, `eps` and `kappa` are its
+    /// operators' (the fields above are then unused). `None` (the default): the qubit, or
+    /// the qubit + cavity model.
+    pub custom: Option<Arc<CustomSpec>>,
+    /// The target follows the drift ([`EpisodeSpec::target_follows_drift`]). Default false.
+    pub target_follows_drift: bool,
 }
 
 /// Which policy drove a driven dataset ([`DatasetConfig::driver`]), as given on the command
@@ -118,6 +127,8 @@ impl Default for DatasetConfig {
             cavity: None,
             driver: None,
             explore: None,
+            custom: None,
+            target_follows_drift: false,
         }
     }
 }
@@ -138,6 +149,17 @@ impl DatasetConfig {
         if let Some(e) = &self.explore {
             e.validate().map_err(LearningError::Config)?;
         }
+        if let Some(c) = &self.custom {
+            let m = CustomModel::new(c)?;
+            let (dim, channels, controls) = (m.dim(), m.channels().len(), m.controls());
+            if dim != 2 || channels != 1 || controls != 1 || !m.has_qubit() || self.cavity.is_some()
+            {
+                return Err(LearningError::Config(format!(
+                    "the networks read a two-level system's one record channel and answer one control; {} has dimension {dim}, {channels} channels and {controls} controls",
+                    c.name
+                )));
+            }
+        }
         self.spec(0, [0.0, 0.0, 1.0])?.validate()?;
         Ok(())
     }
@@ -150,6 +172,9 @@ impl DatasetConfig {
 
     /// The model of the trajectories.
     pub fn model(&self) -> ModelSpec {
+        if let Some(c) = &self.custom {
+            return ModelSpec::Custom(c.clone());
+        }
         match &self.cavity {
             None => ModelSpec::Qubit(QubitParams {
                 eps: self.eps,
@@ -192,7 +217,7 @@ impl DatasetConfig {
             delay_steps: 0,
             detector_bandwidth: 0.0,
             more_controls: Vec::new(),
-            target_follows_drift: false,
+            target_follows_drift: self.target_follows_drift,
         })
     }
 
@@ -258,10 +283,12 @@ impl DatasetConfig {
                 self.dt, spec.dt
             ));
         }
-        if spec.target_follows_drift {
-            return Some(
-                "trained for a fixed target, the episode's target follows the drift".into(),
-            );
+        if spec.target_follows_drift != self.target_follows_drift {
+            return Some(if self.target_follows_drift {
+                "trained for a target that follows the drift, the episode's is fixed".into()
+            } else {
+                "trained for a fixed target, the episode's target follows the drift".into()
+            });
         }
         // The teachers' episodes run the ideal loop.
         if spec.delay_steps > 0 {

@@ -6,7 +6,8 @@ use physics::models::ModelSpec;
 use physics::{EpisodeSpec, State};
 
 /// The initial-state token's 8 numbers of an episode: its qubit's initial state (on the
-/// qubit + cavity model the qubit's reduced state). An error for models without a qubit.
+/// qubit + cavity model the qubit's reduced state; a two-level model file's state). An error
+/// for models without a qubit.
 pub fn episode_features(spec: &EpisodeSpec) -> Result<[f32; 8]> {
     let initial = spec.initial.to_state()?;
     let qubit = match &spec.model {
@@ -17,10 +18,12 @@ pub fn episode_features(spec: &EpisodeSpec) -> Result<[f32; 8]> {
             p.d,
             physics::Keep::First,
         )?),
+        // A two-level model given by its operators (a model file's): its state is the token's.
+        ModelSpec::Custom(c) if c.dim == 2 => initial,
         ModelSpec::Custom(c) => {
             return Err(LearningError::Config(format!(
-                "the networks are trained on the built-in qubit models, not on {} (a model given by its operators)",
-                c.name
+                "the initial-state token is a two-level state; {} has dimension {}",
+                c.name, c.dim
             )));
         }
         other => {
