@@ -579,7 +579,8 @@ fn a_transformer_fine_tunes_on_the_regret_over_its_own_episodes() {
 /// (the Rabi example, its moving reference, the lookahead teacher) writes the file's model
 /// into the data, a tiny transformer trained on them serves that model in `qloop eval
 /// --model-file` (`transformer@<folder>`) and refuses another; the two-channel, two-control
-/// heterodyne file is refused by the dataset with the reason.
+/// heterodyne file is refused by the dataset with the reason; the shipped qubit file's data
+/// are the built-in qubit's, byte for byte.
 #[test]
 fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
     let dir = std::env::temp_dir().join(format!("qloop-learn-file-{}", std::process::id()));
@@ -662,6 +663,21 @@ fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
             dir.join("het").to_str().unwrap(),
         ],
         "2 channels and 2 controls",
+    );
+    // The shipped qubit file is the built-in qubit: the same data, byte for byte.
+    let shard = |args: &[&str], name: &str| {
+        let out = dir.join(name);
+        let common = ["--trajectories", "16", "--seed", "4", "--json", "--out"];
+        json(&[args, &common[..], &[out.to_str().unwrap()][..]].concat());
+        std::fs::read(out.join("shard-00000.safetensors")).unwrap()
+    };
+    let file = shard(
+        &["dataset", "--model-file", &system("qubit.toml")],
+        "from-file",
+    );
+    assert!(
+        file == shard(&["dataset"], "built-in"),
+        "the file's data differ"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -1,7 +1,6 @@
 //! `qloop dataset`: teacher trajectories on the qubit, the qubit + cavity model or a model
-//! file's two-level system for training
-//! (safetensors shards + JSON); with `--driver` a trained policy drives the episodes and the
-//! teacher labels them (DAgger data, [`learning::dataset`]).
+//! file's two-level system for training (safetensors shards + JSON); with `--driver` a trained
+//! policy drives the episodes and the teacher labels them (DAgger data, [`learning::dataset`]).
 
 use crate::args::{ModelArgs, flag_error, parse_bloch};
 use crate::{flags, footprint};
