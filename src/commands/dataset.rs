@@ -316,8 +316,6 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         target_follows_drift: from_file.as_ref().is_some_and(|f| f.follows_drift),
         ..DatasetConfig::default()
     };
-    cfg.validate()
-        .map_err(|e| anyhow::anyhow!("--model-file: {e}"))?;
     check(&cfg)?;
     if args.driver_weights.is_some() && args.driver.is_none() {
         bail!("--driver-weights needs --driver");
