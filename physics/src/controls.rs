@@ -43,6 +43,21 @@ impl Controls {
         })
     }
 
+    /// `first` followed by `rest` (the wire's `applied` and `more_applied`, `lambda` and
+    /// `more_lambda`), or `None` unless they are at most [`MAX_CONTROLS`].
+    pub fn from_parts(first: f64, rest: &[f64]) -> Option<Self> {
+        if rest.len() >= MAX_CONTROLS {
+            return None;
+        }
+        let mut values = [0.0; MAX_CONTROLS];
+        values[0] = first;
+        values[1..=rest.len()].copy_from_slice(rest);
+        Some(Self {
+            len: 1 + rest.len() as u8,
+            values,
+        })
+    }
+
     /// The first control (the only one of a one-control model).
     pub fn first(&self) -> f64 {
         self.values[0]
@@ -113,6 +128,11 @@ mod tests {
             Controls::from_slice(&[1.0, 2.0]).unwrap().to_string(),
             "1, 2"
         );
+        assert_eq!(
+            Controls::from_parts(1.0, &[2.0, 3.0]),
+            Controls::from_slice(&[1.0, 2.0, 3.0])
+        );
+        assert!(Controls::from_parts(1.0, &[0.0; MAX_CONTROLS]).is_none());
         assert_ne!(
             Controls::one(1.0),
             Controls::from_slice(&[1.0, 0.0]).unwrap()

@@ -3,8 +3,10 @@
 //! drive rotates the qubit, and feedback keeps it in phase with a clock that rotates alike).
 //! `exp(-i H_drift t)` comes from one dense eigendecomposition of `H_drift`.
 
+use crate::ensemble::Target;
 use crate::error::{PhysicsError, Result};
 use crate::models::Model;
+use crate::state::State;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use num_complex::Complex64;
 
@@ -45,19 +47,48 @@ impl DriftFrame {
         }
         &self.vectors * c
     }
+}
 
-    /// The Bloch vector `n` of a qubit state carried for time `t` (a two-level model).
-    pub fn carry_bloch(&self, n: [f64; 3], t: f64) -> Result<[f64; 3]> {
-        if self.values.len() != 2 {
-            return Err(PhysicsError::InvalidState(format!(
-                "a Bloch-vector target follows the drift of a bare qubit (dimension 2), not of dimension {}; give the target's amplitudes",
-                self.values.len()
-            )));
-        }
-        let crate::State::Pure(psi) = crate::State::pure_from_bloch(n)? else {
-            unreachable!("pure_from_bloch gives a state vector")
+/// A target carried by the drift: its state at time 0 and `exp(-i H_drift t)`, shared by the
+/// simulator's probe and the rules that aim at it.
+#[derive(Clone, Debug)]
+pub struct MovingTarget {
+    psi: DVector<C>,
+    frame: DriftFrame,
+}
+
+impl MovingTarget {
+    /// `target` carried by `model`'s drift. A Bloch-vector target follows the drift of a bare
+    /// qubit (a two-level model) only.
+    pub fn new(model: &dyn Model, target: &Target) -> Result<Self> {
+        let frame = DriftFrame::of(model)?;
+        let psi = match target {
+            Target::Bloch(n) => {
+                if model.dim() != 2 {
+                    return Err(PhysicsError::InvalidState(format!(
+                        "a Bloch-vector target follows the drift of a bare qubit (dimension 2), not of dimension {}; give the target's amplitudes",
+                        model.dim()
+                    )));
+                }
+                let State::Pure(psi) = State::pure_from_bloch(*n)? else {
+                    unreachable!("pure_from_bloch gives a state vector")
+                };
+                psi
+            }
+            Target::Pure(v) if v.len() != model.dim() => {
+                return Err(PhysicsError::DimensionMismatch {
+                    expected: model.dim(),
+                    got: v.len(),
+                });
+            }
+            Target::Pure(v) => v.clone(),
         };
-        crate::State::Pure(self.carry(&psi, t)).bloch_vector()
+        Ok(Self { psi, frame })
+    }
+
+    /// The target as it stands at time `t`.
+    pub fn at(&self, t: f64) -> DVector<C> {
+        self.frame.carry(&self.psi, t)
     }
 }
 
@@ -75,9 +106,9 @@ mod tests {
             ..Default::default()
         })
         .unwrap();
-        let frame = DriftFrame::of(&q).unwrap();
+        let target = MovingTarget::new(&q, &Target::Bloch([1.0, 0.0, 0.0])).unwrap();
         for t in [0.0, 0.4, 2.0] {
-            let n = frame.carry_bloch([1.0, 0.0, 0.0], t).unwrap();
+            let n = State::Pure(target.at(t)).bloch_vector().unwrap();
             let want = [(eps * t).cos(), (eps * t).sin(), 0.0];
             for i in 0..3 {
                 assert!((n[i] - want[i]).abs() < 1e-12, "t = {t}: {n:?} vs {want:?}");

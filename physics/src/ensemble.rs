@@ -5,7 +5,7 @@
 //! split into the same chunks gives bit-identical means on any number of threads.
 //! [`run_parallel`] runs an ensemble that way on a rayon pool.
 
-use crate::drift_frame::DriftFrame;
+use crate::drift_frame::MovingTarget;
 use crate::error::{PhysicsError, Result};
 use crate::models::Model;
 use crate::noise::WienerNoise;
@@ -34,8 +34,8 @@ pub struct Probe {
     ops: Vec<SparseOp>,
     target: Option<Target>,
     energy: SparseOp,
-    /// The drift that carries the target, where it follows it.
-    frame: Option<DriftFrame>,
+    /// The target carried by the drift, where it follows it.
+    moving: Option<MovingTarget>,
 }
 
 impl Probe {
@@ -81,7 +81,7 @@ impl Probe {
             ops,
             target,
             energy,
-            frame: None,
+            moving: None,
         })
     }
 
@@ -96,21 +96,19 @@ impl Probe {
         &self.names
     }
 
-    /// The probe with its target carried by `model`'s drift ([`DriftFrame`]): the fidelity at
-    /// time `t` is to `exp(-i H_drift t)` of the target ([`Probe::measure_at`]). A Bloch-vector
-    /// target follows the drift of a bare qubit only.
+    /// The probe with its target carried by `model`'s drift ([`MovingTarget`]): the fidelity
+    /// at time `t` is to `exp(-i H_drift t)` of the target ([`Probe::measure_at`]). A
+    /// Bloch-vector target follows the drift of a bare qubit only.
     pub fn following_drift(mut self, model: &dyn Model) -> Result<Self> {
-        let frame = DriftFrame::of(model)?;
-        if let Some(Target::Bloch(n)) = &self.target {
-            frame.carry_bloch(*n, 0.0)?;
+        if let Some(target) = &self.target {
+            self.moving = Some(MovingTarget::new(model, target)?);
         }
-        self.frame = Some(frame);
         Ok(self)
     }
 
     /// Whether the target follows the drift (the fidelity depends on the time).
     pub fn follows_drift(&self) -> bool {
-        self.frame.is_some()
+        self.moving.is_some()
     }
 
     /// Writes one row of observables of `state` into `out` (length `names().len()`), the
@@ -127,18 +125,13 @@ impl Probe {
             *o = state.expect(op).re;
         }
         let mut col = k;
-        match (&self.target, &self.frame) {
-            (Some(Target::Bloch(n)), frame) => {
-                // Checked carryable by `following_drift`.
-                let n = match frame {
-                    Some(f) => f.carry_bloch(*n, t).unwrap_or(*n),
-                    None => *n,
-                };
-                out[col] = 0.5 * (1.0 + n[0] * out[0] + n[1] * out[1] + n[2] * out[2]);
+        match (&self.target, &self.moving) {
+            (Some(_), Some(m)) => {
+                out[col] = state.fidelity_pure(&m.at(t));
                 col += 1;
             }
-            (Some(Target::Pure(v)), Some(f)) => {
-                out[col] = state.fidelity_pure(&f.carry(v, t));
+            (Some(Target::Bloch(n)), None) => {
+                out[col] = 0.5 * (1.0 + n[0] * out[0] + n[1] * out[1] + n[2] * out[2]);
                 col += 1;
             }
             (Some(Target::Pure(v)), None) => {
@@ -376,7 +369,8 @@ impl LaneProbe {
 impl Probe {
     /// Its lane-wise form, where it has one: 2x2 operators and no pure-state target.
     pub fn lanes(&self) -> Option<LaneProbe> {
-        if self.frame.is_some() || self.energy.dim() != 2 || self.ops.iter().any(|o| o.dim() != 2) {
+        if self.moving.is_some() || self.energy.dim() != 2 || self.ops.iter().any(|o| o.dim() != 2)
+        {
             return None;
         }
         let target = match &self.target {
@@ -553,7 +547,7 @@ impl Probe {
     /// [`Probe::measure`]), where they have a lane-wise form (`pure`: the lanes are state
     /// vectors).
     pub fn lane_columns(&self, pure: bool) -> Option<LaneColumns> {
-        if self.frame.is_some() {
+        if self.moving.is_some() {
             return None;
         }
         LaneColumns::new(&self.ops, self.target.as_ref(), &self.energy, pure)

@@ -39,7 +39,7 @@ mod stepper;
 
 pub use controls::{Controls, MAX_CONTROLS};
 pub use detector::Detector;
-pub use drift_frame::DriftFrame;
+pub use drift_frame::{DriftFrame, MovingTarget};
 pub use episode::{
     BadControl, DelayLine, EpisodeSpec, MAX_DELAY_STEPS, MAX_STEPS, Simulator, SimulatorBlock,
     StateData, TargetSpec, Truth,

@@ -2,7 +2,7 @@
 //! `d rho / dt = -i[H(lambda), rho] + sum_j D[c_j] rho`, `D[c] rho = c rho c^dag - {c^dag c, rho}/2`,
 //! integrated with classical fourth-order Runge-Kutta on dense matrices.
 
-use crate::models::Model;
+use crate::models::{Model, control_hamiltonians};
 use nalgebra::DMatrix;
 use num_complex::Complex64;
 
@@ -22,10 +22,7 @@ impl Lindblad {
     pub fn new(model: &dyn Model) -> Self {
         Self {
             h0: model.h_drift().to_dense(),
-            h1: std::iter::once(model.h_control())
-                .chain(model.more_controls())
-                .map(|h| h.to_dense())
-                .collect(),
+            h1: control_hamiltonians(model).map(|h| h.to_dense()).collect(),
             jumps: model
                 .channels()
                 .iter()

@@ -14,7 +14,7 @@
 //! true `dW` exactly when the filter state equals the true state.
 
 use crate::error::{PhysicsError, Result, check};
-use crate::models::Model;
+use crate::models::{Model, control_hamiltonians};
 use crate::qubit_batch::QubitBatch;
 use crate::qubit_kernel::{Mat2, QubitKernel};
 use crate::sparse::{SparseCombination, SparseOp, adjoint_into};
@@ -163,11 +163,11 @@ impl SplitKernel {
         Ok(Self {
             hamiltonian: SparseCombination::new(
                 &std::iter::once(model.h_drift())
-                    .chain(control_ops(model))
+                    .chain(control_hamiltonians(model))
                     .collect::<Vec<_>>(),
             ),
             norm_drift: norm1(model.h_drift()),
-            norm_controls: control_ops(model).map(norm1).collect(),
+            norm_controls: control_hamiltonians(model).map(norm1).collect(),
             coefs: vec![C::new(1.0, 0.0); 1 + model.controls()],
             diagonals,
             correction,
@@ -240,11 +240,6 @@ pub struct Stepper {
     /// Control Hamiltonians of the model: values per control.
     controls: usize,
     kernel: Kernel,
-}
-
-/// The model's control Hamiltonians, `H_control` first.
-fn control_ops(model: &dyn Model) -> impl Iterator<Item = &SparseOp> {
-    std::iter::once(model.h_control()).chain(model.more_controls())
 }
 
 impl Stepper {

@@ -329,28 +329,9 @@ fn a_target_that_follows_the_drift_is_where_the_drive_alone_carries_the_state() 
     let spec_of = |params: &[(&str, f64)]| {
         let file = read("qubit-dispersive.toml", params);
         assert!(file.target_follows_drift);
-        let model = file.model().unwrap();
-        let init = file.state(&model, file.initial.as_ref().unwrap()).unwrap();
-        let StateChoice::Bloch(n) = file.target.clone().unwrap() else {
-            panic!("the dispersive file's target is a Bloch vector")
-        };
-        physics::EpisodeSpec {
-            model: physics::ModelSpec::Custom(std::sync::Arc::new(file.spec.clone())),
-            scheme: Scheme::Rouchon,
-            dt: 0.01,
-            steps: 400,
-            seed: 2,
-            episode: 0,
-            initial: physics::StateData::from_state(&init),
-            target: physics::TargetSpec::Bloch(n),
-            lambda_min: -10.0,
-            lambda_max: 10.0,
-            initial_control: 0.0,
-            delay_steps: 0,
-            detector_bandwidth: 0.0,
-            more_controls: Vec::new(),
-            target_follows_drift: true,
-        }
+        let spec = file.episode().unwrap();
+        assert!(spec.target_follows_drift);
+        physics::EpisodeSpec { seed: 2, ..spec }
     };
     let worst_at = |params: &[(&str, f64)], dt: f64| {
         let mut spec = spec_of(params);

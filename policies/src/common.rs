@@ -93,12 +93,15 @@ pub(crate) fn target_projector(
     }
 }
 
-/// A target that follows the drift ([`EpisodeSpec::target_follows_drift`]): its state at time
-/// 0 and the drift that carries it.
+/// A target that follows the drift ([`EpisodeSpec::target_follows_drift`]) as a rule aims at
+/// it: where the interval its answer acts on ends.
 #[derive(Clone, Debug)]
 pub(crate) struct MovingTarget {
-    psi: nalgebra::DVector<C>,
-    frame: physics::DriftFrame,
+    target: physics::MovingTarget,
+    /// Intervals from a measurement's start to the end of the interval its answer acts on,
+    /// `2 + K` under a loop delay `K`, and their length `dt`.
+    ahead: u64,
+    dt: f64,
 }
 
 impl MovingTarget {
@@ -108,19 +111,17 @@ impl MovingTarget {
         if !spec.target_follows_drift {
             return Ok(None);
         }
-        let frame = physics::DriftFrame::of(model)?;
-        if let TargetSpec::Bloch(n) = &spec.target {
-            frame.carry_bloch(*n, 0.0)?;
-        }
         Ok(Some(Self {
-            psi: spec.target.to_vector(model.dim())?,
-            frame,
+            target: physics::MovingTarget::new(model, &spec.target.to_target())?,
+            ahead: 2 + spec.delay_steps as u64,
+            dt: spec.dt,
         }))
     }
 
-    /// The projector on the target as it stands at time `t`.
-    pub(crate) fn projector_at(&self, t: f64) -> DMatrix<C> {
-        let v = self.frame.carry(&self.psi, t);
+    /// The projector on the target where the interval the answer to measurement `step` acts
+    /// on ends, `t_(step + 2 + K)`.
+    pub(crate) fn projector_after(&self, step: u64) -> DMatrix<C> {
+        let v = self.target.at((step + self.ahead) as f64 * self.dt);
         &v * v.adjoint()
     }
 }

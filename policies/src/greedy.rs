@@ -132,9 +132,6 @@ struct Several {
     predictor: Option<DelayPredictor>,
     /// The target, where it follows the drift.
     moving: Option<MovingTarget>,
-    /// Time step and loop delay: when the decided control's interval ends.
-    dt: f64,
-    delay: u64,
     /// The last decision of a `hold` policy.
     held: Option<Controls>,
 }
@@ -153,8 +150,6 @@ struct Prepared {
     lookahead: Option<(Propagator, DMatrix<C>)>,
     /// The target, where it follows the drift (a lookahead rule's).
     moving: Option<MovingTarget>,
-    /// When a decided control's interval ends, after the decision's step: `(2 + K) dt`.
-    acts_until: (u64, f64),
 }
 
 #[derive(Debug)]
@@ -221,11 +216,7 @@ impl Greedy {
                 tmax - tmin,
             )?))
         };
-        let predictor = if self.config.compensate {
-            delay_predictor(model.as_ref(), spec, &self.name)?
-        } else {
-            None
-        };
+        let predictor = self.predictor(model.as_ref(), spec)?;
         let lookahead = if self.config.lookahead {
             if model.dim() > MAX_PREDICTED_DIM {
                 return Err(PolicyError::Unsupported {
@@ -256,12 +247,24 @@ impl Greedy {
             predictor,
             lookahead,
             moving,
-            acts_until: (2 + spec.delay_steps as u64, spec.dt),
         })
     }
-}
 
-impl Greedy {
+    /// The predictor of a compensating rule under the loop delay of `spec` (`None` without a
+    /// delay or with `greedy=uncompensated`).
+    fn predictor(
+        &self,
+        model: &dyn physics::Model,
+        spec: &EpisodeSpec,
+    ) -> Result<Option<DelayPredictor>> {
+        if self.config.compensate {
+            delay_predictor(model, spec, &self.name)
+        } else {
+            Ok(None)
+        }
+    }
+
+    /// What one setup of a several-control episode fixes ([`Several`]).
     fn prepare_several(&self, spec: &EpisodeSpec) -> Result<Several> {
         let model = spec.model.build()?;
         let projector = target_projector(
@@ -278,19 +281,13 @@ impl Greedy {
             &self.config,
             &self.name,
         )?;
-        let predictor = if self.config.compensate {
-            delay_predictor(model.as_ref(), spec, &self.name)?
-        } else {
-            None
-        };
+        let predictor = self.predictor(model.as_ref(), spec)?;
         Ok(Several {
             setup: Setup::of(spec),
             rule,
             filter: new_filter(model.as_ref(), spec)?,
             predictor,
             moving: MovingTarget::of(model.as_ref(), spec)?,
-            dt: spec.dt,
-            delay: spec.delay_steps as u64,
             held: None,
         })
     }
@@ -369,9 +366,7 @@ impl Policy for Greedy {
         p.filter.update(&obs.applied, obs.dr)?;
         let control = if (obs.step + 1).is_multiple_of(self.config.hold as u64) {
             if let Some(m) = &p.moving {
-                // The interval the answer acts on ends at t_(k + 2 + K).
-                p.rule
-                    .aim(m.projector_at((obs.step + 2 + p.delay) as f64 * p.dt));
+                p.rule.aim(m.projector_after(obs.step));
             }
             let predictor = match (&mut p.predictor, &self.line) {
                 (Some(pr), Some(line)) => Some((pr, line)),
@@ -461,8 +456,7 @@ impl Greedy {
         let theta = match (&mut p.lookahead, &mut p.solver) {
             (Some((propagator, projector)), _) => {
                 if let Some(m) = &p.moving {
-                    let (ahead, dt) = p.acts_until;
-                    *projector = m.projector_at((step + ahead) as f64 * dt);
+                    *projector = m.projector_after(step);
                 }
                 let rho = state.to_density();
                 let dt = p.bounds.dt();

@@ -3,31 +3,22 @@
 //! the whole dynamics beats the instantaneous rule, paired over the same noise.
 
 use physics::model_file::ModelFile;
-use physics::{EpisodeSpec, ModelSpec, Scheme, State, StateData, TargetSpec};
+use physics::{EpisodeSpec, TargetSpec};
 use policies::episode::run_ensemble;
 use policies::registry::{PolicyConfig, build};
-use std::sync::Arc;
 
 fn spec(episode: u64) -> EpisodeSpec {
     let path =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../systems/qubit-dispersive.toml");
     let file = ModelFile::read(&path, &[]).unwrap();
+    // The file's episode (from |0>), with the fixed target +y.
     EpisodeSpec {
-        model: ModelSpec::Custom(Arc::new(file.spec.clone())),
-        scheme: Scheme::Rouchon,
-        dt: file.dt.unwrap(),
         steps: 200,
         seed: 3,
         episode,
-        initial: StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap()),
         target: TargetSpec::Bloch([0.0, 1.0, 0.0]),
-        lambda_min: file.controls[0].min,
-        lambda_max: file.controls[0].max,
-        initial_control: 0.0,
-        delay_steps: 0,
-        detector_bandwidth: 0.0,
-        more_controls: Vec::new(),
         target_follows_drift: false,
+        ..file.episode().unwrap()
     }
 }
 

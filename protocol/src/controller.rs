@@ -330,9 +330,10 @@ impl ControllerSession {
             }
             (&c.spec, c.channels)
         };
-        if let Err(why) = check_values(m, spec, channels) {
-            return MeasurementEvent::Refused(self.refuse(why));
-        }
+        let applied = match check_values(m, spec, channels) {
+            Ok(applied) => applied,
+            Err(why) => return MeasurementEvent::Refused(self.refuse(why)),
+        };
         if !m.active.is_empty() && !valid_chunk(&m.active) {
             return MeasurementEvent::Refused(self.refuse(InputRejection::InvalidActive));
         }
@@ -370,7 +371,7 @@ impl ControllerSession {
             episode: m.episode,
             step: m.step,
             dr: m.dr.clone(),
-            applied: applied_of(m).unwrap_or(s.own_last),
+            applied: applied.unwrap_or(s.own_last),
             role,
             role_changed,
             last: s.next_step >= s.spec.steps as u64,
@@ -423,11 +424,13 @@ fn validate(wire: &v1::EpisodeSpec) -> Result<(EpisodeSpec, usize), String> {
     Ok((spec, sim.model().channels().len()))
 }
 
+/// Checks a measurement's values against `spec` (`channels` record increments, finite, the
+/// applied controls in their bounds) and returns the applied controls it states, if any.
 fn check_values(
     m: &v1::Measurement,
     spec: &EpisodeSpec,
     channels: usize,
-) -> Result<(), InputRejection> {
+) -> Result<Option<Controls>, InputRejection> {
     if m.dr.len() != channels {
         return Err(InputRejection::Arity);
     }
@@ -436,25 +439,16 @@ fn check_values(
     }
     match m.applied {
         Some(a) => {
-            let all: Vec<f64> = std::iter::once(a)
-                .chain(m.more_applied.iter().copied())
-                .collect();
-            spec.check_controls(&all).map_err(|why| match why {
-                BadControl::Arity => InputRejection::Arity,
-                BadControl::NonFinite => InputRejection::NonFinite,
-                BadControl::OutOfBounds => InputRejection::OutOfBounds,
-            })?;
+            let all = Controls::from_parts(a, &m.more_applied).ok_or(InputRejection::Arity)?;
+            spec.check_controls(&all)
+                .map(Some)
+                .map_err(|why| match why {
+                    BadControl::Arity => InputRejection::Arity,
+                    BadControl::NonFinite => InputRejection::NonFinite,
+                    BadControl::OutOfBounds => InputRejection::OutOfBounds,
+                })
         }
-        None if !m.more_applied.is_empty() => return Err(InputRejection::Arity),
-        None => {}
+        None if !m.more_applied.is_empty() => Err(InputRejection::Arity),
+        None => Ok(None),
     }
-    Ok(())
-}
-
-/// The controls a (checked) measurement says were applied, if it says.
-fn applied_of(m: &v1::Measurement) -> Option<Controls> {
-    let all: Vec<f64> = std::iter::once(m.applied?)
-        .chain(m.more_applied.iter().copied())
-        .collect();
-    Controls::from_slice(&all)
 }

@@ -114,10 +114,7 @@ impl RecordedEpisode {
 
 /// The controls a truth message says were held over its interval.
 fn truth_controls(t: &v1::Truth) -> Option<Controls> {
-    let all: Vec<f64> = std::iter::once(t.lambda)
-        .chain(t.more_lambda.iter().copied())
-        .collect();
-    Controls::from_slice(&all)
+    Controls::from_parts(t.lambda, &t.more_lambda)
 }
 
 /// Whether two lists of values are equal bit for bit.

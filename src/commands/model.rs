@@ -50,9 +50,8 @@ pub fn run(args: ModelArgs) -> Result<()> {
         .iter()
         .map(|c| json!({"eta": c.eta, "entries": c.op.nnz(), "largest": largest(&c.op)}))
         .collect();
-    let controls: Vec<&physics::SparseOp> = std::iter::once(model.h_control())
-        .chain(model.more_controls())
-        .collect();
+    let controls: Vec<&physics::SparseOp> =
+        physics::models::control_hamiltonians(model.as_ref()).collect();
     let control_json: Vec<_> = controls
         .iter()
         .zip(spec.axes())

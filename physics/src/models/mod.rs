@@ -88,6 +88,11 @@ pub trait Model: Send + Sync + std::fmt::Debug {
     }
 }
 
+/// Every control Hamiltonian of `model`, in the order of its controls (`H_control` first).
+pub fn control_hamiltonians(model: &dyn Model) -> impl Iterator<Item = &SparseOp> {
+    std::iter::once(model.h_control()).chain(model.more_controls())
+}
+
 /// A model chosen by name with its parameters: the serde form used by configs and messages.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "model", rename_all = "kebab-case")]

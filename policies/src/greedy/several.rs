@@ -19,6 +19,7 @@ use super::{GreedyConfig, cross, dot, maximise_on_grid_to};
 use crate::common::{C, DelayPredictor, MAX_PREDICTED_DIM, qubit_bloch};
 use crate::{PolicyError, Result};
 use nalgebra::{DMatrix, SymmetricEigen};
+use physics::models::control_hamiltonians;
 use physics::{Controls, DelayLine, Lindblad, Model, Propagator, State};
 
 /// The fewest grid points per control of the box search.
@@ -110,10 +111,7 @@ impl SeveralRule {
                 ),
             });
         }
-        let hs: Vec<DMatrix<C>> = std::iter::once(model.h_control())
-            .chain(model.more_controls())
-            .map(|h| h.to_dense())
-            .collect();
+        let hs: Vec<DMatrix<C>> = control_hamiltonians(model).map(|h| h.to_dense()).collect();
         let objective = if lookahead {
             Objective::Lookahead {
                 propagator: Box::new(Propagator::new(Lindblad::new(model))),
