@@ -578,8 +578,7 @@ fn a_transformer_fine_tunes_on_the_regret_over_its_own_episodes() {
 /// A model file's two-level system through the learning chain: `qloop dataset --model-file`
 /// (the Rabi example, its moving reference, the lookahead teacher) writes the file's model
 /// into the data, a tiny transformer trained on them serves that model in `qloop eval
-/// --model-file` (`transformer@<folder>`) and refuses another; the two-channel, two-control
-/// heterodyne file is refused by the dataset with the reason; the shipped qubit file's data
+/// --model-file` (`transformer@<folder>`) and refuses another; the shipped qubit file's data
 /// are the built-in qubit's, byte for byte.
 #[test]
 fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
@@ -654,16 +653,6 @@ fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
         ],
         "trained for the qubit-dispersive model, not qubit",
     );
-    fails_with(
-        &[
-            "dataset",
-            "--model-file",
-            &system("qubit-heterodyne.toml"),
-            "--out",
-            dir.join("het").to_str().unwrap(),
-        ],
-        "2 channels and 2 controls",
-    );
     // The shipped qubit file is the built-in qubit: the same data, byte for byte.
     let shard = |args: &[&str], name: &str| {
         let out = dir.join(name);
@@ -678,6 +667,167 @@ fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
     assert!(
         file == shard(&["dataset"], "built-in"),
         "the file's data differ"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The heterodyne example (two record channels, two drives) through the learning chain: its
+/// dataset holds both channels' increments and both controls' labels per step, each control
+/// binned on its own bounds; a tiny transformer and a small GRU trained on it read both
+/// channels and answer both drives, in `qloop eval` and over Zenoh in `qloop demo`, and hold
+/// the qubit nearer the target than no feedback (zero control leaves the ground state at
+/// fidelity 1/2 to the equatorial target, exactly); they refuse a one-control system, and a
+/// drive without a bound is refused by the dataset.
+#[test]
+fn a_two_channel_two_control_dataset_trains_networks_that_answer_both_drives() {
+    let dir = std::env::temp_dir().join(format!("qloop-learn-het-{}", std::process::id()));
+    let data = dir.join("data");
+    let system = |f: &str| format!("{}/systems/{f}", env!("CARGO_MANIFEST_DIR"));
+    let het = system("qubit-heterodyne.toml");
+    let (trajectories, steps) = (96, 40);
+    json(&[
+        "dataset",
+        "--model-file",
+        &het,
+        "--out",
+        data.to_str().unwrap(),
+        "--trajectories",
+        &trajectories.to_string(),
+        "--steps",
+        &steps.to_string(),
+        "--bins",
+        "21",
+        "--json",
+    ]);
+    let d = learning::Dataset::load(&data).unwrap();
+    assert_eq!((d.channels(), d.controls()), (2, 2));
+    assert_eq!(d.dr.len(), trajectories * steps * 2);
+    assert_eq!(d.control.len(), trajectories * steps * 2);
+    assert_eq!(d.config.more_bins.len(), 1);
+    for (j, (&c, &b)) in d.control.iter().zip(&d.bin).enumerate() {
+        let grid = d.config.control_bins();
+        assert_eq!(grid.of(j % 2).index(c as f64) as u32, b, "label {j}");
+    }
+    // Both drives act: the greedy teacher uses the y drive as well as the x drive.
+    assert!(d.control.iter().skip(1).step_by(2).any(|&y| y.abs() > 0.5));
+    let train = |policy: &str, extra: &[&str]| {
+        let out = dir.join(policy);
+        let common = [
+            "train",
+            "--policy",
+            policy,
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        let t = json(&[&common[..], extra].concat());
+        assert!(
+            t["best_val_loss"].as_f64().unwrap() < t["initial_val_loss"].as_f64().unwrap(),
+            "{policy}: {t}"
+        );
+        format!("{policy}@{}", out.display())
+    };
+    let transformer = train(
+        "transformer",
+        &[
+            "--preset",
+            "tiny",
+            "--max-steps",
+            "80",
+            "--batch",
+            "16",
+            "--lr",
+            "3e-3",
+        ],
+    );
+    let gru = train(
+        "gru",
+        &[
+            "--hidden",
+            "32",
+            "--max-steps",
+            "60",
+            "--batch",
+            "64",
+            "--lr",
+            "3e-3",
+        ],
+    );
+    let e = json(&[
+        "eval",
+        "--model-file",
+        &het,
+        "--steps",
+        &steps.to_string(),
+        "--policy",
+        &format!("{transformer},{gru},zero"),
+        "--trajectories",
+        "64",
+        "--json",
+    ]);
+    let rows = e["policies"].as_array().unwrap();
+    let average = |row: &serde_json::Value| {
+        let a = &row["average_fidelity"];
+        (a["mean"].as_f64().unwrap(), a["sem"].as_f64().unwrap())
+    };
+    let zero = average(&rows[2]);
+    assert!((zero.0 - 0.5).abs() < 1e-9, "{zero:?}");
+    for row in &rows[..2] {
+        let (mean, sem) = average(row);
+        assert!(
+            mean > 0.5 + 0.03 && mean > 0.5 + 5.0 * sem,
+            "{}: average fidelity {mean} ± {sem} against zero's 0.5",
+            row["policy"]
+        );
+    }
+    // Over Zenoh: the GRU serves both drives, nothing missing or rejected.
+    let weights = gru.split_once('@').unwrap().1;
+    let demo = json(&[
+        "demo",
+        "--model-file",
+        &het,
+        "--steps",
+        &steps.to_string(),
+        "--policy",
+        "gru",
+        "--weights",
+        weights,
+        "--episodes",
+        "2",
+        "--out",
+        dir.join("runs").to_str().unwrap(),
+        "--json",
+    ]);
+    let row = &demo["policies"][0];
+    assert_eq!(row["policy"], "gru");
+    assert_eq!(
+        (row["missing"].as_u64(), row["rejected"].as_u64()),
+        (Some(0), Some(0))
+    );
+    assert!(row["final_fidelity"]["mean"].as_f64().unwrap() > 0.5);
+    fails_with(
+        &[
+            "eval",
+            "--model-file",
+            &system("qubit-dispersive.toml"),
+            "--policy",
+            &transformer,
+        ],
+        "trained for the qubit-heterodyne model, not qubit-dispersive",
+    );
+    fails_with(
+        &[
+            "dataset",
+            "--model-file",
+            &het,
+            "--param",
+            "drive_y_max=0",
+            "--out",
+            dir.join("unbounded").to_str().unwrap(),
+        ],
+        "every control needs a positive bound",
     );
     std::fs::remove_dir_all(&dir).ok();
 }

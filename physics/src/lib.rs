@@ -41,8 +41,8 @@ pub use controls::{Controls, MAX_CONTROLS};
 pub use detector::Detector;
 pub use drift_frame::{DriftFrame, MovingTarget};
 pub use episode::{
-    BadControl, DelayLine, EpisodeSpec, MAX_DELAY_STEPS, MAX_STEPS, Simulator, SimulatorBlock,
-    StateData, TargetSpec, Truth,
+    BadControl, ControlAxis, DelayLine, EpisodeSpec, MAX_DELAY_STEPS, MAX_STEPS, Simulator,
+    SimulatorBlock, StateData, TargetSpec, Truth,
 };
 pub use error::{PhysicsError, Result};
 pub use filter::Filter;

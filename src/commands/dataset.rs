@@ -26,8 +26,8 @@ pub struct DatasetArgs {
     /// Model and parameters: `--model qubit` or `qubit-cavity` (the qubit coupled to a damped
     /// cavity mode that starts in vacuum; the record is the cavity output's), with the model
     /// flags of every command (`--eta`, `--eps`, `--kappa`; `--omega`, `--g`, `--d`); or
-    /// `--model-file F` (with `--param`): a two-level system with one record channel and one
-    /// control, its episode's dt, steps, bound and target the defaults.
+    /// `--model-file F` (with `--param`): a two-level system with any number of record
+    /// channels and controls, its episode's dt, steps, bounds and target the defaults.
     #[command(flatten)]
     pub model: ModelArgs,
     /// Teacher policy: greedy (maximises the qubit's reduced fidelity), greedy=joint (the
@@ -74,11 +74,11 @@ pub struct DatasetArgs {
     /// Time step, > 0 [default: 0.03; a model file's episode.dt].
     #[arg(long, allow_hyphen_values = true, value_parser = flags::finite)]
     pub dt: Option<f64>,
-    /// Control bound L > 0 (controls in [-L, L]) [default: 4; a model file's bound, which
-    /// must then be symmetric].
+    /// Control bound L > 0 (controls in [-L, L]; on a model file every control's) [default: 4;
+    /// a model file's bounds, which must then be symmetric].
     #[arg(long = "lambda-max", allow_hyphen_values = true, value_parser = flags::finite)]
     pub lambda_max: Option<f64>,
-    /// Number of control bins over [-L, L], >= 2.
+    /// Number of control bins over [-L, L], >= 2 (per control).
     #[arg(long, default_value_t = 51, allow_negative_numbers = true, value_parser = flags::whole::<usize>)]
     pub bins: usize,
     /// Fraction of mixed initial states in [0, 1] (the rest are pure, uniform on the Bloch
@@ -186,12 +186,12 @@ fn explore(args: &DatasetArgs, teacher: &PolicyConfig) -> Result<Option<ExploreC
     }))
 }
 
-/// What a model file gives a dataset: its episode's step, length, symmetric control bound and
-/// Bloch target.
+/// What a model file gives a dataset: its episode's step, length, symmetric control bounds
+/// (one per control) and Bloch target.
 struct FileDefaults {
     dt: f64,
     steps: usize,
-    lambda_max: f64,
+    bounds: Vec<f64>,
     target: [f64; 3],
     follows_drift: bool,
 }
@@ -206,19 +206,22 @@ impl FileDefaults {
         };
         let spec = f.episode().context("--model-file")?;
         let model = spec.model.build()?;
-        let (dim, channels, controls) = (model.dim(), model.channels().len(), model.controls());
-        if dim != 2 || channels != 1 || controls != 1 {
+        if model.dim() != 2 {
             bail!(
-                "--model-file: the networks read a two-level system's one record channel and answer one control; {} has dimension {dim}, {channels} channels and {controls} controls",
-                model.name()
+                "--model-file: the networks' initial-state token is a two-level state; {} has dimension {}",
+                model.name(),
+                model.dim()
             );
         }
-        if spec.lambda_min != -spec.lambda_max && !bound_given {
-            bail!(
-                "--model-file: the networks' bins cover [-L, L]; the file's control lies in [{}, {}] (give --lambda-max)",
-                spec.lambda_min,
-                spec.lambda_max
-            );
+        for (k, axis) in spec.axes().enumerate() {
+            if axis.min != -axis.max && !bound_given {
+                bail!(
+                    "--model-file: the networks' bins cover [-L, L]; the file's control {} lies in [{}, {}] (give --lambda-max)",
+                    k + 1,
+                    axis.min,
+                    axis.max
+                );
+            }
         }
         let TargetSpec::Bloch(target) = spec.target else {
             bail!("--model-file: the networks are trained for a qubit's Bloch-vector target");
@@ -226,7 +229,7 @@ impl FileDefaults {
         Ok(Some(Self {
             dt: spec.dt,
             steps: spec.steps,
-            lambda_max: spec.lambda_max,
+            bounds: spec.axes().map(|a| a.max).collect(),
             target,
             follows_drift: spec.target_follows_drift,
         }))
@@ -284,8 +287,21 @@ pub fn run(args: DatasetArgs) -> Result<()> {
     };
     let lambda_max = args
         .lambda_max
-        .or(from_file.as_ref().map(|f| f.lambda_max))
+        .or(from_file.as_ref().and_then(|f| f.bounds.first().copied()))
         .unwrap_or(presets::QUBIT_LAMBDA_MAX);
+    // The extra controls' bounds: --lambda-max for every control, else the file's.
+    let more_bounds: Vec<f64> = from_file.as_ref().map_or_else(Vec::new, |f| {
+        f.bounds
+            .iter()
+            .skip(1)
+            .map(|&b| args.lambda_max.unwrap_or(b))
+            .collect()
+    });
+    if let Some(b) = more_bounds.iter().find(|&&b| b <= 0.0 || !b.is_finite()) {
+        bail!(
+            "--model-file: every control needs a positive bound L for its bins on [-L, L], one has {b} (give --lambda-max)"
+        );
+    }
     let target = match (&args.target, &from_file) {
         (Some(t), _) => parse_bloch(t).context("--target")?,
         (None, Some(f)) => f.target,
@@ -314,6 +330,14 @@ pub fn run(args: DatasetArgs) -> Result<()> {
         },
         custom: file.as_ref().map(|f| Arc::new(f.spec.clone())),
         target_follows_drift: from_file.as_ref().is_some_and(|f| f.follows_drift),
+        more_bins: more_bounds
+            .iter()
+            .map(|&l| Bins {
+                count: args.bins,
+                min: -l,
+                max: l,
+            })
+            .collect(),
         ..DatasetConfig::default()
     };
     check(&cfg)?;

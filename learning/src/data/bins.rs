@@ -103,6 +103,77 @@ impl Bins {
     }
 }
 
+/// The bins of a network's outputs: those of its first control, then `more`, one per extra
+/// control (a model with several control Hamiltonians). Every control has the same number of
+/// bins, so the logits are `controls` blocks of `count`, control `k`'s block `k`.
+#[derive(Clone, Copy, Debug)]
+pub struct ControlBins<'a> {
+    /// The first control's bins.
+    pub first: &'a Bins,
+    /// The extra controls' bins.
+    pub more: &'a [Bins],
+}
+
+impl ControlBins<'_> {
+    /// Number of controls.
+    pub fn controls(&self) -> usize {
+        1 + self.more.len()
+    }
+
+    /// Bins per control.
+    pub fn count(&self) -> usize {
+        self.first.count
+    }
+
+    /// Every control's bins, in order.
+    pub fn iter(&self) -> impl Iterator<Item = &Bins> {
+        std::iter::once(self.first).chain(self.more)
+    }
+
+    /// Control `k`'s bins (the first control's past the last).
+    pub fn of(&self, k: usize) -> &Bins {
+        k.checked_sub(1)
+            .and_then(|j| self.more.get(j))
+            .unwrap_or(self.first)
+    }
+
+    /// Checks every control's bins, that they have the same number, and that there are at
+    /// most [`physics::MAX_CONTROLS`] controls.
+    pub fn validate(&self) -> Result<()> {
+        for b in self.iter() {
+            b.validate()?;
+        }
+        if self.controls() > physics::MAX_CONTROLS {
+            return Err(LearningError::Config(format!(
+                "{} controls, at most {} are served",
+                self.controls(),
+                physics::MAX_CONTROLS
+            )));
+        }
+        if let Some(b) = self.more.iter().find(|b| b.count != self.first.count) {
+            return Err(LearningError::Config(format!(
+                "every control needs the same number of bins: the first has {}, another {}",
+                self.first.count, b.count
+            )));
+        }
+        Ok(())
+    }
+
+    /// The controls the `logits` (one block of [`Self::count`] per control) stand for under
+    /// `how`, control `k` read by its own bins.
+    pub fn read(&self, logits: &[f32], how: Readout) -> physics::Controls {
+        let mut out = physics::Controls::splat(0.0, self.controls());
+        for ((v, b), block) in out
+            .iter_mut()
+            .zip(self.iter())
+            .zip(logits.chunks_exact(self.count()))
+        {
+            *v = b.read(block, how);
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

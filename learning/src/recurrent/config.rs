@@ -1,6 +1,6 @@
 //! The configuration of the recurrent baselines ([`RecurrentConfig`], [`RecurrentKind`]).
 
-use crate::data::bins::{Bins, Readout};
+use crate::data::bins::{Bins, ControlBins, Readout};
 use crate::error::{LearningError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -82,6 +82,15 @@ pub struct RecurrentConfig {
     pub control_input: bool,
     /// How the served policy reads a control off its logits. Default argmax.
     pub readout: Readout,
+    /// Record channels per step (a model with several measured channels): a step's input
+    /// holds one increment per channel. Default 1.
+    #[serde(skip_serializing_if = "crate::transformer::config::is_one")]
+    pub channels: usize,
+    /// The bins of the extra controls of a model with several control Hamiltonians, as many
+    /// as `bins` each: a step's input holds every control held, and the head gives one block
+    /// of logits per control. Default none: one control.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub more_bins: Vec<Bins>,
 }
 
 impl Default for RecurrentConfig {
@@ -95,6 +104,8 @@ impl Default for RecurrentConfig {
             control_scale: 0.25,
             control_input: true,
             readout: Readout::Argmax,
+            channels: 1,
+            more_bins: Vec::new(),
         }
     }
 }
@@ -118,9 +129,46 @@ impl RecurrentConfig {
         }
     }
 
+    /// The factor control `k` enters with: [`Self::control_factor`] for the first; for an
+    /// extra control, that times the ratio of the first control's bound to its own (the
+    /// largest magnitude of their bins), so that every control spans the same range.
+    pub fn control_factor_of(&self, k: usize) -> f64 {
+        if k == 0 {
+            return self.control_factor();
+        }
+        let reach = |b: &Bins| b.min.abs().max(b.max.abs());
+        let grid = self.control_bins();
+        self.control_factor() * (reach(grid.first) / reach(grid.of(k)))
+    }
+
+    /// Every control's bins.
+    pub fn control_bins(&self) -> ControlBins<'_> {
+        ControlBins {
+            first: &self.bins,
+            more: &self.more_bins,
+        }
+    }
+
+    /// Number of controls the network answers.
+    pub fn controls(&self) -> usize {
+        1 + self.more_bins.len()
+    }
+
+    /// Inputs per step: one per channel and one per control.
+    pub fn inputs(&self) -> usize {
+        self.channels + self.controls()
+    }
+
     /// Checks that the sizes and scales are usable.
     pub fn validate(&self) -> Result<()> {
-        self.bins.validate()?;
+        self.control_bins().validate()?;
+        if !(1..=physics::models::MAX_CHANNELS).contains(&self.channels) {
+            return Err(LearningError::Config(format!(
+                "channels must lie in 1..={}, got {}",
+                physics::models::MAX_CHANNELS,
+                self.channels
+            )));
+        }
         if self.hidden == 0 || self.window == 0 {
             return Err(LearningError::Config(
                 "hidden and window must be positive".into(),

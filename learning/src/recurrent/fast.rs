@@ -60,6 +60,8 @@ pub struct RecurrentState {
     gx: Vec<f32>,
     /// `[window][gates hidden]`: each slot's recurrent projection, then its gates.
     gh: Vec<f32>,
+    /// The step's scaled input: the channels' increments, then the controls held.
+    x: Vec<f32>,
     logits: Vec<f32>,
 }
 
@@ -83,9 +85,9 @@ impl FastRecurrent {
             config: config.clone(),
             simd: Simd::detect(),
             init: layer(INIT, 8, h)?,
-            ih: lin(CELL_WEIGHT_IH, CELL_BIAS_IH, 2, g)?,
+            ih: lin(CELL_WEIGHT_IH, CELL_BIAS_IH, config.inputs(), g)?,
             hh: lin(CELL_WEIGHT_HH, CELL_BIAS_HH, h, g)?,
-            head: layer(HEAD, h, config.bins.count)?,
+            head: layer(HEAD, h, config.controls() * config.bins.count)?,
         })
     }
 
@@ -136,7 +138,8 @@ impl FastRecurrent {
             hs: vec![0.0; c.window * c.hidden],
             gx: vec![0.0; g],
             gh: vec![0.0; c.window * g],
-            logits: vec![0.0; c.bins.count],
+            x: vec![0.0; c.inputs()],
+            logits: vec![0.0; c.controls() * c.bins.count],
         }
     }
 
@@ -158,22 +161,57 @@ impl FastRecurrent {
         s.steps
     }
 
-    /// Step `t = steps()`: feeds the record increment `dr_t` and the control `applied` held
-    /// over interval `t` to every open window, and returns the logits of control `t` (from the
-    /// window of steps `max(0, t + 1 - window)..=t`).
+    /// Step `t = steps()` of a network with one channel and one control: feeds the record
+    /// increment `dr_t` and the control `applied` held over interval `t` to every open window,
+    /// and returns the logits of control `t` (from the window of steps
+    /// `max(0, t + 1 - window)..=t`). On a network of several channels or controls, the
+    /// other inputs are 0 (use [`FastRecurrent::step_input`]).
     pub fn step<'s>(&self, s: &'s mut RecurrentState, dr: f32, applied: f32) -> &'s [f32] {
-        let x = [
-            dr * self.config.dr_scale as f32,
-            applied * self.config.control_factor() as f32,
-        ];
+        s.x.iter_mut().for_each(|v| *v = 0.0);
+        s.x[0] = dr * self.config.dr_scale as f32;
+        s.x[self.config.channels] = applied * self.config.control_factor() as f32;
+        self.run_step(s)
+    }
+
+    /// Step `t = steps()`: [`FastRecurrent::step`] with the step's record increments, one per
+    /// channel, and the controls held over interval `t`, one per control; the logits are one
+    /// block of `bins` per control. An error for another number of either than the network's.
+    pub fn step_input<'s>(
+        &self,
+        s: &'s mut RecurrentState,
+        dr: &[f32],
+        applied: &[f64],
+    ) -> Result<&'s [f32]> {
+        let c = &self.config;
+        if dr.len() != c.channels || applied.len() != c.controls() {
+            return Err(LearningError::Config(format!(
+                "the network reads {} record increments and {} controls per step, got {} and {}",
+                c.channels,
+                c.controls(),
+                dr.len(),
+                applied.len()
+            )));
+        }
+        let scale = c.dr_scale as f32;
+        for (x, &d) in s.x.iter_mut().zip(dr) {
+            *x = d * scale;
+        }
+        for (k, (x, &u)) in s.x[c.channels..].iter_mut().zip(applied).enumerate() {
+            *x = u as f32 * c.control_factor_of(k) as f32;
+        }
+        Ok(self.run_step(s))
+    }
+
+    /// Runs the step of the input in `s.x` on this network's instruction set.
+    fn run_step<'s>(&self, s: &'s mut RecurrentState) -> &'s [f32] {
         #[cfg(target_arch = "x86_64")]
         if self.simd == Simd::Avx2Fma {
             // SAFETY: `simd` is `Avx2Fma` only when the CPU reported avx2 and fma
             // (`Simd::detect`, checked again by `with_simd`).
-            unsafe { self.step_avx2(s, &x) };
+            unsafe { self.step_avx2(s) };
             return &s.logits;
         }
-        self.step_body::<false>(s, &x);
+        self.step_body::<false>(s);
         &s.logits
     }
 
@@ -192,8 +230,8 @@ impl FastRecurrent {
     /// [`FastRecurrent::step_body`] compiled for AVX2 + FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    fn step_avx2(&self, s: &mut RecurrentState, x: &[f32; 2]) {
-        self.step_body::<true>(s, x)
+    fn step_avx2(&self, s: &mut RecurrentState) {
+        self.step_body::<true>(s)
     }
 
     /// `h_0 = tanh(W_init rho0 + b)`.
@@ -205,11 +243,11 @@ impl FastRecurrent {
         }
     }
 
-    /// Opens window `t`, advances every open window by input `x`, writes the logits of the
+    /// Opens window `t`, advances every open window by the input `s.x`, writes the logits of the
     /// oldest and closes it once it spans `window` steps. Each window's arithmetic is that of
     /// running it alone from `h_0` ([`Lin::apply_batch`] is bit-identical to [`Lin::apply`]).
     #[inline(always)]
-    fn step_body<const FMA: bool>(&self, s: &mut RecurrentState, x: &[f32; 2]) {
+    fn step_body<const FMA: bool>(&self, s: &mut RecurrentState) {
         let c = &self.config;
         let (w, hd) = (c.window, c.hidden);
         let g = c.kind.gates() * hd;
@@ -218,7 +256,7 @@ impl FastRecurrent {
         let open = t + 1 - lo;
         let slot = t % w;
         s.hs[slot * hd..(slot + 1) * hd].copy_from_slice(&s.h0);
-        self.ih.apply::<FMA>(x, &mut s.gx);
+        self.ih.apply::<FMA>(&s.x, &mut s.gx);
         // The open slots are lo % w, lo % w + 1, ... (mod w): at most two contiguous runs.
         let first = lo % w;
         let end = (first + open).min(w);

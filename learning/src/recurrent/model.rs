@@ -7,7 +7,9 @@
 //! The hidden state starts from the initial state: `h_0 = tanh(W_init rho0 + b_init)` (the 8
 //! features of [`crate::data::dataset::rho_features`]). Step `k` reads
 //! `x_k = (dr_k * dr_scale, u_k * control_scale)`, where `u_k` is the control held over
-//! interval `k` (the previous applied control; the episode's initial control at `k = 0`), and
+//! interval `k` (the previous applied control; the episode's initial control at `k = 0`); on a
+//! model with several record channels and controls, every channel's increment and then every
+//! control held, each control `j` times [`RecurrentConfig::control_factor_of`]`(j)`. It
 //! updates
 //!
 //! ```text
@@ -23,9 +25,10 @@
 //! A batch holds windows of different lengths left-padded to one width; a padded step has mask
 //! 0 and leaves `h` unchanged exactly (`h = h + m (h' - h)`).
 //!
-//! Weights: `init.{weight,bias}` `[H, 8]`, `cell.{weight_ih [gH, 2], weight_hh [gH, H],
-//! bias_ih [gH], bias_hh [gH]}` (`g` = 1 for the RNN, 3 for the GRU), `head.{weight,bias}`
-//! `[bins, H]`: the table of [`super::names`], shared with the fast path.
+//! Weights: `init.{weight,bias}` `[H, 8]`, `cell.{weight_ih [gH, I], weight_hh [gH, H],
+//! bias_ih [gH], bias_hh [gH]}` (`g` = 1 for the RNN, 3 for the GRU; `I` = channels +
+//! controls, 2 for one of each), `head.{weight,bias}` `[controls x bins, H]`: the table of
+//! [`super::names`], shared with the fast path.
 
 use super::config::{RecurrentConfig, RecurrentKind};
 use super::names::{CELL_BIAS_HH, CELL_BIAS_IH, CELL_WEIGHT_HH, CELL_WEIGHT_IH, HEAD, INIT};
@@ -61,11 +64,11 @@ impl RecurrentNet {
         let u = Init::Uniform { lo: -k, up: k };
         Ok(Self {
             init: candle_nn::linear(8, h, vb.pp(INIT))?,
-            weight_ih: vb.get_with_hints((g, 2), CELL_WEIGHT_IH, u)?,
+            weight_ih: vb.get_with_hints((g, cfg.inputs()), CELL_WEIGHT_IH, u)?,
             weight_hh: vb.get_with_hints((g, h), CELL_WEIGHT_HH, u)?,
             bias_ih: vb.get_with_hints(g, CELL_BIAS_IH, u)?,
             bias_hh: vb.get_with_hints(g, CELL_BIAS_HH, u)?,
-            head: candle_nn::linear(h, cfg.bins.count, vb.pp(HEAD))?,
+            head: candle_nn::linear(h, cfg.controls() * cfg.bins.count, vb.pp(HEAD))?,
             config: cfg.clone(),
         })
     }
@@ -75,10 +78,16 @@ impl RecurrentNet {
         &self.config
     }
 
-    /// The logits of one window on the CPU (a batch of one, every step unmasked): the record
-    /// increments `dr` and the controls `applied` held over the same intervals.
+    /// The logits of one window on the CPU (a batch of one, every step unmasked) of a network
+    /// with one channel and one control: the record increments `dr` and the controls
+    /// `applied` held over the same intervals.
     pub fn window_logits(&self, rho0: &[f32; 8], dr: &[f32], applied: &[f32]) -> Result<Vec<f32>> {
         let (dev, w) = (Device::Cpu, dr.len());
+        if self.config.inputs() != 2 {
+            return Err(LearningError::Config(
+                "window_logits serves networks of one channel and one control".into(),
+            ));
+        }
         if applied.len() != w {
             return Err(LearningError::Config(format!(
                 "{w} record increments but {} controls",
@@ -96,10 +105,11 @@ impl RecurrentNet {
             .to_vec1()?)
     }
 
-    /// Logits `[B, bins]` of the control after the last step of each window, from `rho0`
-    /// `[B, 8]`, the record increments `dr` `[B, W]`, the controls `applied` `[B, W]` held over
-    /// the same intervals, and `mask` `[B, W]` (1 for a step of the window, 0 for padding; a
-    /// window's steps are its last ones). All f32; `W` may be anything up to memory.
+    /// Logits `[B, controls x bins]` of the control after the last step of each window, from
+    /// `rho0` `[B, 8]`, the record increments `dr` `[B, W]` (or `[B, W, channels]`), the
+    /// controls `applied` `[B, W]` (or `[B, W, controls]`) held over the same intervals, and
+    /// `mask` `[B, W]` (1 for a step of the window, 0 for padding; a window's steps are its
+    /// last ones). All f32; `W` may be anything up to memory.
     pub fn forward(
         &self,
         rho0: &Tensor,
@@ -112,13 +122,35 @@ impl RecurrentNet {
         // The inputs and the mask are constants (no gradient), so slicing them per step is
         // cheap; slicing a projection of every step would give each step's backward pass a
         // gradient the size of the whole sequence.
-        let x = Tensor::stack(
-            &[
-                (dr * self.config.dr_scale)?,
-                (applied * self.config.control_factor())?,
-            ],
-            2,
-        )?;
+        let x = if dr.rank() == 2 && applied.rank() == 2 {
+            Tensor::stack(
+                &[
+                    (dr * self.config.dr_scale)?,
+                    (applied * self.config.control_factor())?,
+                ],
+                2,
+            )?
+        } else {
+            let per_step = |t: &Tensor| -> Result<Tensor> {
+                Ok(if t.rank() == 2 {
+                    t.unsqueeze(2)?
+                } else {
+                    t.clone()
+                })
+            };
+            let m = self.config.controls();
+            let factors: Vec<f32> = (0..m)
+                .map(|k| self.config.control_factor_of(k) as f32)
+                .collect();
+            let factors = Tensor::from_vec(factors, m, dr.device())?;
+            Tensor::cat(
+                &[
+                    (per_step(dr)? * self.config.dr_scale)?,
+                    per_step(applied)?.broadcast_mul(&factors)?,
+                ],
+                2,
+            )?
+        };
         // Per gate `i`: input weights `[H, 2]`, recurrent weights `[H, H]` (transposed for the
         // product) and biases.
         let gate = |i: usize| -> Result<[Tensor; 4]> {

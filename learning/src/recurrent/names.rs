@@ -9,7 +9,7 @@
 
 /// The initial-state layer (a linear layer `8 -> H`: `init.weight`, `init.bias`).
 pub const INIT: &str = "init";
-/// The cell's input weights `[gH, 2]`.
+/// The cell's input weights `[gH, channels + controls]` (`[gH, 2]` for one of each).
 pub const CELL_WEIGHT_IH: &str = "cell.weight_ih";
 /// The cell's recurrent weights `[gH, H]`.
 pub const CELL_WEIGHT_HH: &str = "cell.weight_hh";
@@ -17,5 +17,5 @@ pub const CELL_WEIGHT_HH: &str = "cell.weight_hh";
 pub const CELL_BIAS_IH: &str = "cell.bias_ih";
 /// The cell's recurrent bias `[gH]`.
 pub const CELL_BIAS_HH: &str = "cell.bias_hh";
-/// The head (a linear layer `H -> bins`: `head.weight`, `head.bias`).
+/// The head (a linear layer `H -> controls x bins`: `head.weight`, `head.bias`).
 pub const HEAD: &str = "head";

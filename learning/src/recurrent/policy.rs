@@ -6,7 +6,9 @@
 //! `t` from the window of the last `window` steps (every open window is advanced by the new
 //! step, see [`crate::recurrent::fast`]) and returns the control its logits stand for (the config's
 //! `readout`: the centre of the argmax bin by default), clipped to the
-//! episode's bounds.
+//! episode's bounds. On a model file's system with several record channels and controls a step
+//! reads every channel and every control held, and the policy answers every control, each
+//! read off its own block of logits and clipped to its own bounds.
 
 use crate::checkpoint::{Checkpoint, Layout};
 use crate::data::bins::Readout;
@@ -14,7 +16,7 @@ use crate::data::dataset::{DatasetConfig, episode_features};
 use crate::error::Result;
 use crate::recurrent::config::RecurrentConfig;
 use crate::recurrent::fast::{FastRecurrent, RecurrentState};
-use physics::EpisodeSpec;
+use physics::{ControlAxis, Controls, EpisodeSpec};
 use policies::{Observation, Policy, PolicyError};
 use std::path::Path;
 
@@ -24,7 +26,8 @@ use std::path::Path;
 pub struct RecurrentPolicy {
     net: FastRecurrent,
     state: RecurrentState,
-    bounds: Option<(f64, f64)>,
+    /// The episode's control axes (`None` until reset).
+    axes: Option<Vec<ControlAxis>>,
     trained_on: Option<DatasetConfig>,
     readout: Readout,
 }
@@ -38,7 +41,7 @@ impl RecurrentPolicy {
         Self {
             net,
             state,
-            bounds: None,
+            axes: None,
             trained_on: None,
             readout,
         }
@@ -117,33 +120,72 @@ impl Policy for RecurrentPolicy {
     }
 
     fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
-        self.bounds = None;
+        self.axes = None;
         spec.validate()?;
         self.check_training_match(spec)?;
         let rho0 = episode_features(spec).map_err(|e| self.unsupported(e.to_string()))?;
+        let cfg = self.net.config();
+        if spec.model.channels() != cfg.channels || spec.controls() != cfg.controls() {
+            return Err(self.unsupported(format!(
+                "the network reads {} record channels and answers {} controls; {} has {} and {}",
+                cfg.channels,
+                cfg.controls(),
+                spec.model.name(),
+                spec.model.channels(),
+                spec.controls()
+            )));
+        }
         self.net.start(&mut self.state, &rho0);
-        self.bounds = Some((spec.lambda_min, spec.lambda_max));
+        self.axes = Some(spec.axes().collect());
         Ok(())
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
-        let (lo, hi) = self
-            .bounds
-            .ok_or_else(|| PolicyError::NotReset(self.name().into()))?;
+        self.act_controls(obs).map(|c| c.first())
+    }
+
+    fn several_controls(&self) -> bool {
+        self.net.config().controls() > 1
+    }
+
+    fn act_controls(&mut self, obs: &Observation<'_>) -> policies::Result<Controls> {
+        if self.axes.is_none() {
+            return Err(PolicyError::NotReset(self.name().into()));
+        }
         let t = self.net.steps(&self.state);
-        if obs.step != t as u64 || obs.dr.len() != 1 {
+        let cfg = self.net.config();
+        if obs.step != t as u64 || obs.dr.len() != cfg.channels {
             return Err(self.unsupported(format!(
-                "expected step {t} with one record increment, got step {} with {}",
+                "expected step {t} with {} record increments, got step {} with {}",
+                cfg.channels,
                 obs.step,
                 obs.dr.len()
             )));
         }
-        let (bins, readout) = (self.net.config().bins, self.readout);
-        let logits = self.net.step(
-            &mut self.state,
-            obs.dr[0] as f32,
-            obs.applied.first() as f32,
-        );
-        Ok(bins.read(logits, readout).clamp(lo, hi))
+        let grid = cfg.control_bins();
+        let logits = if cfg.inputs() == 2 {
+            self.net.step(
+                &mut self.state,
+                obs.dr[0] as f32,
+                obs.applied.first() as f32,
+            )
+        } else {
+            let mut dr = [0.0f32; physics::models::MAX_CHANNELS];
+            for (d, &v) in dr.iter_mut().zip(obs.dr) {
+                *d = v as f32;
+            }
+            self.net
+                .step_input(&mut self.state, &dr[..obs.dr.len()], &obs.applied)
+                .map_err(|e| PolicyError::Unsupported {
+                    policy: cfg.kind.name().into(),
+                    reason: e.to_string(),
+                })?
+        };
+        let mut controls = grid.read(logits, self.readout);
+        let axes = self.axes.as_deref().unwrap_or_default();
+        for (v, a) in controls.iter_mut().zip(axes) {
+            *v = v.clamp(a.min, a.max);
+        }
+        Ok(controls)
     }
 }

@@ -56,6 +56,11 @@ pub fn walk(
             data.len()
         )));
     }
+    if data.channels() != 1 || data.controls() != 1 {
+        return Err(LearningError::Config(
+            "the filter walk follows data of one record channel and one control".into(),
+        ));
+    }
     let t_len = data.steps;
     let rho0 = state_of_features(&data.rho0[8 * i..8 * i + 8])?;
     let mut filter = Filter::new(model, Scheme::Rouchon, data.config.dt, rho0)?;

@@ -33,6 +33,8 @@ impl RecurrentNet {
 /// (the data's `applied` controls: the driver's in a driven dataset), `mask [B, W]` and the
 /// teacher's bins `[B]` (u32), left-padded to the longest window of the
 /// batch `W <= window`. The control applied over interval 0 is 0 (the data's initial control).
+/// With `c` record channels and `m` controls, `dr` is `[B, W, c]`, `applied` `[B, W, m]`
+/// and the bins `[B m]` (sample-major).
 pub fn windows(
     data: &Dataset,
     samples: &[usize],
@@ -46,11 +48,12 @@ pub fn windows(
         .max()
         .unwrap_or(1);
     let b = samples.len();
+    let (c, m) = (data.channels(), data.controls());
     let mut rho0 = Vec::with_capacity(b * 8);
-    let mut dr = vec![0.0f32; b * width];
-    let mut applied = vec![0.0f32; b * width];
+    let mut dr = vec![0.0f32; b * width * c];
+    let mut applied = vec![0.0f32; b * width * m];
     let mut mask = vec![0.0f32; b * width];
-    let mut target = Vec::with_capacity(b);
+    let mut target = Vec::with_capacity(b * m);
     for (row, &p) in samples.iter().enumerate() {
         let (i, t) = (p / t_max, p % t_max);
         if i >= data.len() {
@@ -64,33 +67,43 @@ pub fn windows(
         let start = t + 1 - len;
         for (j, k) in (start..=t).enumerate() {
             let col = row * width + width - len + j;
-            dr[col] = data.dr[i * t_max + k];
-            applied[col] = if k == 0 {
-                0.0
-            } else {
-                data.applied[i * t_max + k - 1]
-            };
+            let step = i * t_max + k;
+            dr[col * c..(col + 1) * c].copy_from_slice(&data.dr[step * c..(step + 1) * c]);
+            if k > 0 {
+                applied[col * m..(col + 1) * m]
+                    .copy_from_slice(&data.applied[(step - 1) * m..step * m]);
+            }
             mask[col] = 1.0;
         }
-        target.push(data.bin[i * t_max + t]);
+        let step = i * t_max + t;
+        target.extend_from_slice(&data.bin[step * m..(step + 1) * m]);
     }
+    let per_step = |n: usize| {
+        if n == 1 {
+            vec![b, width]
+        } else {
+            vec![b, width, n]
+        }
+    };
     Ok([
         Tensor::from_vec(rho0, (b, 8), device)?,
-        Tensor::from_vec(dr, (b, width), device)?,
-        Tensor::from_vec(applied, (b, width), device)?,
+        Tensor::from_vec(dr, per_step(c), device)?,
+        Tensor::from_vec(applied, per_step(m), device)?,
         Tensor::from_vec(mask, (b, width), device)?,
-        Tensor::from_vec(target, b, device)?,
+        Tensor::from_vec(target, b * m, device)?,
     ])
 }
 
 impl TrainNet for RecurrentNet {
     type Config = RecurrentConfig;
 
-    /// `base` with the data's bins, `dr_scale = 1 / sqrt(dt)` and `control_scale = 1 /
-    /// lambda_max`.
+    /// `base` with the data's bins, channels, `dr_scale = 1 / sqrt(dt)` and `control_scale =
+    /// 1 / lambda_max`.
     fn config_for(base: &RecurrentConfig, data: &Dataset) -> Result<RecurrentConfig> {
         let cfg = RecurrentConfig {
             bins: data.config.bins,
+            more_bins: data.config.more_bins.clone(),
+            channels: data.channels(),
             dr_scale: 1.0 / data.config.dt.sqrt(),
             control_scale: 1.0 / data.config.lambda_max,
             ..base.clone()
@@ -138,6 +151,8 @@ impl TrainNet for RecurrentNet {
         }
         let [rho0, dr, applied, mask, target] = windows(data, idx, self.config().window, dev)?;
         let logits = self.forward(&rho0, &dr, &applied, &mask)?;
+        // One row of bins per (sample, control): the targets' order.
+        let logits = logits.reshape((idx.len() * data.controls(), data.config.bins.count))?;
         Ok(candle_nn::loss::cross_entropy(&logits, &target)?)
     }
 }

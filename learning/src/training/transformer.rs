@@ -44,6 +44,8 @@ impl TrainNet for PolicyNet {
 pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
     let cfg = ModelConfig {
         bins: data.config.bins,
+        more_bins: data.config.more_bins.clone(),
+        channels: data.channels(),
         dr_scale: 1.0 / (data.config.dt * base.stride.max(1) as f64).sqrt(),
         ..base.clone()
     };
@@ -67,7 +69,9 @@ pub fn config_for(base: &ModelConfig, data: &Dataset) -> Result<ModelConfig> {
 }
 
 /// One batch as tensors for a network of stride `stride`: `rho0 [B, 8]`, record tokens
-/// `dr [B, T]`, decoder tokens `[B, T]`, targets `[B T]` with `T = steps / stride`.
+/// `dr [B, T]`, decoder tokens `[B, T]`, targets `[B T]` with `T = steps / stride`. With `c`
+/// record channels `dr` is `[B, T, c]`; with `m` controls the decoder tokens are `[B, T, m]`
+/// and the targets `[B T m]` (step-major), each control's bins its own.
 ///
 /// At stride 1 the target of step `k` is the teacher's bin. At stride `s > 1` token `j` carries
 /// the sum of increments `j s .. (j + 1) s - 1`; its decision, made at step `k = (j + 1) s - 1`,
@@ -93,68 +97,88 @@ fn batch_and_applied(
     let sub = data.select(idx);
     let s = stride.max(1);
     let steps = data.steps;
+    let (c, m) = (data.channels(), data.controls());
     let (b, t) = (idx.len(), steps / s);
+    let grid = data.config.control_bins();
     let (dr, bins) = if s == 1 {
         (sub.dr, sub.bin)
     } else {
+        // Channel q of token j: the sum of channel q's increments j s .. (j + 1) s - 1.
         let dr = sub
             .dr
-            .chunks_exact(steps)
-            .flat_map(|row| row.chunks_exact(s).take(t).map(|c| c.iter().sum::<f32>()))
+            .chunks_exact(steps * c)
+            .flat_map(|row| {
+                (0..t).flat_map(move |j| {
+                    (0..c).map(move |q| (j * s..(j + 1) * s).map(|k| row[k * c + q]).sum::<f32>())
+                })
+            })
             .collect();
-        let grid = data.config.bins;
         let bins = sub
             .control
-            .chunks_exact(steps)
+            .chunks_exact(steps * m)
             .flat_map(|row| {
-                (0..t).map(move |j| {
-                    let held = &row[(j + 1) * s - 1..((j + 2) * s - 1).min(steps)];
-                    let mean = held.iter().map(|&c| c as f64).sum::<f64>() / held.len() as f64;
-                    grid.index(mean) as u32
+                (0..t).flat_map(move |j| {
+                    (0..m).map(move |q| {
+                        let held = (j + 1) * s - 1..((j + 2) * s - 1).min(steps);
+                        let n = held.len() as f64;
+                        let mean = held.map(|k| row[k * m + q] as f64).sum::<f64>() / n;
+                        grid.of(q).index(mean) as u32
+                    })
                 })
             })
             .collect();
         (dr, bins)
     };
-    let grid = data.config.bins;
     // The decision of token j is applied from step (j + 1) s - 1 on.
     let applied: Vec<u32> = sub
         .applied
-        .chunks_exact(steps)
-        .flat_map(|row| (0..t).map(move |j| grid.index(row[(j + 1) * s - 1] as f64) as u32))
+        .chunks_exact(steps * m)
+        .flat_map(|row| {
+            (0..t).flat_map(move |j| {
+                (0..m).map(move |q| grid.of(q).index(row[((j + 1) * s - 1) * m + q] as f64) as u32)
+            })
+        })
         .collect();
     let prev = if data.config.driven() {
-        shift_right(&applied, t, grid.count)
+        shift_right(&applied, t, m, grid.count())
     } else {
-        shift_right(&bins, t, grid.count)
+        shift_right(&bins, t, m, grid.count())
     };
+    let per_step = |n: usize| if n == 1 { vec![b, t] } else { vec![b, t, n] };
     Ok((
         [
             Tensor::from_vec(sub.rho0, (b, 8), device)?,
-            Tensor::from_vec(dr, (b, t), device)?,
-            Tensor::from_vec(prev, (b, t), device)?,
-            Tensor::from_vec(bins, b * t, device)?,
+            Tensor::from_vec(dr, per_step(c), device)?,
+            Tensor::from_vec(prev, per_step(m), device)?,
+            Tensor::from_vec(bins, b * t * m, device)?,
         ],
         applied,
     ))
 }
 
 /// The decoder tokens a network of `cfg` would read in closed loop given its `logits`
-/// `[B, T, bins]`: the start token, then the bins of the controls its readout takes from
-/// logits `0..T - 1` (as the served policy reads them).
+/// `[B, T, controls x bins]`: the start token, then the bins of the controls its readout
+/// takes from logits `0..T - 1` (as the served policy reads them), in the shape of the
+/// batch's tokens (`[B, T]`, or `[B, T, controls]` with several).
 fn own_tokens(logits: &Tensor, cfg: &ModelConfig) -> Result<Tensor> {
     let (b, t, n) = logits.dims3()?;
+    let grid = cfg.control_bins();
+    let m = grid.controls();
     let flat: Vec<f32> = logits.flatten_all()?.to_vec1()?;
-    let mut tokens = Vec::with_capacity(b * t);
+    let mut tokens = Vec::with_capacity(b * t * m);
     for row in flat.chunks_exact(t * n) {
-        tokens.push(cfg.bins.count as u32);
-        tokens.extend(
-            row.chunks_exact(n)
-                .take(t - 1)
-                .map(|l| cfg.bins.index(cfg.bins.read(l, cfg.readout)) as u32),
-        );
+        tokens.extend(std::iter::repeat_n(grid.count() as u32, m));
+        for l in row.chunks_exact(n).take(t - 1) {
+            let read = grid.read(l, cfg.readout);
+            tokens.extend(
+                read.iter()
+                    .enumerate()
+                    .map(|(q, &v)| grid.of(q).index(v) as u32),
+            );
+        }
     }
-    Ok(Tensor::from_vec(tokens, (b, t), logits.device())?)
+    let shape = if m == 1 { vec![b, t] } else { vec![b, t, m] };
+    Ok(Tensor::from_vec(tokens, shape, logits.device())?)
 }
 
 /// `w term` (the term itself at weight 1).
@@ -183,6 +207,13 @@ pub fn objective(
             "the fidelity, regret and anchor losses are built for stride 1".into(),
         ));
     }
+    if (loss.fidelity != 0.0 || loss.regret != 0.0) && (data.channels() > 1 || data.controls() > 1)
+    {
+        return Err(LearningError::Config(
+            "the fidelity and regret losses are built for one record channel and one control"
+                .into(),
+        ));
+    }
     let ([rho0, dr, mut prev, target], applied) = batch_and_applied(data, idx, stride, dev)?;
     if net.config().control_input {
         for _ in 0..loss.own_tokens {
@@ -190,10 +221,13 @@ pub fn objective(
         }
     }
     let logits = net.forward(&rho0, &dr, &prev)?;
-    let (b, t, n) = logits.dims3()?;
+    let (b, t, _) = logits.dims3()?;
+    // One row of bins per (trajectory, step, control): the targets' order.
+    let (m, n) = (net.config().controls(), net.config().bins.count);
+    let rows = b * t * m;
     let mut terms = Vec::new();
     if loss.cross_entropy != 0.0 {
-        let ce = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &target)?;
+        let ce = candle_nn::loss::cross_entropy(&logits.reshape((rows, n))?, &target)?;
         terms.push(weighted(ce, loss.cross_entropy)?);
     }
     if loss.fidelity != 0.0 {
@@ -202,8 +236,8 @@ pub fn objective(
         terms.push(weighted(fl, loss.fidelity)?);
     }
     if loss.anchor != 0.0 {
-        let applied = Tensor::from_vec(applied, b * t, dev)?;
-        let anchor = candle_nn::loss::cross_entropy(&logits.reshape((b * t, n))?, &applied)?;
+        let applied = Tensor::from_vec(applied, rows, dev)?;
+        let anchor = candle_nn::loss::cross_entropy(&logits.reshape((rows, n))?, &applied)?;
         terms.push(weighted(anchor, loss.anchor)?);
     }
     if loss.regret != 0.0 {

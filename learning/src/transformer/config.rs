@@ -1,6 +1,6 @@
 //! The configuration of the transformer policy's network ([`ModelConfig`]).
 
-use crate::data::bins::{Bins, Readout};
+use crate::data::bins::{Bins, ControlBins, Readout};
 use crate::error::{LearningError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -57,6 +57,20 @@ pub struct ModelConfig {
     /// previous control, which drifts in closed loop; it then acts on the record alone.
     /// Default true.
     pub control_input: bool,
+    /// Record channels per step (a model with several measured channels): an encoder token
+    /// embeds one increment per channel. Default 1.
+    #[serde(skip_serializing_if = "is_one")]
+    pub channels: usize,
+    /// The bins of the extra controls of a model with several control Hamiltonians, as many
+    /// as `bins` each: the decoder's token is the sum of one embedding per control, and the
+    /// head gives one block of logits per control. Default none: one control.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub more_bins: Vec<Bins>,
+}
+
+/// Whether `n` is 1 (a default left out of the config files).
+pub(crate) fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 impl Default for ModelConfig {
@@ -75,6 +89,8 @@ impl Default for ModelConfig {
             stride: 1,
             readout: Readout::Argmax,
             control_input: true,
+            channels: 1,
+            more_bins: Vec::new(),
         }
     }
 }
@@ -108,8 +124,15 @@ impl ModelConfig {
 
     /// Checks that the sizes are consistent.
     pub fn validate(&self) -> Result<()> {
-        self.bins.validate()?;
+        self.control_bins().validate()?;
         let bad = |why: String| Err(LearningError::Config(why));
+        if !(1..=physics::models::MAX_CHANNELS).contains(&self.channels) {
+            return bad(format!(
+                "channels must lie in 1..={}, got {}",
+                physics::models::MAX_CHANNELS,
+                self.channels
+            ));
+        }
         if self.d_model == 0 || self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
             return bad(format!(
                 "heads ({}) must divide d_model ({})",
@@ -127,6 +150,19 @@ impl ModelConfig {
             return bad("dr_scale and layer_norm_eps must be finite and positive".into());
         }
         Ok(())
+    }
+
+    /// Every control's bins.
+    pub fn control_bins(&self) -> ControlBins<'_> {
+        ControlBins {
+            first: &self.bins,
+            more: &self.more_bins,
+        }
+    }
+
+    /// Number of controls the network answers.
+    pub fn controls(&self) -> usize {
+        1 + self.more_bins.len()
     }
 
     /// Tokens of an episode of `steps` steps (a last partial stride makes no token).

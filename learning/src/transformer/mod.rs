@@ -13,7 +13,7 @@ pub mod policy;
 pub mod server;
 
 pub use config::{ModelConfig, Positions};
-pub use fast::{BatchScratch, FastNet, FastState};
+pub use fast::{BatchScratch, FastNet, FastState, StepInput};
 pub use model::{PolicyNet, QuantumDecoder, QuantumEncoder, shift_right};
 pub use policy::TransformerPolicy;
 pub use server::BatchServer;

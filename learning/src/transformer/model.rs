@@ -6,13 +6,16 @@
 //!
 //! - [`QuantumEncoder`]: token 0 is the initial state (`Re rho0`, `Im rho0`: 8 numbers, a
 //!   linear layer); token `j + 1` is the record increment `dr_j` (times
-//!   [`ModelConfig::dr_scale`], a linear layer from 1 number); plus positions. Its
+//!   [`ModelConfig::dr_scale`], a linear layer from 1 number, or from one per channel of a
+//!   model with several, [`ModelConfig::channels`]); plus positions. Its
 //!   self-attention is causally masked, so the output at token `j + 1` depends on the initial
 //!   state and `dr_0..dr_j` only.
 //! - [`QuantumDecoder`]: token `t` is the control held over interval `t` (a learned embedding of
-//!   its bin; a start token of index `bins` for `t = 0`), plus positions; causally masked
+//!   its bin; a start token of index `bins` for `t = 0`; with several controls the sum of one
+//!   embedding per control, [`ModelConfig::more_bins`]), plus positions; causally masked
 //!   self-attention over tokens `0..=t`; cross-attention to encoder tokens `0..=t + 1` (the initial
-//!   state and `dr_0..dr_t`); feed-forward; the logits over the bins. With the timing
+//!   state and `dr_0..dr_t`); feed-forward; the logits over the bins (one block of `bins` per
+//!   control). With the timing
 //!   (`docs/physics.md`), the output at `t` is control `t`, computed from `dr_0..dr_t` and held
 //!   over interval `t + 1`.
 //!
@@ -23,7 +26,7 @@
 use super::config::{ModelConfig, Positions, sinusoids};
 use super::layers::{Attention, FeedForward, LayerNorm, causal_mask};
 use super::names::{
-    self, DEC_HEAD, DEC_LN_F, DEC_POS, DEC_TOK, ENC_DR, ENC_INIT, ENC_LN_F, ENC_POS, WEIGHT,
+    self, DEC_HEAD, DEC_LN_F, DEC_POS, ENC_DR, ENC_INIT, ENC_LN_F, ENC_POS, WEIGHT,
 };
 use crate::error::Result;
 use candle_core::{Module, Tensor};
@@ -94,7 +97,7 @@ impl QuantumEncoder {
             .collect::<Result<_>>()?;
         Ok(Self {
             init: candle_nn::linear(8, d, vb.pp(ENC_INIT))?,
-            dr: candle_nn::linear(1, d, vb.pp(ENC_DR))?,
+            dr: candle_nn::linear(cfg.channels, d, vb.pp(ENC_DR))?,
             pos: PositionTable::new(cfg, cfg.context + 1, vb.pp(ENC_POS))?,
             layers,
             ln_f: LayerNorm::new(d, eps, vb.pp(ENC_LN_F))?,
@@ -102,11 +105,16 @@ impl QuantumEncoder {
         })
     }
 
-    /// `rho0`: `[B, 8]`, `dr`: `[B, T]` -> `[B, T + 1, d]`.
+    /// `rho0`: `[B, 8]`, `dr`: `[B, T]` (one channel) or `[B, T, channels]` -> `[B, T + 1, d]`.
     pub fn forward(&self, rho0: &Tensor, dr: &Tensor) -> Result<Tensor> {
         let t = dr.dim(1)?;
         let init = self.init.forward(rho0)?.unsqueeze(1)?;
-        let rec = self.dr.forward(&(dr * self.dr_scale)?.unsqueeze(2)?)?;
+        let dr = if dr.rank() == 2 {
+            dr.unsqueeze(2)?
+        } else {
+            dr.clone()
+        };
+        let rec = self.dr.forward(&(dr * self.dr_scale)?)?;
         let mut x = Tensor::cat(&[&init, &rec], 1)?.broadcast_add(&self.pos.first(t + 1)?)?;
         let mask = causal_mask(t + 1, t + 1, 0, x.device())?;
         for blk in &self.layers {
@@ -132,7 +140,8 @@ struct DecoderBlock {
 /// documentation).
 #[derive(Clone, Debug)]
 pub struct QuantumDecoder {
-    tok: Embedding,
+    /// One embedding per control.
+    tok: Vec<Embedding>,
     pos: PositionTable,
     layers: Vec<DecoderBlock>,
     ln_f: LayerNorm,
@@ -158,29 +167,44 @@ impl QuantumDecoder {
                 })
             })
             .collect::<Result<_>>()?;
-        let tok = vb.pp(DEC_TOK).get_with_hints(
-            (cfg.bins.count + 1, d),
-            WEIGHT,
-            Init::Randn {
-                mean: 0.0,
-                stdev: 0.1,
-            },
-        )?;
+        let tok = (0..cfg.controls())
+            .map(|k| {
+                let table = vb.pp(names::decoder_tokens(k)).get_with_hints(
+                    (cfg.bins.count + 1, d),
+                    WEIGHT,
+                    Init::Randn {
+                        mean: 0.0,
+                        stdev: 0.1,
+                    },
+                )?;
+                Ok(Embedding::new(table, d))
+            })
+            .collect::<Result<_>>()?;
         Ok(Self {
-            tok: Embedding::new(tok, d),
+            tok,
             pos: PositionTable::new(cfg, cfg.context, vb.pp(DEC_POS))?,
             layers,
             ln_f: LayerNorm::new(d, eps, vb.pp(DEC_LN_F))?,
-            head: candle_nn::linear(d, cfg.bins.count, vb.pp(DEC_HEAD))?,
+            head: candle_nn::linear(d, cfg.controls() * cfg.bins.count, vb.pp(DEC_HEAD))?,
         })
     }
 
     /// `prev`: `[B, T]` (u32 token ids: the bin held over interval `t`, or `bins` at `t = 0`),
-    /// `memory`: the encoder output `[B, T + 1, d]` -> logits `[B, T, bins]`.
+    /// or `[B, T, controls]` with several controls (one token per control), `memory`: the
+    /// encoder output `[B, T + 1, d]` -> logits `[B, T, controls x bins]`.
     pub fn forward(&self, prev: &Tensor, memory: &Tensor) -> Result<Tensor> {
         let t = prev.dim(1)?;
         let s = memory.dim(1)?;
-        let mut x = self.tok.forward(prev)?.broadcast_add(&self.pos.first(t)?)?;
+        let mut x = if prev.rank() == 2 {
+            self.tok[0].forward(prev)?
+        } else {
+            let mut sum = self.tok[0].forward(&prev.narrow(2, 0, 1)?.squeeze(2)?)?;
+            for (k, tok) in self.tok.iter().enumerate().skip(1) {
+                sum = (sum + tok.forward(&prev.narrow(2, k, 1)?.squeeze(2)?)?)?;
+            }
+            sum
+        };
+        x = x.broadcast_add(&self.pos.first(t)?)?;
         let self_mask = causal_mask(t, t, 0, x.device())?;
         let cross_mask = causal_mask(t, s, 1, x.device())?;
         for blk in &self.layers {
@@ -222,9 +246,10 @@ impl PolicyNet {
         &self.config
     }
 
-    /// Logits `[B, T, bins]` of controls `0..T` from `rho0` `[B, 8]`, `dr` `[B, T]` (f32) and
-    /// the decoder tokens `prev` `[B, T]` (u32, see [`QuantumDecoder::forward`]; all start
-    /// tokens without [`ModelConfig::control_input`]).
+    /// Logits `[B, T, controls x bins]` of controls `0..T` from `rho0` `[B, 8]`, `dr` `[B, T]`
+    /// or `[B, T, channels]` (f32) and the decoder tokens `prev` `[B, T]` or `[B, T, controls]`
+    /// (u32, see [`QuantumDecoder::forward`]; all start tokens without
+    /// [`ModelConfig::control_input`]).
     pub fn forward(&self, rho0: &Tensor, dr: &Tensor, prev: &Tensor) -> Result<Tensor> {
         let memory = self.encoder.forward(rho0, dr)?;
         if self.config.control_input {
@@ -237,12 +262,13 @@ impl PolicyNet {
 }
 
 /// Decoder input tokens for teacher forcing: row `b` is `[start, bin_0, .., bin_{T-2}]` for
-/// the teacher's bins `bins[b * t..(b + 1) * t]`, with `start = n_bins`.
-pub fn shift_right(bins: &[u32], t: usize, n_bins: usize) -> Vec<u32> {
+/// the teacher's bins `bins[b * t..(b + 1) * t]`, with `start = n_bins`. With several controls
+/// a step holds `controls` bins (step-major), and the start step `controls` start tokens.
+pub fn shift_right(bins: &[u32], t: usize, controls: usize, n_bins: usize) -> Vec<u32> {
     let mut out = Vec::with_capacity(bins.len());
-    for row in bins.chunks_exact(t) {
-        out.push(n_bins as u32);
-        out.extend_from_slice(&row[..t - 1]);
+    for row in bins.chunks_exact(t * controls) {
+        out.extend(std::iter::repeat_n(n_bins as u32, controls));
+        out.extend_from_slice(&row[..(t - 1) * controls]);
     }
     out
 }
@@ -384,8 +410,12 @@ mod tests {
     #[test]
     fn shift_right_prepends_the_start_token() {
         assert_eq!(
-            shift_right(&[1, 2, 3, 4, 5, 6], 3, 51),
+            shift_right(&[1, 2, 3, 4, 5, 6], 3, 1, 51),
             vec![51, 1, 2, 51, 4, 5]
+        );
+        assert_eq!(
+            shift_right(&[1, 2, 3, 4, 5, 6, 7, 8], 2, 2, 9),
+            vec![9, 9, 1, 2, 9, 9, 5, 6]
         );
     }
 }

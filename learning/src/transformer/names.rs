@@ -6,7 +6,7 @@
 //! layer norm under prefix `p` holds `p.weight` and `p.bias` (candle-nn's [`candle_nn::Linear`]
 //! names), an embedding or a learned position table `p.weight`. The full list:
 //! `enc.init`, `enc.dr`, `enc.pos`, `enc.layers.{i}.{ln1,attn.{q,k,v,o},ln2,ff.{fc1,fc2}}`,
-//! `enc.ln_f`, `dec.tok`, `dec.pos`, `dec.layers.{i}.{ln1,self_attn,ln2,cross_attn,ln3,ff}`,
+//! `enc.ln_f`, `dec.tok` (and `dec.tok{k}` per extra control), `dec.pos`, `dec.layers.{i}.{ln1,self_attn,ln2,cross_attn,ln3,ff}`,
 //! `dec.ln_f`, `dec.head`.
 
 pub use crate::checkpoint::{BIAS, WEIGHT, join};
@@ -26,7 +26,7 @@ pub const FC2: &str = "fc2";
 
 /// The encoder's embedding of the initial-state token (a linear layer `8 -> d`).
 pub const ENC_INIT: &str = "enc.init";
-/// The encoder's embedding of a record increment (a linear layer `1 -> d`).
+/// The encoder's embedding of a step's record increments (a linear layer `channels -> d`).
 pub const ENC_DR: &str = "enc.dr";
 /// The encoder's learned position table.
 pub const ENC_POS: &str = "enc.pos";
@@ -34,11 +34,21 @@ pub const ENC_POS: &str = "enc.pos";
 pub const ENC_LN_F: &str = "enc.ln_f";
 /// The decoder's token embedding (the bins and the start token).
 pub const DEC_TOK: &str = "dec.tok";
+/// The decoder's token embedding of control `k`: [`DEC_TOK`] for the first, `dec.tok{k}` for
+/// the extra controls of a model with several.
+pub fn decoder_tokens(k: usize) -> String {
+    if k == 0 {
+        DEC_TOK.to_string()
+    } else {
+        format!("{DEC_TOK}{k}")
+    }
+}
+
 /// The decoder's learned position table.
 pub const DEC_POS: &str = "dec.pos";
 /// The decoder's final layer norm.
 pub const DEC_LN_F: &str = "dec.ln_f";
-/// The decoder's head (a linear layer `d -> bins`).
+/// The decoder's head (a linear layer `d -> controls x bins`).
 pub const DEC_HEAD: &str = "dec.head";
 
 /// The prefixes of a pre-norm self-attention block: `{ln1, attn, ln2, ff}` under one prefix

@@ -16,15 +16,18 @@
 //! decision is the bin of the control held over the last stride.
 //!
 //! On the qubit + cavity model the initial-state token is the qubit's reduced initial state.
+//! On a model file's system with several record channels and controls a step's encoder token
+//! reads every channel's increment, and the policy answers every control, each read off its
+//! own block of logits and clipped to its own bounds.
 
 use crate::checkpoint::{Checkpoint, Layout};
 use crate::data::bins::Readout;
 use crate::data::dataset::{DatasetConfig, episode_features};
 use crate::error::Result;
 use crate::transformer::config::ModelConfig;
-use crate::transformer::fast::{FastNet, FastState};
+use crate::transformer::fast::{FastNet, FastState, StepInput};
 use crate::transformer::server::BatchServer;
-use physics::EpisodeSpec;
+use physics::{ControlAxis, Controls, EpisodeSpec, MAX_CONTROLS};
 use policies::{Observation, Policy, PolicyError};
 use std::path::Path;
 
@@ -34,15 +37,16 @@ pub struct TransformerPolicy {
     net: FastNet,
     /// The episode's caches (`None` only if a batch server lost them; `reset` renews them).
     state: Option<Box<FastState>>,
-    bounds: Option<(f64, f64)>,
+    /// The episode's control axes (`None` until reset).
+    axes: Option<Vec<ControlAxis>>,
     trained_on: Option<DatasetConfig>,
     server: Option<BatchServer>,
     /// The next step expected.
     step: u64,
-    /// Increments summed since the last token.
-    acc: f32,
+    /// Increments summed since the last token, one per channel.
+    acc: Vec<f32>,
     /// The decision held until the next token.
-    held: f64,
+    held: Controls,
     /// How controls are read off the logits.
     readout: Readout,
 }
@@ -53,15 +57,16 @@ impl TransformerPolicy {
     pub fn new(net: FastNet) -> Self {
         let state = Some(Box::new(net.new_state()));
         let net_readout = net.config().readout;
+        let channels = net.config().channels;
         Self {
             net,
             state,
-            bounds: None,
+            axes: None,
             trained_on: None,
             server: None,
             step: 0,
-            acc: 0.0,
-            held: 0.0,
+            acc: vec![0.0; channels],
+            held: Controls::one(0.0),
             readout: net_readout,
         }
     }
@@ -147,11 +152,21 @@ impl Policy for TransformerPolicy {
     }
 
     fn reset(&mut self, spec: &EpisodeSpec) -> policies::Result<()> {
-        self.bounds = None;
+        self.axes = None;
         spec.validate()?;
         self.check_training_match(spec)?;
         let rho0 = episode_features(spec).map_err(|e| unsupported(e.to_string()))?;
         let cfg = self.net.config();
+        if spec.model.channels() != cfg.channels || spec.controls() != cfg.controls() {
+            return Err(unsupported(format!(
+                "the network reads {} record channels and answers {} controls; {} has {} and {}",
+                cfg.channels,
+                cfg.controls(),
+                spec.model.name(),
+                spec.model.channels(),
+                spec.controls()
+            )));
+        }
         if cfg.tokens(spec.steps) > cfg.context {
             return Err(unsupported(format!(
                 "{} steps ({} tokens at stride {}) exceed the context of {}",
@@ -162,52 +177,74 @@ impl Policy for TransformerPolicy {
             )));
         }
         self.step = 0;
-        self.acc = 0.0;
-        self.held = spec.clip(spec.initial_control);
+        self.acc.iter_mut().for_each(|a| *a = 0.0);
+        self.held = spec.clip_controls(spec.initial_controls());
         let state = self
             .state
             .get_or_insert_with(|| Box::new(self.net.new_state()));
         self.net.start(state, &rho0);
-        self.bounds = Some((spec.lambda_min, spec.lambda_max));
+        self.axes = Some(spec.axes().collect());
         Ok(())
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> policies::Result<f64> {
-        let (lo, hi) = self
-            .bounds
-            .ok_or_else(|| PolicyError::NotReset("transformer".into()))?;
-        let bins = self.net.config().bins;
-        if obs.step != self.step || obs.dr.len() != 1 {
+        self.act_controls(obs).map(|c| c.first())
+    }
+
+    fn several_controls(&self) -> bool {
+        self.net.config().controls() > 1
+    }
+
+    fn act_controls(&mut self, obs: &Observation<'_>) -> policies::Result<Controls> {
+        let Some(axes) = self.axes.as_ref() else {
+            return Err(PolicyError::NotReset("transformer".into()));
+        };
+        let cfg = self.net.config();
+        let grid = cfg.control_bins();
+        let m = grid.controls();
+        if obs.step != self.step || obs.dr.len() != cfg.channels || obs.applied.len() != m {
             return Err(unsupported(format!(
-                "expected step {} with one record increment, got step {} with {}",
+                "expected step {} with {} record increments and {m} controls, got step {} with {} and {}",
                 self.step,
+                cfg.channels,
                 obs.step,
-                obs.dr.len()
+                obs.dr.len(),
+                obs.applied.len()
             )));
         }
         self.step += 1;
-        self.acc += obs.dr[0] as f32;
-        let stride = self.net.config().stride as u64;
-        if !self.step.is_multiple_of(stride) {
+        for (a, &d) in self.acc.iter_mut().zip(obs.dr) {
+            *a += d as f32;
+        }
+        if !self.step.is_multiple_of(cfg.stride as u64) {
             return Ok(self.held);
         }
-        let dr = std::mem::take(&mut self.acc);
         let state = self
             .state
             .take()
             .ok_or_else(|| PolicyError::NotReset("transformer".into()))?;
-        let prev = if self.net.steps(&state) == 0 {
-            bins.count as u32
-        } else {
-            bins.index(obs.applied.first()) as u32
+        let mut prev = [grid.count() as u32; MAX_CONTROLS];
+        if self.net.steps(&state) > 0 {
+            for (k, p) in prev.iter_mut().take(m).enumerate() {
+                *p = grid.of(k).index(obs.applied[k]) as u32;
+            }
+        }
+        let input = StepInput::new(&self.acc, &prev[..m]);
+        self.acc.iter_mut().for_each(|a| *a = 0.0);
+        let Some(input) = input else {
+            self.state = Some(state);
+            return Err(unsupported(format!(
+                "{} channels and {m} controls are more than a network reads",
+                cfg.channels
+            )));
         };
         let state = match &self.server {
             Some(server) => server
-                .step(state, dr, prev)
+                .step(state, input)
                 .map_err(|e| unsupported(e.to_string()))?,
             None => {
                 let mut state = state;
-                let r = self.net.step(&mut state, dr, prev).map(|_| ());
+                let r = self.net.step_input(&mut state, &input).map(|_| ());
                 self.state = Some(state);
                 r.map_err(|e| unsupported(e.to_string()))?;
                 self.state
@@ -215,9 +252,12 @@ impl Policy for TransformerPolicy {
                     .ok_or_else(|| PolicyError::NotReset("transformer".into()))?
             }
         };
-        let control = bins.read(self.net.logits(&state), self.readout);
+        let mut controls = grid.read(self.net.logits(&state), self.readout);
         self.state = Some(state);
-        self.held = control.clamp(lo, hi);
+        for (v, a) in controls.iter_mut().zip(axes) {
+            *v = v.clamp(a.min, a.max);
+        }
+        self.held = controls;
         Ok(self.held)
     }
 }

@@ -6,7 +6,7 @@
 //! batching costs a thread hand-over and gains when many runs step at the same time.
 
 use crate::error::{LearningError, Result};
-use crate::transformer::fast::{BatchScratch, FastNet, FastState};
+use crate::transformer::fast::{BatchScratch, FastNet, FastState, StepInput};
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
 /// Most jobs stepped together.
@@ -15,8 +15,7 @@ const MAX_BATCH: usize = 64;
 /// One episode's step: its state, the step's input, and where to return the state.
 struct Job {
     state: Box<FastState>,
-    dr: f32,
-    prev: u32,
+    input: StepInput,
     reply: SyncSender<(Box<FastState>, Result<()>)>,
 }
 
@@ -46,15 +45,14 @@ impl BatchServer {
         &self.net
     }
 
-    /// Steps `state` with `(dr, prev)` on the server thread (together with whatever other
+    /// Steps `state` with `input` on the server thread (together with whatever other
     /// episodes are waiting) and returns it; the logits are in the returned state.
-    pub fn step(&self, state: Box<FastState>, dr: f32, prev: u32) -> Result<Box<FastState>> {
+    pub fn step(&self, state: Box<FastState>, input: StepInput) -> Result<Box<FastState>> {
         let (reply, back) = sync_channel(1);
         self.jobs
             .send(Box::new(Job {
                 state,
-                dr,
-                prev,
+                input,
                 reply,
             }))
             .map_err(|_| LearningError::Config("the batch thread has stopped".into()))?;
@@ -77,7 +75,7 @@ fn serve(net: &FastNet, rx: &Receiver<Box<Job>>) {
                 Err(_) => break,
             }
         }
-        let inputs: Vec<(f32, u32)> = batch.iter().map(|j| (j.dr, j.prev)).collect();
+        let inputs: Vec<StepInput> = batch.iter().map(|j| j.input).collect();
         let result = {
             let mut states: Vec<&mut FastState> = batch.iter_mut().map(|j| &mut *j.state).collect();
             net.step_batch(&mut states, &inputs, &mut scratch)
@@ -95,11 +93,10 @@ fn serve(net: &FastNet, rx: &Receiver<Box<Job>>) {
                 for job in batch.drain(..) {
                     let Job {
                         mut state,
-                        dr,
-                        prev,
+                        input,
                         reply,
                     } = *job;
-                    let r = net.step(&mut state, dr, prev).map(|_| ());
+                    let r = net.step_input(&mut state, &input).map(|_| ());
                     let _ = reply.send((state, r));
                 }
             }

@@ -127,6 +127,14 @@ impl ModelSpec {
         }
     }
 
+    /// How many record channels the model's measurement has (one increment each per step).
+    pub fn channels(&self) -> usize {
+        match self {
+            ModelSpec::Custom(c) => c.channels.len(),
+            _ => 1,
+        }
+    }
+
     /// Checks the parameters without building anything (see each model's `validate`).
     pub fn validate(&self) -> Result<()> {
         match self {

@@ -22,7 +22,7 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
     let PolicyConfig::Greedy(g) = &cfg.teacher else {
         return Ok(None);
     };
-    if cfg.cavity.is_some() || cfg.driven() {
+    if cfg.cavity.is_some() || cfg.driven() || cfg.channels() != 1 || cfg.controls() != 1 {
         return Ok(None);
     }
     let spec = cfg.spec(0, cfg.initial_bloch(0))?;
@@ -105,7 +105,11 @@ pub(super) fn sparse_dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<O
     let PolicyConfig::Greedy(g) = &cfg.teacher else {
         return Ok(None);
     };
-    if cfg.driven() || !Greedy::new(g.clone()).filters_the_truth() {
+    if cfg.driven()
+        || cfg.channels() != 1
+        || cfg.controls() != 1
+        || !Greedy::new(g.clone()).filters_the_truth()
+    {
         return Ok(None);
     }
     let spec = cfg.spec(0, cfg.initial_bloch(0))?;

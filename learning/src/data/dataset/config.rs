@@ -3,12 +3,12 @@
 //! trajectory, and which episodes a network trained on the data can serve
 //! ([`DatasetConfig::mismatch`]).
 
-use crate::data::bins::Bins;
+use crate::data::bins::{Bins, ControlBins};
 use crate::error::{LearningError, Result};
 use physics::Model;
 use physics::models::{CustomModel, CustomSpec, ModelSpec, QubitCavityParams, QubitParams};
 use physics::presets;
-use physics::{EpisodeSpec, Scheme, State, StateData, TargetSpec};
+use physics::{ControlAxis, EpisodeSpec, Scheme, State, StateData, TargetSpec};
 use policies::{ExploreConfig, GreedyConfig, Policy, PolicyConfig};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -82,12 +82,17 @@ pub struct DatasetConfig {
     /// `None` (the default): none.
     pub explore: Option<ExploreConfig>,
     /// A model given by its operators (a model file's) in place of the qubit: a two-level
-    /// system with one record channel and one control, whose `eta`, `eps` and `kappa` are its
-    /// operators' (the fields above are then unused). `None` (the default): the qubit, or
-    /// the qubit + cavity model.
+    /// system with any number of record channels and controls, whose `eta`, `eps` and
+    /// `kappa` are its operators' (the fields above are then unused). `None` (the default):
+    /// the qubit, or the qubit + cavity model.
     pub custom: Option<Arc<CustomSpec>>,
     /// The target follows the drift ([`EpisodeSpec::target_follows_drift`]). Default false.
     pub target_follows_drift: bool,
+    /// The bins of the extra controls of a `custom` model with several, one per extra
+    /// control, as many as `bins` each; their `[min, max]` are those controls' bounds.
+    /// Default none.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub more_bins: Vec<Bins>,
 }
 
 /// Which policy drove a driven dataset ([`DatasetConfig::driver`]), as given on the command
@@ -129,6 +134,7 @@ impl Default for DatasetConfig {
             explore: None,
             custom: None,
             target_follows_drift: false,
+            more_bins: Vec::new(),
         }
     }
 }
@@ -136,7 +142,7 @@ impl Default for DatasetConfig {
 impl DatasetConfig {
     /// Checks the numbers that the episode spec does not check.
     pub fn validate(&self) -> Result<()> {
-        self.bins.validate()?;
+        self.control_bins().validate()?;
         if !(0.0..=1.0).contains(&self.mixed_fraction) {
             return Err(LearningError::Config(format!(
                 "mixed_fraction must lie in [0, 1], got {}",
@@ -151,17 +157,46 @@ impl DatasetConfig {
         }
         if let Some(c) = &self.custom {
             let m = CustomModel::new(c)?;
-            let (dim, channels, controls) = (m.dim(), m.channels().len(), m.controls());
-            if dim != 2 || channels != 1 || controls != 1 || !m.has_qubit() || self.cavity.is_some()
-            {
+            if m.dim() != 2 || !m.has_qubit() || self.cavity.is_some() {
                 return Err(LearningError::Config(format!(
-                    "the networks read a two-level system's one record channel and answer one control; {} has dimension {dim}, {channels} channels and {controls} controls",
-                    c.name
+                    "the networks' initial-state token is a two-level state; {} has dimension {}",
+                    c.name,
+                    m.dim()
                 )));
             }
+            if m.controls() != self.controls() {
+                return Err(LearningError::Config(format!(
+                    "{} has {} controls and the data bins {} (one set of bins per control)",
+                    c.name,
+                    m.controls(),
+                    self.controls()
+                )));
+            }
+        } else if !self.more_bins.is_empty() {
+            return Err(LearningError::Config(
+                "bins of extra controls need a model with several controls".into(),
+            ));
         }
         self.spec(0, [0.0, 0.0, 1.0])?.validate()?;
         Ok(())
+    }
+
+    /// Every control's bins.
+    pub fn control_bins(&self) -> ControlBins<'_> {
+        ControlBins {
+            first: &self.bins,
+            more: &self.more_bins,
+        }
+    }
+
+    /// Number of controls of the trajectories.
+    pub fn controls(&self) -> usize {
+        1 + self.more_bins.len()
+    }
+
+    /// Number of record channels of the trajectories (one increment each per step).
+    pub fn channels(&self) -> usize {
+        self.custom.as_ref().map_or(1, |c| c.channels.len())
     }
 
     /// Whether another policy than the teacher chose the applied controls (a driver, or
@@ -216,7 +251,15 @@ impl DatasetConfig {
             initial_control: 0.0,
             delay_steps: 0,
             detector_bandwidth: 0.0,
-            more_controls: Vec::new(),
+            more_controls: self
+                .more_bins
+                .iter()
+                .map(|b| ControlAxis {
+                    min: b.min,
+                    max: b.max,
+                    initial: 0.0,
+                })
+                .collect(),
             target_follows_drift: self.target_follows_drift,
         })
     }
@@ -281,6 +324,14 @@ impl DatasetConfig {
             return Some(format!(
                 "trained at dt = {}, the episode has dt = {}",
                 self.dt, spec.dt
+            ));
+        }
+        let (channels, controls) = (spec.model.channels(), spec.controls());
+        if channels != self.channels() || controls != self.controls() {
+            return Some(format!(
+                "trained on {} record channels and {} controls, the episode has {channels} and {controls}",
+                self.channels(),
+                self.controls()
             ));
         }
         if spec.target_follows_drift != self.target_follows_drift {

@@ -6,6 +6,7 @@ use super::features::rho_features;
 use super::storage::Dataset;
 use crate::error::{LearningError, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use physics::Controls;
 use physics::{EpisodeSpec, State};
 use policies::build;
 use policies::episode::run_episode;
@@ -27,6 +28,7 @@ struct Trajectory {
 struct Labelled {
     driver: Box<dyn Policy>,
     teacher: Box<dyn Policy>,
+    /// The teacher's answers, row-major (one value per control).
     labels: Vec<f64>,
 }
 
@@ -42,8 +44,20 @@ impl Policy for Labelled {
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> std::result::Result<f64, PolicyError> {
-        self.labels.push(self.teacher.act(obs)?);
-        self.driver.act(obs)
+        self.act_controls(obs).map(|c| c.first())
+    }
+
+    fn act_controls(
+        &mut self,
+        obs: &Observation<'_>,
+    ) -> std::result::Result<Controls, PolicyError> {
+        self.labels
+            .extend_from_slice(&self.teacher.act_controls(obs)?);
+        self.driver.act_controls(obs)
+    }
+
+    fn several_controls(&self) -> bool {
+        self.driver.several_controls() && self.teacher.several_controls()
     }
 }
 
@@ -74,17 +88,24 @@ fn trajectory(
             let mut both = Labelled {
                 driver,
                 teacher,
-                labels: Vec::with_capacity(cfg.steps),
+                labels: Vec::with_capacity(cfg.steps * cfg.controls()),
             };
             let run = run_episode(&spec, &mut both)?;
             (run, both.labels)
         }
     };
+    let grid = cfg.control_bins();
+    let k = grid.controls();
     Ok(Trajectory {
         rho0,
-        dr: run.dr.iter().map(|d| d[0] as f32).collect(),
+        dr: run.dr.iter().flatten().map(|&d| d as f32).collect(),
         control: labels.iter().map(|&c| c as f32).collect(),
-        bin: labels.iter().map(|&c| cfg.bins.index(c) as u32).collect(),
+        // Value j of a row-major step is control j % k's.
+        bin: labels
+            .iter()
+            .enumerate()
+            .map(|(j, &c)| grid.of(j % k).index(c) as u32)
+            .collect(),
         final_fidelity: run.final_fidelity() as f32,
         applied: run.controls.iter().map(|&c| c as f32).collect(),
     })
@@ -181,15 +202,16 @@ fn generate_with(
         .collect::<Result<_>>()?;
     bar.finish_and_clear();
     let t = cfg.steps;
+    let (r, u) = (t * cfg.channels(), t * cfg.controls());
     let mut out = Dataset {
         config: cfg.clone(),
         steps: t,
         rho0: Vec::with_capacity(n * 8),
-        dr: Vec::with_capacity(n * t),
-        control: Vec::with_capacity(n * t),
-        bin: Vec::with_capacity(n * t),
+        dr: Vec::with_capacity(n * r),
+        control: Vec::with_capacity(n * u),
+        bin: Vec::with_capacity(n * u),
         final_fidelity: Vec::with_capacity(n),
-        applied: Vec::with_capacity(n * t),
+        applied: Vec::with_capacity(n * u),
     };
     for tr in trajs {
         out.rho0.extend_from_slice(&tr.rho0);

@@ -48,6 +48,10 @@
 //! | `final_fidelity` | F32 | `[n]` | fidelity of the true state after the last interval |
 //! | `applied` | F32 | `[n, steps]` | driven datasets only: the driver's control `k` |
 //!
+//! On a model file's system with several record channels `c` (and several controls `m`,
+//! [`DatasetConfig::more_bins`]) `dr` is `[n, steps, c]` (and `control`, `bin` and `applied`
+//! are `[n, steps, m]`, each control binned by its own bins); with one, the shapes above.
+//!
 //! The parts: the configuration (`config.rs`), the initial-state features (`features.rs`),
 //! the dataset in memory and its files (`storage.rs`), the generation (`generate.rs`) and its
 //! batched path (`batched.rs`).

@@ -48,17 +48,27 @@ pub struct Dataset {
     pub steps: usize,
     /// `[n * 8]`: the initial-state features ([`rho_features`](super::rho_features)).
     pub rho0: Vec<f32>,
-    /// `[n * steps]`: record increments.
+    /// `[n * steps * channels]`: record increments (step-major: a step's channels together).
     pub dr: Vec<f32>,
-    /// `[n * steps]`: the teacher's controls.
+    /// `[n * steps * controls]`: the teacher's controls (step-major).
     pub control: Vec<f32>,
-    /// `[n * steps]`: the teacher's bins.
+    /// `[n * steps * controls]`: the teacher's bins, each control's by its own bins.
     pub bin: Vec<u32>,
     /// `[n]`: final fidelity of each trajectory under the policy that drove it.
     pub final_fidelity: Vec<f32>,
-    /// `[n * steps]`: the controls applied; the teacher's (equal to `control`) unless a
-    /// driver drove the episodes.
+    /// `[n * steps * controls]`: the controls applied; the teacher's (equal to `control`)
+    /// unless a driver drove the episodes.
     pub applied: Vec<f32>,
+}
+
+/// A tensor's shape on disk: `[m, steps]` for one value per step, `[m, steps, per_step]` for
+/// several.
+fn per_step_shape(m: usize, steps: usize, per_step: usize) -> Vec<usize> {
+    if per_step == 1 {
+        vec![m, steps]
+    } else {
+        vec![m, steps, per_step]
+    }
 }
 
 impl Dataset {
@@ -72,28 +82,38 @@ impl Dataset {
         self.len() == 0
     }
 
+    /// Record channels per step.
+    pub fn channels(&self) -> usize {
+        self.config.channels()
+    }
+
+    /// Controls per step.
+    pub fn controls(&self) -> usize {
+        self.config.controls()
+    }
+
     /// The trajectories `idx` (in that order) as a new dataset.
     pub fn select(&self, idx: &[usize]) -> Dataset {
-        let t = self.steps;
+        let (r, u) = (self.steps * self.channels(), self.steps * self.controls());
         let mut out = Dataset {
             config: self.config.clone(),
-            steps: t,
+            steps: self.steps,
             rho0: Vec::with_capacity(idx.len() * 8),
-            dr: Vec::with_capacity(idx.len() * t),
-            control: Vec::with_capacity(idx.len() * t),
-            bin: Vec::with_capacity(idx.len() * t),
+            dr: Vec::with_capacity(idx.len() * r),
+            control: Vec::with_capacity(idx.len() * u),
+            bin: Vec::with_capacity(idx.len() * u),
             final_fidelity: Vec::with_capacity(idx.len()),
-            applied: Vec::with_capacity(idx.len() * t),
+            applied: Vec::with_capacity(idx.len() * u),
         };
         for &i in idx {
             out.rho0.extend_from_slice(&self.rho0[i * 8..(i + 1) * 8]);
-            out.dr.extend_from_slice(&self.dr[i * t..(i + 1) * t]);
+            out.dr.extend_from_slice(&self.dr[i * r..(i + 1) * r]);
             out.control
-                .extend_from_slice(&self.control[i * t..(i + 1) * t]);
-            out.bin.extend_from_slice(&self.bin[i * t..(i + 1) * t]);
+                .extend_from_slice(&self.control[i * u..(i + 1) * u]);
+            out.bin.extend_from_slice(&self.bin[i * u..(i + 1) * u]);
             out.final_fidelity.push(self.final_fidelity[i]);
             out.applied
-                .extend_from_slice(&self.applied[i * t..(i + 1) * t]);
+                .extend_from_slice(&self.applied[i * u..(i + 1) * u]);
         }
         out
     }
@@ -188,13 +208,15 @@ impl Dataset {
     /// Writes trajectories `start..end` as shard `j` into `dir`.
     fn write_shard(&self, dir: &Path, j: usize, start: usize, end: usize) -> Result<ShardInfo> {
         let t = self.steps;
+        let (c, k) = (self.channels(), self.controls());
+        let (r, u) = (t * c, t * k);
         let m = end - start;
         let file = format!("shard-{j:05}.safetensors");
         let path = dir.join(&file);
         let rho0 = f32_bytes(&self.rho0[start * 8..end * 8]);
-        let dr = f32_bytes(&self.dr[start * t..end * t]);
-        let control = f32_bytes(&self.control[start * t..end * t]);
-        let bin: Vec<u8> = self.bin[start * t..end * t]
+        let dr = f32_bytes(&self.dr[start * r..end * r]);
+        let control = f32_bytes(&self.control[start * u..end * u]);
+        let bin: Vec<u8> = self.bin[start * u..end * u]
             .iter()
             .flat_map(|b| b.to_le_bytes())
             .collect();
@@ -210,15 +232,15 @@ impl Dataset {
             ),
             (
                 "dr",
-                TensorView::new(Dtype::F32, vec![m, t], &dr).map_err(st)?,
+                TensorView::new(Dtype::F32, per_step_shape(m, t, c), &dr).map_err(st)?,
             ),
             (
                 "control",
-                TensorView::new(Dtype::F32, vec![m, t], &control).map_err(st)?,
+                TensorView::new(Dtype::F32, per_step_shape(m, t, k), &control).map_err(st)?,
             ),
             (
                 "bin",
-                TensorView::new(Dtype::U32, vec![m, t], &bin).map_err(st)?,
+                TensorView::new(Dtype::U32, per_step_shape(m, t, k), &bin).map_err(st)?,
             ),
             (
                 "final_fidelity",
@@ -227,10 +249,10 @@ impl Dataset {
         ];
         let applied;
         if self.config.driven() {
-            applied = f32_bytes(&self.applied[start * t..end * t]);
+            applied = f32_bytes(&self.applied[start * u..end * u]);
             views.push((
                 "applied",
-                TensorView::new(Dtype::F32, vec![m, t], &applied).map_err(st)?,
+                TensorView::new(Dtype::F32, per_step_shape(m, t, k), &applied).map_err(st)?,
             ));
         }
         safetensors::tensor::serialize_to_file(views, None, &path).map_err(st)?;
@@ -255,6 +277,8 @@ impl Dataset {
             )));
         }
         let t = meta.steps;
+        meta.config.control_bins().validate()?;
+        let (c, k) = (meta.config.channels(), meta.config.controls());
         let mut out = Dataset {
             config: meta.config.clone(),
             steps: t,
@@ -290,21 +314,28 @@ impl Dataset {
             };
             out.rho0
                 .extend(f32_from(get("rho0", Dtype::F32, vec![m, 8])?));
-            out.dr.extend(f32_from(get("dr", Dtype::F32, vec![m, t])?));
-            out.control
-                .extend(f32_from(get("control", Dtype::F32, vec![m, t])?));
+            out.dr
+                .extend(f32_from(get("dr", Dtype::F32, per_step_shape(m, t, c))?));
+            out.control.extend(f32_from(get(
+                "control",
+                Dtype::F32,
+                per_step_shape(m, t, k),
+            )?));
             out.bin.extend(
-                get("bin", Dtype::U32, vec![m, t])?
+                get("bin", Dtype::U32, per_step_shape(m, t, k))?
                     .chunks_exact(4)
                     .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])),
             );
             out.final_fidelity
                 .extend(f32_from(get("final_fidelity", Dtype::F32, vec![m])?));
             if meta.config.driven() {
-                out.applied
-                    .extend(f32_from(get("applied", Dtype::F32, vec![m, t])?));
+                out.applied.extend(f32_from(get(
+                    "applied",
+                    Dtype::F32,
+                    per_step_shape(m, t, k),
+                )?));
             } else {
-                let start = out.control.len() - m * t;
+                let start = out.control.len() - m * t * k;
                 out.applied.extend_from_slice(&out.control[start..]);
             }
         }
@@ -320,6 +351,7 @@ impl Dataset {
             .iter()
             .find(|&&b| b as usize >= out.config.bins.count)
         {
+            // Every control has as many bins as the first (`ControlBins::validate`).
             return Err(LearningError::Dataset(format!(
                 "bin {b} out of range for {} bins",
                 out.config.bins.count

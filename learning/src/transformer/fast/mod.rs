@@ -15,12 +15,12 @@
 mod attend;
 mod state;
 
-pub use state::{BatchScratch, FastState};
+pub use state::{BatchScratch, FastState, StepInput};
 
 use super::config::{ModelConfig, Positions, sinusoids};
 use super::names::{
-    self, ATTN_K, ATTN_O, ATTN_Q, ATTN_V, BIAS, DEC_HEAD, DEC_LN_F, DEC_POS, DEC_TOK, ENC_DR,
-    ENC_INIT, ENC_LN_F, ENC_POS, FC1, FC2, WEIGHT, join,
+    self, ATTN_K, ATTN_O, ATTN_Q, ATTN_V, BIAS, DEC_HEAD, DEC_LN_F, DEC_POS, ENC_DR, ENC_INIT,
+    ENC_LN_F, ENC_POS, FC1, FC2, WEIGHT, join,
 };
 use crate::checkpoint::{Tensors, tensors_of_varmap};
 use crate::error::{LearningError, Result};
@@ -72,7 +72,8 @@ pub struct FastNet {
     enc_pos: Vec<f32>,
     enc: Vec<EncBlock>,
     enc_ln: Ln,
-    tok: Vec<f32>,
+    /// One token table per control, `[bins + 1][d]` each.
+    tok: Vec<Vec<f32>>,
     dec_pos: Vec<f32>,
     dec: Vec<DecBlock>,
     dec_ln: Ln,
@@ -160,15 +161,22 @@ impl FastNet {
             config: config.clone(),
             simd: Simd::detect(),
             enc_init: lin(ENC_INIT, 8, d)?,
-            enc_dr: lin(ENC_DR, 1, d)?,
+            enc_dr: lin(ENC_DR, config.channels, d)?,
             enc_pos: pos(ENC_POS, config.context + 1)?,
             enc,
             enc_ln: ln(ENC_LN_F)?,
-            tok: weights(&join(DEC_TOK, WEIGHT), &[config.bins.count + 1, d])?,
+            tok: (0..config.controls())
+                .map(|k| {
+                    weights(
+                        &join(&names::decoder_tokens(k), WEIGHT),
+                        &[config.bins.count + 1, d],
+                    )
+                })
+                .collect::<Result<_>>()?,
             dec_pos: pos(DEC_POS, config.context)?,
             dec,
             dec_ln: ln(DEC_LN_F)?,
-            head: lin(DEC_HEAD, d, config.bins.count)?,
+            head: lin(DEC_HEAD, d, config.controls() * config.bins.count)?,
         })
     }
 
@@ -220,8 +228,8 @@ impl FastNet {
             dec: caches(c.decoder_layers, c.context),
             n_enc: 0,
             n_dec: 0,
-            in_dr: 0.0,
-            in_tok: 0,
+            in_dr: vec![0.0; c.channels],
+            in_tok: vec![0; c.controls()],
             x: vec![0.0; d],
             h: vec![0.0; d],
             q: vec![0.0; d],
@@ -231,7 +239,7 @@ impl FastNet {
             tmp: vec![0.0; d],
             hidden: vec![0.0; c.ff],
             scores: vec![0.0; n_enc],
-            logits: vec![0.0; c.bins.count],
+            logits: vec![0.0; c.controls() * c.bins.count],
         }
     }
 
@@ -298,13 +306,22 @@ impl FastNet {
         let c = &self.config;
         let d = c.d_model;
         let scale = c.dr_scale as f32;
-        each!(t, s, self.enc_dr.apply::<FMA>(&[s.in_dr * scale], &mut s.x));
+        each!(t, s, {
+            for v in s.in_dr.iter_mut() {
+                *v *= scale;
+            }
+            self.enc_dr.apply::<FMA>(&s.in_dr, &mut s.x);
+        });
         self.encode::<FMA, T>(t);
         each!(t, s, {
-            let (p, k) = (s.in_tok, s.n_dec);
-            for i in 0..d {
-                s.x[i] = self.tok[p * d + i] + self.dec_pos[k * d + i];
+            // The sum of every control's token embedding, then the position (candle's order).
+            let p = s.in_tok[0];
+            s.x.copy_from_slice(&self.tok[0][p * d..(p + 1) * d]);
+            for (table, &p) in self.tok.iter().zip(&s.in_tok).skip(1) {
+                add(&mut s.x, &table[p * d..(p + 1) * d]);
             }
+            let k = s.n_dec;
+            add(&mut s.x, &self.dec_pos[k * d..(k + 1) * d]);
         });
         for (l, blk) in self.dec.iter().enumerate() {
             each!(t, s, blk.ln1.apply::<FMA>(&s.x, &mut s.tmp, &mut s.h));
@@ -371,8 +388,8 @@ impl FastNet {
         }
     }
 
-    /// Checks that state `s` can take a step with decoder token `prev`.
-    fn check_step(&self, s: &FastState, prev: u32) -> Result<()> {
+    /// Checks that state `s` can take a step of `input`, and sets the step's input.
+    fn set_input(&self, s: &mut FastState, input: &StepInput) -> Result<()> {
         let c = &self.config;
         let t = s.n_dec;
         if t >= c.context || s.n_enc != t + 1 {
@@ -381,20 +398,34 @@ impl FastNet {
                 c.context
             )));
         }
-        if prev as usize > c.bins.count {
-            return Err(LearningError::Config(format!("token {prev} out of range")));
+        let (dr, prev) = (input.dr(), input.prev());
+        if dr.len() != c.channels || prev.len() != c.controls() {
+            return Err(LearningError::Config(format!(
+                "the network reads {} record increments and {} control tokens per step, got {} and {}",
+                c.channels,
+                c.controls(),
+                dr.len(),
+                prev.len()
+            )));
+        }
+        if let Some(p) = prev.iter().find(|&&p| p as usize > c.bins.count) {
+            return Err(LearningError::Config(format!("token {p} out of range")));
+        }
+        s.in_dr.copy_from_slice(dr);
+        for (slot, &p) in s.in_tok.iter_mut().zip(prev) {
+            *slot = self.token(p);
         }
         Ok(())
     }
 
-    /// [`FastNet::step`] for several episodes at once: state `states[i]` takes the step of
-    /// `inputs[i] = (dr, prev)`. Every weight is read once per group of four episodes instead of
-    /// once per episode; the logits are bit-identical to stepping each state alone. Checks every
-    /// state before changing any.
+    /// [`FastNet::step_input`] for several episodes at once: state `states[i]` takes the step
+    /// of `inputs[i]`. Every weight is read once per group of four episodes instead of once per
+    /// episode; the logits are bit-identical to stepping each state alone. Checks every state
+    /// before stepping any (a refused batch leaves the caches as they were).
     pub fn step_batch(
         &self,
         states: &mut [&mut FastState],
-        inputs: &[(f32, u32)],
+        inputs: &[StepInput],
         scratch: &mut BatchScratch,
     ) -> Result<()> {
         if states.len() != inputs.len() {
@@ -404,10 +435,8 @@ impl FastNet {
                 inputs.len()
             )));
         }
-        for (s, &(dr, prev)) in states.iter_mut().zip(inputs) {
-            self.check_step(s, prev)?;
-            s.in_dr = dr;
-            s.in_tok = self.token(prev);
+        for (s, input) in states.iter_mut().zip(inputs) {
+            self.set_input(s, input)?;
         }
         self.run_step(&mut Many {
             states,
@@ -436,12 +465,19 @@ impl FastNet {
         s.n_dec
     }
 
-    /// Step `t = steps()`: appends `dr_t`, decodes token `prev` (the bin held over interval
-    /// `t`; `bins` at `t = 0`) and returns the logits of control `t`. An error past the context.
+    /// Step `t = steps()` of a network with one channel and one control: appends `dr_t`,
+    /// decodes token `prev` (the bin held over interval `t`; `bins` at `t = 0`) and returns the
+    /// logits of control `t`. An error past the context.
     pub fn step<'s>(&self, s: &'s mut FastState, dr: f32, prev: u32) -> Result<&'s [f32]> {
-        self.check_step(s, prev)?;
-        s.in_dr = dr;
-        s.in_tok = self.token(prev);
+        self.step_input(s, &StepInput::one(dr, prev))
+    }
+
+    /// Step `t = steps()`: appends the step's record increments (one per channel), decodes its
+    /// tokens (one per control: the bin held over interval `t`; `bins` at `t = 0`) and
+    /// returns the logits of control `t`, one block of `bins` per control. An error past the
+    /// context, or for another number of increments or tokens than the network's.
+    pub fn step_input<'s>(&self, s: &'s mut FastState, input: &StepInput) -> Result<&'s [f32]> {
+        self.set_input(s, input)?;
         self.run_step(&mut One(s));
         Ok(&s.logits)
     }

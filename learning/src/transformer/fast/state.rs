@@ -39,9 +39,10 @@ pub struct FastState {
     pub(super) dec: Vec<Cache>,
     pub(super) n_enc: usize,
     pub(super) n_dec: usize,
-    /// The record increment and decoder token of the step being taken.
-    pub(super) in_dr: f32,
-    pub(super) in_tok: usize,
+    /// The record increments (one per channel) and decoder tokens (one per control) of the
+    /// step being taken.
+    pub(super) in_dr: Vec<f32>,
+    pub(super) in_tok: Vec<usize>,
     pub(super) x: Vec<f32>,
     pub(super) h: Vec<f32>,
     pub(super) q: Vec<f32>,
@@ -52,6 +53,61 @@ pub struct FastState {
     pub(super) hidden: Vec<f32>,
     pub(super) scores: Vec<f32>,
     pub(super) logits: Vec<f32>,
+}
+
+/// One step's input to [`super::FastNet`]: the record increments of the interval, one per
+/// channel (at most [`physics::models::MAX_CHANNELS`]), and the decoder tokens, one per control
+/// (at most [`physics::MAX_CONTROLS`]: the bin of the control held over the interval, or the
+/// start token `bins` at the first step). A small `Copy` value.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepInput {
+    dr: [f32; physics::models::MAX_CHANNELS],
+    prev: [u32; physics::MAX_CONTROLS],
+    channels: u8,
+    controls: u8,
+}
+
+impl StepInput {
+    /// The input of a network with one channel and one control.
+    pub fn one(dr: f32, prev: u32) -> Self {
+        let mut out = Self {
+            dr: [0.0; physics::models::MAX_CHANNELS],
+            prev: [0; physics::MAX_CONTROLS],
+            channels: 1,
+            controls: 1,
+        };
+        out.dr[0] = dr;
+        out.prev[0] = prev;
+        out
+    }
+
+    /// The input of `dr` and `prev`; `None` when either is empty or longer than the most a
+    /// network reads.
+    pub fn new(dr: &[f32], prev: &[u32]) -> Option<Self> {
+        let (c, m) = (dr.len(), prev.len());
+        if c == 0 || c > physics::models::MAX_CHANNELS || m == 0 || m > physics::MAX_CONTROLS {
+            return None;
+        }
+        let mut out = Self {
+            dr: [0.0; physics::models::MAX_CHANNELS],
+            prev: [0; physics::MAX_CONTROLS],
+            channels: c as u8,
+            controls: m as u8,
+        };
+        out.dr[..c].copy_from_slice(dr);
+        out.prev[..m].copy_from_slice(prev);
+        Some(out)
+    }
+
+    /// The record increments.
+    pub fn dr(&self) -> &[f32] {
+        &self.dr[..self.channels as usize]
+    }
+
+    /// The decoder tokens.
+    pub fn prev(&self) -> &[u32] {
+        &self.prev[..self.controls as usize]
+    }
 }
 
 /// A scratch vector of [`FastState`], named for the linear layers that read and write it.

@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::DTYPE;
+use crate::data::bins::Bins;
 use crate::transformer::PolicyNet;
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
@@ -119,17 +120,17 @@ fn batched_steps_equal_single_steps_bit_for_bit() {
         }
         let mut scratch = BatchScratch::default();
         for round in 0..5 {
-            let inputs: Vec<(f32, u32)> = (0..n)
+            let inputs: Vec<StepInput> = (0..n)
                 .map(|e| {
                     let k = e + round;
-                    (
+                    StepInput::one(
                         f(k + 100 * e),
                         if k == 0 { 51 } else { (k * 7 % 51) as u32 },
                     )
                 })
                 .collect();
             for e in 0..n {
-                net.step(&mut alone[e], inputs[e].0, inputs[e].1).unwrap();
+                net.step_input(&mut alone[e], &inputs[e]).unwrap();
             }
             let mut refs: Vec<&mut FastState> = together.iter_mut().collect();
             net.step_batch(&mut refs, &inputs, &mut scratch).unwrap();
@@ -143,11 +144,87 @@ fn batched_steps_equal_single_steps_bit_for_bit() {
         }
         let mut refs: Vec<&mut FastState> = together.iter_mut().collect();
         let before: Vec<usize> = refs.iter().map(|s| net.steps(s)).collect();
-        let bad: Vec<(f32, u32)> = (0..n)
-            .map(|e| (0.0, if e == 3 { 999 } else { 0 }))
+        let bad: Vec<StepInput> = (0..n)
+            .map(|e| StepInput::one(0.0, if e == 3 { 999 } else { 0 }))
             .collect();
         assert!(net.step_batch(&mut refs, &bad, &mut scratch).is_err());
         let after: Vec<usize> = refs.iter().map(|s| net.steps(s)).collect();
         assert_eq!(before, after);
     }
+}
+
+/// A network of two record channels and three controls (a model file's): the fast path gives
+/// the candle model's logits within 1e-5, one block of bins per control, and batched steps
+/// equal single ones bit for bit; a step with another number of increments or tokens is
+/// refused.
+#[test]
+fn several_channels_and_controls_match_the_full_forward_pass() {
+    let more = Bins {
+        count: 11,
+        min: -2.0,
+        max: 2.0,
+    };
+    let cfg = ModelConfig {
+        context: 24,
+        channels: 2,
+        bins: Bins {
+            count: 11,
+            min: -4.0,
+            max: 4.0,
+        },
+        more_bins: vec![more, more],
+        ..ModelConfig::tiny()
+    };
+    let (c, m, n) = (2, 3, 11);
+    let vm = VarMap::new();
+    let net = PolicyNet::new(&cfg, VarBuilder::from_varmap(&vm, DTYPE, &Device::Cpu)).unwrap();
+    let t = 24;
+    let f = |k: usize| (((k as f64) * 0.754_877_7).fract() - 0.5) as f32;
+    let rho0: [f32; 8] = std::array::from_fn(|k| f(k + 3));
+    let dr: Vec<f32> = (0..t * c).map(|k| 0.4 * f(k + 50)).collect();
+    let prev: Vec<u32> = (0..t * m)
+        .map(|k| {
+            if k < m {
+                n as u32
+            } else {
+                ((k * 13) % n) as u32
+            }
+        })
+        .collect();
+    let dev = Device::Cpu;
+    let full = net
+        .forward(
+            &Tensor::from_vec(rho0.to_vec(), (1, 8), &dev).unwrap(),
+            &Tensor::from_vec(dr.clone(), (1, t, c), &dev).unwrap(),
+            &Tensor::from_vec(prev.clone(), (1, t, m), &dev).unwrap(),
+        )
+        .unwrap();
+    assert_eq!(full.dims(), &[1, t, m * n]);
+    let full: Vec<Vec<f32>> = full.squeeze(0).unwrap().to_vec2().unwrap();
+    let fast = FastNet::from_varmap(&cfg, &vm).unwrap();
+    let input = |k: usize| StepInput::new(&dr[k * c..(k + 1) * c], &prev[k * m..(k + 1) * m]);
+    let mut s = fast.new_state();
+    let mut other = fast.new_state();
+    fast.start(&mut s, &rho0);
+    fast.start(&mut other, &rho0);
+    let mut scratch = BatchScratch::default();
+    let mut worst = 0.0f32;
+    for (k, want) in full.iter().enumerate() {
+        let step = input(k).unwrap();
+        let logits = fast.step_input(&mut s, &step).unwrap();
+        for (a, b) in logits.iter().zip(want) {
+            worst = worst.max((a - b).abs());
+        }
+        fast.step_batch(&mut [&mut other], &[step], &mut scratch)
+            .unwrap();
+        assert_eq!(fast.logits(&s), fast.logits(&other), "step {k}");
+    }
+    assert!(worst <= 1e-5, "max |logit difference| = {worst}");
+    let mut fresh = fast.new_state();
+    fast.start(&mut fresh, &rho0);
+    assert!(fast.step(&mut fresh, 0.1, n as u32).is_err(), "one channel");
+    let short = StepInput::new(&[0.1, 0.2], &[n as u32; 2]).unwrap();
+    assert!(fast.step_input(&mut fresh, &short).is_err(), "two tokens");
+    assert!(StepInput::new(&[], &[0]).is_none());
+    assert!(StepInput::new(&[0.0], &[0; 5]).is_none());
 }
