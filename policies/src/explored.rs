@@ -1,7 +1,9 @@
 //! Exploration around a policy (noise injection for imitation data; Laskey et al., "DART",
 //! 2017): [`Explored`] acts as the policy it wraps, except that at each of its decisions it
 //! applies, with probability `p`, a random control instead (uniform over the bounds, or one
-//! of the two bounds: [`Draw`]), and holds whatever it chose until its next decision.
+//! of the two bounds: [`Draw`]), and holds whatever it chose until its next decision. On a
+//! model with several controls a departure replaces every control at once, each drawn on its
+//! own bounds.
 //!
 //! A network that reads the controls it applied, trained on its teacher's own episodes, can
 //! predict the next control by copying the last one (a bang-bang teacher seldom switches);
@@ -16,7 +18,7 @@
 //! reproducible on its own.
 
 use crate::{Observation, Policy, PolicyError, Result};
-use physics::EpisodeSpec;
+use physics::{ControlAxis, Controls, EpisodeSpec};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -71,12 +73,11 @@ pub struct Explored {
     episode: Option<Episode>,
 }
 
-/// What one episode fixes: the draws, the bounds and the control held.
+/// What one episode fixes: the draws, the bounds and the controls held.
 struct Episode {
     rng: ChaCha8Rng,
-    lo: f64,
-    hi: f64,
-    held: f64,
+    axes: Vec<ControlAxis>,
+    held: Controls,
 }
 
 impl Explored {
@@ -118,33 +119,42 @@ impl Policy for Explored {
         self.inner.reset(spec)?;
         self.episode = Some(Episode {
             rng: explore_rng(spec.seed, spec.episode),
-            lo: spec.lambda_min,
-            hi: spec.lambda_max,
-            held: spec.initial_control,
+            axes: spec.axes().collect(),
+            held: spec.initial_controls(),
         });
         Ok(())
     }
 
     fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+        self.act_controls(obs).map(|c| c.first())
+    }
+
+    fn several_controls(&self) -> bool {
+        self.inner.several_controls()
+    }
+
+    fn act_controls(&mut self, obs: &Observation<'_>) -> Result<Controls> {
         // The wrapped policy sees every interval, so its filter tracks the applied controls.
-        let proposed = self.inner.act(obs)?;
+        let proposed = self.inner.act_controls(obs)?;
         let Some(ep) = self.episode.as_mut() else {
             return Err(PolicyError::NotReset(self.name.clone()));
         };
         if (obs.step + 1).is_multiple_of(self.config.every as u64) {
-            // Both draws every decision, so the stream's position does not depend on the
-            // outcomes.
+            // Every draw at every decision (whether to depart, then one per control), so the
+            // stream's position does not depend on the outcomes.
             let explore = ep.rng.random::<f64>() < self.config.probability;
-            let u = ep.rng.random::<f64>();
-            ep.held = if explore {
-                match self.config.draw {
-                    Draw::Uniform => ep.lo + (ep.hi - ep.lo) * u,
-                    Draw::Bounds if u < 0.5 => ep.lo,
-                    Draw::Bounds => ep.hi,
+            let mut chosen = proposed;
+            for (v, a) in chosen.iter_mut().zip(&ep.axes) {
+                let u = ep.rng.random::<f64>();
+                if explore {
+                    *v = match self.config.draw {
+                        Draw::Uniform => a.min + (a.max - a.min) * u,
+                        Draw::Bounds if u < 0.5 => a.min,
+                        Draw::Bounds => a.max,
+                    };
                 }
-            } else {
-                proposed
-            };
+            }
+            ep.held = chosen;
         }
         Ok(ep.held)
     }
@@ -221,6 +231,75 @@ mod tests {
         let high = bang.iter().filter(|&&c| c == 4.0).count();
         // 400 fair coins: mean 200, sd 10.
         assert!((150..=250).contains(&high), "{high}");
+    }
+
+    /// On two controls a departure replaces both, each on its own bounds; the wrapped
+    /// policy's answers are kept otherwise; a one-control policy stays one-control.
+    #[test]
+    fn departures_draw_every_control_on_its_own_bounds() {
+        use physics::ControlAxis;
+        let spec = EpisodeSpec {
+            steps: 300,
+            more_controls: vec![ControlAxis {
+                min: 0.0,
+                max: 0.5,
+                initial: 0.25,
+            }],
+            model: physics::ModelSpec::Custom(std::sync::Arc::new(two_drives())),
+            ..presets::FIG2.spec()
+        };
+        let constant = || Box::new(Constant::new(ConstantConfig { lambda: 0.1 }));
+        let config = |probability| ExploreConfig {
+            probability,
+            every: 1,
+            draw: Draw::Uniform,
+        };
+        let run = |p: &mut Explored| run_episode(&spec, p).unwrap().controls;
+        let mut kept = Explored::new(constant(), config(0.0)).unwrap();
+        assert!(kept.several_controls());
+        assert!(run(&mut kept).iter().all(|&c| c == 0.1));
+        let all = run(&mut Explored::new(constant(), config(1.0)).unwrap());
+        assert_eq!(all.len(), 2 * spec.steps);
+        let (x, y): (Vec<f64>, Vec<f64>) = all.chunks(2).map(|c| (c[0], c[1])).unzip();
+        assert!(x.iter().all(|v| (-4.0..=4.0).contains(v)));
+        assert!(y.iter().all(|v| (0.0..=0.5).contains(v)));
+        // Uniform draws: means near the bounds' midpoints (300 draws: sd 0.13 and 0.008).
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        assert!(mean(&x).abs() < 0.7, "{}", mean(&x));
+        assert!((mean(&y) - 0.25).abs() < 0.05, "{}", mean(&y));
+        let one = Explored::new(
+            Box::new(crate::Linear::new(crate::LinearConfig::default())),
+            config(0.5),
+        )
+        .unwrap();
+        assert!(!one.several_controls());
+    }
+
+    /// A qubit with drives about x and y.
+    fn two_drives() -> physics::models::CustomSpec {
+        let file = physics::model_file::ModelFile::parse(
+            r#"
+name = "two-drives"
+hamiltonian = "0"
+[[subsystems]]
+name = "q"
+kind = "qubit"
+[[controls]]
+hamiltonian = "sx / 2"
+min = -4
+max = 4
+[[controls]]
+hamiltonian = "sy / 2"
+min = 0
+max = 0.5
+[[channels]]
+op = "sm"
+eta = 0.7
+"#,
+            &[],
+        )
+        .unwrap();
+        file.spec
     }
 
     #[test]

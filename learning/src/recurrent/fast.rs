@@ -386,6 +386,67 @@ mod tests {
         }
     }
 
+    /// Two record channels and two controls (the second on other bounds): the fast path's
+    /// logits are candle's within 1e-5, one block of bins per control, over windows that
+    /// open, fill and slide; a step with another number of inputs is refused.
+    #[test]
+    fn several_channels_and_controls_match_the_candle_forward_pass() {
+        use crate::Bins;
+        let dev = Device::Cpu;
+        for kind in [RecurrentKind::Rnn, RecurrentKind::Gru] {
+            let cfg = RecurrentConfig {
+                window: 5,
+                hidden: 16,
+                channels: 2,
+                more_bins: vec![Bins {
+                    count: 51,
+                    min: -1.0,
+                    max: 1.0,
+                }],
+                ..RecurrentConfig::of(kind)
+            };
+            assert_eq!(cfg.control_factor_of(1), 1.0);
+            let (vm, net) = RecurrentNet::seeded(&cfg, 4).unwrap();
+            let fast = FastRecurrent::from_varmap(&cfg, &vm).unwrap();
+            let (n, w) = (12, cfg.window);
+            let f = |k: usize| (((k as f64) * 0.754_877_7).fract() - 0.5) as f32;
+            let rho0: [f32; 8] = std::array::from_fn(|k| f(k + 3));
+            let dr: Vec<f32> = (0..2 * n).map(|k| 0.4 * f(k + 50)).collect();
+            let u: Vec<f64> = (0..2 * n).map(|k| 4.0 * f(k + 90) as f64).collect();
+            let mut s = fast.new_state();
+            fast.start(&mut s, &rho0);
+            let mut worst = 0.0f32;
+            for t in 0..n {
+                let logits = fast
+                    .step_input(&mut s, &dr[2 * t..2 * t + 2], &u[2 * t..2 * t + 2])
+                    .unwrap()
+                    .to_vec();
+                assert_eq!(logits.len(), 2 * 51);
+                let len = (t + 1).min(w);
+                let from = t + 1 - len;
+                let window = |v: Vec<f32>| Tensor::from_vec(v, (1, len, 2), &dev).unwrap();
+                let want: Vec<f32> = net
+                    .forward(
+                        &Tensor::from_vec(rho0.to_vec(), (1, 8), &dev).unwrap(),
+                        &window(dr[2 * from..2 * (t + 1)].to_vec()),
+                        &window(u[2 * from..2 * (t + 1)].iter().map(|&x| x as f32).collect()),
+                        &Tensor::ones((1, len), crate::DTYPE, &dev).unwrap(),
+                    )
+                    .unwrap()
+                    .squeeze(0)
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                for (a, b) in logits.iter().zip(&want) {
+                    worst = worst.max((a - b).abs());
+                }
+            }
+            assert!(worst <= 1e-5, "{kind}: max |logit difference| = {worst}");
+            assert!(fast.step_input(&mut s, &[0.1], &[0.0, 0.0]).is_err());
+            assert!(fast.step_input(&mut s, &[0.1, 0.2], &[0.0]).is_err());
+        }
+    }
+
     #[test]
     fn fast_tanh_and_sigmoid_are_accurate() {
         let mut worst = 0.0f64;

@@ -314,6 +314,76 @@ mod tests {
         );
     }
 
+    /// Two channels and two controls at stride 3: a record token holds each channel's sum
+    /// over its three intervals, a target each control's bin of the mean it held over the
+    /// next three, the decoder tokens the previous targets after two start tokens; and the
+    /// objective of a network of the data's config is finite.
+    #[test]
+    fn strided_batches_of_two_channels_and_controls_sum_and_bin_each() {
+        use super::*;
+        let data = crate::data::dataset::generate(
+            &crate::data::dataset::tests::two_channel_config(),
+            false,
+        )
+        .unwrap();
+        let (s, steps, dev) = (3, data.steps, Device::Cpu);
+        let t = steps / s;
+        let [_, dr, prev, target] = batch(&data, &[2, 5], s, &dev).unwrap();
+        assert_eq!(dr.dims(), &[2, t, 2]);
+        assert_eq!(prev.dims(), &[2, t, 2]);
+        let dr: Vec<Vec<Vec<f32>>> = dr.to_vec3().unwrap();
+        let prev: Vec<Vec<Vec<u32>>> = prev.to_vec3().unwrap();
+        let target: Vec<u32> = target.to_vec1().unwrap();
+        let grid = data.config.control_bins();
+        for (row, i) in [2usize, 5].into_iter().enumerate() {
+            for j in 0..t {
+                for q in 0..2 {
+                    let sum: f32 = (j * s..(j + 1) * s)
+                        .map(|k| data.dr[(i * steps + k) * 2 + q])
+                        .sum();
+                    assert_eq!(dr[row][j][q], sum);
+                    let held: Vec<f64> = ((j + 1) * s - 1..((j + 2) * s - 1).min(steps))
+                        .map(|k| data.control[(i * steps + k) * 2 + q] as f64)
+                        .collect();
+                    let mean = held.iter().sum::<f64>() / held.len() as f64;
+                    let bin = grid.of(q).index(mean) as u32;
+                    assert_eq!(target[(row * t + j) * 2 + q], bin, "{i} {j} {q}");
+                    let want_prev = if j == 0 {
+                        grid.count() as u32
+                    } else {
+                        target[(row * t + j - 1) * 2 + q]
+                    };
+                    assert_eq!(prev[row][j][q], want_prev);
+                }
+            }
+        }
+        let cfg = config_for(
+            &ModelConfig {
+                stride: s,
+                ..ModelConfig::tiny()
+            },
+            &data,
+        )
+        .unwrap();
+        assert_eq!((cfg.channels, cfg.controls()), (2, 2));
+        let varmap = candle_nn::VarMap::new();
+        let vb = crate::training::init::seeded_var_builder(&varmap, 2, crate::DTYPE, &dev);
+        let net = PolicyNet::new(&cfg, vb).unwrap();
+        let l = loss_on(&net, &data, &[0, 1, 2]).unwrap();
+        assert!(l.to_scalar::<f32>().unwrap().is_finite());
+        let fidelity = Loss {
+            fidelity: 1.0,
+            ..Loss::CROSS_ENTROPY
+        };
+        let strided = ModelConfig { stride: 1, ..cfg };
+        let net = PolicyNet::new(
+            &strided,
+            crate::training::init::seeded_var_builder(&varmap, 3, crate::DTYPE, &dev),
+        )
+        .unwrap();
+        assert!(objective(&net, &data, &[0], &fidelity, &dev).is_err());
+    }
+
     /// A driven dataset (its `applied` are the driver's controls, its labels the teacher's)
     /// feeds the driver's controls to the decoder and the teacher's bins as targets, at any
     /// stride; teacher data feed the previous targets.

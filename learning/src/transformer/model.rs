@@ -407,6 +407,81 @@ mod tests {
         );
     }
 
+    /// Two record channels and two controls: every weight (the second control's token table
+    /// included) gets a gradient, the logits hold one block of bins per control, and control
+    /// `t` depends on the second channel's `dr_0..dr_t` and the second control's tokens
+    /// `0..=t` only.
+    #[test]
+    fn several_channels_and_controls_learn_and_stay_causal() {
+        let cfg = ModelConfig {
+            channels: 2,
+            more_bins: vec![crate::Bins {
+                count: 51,
+                min: -1.0,
+                max: 1.0,
+            }],
+            ..ModelConfig::tiny()
+        };
+        let (vm, net) = net(&cfg);
+        let (b, t, dev) = (2, 12, Device::Cpu);
+        let f = |k: usize| (((k as f64) * 0.618_034).fract() - 0.5) as f32;
+        let rho0 = Tensor::from_vec((0..b * 8).map(f).collect::<Vec<_>>(), (b, 8), &dev).unwrap();
+        let dr_v: Vec<f32> = (0..b * t * 2).map(|k| 0.3 * f(k + 100)).collect();
+        let prev_v: Vec<u32> = (0..b * t * 2).map(|k| ((k * 7) % 52) as u32).collect();
+        let dr = |v: &[f32]| Tensor::from_vec(v.to_vec(), (b, t, 2), &dev).unwrap();
+        let prev = |v: &[u32]| Tensor::from_vec(v.to_vec(), (b, t, 2), &dev).unwrap();
+        let logits = net.forward(&rho0, &dr(&dr_v), &prev(&prev_v)).unwrap();
+        assert_eq!(logits.dims(), &[b, t, 2 * 51]);
+        let targets: Vec<u32> = (0..b * t * 2).map(|k| ((k * 5) % 51) as u32).collect();
+        let loss = candle_nn::loss::cross_entropy(
+            &logits.reshape((b * t * 2, 51)).unwrap(),
+            &Tensor::from_vec(targets, b * t * 2, &dev).unwrap(),
+        )
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        let vars = vm.data().lock().unwrap();
+        assert!(vars.contains_key("dec.tok1.weight"));
+        for (name, var) in vars.iter() {
+            let g = grads.get(var.as_tensor()).unwrap();
+            let norm = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(norm > 0.0 && norm.is_finite(), "{name}: |g|^2 = {norm}");
+        }
+        drop(vars);
+        let base: Vec<Vec<Vec<f32>>> = logits.to_vec3().unwrap();
+        let changed = |out: &Tensor, step: usize| -> f32 {
+            let out: Vec<Vec<Vec<f32>>> = out.to_vec3().unwrap();
+            base[0][step]
+                .iter()
+                .zip(&out[0][step])
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max)
+        };
+        // The second channel's increment of interval 6 (trajectory 0).
+        let mut d2 = dr_v.clone();
+        d2[6 * 2 + 1] += 2.5;
+        let out = net.forward(&rho0, &dr(&d2), &prev(&prev_v)).unwrap();
+        assert!((0..6).all(|k| changed(&out, k) <= 1e-6));
+        assert!(
+            changed(&out, 6) > 1e-4,
+            "channel 2 of dr_6 did not reach control 6"
+        );
+        // The second control's token of step 8.
+        let mut p2 = prev_v.clone();
+        p2[8 * 2 + 1] = (p2[8 * 2 + 1] + 9) % 51;
+        let out = net.forward(&rho0, &dr(&dr_v), &prev(&p2)).unwrap();
+        assert!((0..8).all(|k| changed(&out, k) <= 1e-6));
+        assert!(
+            changed(&out, 8) > 1e-4,
+            "control 2's token 8 did not reach control 8"
+        );
+    }
+
     #[test]
     fn shift_right_prepends_the_start_token() {
         assert_eq!(

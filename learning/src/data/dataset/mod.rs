@@ -62,7 +62,7 @@ mod features;
 mod generate;
 mod storage;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 pub use config::{CavityMode, DatasetConfig, Driver, DriverFactory};
 pub use features::{episode_features, rho_features};

@@ -333,3 +333,131 @@ fn bad_configs_are_rejected() {
         assert!(generate(&cfg, false).is_err(), "{cfg:?}");
     }
 }
+
+/// A two-level model file with two record channels and two drives (the heterodyne example's
+/// operators, the second drive on other bounds).
+pub(crate) fn two_channel_config() -> DatasetConfig {
+    let file = physics::model_file::ModelFile::parse(
+        r#"
+name = "two-quadratures"
+hamiltonian = "0.3 * sz"
+[[subsystems]]
+name = "q"
+kind = "qubit"
+[[controls]]
+hamiltonian = "sx / 2"
+min = -4
+max = 4
+[[controls]]
+hamiltonian = "sy / 2"
+min = -2
+max = 2
+[[channels]]
+op = "sqrt(0.5) * sm"
+eta = 0.8
+phase = 0
+[[channels]]
+op = "sqrt(0.5) * sm"
+eta = 0.8
+phase = "pi / 2"
+"#,
+        &[],
+    )
+    .unwrap();
+    DatasetConfig {
+        custom: Some(std::sync::Arc::new(file.spec)),
+        target: [0.0, 0.0, -1.0],
+        more_bins: vec![crate::Bins {
+            count: 51,
+            min: -2.0,
+            max: 2.0,
+        }],
+        ..small()
+    }
+}
+
+/// Data on two channels and two controls: every step holds both channels' increments and both
+/// controls' labels, which are a fresh greedy teacher's answers to that record (each control
+/// binned on its own bounds); the episodes' second control axis is the data's; the files
+/// round-trip with `[n, steps, 2]` tensors; explored data depart on both controls; and a
+/// count of extra bins that does not match the model's controls is refused.
+#[test]
+fn two_channel_two_control_data_hold_every_channel_and_control() {
+    let cfg = two_channel_config();
+    let data = generate(&cfg, false).unwrap();
+    assert_eq!((data.channels(), data.controls()), (2, 2));
+    let (t, n) = (cfg.steps, cfg.trajectories);
+    assert_eq!(data.dr.len(), n * t * 2);
+    assert_eq!(data.bin.len(), n * t * 2);
+    let grid = cfg.control_bins();
+    for i in [0, 7, n - 1] {
+        let spec = cfg.spec(i as u64, cfg.initial_bloch(i as u64)).unwrap();
+        assert_eq!(spec.axis(1).map(|a| (a.min, a.max)), Some((-2.0, 2.0)));
+        let run = run_episode(&spec, build(&cfg.teacher).as_mut()).unwrap();
+        let mut teacher = build(&cfg.teacher);
+        teacher.reset(&spec).unwrap();
+        for k in 0..t {
+            let at = (i * t + k) * 2;
+            assert_eq!(
+                data.dr[at..at + 2],
+                [run.dr[k][0] as f32, run.dr[k][1] as f32]
+            );
+            let applied = spec.applied_controls(&run.controls, k).unwrap();
+            let label = teacher
+                .act_controls(&Observation {
+                    step: k as u64,
+                    dr: &run.dr[k],
+                    applied,
+                })
+                .unwrap();
+            for q in 0..2 {
+                assert_eq!(data.control[at + q], label[q] as f32, "{i} {k} {q}");
+                assert_eq!(data.bin[at + q], grid.of(q).index(label[q]) as u32);
+            }
+        }
+    }
+    // The y drive stays in its own bounds, and is used.
+    let y: Vec<f32> = data.control.iter().skip(1).step_by(2).copied().collect();
+    assert!(y.iter().all(|v| v.abs() <= 2.0) && y.iter().any(|v| v.abs() > 0.5));
+    let dir = std::env::temp_dir().join(format!("qloop-dataset-two-{}", std::process::id()));
+    data.save(&dir).unwrap();
+    let shard = std::fs::read(dir.join("shard-00000.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&shard).unwrap();
+    assert_eq!(st.tensor("dr").unwrap().shape(), &[10, t, 2]);
+    assert_eq!(st.tensor("bin").unwrap().shape(), &[10, t, 2]);
+    assert_eq!(Dataset::load(&dir).unwrap(), data);
+    std::fs::remove_dir_all(&dir).unwrap();
+    let explored = DatasetConfig {
+        explore: Some(policies::ExploreConfig {
+            probability: 1.0,
+            every: 1,
+            draw: policies::Draw::Bounds,
+        }),
+        trajectories: 4,
+        ..cfg.clone()
+    };
+    let e = generate(&explored, false).unwrap();
+    assert!(
+        e.applied
+            .chunks(2)
+            .all(|u| u[0].abs() == 4.0 && u[1].abs() == 2.0)
+    );
+    // A network trained on these data refuses the same system with one channel and one drive.
+    let mut one = (**cfg.custom.as_ref().unwrap()).clone();
+    one.more_controls.clear();
+    one.channels.truncate(1);
+    let spec = physics::EpisodeSpec {
+        model: physics::ModelSpec::Custom(std::sync::Arc::new(one)),
+        more_controls: Vec::new(),
+        ..cfg.spec(0, [0.0, 0.0, 1.0]).unwrap()
+    };
+    assert_eq!(cfg.mismatch(&cfg.spec(0, [0.0, 0.0, 1.0]).unwrap()), None);
+    let why = cfg.mismatch(&spec).unwrap();
+    assert!(why.contains("2 record channels and 2 controls"), "{why}");
+    let wrong = DatasetConfig {
+        more_bins: Vec::new(),
+        ..cfg
+    };
+    let err = wrong.validate().unwrap_err().to_string();
+    assert!(err.contains("2 controls and the data bins 1"), "{err}");
+}
