@@ -56,6 +56,76 @@ pub fn transformer_figures(scale: f64, paqs_ns: f64) -> Result<Vec<Figure>> {
     Ok(out)
 }
 
+/// `transformer_two_drives_us_per_step`: one step of the transformer's fast path at the
+/// default size with two record channels in and two controls out (the heterodyne example's
+/// shape; seeded random weights), against the same network of one channel and one control in
+/// the same run (`..._over_one_control_ratio`): the extra embeddings and head rows cost little
+/// beside attention.
+pub fn several_controls_figures(scale: f64) -> Result<Vec<Figure>> {
+    use crate::transformer::{FastNet, ModelConfig, PolicyNet, StepInput};
+    let steps = 100;
+    let episodes = ((200.0 * scale) as usize).max(4);
+    let ns_of = |cfg: &ModelConfig| -> Result<f64> {
+        let varmap = candle_nn::VarMap::new();
+        let vb = crate::training::init::seeded_var_builder(
+            &varmap,
+            7,
+            crate::DTYPE,
+            &candle_core::Device::Cpu,
+        );
+        PolicyNet::new(cfg, vb)?;
+        let net = FastNet::from_varmap(cfg, &varmap)?;
+        let (c, m) = (cfg.channels, cfg.controls());
+        let mut noise = WienerNoise::new(5, 0, 0.03);
+        let mut dr = vec![0.0; steps * c];
+        noise.fill(&mut dr);
+        let dr: Vec<f32> = dr.iter().map(|&d| d as f32).collect();
+        let mut state = net.new_state();
+        let mut failed = None;
+        let ns = best_ns_per_call(episodes * steps, || {
+            for _ in 0..episodes {
+                net.start(&mut state, &[0.5, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0]);
+                for k in 0..steps {
+                    let tok = if k == 0 { cfg.bins.count as u32 } else { 7 };
+                    let input = StepInput::new(&dr[k * c..(k + 1) * c], &[tok; 4][..m]);
+                    match input.map(|i| net.step_input(&mut state, &i).map(|l| l[0])) {
+                        Some(Ok(l)) => {
+                            std::hint::black_box(l);
+                        }
+                        Some(Err(e)) => failed = Some(e),
+                        None => {}
+                    }
+                }
+            }
+        });
+        match failed {
+            Some(e) => Err(e),
+            None => Ok(ns),
+        }
+    };
+    let one = ModelConfig::default();
+    let two = ModelConfig {
+        channels: 2,
+        more_bins: vec![one.bins],
+        ..one.clone()
+    };
+    let (ns_one, ns_two) = (ns_of(&one)?, ns_of(&two)?);
+    Ok(vec![
+        figure(
+            "transformer_two_drives_us_per_step",
+            ns_two / 1e3,
+            "us",
+            "one step of the transformer's fast path (default size, random weights) reading two record channels and answering two controls, mean over 100-step episodes",
+        ),
+        figure(
+            "transformer_two_drives_over_one_control_ratio",
+            ns_two / ns_one,
+            "x",
+            "the same step over that of one channel and one control, same size, same run",
+        ),
+    ])
+}
+
 /// `rnn_us_per_step` and `gru_us_per_step`: one step of [`FastRecurrent`] (the paper's sizes,
 /// hidden 128, window 60, seeded random weights: none are shipped) with a full window, best of
 /// three runs of a long episode; and the candle forward pass of the same window (batch 1).

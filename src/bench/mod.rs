@@ -182,6 +182,7 @@ fn policy_figures(scale: f64) -> Result<Vec<Figure>> {
     out.extend(policies::figures::several_control_figures(scale)?);
     out.extend(learning::figures::transformer_figures(scale, paqs_ns)?);
     out.extend(learning::figures::recurrent_figures(scale)?);
+    out.extend(learning::figures::several_controls_figures(scale)?);
     Ok(out)
 }
 
