@@ -84,7 +84,8 @@ pub trait Policy: Send {
         self.act(obs).map(Controls::one)
     }
     /// Whether [`Policy::act_controls`] answers every control of a model with several (zero,
-    /// constant, random, greedy); `false` by default: one control only.
+    /// constant, random, greedy, a network trained on several); `false` by default: one
+    /// control only.
     fn several_controls(&self) -> bool {
         false
     }
@@ -98,7 +99,7 @@ pub fn check_controls(policy: &dyn Policy, spec: &EpisodeSpec) -> Result<()> {
         return Err(PolicyError::Unsupported {
             policy: policy.name().to_string(),
             reason: format!(
-                "{} has {} control Hamiltonians and this policy answers one (zero, constant, random and greedy answer several)",
+                "{} has {} control Hamiltonians and this policy answers one (zero, constant, random, greedy and networks trained on such a model answer several)",
                 spec.model.name(),
                 spec.controls()
             ),
