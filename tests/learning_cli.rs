@@ -578,8 +578,9 @@ fn a_transformer_fine_tunes_on_the_regret_over_its_own_episodes() {
 /// A model file's two-level system through the learning chain: `qloop dataset --model-file`
 /// (the Rabi example, its moving reference, the lookahead teacher) writes the file's model
 /// into the data, a tiny transformer trained on them serves that model in `qloop eval
-/// --model-file` (`transformer@<folder>`) and refuses another; the shipped qubit file's data
-/// are the built-in qubit's, byte for byte.
+/// --model-file` (`transformer@<folder>`) and refuses another; the shipped qubit and
+/// qubit + cavity files' data are the built-in models', byte for byte; a file without a qubit
+/// is refused.
 #[test]
 fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
     let dir = std::env::temp_dir().join(format!("qloop-learn-file-{}", std::process::id()));
@@ -667,6 +668,36 @@ fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
     assert!(
         file == shard(&["dataset"], "built-in"),
         "the file's data differ"
+    );
+    // So is the cavity file the built-in qubit + cavity (the mode in vacuum, the qubit's
+    // reduced state the token): the same data, byte for byte.
+    let cavity = shard(
+        &[
+            "dataset",
+            "--model-file",
+            &system("qubit-cavity.toml"),
+            "--steps",
+            "120",
+        ],
+        "cavity-file",
+    );
+    assert!(
+        cavity
+            == shard(
+                &["dataset", "--model", "qubit-cavity", "--steps", "120"],
+                "cavity-built-in"
+            ),
+        "the cavity file's data differ"
+    );
+    fails_with(
+        &[
+            "dataset",
+            "--model-file",
+            &system("ising.toml"),
+            "--out",
+            dir.join("chain").to_str().unwrap(),
+        ],
+        "first subsystem is not a qubit",
     );
     std::fs::remove_dir_all(&dir).ok();
 }

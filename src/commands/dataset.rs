@@ -1,5 +1,5 @@
 //! `qloop dataset`: teacher trajectories on the qubit, the qubit + cavity model or a model
-//! file's two-level system for training (safetensors shards + JSON); with `--driver` a trained
+//! file's system (its first subsystem a qubit) for training (safetensors shards + JSON); with `--driver` a trained
 //! policy drives the episodes and the teacher labels them (DAgger data, [`learning::dataset`]).
 
 use crate::args::{ModelArgs, flag_error, parse_bloch};
@@ -26,8 +26,9 @@ pub struct DatasetArgs {
     /// Model and parameters: `--model qubit` or `qubit-cavity` (the qubit coupled to a damped
     /// cavity mode that starts in vacuum; the record is the cavity output's), with the model
     /// flags of every command (`--eta`, `--eps`, `--kappa`; `--omega`, `--g`, `--d`); or
-    /// `--model-file F` (with `--param`): a two-level system with any number of record
-    /// channels and controls, its episode's dt, steps, bounds and target the defaults.
+    /// `--model-file F` (with `--param`): a system whose first subsystem is a qubit (the
+    /// rest starts in its first basis state, a mode's vacuum), any number of record channels
+    /// and controls, its episode's dt, steps, bounds and target the defaults.
     #[command(flatten)]
     pub model: ModelArgs,
     /// Teacher policy: greedy (maximises the qubit's reduced fidelity), greedy=joint (the
@@ -206,11 +207,10 @@ impl FileDefaults {
         };
         let spec = f.episode().context("--model-file")?;
         let model = spec.model.build()?;
-        if model.dim() != 2 {
+        if !model.has_qubit() {
             bail!(
-                "--model-file: the networks' initial-state token is a two-level state; {} has dimension {}",
-                model.name(),
-                model.dim()
+                "--model-file: the networks' initial-state token is a qubit's state; {}'s first subsystem is not a qubit",
+                model.name()
             );
         }
         for (k, axis) in spec.axes().enumerate() {

@@ -81,10 +81,11 @@ pub struct DatasetConfig {
     /// decisions a uniform random control with the given probability ([`policies::explored`]);
     /// `None` (the default): none.
     pub explore: Option<ExploreConfig>,
-    /// A model given by its operators (a model file's) in place of the qubit: a two-level
-    /// system with any number of record channels and controls, whose `eta`, `eps` and
-    /// `kappa` are its operators' (the fields above are then unused). `None` (the default):
-    /// the qubit, or the qubit + cavity model.
+    /// A model given by its operators (a model file's) in place of the qubit: a system whose
+    /// first subsystem is a qubit (the rest starts in its first basis state, a mode's vacuum),
+    /// with any number of record channels and controls, whose `eta`, `eps` and `kappa` are
+    /// its operators' (the fields above are then unused). `None` (the default): the qubit, or
+    /// the qubit + cavity model.
     pub custom: Option<Arc<CustomSpec>>,
     /// The target follows the drift ([`EpisodeSpec::target_follows_drift`]). Default false.
     pub target_follows_drift: bool,
@@ -157,11 +158,10 @@ impl DatasetConfig {
         }
         if let Some(c) = &self.custom {
             let m = CustomModel::new(c)?;
-            if m.dim() != 2 || !m.has_qubit() || self.cavity.is_some() {
+            if !m.has_qubit() || self.cavity.is_some() {
                 return Err(LearningError::Config(format!(
-                    "the networks' initial-state token is a two-level state; {} has dimension {}",
-                    c.name,
-                    m.dim()
+                    "the networks' initial-state token is a qubit's state; {}'s first subsystem is not a qubit",
+                    c.name
                 )));
             }
             if m.controls() != self.controls() {
@@ -233,9 +233,12 @@ impl DatasetConfig {
     /// mode's vacuum on the cavity model).
     pub fn spec(&self, i: u64, r: [f64; 3]) -> Result<EpisodeSpec> {
         let qubit = State::from_bloch(r)?;
-        let initial = match &self.cavity {
-            None => qubit,
-            Some(mode) => qubit.tensor(&State::basis(mode.d, 0)?),
+        let initial = match (&self.cavity, &self.custom) {
+            (Some(mode), _) => qubit.tensor(&State::basis(mode.d, 0)?),
+            // A model file's qubit and the rest of its system in its first basis state (a
+            // mode's vacuum).
+            (None, Some(c)) if c.dim > 2 => qubit.tensor(&State::basis(c.dim / 2, 0)?),
+            (None, _) => qubit,
         };
         Ok(EpisodeSpec {
             model: self.model(),

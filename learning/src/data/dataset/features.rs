@@ -6,8 +6,8 @@ use physics::models::ModelSpec;
 use physics::{EpisodeSpec, State};
 
 /// The initial-state token's 8 numbers of an episode: its qubit's initial state (on the
-/// qubit + cavity model the qubit's reduced state; a two-level model file's state). An error
-/// for models without a qubit.
+/// qubit + cavity model the qubit's reduced state; on a model file's system the state of its
+/// first subsystem, a qubit, reduced). An error for models without a qubit.
 pub fn episode_features(spec: &EpisodeSpec) -> Result<[f32; 8]> {
     let initial = spec.initial.to_state()?;
     let qubit = match &spec.model {
@@ -20,10 +20,14 @@ pub fn episode_features(spec: &EpisodeSpec) -> Result<[f32; 8]> {
         )?),
         // A two-level model given by its operators (a model file's): its state is the token's.
         ModelSpec::Custom(c) if c.dim == 2 => initial,
+        // A model file whose first subsystem is a qubit: that qubit's reduced state.
+        ModelSpec::Custom(c) if c.qubit && c.dim % 2 == 0 => State::Density(
+            physics::partial_trace(&initial.to_density(), 2, c.dim / 2, physics::Keep::First)?,
+        ),
         ModelSpec::Custom(c) => {
             return Err(LearningError::Config(format!(
-                "the initial-state token is a two-level state; {} has dimension {}",
-                c.name, c.dim
+                "the initial-state token is a qubit's state; {}'s first subsystem is not a qubit",
+                c.name
             )));
         }
         other => {
