@@ -705,7 +705,8 @@ fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
 /// The heterodyne example (two record channels, two drives) through the learning chain: its
 /// dataset holds both channels' increments and both controls' labels per step, each control
 /// binned on its own bounds; a tiny transformer and a small GRU trained on it read both
-/// channels and answer both drives, in `qloop eval` and over Zenoh in `qloop demo`, and hold
+/// channels and answer both drives, in `qloop eval` and over Zenoh in `qloop demo` (whose
+/// recording replays through the GRU and resimulates bit for bit), and hold
 /// the qubit nearer the target than no feedback (zero control leaves the ground state at
 /// fidelity 1/2 to the equatorial target, exactly); they refuse a one-control system, and a
 /// drive without a bound is refused by the dataset.
@@ -838,6 +839,14 @@ fn a_two_channel_two_control_dataset_trains_networks_that_answer_both_drives() {
         (Some(0), Some(0))
     );
     assert!(row["final_fidelity"]["mean"].as_f64().unwrap() > 0.5);
+    // The recording replays through the GRU (both controls of every answer, bit for bit) and
+    // resimulates.
+    let recording = demo["recording"].as_str().unwrap();
+    let replay = json(&["replay", recording, "--weights", weights, "--json"]);
+    assert_eq!(replay["divergence"], serde_json::Value::Null, "{replay}");
+    assert_eq!(replay["compared"].as_u64(), Some(2 * steps as u64));
+    let resim = json(&["resim", recording, "--json"]);
+    assert_eq!(resim["divergence"], serde_json::Value::Null, "{resim}");
     fails_with(
         &[
             "eval",
