@@ -12,7 +12,7 @@
 
 use crate::checkpoint::{Checkpoint, Layout};
 use crate::data::bins::Readout;
-use crate::data::dataset::{DatasetConfig, episode_features};
+use crate::data::dataset::{DatasetConfig, arity_mismatch, episode_features};
 use crate::error::Result;
 use crate::recurrent::config::RecurrentConfig;
 use crate::recurrent::fast::{FastRecurrent, RecurrentState};
@@ -125,15 +125,8 @@ impl Policy for RecurrentPolicy {
         self.check_training_match(spec)?;
         let rho0 = episode_features(spec).map_err(|e| self.unsupported(e.to_string()))?;
         let cfg = self.net.config();
-        if spec.model.channels() != cfg.channels || spec.controls() != cfg.controls() {
-            return Err(self.unsupported(format!(
-                "the network reads {} record channels and answers {} controls; {} has {} and {}",
-                cfg.channels,
-                cfg.controls(),
-                spec.model.name(),
-                spec.model.channels(),
-                spec.controls()
-            )));
+        if let Some(why) = arity_mismatch(cfg.channels, cfg.controls(), spec) {
+            return Err(self.unsupported(why));
         }
         self.net.start(&mut self.state, &rho0);
         self.axes = Some(spec.axes().collect());

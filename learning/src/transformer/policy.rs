@@ -22,7 +22,7 @@
 
 use crate::checkpoint::{Checkpoint, Layout};
 use crate::data::bins::Readout;
-use crate::data::dataset::{DatasetConfig, episode_features};
+use crate::data::dataset::{DatasetConfig, arity_mismatch, episode_features};
 use crate::error::Result;
 use crate::transformer::config::ModelConfig;
 use crate::transformer::fast::{FastNet, FastState, StepInput};
@@ -157,15 +157,8 @@ impl Policy for TransformerPolicy {
         self.check_training_match(spec)?;
         let rho0 = episode_features(spec).map_err(|e| unsupported(e.to_string()))?;
         let cfg = self.net.config();
-        if spec.model.channels() != cfg.channels || spec.controls() != cfg.controls() {
-            return Err(unsupported(format!(
-                "the network reads {} record channels and answers {} controls; {} has {} and {}",
-                cfg.channels,
-                cfg.controls(),
-                spec.model.name(),
-                spec.model.channels(),
-                spec.controls()
-            )));
+        if let Some(why) = arity_mismatch(cfg.channels, cfg.controls(), spec) {
+            return Err(unsupported(why));
         }
         if cfg.tokens(spec.steps) > cfg.context {
             return Err(unsupported(format!(

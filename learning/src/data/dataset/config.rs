@@ -329,13 +329,8 @@ impl DatasetConfig {
                 self.dt, spec.dt
             ));
         }
-        let (channels, controls) = (spec.model.channels(), spec.controls());
-        if channels != self.channels() || controls != self.controls() {
-            return Some(format!(
-                "trained on {} record channels and {} controls, the episode has {channels} and {controls}",
-                self.channels(),
-                self.controls()
-            ));
+        if let Some(why) = super::arity_mismatch(self.channels(), self.controls(), spec) {
+            return Some(why);
         }
         if spec.target_follows_drift != self.target_follows_drift {
             return Some(if self.target_follows_drift {

@@ -1,5 +1,6 @@
 //! The initial-state token's 8 numbers: of a qubit state ([`rho_features`]) and of an
-//! episode's initial state ([`episode_features`]).
+//! episode's initial state ([`episode_features`]); and whether a network's inputs and outputs
+//! fit an episode ([`arity_mismatch`]).
 
 use crate::error::{LearningError, Result};
 use physics::models::ModelSpec;
@@ -57,4 +58,16 @@ pub fn rho_features(state: &State) -> Result<[f32; 8]> {
         }
     }
     Ok(out)
+}
+
+/// Why a network that reads `channels` record channels and answers `controls` controls cannot
+/// serve `spec`, if it cannot.
+pub fn arity_mismatch(channels: usize, controls: usize, spec: &EpisodeSpec) -> Option<String> {
+    let (c, m) = (spec.model.channels(), spec.controls());
+    (c != channels || m != controls).then(|| {
+        format!(
+            "the network reads {channels} record channels and answers {controls} controls; {} has {c} and {m}",
+            spec.model.name()
+        )
+    })
 }

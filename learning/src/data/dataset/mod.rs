@@ -65,6 +65,6 @@ mod storage;
 pub(crate) mod tests;
 
 pub use config::{CavityMode, DatasetConfig, Driver, DriverFactory};
-pub use features::{episode_features, rho_features};
+pub use features::{arity_mismatch, episode_features, rho_features};
 pub use generate::{generate, generate_driven, generate_one_by_one};
 pub use storage::{Dataset, FORMAT, METADATA_FILE, Metadata, ShardInfo};

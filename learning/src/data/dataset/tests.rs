@@ -453,7 +453,10 @@ fn two_channel_two_control_data_hold_every_channel_and_control() {
     };
     assert_eq!(cfg.mismatch(&cfg.spec(0, [0.0, 0.0, 1.0]).unwrap()), None);
     let why = cfg.mismatch(&spec).unwrap();
-    assert!(why.contains("2 record channels and 2 controls"), "{why}");
+    assert!(
+        why.contains("reads 2 record channels and answers 2 controls"),
+        "{why}"
+    );
     let wrong = DatasetConfig {
         more_bins: Vec::new(),
         ..cfg
