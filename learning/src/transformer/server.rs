@@ -137,13 +137,33 @@ mod tests {
     }
 
     /// Eight episodes run at once on eight threads through one server give, bit for bit, the
-    /// controls of the same episodes run alone without it.
+    /// controls of the same episodes run alone without it; on one record channel and control,
+    /// and on two of each (a model file's).
     #[test]
     fn episodes_through_one_server_equal_episodes_alone() {
-        let cfg = ModelConfig {
+        let one = ModelConfig {
             context: 40,
             ..ModelConfig::tiny()
         };
+        same_through_the_server(&one, &spec);
+        let data = crate::data::dataset::tests::two_channel_config();
+        let two = ModelConfig {
+            channels: 2,
+            more_bins: data.more_bins.clone(),
+            ..one
+        };
+        let spec_two = |e: u64| {
+            let spec = data.spec(e, data.initial_bloch(e)).unwrap();
+            assert_eq!((spec.model.channels(), spec.controls()), (2, 2));
+            spec
+        };
+        same_through_the_server(&two, &spec_two);
+    }
+
+    /// Eight episodes of `spec` run by random-weight networks of `cfg`, alone and through one
+    /// server from eight threads: the same controls bit for bit.
+    fn same_through_the_server(cfg: &ModelConfig, spec: &(dyn Fn(u64) -> EpisodeSpec + Sync)) {
+        let cfg = cfg.clone();
         let vm = VarMap::new();
         PolicyNet::new(&cfg, VarBuilder::from_varmap(&vm, DTYPE, &Device::Cpu)).unwrap();
         let net = FastNet::from_varmap(&cfg, &vm).unwrap();
