@@ -140,10 +140,9 @@ impl Dataset {
             if part.steps != first.steps || same(&part.config) != same(&first.config) {
                 return Err(LearningError::Dataset(format!(
                     "dataset {} does not match the first one: every part needs the same system, \
-                     teacher, dt, steps, bounds, target and bins (first {:?}, this one {:?})",
+                     teacher, dt, steps, bounds, target and bins ({})",
                     k + 1,
-                    first.config,
-                    part.config
+                    differences(first, part, &same)
                 )));
             }
             out.rho0.extend_from_slice(&part.rho0);
@@ -359,6 +358,46 @@ impl Dataset {
         }
         Ok(out)
     }
+}
+
+/// What differs between two datasets' configurations (as `same` compares them) and steps, one
+/// `field: first vs this one` each; a model file's system by its name.
+fn differences(
+    first: &Dataset,
+    part: &Dataset,
+    same: &dyn Fn(&DatasetConfig) -> DatasetConfig,
+) -> String {
+    let mut out = Vec::new();
+    if first.steps != part.steps {
+        out.push(format!("steps: {} vs {}", first.steps, part.steps));
+    }
+    let value = |c: &DatasetConfig| {
+        let mut v = serde_json::to_value(same(c)).unwrap_or_default();
+        // A model file's system: its name, not its operators.
+        if let Some(custom) = v.get_mut("custom") {
+            if let Some(name) = custom.get("name").cloned() {
+                *custom = name;
+            }
+        }
+        v
+    };
+    let (a, b) = (value(&first.config), value(&part.config));
+    if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
+        for (key, x) in a {
+            let y = b.get(key).unwrap_or(&serde_json::Value::Null);
+            if x != y {
+                out.push(format!("{key}: {x} vs {y}"));
+            }
+        }
+        for (key, y) in b.iter().filter(|(key, _)| !a.contains_key(*key)) {
+            out.push(format!("{key}: null vs {y}"));
+        }
+    }
+    if out.is_empty() {
+        // Equal as JSON yet not equal: the operators of two model files of one name.
+        out.push("the model files' operators".into());
+    }
+    out.join("; ")
 }
 
 fn f32_bytes(x: &[f32]) -> Vec<u8> {

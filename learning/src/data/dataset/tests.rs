@@ -215,7 +215,10 @@ fn driven_datasets_label_the_drivers_path_with_the_teacher() {
         false,
     )
     .unwrap();
-    assert!(Dataset::concat(&[taught, other]).is_err());
+    // The refusal names what differs, and nothing else.
+    let err = Dataset::concat(&[taught, other]).unwrap_err().to_string();
+    assert!(err.contains("eta: 0.7 vs 0.5"), "{err}");
+    assert!(!err.contains("kappa"), "{err}");
 }
 
 /// An explored dataset applies the explored teacher's controls (replayed alone: the same
