@@ -374,10 +374,10 @@ fn differences(
     let value = |c: &DatasetConfig| {
         let mut v = serde_json::to_value(same(c)).unwrap_or_default();
         // A model file's system: its name, not its operators.
-        if let Some(custom) = v.get_mut("custom") {
-            if let Some(name) = custom.get("name").cloned() {
-                *custom = name;
-            }
+        if let Some(custom) = v.get_mut("custom")
+            && let Some(name) = custom.get("name").cloned()
+        {
+            *custom = name;
         }
         v
     };
