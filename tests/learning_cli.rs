@@ -704,8 +704,9 @@ fn a_model_files_dataset_trains_a_transformer_that_serves_its_system() {
 
 /// The heterodyne example (two record channels, two drives) through the learning chain: its
 /// dataset holds both channels' increments and both controls' labels per step, each control
-/// binned on its own bounds; a tiny transformer and a small GRU trained on it read both
-/// channels and answer both drives, in `qloop eval` and over Zenoh in `qloop demo` (whose
+/// binned on its own bounds; a tiny transformer and a small GRU trained on it (read by the
+/// softmax mean by default, as networks of several controls are) read both channels and
+/// answer both drives, in `qloop eval` and over Zenoh in `qloop demo` (whose
 /// recording replays through the GRU and resimulates bit for bit), and hold
 /// the qubit nearer the target than no feedback (zero control leaves the ground state at
 /// fidelity 1/2 to the equatorial target, exactly); they refuse a one-control system, and a
@@ -759,6 +760,10 @@ fn a_two_channel_two_control_dataset_trains_networks_that_answer_both_drives() {
             t["best_val_loss"].as_f64().unwrap() < t["initial_val_loss"].as_f64().unwrap(),
             "{policy}: {t}"
         );
+        // Several controls: read by the softmax mean unless told otherwise.
+        let config: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("model.json")).unwrap()).unwrap();
+        assert_eq!(config["readout"], "mean", "{policy}");
         format!("{policy}@{}", out.display())
     };
     let transformer = train(
@@ -780,7 +785,7 @@ fn a_two_channel_two_control_dataset_trains_networks_that_answer_both_drives() {
             "--hidden",
             "32",
             "--max-steps",
-            "60",
+            "200",
             "--batch",
             "64",
             "--lr",
@@ -809,7 +814,7 @@ fn a_two_channel_two_control_dataset_trains_networks_that_answer_both_drives() {
     for row in &rows[..2] {
         let (mean, sem) = average(row);
         assert!(
-            mean > 0.5 + 0.03 && mean > 0.5 + 5.0 * sem,
+            mean > 0.6 && mean > 0.5 + 5.0 * sem,
             "{}: average fidelity {mean} ± {sem} against zero's 0.5",
             row["policy"]
         );

@@ -58,9 +58,12 @@ pub struct TrainArgs {
     pub record_only: bool,
     /// How the served policy reads its control off the logits, stored in model.json:
     /// argmax (the centre of the most likely bin) or mean (the softmax-mean control; a
-    /// policy name's `=argmax` / `=mean` suffix overrides it) [default: argmax].
-    #[arg(long, default_value = "argmax")]
-    pub readout: String,
+    /// policy name's `=argmax` / `=mean` suffix overrides it) [default: argmax; mean on data
+    /// with several controls, whose bins are read control by control: each control's own
+    /// argmax, taken apart, can make a combination that a teacher switching between the
+    /// corners of its box seldom applies].
+    #[arg(long)]
+    pub readout: Option<String>,
     /// Start from these weights (a checkpoint folder or its model.safetensors) to fine-tune.
     #[arg(long = "init-from")]
     pub init_from: Option<PathBuf>,
@@ -261,7 +264,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     let data = Dataset::concat(&parts).context("joining the --data folders")?;
     drop(parts);
-    let readout: learning::bins::Readout = args.readout.parse()?;
+    let readout: learning::bins::Readout = match &args.readout {
+        Some(r) => r.parse()?,
+        None if data.controls() > 1 => learning::bins::Readout::Mean,
+        None => learning::bins::Readout::Argmax,
+    };
     model.stride = args.stride.unwrap_or(1);
     model.readout = readout;
     model.control_input = !args.record_only;
