@@ -142,9 +142,9 @@ impl Policy for RecurrentPolicy {
     }
 
     fn act_controls(&mut self, obs: &Observation<'_>) -> policies::Result<Controls> {
-        if self.axes.is_none() {
+        let Some(axes) = self.axes.as_ref() else {
             return Err(PolicyError::NotReset(self.name().into()));
-        }
+        };
         let t = self.net.steps(&self.state);
         let cfg = self.net.config();
         if obs.step != t as u64 || obs.dr.len() != cfg.channels {
@@ -155,27 +155,18 @@ impl Policy for RecurrentPolicy {
                 obs.dr.len()
             )));
         }
-        let grid = cfg.control_bins();
-        let logits = if cfg.inputs() == 2 {
-            self.net.step(
-                &mut self.state,
-                obs.dr[0] as f32,
-                obs.applied.first() as f32,
-            )
-        } else {
-            let mut dr = [0.0f32; physics::models::MAX_CHANNELS];
-            for (d, &v) in dr.iter_mut().zip(obs.dr) {
-                *d = v as f32;
-            }
-            self.net
-                .step_input(&mut self.state, &dr[..obs.dr.len()], &obs.applied)
-                .map_err(|e| PolicyError::Unsupported {
-                    policy: cfg.kind.name().into(),
-                    reason: e.to_string(),
-                })?
-        };
-        let mut controls = grid.read(logits, self.readout);
-        let axes = self.axes.as_deref().unwrap_or_default();
+        let mut dr = [0.0f32; physics::models::MAX_CHANNELS];
+        for (d, &v) in dr.iter_mut().zip(obs.dr) {
+            *d = v as f32;
+        }
+        let logits = self
+            .net
+            .step_input(&mut self.state, &dr[..obs.dr.len()], &obs.applied)
+            .map_err(|e| PolicyError::Unsupported {
+                policy: cfg.kind.name().into(),
+                reason: e.to_string(),
+            })?;
+        let mut controls = cfg.control_bins().read(logits, self.readout);
         for (v, a) in controls.iter_mut().zip(axes) {
             *v = v.clamp(a.min, a.max);
         }

@@ -4,7 +4,7 @@
 use super::init::seeded_var_builder;
 use super::{Loss, TrainNet};
 use crate::DTYPE;
-use crate::data::dataset::Dataset;
+use crate::data::dataset::{Dataset, per_step_shape};
 use crate::error::{LearningError, Result};
 use crate::recurrent::{RecurrentConfig, RecurrentNet};
 use candle_core::{Device, Tensor};
@@ -78,17 +78,10 @@ pub fn windows(
         let step = i * t_max + t;
         target.extend_from_slice(&data.bin[step * m..(step + 1) * m]);
     }
-    let per_step = |n: usize| {
-        if n == 1 {
-            vec![b, width]
-        } else {
-            vec![b, width, n]
-        }
-    };
     Ok([
         Tensor::from_vec(rho0, (b, 8), device)?,
-        Tensor::from_vec(dr, per_step(c), device)?,
-        Tensor::from_vec(applied, per_step(m), device)?,
+        Tensor::from_vec(dr, per_step_shape(b, width, c), device)?,
+        Tensor::from_vec(applied, per_step_shape(b, width, m), device)?,
         Tensor::from_vec(mask, (b, width), device)?,
         Tensor::from_vec(target, b * m, device)?,
     ])

@@ -5,7 +5,7 @@
 use super::fidelity_loss::{expected_fidelity_loss, next_fidelities};
 use super::regret_loss::{action_values, expected_regret_loss, regrets};
 use super::{Loss, TrainNet};
-use crate::data::dataset::Dataset;
+use crate::data::dataset::{Dataset, per_step_shape};
 use crate::error::{LearningError, Result};
 use crate::transformer::{ModelConfig, PolicyNet, shift_right};
 use candle_core::{Device, Tensor};
@@ -144,12 +144,11 @@ fn batch_and_applied(
     } else {
         shift_right(&bins, t, m, grid.count())
     };
-    let per_step = |n: usize| if n == 1 { vec![b, t] } else { vec![b, t, n] };
     Ok((
         [
             Tensor::from_vec(sub.rho0, (b, 8), device)?,
-            Tensor::from_vec(dr, per_step(c), device)?,
-            Tensor::from_vec(prev, per_step(m), device)?,
+            Tensor::from_vec(dr, per_step_shape(b, t, c), device)?,
+            Tensor::from_vec(prev, per_step_shape(b, t, m), device)?,
             Tensor::from_vec(bins, b * t * m, device)?,
         ],
         applied,
@@ -177,8 +176,11 @@ fn own_tokens(logits: &Tensor, cfg: &ModelConfig) -> Result<Tensor> {
             );
         }
     }
-    let shape = if m == 1 { vec![b, t] } else { vec![b, t, m] };
-    Ok(Tensor::from_vec(tokens, shape, logits.device())?)
+    Ok(Tensor::from_vec(
+        tokens,
+        per_step_shape(b, t, m),
+        logits.device(),
+    )?)
 }
 
 /// `w term` (the term itself at weight 1).
@@ -375,10 +377,12 @@ mod tests {
             fidelity: 1.0,
             ..Loss::CROSS_ENTROPY
         };
-        let strided = ModelConfig { stride: 1, ..cfg };
+        // At stride 1, so that the refusal is the one of several channels and controls.
+        let unstrided = ModelConfig { stride: 1, ..cfg };
+        let fresh = candle_nn::VarMap::new();
         let net = PolicyNet::new(
-            &strided,
-            crate::training::init::seeded_var_builder(&varmap, 3, crate::DTYPE, &dev),
+            &unstrided,
+            crate::training::init::seeded_var_builder(&fresh, 3, crate::DTYPE, &dev),
         )
         .unwrap();
         assert!(objective(&net, &data, &[0], &fidelity, &dev).is_err());

@@ -333,19 +333,26 @@ mod tests {
                 0
             };
             assert_eq!(vars.len(), expected + learned, "{positions:?}");
-            for (name, var) in vars.iter() {
-                let g = grads
-                    .get(var.as_tensor())
-                    .unwrap_or_else(|| panic!("{name} has no gradient"));
-                let norm = g
-                    .sqr()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
-                assert!(norm > 0.0 && norm.is_finite(), "{name}: |g|^2 = {norm}");
-            }
+            drop(vars);
+            assert_every_weight_has_a_gradient(&vm, &grads);
+        }
+    }
+
+    /// Every variable of `vm` has a finite, nonzero gradient in `grads`.
+    fn assert_every_weight_has_a_gradient(vm: &VarMap, grads: &candle_core::backprop::GradStore) {
+        let vars = vm.data().lock().unwrap();
+        for (name, var) in vars.iter() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name} has no gradient"));
+            let norm = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(norm > 0.0 && norm.is_finite(), "{name}: |g|^2 = {norm}");
         }
     }
 
@@ -439,20 +446,8 @@ mod tests {
         )
         .unwrap();
         let grads = loss.backward().unwrap();
-        let vars = vm.data().lock().unwrap();
-        assert!(vars.contains_key("dec.tok1.weight"));
-        for (name, var) in vars.iter() {
-            let g = grads.get(var.as_tensor()).unwrap();
-            let norm = g
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(norm > 0.0 && norm.is_finite(), "{name}: |g|^2 = {norm}");
-        }
-        drop(vars);
+        assert!(vm.data().lock().unwrap().contains_key("dec.tok1.weight"));
+        assert_every_weight_has_a_gradient(&vm, &grads);
         let base: Vec<Vec<Vec<f32>>> = logits.to_vec3().unwrap();
         let changed = |out: &Tensor, step: usize| -> f32 {
             let out: Vec<Vec<Vec<f32>>> = out.to_vec3().unwrap();

@@ -67,4 +67,5 @@ pub(crate) mod tests;
 pub use config::{CavityMode, DatasetConfig, Driver, DriverFactory};
 pub use features::{arity_mismatch, episode_features, rho_features};
 pub use generate::{generate, generate_driven, generate_one_by_one};
+pub(crate) use storage::per_step_shape;
 pub use storage::{Dataset, FORMAT, METADATA_FILE, Metadata, ShardInfo};

@@ -61,9 +61,9 @@ pub struct Dataset {
     pub applied: Vec<f32>,
 }
 
-/// A tensor's shape on disk: `[m, steps]` for one value per step, `[m, steps, per_step]` for
-/// several.
-fn per_step_shape(m: usize, steps: usize, per_step: usize) -> Vec<usize> {
+/// The shape of `m` trajectories' per-step values, on disk and in the training batches:
+/// `[m, steps]` for one value per step, `[m, steps, per_step]` for several.
+pub(crate) fn per_step_shape(m: usize, steps: usize, per_step: usize) -> Vec<usize> {
     if per_step == 1 {
         vec![m, steps]
     } else {
@@ -368,7 +368,8 @@ fn differences(
     same: &dyn Fn(&DatasetConfig) -> DatasetConfig,
 ) -> String {
     let mut out = Vec::new();
-    if first.steps != part.steps {
+    // The configurations' steps are listed below with the rest.
+    if first.steps != part.steps && first.config.steps == part.config.steps {
         out.push(format!("steps: {} vs {}", first.steps, part.steps));
     }
     let value = |c: &DatasetConfig| {
