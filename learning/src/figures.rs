@@ -3,8 +3,8 @@
 
 use crate::error::Result;
 use crate::{FastRecurrent, RecurrentConfig, RecurrentKind, RecurrentNet, Simd, TransformerPolicy};
-use physics::WienerNoise;
 use physics::figures::{Figure, best_ns_per_call, figure};
+use physics::{LANES, WienerNoise};
 use policies::Policy;
 use policies::figures::policy_ns_per_step;
 use std::time::Instant;
@@ -230,7 +230,7 @@ pub fn dataset_figures(trajectories: usize) -> Result<Vec<Figure>> {
             total * factor,
             "s",
             &format!(
-                "qloop dataset at 200 x 1000 trajectories x 1000 steps (greedy, all cores, 8 trajectories side by side), extrapolated from {n} trajectories: generation {:.1} s + writing {:.1} s; {:.1} GB; goal <= 15 s",
+                "qloop dataset at 200 x 1000 trajectories x 1000 steps (greedy, all cores, {LANES} trajectories side by side), extrapolated from {n} trajectories: generation {:.1} s + writing {:.1} s; {:.1} GB; goal <= 15 s",
                 generated * factor,
                 (total - generated) * factor,
                 200_000.0 * 1000.0 * 16.0 / 1e9
@@ -250,7 +250,7 @@ pub fn dataset_figures(trajectories: usize) -> Result<Vec<Figure>> {
 
 /// Open-loop label episodes of the decision transformer per second on one core, on the
 /// paper's chain (N = 8, collective measurement, 2000 steps): `episodes` random knot strings
-/// played on the batched path (eight episodes side by side, `dt_label_episodes_per_s`) and
+/// played on the batched path ([`physics::LANES`] episodes side by side, `dt_label_episodes_per_s`) and
 /// the same episodes simulated alone (`dt_label_episodes_one_by_one_per_s`), same run; the
 /// rollouts are checked equal.
 pub fn label_figures(episodes: usize) -> Result<Vec<Figure>> {

@@ -218,6 +218,13 @@ impl Accumulator {
         self.sum_sq[index] = q;
     }
 
+    /// Empties it (no trajectories, every sum zero), keeping its storage.
+    pub fn clear(&mut self) {
+        self.count = 0;
+        self.sum.fill(0.0);
+        self.sum_sq.fill(0.0);
+    }
+
     /// Counts `n` trajectories whose entries [`Accumulator::add_lanes`] added.
     pub fn count_added(&mut self, n: usize) {
         self.count += n as u64;
@@ -324,28 +331,45 @@ where
         .num_threads(threads)
         .build()
         .map_err(|e| PhysicsError::Numerical(format!("cannot start {threads} threads: {e}")))?;
-    let chunks: Vec<Result<Accumulator>> = pool.install(|| {
-        (0..traj.div_ceil(CHUNK))
-            .into_par_iter()
-            .map(|c| {
-                let mut worker = make();
-                let mut acc = Accumulator::new(row_len);
-                let range = c * CHUNK..((c + 1) * CHUNK).min(traj);
-                let n = range.len();
-                for first in range.clone().step_by(block) {
-                    run(&mut worker, first, block.min(range.end - first), &mut acc)?;
-                }
-                progress(n);
-                Ok(acc)
-            })
-            .collect()
-    });
+    // Chunks run in waves of a few per thread, each wave's accumulators reused by the next
+    // and merged in chunk order: the sums of one pass over all chunks, in memory bounded by
+    // the wave (a chunk's rows of a long ensemble are large) and with no allocation per
+    // chunk.
+    let chunks = traj.div_ceil(CHUNK);
+    let wave = (WAVE_PER_THREAD * pool.current_num_threads()).min(chunks.max(1));
+    let mut accs: Vec<Accumulator> = (0..wave).map(|_| Accumulator::new(row_len)).collect();
     let mut total = Accumulator::new(row_len);
-    for chunk in chunks {
-        total.merge(&chunk?);
+    for start in (0..chunks).step_by(wave) {
+        let here = wave.min(chunks - start);
+        let done: Vec<Result<()>> = pool.install(|| {
+            accs[..here]
+                .par_iter_mut()
+                .enumerate()
+                .map(|(i, acc)| {
+                    let c = start + i;
+                    let mut worker = make();
+                    acc.clear();
+                    let range = c * CHUNK..((c + 1) * CHUNK).min(traj);
+                    let n = range.len();
+                    for first in range.clone().step_by(block) {
+                        run(&mut worker, first, block.min(range.end - first), acc)?;
+                    }
+                    progress(n);
+                    Ok(())
+                })
+                .collect()
+        });
+        // The first failing chunk's error, in chunk order, whatever the threads.
+        done.into_iter().collect::<Result<()>>()?;
+        for acc in &accs[..here] {
+            total.merge(acc);
+        }
     }
     Ok(total)
 }
+
+/// Chunks per thread in one wave of [`run_parallel_blocks`].
+const WAVE_PER_THREAD: usize = 4;
 
 /// The lane-wise form of a [`Probe`] on a qubit (a Bloch-vector target or none), for the
 /// batched path ([`open_loop_block`]): the same columns, computed with the same arithmetic.
@@ -474,7 +498,8 @@ impl<'a> BatchedQubit<'a> {
             n,
             acc,
             |control, dw, dr, cols| {
-                self.batch.simulate(&mut state, control, &dw[0], &mut dr[0]);
+                self.batch
+                    .simulate_summed(&mut state, control, &dw[0], &mut dr[0]);
                 self.observe(&state, cols);
             },
         )
@@ -669,5 +694,78 @@ mod tests {
         let one = run(1);
         assert_eq!(one.count(), 100);
         assert_eq!(one, run(2));
+    }
+
+    /// Row `k` of the wave tests: a few numbers of `k` whose sums round differently in
+    /// another order.
+    fn row_of(k: usize, out: &mut [f64]) {
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = 1.0 / (k as f64 + 1.0) + 1e-3 * j as f64 * (k as f64).sqrt();
+        }
+    }
+
+    #[test]
+    fn chunks_run_in_waves_sum_as_one_pass_in_trajectory_order() {
+        // 23 chunks and a partial one: several waves on 1 and 2 threads, each equal bit for
+        // bit to one sequential pass over the chunks, each chunk summed from zero.
+        let traj = 23 * CHUNK + 5;
+        let mut want = Accumulator::new(3);
+        for c in 0..traj.div_ceil(CHUNK) {
+            let mut chunk = Accumulator::new(3);
+            for k in c * CHUNK..((c + 1) * CHUNK).min(traj) {
+                let mut row = [0.0; 3];
+                row_of(k, &mut row);
+                chunk.add(&row);
+            }
+            want.merge(&chunk);
+        }
+        for threads in [1, 2] {
+            let got = run_parallel(
+                traj,
+                3,
+                threads,
+                || (),
+                |_, k, out| {
+                    row_of(k, out);
+                    Ok(())
+                },
+                &|_| {},
+            )
+            .unwrap();
+            assert_eq!(got.count(), traj as u64);
+            let bits = |a: &Accumulator| {
+                (a.sum.iter().chain(&a.sum_sq))
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(bits(&got), bits(&want), "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn the_first_failing_chunk_is_reported_whatever_the_threads() {
+        // Trajectories 450 (chunk 14) and 200 (chunk 6) fail: chunk 6 comes first, in its wave
+        // or an earlier one, on any number of threads.
+        for threads in [1, 2] {
+            let err = run_parallel(
+                30 * CHUNK,
+                1,
+                threads,
+                || (),
+                |_, k, out| {
+                    if k == 450 || k == 200 {
+                        return Err(PhysicsError::Numerical(format!("trajectory {k} failed")));
+                    }
+                    out[0] = k as f64;
+                    Ok(())
+                },
+                &|_| {},
+            )
+            .unwrap_err();
+            assert!(
+                err.to_string().contains("trajectory 200"),
+                "{threads} threads: {err}"
+            );
+        }
     }
 }

@@ -26,6 +26,7 @@ mod lindblad;
 pub mod model_file;
 pub mod models;
 mod noise;
+pub mod normal;
 pub mod operators;
 pub mod presets;
 pub mod qubit_batch;

@@ -1,11 +1,11 @@
-//! Deterministic seeded Wiener noise (ChaCha8).
+//! Deterministic seeded Wiener noise (ChaCha8, normal draws by [`crate::normal`]).
 //!
 //! Trajectory `k` of an ensemble with seed `s` draws from ChaCha8 seeded with `s` on stream `k`,
 //! so every trajectory is reproducible on its own, whatever the thread count or order.
 
-use rand::{RngExt, SeedableRng};
+use crate::normal::standard_normal;
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 
 /// A source of Wiener increments of variance `dt`.
 #[derive(Clone, Debug)]
@@ -29,15 +29,20 @@ impl WienerNoise {
     #[inline]
     pub fn fill(&mut self, out: &mut [f64]) {
         for o in out {
-            let z: f64 = self.rng.sample(StandardNormal);
-            *o = z * self.sqrt_dt;
+            *o = self.next_increment();
         }
+    }
+
+    /// The next increment `dW ~ N(0, dt)` (the next number [`WienerNoise::fill`] writes).
+    #[inline(always)]
+    pub fn next_increment(&mut self) -> f64 {
+        standard_normal(&mut self.rng) * self.sqrt_dt
     }
 
     /// One standard normal sample `N(0, 1)`.
     #[inline]
     pub fn standard_normal(&mut self) -> f64 {
-        self.rng.sample(StandardNormal)
+        standard_normal(&mut self.rng)
     }
 }
 

@@ -214,3 +214,131 @@ fn the_batched_ensemble_mean_is_lindblad() {
     }
     eprintln!("largest deviation {worst:.2} of its bound");
 }
+
+/// Random mixed states, one per lane (Bloch vectors inside the ball, `y` included).
+fn random_lanes(rng: &mut ChaCha8Rng) -> QubitLanes {
+    let mut a = QubitLanes::splat(&Mat2::IDENTITY);
+    for l in 0..LANES {
+        let r: [f64; 3] = std::array::from_fn(|_| 0.5 * (2.0 * rng.random::<f64>() - 1.0));
+        a.r00[l] = 0.5 * (1.0 + r[2]);
+        a.r11[l] = 0.5 * (1.0 - r[2]);
+        a.re01[l] = 0.5 * r[0];
+        a.im01[l] = -0.5 * r[1];
+    }
+    a
+}
+
+#[test]
+fn the_summed_step_gives_the_general_steps_numbers() {
+    // The built-in qubits' patterns (eps 0 or not, phase 0 or pi/2, eta below 1 or not): the
+    // step compiled for the pattern equals the general step as numbers, lane by lane, step by
+    // step (`==`, under which an exact zero of either sign is the same number), for random
+    // states, controls of both signs (zero and -0 among them) and noise; the paper's initial
+    // state keeps an imaginary part of exactly zero, the case where only the sign can differ.
+    for (eps, phi, eta) in [
+        (0.0, 0.0, 0.7),
+        (0.5, 0.0, 0.7),
+        (0.0, std::f64::consts::FRAC_PI_2, 1.0),
+        (0.5, 1.0, 0.3),
+    ] {
+        let model = Qubit::new(QubitParams {
+            eps,
+            kappa: 1.0,
+            eta,
+            phi,
+        })
+        .unwrap();
+        let batch = Stepper::new(&model, Scheme::Rouchon, 0.03)
+            .unwrap()
+            .qubit_batch()
+            .unwrap();
+        assert!(batch.has_pattern_step(), "eps {eps}, phi {phi}");
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for start in [
+            random_lanes(&mut rng),
+            QubitLanes::of_state(&paper_initial_state()).unwrap(),
+        ] {
+            let (mut general, mut summed) = (start, start);
+            for step in 0..400 {
+                let mut lambda: [f64; LANES] =
+                    std::array::from_fn(|_| 8.0 * rng.random::<f64>() - 4.0);
+                lambda[0] = 0.0;
+                lambda[1] = -0.0;
+                let dw: [f64; LANES] = std::array::from_fn(|_| 0.3 * (rng.random::<f64>() - 0.5));
+                let (mut drg, mut drs) = ([0.0; LANES], [0.0; LANES]);
+                batch.simulate(&mut general, &lambda, &dw, &mut drg);
+                batch.simulate_summed(&mut summed, &lambda, &dw, &mut drs);
+                assert_eq!(drg, drs, "eps {eps}, phi {phi}, step {step}");
+                assert_eq!(general, summed, "eps {eps}, phi {phi}, step {step}");
+            }
+        }
+    }
+}
+
+#[test]
+fn a_kernel_of_another_pattern_runs_the_general_step() {
+    // A sigma_y drive: k1 is real, a pattern with no step of its own.
+    use physics::QubitKernel;
+    use physics::operators::{sigma_minus, sigma_y, sigma_z};
+    let kernel = QubitKernel::new(
+        &sigma_z().scaled(0.25.into()),
+        &sigma_y().scaled(0.5.into()),
+        &sigma_minus(),
+        0.7,
+        0.03,
+    );
+    let record = sigma_minus().add_scaled(&sigma_minus().adjoint(), 1.0.into());
+    let batch = physics::QubitBatch::new(kernel, &record);
+    assert!(!batch.has_pattern_step());
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let start = random_lanes(&mut rng);
+    let (mut general, mut summed) = (start, start);
+    for _ in 0..100 {
+        let lambda: [f64; LANES] = std::array::from_fn(|_| 8.0 * rng.random::<f64>() - 4.0);
+        let dw: [f64; LANES] = std::array::from_fn(|_| 0.3 * (rng.random::<f64>() - 0.5));
+        let (mut drg, mut drs) = ([0.0; LANES], [0.0; LANES]);
+        batch.simulate(&mut general, &lambda, &dw, &mut drg);
+        batch.simulate_summed(&mut summed, &lambda, &dw, &mut drs);
+        assert_eq!(general.r00.map(f64::to_bits), summed.r00.map(f64::to_bits));
+        assert_eq!(
+            general.im01.map(f64::to_bits),
+            summed.im01.map(f64::to_bits)
+        );
+    }
+}
+
+#[test]
+fn lane_noise_draws_each_lanes_stream_in_order() {
+    // Three channels a step and single fills mixed, 70 steps: the draws ahead cross their
+    // boundary mid-step; lane l must give stream first + l's draws in order all the same.
+    let (seed, first, dt) = (21, 40, 0.03);
+    let mut lanes = physics::qubit_batch::LaneNoise::new(seed, first, dt);
+    let mut alone: Vec<WienerNoise> = (0..LANES as u64)
+        .map(|l| WienerNoise::new(seed, first + l, dt))
+        .collect();
+    let mut dw = vec![[0.0; LANES]; 3];
+    for step in 0..70 {
+        if step % 5 == 4 {
+            let mut one = [0.0; LANES];
+            lanes.fill(&mut one);
+            for (l, n) in alone.iter_mut().enumerate() {
+                let mut want = [0.0];
+                n.fill(&mut want);
+                assert_eq!(one[l].to_bits(), want[0].to_bits(), "step {step}, lane {l}");
+            }
+            continue;
+        }
+        lanes.fill_channels(&mut dw);
+        for (l, n) in alone.iter_mut().enumerate() {
+            let mut want = [0.0; 3];
+            n.fill(&mut want);
+            for j in 0..3 {
+                assert_eq!(
+                    dw[j][l].to_bits(),
+                    want[j].to_bits(),
+                    "step {step}, lane {l}"
+                );
+            }
+        }
+    }
+}

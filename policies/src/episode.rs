@@ -341,7 +341,7 @@ pub fn run_ensemble(
         }
         PhysicsError::Numerical(format!("episode {k}: {msg}"))
     };
-    // Eight episodes side by side where the model has the sparse batched path (the cavity,
+    // Sixteen episodes side by side where the model has the sparse batched path (the cavity,
     // the chain), each run bit-identical to its episode alone; else one by one (the qubit's
     // step is too cheap beside its policies' for a block to pay: measured slower).
     let batched = SimulatorBlock::new(std::slice::from_ref(&first))

@@ -28,8 +28,9 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
     let mut out = physics::figures::stepper_figures(scale)?;
     // Ensemble throughput through the full `qloop ensemble` path (probe included), 1 thread vs all.
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let traj = sized(4000.0);
-    let steps = 100;
+    // The workload: 10^7 trajectory steps (10 000 trajectories of 1000 steps).
+    let traj = sized(10_000.0);
+    let steps = 1000;
     let args = |threads, one_by_one| EnsembleArgs {
         trajectory: TrajectoryArgs {
             model: ModelArgs {
@@ -57,7 +58,7 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
         rates[0],
         "steps/s",
         &format!(
-            "qloop ensemble, qubit Rouchon, with per-step observables, 1 thread, batched ({LANES} trajectories side by side): {:.1} ns per trajectory step",
+            "qloop ensemble, qubit Rouchon, {traj} x {steps} steps with per-step observables, 1 thread, batched ({LANES} trajectories side by side): {:.1} ns per trajectory step; goal <= 12 ns",
             1e9 / rates[0]
         ),
     ));
@@ -66,7 +67,7 @@ pub fn physics_figures(scale: f64) -> Result<Vec<Figure>> {
         rates[1],
         "steps/s",
         &format!(
-            "same on {cores} threads; speed-up {:.2}x",
+            "same on {cores} threads; speed-up {:.2}x; goal >= 120 M steps/s",
             rates[1] / rates[0]
         ),
     ));

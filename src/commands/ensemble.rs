@@ -43,7 +43,7 @@ pub struct EnsembleArgs {
     #[arg(long)]
     #[serde(default)]
     pub json: bool,
-    /// Step every trajectory alone instead of eight side by side on the batched path (the
+    /// Step every trajectory alone instead of sixteen side by side on the batched path (the
     /// qubit's, or the sparse one of the cavity and the chain under rouchon or sse; the numbers
     /// are the same, bit for bit; for timing comparisons).
     #[arg(long)]
@@ -205,7 +205,7 @@ pub fn compute(args: &EnsembleArgs, show_progress: bool) -> Result<EnsembleRepor
         dt,
     };
     let progress = |done: usize| bar.inc(done as u64);
-    // Eight trajectories side by side, each bit-identical to the one-trajectory path below:
+    // Sixteen trajectories side by side, each bit-identical to the one-trajectory path below:
     // the qubit's fixed-size kernel, or the sparse kernel of the other models.
     let batched = if args.one_by_one {
         None

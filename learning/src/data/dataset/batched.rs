@@ -99,7 +99,7 @@ fn in_blocks(
 
 /// The dataset of `cfg` for a model with a batched sparse path (the cavity) under a greedy
 /// teacher whose filter is the truth ([`Greedy::filters_the_truth`]): the episodes stepped
-/// eight side by side ([`SimulatorBlock`]), each lane's teacher deciding on the lane's true
+/// [`LANES`] side by side ([`SimulatorBlock`]), each lane's teacher deciding on the lane's true
 /// state, which is its filter's state bit for bit. `None` where it does not serve.
 pub(super) fn sparse_dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<Dataset>> {
     let PolicyConfig::Greedy(g) = &cfg.teacher else {

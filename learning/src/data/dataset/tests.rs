@@ -91,7 +91,7 @@ fn assert_labels_are_the_teachers(
 fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
     for cfg in [
         DatasetConfig {
-            trajectories: 13,
+            trajectories: 21,
             ..small()
         },
         DatasetConfig {
@@ -122,9 +122,9 @@ fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
     }
 }
 
-/// The cavity's batched path (eight episodes side by side, each lane's greedy teacher deciding
-/// on the lane's true state) gives the one-by-one data bit for bit: 13 trajectories (a partial
-/// block), one and two threads, the teacher deciding every step and once per 3 steps, and a
+/// The cavity's batched path ([`LANES`] episodes side by side, each lane's greedy teacher deciding
+/// on the lane's true state) gives the one-by-one data bit for bit: 21 trajectories (a full and a
+/// partial block), one and two threads, the teacher deciding every step and once per 3 steps, and a
 /// teacher whose filter assumes another bias, which the path refuses (it runs one by one); and
 /// the bare qubit under a held teacher, on the qubit's block.
 #[test]
@@ -143,7 +143,7 @@ fn the_batched_cavity_dataset_is_the_one_by_one_dataset() {
     ];
     for (teacher, cavity) in cases {
         let cfg = DatasetConfig {
-            trajectories: 13,
+            trajectories: 21,
             steps: 24,
             cavity,
             teacher: greedy(teacher),

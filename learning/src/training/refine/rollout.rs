@@ -200,7 +200,7 @@ pub(super) fn rollouts_in_pool(
 }
 
 /// [`rollouts`] on the current rayon pool, on the batched path (`batched`, where the model has
-/// it: eight episodes side by side) or with every episode simulated alone: the same rollouts,
+/// it: [`LANES`] episodes side by side) or with every episode simulated alone: the same rollouts,
 /// bit for bit.
 pub fn rollouts_with(
     eps: &IsingEpisodes,

@@ -209,11 +209,11 @@ impl policies::Policy for Replay {
 
 #[test]
 fn batched_rollouts_are_the_rollouts_simulated_alone() {
-    // 13 episodes: one full block of eight and a partial one; random strings and a sampling
+    // 21 episodes: one full block of sixteen and a partial one; random strings and a sampling
     // network (its decode streams are per episode, whatever the grouping).
     let cfg = DtConfig::tiny();
     let eps = IsingTask::tiny(3).episodes().unwrap();
-    let strings = random_strings(&cfg, 4, 13);
+    let strings = random_strings(&cfg, 4, 21);
     let vm = VarMap::new();
     let net = DtNet::new(&cfg, seeded_var_builder(&vm, 3, DTYPE, &Device::Cpu)).unwrap();
     let sampled = Actor::Net {
@@ -223,11 +223,11 @@ fn batched_rollouts_are_the_rollouts_simulated_alone() {
         seed: 11,
     };
     for actor in [Actor::Fixed(&strings), sampled] {
-        let batched = rollout::rollouts_with(&eps, &cfg, actor, 6, 2, 13, true).unwrap();
-        let alone = rollout::rollouts_with(&eps, &cfg, actor, 6, 2, 13, false).unwrap();
-        assert_eq!(batched.len(), 13);
+        let batched = rollout::rollouts_with(&eps, &cfg, actor, 6, 2, 21, true).unwrap();
+        let alone = rollout::rollouts_with(&eps, &cfg, actor, 6, 2, 21, false).unwrap();
+        assert_eq!(batched.len(), 21);
         assert_eq!(batched, alone);
         let episodes: Vec<u64> = batched.iter().map(|r| r.episode).collect();
-        assert_eq!(episodes, (2..15).collect::<Vec<u64>>());
+        assert_eq!(episodes, (2..23).collect::<Vec<u64>>());
     }
 }

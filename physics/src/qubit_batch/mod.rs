@@ -2,13 +2,20 @@
 //! as a structure of arrays ([`QubitLanes`]), stepped together ([`QubitBatch`]).
 //!
 //! One trajectory's Rouchon step is a chain of dependent multiplications (about 40 ns on the
-//! development machine, bound by latency, not by arithmetic). Eight independent trajectories
+//! development machine, bound by latency, not by arithmetic). Sixteen independent trajectories
 //! side by side fill the vector units (AVX2 where the CPU has it, chosen at run time) and the
-//! out-of-order core. The arithmetic of every lane is exactly that of the one-trajectory path
+//! out-of-order core (sixteen rather than eight: the per-step work that does not depend on the
+//! lane, broadcasting the kernel and walking the operators, is shared by twice the lanes; 12%
+//! faster on the ensemble, 8% on the cavity, and the batched dataset 1.5x, measured side by
+//! side). The arithmetic of every lane is exactly that of the one-trajectory path
 //! ([`QubitKernel::rouchon`], [`crate::SparseOp::trace_with`] for the record mean and the
 //! probe's observables): the same operations in the same order, and no fused multiply-add, so
 //! a batched trajectory is bit-identical to the same trajectory stepped alone, whatever the
-//! block it shares and whichever instruction set runs it (`physics/tests/batched.rs`).
+//! block it shares and whichever instruction set runs it (`physics/tests/batched.rs`). The one
+//! exception is [`QubitBatch::simulate_summed`], for lanes whose values are only summed
+//! ([`pattern`]): the same numbers, an exact zero's sign aside.
+
+mod pattern;
 
 use crate::error::{PhysicsError, Result};
 use crate::noise::WienerNoise;
@@ -20,7 +27,7 @@ use num_complex::Complex64;
 type C = Complex64;
 
 /// Trajectories per block.
-pub const LANES: usize = 8;
+pub const LANES: usize = 16;
 
 /// `LANES` qubit density matrices `[[r00, r01], [conj r01, r11]]`, one per lane.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -85,42 +92,66 @@ impl QubitLanes {
 
 /// The Wiener noise of [`LANES`] trajectories: lane `l` draws from stream `first + l` of
 /// `seed`, as trajectory `first + l` alone does ([`WienerNoise`]).
+///
+/// Each lane draws [`AHEAD`] increments at a time, in one tight loop over its own stream, and
+/// hands them out in order: the same numbers as one draw per call, without switching streams
+/// between draws (the streams are its own, so drawing ahead changes nothing another caller
+/// sees).
 #[derive(Clone, Debug)]
-pub struct LaneNoise(Vec<WienerNoise>);
+pub struct LaneNoise {
+    streams: Vec<WienerNoise>,
+    /// `ahead[k][l]`: lane `l`'s `k`-th next increment, from `next` on.
+    ahead: Vec<[f64; LANES]>,
+    next: usize,
+}
+
+/// Increments each lane of a [`LaneNoise`] draws at a time.
+pub const AHEAD: usize = 32;
 
 impl LaneNoise {
     /// The noise of trajectories `first..first + LANES` of `seed` at step `dt`.
     pub fn new(seed: u64, first: u64, dt: f64) -> Self {
-        Self(
-            (0..LANES as u64)
-                .map(|l| WienerNoise::new(seed, first + l, dt))
-                .collect(),
-        )
+        Self::of((0..LANES as u64).map(|l| WienerNoise::new(seed, first + l, dt)))
     }
 
     /// The noise of [`LANES`] given streams, lane by lane (for lanes of other seeds or
     /// streams than `first..first + LANES`).
     pub fn of(streams: impl IntoIterator<Item = WienerNoise>) -> Self {
-        let noise: Vec<WienerNoise> = streams.into_iter().collect();
-        assert_eq!(noise.len(), LANES, "one noise stream per lane");
-        Self(noise)
+        let streams: Vec<WienerNoise> = streams.into_iter().collect();
+        assert_eq!(streams.len(), LANES, "one noise stream per lane");
+        Self {
+            streams,
+            ahead: vec![[0.0; LANES]; AHEAD],
+            next: AHEAD,
+        }
     }
 
     /// One increment per lane, each lane's next draw.
+    #[inline]
     pub fn fill(&mut self, dw: &mut [f64; LANES]) {
-        for (d, n) in dw.iter_mut().zip(&mut self.0) {
-            n.fill(std::slice::from_mut(d));
+        if self.next == AHEAD {
+            self.draw_ahead();
         }
+        *dw = self.ahead[self.next];
+        self.next += 1;
     }
 
     /// One increment per channel and lane, `dw[j][l]`: lane `l` draws its channels in order,
     /// as trajectory `first + l` alone fills one increment per channel.
     pub fn fill_channels(&mut self, dw: &mut [[f64; LANES]]) {
-        for (l, n) in self.0.iter_mut().enumerate() {
-            for d in dw.iter_mut() {
-                n.fill(std::slice::from_mut(&mut d[l]));
+        for d in dw.iter_mut() {
+            self.fill(d);
+        }
+    }
+
+    /// Draws the next [`AHEAD`] increments of every lane.
+    fn draw_ahead(&mut self) {
+        for (l, n) in self.streams.iter_mut().enumerate() {
+            for row in self.ahead.iter_mut() {
+                row[l] = n.next_increment();
             }
         }
+        self.next = 0;
     }
 }
 
@@ -210,6 +241,8 @@ fn add_row(
 pub struct QubitBatch {
     kernel: QubitKernel,
     record: Entries2,
+    /// The zero patterns of the kernel's operators ([`pattern`]).
+    patterns: pattern::Patterns,
     simd: bool,
 }
 
@@ -219,6 +252,7 @@ impl QubitBatch {
     /// the CPU has it.
     pub fn new(kernel: QubitKernel, record: &SparseOp) -> Self {
         Self {
+            patterns: pattern::Patterns::of(&kernel),
             kernel,
             record: Entries2::of(record),
             simd: avx2(),
@@ -268,13 +302,84 @@ impl QubitBatch {
         dw: &[f64; LANES],
         dr: &mut [f64; LANES],
     ) {
+        let general = pattern::Patterns::general(&self.kernel);
         #[cfg(target_arch = "x86_64")]
         if self.simd {
             // SAFETY: `simd` is set only where the CPU reports AVX2.
-            unsafe { simulate_avx2(self, s, lambda, dw, dr) };
+            unsafe { simulate_avx2(self, general, s, lambda, dw, dr) };
             return;
         }
-        simulate_lanes(self, s, lambda, dw, dr);
+        simulate_lanes(self, general, s, lambda, dw, dr);
+    }
+}
+
+impl QubitBatch {
+    /// [`QubitBatch::simulate`] for lanes whose values are only summed (the ensemble's): on a
+    /// kernel of a built-in qubit's zero pattern it runs the step compiled for that pattern
+    /// ([`pattern`]), which gives the same numbers with about half the work but may give an
+    /// exact zero the other sign; elsewhere it is `simulate`.
+    pub fn simulate_summed(
+        &self,
+        s: &mut QubitLanes,
+        lambda: &[f64; LANES],
+        dw: &[f64; LANES],
+        dr: &mut [f64; LANES],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.simd {
+            // SAFETY: `simd` is set only where the CPU reports AVX2.
+            unsafe { simulate_avx2(self, self.patterns, s, lambda, dw, dr) };
+            return;
+        }
+        simulate_lanes(self, self.patterns, s, lambda, dw, dr);
+    }
+
+    /// Whether [`QubitBatch::simulate_summed`] runs a step compiled for this kernel's zero
+    /// pattern (rather than the general step).
+    pub fn has_pattern_step(&self) -> bool {
+        SPECIALISED.contains(&self.patterns.0)
+    }
+}
+
+/// The zero patterns with a step of their own ([`pattern`]): the qubit of `k0` real and
+/// diagonal (`eps = 0`) or complex and diagonal, `k1` the imaginary off-diagonal `sigma_x`
+/// drive, and `k2`, `c` its decay `sigma_-` measured at phase 0 (real) or another phase.
+const SPECIALISED: [[u8; 5]; 4] = [
+    [65, 40, 4, 0, 4],
+    [195, 40, 4, 0, 4],
+    [65, 40, 12, 0, 12],
+    [195, 40, 12, 0, 12],
+];
+
+/// The step of `patterns` on every lane: its own where [`SPECIALISED`] has it, else the
+/// general step (with or without the `k3` term).
+#[inline(always)]
+fn step_patterns(
+    b: &QubitBatch,
+    patterns: pattern::Patterns,
+    s: &mut QubitLanes,
+    lambda: &[f64; LANES],
+    dr: &[f64; LANES],
+) {
+    use pattern::{ALL, step_lanes};
+    let k = &b.kernel;
+    match patterns.0 {
+        [65, 40, 4, 0, 4] => step_lanes::<65, 40, 4, 0, 4>(k, s, lambda, dr),
+        [195, 40, 4, 0, 4] => step_lanes::<195, 40, 4, 0, 4>(k, s, lambda, dr),
+        [65, 40, 12, 0, 12] => step_lanes::<65, 40, 12, 0, 12>(k, s, lambda, dr),
+        [195, 40, 12, 0, 12] => step_lanes::<195, 40, 12, 0, 12>(k, s, lambda, dr),
+        _ if k.has_k3 => step_lanes::<ALL, ALL, ALL, ALL, ALL>(k, s, lambda, dr),
+        _ => step_lanes::<ALL, ALL, ALL, 0, ALL>(k, s, lambda, dr),
+    }
+}
+
+/// The record increment every lane produces, `dr = Tr[(c + c^dag) rho] dt + dw / sqrt(eta)`.
+#[inline(always)]
+fn record_increments(b: &QubitBatch, s: &QubitLanes, dw: &[f64; LANES], dr: &mut [f64; LANES]) {
+    let mut mean = [0.0; LANES];
+    b.record.expect_re(s, &mut mean);
+    for l in 0..LANES {
+        dr[l] = mean[l] * b.kernel.dt + dw[l] / b.kernel.sqrt_eta;
     }
 }
 
@@ -293,102 +398,14 @@ pub(crate) fn avx2() -> bool {
 #[inline(always)]
 fn simulate_lanes(
     b: &QubitBatch,
+    patterns: pattern::Patterns,
     s: &mut QubitLanes,
     lambda: &[f64; LANES],
     dw: &[f64; LANES],
     dr: &mut [f64; LANES],
 ) {
-    let mut mean = [0.0; LANES];
-    b.record.expect_re(s, &mut mean);
-    for l in 0..LANES {
-        dr[l] = mean[l] * b.kernel.dt + dw[l] / b.kernel.sqrt_eta;
-    }
-    step_lanes(b, s, lambda, dr);
-}
-
-/// `sandwich(m, rho)` of the one-trajectory kernel on one lane, written out on reals: the
-/// independent entries `(r00, Re r01, Im r01, r11)` of `m rho m^dag`, with every product and
-/// sum of num-complex's operators in the same order.
-#[inline(always)]
-fn sandwich_lane(m: &[[f64; 2]; 4], a: f64, br: f64, bi: f64, d: f64) -> (f64, f64, f64, f64) {
-    let [m0, m1, m2, m3] = *m;
-    let (bcr, bci) = (br, -bi);
-    // mul_hermitian: t00 = m0 a + m1 conj(b), t01 = m0 b + m1 d, t10 = m2 a + m3 conj(b),
-    // t11 = m2 b + m3 d.
-    let t00 = (
-        m0[0] * a + (m1[0] * bcr - m1[1] * bci),
-        m0[1] * a + (m1[0] * bci + m1[1] * bcr),
-    );
-    let t01 = (
-        (m0[0] * br - m0[1] * bi) + m1[0] * d,
-        (m0[0] * bi + m0[1] * br) + m1[1] * d,
-    );
-    let t10 = (
-        m2[0] * a + (m3[0] * bcr - m3[1] * bci),
-        m2[1] * a + (m3[0] * bci + m3[1] * bcr),
-    );
-    let t11 = (
-        (m2[0] * br - m2[1] * bi) + m3[0] * d,
-        (m2[0] * bi + m2[1] * br) + m3[1] * d,
-    );
-    // (t * conj(m)) = (t.re m.re - t.im (-m.im), t.re (-m.im) + t.im m.re).
-    let re = |t: (f64, f64), m: [f64; 2]| t.0 * m[0] - t.1 * (-m[1]);
-    let im = |t: (f64, f64), m: [f64; 2]| t.0 * (-m[1]) + t.1 * m[0];
-    let r00 = re(t00, m0) + re(t01, m1);
-    let r01 = (re(t00, m2) + re(t01, m3), im(t00, m2) + im(t01, m3));
-    let r11 = re(t10, m2) + re(t11, m3);
-    (r00, r01.0, r01.1, r11)
-}
-
-/// A Mat2's entries as `[re, im]` pairs.
-fn parts(m: &Mat2) -> [[f64; 2]; 4] {
-    m.0.map(|z| [z.re, z.im])
-}
-
-#[inline(always)]
-fn step_lanes(b: &QubitBatch, s: &mut QubitLanes, lambda: &[f64; LANES], dr: &[f64; LANES]) {
-    let k = &b.kernel;
-    let (k0, k1, k2, k3, c) = (
-        parts(&k.k0),
-        parts(&k.k1),
-        parts(&k.k2),
-        parts(&k.k3),
-        parts(&k.c),
-    );
-    let (has_k3, dt, sqrt_eta) = (k.has_k3, k.dt, k.sqrt_eta);
-    let lossy = k.eta < 1.0;
-    let w = (1.0 - k.eta) * k.dt;
-    for l in 0..LANES {
-        let dy = sqrt_eta * dr[l];
-        let x = dy * dy - dt;
-        let mut m = [[0.0; 2]; 4];
-        for i in 0..4 {
-            // Mat2::add_scaled_re, term by term: k0 + k1 lambda + k2 dy (+ k3 (dy^2 - dt)).
-            let mut re = k0[i][0] + k1[i][0] * lambda[l];
-            let mut im = k0[i][1] + k1[i][1] * lambda[l];
-            re += k2[i][0] * dy;
-            im += k2[i][1] * dy;
-            if has_k3 {
-                re += k3[i][0] * x;
-                im += k3[i][1] * x;
-            }
-            m[i] = [re, im];
-        }
-        let (a, br, bi, d) = (s.r00[l], s.re01[l], s.im01[l], s.r11[l]);
-        let (mut r00, mut r01r, mut r01i, mut r11) = sandwich_lane(&m, a, br, bi, d);
-        if lossy {
-            let (j00, j01r, j01i, j11) = sandwich_lane(&c, a, br, bi, d);
-            r00 += w * j00;
-            r01r += j01r * w;
-            r01i += j01i * w;
-            r11 += w * j11;
-        }
-        let inv = 1.0 / (r00 + r11);
-        s.r00[l] = r00 * inv;
-        s.re01[l] = r01r * inv;
-        s.im01[l] = r01i * inv;
-        s.r11[l] = r11 * inv;
-    }
+    record_increments(b, s, dw, dr);
+    step_patterns(b, patterns, s, lambda, dr);
 }
 
 #[inline(always)]
@@ -430,10 +447,11 @@ unsafe fn observe_avx2(
 #[target_feature(enable = "avx2")]
 unsafe fn simulate_avx2(
     b: &QubitBatch,
+    patterns: pattern::Patterns,
     s: &mut QubitLanes,
     lambda: &[f64; LANES],
     dw: &[f64; LANES],
     dr: &mut [f64; LANES],
 ) {
-    simulate_lanes(b, s, lambda, dw, dr);
+    simulate_lanes(b, patterns, s, lambda, dw, dr);
 }
