@@ -289,7 +289,7 @@ pub fn label_figures(episodes: usize) -> Result<Vec<Figure>> {
             batched,
             "episodes/s",
             &format!(
-                "decision-transformer label episodes (open-loop knot strings), Ising N = 8, {} steps, 1 core, 8 episodes side by side",
+                "decision-transformer label episodes (open-loop knot strings), Ising N = 8, {} steps, 1 core, {LANES} episodes side by side",
                 task.steps
             ),
         ),
