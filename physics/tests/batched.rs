@@ -107,15 +107,7 @@ fn the_avx2_and_portable_paths_give_the_same_bits() {
     assert!(!portable.uses_avx2());
     eprintln!("avx2 path in use: {}", fast.uses_avx2());
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let mut a = QubitLanes::splat(&Mat2::IDENTITY);
-    for l in 0..LANES {
-        // Random mixed states: Bloch vectors inside the ball.
-        let r: [f64; 3] = std::array::from_fn(|_| 0.5 * (2.0 * rng.random::<f64>() - 1.0));
-        a.r00[l] = 0.5 * (1.0 + r[2]);
-        a.r11[l] = 0.5 * (1.0 - r[2]);
-        a.re01[l] = 0.5 * r[0];
-        a.im01[l] = -0.5 * r[1];
-    }
+    let mut a = random_lanes(&mut rng);
     let mut b = a;
     for _ in 0..200 {
         let lambda: [f64; LANES] = std::array::from_fn(|_| 8.0 * rng.random::<f64>() - 4.0);

@@ -3,6 +3,9 @@
 //! the strong order of the Rouchon-Ralph map on refined Brownian paths, and the filter driven
 //! by a lane's record equal to the lane's state. (The Lindblad ensemble is in `batched.rs`.)
 
+mod common;
+
+use common::strong_order_slope;
 use physics::models::{Qubit, QubitParams};
 use physics::qubit_batch::LaneNoise;
 use physics::{Filter, LANES, QubitBatch, QubitLanes, Scheme, State, Stepper};
@@ -129,16 +132,7 @@ fn the_batched_rouchon_step_has_strong_order_one() {
                 }
             }
         }
-        let xs: Vec<f64> = levels
-            .iter()
-            .map(|&l| -(l as f64) * std::f64::consts::LN_2)
-            .collect();
-        let ys: Vec<f64> = err.iter().map(|e| e.ln()).collect();
-        let n = xs.len() as f64;
-        let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
-        let sxy: f64 = xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum();
-        let sxx: f64 = xs.iter().map(|x| (x - mx).powi(2)).sum();
-        let order = sxy / sxx;
+        let order = strong_order_slope(&levels, &err);
         eprintln!("batched Rouchon (summed {summed}) strong order {order:.3}");
         assert!(
             (0.85..=1.2).contains(&order),

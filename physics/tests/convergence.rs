@@ -11,7 +11,7 @@
 
 mod common;
 
-use common::dist;
+use common::{dist, strong_order_slope};
 use physics::models::{Qubit, QubitCavity, QubitCavityParams, QubitParams};
 use physics::{Model, Scheme, State, Stepper, WienerNoise};
 
@@ -61,17 +61,8 @@ fn strong_order(
             ) / PATHS as f64;
         }
     }
-    let xs: Vec<f64> = levels
-        .iter()
-        .map(|&l| -(l as f64) * std::f64::consts::LN_2)
-        .collect();
-    let ys: Vec<f64> = err.iter().map(|e| e.ln()).collect();
-    let n = xs.len() as f64;
-    let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
-    let sxy: f64 = xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum();
-    let sxx: f64 = xs.iter().map(|x| (x - mx).powi(2)).sum();
     eprintln!("{} {scheme:?}: mean errors {err:?}", model.name());
-    sxy / sxx
+    strong_order_slope(levels, &err)
 }
 
 #[test]

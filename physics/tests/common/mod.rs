@@ -10,6 +10,21 @@ pub(crate) fn dist(a: &DMatrix<Complex64>, b: &DMatrix<Complex64>) -> f64 {
     (a - b).norm()
 }
 
+/// The strong order: the least-squares slope of `log err` against `log dt` over refinement
+/// `levels` (`dt = 2^-level`).
+pub(crate) fn strong_order_slope(levels: &[u32], err: &[f64]) -> f64 {
+    let xs: Vec<f64> = levels
+        .iter()
+        .map(|&l| -(l as f64) * std::f64::consts::LN_2)
+        .collect();
+    let ys: Vec<f64> = err.iter().map(|e| e.ln()).collect();
+    let n = xs.len() as f64;
+    let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
+    let sxy: f64 = xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum();
+    let sxx: f64 = xs.iter().map(|x| (x - mx).powi(2)).sum();
+    sxy / sxx
+}
+
 /// Compares the ensemble mean of rho with the Lindblad solution at `checkpoints` evenly spaced
 /// times. Each real and imaginary part of each matrix element must lie within
 /// `sigmas` standard errors of the mean plus `bias` (the scheme's weak O(dt) error allowance).
