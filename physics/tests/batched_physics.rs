@@ -145,16 +145,25 @@ fn the_batched_rouchon_step_has_strong_order_one() {
 fn a_filter_fed_a_lanes_record_is_the_lanes_state() {
     // Every lane's record drives a lone filter of the same model and initial state: the
     // filter's state is the lane's, bit for bit on the general step and as numbers on the
-    // ensemble's (its zeros may carry the other sign).
+    // ensemble's (its zeros may carry the other sign). The same records drive the batched
+    // filter of another model (`QubitBatch::update`), equal to its lone filters bit for bit.
     let dt = 0.01;
     let model = qubit(0.5, 0.7);
     let b = batch(&model, dt);
     let init = State::from_bloch([0.3, 0.4, 0.5]).unwrap();
     for summed in [false, true] {
         let mut s = QubitLanes::of_state(&init).unwrap();
-        let mut filters: Vec<Filter> = (0..LANES)
-            .map(|_| Filter::new(&model, Scheme::Rouchon, dt, init.clone()).unwrap())
-            .collect();
+        // A batched filter that assumes another bias, as a teacher `greedy=eps:E` does: fed
+        // the truth's records, it must be lone filters of that model.
+        let assumed = qubit(0.1, 0.7);
+        let batched_filter = batch(&assumed, dt);
+        let mut filtered = s;
+        let lone = |m: &Qubit| -> Vec<Filter> {
+            (0..LANES)
+                .map(|_| Filter::new(m, Scheme::Rouchon, dt, init.clone()).unwrap())
+                .collect()
+        };
+        let (mut filters, mut assumed_filters) = (lone(&model), lone(&assumed));
         let mut noise = LaneNoise::new(3, 0, dt);
         let (mut dw, mut dr) = ([0.0; LANES], [0.0; LANES]);
         for k in 0..500 {
@@ -162,13 +171,22 @@ fn a_filter_fed_a_lanes_record_is_the_lanes_state() {
                 std::array::from_fn(|l| 1.5 * ((k as f64) * dt + l as f64).sin());
             noise.fill(&mut dw);
             step(&b, summed, &mut s, &lambda, &dw, &mut dr);
+            // The batched filter on the same records: the lone filters' states, bit for bit.
+            batched_filter.update(&mut filtered, &lambda, &dr);
+            let parts = |s: &QubitLanes, l: usize| [s.r00[l], s.re01[l], s.im01[l], s.r11[l]];
+            for (l, f) in assumed_filters.iter_mut().enumerate() {
+                f.update(&[lambda[l]], &[dr[l]]).unwrap();
+                let lane = QubitLanes::of_state(f.state()).unwrap();
+                assert_eq!(
+                    parts(&filtered, l).map(f64::to_bits),
+                    parts(&lane, 0).map(f64::to_bits),
+                    "batched filter, step {k}, lane {l}"
+                );
+            }
             for (l, f) in filters.iter_mut().enumerate() {
                 f.update(&[lambda[l]], &[dr[l]]).unwrap();
                 let lane = QubitLanes::of_state(f.state()).unwrap();
-                let (got, want) = (
-                    [s.r00[l], s.re01[l], s.im01[l], s.r11[l]],
-                    [lane.r00[0], lane.re01[0], lane.im01[0], lane.r11[0]],
-                );
+                let (got, want) = (parts(&s, l), parts(&lane, 0));
                 if summed {
                     assert_eq!(got, want, "step {k}, lane {l}");
                 } else {

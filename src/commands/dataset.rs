@@ -94,7 +94,8 @@ pub struct DatasetArgs {
     #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = flags::whole::<u64>)]
     pub seed: u64,
     /// Step every trajectory alone: the bare qubit under the greedy teacher otherwise runs in
-    /// blocks of 16 trajectories side by side, which gives the same data bit for bit, faster.
+    /// blocks of 16 trajectories side by side (with its filter batched too where it assumes
+    /// another bias, greedy=eps:E), which gives the same data bit for bit, faster.
     #[arg(long = "one-by-one")]
     pub one_by_one: bool,
     /// Print one JSON summary on stdout.

@@ -314,6 +314,20 @@ impl QubitBatch {
 }
 
 impl QubitBatch {
+    /// The filter's update of every lane by the record increment `dr[l]` it was given under
+    /// the held control `lambda[l]`: [`crate::Filter::update`] of a lone qubit filter under
+    /// Rouchon (no detector), bit for bit (`physics/tests/batched_physics.rs`).
+    pub fn update(&self, s: &mut QubitLanes, lambda: &[f64; LANES], dr: &[f64; LANES]) {
+        let general = pattern::Patterns::general(&self.kernel);
+        #[cfg(target_arch = "x86_64")]
+        if self.simd {
+            // SAFETY: `simd` is set only where the CPU reports AVX2.
+            unsafe { update_avx2(self, general, s, lambda, dr) };
+            return;
+        }
+        step_patterns(self, general, s, lambda, dr);
+    }
+
     /// [`QubitBatch::simulate`] for lanes whose values are only summed (the ensemble's): on a
     /// kernel of a built-in qubit's zero pattern it runs the step compiled for that pattern
     /// ([`pattern`]), which gives the same numbers with about half the work but may give an
@@ -441,6 +455,18 @@ unsafe fn observe_avx2(
     cols: &mut [[f64; LANES]],
 ) {
     observe_lanes(ops, target, energy, s, cols);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn update_avx2(
+    b: &QubitBatch,
+    patterns: pattern::Patterns,
+    s: &mut QubitLanes,
+    lambda: &[f64; LANES],
+    dr: &[f64; LANES],
+) {
+    step_patterns(b, patterns, s, lambda, dr);
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -1,7 +1,9 @@
 //! The bare qubit's dataset under the greedy teacher on blocks of [`LANES`] trajectories: the
 //! batched Rouchon step ([`physics::QubitBatch`]) and the greedy rule lane by lane
 //! ([`policies::GreedyLanes`]) applied to the simulated states, which are the teacher's filter
-//! states bit for bit (the same kernel, record and controls). Trajectory `i` keeps its own
+//! states bit for bit (the same kernel, record and controls); a teacher whose filter assumes
+//! another bias (`greedy=eps:E`) decides on that filter, a batch of its model updated by the
+//! true records ([`QubitBatch::update`], a lone filter's update bit for bit). Trajectory `i` keeps its own
 //! initial state and noise stream, so the data are those of the one-trajectory path, bit for
 //! bit (`tests.rs`), whatever the block or thread count.
 
@@ -12,7 +14,7 @@ use crate::error::{LearningError, Result};
 use indicatif::ProgressBar;
 use physics::ensemble::{BatchedQubit, Probe};
 use physics::qubit_batch::LaneNoise;
-use physics::{LANES, QubitLanes, SimulatorBlock, State, Stepper};
+use physics::{LANES, ModelSpec, QubitBatch, QubitLanes, SimulatorBlock, State, Stepper};
 use policies::{Greedy, GreedyLanes, Policy, PolicyConfig};
 use rayon::prelude::*;
 
@@ -26,8 +28,38 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
         return Ok(None);
     }
     let spec = cfg.spec(0, cfg.initial_bloch(0))?;
-    let Some(greedy) = GreedyLanes::of(g, &spec)? else {
+    // A teacher whose filter assumes another bias (`greedy=eps:E`) decides on that filter,
+    // run as a batch of the assumed model on the true records; the rule is the plain one.
+    let (rule, assumed) = match g.assume_eps {
+        None => (g.clone(), None),
+        Some(eps) => {
+            if spec.delay_steps > 0 || physics::Detector::of(&spec, 1).is_some() {
+                return Ok(None);
+            }
+            let mut assumed = spec.clone();
+            let ModelSpec::Qubit(p) = &mut assumed.model else {
+                return Ok(None);
+            };
+            p.eps = eps;
+            let rule = policies::GreedyConfig {
+                assume_eps: None,
+                ..g.clone()
+            };
+            (rule, Some(assumed))
+        }
+    };
+    let Some(greedy) = GreedyLanes::of(&rule, assumed.as_ref().unwrap_or(&spec))? else {
         return Ok(None);
+    };
+    let filter = match &assumed {
+        Some(a) => {
+            let model = a.model.build()?;
+            match Stepper::new(model.as_ref(), a.scheme, a.dt)?.qubit_batch() {
+                Some(b) => Some(b),
+                None => return Ok(None),
+            }
+        }
+        None => None,
     };
     let model = spec.model.build()?;
     let stepper = Stepper::new(model.as_ref(), spec.scheme, spec.dt)?;
@@ -48,6 +80,7 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
         cfg,
         batched: &batched,
         greedy: &greedy,
+        filter: filter.as_ref(),
         fidelity,
     };
     in_blocks(cfg, bar, |first, block| run.block(first, block)).map(Some)
@@ -180,6 +213,8 @@ struct Run<'a> {
     cfg: &'a DatasetConfig,
     batched: &'a BatchedQubit<'a>,
     greedy: &'a GreedyLanes,
+    /// The teacher's filter where it is not the truth (an assumed bias): a batch of its model.
+    filter: Option<&'a QubitBatch>,
     fidelity: usize,
 }
 
@@ -214,12 +249,20 @@ impl Run<'_> {
         }
         let mut noise = LaneNoise::new(cfg.seed, first as u64, cfg.dt);
         let (mut dw, mut dr, mut next) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
+        // The filter starts where the truth does (the spec's initial state, as a density).
+        let mut filtered = state;
         for k in 0..steps {
             noise.fill(&mut dw);
             self.batched
                 .batch
                 .simulate(&mut state, &lambda, &dw, &mut dr);
-            self.greedy.act(&state, &mut next)?;
+            match self.filter {
+                Some(f) => {
+                    f.update(&mut filtered, &lambda, &dr);
+                    self.greedy.act(&filtered, &mut next)?;
+                }
+                None => self.greedy.act(&state, &mut next)?,
+            }
             for l in 0..keep {
                 let at = l * steps + k;
                 out.dr[at] = dr[l] as f32;

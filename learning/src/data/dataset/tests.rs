@@ -86,7 +86,7 @@ fn assert_labels_are_the_teachers(
 /// The batched path (the bare qubit under the greedy teacher, blocks of `LANES`) gives the
 /// one-by-one data bit for bit: a trajectory count that is not a whole number of blocks, on
 /// one and two threads, at the default efficiency and at eta = 1, with a detuning and another
-/// target and bounds.
+/// target and bounds, and under a teacher whose filter assumes no detuning where there is one.
 #[test]
 fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
     for cfg in [
@@ -107,8 +107,21 @@ fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
             target: [1.0, 0.0, 0.0],
             ..small()
         },
+        // A teacher whose filter assumes another bias: the batched filter of its model.
+        DatasetConfig {
+            trajectories: 21,
+            eps: 0.5,
+            teacher: "greedy=eps:0".parse::<PolicyConfig>().unwrap(),
+            ..small()
+        },
     ] {
         let alone = generate_one_by_one(&cfg, None, false).unwrap();
+        // The batched path serves every case here (it is not the one-by-one path again).
+        let hidden = indicatif::ProgressBar::hidden();
+        assert!(
+            super::batched::dataset(&cfg, &hidden).unwrap().is_some(),
+            "{cfg:?}"
+        );
         for threads in [1, 2] {
             let batched = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
