@@ -3,6 +3,9 @@
 //! instruction set runs it; ensembles on it equal the one-trajectory ensembles bit for bit,
 //! on any number of threads; and its ensemble mean obeys the Lindblad equation.
 
+mod common;
+
+use common::qubit;
 use physics::ensemble::{
     Accumulator, BatchedQubit, CHUNK, OpenLoop, Probe, Target, open_loop_trajectory, run_parallel,
     run_parallel_blocks,
@@ -11,16 +14,6 @@ use physics::models::{Qubit, QubitParams};
 use physics::{LANES, Lindblad, Mat2, QubitLanes, Scheme, State, Stepper, WienerNoise};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-fn qubit(eta: f64, eps: f64) -> Qubit {
-    Qubit::new(QubitParams {
-        eps,
-        kappa: 1.0,
-        eta,
-        phi: 0.0,
-    })
-    .unwrap()
-}
 
 fn paper_initial_state() -> State {
     let x = 2.0 * (35.0f64).sqrt() / 12.0;

@@ -5,20 +5,10 @@
 
 mod common;
 
-use common::strong_order_slope;
-use physics::models::{Qubit, QubitParams};
+use common::{qubit, strong_order_slope};
+use physics::models::Qubit;
 use physics::qubit_batch::LaneNoise;
 use physics::{Filter, LANES, QubitBatch, QubitLanes, Scheme, State, Stepper};
-
-fn qubit(eps: f64, eta: f64) -> Qubit {
-    Qubit::new(QubitParams {
-        eps,
-        kappa: 1.0,
-        eta,
-        phi: 0.0,
-    })
-    .unwrap()
-}
 
 fn batch(model: &Qubit, dt: f64) -> QubitBatch {
     Stepper::new(model, Scheme::Rouchon, dt)
@@ -57,7 +47,7 @@ fn the_batched_step_keeps_every_lane_a_state_at_a_large_step() {
     // dt = 0.2 under a strong drive, where Euler loses positivity (positivity.rs): 4 blocks of
     // 500 steps, every lane at every step positive and of unit trace.
     let dt = 0.2;
-    let model = qubit(0.5, 1.0);
+    let model = qubit(1.0, 0.5);
     let b = batch(&model, dt);
     let init = QubitLanes::of_state(&State::from_bloch([0.0, 0.6, -0.8]).unwrap()).unwrap();
     for summed in [false, true] {
@@ -107,7 +97,7 @@ fn the_batched_rouchon_step_has_strong_order_one() {
     // convergence.rs on the batched path: 4 blocks of paths at the fine step 2^-13, each
     // coarser grid's final state against the fine grid's (the reference, same path); the slope
     // of log E|rho_dt - rho_ref| against log dt must lie in [0.85, 1.2], as for the lone step.
-    let model = qubit(0.5, 0.7);
+    let model = qubit(0.7, 0.5);
     let levels = [5u32, 6, 7, 8, 9];
     for summed in [false, true] {
         let mut err = vec![0.0; levels.len()];
@@ -148,14 +138,14 @@ fn a_filter_fed_a_lanes_record_is_the_lanes_state() {
     // ensemble's (its zeros may carry the other sign). The same records drive the batched
     // filter of another model (`QubitBatch::update`), equal to its lone filters bit for bit.
     let dt = 0.01;
-    let model = qubit(0.5, 0.7);
+    let model = qubit(0.7, 0.5);
     let b = batch(&model, dt);
     let init = State::from_bloch([0.3, 0.4, 0.5]).unwrap();
     for summed in [false, true] {
         let mut s = QubitLanes::of_state(&init).unwrap();
         // A batched filter that assumes another bias, as a teacher `greedy=eps:E` does: fed
         // the truth's records, it must be lone filters of that model.
-        let assumed = qubit(0.1, 0.7);
+        let assumed = qubit(0.7, 0.1);
         let batched_filter = batch(&assumed, dt);
         let mut filtered = s;
         let lone = |m: &Qubit| -> Vec<Filter> {

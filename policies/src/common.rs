@@ -262,8 +262,9 @@ pub(crate) fn qubit_bloch(s: &State) -> [f64; 3] {
     }
 }
 
-/// `spec` with the detuning the policy assumes (qubit models only).
-pub(crate) fn assumed(spec: &EpisodeSpec, eps: Option<f64>, name: &str) -> Result<EpisodeSpec> {
+/// `spec` with the detuning the policy assumes (qubit models only): the episode a filter of
+/// an assumed bias (`greedy=eps:E`) integrates.
+pub fn assumed(spec: &EpisodeSpec, eps: Option<f64>, name: &str) -> Result<EpisodeSpec> {
     let Some(eps) = eps else {
         return Ok(spec.clone());
     };

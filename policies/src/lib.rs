@@ -25,6 +25,7 @@ pub mod registry;
 pub mod sweep;
 pub mod zero;
 
+pub use common::assumed;
 pub use constant::{Constant, ConstantConfig};
 pub use explored::{Draw, ExploreConfig, Explored};
 pub use greedy::{Greedy, GreedyConfig, GreedyLanes};

@@ -23,6 +23,9 @@ use crate::qubit_kernel::{Mat2, QubitKernel};
 use crate::sparse::SparseOp;
 use crate::state::State;
 use num_complex::Complex64;
+use pattern::{
+    DIAGONAL, DIAGONAL_REAL, IMAGINARY_OFF_DIAGONAL, NONE, UPPER_RIGHT, UPPER_RIGHT_REAL,
+};
 
 type C = Complex64;
 
@@ -302,18 +305,9 @@ impl QubitBatch {
         dw: &[f64; LANES],
         dr: &mut [f64; LANES],
     ) {
-        let general = pattern::Patterns::general(&self.kernel);
-        #[cfg(target_arch = "x86_64")]
-        if self.simd {
-            // SAFETY: `simd` is set only where the CPU reports AVX2.
-            unsafe { simulate_avx2(self, general, s, lambda, dw, dr) };
-            return;
-        }
-        simulate_lanes(self, general, s, lambda, dw, dr);
+        self.simulate_with(pattern::Patterns::general(&self.kernel), s, lambda, dw, dr);
     }
-}
 
-impl QubitBatch {
     /// The filter's update of every lane by the record increment `dr[l]` it was given under
     /// the held control `lambda[l]`: [`crate::Filter::update`] of a lone qubit filter under
     /// Rouchon (no detector), bit for bit (`physics/tests/batched_physics.rs`).
@@ -339,13 +333,7 @@ impl QubitBatch {
         dw: &[f64; LANES],
         dr: &mut [f64; LANES],
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if self.simd {
-            // SAFETY: `simd` is set only where the CPU reports AVX2.
-            unsafe { simulate_avx2(self, self.patterns, s, lambda, dw, dr) };
-            return;
-        }
-        simulate_lanes(self, self.patterns, s, lambda, dw, dr);
+        self.simulate_with(self.patterns, s, lambda, dw, dr);
     }
 
     /// Whether [`QubitBatch::simulate_summed`] runs a step compiled for this kernel's zero
@@ -353,39 +341,93 @@ impl QubitBatch {
     pub fn has_pattern_step(&self) -> bool {
         SPECIALISED.contains(&self.patterns.0)
     }
-}
 
-/// The zero patterns with a step of their own ([`pattern`]): the qubit of `k0` real and
-/// diagonal (`eps = 0`) or complex and diagonal, `k1` the imaginary off-diagonal `sigma_x`
-/// drive, and `k2`, `c` its decay `sigma_-` measured at phase 0 (real) or another phase.
-const SPECIALISED: [[u8; 5]; 4] = [
-    [65, 40, 4, 0, 4],
-    [195, 40, 4, 0, 4],
-    [65, 40, 12, 0, 12],
-    [195, 40, 12, 0, 12],
-];
-
-/// The step of `patterns` on every lane: its own where [`SPECIALISED`] has it, else the
-/// general step (with or without the `k3` term).
-#[inline(always)]
-fn step_patterns(
-    b: &QubitBatch,
-    patterns: pattern::Patterns,
-    s: &mut QubitLanes,
-    lambda: &[f64; LANES],
-    dr: &[f64; LANES],
-) {
-    use pattern::{ALL, step_lanes};
-    let k = &b.kernel;
-    match patterns.0 {
-        [65, 40, 4, 0, 4] => step_lanes::<65, 40, 4, 0, 4>(k, s, lambda, dr),
-        [195, 40, 4, 0, 4] => step_lanes::<195, 40, 4, 0, 4>(k, s, lambda, dr),
-        [65, 40, 12, 0, 12] => step_lanes::<65, 40, 12, 0, 12>(k, s, lambda, dr),
-        [195, 40, 12, 0, 12] => step_lanes::<195, 40, 12, 0, 12>(k, s, lambda, dr),
-        _ if k.has_k3 => step_lanes::<ALL, ALL, ALL, ALL, ALL>(k, s, lambda, dr),
-        _ => step_lanes::<ALL, ALL, ALL, 0, ALL>(k, s, lambda, dr),
+    /// The record increments and the step of `patterns`, on the AVX2 path where it runs.
+    fn simulate_with(
+        &self,
+        patterns: pattern::Patterns,
+        s: &mut QubitLanes,
+        lambda: &[f64; LANES],
+        dw: &[f64; LANES],
+        dr: &mut [f64; LANES],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.simd {
+            // SAFETY: `simd` is set only where the CPU reports AVX2.
+            unsafe { simulate_avx2(self, patterns, s, lambda, dw, dr) };
+            return;
+        }
+        simulate_lanes(self, patterns, s, lambda, dw, dr);
     }
 }
+
+/// The zero patterns with a step of their own ([`pattern`]), each named once: `SPECIALISED`
+/// lists them and `step_patterns` dispatches on them, so the two cannot disagree.
+macro_rules! specialised_steps {
+    ($([$k0:expr, $k1:expr, $k2:expr, $k3:expr, $c:expr]),+ $(,)?) => {
+        const SPECIALISED: &[[u8; 5]] = &[$([$k0, $k1, $k2, $k3, $c]),+];
+
+        /// The step of `patterns` on every lane: its own where [`SPECIALISED`] has it, else
+        /// the general step (with or without the `k3` term).
+        #[inline(always)]
+        fn step_patterns(
+            b: &QubitBatch,
+            patterns: pattern::Patterns,
+            s: &mut QubitLanes,
+            lambda: &[f64; LANES],
+            dr: &[f64; LANES],
+        ) {
+            use pattern::{ALL, step_lanes};
+            let k = &b.kernel;
+            $(
+                if patterns.0 == [$k0, $k1, $k2, $k3, $c] {
+                    return step_lanes::<{ $k0 }, { $k1 }, { $k2 }, { $k3 }, { $c }>(
+                        k, s, lambda, dr,
+                    );
+                }
+            )+
+            if k.has_k3 {
+                step_lanes::<ALL, ALL, ALL, ALL, ALL>(k, s, lambda, dr)
+            } else {
+                step_lanes::<ALL, ALL, ALL, 0, ALL>(k, s, lambda, dr)
+            }
+        }
+    };
+}
+
+// The built-in qubit: `k0` real and diagonal (`eps = 0`) or complex and diagonal, `k1` the
+// imaginary off-diagonal `sigma_x` drive, and `k2`, `c` its decay `sigma_-` (entry 01)
+// measured at phase 0 (real) or another phase; no `k3` (`sigma_-^2 = 0`).
+specialised_steps!(
+    [
+        DIAGONAL_REAL,
+        IMAGINARY_OFF_DIAGONAL,
+        UPPER_RIGHT_REAL,
+        NONE,
+        UPPER_RIGHT_REAL
+    ],
+    [
+        DIAGONAL,
+        IMAGINARY_OFF_DIAGONAL,
+        UPPER_RIGHT_REAL,
+        NONE,
+        UPPER_RIGHT_REAL
+    ],
+    [
+        DIAGONAL_REAL,
+        IMAGINARY_OFF_DIAGONAL,
+        UPPER_RIGHT,
+        NONE,
+        UPPER_RIGHT
+    ],
+    [
+        DIAGONAL,
+        IMAGINARY_OFF_DIAGONAL,
+        UPPER_RIGHT,
+        NONE,
+        UPPER_RIGHT
+    ],
+);
 
 /// The record increment every lane produces, `dr = Tr[(c + c^dag) rho] dt + dw / sqrt(eta)`.
 #[inline(always)]

@@ -33,6 +33,24 @@ pub(super) const fn part(i: usize, im: bool) -> u8 {
 /// Every part on: the general step.
 pub(super) const ALL: u8 = u8::MAX;
 
+/// No part on.
+pub(super) const NONE: u8 = 0;
+
+/// The real parts of the diagonal (entries 0 and 3).
+pub(super) const DIAGONAL_REAL: u8 = part(0, false) | part(3, false);
+
+/// Both parts of the diagonal.
+pub(super) const DIAGONAL: u8 = DIAGONAL_REAL | part(0, true) | part(3, true);
+
+/// The imaginary parts of the off-diagonal (entries 1 and 2).
+pub(super) const IMAGINARY_OFF_DIAGONAL: u8 = part(1, true) | part(2, true);
+
+/// The real part of entry 01.
+pub(super) const UPPER_RIGHT_REAL: u8 = part(1, false);
+
+/// Both parts of entry 01.
+pub(super) const UPPER_RIGHT: u8 = UPPER_RIGHT_REAL | part(1, true);
+
 /// The parts of `m` that are not zero.
 pub(super) fn pattern_of(m: &Mat2) -> u8 {
     let mut p = 0;

@@ -3,7 +3,19 @@
 
 use nalgebra::DMatrix;
 use num_complex::Complex64;
+use physics::models::{Qubit, QubitParams};
 use physics::{Lindblad, Model, Scheme, State, Stepper, WienerNoise};
+
+/// The driven qubit at efficiency `eta` and detuning `eps` (`kappa = 1`, phase 0).
+pub(crate) fn qubit(eta: f64, eps: f64) -> Qubit {
+    Qubit::new(QubitParams {
+        eps,
+        kappa: 1.0,
+        eta,
+        phi: 0.0,
+    })
+    .unwrap()
+}
 
 /// Frobenius distance between two dense matrices.
 pub(crate) fn dist(a: &DMatrix<Complex64>, b: &DMatrix<Complex64>) -> f64 {

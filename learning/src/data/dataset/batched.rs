@@ -3,9 +3,9 @@
 //! ([`policies::GreedyLanes`]) applied to the simulated states, which are the teacher's filter
 //! states bit for bit (the same kernel, record and controls); a teacher whose filter assumes
 //! another bias (`greedy=eps:E`) decides on that filter, a batch of its model updated by the
-//! true records ([`QubitBatch::update`], a lone filter's update bit for bit). Trajectory `i` keeps its own
-//! initial state and noise stream, so the data are those of the one-trajectory path, bit for
-//! bit (`tests.rs`), whatever the block or thread count.
+//! true records ([`QubitBatch::update`], a lone filter's update bit for bit). Trajectory `i`
+//! keeps its own initial state and noise stream, so the data are those of the one-trajectory
+//! path, bit for bit (`tests.rs`), whatever the block or thread count.
 
 use super::config::DatasetConfig;
 use super::features::rho_features;
@@ -14,7 +14,7 @@ use crate::error::{LearningError, Result};
 use indicatif::ProgressBar;
 use physics::ensemble::{BatchedQubit, Probe};
 use physics::qubit_batch::LaneNoise;
-use physics::{LANES, ModelSpec, QubitBatch, QubitLanes, SimulatorBlock, State, Stepper};
+use physics::{LANES, QubitBatch, QubitLanes, SimulatorBlock, State, Stepper};
 use policies::{Greedy, GreedyLanes, Policy, PolicyConfig};
 use rayon::prelude::*;
 
@@ -36,16 +36,11 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
             if spec.delay_steps > 0 || physics::Detector::of(&spec, 1).is_some() {
                 return Ok(None);
             }
-            let mut assumed = spec.clone();
-            let ModelSpec::Qubit(p) = &mut assumed.model else {
-                return Ok(None);
-            };
-            p.eps = eps;
             let rule = policies::GreedyConfig {
                 assume_eps: None,
                 ..g.clone()
             };
-            (rule, Some(assumed))
+            (rule, Some(policies::assumed(&spec, Some(eps), "greedy")?))
         }
     };
     let Some(greedy) = GreedyLanes::of(&rule, assumed.as_ref().unwrap_or(&spec))? else {
