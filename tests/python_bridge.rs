@@ -233,9 +233,11 @@ fn recorder(endpoint: &str, run: &str, path: &Path) -> Guard {
     recorder
 }
 
-/// Stops a recorder with Ctrl-C, once the last messages had time to arrive.
+/// Stops a recorder with Ctrl-C, once the last messages had time to arrive (a second: 300 ms
+/// lost the last control of a run once under a loaded CI run; the recorder cannot stop on
+/// idleness here, as the bad-controls run has gaps of its 1.5 s step timeout).
 fn stop_recorder(mut recorder: Guard) {
-    std::thread::sleep(Duration::from_millis(300));
+    std::thread::sleep(Duration::from_secs(1));
     signal(&recorder, libc::SIGINT);
     wait_with_timeout(&mut recorder, Duration::from_secs(10), "qloop record");
 }
