@@ -3,7 +3,7 @@
 //! and an official MCAP reader (Python `mcap` + `mcap-protobuf-support`) where installed.
 
 mod common;
-use common::{Guard, interrupt, qloop, wait_with_timeout};
+use common::{Guard, interrupt, qloop, until_recording, wait_with_timeout};
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -39,7 +39,9 @@ fn sim_control_and_recorder_as_separate_processes() {
         .spawn()
         .unwrap();
     let mut sim = Guard(sim);
-    let recorder = Guard(
+    // Started with the simulator, as a user would from a script; the controller starts the
+    // run once the recorder says it is recording, so that it sees every episode.
+    let mut recorder = Guard(
         qloop()
             .args([
                 "record",
@@ -50,11 +52,12 @@ fn sim_control_and_recorder_as_separate_processes() {
                 "--output",
             ])
             .arg(&rec_path)
-            .stderr(std::fs::File::create(dir.join("recorder.log")).unwrap())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap(),
     );
-    std::thread::sleep(Duration::from_millis(500));
+    let recorder_log = until_recording(&mut recorder.0);
+    std::thread::sleep(Duration::from_millis(300));
     let mut control = Guard(
         qloop()
             .args([
@@ -91,13 +94,12 @@ fn sim_control_and_recorder_as_separate_processes() {
         assert_eq!(o["rejected"], 0);
     }
     std::thread::sleep(Duration::from_millis(300));
-    let mut recorder = recorder;
     interrupt(&recorder.0);
     let status = wait_with_timeout(&mut recorder.0, Duration::from_secs(20));
     assert!(
         status.success(),
         "recorder did not stop cleanly ({status}); its log:\n{}",
-        std::fs::read_to_string(dir.join("recorder.log")).unwrap_or_default()
+        recorder_log.join().unwrap_or_default()
     );
     for file in [&rec_path, &sim_own] {
         check_recording(file);

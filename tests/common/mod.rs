@@ -106,6 +106,37 @@ pub(crate) fn sim_and_control(
     serde_json::from_str(&out).unwrap()
 }
 
+/// Waits (up to 20 s) until a `qloop record` child, its stderr piped, says it is recording
+/// (its session connected, its subscriptions declared); the thread returned collects its whole
+/// log, for a failure message. Fails the test with that log if it ends or stalls first.
+pub(crate) fn until_recording(child: &mut Child) -> std::thread::JoinHandle<String> {
+    use std::io::BufRead;
+    let stderr = child.stderr.take().expect("the recorder's stderr is piped");
+    let (said, heard) = std::sync::mpsc::channel();
+    let log = std::thread::spawn(move || {
+        let mut log = String::new();
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.starts_with("recording ") {
+                let _ = said.send(());
+            }
+            log.push_str(&line);
+            log.push('\n');
+        }
+        log
+    });
+    if heard.recv_timeout(Duration::from_secs(20)).is_err() {
+        let _ = child.kill();
+        panic!(
+            "the recorder never said it was recording; its log:\n{}",
+            log.join().unwrap_or_default()
+        );
+    }
+    log
+}
+
 /// Sends SIGINT (Ctrl-C) to `child`.
 pub(crate) fn interrupt(child: &Child) {
     // SAFETY: sending SIGINT to our own child process.

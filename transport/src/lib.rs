@@ -41,6 +41,22 @@ pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 /// How long a connecting session keeps trying its endpoints before `open` fails, in ms.
 pub const CONNECT_TIMEOUT_MS: u64 = 10_000;
 
+/// A connecting session's first retry comes this long after a refused attempt, in ms; each
+/// later wait doubles, up to [`CONNECT_RETRY_MAX_MS`].
+pub const CONNECT_RETRY_INIT_MS: u64 = 50;
+
+/// The longest wait between a connecting session's attempts, in ms (a link that drops is
+/// re-established at this cadence too).
+pub const CONNECT_RETRY_MAX_MS: u64 = 400;
+
+/// The `connect/retry` section a connecting session gets (unless a config file is given).
+fn connect_retry_json() -> String {
+    format!(
+        "{{ period_init_ms: {CONNECT_RETRY_INIT_MS}, period_max_ms: {CONNECT_RETRY_MAX_MS}, \
+         period_increase_factor: 2 }}"
+    )
+}
+
 /// Errors opening or using a session.
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
@@ -201,6 +217,11 @@ impl ZenohOptions {
                 // default is to fail at once), then fails with a clear error.
                 config
                     .insert_json5("connect/timeout_ms", &CONNECT_TIMEOUT_MS.to_string())
+                    .map_err(zerr)?;
+                // It retries briskly: zenoh's own 1 s, 2 s, 4 s could connect a recorder
+                // started with the simulator seconds after the run began (or after it ended).
+                config
+                    .insert_json5("connect/retry", &connect_retry_json())
                     .map_err(zerr)?;
             }
         }
@@ -425,6 +446,38 @@ mod tests {
             missing.to_config(),
             Err(TransportError::Config { .. })
         ));
+    }
+
+    #[test]
+    fn a_node_started_before_the_simulator_connects_soon_after_it_listens() {
+        let endpoint = loopback_endpoint(free_loopback_port().unwrap());
+        let connecting = ZenohOptions::connecting(&endpoint);
+        let retry = connecting
+            .to_config()
+            .unwrap()
+            .get_json("connect/retry")
+            .unwrap();
+        assert!(
+            retry.contains(&format!("\"period_max_ms\":{CONNECT_RETRY_MAX_MS}")),
+            "{retry}"
+        );
+        let client = std::thread::spawn(move || {
+            let session = connecting.open();
+            (session.map(|_| ()), std::time::Instant::now())
+        });
+        // The simulator comes up 1.5 s later: zenoh's own retry (at 1 s, then 3 s) would
+        // connect 1.5 s after it; this crate's within its 0.4 s cadence.
+        std::thread::sleep(std::time::Duration::from_millis(1500));
+        let listener = ZenohOptions::listening(&endpoint).open().unwrap();
+        let listening = std::time::Instant::now();
+        let (opened, at) = client.join().unwrap();
+        opened.unwrap();
+        let late = at.saturating_duration_since(listening);
+        assert!(
+            late < std::time::Duration::from_millis(1200),
+            "connected {late:?} after"
+        );
+        drop(listener);
     }
 
     #[test]
