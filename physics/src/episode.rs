@@ -804,6 +804,16 @@ impl SimulatorBlock {
         matches!(self.engine, Engine::Sparse { .. })
     }
 
+    /// The lanes' true states where the block runs the qubit's kernel (`None` on the sparse
+    /// kernel): before the first step, the initial states as [`SimulatorBlock::state`] gives
+    /// them.
+    pub fn qubit_lanes(&self) -> Option<&QubitLanes> {
+        match &self.engine {
+            Engine::Qubit { state, .. } => Some(state),
+            Engine::Sparse { .. } => None,
+        }
+    }
+
     /// Whether the block holds no episodes (never: [`SimulatorBlock::new`] refuses that).
     pub fn is_empty(&self) -> bool {
         self.specs.is_empty()

@@ -7,7 +7,7 @@ use crate::{PolicyError, Result};
 use nalgebra::DMatrix;
 use num_complex::Complex64;
 use physics::episode::ControlAxis;
-use physics::{EpisodeSpec, Filter, Model, ModelSpec, Scheme, State, TargetSpec};
+use physics::{EpisodeSpec, Filter, Model, ModelSpec, QubitLanes, Scheme, State, TargetSpec};
 
 pub(crate) type C = Complex64;
 
@@ -239,6 +239,36 @@ impl Observable {
                 acc.re
             }
         }
+    }
+
+    /// A qubit observable's entries as [`Observable::expect`] walks them (`None` for another
+    /// dimension), for [`QubitObservable::expect_lane`].
+    pub(crate) fn qubit(&self) -> Option<QubitObservable> {
+        let xt: [C; 4] = self.xt.as_slice().try_into().ok()?;
+        Some(QubitObservable { xt })
+    }
+}
+
+/// A qubit [`Observable`] read on [`QubitLanes`].
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct QubitObservable {
+    /// `X^T` column-major (nalgebra's storage order).
+    xt: [C; 4],
+}
+
+impl QubitObservable {
+    /// `Re Tr[X rho]` of lane `l` of `lanes`: [`Observable::expect`] of the lane's density
+    /// matrix as the one-trajectory kernel returns it, operation for operation (the same
+    /// products, summed in the same order).
+    #[inline]
+    pub(crate) fn expect_lane(&self, lanes: &QubitLanes, l: usize) -> f64 {
+        let [a00, a01, a10, a11] = lanes.lane(l).0;
+        // Column-major, as `expect` walks nalgebra's storage.
+        self.xt
+            .iter()
+            .zip([a00, a10, a01, a11])
+            .map(|(a, b)| a.re * b.re - a.im * b.im)
+            .sum()
     }
 }
 

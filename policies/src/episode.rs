@@ -7,7 +7,7 @@
 //! control acts on. The control answered to the last measurement is recorded but acts on no
 //! interval.
 
-use crate::{Observation, Policy, PolicyError, Result, check_controls};
+use crate::{LaneRule, Observation, Policy, PolicyError, Result, check_controls};
 use physics::ensemble::run_parallel_blocks;
 use physics::{Controls, DelayLine, EpisodeSpec, LANES, PhysicsError, Simulator, SimulatorBlock};
 use serde::{Deserialize, Serialize};
@@ -199,6 +199,78 @@ pub fn run_episode_block(
     Ok(Some(runs))
 }
 
+/// The fidelity, energy and controls of a block's episodes run under a lane rule, by step:
+/// `fidelity[k][l]` and `energy[k][l]` at `t_k`, `k = 0..=steps`, and `controls[k][l]`, control
+/// `k` (as [`EpisodeRun`] holds them for one episode).
+struct LaneRuns {
+    fidelity: Vec<[f64; LANES]>,
+    energy: Vec<[f64; LANES]>,
+    controls: Vec<[f64; LANES]>,
+}
+
+/// Runs the qubit episodes of `specs` (1..=[`LANES`] of them, equal but for their noise and
+/// initial state) side by side on the batched path under `rule`, the lane form of the policy
+/// `name` ([`Policy::lane_rule`]) applied to the lanes' true states: each lane's numbers are
+/// those [`run_episode`] gives its episode under the policy, bit for bit. `None` where the
+/// specs have no qubit block.
+fn run_rule_block(specs: &[EpisodeSpec], rule: &LaneRule, name: &str) -> Result<Option<LaneRuns>> {
+    let Ok(Some(mut block)) = SimulatorBlock::new(specs) else {
+        return Ok(None);
+    };
+    let Some(&initial) = block.qubit_lanes() else {
+        return Ok(None);
+    };
+    let (n, steps) = (specs.len(), specs[0].steps);
+    let mut runs = LaneRuns {
+        fidelity: Vec::with_capacity(steps + 1),
+        energy: Vec::with_capacity(steps + 1),
+        controls: Vec::with_capacity(steps),
+    };
+    let (f0, e0) = block.fidelity_energy();
+    runs.fidelity.push(f0);
+    runs.energy.push(e0);
+    let mut lambda = [0.0; LANES];
+    for (l, lam) in lambda.iter_mut().enumerate() {
+        *lam = specs[l.min(n - 1)].initial_control;
+    }
+    let mut lines: Vec<DelayLine> = specs.iter().map(DelayLine::new).collect();
+    let (mut before, mut next) = (initial, [0.0; LANES]);
+    for k in 0..steps {
+        let dr = match block.advance(&lambda)? {
+            Some([dr]) => *dr,
+            _ => {
+                return Err(PhysicsError::Numerical(format!(
+                    "the block ended after {k} of {steps} steps or has several channels"
+                ))
+                .into());
+            }
+        };
+        let (fidelity, energy) = block.fidelity_energy();
+        runs.fidelity.push(fidelity);
+        runs.energy.push(energy);
+        let after = block
+            .qubit_lanes()
+            .ok_or_else(|| PhysicsError::Numerical("the block left the qubit kernel".into()))?;
+        rule.act(&before, after, &lambda, &dr, &mut next)?;
+        if rule.reads_before() {
+            before = *after;
+        }
+        let mut controls = [0.0; LANES];
+        for l in 0..n {
+            let answer = check_control(&specs[l], name, k as u64, Controls::one(next[l]))?;
+            controls[l] = answer.first();
+            next[l] = lines[l].push(answer.first());
+        }
+        // Lanes past the episodes follow the last one.
+        for l in n..LANES {
+            next[l] = next[n - 1];
+        }
+        runs.controls.push(controls);
+        lambda = next;
+    }
+    Ok(Some(runs))
+}
+
 /// A per-step mean with its standard error.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Curve {
@@ -324,7 +396,8 @@ pub fn run_ensemble(
     first.validate()?;
     // Reset one policy before the pool starts: a policy that prepares a table per setup
     // (optimal) prepares it once, here, instead of on every thread at once.
-    make_policy().reset(&first)?;
+    let mut probe = make_policy();
+    probe.reset(&first)?;
     let (steps, dt) = (first.steps, first.dt);
     let traj = usize::try_from(episodes).map_err(|_| PhysicsError::InvalidParameter {
         name: "episodes",
@@ -342,12 +415,19 @@ pub fn run_ensemble(
         PhysicsError::Numerical(format!("episode {k}: {msg}"))
     };
     // Sixteen episodes side by side where the model has the sparse batched path (the cavity,
-    // the chain), each run bit-identical to its episode alone; else one by one (the qubit's
-    // step is too cheap beside its policies' for a block to pay: measured slower).
-    let batched = SimulatorBlock::new(std::slice::from_ref(&first))
+    // the chain), or the qubit's under a policy with a lane rule (greedy, PaQS: the rule on
+    // the lanes' true states), each run bit-identical to its episode alone; else one by one
+    // (the qubit's step is too cheap beside a policy's own filter for a block to pay: measured
+    // slower).
+    let first_block = SimulatorBlock::new(std::slice::from_ref(&first))
         .ok()
-        .flatten()
-        .is_some_and(|b| b.is_sparse());
+        .flatten();
+    let rule = match &first_block {
+        Some(b) if b.qubit_lanes().is_some() => probe.lane_rule(&first)?,
+        _ => None,
+    };
+    let name = probe.name().to_string();
+    let batched = first_block.is_some_and(|b| b.is_sparse()) || rule.is_some();
     let block = if batched { LANES } else { 1 };
     let width = first.controls();
     let record = |k: usize, run: &EpisodeRun, row: &mut [f64]| {
@@ -362,6 +442,20 @@ pub fn run_ensemble(
             .zip(run.controls.iter().step_by(width))
         {
             *to = *c;
+        }
+    };
+    // Lane `l` of a rule block, as `record` writes an episode's run.
+    let record_lane = |k: usize, runs: &LaneRuns, l: usize, row: &mut [f64]| {
+        let fidelity: Vec<f64> = runs.fidelity.iter().map(|f| f[l]).collect();
+        if let Ok(mut r) = returns.lock() {
+            r[k] = Returns::of(&fidelity);
+        }
+        row[..=steps].copy_from_slice(&fidelity);
+        for (to, e) in row[steps + 1..2 * steps + 2].iter_mut().zip(&runs.energy) {
+            *to = e[l];
+        }
+        for (to, c) in row[2 * steps + 2..].iter_mut().zip(&runs.controls) {
+            *to = c[l];
         }
     };
     let acc = run_parallel_blocks(
@@ -394,7 +488,17 @@ pub fn run_ensemble(
             }
             // A failure side by side is run again one by one, which names the
             // lowest-numbered failing episode as the sequential loop does.
-            let together = if n > 1 {
+            if n > 1
+                && let Some(rule) = &rule
+                && let Ok(Some(runs)) = run_rule_block(&specs, rule, &name)
+            {
+                for j in 0..n {
+                    record_lane(first_k + j, &runs, j, row);
+                    acc.add(row);
+                }
+                return Ok(());
+            }
+            let together = if n > 1 && rule.is_none() {
                 run_episode_block(&specs, policies).ok().flatten()
             } else {
                 None
@@ -598,6 +702,120 @@ mod tests {
     /// Cavity episodes side by side (a partial block, two initial states, a policy that fails
     /// in one lane only) against the same episodes one by one: the same runs, bit for bit;
     /// and `run_ensemble` on the batched path against a sequential loop, on 1 and 2 threads.
+    /// A policy with its lane rule hidden: the ensemble runs it one episode at a time.
+    struct Alone(Box<dyn Policy>);
+
+    impl Policy for Alone {
+        fn name(&self) -> &str {
+            self.0.name()
+        }
+        fn reset(&mut self, spec: &EpisodeSpec) -> Result<()> {
+            self.0.reset(spec)
+        }
+        fn act(&mut self, obs: &Observation<'_>) -> Result<f64> {
+            self.0.act(obs)
+        }
+    }
+
+    /// The qubit scenarios and policies with a lane rule: the paper's Fig. 2 qubit, and a
+    /// biased qubit with a measurement phase, an inefficient detector, a mixed initial state
+    /// and tight bounds (which clip the constant), under greedy, PaQS, PaQS with another
+    /// epsilon, zero and a constant.
+    fn lane_rule_cases() -> Vec<(EpisodeSpec, &'static str)> {
+        let fig2 = EpisodeSpec {
+            steps: 80,
+            ..physics::presets::FIG2.spec()
+        };
+        let biased = EpisodeSpec {
+            model: ModelSpec::Qubit(QubitParams {
+                eps: 0.4,
+                phi: 0.3,
+                eta: 0.7,
+                ..Default::default()
+            }),
+            initial: StateData::from_state(
+                &State::from_bloch([0.3, -0.2, 0.5]).unwrap().into_density(),
+            ),
+            lambda_min: -1.0,
+            lambda_max: 2.5,
+            initial_control: 0.2,
+            target: TargetSpec::Bloch([0.0, 0.6, 0.8]),
+            ..fig2.clone()
+        };
+        let mut cases = Vec::new();
+        for spec in [fig2, biased] {
+            for name in ["greedy", "paqs", "paqs=0.05", "zero", "constant=3.1"] {
+                cases.push((spec.clone(), name));
+            }
+        }
+        cases
+    }
+
+    /// Each lane of a rule block is its episode under the policy alone, bit for bit (blocks of
+    /// sixteen and of five, initial states differing between lanes).
+    #[test]
+    fn a_lane_rule_block_is_its_episodes_under_the_policy_alone() {
+        for (base, name) in lane_rule_cases() {
+            let make = || crate::build(&name.parse::<crate::PolicyConfig>().unwrap());
+            let rule = make().lane_rule(&base).unwrap().expect("a lane rule");
+            for n in [LANES, 5] {
+                let specs: Vec<EpisodeSpec> = (0..n as u64)
+                    .map(|k| EpisodeSpec {
+                        episode: 10 + k,
+                        initial: if k % 4 == 3 {
+                            StateData::from_state(&State::from_bloch([0.0, 0.0, 1.0]).unwrap())
+                        } else {
+                            base.initial.clone()
+                        },
+                        ..base.clone()
+                    })
+                    .collect();
+                let runs = run_rule_block(&specs, &rule, name).unwrap().unwrap();
+                for (l, spec) in specs.iter().enumerate() {
+                    let alone = run_episode(spec, make().as_mut()).unwrap();
+                    let lane = |col: &[[f64; LANES]]| col.iter().map(|c| c[l]).collect::<Vec<_>>();
+                    assert_eq!(lane(&runs.fidelity), alone.fidelity, "{name} lane {l}");
+                    assert_eq!(lane(&runs.energy), alone.energy, "{name} lane {l}");
+                    assert_eq!(lane(&runs.controls), alone.controls, "{name} lane {l}");
+                }
+            }
+        }
+    }
+
+    /// The qubit ensemble under a policy with a lane rule (run on lanes) is the ensemble of the
+    /// policy run one episode at a time, bit for bit, whatever the thread count; a policy
+    /// whose filter is not the truth, or a delayed loop under PaQS, has no lane rule.
+    #[test]
+    fn qubit_ensembles_on_lanes_are_the_episodes_one_by_one() {
+        for (base, name) in lane_rule_cases() {
+            let spec_for = |k: u64| EpisodeSpec {
+                episode: k,
+                ..base.clone()
+            };
+            let make = || crate::build(&name.parse::<crate::PolicyConfig>().unwrap());
+            let alone = || -> Box<dyn Policy> { Box::new(Alone(make())) };
+            // 37 episodes: two full blocks and a partial one.
+            let reference = run_ensemble(spec_for, 37, alone, 1).unwrap();
+            for threads in [1, 2] {
+                let lanes = run_ensemble(spec_for, 37, make, threads).unwrap();
+                assert_eq!(lanes, reference, "{name}, {threads} threads");
+            }
+        }
+        let fig2 = physics::presets::FIG2.spec();
+        let assumed = crate::build(&"greedy=eps:0.3".parse::<crate::PolicyConfig>().unwrap());
+        assert!(assumed.lane_rule(&fig2).unwrap().is_none());
+        let delayed = EpisodeSpec {
+            delay_steps: 2,
+            ..fig2
+        };
+        assert!(
+            crate::Paqs::default()
+                .lane_rule(&delayed)
+                .unwrap()
+                .is_none()
+        );
+    }
+
     #[test]
     fn episodes_side_by_side_are_the_episodes_alone() {
         use physics::presets;

@@ -387,6 +387,13 @@ impl Policy for Greedy {
     fn several_controls(&self) -> bool {
         true
     }
+
+    fn lane_rule(&self, spec: &EpisodeSpec) -> Result<Option<crate::LaneRule>> {
+        if !self.filters_the_truth() {
+            return Ok(None);
+        }
+        Ok(GreedyLanes::of(&self.config, spec)?.map(crate::LaneRule::Greedy))
+    }
 }
 
 impl Greedy {

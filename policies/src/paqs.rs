@@ -48,6 +48,9 @@
 //! `theta` is clipped to `[lambda_min dt, lambda_max dt]` and `lambda = theta / dt`, and the
 //! filter incorporates `dr`. One measurement channel is supported.
 
+mod lanes;
+pub use lanes::PaqsLanes;
+
 use super::common::{
     Bounds, C, DelayPredictor, Observable, Setup, commutator, delay_predictor, new_filter,
     restart_filter, target_projector,
@@ -105,6 +108,17 @@ struct Prepared {
     /// Under a loop delay: the Lindblad evolution that predicts the filter state through the
     /// answers still on their way, and the interval.
     predictor: Option<DelayPredictor>,
+}
+
+/// The expectations of [`Prepared`]'s observables in one filter state.
+#[derive(Clone, Copy, Debug)]
+struct Expectations {
+    g1: f64,
+    g2: f64,
+    record: f64,
+    j: f64,
+    k0: f64,
+    k1: f64,
 }
 
 /// The terms of one step's angle (before clipping).
@@ -217,13 +231,41 @@ impl Paqs {
 impl Prepared {
     fn terms(&self, obs: &Observation<'_>, epsilon: f64) -> PaqsTerms {
         let rho: &State = self.filter.state();
-        let dt = self.bounds.dt();
-        let f1 = self.g1.expect(rho);
-        let f2 = self.g2.expect(rho);
-        let mean = self.record.expect(rho);
-        let f1_h = self.j.expect(rho) - mean * f1;
-        let f1_l = self.k0.expect(rho) + obs.applied.first() * self.k1.expect(rho);
         let dr = obs.dr.first().copied().unwrap_or(f64::NAN);
+        let [g1, g2, record, j, k0, k1] = self.observables().map(|x| x.expect(rho));
+        let e = Expectations {
+            g1,
+            g2,
+            record,
+            j,
+            k0,
+            k1,
+        };
+        self.terms_of(e, obs.applied.first(), dr, epsilon)
+    }
+
+    /// The observables the rule reads, in [`Expectations`]' order.
+    fn observables(&self) -> [&Observable; 6] {
+        [
+            &self.g1,
+            &self.g2,
+            &self.record,
+            &self.j,
+            &self.k0,
+            &self.k1,
+        ]
+    }
+
+    /// The terms from the filter state's expectations `e` (of the state before the newest
+    /// record `dr`), under the applied control `applied`.
+    #[inline]
+    fn terms_of(&self, e: Expectations, applied: f64, dr: f64, epsilon: f64) -> PaqsTerms {
+        let dt = self.bounds.dt();
+        let f1 = e.g1;
+        let f2 = e.g2;
+        let mean = e.record;
+        let f1_h = e.j - mean * f1;
+        let f1_l = e.k0 + applied * e.k1;
         let dw = self.sqrt_eta * (dr - mean * dt);
         // theta = -(F1 + sqrt(eta) F1_H dW + F1_L dt) / F2_reg with F2_reg = -max(-F2, eps); the
         // numerator is summed before the division so no inf - inf can arise.
@@ -237,6 +279,19 @@ impl Prepared {
             dw,
             theta,
         }
+    }
+
+    /// The held control of the (unclipped) angle `theta`: clipped to the bounds; an error for
+    /// a NaN angle.
+    fn control(&self, theta: f64, name: &str) -> Result<f64> {
+        if theta.is_nan() {
+            return Err(physics::PhysicsError::Numerical(format!(
+                "policy {name} computed a NaN angle (filter state or record not finite)"
+            ))
+            .into());
+        }
+        let (tmin, tmax) = self.bounds.theta();
+        self.bounds.control(theta.clamp(tmin, tmax), name)
     }
 }
 
@@ -300,19 +355,15 @@ impl Policy for Paqs {
                 theta
             }
         };
-        if theta.is_nan() {
-            return Err(physics::PhysicsError::Numerical(format!(
-                "policy {} computed a NaN angle (filter state or record not finite)",
-                self.name
-            ))
-            .into());
-        }
-        let (tmin, tmax) = p.bounds.theta();
-        let control = p.bounds.control(theta.clamp(tmin, tmax), &self.name)?;
+        let control = p.control(theta, &self.name)?;
         if let Some(line) = &mut self.line {
             line.push(control);
         }
         Ok(control)
+    }
+
+    fn lane_rule(&self, spec: &EpisodeSpec) -> Result<Option<crate::LaneRule>> {
+        Ok(PaqsLanes::of(&self.config, spec)?.map(|p| crate::LaneRule::Paqs(Box::new(p))))
     }
 }
 

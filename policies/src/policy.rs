@@ -89,6 +89,14 @@ pub trait Policy: Send {
     fn several_controls(&self) -> bool {
         false
     }
+    /// This policy's rule on blocks of [`physics::LANES`] qubit episodes of `spec`, applied to
+    /// the lanes' true states, where its filter would hold those states bit for bit and the
+    /// rule has a lane form giving each lane its own answer (greedy, PaQS); `None` (the
+    /// default) otherwise: run the policy itself.
+    fn lane_rule(&self, spec: &EpisodeSpec) -> Result<Option<crate::LaneRule>> {
+        let _ = spec;
+        Ok(None)
+    }
 }
 
 /// Refuses, before an episode starts, a policy that answers one control for a model with

@@ -82,6 +82,7 @@ impl QubitLanes {
     }
 
     /// Lane `l` as a Hermitian 2x2 matrix, as the one-trajectory kernel returns it.
+    #[inline]
     pub fn lane(&self, l: usize) -> Mat2 {
         let r01 = C::new(self.re01[l], self.im01[l]);
         Mat2([

@@ -1,11 +1,11 @@
-//! The bare qubit's dataset under the greedy teacher on blocks of [`LANES`] trajectories: the
-//! batched Rouchon step ([`physics::QubitBatch`]) and the greedy rule lane by lane
-//! ([`policies::GreedyLanes`]) applied to the simulated states, which are the teacher's filter
-//! states bit for bit (the same kernel, record and controls); a teacher whose filter assumes
-//! another bias (`greedy=eps:E`) decides on that filter, a batch of its model updated by the
-//! true records ([`QubitBatch::update`], a lone filter's update bit for bit). Trajectory `i`
-//! keeps its own initial state and noise stream, so the data are those of the one-trajectory
-//! path, bit for bit (`tests.rs`), whatever the block or thread count.
+//! The bare qubit's dataset under the greedy or PaQS teacher on blocks of [`LANES`]
+//! trajectories: the batched Rouchon step ([`physics::QubitBatch`]) and the teacher's rule lane
+//! by lane ([`policies::LaneRule`]) applied to the simulated states, which are the teacher's
+//! filter states bit for bit (the same kernel, record and controls); a greedy teacher whose
+//! filter assumes another bias (`greedy=eps:E`) decides on that filter, a batch of its model
+//! updated by the true records ([`QubitBatch::update`], a lone filter's update bit for bit).
+//! Trajectory `i` keeps its own initial state and noise stream, so the data are those of the
+//! one-trajectory path, bit for bit (`tests.rs`), whatever the block or thread count.
 
 use super::config::DatasetConfig;
 use super::features::rho_features;
@@ -15,36 +15,41 @@ use indicatif::ProgressBar;
 use physics::ensemble::{BatchedQubit, Probe};
 use physics::qubit_batch::LaneNoise;
 use physics::{LANES, QubitBatch, QubitLanes, SimulatorBlock, State, Stepper};
-use policies::{Greedy, GreedyLanes, Policy, PolicyConfig};
+use policies::{Greedy, GreedyLanes, LaneRule, Policy, PolicyConfig};
 use rayon::prelude::*;
 
 /// The dataset of `cfg` on the batched path, written in place block by block, or `None`
 /// where the path does not serve it (another system or teacher, a driver, exploration).
 pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<Dataset>> {
-    let PolicyConfig::Greedy(g) = &cfg.teacher else {
-        return Ok(None);
-    };
     if cfg.cavity.is_some() || cfg.driven() || cfg.channels() != 1 || cfg.controls() != 1 {
         return Ok(None);
     }
     let spec = cfg.spec(0, cfg.initial_bloch(0))?;
-    // A teacher whose filter assumes another bias (`greedy=eps:E`) decides on that filter,
-    // run as a batch of the assumed model on the true records; the rule is the plain one.
-    let (rule, assumed) = match g.assume_eps {
-        None => (g.clone(), None),
-        Some(eps) => {
+    let (rule, assumed) = match policies::build(&cfg.teacher).lane_rule(&spec)? {
+        Some(rule) => (rule, None),
+        None => {
+            // A greedy teacher whose filter assumes another bias (`greedy=eps:E`) decides on
+            // that filter, run as a batch of the assumed model on the true records; the rule
+            // is the plain one.
+            let PolicyConfig::Greedy(g) = &cfg.teacher else {
+                return Ok(None);
+            };
+            let Some(eps) = g.assume_eps else {
+                return Ok(None);
+            };
             if spec.delay_steps > 0 || physics::Detector::of(&spec, 1).is_some() {
                 return Ok(None);
             }
-            let rule = policies::GreedyConfig {
+            let plain = policies::GreedyConfig {
                 assume_eps: None,
                 ..g.clone()
             };
-            (rule, Some(policies::assumed(&spec, Some(eps), "greedy")?))
+            let assumed = policies::assumed(&spec, Some(eps), "greedy")?;
+            let Some(greedy) = GreedyLanes::of(&plain, &assumed)? else {
+                return Ok(None);
+            };
+            (LaneRule::Greedy(greedy), Some(assumed))
         }
-    };
-    let Some(greedy) = GreedyLanes::of(&rule, assumed.as_ref().unwrap_or(&spec))? else {
-        return Ok(None);
     };
     let filter = match &assumed {
         Some(a) => {
@@ -74,7 +79,7 @@ pub(super) fn dataset(cfg: &DatasetConfig, bar: &ProgressBar) -> Result<Option<D
     let run = Run {
         cfg,
         batched: &batched,
-        greedy: &greedy,
+        rule: &rule,
         filter: filter.as_ref(),
         fidelity,
     };
@@ -207,7 +212,8 @@ fn sparse_block(
 struct Run<'a> {
     cfg: &'a DatasetConfig,
     batched: &'a BatchedQubit<'a>,
-    greedy: &'a GreedyLanes,
+    /// The teacher's rule on the lanes.
+    rule: &'a LaneRule,
     /// The teacher's filter where it is not the truth (an assumed bias): a batch of its model.
     filter: Option<&'a QubitBatch>,
     fidelity: usize,
@@ -244,19 +250,25 @@ impl Run<'_> {
         }
         let mut noise = LaneNoise::new(cfg.seed, first as u64, cfg.dt);
         let (mut dw, mut dr, mut next) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
-        // The filter starts where the truth does (the spec's initial state, as a density).
+        // The filter starts where the truth does (the spec's initial state, as a density);
+        // `before` holds the teacher's filter states before the newest record.
         let mut filtered = state;
+        let mut before = state;
         for k in 0..steps {
             noise.fill(&mut dw);
             self.batched
                 .batch
                 .simulate(&mut state, &lambda, &dw, &mut dr);
-            match self.filter {
+            let after = match self.filter {
                 Some(f) => {
                     f.update(&mut filtered, &lambda, &dr);
-                    self.greedy.act(&filtered, &mut next)?;
+                    &filtered
                 }
-                None => self.greedy.act(&state, &mut next)?,
+                None => &state,
+            };
+            self.rule.act(&before, after, &lambda, &dr, &mut next)?;
+            if self.rule.reads_before() {
+                before = *after;
             }
             for l in 0..keep {
                 let at = l * steps + k;

@@ -83,10 +83,11 @@ fn assert_labels_are_the_teachers(
     }
 }
 
-/// The batched path (the bare qubit under the greedy teacher, blocks of `LANES`) gives the
-/// one-by-one data bit for bit: a trajectory count that is not a whole number of blocks, on
+/// The batched path (the bare qubit under the greedy or PaQS teacher, blocks of `LANES`) gives
+/// the one-by-one data bit for bit: a trajectory count that is not a whole number of blocks, on
 /// one and two threads, at the default efficiency and at eta = 1, with a detuning and another
-/// target and bounds, and under a teacher whose filter assumes no detuning where there is one.
+/// target and bounds, under a teacher whose filter assumes no detuning where there is one, and
+/// under PaQS.
 #[test]
 fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
     for cfg in [
@@ -112,6 +113,24 @@ fn the_batched_qubit_dataset_is_the_one_by_one_dataset() {
             trajectories: 21,
             eps: 0.5,
             teacher: "greedy=eps:0".parse::<PolicyConfig>().unwrap(),
+            ..small()
+        },
+        // The PaQS teacher, on the paper's qubit and on a biased one with other bounds.
+        DatasetConfig {
+            trajectories: 21,
+            teacher: PolicyConfig::Paqs(Default::default()),
+            ..small()
+        },
+        DatasetConfig {
+            trajectories: 9,
+            eps: 0.5,
+            lambda_max: 2.5,
+            bins: crate::Bins {
+                count: 21,
+                min: -2.5,
+                max: 2.5,
+            },
+            teacher: "paqs=0.05".parse::<PolicyConfig>().unwrap(),
             ..small()
         },
     ] {
