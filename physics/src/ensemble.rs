@@ -584,7 +584,7 @@ impl<'a> BatchedSparse<'a> {
     /// density matrices has none).
     pub fn of(stepper: &crate::Stepper, probe: &'a Probe) -> Option<Self> {
         let batch = stepper.sparse_batch()?;
-        let pure = stepper.scheme() == crate::Scheme::Sse;
+        let pure = stepper.scheme().pure_states();
         let columns = probe.lane_columns(pure)?;
         Some(Self {
             batch,

@@ -691,8 +691,7 @@ enum Engine {
 
 impl SimulatorBlock {
     /// The block of `specs` (1..=[`LANES`] of them, equal but for `seed`, `episode` and
-    /// `initial`), or `None` where the model and scheme have no batched path (Euler,
-    /// `sse-split`).
+    /// `initial`), or `None` where the model and scheme have no batched path (Euler).
     pub fn new(specs: &[EpisodeSpec]) -> Result<Option<Self>> {
         let Some(first) = specs.first() else {
             return Err(PhysicsError::Numerical("a block of no episodes".into()));

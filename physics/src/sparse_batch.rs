@@ -1,6 +1,7 @@
 //! Trajectories of any model batched across SIMD lanes: [`LANES`] density matrices or state
 //! vectors stored as a structure of arrays ([`StateLanes`]), stepped together by the Rouchon
-//! map or the stochastic Schroedinger equation ([`SparseBatch`]).
+//! map, the stochastic Schroedinger equation or its split form, `sse-split` ([`SparseBatch`];
+//! the split kernel's lanes in `split.rs`).
 //!
 //! The step of one trajectory of the cavity (dimension 12) or the Ising chain (dimension 256)
 //! is a few thousand complex multiply-adds of the sparse Kraus operator into the state, one
@@ -19,6 +20,9 @@
 // Lane loops index several arrays by the lane, the form the vectoriser turns into whole-vector
 // instructions.
 #![allow(clippy::needless_range_loop)]
+
+mod split;
+pub(crate) use split::SplitLanes;
 
 use crate::error::{PhysicsError, Result};
 use crate::qubit_batch::{LANES, avx2};
@@ -478,6 +482,118 @@ fn dotc(x: &[Lanes], y: &[Lanes]) -> Lanes {
     res
 }
 
+/// A combination `sum_t coef_t op_t` (its first term's coefficient the constant 1) on the
+/// lanes: its pattern's entries as slots, shared where only the first term touches them (with
+/// the value `evaluate` writes there, `0 + 1 * v` in num-complex's order), else the index of
+/// their lane values; the first term's and each later term's entries on the lane slots.
+#[derive(Clone, Debug)]
+struct LaneCombination {
+    op: LaneOp,
+    first: Vec<(usize, C)>,
+    terms: Vec<Vec<(usize, C)>>,
+    /// The number of lane-varying slots.
+    count: usize,
+}
+
+impl LaneCombination {
+    fn new(combo: &SparseCombination) -> Self {
+        let pattern = combo.pattern();
+        let terms = combo.terms();
+        // A slot is lane-varying when a term other than the constant first one touches it.
+        let mut varying: Vec<Option<usize>> = vec![None; pattern.nnz()];
+        let mut count = 0;
+        for (slots, _) in &terms[1..] {
+            for &slot in slots {
+                if varying[slot].is_none() {
+                    varying[slot] = Some(count);
+                    count += 1;
+                }
+            }
+        }
+        let mut shared = vec![C::new(0.0, 0.0); pattern.nnz()];
+        let mut first = Vec::new();
+        let one = C::new(1.0, 0.0);
+        for (&slot, &v) in terms[0].0.iter().zip(&terms[0].1) {
+            match varying[slot] {
+                Some(i) => first.push((i, v)),
+                None => shared[slot] += one * v,
+            }
+        }
+        let op = LaneOp::new(
+            pattern.row_ptr().to_vec(),
+            pattern.cols().to_vec(),
+            (0..pattern.nnz())
+                .map(|p| match varying[p] {
+                    Some(i) => Slot::Lane(i),
+                    None => Slot::shared(shared[p]),
+                })
+                .collect(),
+        );
+        let terms = terms[1..]
+            .iter()
+            .map(|(slots, vals)| {
+                slots
+                    .iter()
+                    .zip(vals)
+                    .map(|(&s, &v)| (varying[s].expect("varying slot"), v))
+                    .collect()
+            })
+            .collect();
+        Self {
+            op,
+            first,
+            terms,
+            count,
+        }
+    }
+}
+
+/// The lane-varying entries `lane_vals` of `sum_t coef_t op_t` (`coefs[t][l]`, real), term by
+/// term from zero, a term with a zero coefficient skipped on its lane
+/// ([`SparseCombination::evaluate`]; the coefficients' zero imaginary parts enter the products
+/// as there).
+#[inline(always)]
+fn evaluate_lanes(
+    lane_vals: &mut [Lanes],
+    first: &[(usize, C)],
+    terms: &[Vec<(usize, C)>],
+    coefs: &[L],
+) {
+    lane_vals.fill(Lanes::ZERO);
+    let one = C::new(1.0, 0.0);
+    for &(i, v) in first {
+        let w = one * v;
+        let e = &mut lane_vals[i];
+        for l in 0..LANES {
+            e.re[l] += w.re;
+            e.im[l] += w.im;
+        }
+    }
+    for (t, entries) in terms.iter().enumerate() {
+        let c = coefs[t + 1];
+        let live: [bool; LANES] = std::array::from_fn(|l| c[l] != 0.0);
+        if live.iter().all(|&x| x) {
+            for &(i, v) in entries {
+                let e = &mut lane_vals[i];
+                for l in 0..LANES {
+                    e.re[l] += c[l] * v.re - 0.0 * v.im;
+                }
+                for l in 0..LANES {
+                    e.im[l] += c[l] * v.im + 0.0 * v.re;
+                }
+            }
+        } else if live.iter().any(|&x| x) {
+            for &(i, v) in entries {
+                let e = &mut lane_vals[i];
+                for l in (0..LANES).filter(|&l| live[l]) {
+                    e.re[l] += c[l] * v.re - 0.0 * v.im;
+                    e.im[l] += c[l] * v.im + 0.0 * v.re;
+                }
+            }
+        }
+    }
+}
+
 /// The stepper of one model on blocks of [`LANES`] trajectories (see the module
 /// documentation): the Rouchon map on density matrices or the SSE on state vectors, with the
 /// record means of its channels. It holds its scratch, so each worker clones its own.
@@ -502,6 +618,8 @@ pub struct SparseBatch {
     coefs: Vec<L>,
     b: Vec<Lanes>,
     out: Vec<Lanes>,
+    /// The split SSE's kernel (`sse-split`), which replaces the Kraus operator.
+    split: Option<Box<SplitLanes>>,
     simd: bool,
 }
 
@@ -509,7 +627,8 @@ impl SparseBatch {
     /// The batch of a stepper's sparse kernel: `combo` the Kraus operator's combination (its
     /// first term has the constant coefficient 1), `jumps` the channels' operators with their
     /// efficiencies `etas`, `records` their record operators `c + c^dag`, `dissipators` the
-    /// unmeasured ones (density matrices only). Only the Rouchon and SSE schemes have one.
+    /// unmeasured ones (density matrices only). Of the Kraus schemes only Rouchon and the SSE
+    /// have one (the split SSE's is [`SparseBatch::split`]).
     pub(crate) fn new(
         scheme: Scheme,
         dt: f64,
@@ -522,50 +641,14 @@ impl SparseBatch {
         if !matches!(scheme, Scheme::Rouchon | Scheme::Sse) {
             return None;
         }
-        let pattern = combo.pattern();
+        let n = combo.pattern().dim();
+        let LaneCombination {
+            op: kraus,
+            first,
+            terms: lane_terms,
+            count,
+        } = LaneCombination::new(combo);
         let terms = combo.terms();
-        let n = pattern.dim();
-        // A slot is lane-varying when a term other than the constant first one touches it.
-        let mut varying: Vec<Option<usize>> = vec![None; pattern.nnz()];
-        let mut count = 0;
-        for (slots, _) in &terms[1..] {
-            for &slot in slots {
-                if varying[slot].is_none() {
-                    varying[slot] = Some(count);
-                    count += 1;
-                }
-            }
-        }
-        // Shared slots hold what `evaluate` writes there: 0 + 1 * v, in num-complex's order.
-        let mut shared = vec![C::new(0.0, 0.0); pattern.nnz()];
-        let mut first = Vec::new();
-        let one = C::new(1.0, 0.0);
-        for (&slot, &v) in terms[0].0.iter().zip(&terms[0].1) {
-            match varying[slot] {
-                Some(i) => first.push((i, v)),
-                None => shared[slot] += one * v,
-            }
-        }
-        let kraus = LaneOp::new(
-            pattern.row_ptr().to_vec(),
-            pattern.cols().to_vec(),
-            (0..pattern.nnz())
-                .map(|p| match varying[p] {
-                    Some(i) => Slot::Lane(i),
-                    None => Slot::shared(shared[p]),
-                })
-                .collect(),
-        );
-        let lane_terms = terms[1..]
-            .iter()
-            .map(|(slots, vals)| {
-                slots
-                    .iter()
-                    .zip(vals)
-                    .map(|(&s, &v)| (varying[s].expect("varying slot"), v))
-                    .collect()
-            })
-            .collect();
         let dense = if scheme == Scheme::Rouchon { n * n } else { n };
         Some(Self {
             scheme,
@@ -583,8 +666,40 @@ impl SparseBatch {
             coefs: vec![[0.0; LANES]; terms.len()],
             b: vec![Lanes::ZERO; dense],
             out: vec![Lanes::ZERO; dense],
+            split: None,
             simd: avx2(),
         })
+    }
+
+    /// The batch of the split SSE (`sse-split`, state vectors of dimension `n`): the
+    /// one-trajectory split kernel's `split` on every lane, with the record operators
+    /// `records` of channels of efficiencies `etas`.
+    pub(crate) fn split(
+        dt: f64,
+        split: SplitLanes,
+        etas: &[f64],
+        records: &[SparseOp],
+        n: usize,
+    ) -> Self {
+        Self {
+            scheme: Scheme::SseSplit,
+            dt,
+            n,
+            etas: etas.to_vec(),
+            sqrt_etas: etas.iter().map(|e| e.sqrt()).collect(),
+            records: records.iter().map(LaneOp::shared).collect(),
+            jumps: Vec::new(),
+            dissipators: Vec::new(),
+            kraus: LaneOp::new(vec![0; n + 1], Vec::new(), Vec::new()),
+            terms: Vec::new(),
+            first: Vec::new(),
+            lane_vals: Vec::new(),
+            coefs: Vec::new(),
+            b: Vec::new(),
+            out: Vec::new(),
+            split: Some(Box::new(split)),
+            simd: avx2(),
+        }
     }
 
     /// The same batch on the portable path only (for tests: both paths give the same bits).
@@ -612,7 +727,7 @@ impl SparseBatch {
     pub fn lanes_of(&self, state: &State) -> Result<StateLanes> {
         let ok = matches!(
             (self.scheme, state),
-            (Scheme::Rouchon, State::Density(_)) | (Scheme::Sse, State::Pure(_))
+            (Scheme::Rouchon, State::Density(_)) | (Scheme::Sse | Scheme::SseSplit, State::Pure(_))
         );
         if !ok {
             return Err(PhysicsError::StateKind {
@@ -681,6 +796,10 @@ impl SparseBatch {
                 dr[j][l] = mean[l] * self.dt + dw[j][l] / self.sqrt_etas[j];
             }
         }
+        if let Some(split) = &mut self.split {
+            split.step(&mut s.entries, lambda, dr, &self.sqrt_etas, self.dt);
+            return;
+        }
         self.kraus_coefs(lambda, dr);
         self.evaluate();
         if PURE {
@@ -716,44 +835,10 @@ impl SparseBatch {
         }
     }
 
-    /// The lane-varying entries of `sum_t coef_t op_t`, term by term from zero, a term with a
-    /// zero coefficient skipped on its lane ([`SparseCombination::evaluate`]; the coefficients
-    /// are real, and their zero imaginary parts enter the products as there).
+    /// The lane-varying entries of the Kraus operator ([`evaluate_lanes`]).
     #[inline(always)]
     fn evaluate(&mut self) {
-        self.lane_vals.fill(Lanes::ZERO);
-        let one = C::new(1.0, 0.0);
-        for &(i, v) in &self.first {
-            let w = one * v;
-            let e = &mut self.lane_vals[i];
-            for l in 0..LANES {
-                e.re[l] += w.re;
-                e.im[l] += w.im;
-            }
-        }
-        for (t, entries) in self.terms.iter().enumerate() {
-            let c = self.coefs[t + 1];
-            let live: [bool; LANES] = std::array::from_fn(|l| c[l] != 0.0);
-            if live.iter().all(|&x| x) {
-                for &(i, v) in entries {
-                    let e = &mut self.lane_vals[i];
-                    for l in 0..LANES {
-                        e.re[l] += c[l] * v.re - 0.0 * v.im;
-                    }
-                    for l in 0..LANES {
-                        e.im[l] += c[l] * v.im + 0.0 * v.re;
-                    }
-                }
-            } else if live.iter().any(|&x| x) {
-                for &(i, v) in entries {
-                    let e = &mut self.lane_vals[i];
-                    for l in (0..LANES).filter(|&l| live[l]) {
-                        e.re[l] += c[l] * v.re - 0.0 * v.im;
-                        e.im[l] += c[l] * v.im + 0.0 * v.re;
-                    }
-                }
-            }
-        }
+        evaluate_lanes(&mut self.lane_vals, &self.first, &self.terms, &self.coefs);
     }
 
     /// `rho' = [M rho M^dag + sum_j (1 - eta_j) dt c_j rho c_j^dag + sum_L dt L rho L^dag] /

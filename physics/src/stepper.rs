@@ -106,13 +106,13 @@ enum Kernel {
 }
 
 /// Substeps of the split scheme's unitary keep `||H||_1 h` at most this.
-const SPLIT_THETA: f64 = 1.0;
+pub(crate) const SPLIT_THETA: f64 = 1.0;
 
 /// The split scheme's Taylor series stops once a term is below this, relative to the sum.
-const SPLIT_TOLERANCE: f64 = 1e-10;
+pub(crate) const SPLIT_TOLERANCE: f64 = 1e-10;
 
 /// The most Taylor terms of one substep (never reached at `||H||_1 h <= 1` and the tolerance).
-const SPLIT_MAX_TERMS: usize = 40;
+pub(crate) const SPLIT_MAX_TERMS: usize = 40;
 
 /// The split scheme's kernel: `H(lambda)` on a fixed pattern, its norm bounds, and the
 /// diagonals of the measurement operators.
@@ -174,6 +174,17 @@ impl SplitKernel {
             term: DVector::zeros(dim),
             next: DVector::zeros(dim),
         })
+    }
+
+    /// The same kernel on blocks of [`crate::LANES`] state vectors.
+    fn lanes(&self) -> crate::sparse_batch::SplitLanes {
+        crate::sparse_batch::SplitLanes::new(
+            &self.hamiltonian,
+            self.norm_drift,
+            &self.norm_controls,
+            &self.diagonals,
+            &self.correction,
+        )
     }
 
     /// `psi <- K(dy) exp(-i H(lambda) dt) psi` (`lambda` one value per control), normalised, with `dy_j = sqrt(eta_j) dr_j`.
@@ -431,7 +442,14 @@ impl Stepper {
                 &self.record_ops,
                 &k.dissipators,
             ),
-            Kernel::Qubit(_) | Kernel::Split(_) => None,
+            Kernel::Split(k) => Some(SparseBatch::split(
+                self.dt,
+                k.lanes(),
+                &self.etas,
+                &self.record_ops,
+                self.dim,
+            )),
+            Kernel::Qubit(_) => None,
         }
     }
 

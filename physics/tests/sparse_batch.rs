@@ -151,6 +151,16 @@ fn ising_lanes_are_the_trajectories_stepped_alone_bit_for_bit() {
                 0.002,
                 150,
             );
+            // The split SSE at a step with several substeps.
+            assert_lanes_are_trajectories(
+                &m,
+                Scheme::SseSplit,
+                &init,
+                Some(Target::Pure(target.clone())),
+                lambda,
+                0.1,
+                40,
+            );
         }
     }
     // Density matrices at eta < 1 (no pure target: that column has no lane-wise form).
@@ -174,16 +184,34 @@ fn ising_lanes_are_the_trajectories_stepped_alone_bit_for_bit() {
 /// records: the AVX2 and portable paths and the one-trajectory stepper agree bit for bit.
 #[test]
 fn mixed_controls_agree_with_the_stepper_on_both_instruction_sets() {
-    let models: Vec<(Box<dyn Model>, Scheme, State)> = vec![
-        (Box::new(cavity(0.7, 4)), Scheme::Rouchon, cavity_init(4)),
+    // The split SSE at a step where lanes take one, two or three substeps by their control.
+    let models: Vec<(Box<dyn Model>, Scheme, State, f64)> = vec![
+        (
+            Box::new(cavity(0.7, 4)),
+            Scheme::Rouchon,
+            cavity_init(4),
+            0.01,
+        ),
         (
             Box::new(chain(3, 1.0)),
             Scheme::Sse,
             chain_ground(&chain(3, 1.0)),
+            0.01,
+        ),
+        (
+            Box::new(chain(3, 1.0)),
+            Scheme::SseSplit,
+            chain_ground(&chain(3, 1.0)),
+            0.08,
+        ),
+        (
+            Box::new(chain(4, 1.0)),
+            Scheme::SseSplit,
+            chain_ground(&chain(4, 1.0)),
+            0.05,
         ),
     ];
-    for (model, scheme, init) in models {
-        let dt = 0.01;
+    for (model, scheme, init, dt) in models {
         let mut stepper = Stepper::new(model.as_ref(), scheme, dt).unwrap();
         let fast = stepper.sparse_batch().unwrap();
         let mut portable = fast.clone().portable();
@@ -214,14 +242,14 @@ fn mixed_controls_agree_with_the_stepper_on_both_instruction_sets() {
                 assert_eq!(
                     dr[0].to_bits(),
                     dra[0][l].to_bits(),
-                    "{} lane {l}",
+                    "{} {scheme:?} lane {l} step {step}",
                     model.name()
                 );
             }
         }
         assert_eq!(a, b);
         for (l, s) in alone.iter().enumerate() {
-            assert_eq!(&a.lane(l), s, "{} lane {l}", model.name());
+            assert_eq!(&a.lane(l), s, "{} {scheme:?} lane {l}", model.name());
             assert!((s.trace() - 1.0).abs() < 1e-12);
         }
     }
@@ -345,6 +373,7 @@ fn the_batched_cavity_and_chain_means_are_lindblad() {
     .unwrap();
     let ground = chain_ground(&c);
     assert_batched_mean_is_lindblad(&c, Scheme::Sse, &ground, 0.4);
+    assert_batched_mean_is_lindblad(&c, Scheme::SseSplit, &ground, 0.4);
     assert_batched_mean_is_lindblad(&c, Scheme::Rouchon, &ground.into_density(), 0.4);
 }
 
