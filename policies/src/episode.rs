@@ -416,18 +416,25 @@ pub fn run_ensemble(
     };
     // Sixteen episodes side by side where the model has the sparse batched path (the cavity,
     // the chain), or the qubit's under a policy with a lane rule (greedy, PaQS: the rule on
-    // the lanes' true states), each run bit-identical to its episode alone; else one by one
-    // (the qubit's step is too cheap beside a policy's own filter for a block to pay: measured
-    // slower).
+    // the lanes' true states; zero, constant) or one that acts cheaply (random, one per lane),
+    // each run bit-identical to its episode alone; else one by one (the qubit's step is too
+    // cheap beside a policy's own filter or network for a block to pay: measured slower).
     let first_block = SimulatorBlock::new(std::slice::from_ref(&first))
         .ok()
         .flatten();
-    let rule = match &first_block {
-        Some(b) if b.qubit_lanes().is_some() => probe.lane_rule(&first)?,
-        _ => None,
+    let qubit = first_block
+        .as_ref()
+        .is_some_and(|b| b.qubit_lanes().is_some());
+    let rule = if qubit {
+        probe.lane_rule(&first)?
+    } else {
+        None
     };
     let name = probe.name().to_string();
-    let batched = first_block.is_some_and(|b| b.is_sparse()) || rule.is_some();
+    // A cheap policy (random) runs one per lane on the qubit's block.
+    let batched = first_block.is_some_and(|b| b.is_sparse())
+        || rule.is_some()
+        || (qubit && probe.acts_cheaply());
     let block = if batched { LANES } else { 1 };
     let width = first.controls();
     let record = |k: usize, run: &EpisodeRun, row: &mut [f64]| {
@@ -782,12 +789,21 @@ mod tests {
         }
     }
 
-    /// The qubit ensemble under a policy with a lane rule (run on lanes) is the ensemble of the
-    /// policy run one episode at a time, bit for bit, whatever the thread count; a policy
+    /// The qubit ensemble under a policy with a lane rule (run on lanes), or one that acts
+    /// cheaply (random, one per lane on the block), is the ensemble of the policy run one
+    /// episode at a time, bit for bit, whatever the thread count; a policy
     /// whose filter is not the truth, or a delayed loop under PaQS, has no lane rule.
     #[test]
     fn qubit_ensembles_on_lanes_are_the_episodes_one_by_one() {
-        for (base, name) in lane_rule_cases() {
+        // And the random policy, which runs one per lane on the block (it acts cheaply).
+        let mut cases = lane_rule_cases();
+        let randoms: Vec<_> = cases
+            .iter()
+            .filter(|(_, n)| *n == "greedy")
+            .map(|(s, _)| (s.clone(), "random"))
+            .collect();
+        cases.extend(randoms);
+        for (base, name) in cases {
             let spec_for = |k: u64| EpisodeSpec {
                 episode: k,
                 ..base.clone()

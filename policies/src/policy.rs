@@ -97,6 +97,12 @@ pub trait Policy: Send {
         let _ = spec;
         Ok(None)
     }
+    /// Whether [`Policy::act`] costs little beside one qubit step (no filter, no network: the
+    /// random policy), so that an ensemble gains from running the qubit's episodes sixteen side
+    /// by side with one policy per lane; `false` by default.
+    fn acts_cheaply(&self) -> bool {
+        false
+    }
 }
 
 /// Refuses, before an episode starts, a policy that answers one control for a model with

@@ -79,6 +79,10 @@ impl Policy for Random {
         self.act_controls(obs).map(|c| c.first())
     }
 
+    fn acts_cheaply(&self) -> bool {
+        true
+    }
+
     /// One uniform draw per control, in order, from the episode's one stream.
     fn act_controls(&mut self, _obs: &Observation<'_>) -> Result<Controls> {
         let (rng, axes) = self
