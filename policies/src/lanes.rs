@@ -5,8 +5,8 @@
 //! would answer alone (see [`crate::GreedyLanes`] and [`crate::PaqsLanes`]); a policy whose
 //! answer is one fixed control (zero, constant) needs no state at all.
 
-use crate::{GreedyLanes, PaqsLanes, Result};
-use physics::{LANES, QubitLanes};
+use crate::{GreedyLanes, Observation, PaqsLanes, Policy, Result};
+use physics::{Controls, EpisodeSpec, LANES, QubitLanes};
 
 /// The lane form of a filter-based policy ([`crate::Policy::lane_rule`]).
 #[derive(Debug)]
@@ -20,6 +20,22 @@ pub enum LaneRule {
 }
 
 impl LaneRule {
+    /// The one control `policy`, whose answer is fixed (zero, constant), gives on `spec`
+    /// (reset on a copy), for an episode of one control; `None` for several.
+    pub(crate) fn fixed<P: Policy + Clone>(policy: &P, spec: &EpisodeSpec) -> Result<Option<Self>> {
+        if spec.controls() > 1 {
+            return Ok(None);
+        }
+        let mut fixed = policy.clone();
+        fixed.reset(spec)?;
+        let answer = fixed.act_controls(&Observation {
+            step: 0,
+            dr: &[],
+            applied: Controls::one(spec.initial_control),
+        })?;
+        Ok(Some(LaneRule::Fixed(answer.first())))
+    }
+
     /// Whether [`LaneRule::act`] reads the states before the newest record (PaQS): a caller
     /// keeps a copy of the lanes before each step only then.
     pub fn reads_before(&self) -> bool {

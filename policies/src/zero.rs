@@ -43,12 +43,7 @@ impl Policy for Zero {
     }
 
     fn lane_rule(&self, spec: &EpisodeSpec) -> Result<Option<crate::LaneRule>> {
-        if spec.controls() > 1 {
-            return Ok(None);
-        }
-        let mut fixed = self.clone();
-        fixed.reset(spec)?;
-        Ok(fixed.control.map(|c| crate::LaneRule::Fixed(c.first())))
+        crate::LaneRule::fixed(self, spec)
     }
 }
 
