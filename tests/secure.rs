@@ -737,11 +737,14 @@ fn a_secure_run_of_sim_controllers_recorder_and_swap_as_processes_replays() {
             &endpoint,
         ])
         .args(["--output", "run.mcap"])
-        .stderr(std::fs::File::create(dir.join("record.log")).unwrap())
+        .stderr(Stdio::piped())
         .spawn()
         .unwrap(),
     );
-    std::thread::sleep(Duration::from_millis(800));
+    // The controllers start the run once the recorder says it is recording (and its
+    // subscriptions had a moment to reach the simulator).
+    let recorder_log = common::until_recording(&mut recorder.0);
+    std::thread::sleep(Duration::from_millis(300));
     let control = |how: [&str; 2], id: &str, shadow: bool| {
         let mut c = node(&["control", how[0], how[1], "--connect", &endpoint]);
         c.args(["--policy", "paqs", "--id", id, "--episodes", "2", "--json"]);
@@ -809,12 +812,13 @@ fn a_secure_run_of_sim_controllers_recorder_and_swap_as_processes_replays() {
     std::io::Read::read_to_string(sim.0.stdout.as_mut().unwrap(), &mut out).unwrap();
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["outcomes"].as_array().unwrap().len(), 2, "{v}");
-    std::thread::sleep(Duration::from_millis(300));
+    // A second for the run's last messages to reach the recorder on a loaded machine.
+    std::thread::sleep(Duration::from_secs(1));
     interrupt(&recorder.0);
     assert!(
         wait_with_timeout(&mut recorder.0, Duration::from_secs(10)).success(),
         "the recorder failed: {}",
-        std::fs::read_to_string(dir.join("record.log")).unwrap_or_default()
+        recorder_log.join().unwrap_or_default()
     );
     let recording = dir.join("run.mcap");
     let inspect = common::json(&["inspect", "--json", recording.to_str().unwrap()]);
