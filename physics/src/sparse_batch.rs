@@ -546,48 +546,43 @@ impl LaneCombination {
             count,
         }
     }
-}
 
-/// The lane-varying entries `lane_vals` of `sum_t coef_t op_t` (`coefs[t][l]`, real), term by
-/// term from zero, a term with a zero coefficient skipped on its lane
-/// ([`SparseCombination::evaluate`]; the coefficients' zero imaginary parts enter the products
-/// as there).
-#[inline(always)]
-fn evaluate_lanes(
-    lane_vals: &mut [Lanes],
-    first: &[(usize, C)],
-    terms: &[Vec<(usize, C)>],
-    coefs: &[L],
-) {
-    lane_vals.fill(Lanes::ZERO);
-    let one = C::new(1.0, 0.0);
-    for &(i, v) in first {
-        let w = one * v;
-        let e = &mut lane_vals[i];
-        for l in 0..LANES {
-            e.re[l] += w.re;
-            e.im[l] += w.im;
-        }
-    }
-    for (t, entries) in terms.iter().enumerate() {
-        let c = coefs[t + 1];
-        let live: [bool; LANES] = std::array::from_fn(|l| c[l] != 0.0);
-        if live.iter().all(|&x| x) {
-            for &(i, v) in entries {
-                let e = &mut lane_vals[i];
-                for l in 0..LANES {
-                    e.re[l] += c[l] * v.re - 0.0 * v.im;
-                }
-                for l in 0..LANES {
-                    e.im[l] += c[l] * v.im + 0.0 * v.re;
-                }
+    /// The lane-varying entries `lane_vals` of `sum_t coef_t op_t` (`coefs[t][l]`, real),
+    /// term by term from zero, a term with a zero coefficient skipped on its lane
+    /// ([`SparseCombination::evaluate`]; the coefficients' zero imaginary parts enter the
+    /// products as there).
+    #[inline(always)]
+    fn evaluate(&self, coefs: &[L], lane_vals: &mut [Lanes]) {
+        lane_vals.fill(Lanes::ZERO);
+        let one = C::new(1.0, 0.0);
+        for &(i, v) in &self.first {
+            let w = one * v;
+            let e = &mut lane_vals[i];
+            for l in 0..LANES {
+                e.re[l] += w.re;
+                e.im[l] += w.im;
             }
-        } else if live.iter().any(|&x| x) {
-            for &(i, v) in entries {
-                let e = &mut lane_vals[i];
-                for l in (0..LANES).filter(|&l| live[l]) {
-                    e.re[l] += c[l] * v.re - 0.0 * v.im;
-                    e.im[l] += c[l] * v.im + 0.0 * v.re;
+        }
+        for (t, entries) in self.terms.iter().enumerate() {
+            let c = coefs[t + 1];
+            let live: [bool; LANES] = std::array::from_fn(|l| c[l] != 0.0);
+            if live.iter().all(|&x| x) {
+                for &(i, v) in entries {
+                    let e = &mut lane_vals[i];
+                    for l in 0..LANES {
+                        e.re[l] += c[l] * v.re - 0.0 * v.im;
+                    }
+                    for l in 0..LANES {
+                        e.im[l] += c[l] * v.im + 0.0 * v.re;
+                    }
+                }
+            } else if live.iter().any(|&x| x) {
+                for &(i, v) in entries {
+                    let e = &mut lane_vals[i];
+                    for l in (0..LANES).filter(|&l| live[l]) {
+                        e.re[l] += c[l] * v.re - 0.0 * v.im;
+                        e.im[l] += c[l] * v.im + 0.0 * v.re;
+                    }
                 }
             }
         }
@@ -605,22 +600,30 @@ pub struct SparseBatch {
     etas: Vec<f64>,
     sqrt_etas: Vec<f64>,
     records: Vec<LaneOp>,
+    kernel: BatchKernel,
+    simd: bool,
+}
+
+/// What steps a batch's lanes: the Kraus operator (Rouchon, SSE) or the split SSE's kernel.
+#[derive(Clone, Debug)]
+enum BatchKernel {
+    Kraus(KrausLanes),
+    Split(SplitLanes),
+}
+
+/// The Kraus operator `M` of the Rouchon map and the SSE on the lanes, with the channels'
+/// jumps, the unmeasured dissipators and the scratch of a step.
+#[derive(Clone, Debug)]
+struct KrausLanes {
     jumps: Vec<LaneOp>,
     /// The unmeasured dissipators `L`: `L rho L^dag dt` after the channels' jump terms.
     dissipators: Vec<LaneOp>,
-    /// The Kraus operator on the combination's pattern.
-    kraus: LaneOp,
-    /// For each term after the constant first one: its lane-varying entries `(index, value)`.
-    terms: Vec<Vec<(usize, C)>>,
-    /// The first term's entries on lane-varying slots.
-    first: Vec<(usize, C)>,
+    /// `M`'s combination on its pattern.
+    kraus: LaneCombination,
     lane_vals: Vec<Lanes>,
     coefs: Vec<L>,
     b: Vec<Lanes>,
     out: Vec<Lanes>,
-    /// The split SSE's kernel (`sse-split`), which replaces the Kraus operator.
-    split: Option<Box<SplitLanes>>,
-    simd: bool,
 }
 
 impl SparseBatch {
@@ -642,33 +645,25 @@ impl SparseBatch {
             return None;
         }
         let n = combo.pattern().dim();
-        let LaneCombination {
-            op: kraus,
-            first,
-            terms: lane_terms,
-            count,
-        } = LaneCombination::new(combo);
-        let terms = combo.terms();
+        let kraus = LaneCombination::new(combo);
         let dense = if scheme == Scheme::Rouchon { n * n } else { n };
-        Some(Self {
+        let kernel = KrausLanes {
+            jumps: jumps.iter().map(LaneOp::shared).collect(),
+            dissipators: dissipators.iter().map(LaneOp::shared).collect(),
+            lane_vals: vec![Lanes::ZERO; kraus.count],
+            coefs: vec![[0.0; LANES]; combo.terms().len()],
+            kraus,
+            b: vec![Lanes::ZERO; dense],
+            out: vec![Lanes::ZERO; dense],
+        };
+        Some(Self::with(
             scheme,
             dt,
             n,
-            etas: etas.to_vec(),
-            sqrt_etas: etas.iter().map(|e| e.sqrt()).collect(),
-            records: records.iter().map(LaneOp::shared).collect(),
-            jumps: jumps.iter().map(LaneOp::shared).collect(),
-            dissipators: dissipators.iter().map(LaneOp::shared).collect(),
-            kraus,
-            terms: lane_terms,
-            first,
-            lane_vals: vec![Lanes::ZERO; count],
-            coefs: vec![[0.0; LANES]; terms.len()],
-            b: vec![Lanes::ZERO; dense],
-            out: vec![Lanes::ZERO; dense],
-            split: None,
-            simd: avx2(),
-        })
+            etas,
+            records,
+            BatchKernel::Kraus(kernel),
+        ))
     }
 
     /// The batch of the split SSE (`sse-split`, state vectors of dimension `n`): the
@@ -681,23 +676,28 @@ impl SparseBatch {
         records: &[SparseOp],
         n: usize,
     ) -> Self {
+        let kernel = BatchKernel::Split(split);
+        Self::with(Scheme::SseSplit, dt, n, etas, records, kernel)
+    }
+
+    /// The batch of `kernel`, with what every kernel shares: the scheme, the step, the
+    /// dimension, and the channels' efficiencies and record operators.
+    fn with(
+        scheme: Scheme,
+        dt: f64,
+        n: usize,
+        etas: &[f64],
+        records: &[SparseOp],
+        kernel: BatchKernel,
+    ) -> Self {
         Self {
-            scheme: Scheme::SseSplit,
+            scheme,
             dt,
             n,
             etas: etas.to_vec(),
             sqrt_etas: etas.iter().map(|e| e.sqrt()).collect(),
             records: records.iter().map(LaneOp::shared).collect(),
-            jumps: Vec::new(),
-            dissipators: Vec::new(),
-            kraus: LaneOp::new(vec![0; n + 1], Vec::new(), Vec::new()),
-            terms: Vec::new(),
-            first: Vec::new(),
-            lane_vals: Vec::new(),
-            coefs: Vec::new(),
-            b: Vec::new(),
-            out: Vec::new(),
-            split: Some(Box::new(split)),
+            kernel,
             simd: avx2(),
         }
     }
@@ -796,38 +796,43 @@ impl SparseBatch {
                 dr[j][l] = mean[l] * self.dt + dw[j][l] / self.sqrt_etas[j];
             }
         }
-        if let Some(split) = &mut self.split {
-            split.step(&mut s.entries, lambda, dr, &self.sqrt_etas, self.dt);
-            return;
-        }
-        self.kraus_coefs(lambda, dr);
-        self.evaluate();
-        if PURE {
-            self.sse(&mut s.entries);
-        } else {
-            self.rouchon(&mut s.entries);
+        match &mut self.kernel {
+            BatchKernel::Split(split) => {
+                split.step(&mut s.entries, lambda, dr, &self.sqrt_etas, self.dt)
+            }
+            BatchKernel::Kraus(k) => {
+                k.kraus_coefs(lambda, dr, &self.sqrt_etas, self.dt);
+                k.kraus.evaluate(&k.coefs, &mut k.lane_vals);
+                if PURE {
+                    k.sse(&mut s.entries);
+                } else {
+                    k.rouchon(&mut s.entries, self.n, &self.etas, self.dt);
+                }
+            }
         }
     }
+}
 
+impl KrausLanes {
     /// The Kraus operator's coefficients per lane, as the one-trajectory kernel sets them:
     /// `1, lambda, sqrt(eta_j) dr_j, then dy_j dy_k (dy_j^2 - dt on the diagonal)`.
     #[inline(always)]
-    fn kraus_coefs(&mut self, lambda: &L, dr: &[L]) {
-        let (n, dt) = (dr.len(), self.dt);
+    fn kraus_coefs(&mut self, lambda: &L, dr: &[L], sqrt_etas: &[f64], dt: f64) {
+        let n = dr.len();
         self.coefs[0] = [1.0; LANES];
         self.coefs[1] = *lambda;
         let mut p = 2;
         for j in 0..n {
             for l in 0..LANES {
-                self.coefs[p][l] = self.sqrt_etas[j] * dr[j][l];
+                self.coefs[p][l] = sqrt_etas[j] * dr[j][l];
             }
             p += 1;
         }
         for j in 0..n {
             for k in j..n {
                 for l in 0..LANES {
-                    let dyj = self.sqrt_etas[j] * dr[j][l];
-                    let dyk = self.sqrt_etas[k] * dr[k][l];
+                    let dyj = sqrt_etas[j] * dr[j][l];
+                    let dyk = sqrt_etas[k] * dr[k][l];
                     self.coefs[p][l] = if j == k { dyj * dyj - dt } else { dyj * dyk };
                 }
                 p += 1;
@@ -835,37 +840,28 @@ impl SparseBatch {
         }
     }
 
-    /// The lane-varying entries of the Kraus operator ([`evaluate_lanes`]).
-    #[inline(always)]
-    fn evaluate(&mut self) {
-        evaluate_lanes(&mut self.lane_vals, &self.first, &self.terms, &self.coefs);
-    }
-
     /// `rho' = [M rho M^dag + sum_j (1 - eta_j) dt c_j rho c_j^dag + sum_L dt L rho L^dag] /
     /// Tr[...]` on every lane,
     /// upper triangle first, then mirrored (the one-trajectory `rouchon_dense`).
     #[inline(always)]
-    fn rouchon(&mut self, rho: &mut [Lanes]) {
-        let n = self.n;
+    fn rouchon(&mut self, rho: &mut [Lanes], n: usize, etas: &[f64], dt: f64) {
         let Self {
             kraus,
             jumps,
             dissipators,
-            etas,
             lane_vals,
             b,
             out,
-            dt,
             ..
         } = self;
-        sandwich_upper(kraus, n, rho, lane_vals, 1.0, true, b, out);
+        sandwich_upper(&kraus.op, n, rho, lane_vals, 1.0, true, b, out);
         for (c, &eta) in jumps.iter().zip(etas.iter()) {
             if eta < 1.0 {
-                sandwich_upper(c, n, rho, &[], (1.0 - eta) * *dt, false, b, out);
+                sandwich_upper(c, n, rho, &[], (1.0 - eta) * dt, false, b, out);
             }
         }
         for l in dissipators.iter() {
-            sandwich_upper(l, n, rho, &[], *dt, false, b, out);
+            sandwich_upper(l, n, rho, &[], dt, false, b, out);
         }
         let mut trace = [-0.0; LANES];
         for i in 0..n {
@@ -908,7 +904,7 @@ impl SparseBatch {
             ..
         } = self;
         for (r, o) in out.iter_mut().enumerate() {
-            *o = kraus.row_dot_by_runs(r, psi, lane_vals);
+            *o = kraus.op.row_dot_by_runs(r, psi, lane_vals);
         }
         let sq = dotc(out, out);
         let norm: L = std::array::from_fn(|l| (0.0 + sq.re[l]).sqrt());

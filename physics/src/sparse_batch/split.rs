@@ -4,13 +4,13 @@
 //! Each lane takes its own number of substeps (its bound `||H(lambda_l)||_1 dt` sets them) and
 //! stops its own Taylor series where its own term falls below the tolerance; lanes that have
 //! finished a substep or a series are left alone while the others go on, so every lane runs
-//! exactly the operations it runs alone: `H(lambda)` term by term ([`evaluate_lanes`]), its
+//! exactly the operations it runs alone: `H(lambda)` term by term (`LaneCombination::evaluate`), its
 //! rows summed as the sparse kernel sums them, num-complex's products for the scaling by
 //! `-i tau / k` and for the measurement factor `exp(...)`, and nalgebra's unrolled norms
 //! ([`dotc`]). A lane is therefore bit-identical to the trajectory stepped alone
 //! (`physics/tests/sparse_batch.rs`).
 
-use super::{C, L, LaneCombination, Lanes, dotc, evaluate_lanes};
+use super::{C, L, LaneCombination, Lanes, dotc};
 use crate::qubit_batch::LANES;
 use crate::sparse::SparseCombination;
 use crate::stepper::{SPLIT_MAX_TERMS, SPLIT_THETA, SPLIT_TOLERANCE};
@@ -20,7 +20,7 @@ use crate::stepper::{SPLIT_MAX_TERMS, SPLIT_THETA, SPLIT_TOLERANCE};
 pub(crate) struct SplitLanes {
     /// `H(lambda) = H_drift + sum_k lambda_k H_k` on its pattern.
     hamiltonian: LaneCombination,
-    /// Its lane-varying entries after [`evaluate_lanes`].
+    /// Its lane-varying entries, evaluated each step.
     vals: Vec<Lanes>,
     /// `[1, lambda_1, ...]` per lane.
     coefs: Vec<L>,
@@ -86,7 +86,7 @@ impl SplitLanes {
             self.coefs[1] = *lambda;
         }
         let h = &self.hamiltonian;
-        evaluate_lanes(&mut self.vals, &h.first, &h.terms, &self.coefs);
+        h.evaluate(&self.coefs, &mut self.vals);
         let most = substeps.iter().copied().max().unwrap_or(1);
         for s in 0..most {
             // psi <- sum_k (-i tau H)^k psi / k! on the lanes still in their substeps.
