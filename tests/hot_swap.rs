@@ -104,22 +104,7 @@ fn swap_twenty_times(topology: &Topology, dir: &Path, run: &str) -> Vec<serde_js
     );
     // The controllers start once the recorder has subscribed (it says so), so that it sees
     // episode 0 from its spec on.
-    let stderr = recorder.0.stderr.take().unwrap();
-    let (said, heard) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        use std::io::BufRead;
-        for line in std::io::BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-        {
-            if line.starts_with("recording ") {
-                let _ = said.send(());
-            }
-        }
-    });
-    heard
-        .recv_timeout(Duration::from_secs(20))
-        .expect("the recorder did not start");
+    common::until_recording(&mut recorder.0);
     let control = |id: &str, shadow: bool| {
         let mut args = vec![
             "control",

@@ -20,7 +20,6 @@ use physics::{Controls, EpisodeSpec, ModelSpec, Scheme, Simulator, State, StateD
 use prost::Message;
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, BTreeSet};
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
@@ -219,16 +218,7 @@ fn recorder(endpoint: &str, run: &str, path: &Path) -> Guard {
             .arg(path)
             .stderr(Stdio::piped()),
     );
-    let mut lines = BufReader::new(recorder.0.stderr.take().unwrap()).lines();
-    let said = lines
-        .by_ref()
-        .map_while(Result::ok)
-        .find(|l| l.contains("recording"));
-    assert!(
-        said.is_some(),
-        "the recorder ended before it started recording"
-    );
-    std::thread::spawn(move || lines.for_each(drop));
+    common::until_recording(&mut recorder.0);
     std::thread::sleep(Duration::from_millis(300));
     recorder
 }

@@ -437,10 +437,13 @@ pub fn run_ensemble(
         || (qubit && probe.acts_cheaply());
     let block = if batched { LANES } else { 1 };
     let width = first.controls();
-    let record = |k: usize, run: &EpisodeRun, row: &mut [f64]| {
+    // Episode `k`'s returns, from its row's fidelity curve.
+    let keep_returns = |k: usize, row: &[f64]| {
         if let Ok(mut r) = returns.lock() {
-            r[k] = Returns::of(&run.fidelity);
+            r[k] = Returns::of(&row[..=steps]);
         }
+    };
+    let record = |k: usize, run: &EpisodeRun, row: &mut [f64]| {
         row[..=steps].copy_from_slice(&run.fidelity);
         row[steps + 1..2 * steps + 2].copy_from_slice(&run.energy);
         // The first control of each answer (one per control Hamiltonian).
@@ -450,20 +453,20 @@ pub fn run_ensemble(
         {
             *to = *c;
         }
+        keep_returns(k, row);
     };
     // Lane `l` of a rule block, as `record` writes an episode's run.
     let record_lane = |k: usize, runs: &LaneRuns, l: usize, row: &mut [f64]| {
-        let fidelity: Vec<f64> = runs.fidelity.iter().map(|f| f[l]).collect();
-        if let Ok(mut r) = returns.lock() {
-            r[k] = Returns::of(&fidelity);
+        for (to, f) in row[..=steps].iter_mut().zip(&runs.fidelity) {
+            *to = f[l];
         }
-        row[..=steps].copy_from_slice(&fidelity);
         for (to, e) in row[steps + 1..2 * steps + 2].iter_mut().zip(&runs.energy) {
             *to = e[l];
         }
         for (to, c) in row[2 * steps + 2..].iter_mut().zip(&runs.controls) {
             *to = c[l];
         }
+        keep_returns(k, row);
     };
     let acc = run_parallel_blocks(
         traj,
