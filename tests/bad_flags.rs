@@ -365,13 +365,14 @@ fn other_subcommands_check_their_numbers() {
     // The anchor alone is an objective: there the flags pass and the missing data are what
     // fails.
     let missing = ["train", "--data", "missing", "-o", "never"];
-    let cases: [(&[&str], &[&str]); 7] = [
+    let cases: [(&[&str], &[&str]); 8] = [
         (&["--shards", "0"], &["--shards", "at least 1"]),
         (
             &["--batch", "4", "--shards", "5"],
             &["--shards 5", "--batch 4"],
         ),
         (&["--regret-weight", "-1"], &["--regret-weight"]),
+        (&["--rotation-weight", "-1"], &["--rotation-weight"]),
         (&["--anchor-weight", "-1"], &["--anchor-weight"]),
         (
             &["--cross-entropy-weight", "0", "--anchor-weight", "1"],

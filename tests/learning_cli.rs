@@ -476,6 +476,55 @@ fn shipped_models_serve_their_target_only() {
     assert_eq!(learning::shipped::SHIPPED.len(), 7);
 }
 
+/// A folder in the working directory named like a shipped model but holding no checkpoint (a
+/// dataset written to `cavity/`) does not hide the shipped model: `--weights cavity` and the
+/// cavity scenario's defaults load the shipped networks; `./cavity` means the folder.
+#[test]
+fn a_data_folder_named_like_a_shipped_model_does_not_hide_it() {
+    let dir = std::env::temp_dir().join(format!("qloop-shadow-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("cavity")).unwrap();
+    std::fs::create_dir_all(dir.join("cavity-gru")).unwrap();
+    let run = |args: &[&str]| {
+        common::qloop()
+            .current_dir(&dir)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let out = run(&[
+        "eval",
+        "--scenario",
+        "cavity",
+        "--policy",
+        "transformer,gru",
+        "--trajectories",
+        "2",
+        "--timing-episodes",
+        "0",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = run(&[
+        "eval",
+        "--scenario",
+        "cavity",
+        "--policy",
+        "transformer",
+        "--weights",
+        "./cavity",
+        "--trajectories",
+        "2",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("model.json"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The on-policy path end to end: a tiny transformer drives episodes (`qloop dataset
 /// --driver`), then fine-tunes on them with the regret loss against the optimum, the anchor,
 /// its own decoder tokens and two gradient shards; the regret it is validated on falls.
@@ -572,6 +621,65 @@ fn a_transformer_fine_tunes_on_the_regret_over_its_own_episodes() {
     assert!(first > 0.0 && first < 1.0, "{first}");
     assert!(best < first, "the regret did not fall: {first} -> {best}");
     assert!(tuned.join("model.safetensors").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The rotation loss trains a strided transformer on the qubit and a cavity mode: on its own
+/// (`--cross-entropy-weight 0`, so validation scores it too) it is a reduced fidelity given up,
+/// between 0 and 1, and it falls.
+#[test]
+fn a_strided_cavity_transformer_trains_on_the_rotation_loss() {
+    let dir = std::env::temp_dir().join(format!("qloop-learn-rotation-{}", std::process::id()));
+    let (data, model) = (dir.join("data"), dir.join("model"));
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    json(&[
+        "dataset",
+        "--model",
+        "qubit-cavity",
+        "--out",
+        &s(&data),
+        "--trajectories",
+        "40",
+        "--steps",
+        "60",
+        "--seed",
+        "3",
+        "--json",
+    ]);
+    let t = json(&[
+        "train",
+        "--data",
+        &s(&data),
+        "--out",
+        &s(&model),
+        "--preset",
+        "tiny",
+        "--stride",
+        "10",
+        "--record-only",
+        "--cross-entropy-weight",
+        "0",
+        "--rotation-weight",
+        "1",
+        "--max-steps",
+        "30",
+        "--eval-every",
+        "10",
+        "--batch",
+        "8",
+        "--lr",
+        "3e-3",
+        "--json",
+    ]);
+    let (first, best) = (
+        t["initial_val_loss"].as_f64().unwrap(),
+        t["best_val_loss"].as_f64().unwrap(),
+    );
+    assert!(first > 0.0 && first < 1.0, "{first}");
+    assert!(
+        best < first,
+        "the rotation loss did not fall: {first} -> {best}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -19,6 +19,28 @@ fn checkpoint_dir(path: &Path) -> &Path {
     }
 }
 
+/// Where `name` is to be read from a folder: where it exists, unless it is also a shipped
+/// model's name and the folder holds no checkpoint (`model.json`): a data folder called
+/// `cavity` in the working directory does not hide the shipped `cavity`. A checkpoint folder
+/// of a shipped model's name wins, with a warning.
+fn local_checkpoint(name: &str) -> Option<&Path> {
+    let path = Path::new(name);
+    if !path.exists() {
+        return None;
+    }
+    if shipped(name).is_none() {
+        return Some(path);
+    }
+    if checkpoint_dir(path).join("model.json").is_file() {
+        tracing::warn!(
+            "the checkpoint folder {name:?} hides the shipped model of that name (give ./{name} to say you mean the folder)"
+        );
+        Some(path)
+    } else {
+        None
+    }
+}
+
 /// The names of the shipped models of `policy` (`None`: all).
 fn shipped_names(policy: Option<&str>) -> String {
     SHIPPED
@@ -33,8 +55,7 @@ fn shipped_names(policy: Option<&str>) -> String {
 /// the name of a shipped model; `None` is the shipped default ([`DEFAULT_MODEL`]).
 pub fn load_transformer(weights: Option<&str>) -> Result<TransformerPolicy> {
     let name = weights.unwrap_or(DEFAULT_MODEL);
-    let path = Path::new(name);
-    if path.exists() {
+    if let Some(path) = local_checkpoint(name) {
         let dir = checkpoint_dir(path);
         return TransformerPolicy::load(dir).map_err(|e| {
             e.loading(format!(
@@ -61,8 +82,7 @@ pub const DEFAULT_RECURRENT: &str = "cavity";
 pub fn load_recurrent(kind: RecurrentKind, weights: Option<&str>) -> Result<RecurrentPolicy> {
     let default = format!("{DEFAULT_RECURRENT}-{kind}");
     let name = weights.unwrap_or(&default);
-    let path = Path::new(name);
-    if !path.exists() {
+    let Some(path) = local_checkpoint(name) else {
         return match shipped(name) {
             Some(m) if m.policy == kind.name() => m.recurrent(),
             _ => Err(LearningError::Weights(format!(
@@ -70,7 +90,7 @@ pub fn load_recurrent(kind: RecurrentKind, weights: Option<&str>) -> Result<Recu
                 shipped_names(Some(kind.name()))
             ))),
         };
-    }
+    };
     let dir = checkpoint_dir(path);
     let p = RecurrentPolicy::load(dir)
         .map_err(|e| e.loading(format!("loading {kind} weights from {}", dir.display())))?;

@@ -92,6 +92,14 @@ pub struct GreedyConfig {
     /// drive). A grid over the bounds ([`GreedyConfig::grid`] points) refined by
     /// golden-section search; models of dimension <= 64. Default `false`.
     pub lookahead: bool,
+    /// With `hold > 1` (`greedy=hold:<S>+whole`): choose the rotation of the whole held
+    /// interval, `theta` in `S [lambda_min dt, lambda_max dt]`, and hold `theta / (S dt)`,
+    /// instead of the one-interval rotation held `S` times (which overshoots where the best
+    /// rotation is smaller than `S` intervals at the bound). This is the rule the rotation loss
+    /// (`qloop train --rotation-weight`) scores a stride-`S` network against. Not with
+    /// `lookahead` or several controls. Default `false`.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub whole: bool,
 }
 
 impl Default for GreedyConfig {
@@ -104,6 +112,7 @@ impl Default for GreedyConfig {
             hold: 1,
             compensate: true,
             lookahead: false,
+            whole: false,
         }
     }
 }
@@ -208,7 +217,7 @@ impl Greedy {
         let solver = if model.dim() == 2 && !self.config.force_numeric {
             Solver::Bloch(BlochRotation::new(&hc, &p))
         } else {
-            let (tmin, tmax) = bounds.theta();
+            let (tmin, tmax) = self.theta_range(&bounds);
             Solver::Numeric(Box::new(NumericSearch::new(
                 &hc,
                 &p,
@@ -315,6 +324,18 @@ impl Policy for Greedy {
                 self.name.clone(),
                 "hold needs at least 1 interval".to_string(),
             ));
+        }
+        if self.config.whole && (self.config.hold < 2 || self.config.lookahead) {
+            return Err(PolicyError::InvalidName(
+                self.name.clone(),
+                "whole chooses one rotation for a held interval: it needs hold:<S> with S >= 2, and does not combine with lookahead".to_string(),
+            ));
+        }
+        if self.config.whole && spec.controls() > 1 {
+            return Err(PolicyError::Unsupported {
+                policy: self.name.clone(),
+                reason: "whole is built for one control".into(),
+            });
         }
         if self.config.grid < 2 {
             return Err(PolicyError::InvalidName(
@@ -459,7 +480,7 @@ impl Greedy {
             }
             _ => state,
         };
-        let (tmin, tmax) = p.bounds.theta();
+        let (tmin, tmax) = self.config.theta_range(&p.bounds);
         let theta = match (&mut p.lookahead, &mut p.solver) {
             (Some((propagator, projector)), _) => {
                 if let Some(m) = &p.moving {
@@ -485,9 +506,31 @@ impl Greedy {
                 s.maximise(tmin, tmax)
             }
         };
-        let control = p.bounds.control(theta, &self.name)?;
+        let control = p
+            .bounds
+            .control(theta / self.config.span() as f64, &self.name)?;
         self.held = Some(control);
         Ok(control)
+    }
+
+    /// The feasible rotation angles of one decision ([`GreedyConfig::theta_range`]).
+    fn theta_range(&self, bounds: &Bounds) -> (f64, f64) {
+        self.config.theta_range(bounds)
+    }
+}
+
+impl GreedyConfig {
+    /// The intervals one decision's rotation spans: `hold` with [`GreedyConfig::whole`], else 1.
+    fn span(&self) -> usize {
+        if self.whole { self.hold } else { 1 }
+    }
+
+    /// The feasible rotation angles of one decision: the bounds' over one interval, times
+    /// [`GreedyConfig::span`].
+    fn theta_range(&self, bounds: &Bounds) -> (f64, f64) {
+        let (lo, hi) = bounds.theta();
+        let s = self.span() as f64;
+        (s * lo, s * hi)
     }
 }
 
@@ -869,6 +912,7 @@ impl crate::registry::Analytic for Greedy {
                 "joint" => c.reduced = false,
                 "uncompensated" => c.compensate = false,
                 "lookahead" => c.lookahead = true,
+                "whole" => c.whole = true,
                 v if v.starts_with("eps:") => {
                     c.assume_eps = Some(crate::registry::finite("the assumed eps", &v[4..])?);
                 }
@@ -885,7 +929,7 @@ impl crate::registry::Analytic for Greedy {
                 }
                 v => {
                     return Err(format!(
-                        "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum), eps:<value> (the detuning its filter assumes) hold:<intervals> (decide once per that many intervals) uncompensated (under a loop delay, decide on the filter state as if there were none) or lookahead (the fidelity at the end of the acting interval under the whole dynamics), joined by '+' (e.g. joint+hold:10), got {v:?}"
+                        "greedy takes reduced (the qubit's reduced fidelity, the default), joint (the overlap with the target times the mode's vacuum), eps:<value> (the detuning its filter assumes) hold:<intervals> (decide once per that many intervals) whole (with hold, one rotation for the whole held interval) uncompensated (under a loop delay, decide on the filter state as if there were none) or lookahead (the fidelity at the end of the acting interval under the whole dynamics), joined by '+' (e.g. joint+hold:10), got {v:?}"
                     ));
                 }
             }
@@ -902,6 +946,9 @@ impl crate::registry::Analytic for Greedy {
         }
         if config.hold > 1 {
             parts.push(format!("hold:{}", config.hold));
+        }
+        if config.whole {
+            parts.push("whole".to_string());
         }
         if !config.compensate {
             parts.push("uncompensated".to_string());

@@ -117,8 +117,16 @@ fn print_tables(report: &Report) {
             .iter()
             .find_map(|p| p.paired.as_ref().map(|q| q.against.clone()))
             .unwrap_or_default();
+        // The policy column fits the longest name (`transformer@<folder>`, `greedy=hold:10+whole`).
+        let w = sc
+            .policies
+            .iter()
+            .map(|p| p.policy.chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(14);
         println!(
-            "{:<14} {:>17} {:>17} {:>17} {:>17} {:>10}{thr}",
+            "{:<w$} {:>17} {:>17} {:>17} {:>17} {:>10}{thr}",
             "policy",
             "time-avg F",
             "final F",
@@ -142,7 +150,7 @@ fn print_tables(report: &Report) {
                 None => ("-".to_string(), "-".to_string()),
             };
             println!(
-                "{:<14} {:>17} {:>17} {:>17} {:>17} {:>10.4}{times}",
+                "{:<w$} {:>17} {:>17} {:>17} {:>17} {:>10.4}{times}",
                 p.policy,
                 pm(&p.average_fidelity),
                 pm(&p.final_fidelity),

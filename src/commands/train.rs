@@ -88,6 +88,13 @@ pub struct TrainArgs {
     /// the network itself (`qloop dataset --driver transformer`) trains on the objective.
     #[arg(long = "regret-weight", default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
     pub regret_weight: f64,
+    /// Weight of the rotation loss, added to the objective, >= 0 (transformer, any stride,
+    /// the qubit or qubit-cavity data): at each decision, the reduced fidelity the network's
+    /// control distribution gives up right after its held rotation against the best bin, in
+    /// the filter state of the data. It is the greedy rule's own objective, so beside the
+    /// cross-entropy it weights each decision by what a wrong control costs.
+    #[arg(long = "rotation-weight", default_value_t = 0.0, allow_hyphen_values = true, value_parser = flags::finite)]
+    pub rotation_weight: f64,
     /// Weight of the anchor, the cross-entropy to the controls the data applied, >= 0: on
     /// data the network drove itself, a trust region that keeps it near the driving policy
     /// while --regret-weight improves it (transformer, stride 1).
@@ -142,12 +149,17 @@ fn check(args: &TrainArgs) -> Result<()> {
     flags::non_negative("cross-entropy-weight", args.cross_entropy_weight)?;
     flags::non_negative("fidelity-weight", args.fidelity_weight)?;
     flags::non_negative("regret-weight", args.regret_weight)?;
+    flags::non_negative("rotation-weight", args.rotation_weight)?;
     flags::non_negative("anchor-weight", args.anchor_weight)?;
-    if args.cross_entropy_weight + args.fidelity_weight + args.regret_weight + args.anchor_weight
+    if args.cross_entropy_weight
+        + args.fidelity_weight
+        + args.regret_weight
+        + args.rotation_weight
+        + args.anchor_weight
         <= 0.0
     {
         bail!(
-            "--cross-entropy-weight, --fidelity-weight, --regret-weight and --anchor-weight are all 0: nothing to train on"
+            "--cross-entropy-weight, --fidelity-weight, --regret-weight, --rotation-weight and --anchor-weight are all 0: nothing to train on"
         );
     }
     flags::at_least("batch", args.batch as u64, 1)?;
@@ -281,6 +293,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         cross_entropy_weight: args.cross_entropy_weight,
         fidelity_weight: args.fidelity_weight,
         regret_weight: args.regret_weight,
+        rotation_weight: args.rotation_weight,
         anchor_weight: args.anchor_weight,
         own_tokens: args.own_tokens,
         shards: args.shards,

@@ -82,6 +82,11 @@ pub struct TrainConfig {
     /// Weight of the regret loss against the optimum ([`crate::training::regret_loss`]) added
     /// to the objective; 0 (the default) leaves it out.
     pub regret_weight: f64,
+    /// Weight of the rotation loss ([`crate::training::rotation_loss`]: the reduced fidelity
+    /// each decision's held rotation gives up against the best bin, in the data's filter
+    /// state) added to the objective; any stride, the qubit or the qubit and a cavity mode. 0
+    /// (the default) leaves it out.
+    pub rotation_weight: f64,
     /// Weight of the anchor: the cross-entropy to the bins of the controls the data applied.
     /// On data the network drove itself it keeps the network near the policy that drove
     /// (a trust region for the regret loss, whose gradient is small and leaves most of the
@@ -131,6 +136,7 @@ impl Default for TrainConfig {
             cross_entropy_weight: 1.0,
             fidelity_weight: 0.0,
             regret_weight: 0.0,
+            rotation_weight: 0.0,
             anchor_weight: 0.0,
             own_tokens: 0,
             shards: 1,
@@ -154,6 +160,8 @@ pub struct Loss {
     pub fidelity: f64,
     /// The regret loss against the optimum.
     pub regret: f64,
+    /// The rotation loss (the greedy rule's objective per bin).
+    pub rotation: f64,
     /// The cross-entropy to the bins of the controls the data applied (the driver's).
     pub anchor: f64,
     /// Passes of the network's own argmax fed back as its decoder tokens (0: the data's
@@ -167,12 +175,19 @@ impl Loss {
         cross_entropy: 1.0,
         fidelity: 0.0,
         regret: 0.0,
+        rotation: 0.0,
         anchor: 0.0,
         own_tokens: 0,
     };
 
     /// Whether the objective has any term beside the cross-entropy.
     pub fn beyond_cross_entropy(&self) -> bool {
+        self.fidelity != 0.0 || self.regret != 0.0 || self.anchor != 0.0 || self.rotation != 0.0
+    }
+
+    /// Whether the objective has a term built for stride 1 only (the fidelity, regret and
+    /// anchor losses; the cross-entropy and the rotation loss take any stride).
+    pub fn needs_stride_one(&self) -> bool {
         self.fidelity != 0.0 || self.regret != 0.0 || self.anchor != 0.0
     }
 
@@ -182,6 +197,7 @@ impl Loss {
             ("cross_entropy_weight", self.cross_entropy),
             ("fidelity_weight", self.fidelity),
             ("regret_weight", self.regret),
+            ("rotation_weight", self.rotation),
             ("anchor_weight", self.anchor),
         ] {
             if !(w.is_finite() && w >= 0.0) {
@@ -190,7 +206,7 @@ impl Loss {
                 )));
             }
         }
-        if self.cross_entropy + self.fidelity + self.regret + self.anchor <= 0.0 {
+        if self.cross_entropy + self.fidelity + self.regret + self.rotation + self.anchor <= 0.0 {
             return Err(LearningError::Config(
                 "every loss weight is 0: the objective is empty".into(),
             ));
@@ -206,6 +222,7 @@ impl TrainConfig {
             cross_entropy: self.cross_entropy_weight,
             fidelity: self.fidelity_weight,
             regret: self.regret_weight,
+            rotation: self.rotation_weight,
             anchor: self.anchor_weight,
             own_tokens: self.own_tokens,
         }

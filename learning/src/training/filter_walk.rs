@@ -1,11 +1,11 @@
-//! The qubit filter along a stored trajectory, shared by the losses that score every bin's
-//! control from the state the network decides in ([`super::fidelity_loss`],
-//! [`super::regret_loss`]).
+//! The filter along a stored trajectory, shared by the losses that score every bin's control
+//! from the state the network decides in ([`super::fidelity_loss`], [`super::regret_loss`],
+//! [`super::rotation_loss`]).
 
 use crate::data::dataset::Dataset;
 use crate::error::{LearningError, Result};
 use physics::models::{Model, ModelSpec, QubitParams};
-use physics::{Filter, Scheme, State};
+use physics::{Filter, Keep, Scheme, State, partial_trace};
 
 /// The bare qubit the filter of `data` assumes (its efficiency, bias and decay rate).
 pub fn qubit_model(data: &Dataset) -> Result<Box<dyn Model>> {
@@ -25,6 +25,34 @@ pub fn qubit_model(data: &Dataset) -> Result<Box<dyn Model>> {
     .build()?)
 }
 
+/// The model the data were generated on, for the filters of the built-in qubit and of the
+/// qubit and a cavity mode (a model file's data are refused: its control need not be the
+/// qubit's `sx / 2`).
+pub fn data_model(data: &Dataset) -> Result<Box<dyn Model>> {
+    if data.config.custom.is_some() {
+        return Err(LearningError::Config(
+            "this loss follows the built-in qubit's or qubit-cavity's filter; the data are of a model file"
+                .into(),
+        ));
+    }
+    Ok(data.config.model().build()?)
+}
+
+/// The reduced qubit's Bloch vector of `state`: the qubit's own on the bare qubit, the first
+/// factor's (the mode traced out) on the qubit and a cavity mode.
+pub fn reduced_bloch(state: &State) -> Result<[f64; 3]> {
+    let d = state.dim();
+    if d == 2 {
+        return Ok(state.bloch_vector()?);
+    }
+    let rho = partial_trace(&state.to_density(), 2, d / 2, Keep::First)?;
+    Ok([
+        2.0 * rho[(1, 0)].re,
+        2.0 * rho[(1, 0)].im,
+        (rho[(0, 0)] - rho[(1, 1)]).re,
+    ])
+}
+
 /// The initial state of the stored features ([`crate::data::dataset::rho_features`]): `Re rho`
 /// row-major then `Im rho`, as a Bloch vector shortened to the unit ball (f32 rounding).
 pub fn state_of_features(f: &[f32]) -> Result<State> {
@@ -41,7 +69,7 @@ pub fn state_of_features(f: &[f32]) -> Result<State> {
 }
 
 /// Runs the filter of `model` (Rouchon, the data's step) along trajectory `i` of `data`: from
-/// the stored initial state, with the controls applied (0 over interval 0) and the stored
+/// the stored initial state (the qubit's, with the mode in vacuum on the cavity model), with the controls applied (0 over interval 0) and the stored
 /// record, calling `visit(t, rho_{t+1})` after the record of interval `t`, the state control
 /// `t` is decided in.
 pub fn walk(
@@ -62,7 +90,11 @@ pub fn walk(
         ));
     }
     let t_len = data.steps;
-    let rho0 = state_of_features(&data.rho0[8 * i..8 * i + 8])?;
+    let qubit = state_of_features(&data.rho0[8 * i..8 * i + 8])?;
+    let rho0 = match &data.config.cavity {
+        Some(mode) => qubit.tensor(&State::basis(mode.d, 0)?),
+        None => qubit,
+    };
     let mut filter = Filter::new(model, Scheme::Rouchon, data.config.dt, rho0)?;
     for t in 0..t_len {
         let applied = if t == 0 {

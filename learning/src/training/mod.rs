@@ -1,9 +1,10 @@
 //! Training, apart from the networks: supervised training on teacher data ([`supervised`],
 //! with the transformer's objective in [`transformer`] and the recurrent networks' in
 //! [`recurrent`]), its hyper-parameters ([`config`]), the optimisers ([`optim`]), the fidelity
-//! loss ([`fidelity_loss`]) and the regret loss against the optimum ([`regret_loss`]), both
-//! over the filter along a stored trajectory ([`filter_walk`]), seeded initialisation ([`init`]) and the iterative refinement of
-//! the decision transformer ([`refine`]).
+//! loss ([`fidelity_loss`]), the regret loss against the optimum ([`regret_loss`]) and the
+//! rotation loss ([`rotation_loss`]), all over the filter along a stored trajectory
+//! ([`filter_walk`]), seeded initialisation ([`init`]) and the iterative refinement of the
+//! decision transformer ([`refine`]).
 
 pub mod config;
 #[cfg(test)]
@@ -15,6 +16,7 @@ pub mod optim;
 pub mod recurrent;
 pub mod refine;
 pub mod regret_loss;
+pub mod rotation_loss;
 pub mod supervised;
 pub mod transformer;
 

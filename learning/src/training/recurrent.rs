@@ -126,8 +126,8 @@ impl TrainNet for RecurrentNet {
         all
     }
 
-    /// The mean cross-entropy of the controls `idx` (times its weight); the fidelity and
-    /// regret losses are the transformer's only (an error when either weight is set).
+    /// The mean cross-entropy of the controls `idx` (times its weight); the fidelity, regret,
+    /// rotation and anchor losses are the transformer's only (an error when a weight is set).
     fn objective(
         &self,
         data: &Dataset,
@@ -138,7 +138,7 @@ impl TrainNet for RecurrentNet {
         if loss.beyond_cross_entropy() || loss.cross_entropy != 1.0 {
             return Err(LearningError::Config(
                 "the recurrent networks train on the cross-entropy alone (weight 1); the \
-                 fidelity and regret losses are the transformer's"
+                 fidelity, regret, rotation and anchor losses are the transformer's"
                     .into(),
             ));
         }

@@ -1,9 +1,10 @@
 //! Supervised training of the transformer ([`crate::transformer::PolicyNet`]): its config for
 //! a dataset, the teacher-forced batches (strided or not) and the objective (cross-entropy, the
-//! fidelity loss and the regret loss, weighted).
+//! fidelity loss, the regret loss and the rotation loss, weighted).
 
 use super::fidelity_loss::{expected_fidelity_loss, next_fidelities};
 use super::regret_loss::{action_values, expected_regret_loss, regrets};
+use super::rotation_loss::{expected_rotation_loss, rotation_regrets};
 use super::{Loss, TrainNet};
 use crate::data::dataset::{Dataset, per_step_shape};
 use crate::error::{LearningError, Result};
@@ -194,8 +195,9 @@ pub fn loss_on(net: &PolicyNet, data: &Dataset, idx: &[usize]) -> Result<Tensor>
 }
 
 /// The training objective on the trajectories `idx` of `data`: the mean cross-entropy, the
-/// fidelity loss ([`crate::training::fidelity_loss`]) and the regret loss
-/// ([`crate::training::regret_loss`]), weighted by `loss` (a term of weight 0 is skipped).
+/// fidelity loss ([`crate::training::fidelity_loss`]), the regret loss
+/// ([`crate::training::regret_loss`]) and the rotation loss
+/// ([`crate::training::rotation_loss`]), weighted by `loss` (a term of weight 0 is skipped).
 pub fn objective(
     net: &PolicyNet,
     data: &Dataset,
@@ -204,15 +206,16 @@ pub fn objective(
     dev: &Device,
 ) -> Result<Tensor> {
     let stride = net.config().stride;
-    if loss.beyond_cross_entropy() && stride != 1 {
+    if loss.needs_stride_one() && stride != 1 {
         return Err(LearningError::Config(
             "the fidelity, regret and anchor losses are built for stride 1".into(),
         ));
     }
-    if (loss.fidelity != 0.0 || loss.regret != 0.0) && (data.channels() > 1 || data.controls() > 1)
+    if (loss.fidelity != 0.0 || loss.regret != 0.0 || loss.rotation != 0.0)
+        && (data.channels() > 1 || data.controls() > 1)
     {
         return Err(LearningError::Config(
-            "the fidelity and regret losses are built for one record channel and one control"
+            "the fidelity, regret and rotation losses are built for one record channel and one control"
                 .into(),
         ));
     }
@@ -246,6 +249,11 @@ pub fn objective(
         let table = regrets(data, &action_values(data)?, idx)?;
         let rl = expected_regret_loss(&logits, &table, dev)?;
         terms.push(weighted(rl, loss.regret)?);
+    }
+    if loss.rotation != 0.0 {
+        let table = rotation_regrets(data, idx, stride)?;
+        let rl = expected_rotation_loss(&logits, &table, dev)?;
+        terms.push(weighted(rl, loss.rotation)?);
     }
     let mut terms = terms.into_iter();
     let first = terms

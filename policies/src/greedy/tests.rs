@@ -394,3 +394,79 @@ fn the_phase_rounding_is_f64_round() {
         }
     }
 }
+
+/// `greedy=hold:S+whole` decides once per `S` intervals, on the same filter as plain greedy,
+/// the control whose rotation over all `S` intervals is best: at every decision its `S lambda
+/// dt` is at least as good as every angle of a fine grid over `S [lambda_min dt, lambda_max dt]`,
+/// each evaluated with the exact unitary on that filter's state (the closed form on the qubit,
+/// the numeric search on the cavity); and somewhere it chooses less than the bound, where
+/// `hold:S` alone would hold the bound and overshoot.
+#[test]
+fn a_whole_hold_rotates_best_over_the_held_interval() {
+    let s = 5usize;
+    let cavity = EpisodeSpec {
+        model: physics::ModelSpec::QubitCavity(QubitCavityParams {
+            d: 4,
+            ..Default::default()
+        }),
+        initial: physics::StateData::from_state(
+            &State::from_bloch([0.0, 0.0, 1.0])
+                .unwrap()
+                .tensor(&State::basis(4, 0).unwrap()),
+        ),
+        steps: 60,
+        ..qubit_spec(60)
+    };
+    for spec in [qubit_spec(60), cavity] {
+        let cfg = <Greedy as crate::registry::Analytic>::parse(Some("hold:5+whole")).unwrap();
+        assert!(cfg.whole && cfg.hold == s);
+        let mut whole = Greedy::new(cfg);
+        assert_eq!(whole.name(), "greedy=hold:5+whole");
+        let mut plain = Greedy::default();
+        whole.reset(&spec).unwrap();
+        plain.reset(&spec).unwrap();
+        let model = spec.model.build().unwrap();
+        let hc = model.h_control().to_dense();
+        let p = target_projector(model.as_ref(), &spec.target, true, "t").unwrap();
+        let (lo, hi) = (
+            spec.lambda_min * spec.dt * s as f64,
+            spec.lambda_max * spec.dt * s as f64,
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let (mut applied, mut inside) = (0.0_f64, 0);
+        for step in 0..60u64 {
+            let dr = [0.3 * (rng.random::<f64>() - 0.5)];
+            let obs = Observation {
+                step,
+                dr: &dr,
+                applied: applied.into(),
+            };
+            let w = whole.act(&obs).unwrap();
+            plain.act(&obs).unwrap();
+            if (step + 1) % s as u64 != 0 {
+                assert_eq!(w.to_bits(), applied.to_bits(), "step {step}: held");
+            } else {
+                let rho = plain.filter().unwrap().state().to_density();
+                let f = exact_fidelity(&hc, &p, &rho, w * spec.dt * s as f64);
+                for i in 0..=400 {
+                    let u = lo + (hi - lo) * i as f64 / 400.0;
+                    let g = exact_fidelity(&hc, &p, &rho, u);
+                    assert!(f >= g - 1e-9, "step {step}: F({w}) = {f} < {g} at {u}");
+                }
+                if w.abs() < spec.lambda_max - 1e-9 {
+                    inside += 1;
+                }
+            }
+            applied = w;
+        }
+        assert!(inside > 0, "{}: never inside the bounds", model.name());
+    }
+    let parse = <Greedy as crate::registry::Analytic>::parse;
+    let mut lone = Greedy::new(parse(Some("whole")).unwrap());
+    assert!(
+        lone.reset(&qubit_spec(10))
+            .unwrap_err()
+            .to_string()
+            .contains("S >= 2")
+    );
+}
