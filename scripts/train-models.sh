@@ -87,10 +87,20 @@ stages() {
   done
   rm -rf "$out" && cp -r "$from" "$out"
 }
+# The transformer's last stage: 1500 steps on the data of greedy=hold:10+whole (the teacher
+# deciding once per 10 steps, one rotation for the whole held interval, which beats per-step
+# greedy on the cavity) with the rotation loss alone (--cross-entropy-weight 0
+# --rotation-weight 1, so the best checkpoint is chosen on it), lr 3e-4.
 if pick cavity; then
   cavity_data
   fig2_stage1
-  stages "$CAVITY_TRANSFORMER_STAGES" models/cavity "$FIG2_1" --stride 10 --batch 8
+  stages "$CAVITY_TRANSFORMER_STAGES" "$DATA/stages/cavity-greedy" "$FIG2_1" --stride 10 --batch 8
+  [[ -f $DATA/cavity-whole/metadata.json ]] || $QLOOP dataset --model qubit-cavity -o "$DATA/cavity-whole" \
+    --trajectories 2000 --seed 1 --teacher greedy=hold:10+whole
+  $QLOOP train --data "$DATA/cavity-whole" -o "$DATA/stages/cavity-whole" --init-from "$DATA/stages/cavity-greedy" \
+    --stride 10 --batch 8 --record-only --readout mean --seed 5 --max-steps 1500 --eval-every 100 \
+    --cross-entropy-weight 0 --rotation-weight 1 --lr 3e-4
+  rm -rf models/cavity && cp -r "$DATA/stages/cavity-whole" models/cavity
 fi
 for cell in gru rnn; do
   if pick "cavity-$cell"; then

@@ -76,7 +76,7 @@ pub const SHIPPED: &[ShippedModel] = &[
     shipped!(
         "cavity",
         "transformer",
-        "the qubit + cavity mode (g 0.5, d 6, kappa 0.2, eta 0.7), 2000-step episodes, one token per 10 steps, record only, fine-tuned from the first stage of qubit-fig2"
+        "the qubit + cavity mode (g 0.5, d 6, kappa 0.2, eta 0.7), 2000-step episodes, one token per 10 steps, record only, fine-tuned from the first stage of qubit-fig2 on greedy data, then on greedy=hold:10+whole data with the rotation loss"
     ),
     shipped!(
         "cavity-gru",
