@@ -43,11 +43,16 @@ struct Attacked {
     took: Duration,
 }
 
+/// What an intruder sends once its subscriber is declared: the run starts after it (or after
+/// the intruder drops it), so that a loaded machine cannot let a whole episode pass before the
+/// intruder listens.
+type Ready = std::sync::mpsc::Sender<()>;
+
 /// Serves `specs` to a greedy controller node while `intruder` runs on its own client session.
 fn run_under_attack(
     run: &str,
     specs: &[EpisodeSpec],
-    intruder: impl FnOnce(Session, RunKeys) + Send + 'static,
+    intruder: impl FnOnce(Session, RunKeys, Ready) + Send + 'static,
 ) -> Attacked {
     run_policy_under_attack(run, specs, build(&greedy()), intruder)
 }
@@ -63,7 +68,7 @@ fn run_policy_under_attack(
     run: &str,
     specs: &[EpisodeSpec],
     policy: Box<dyn Policy>,
-    intruder: impl FnOnce(Session, RunKeys) + Send + 'static,
+    intruder: impl FnOnce(Session, RunKeys, Ready) + Send + 'static,
 ) -> Attacked {
     let endpoint = loopback_endpoint(free_loopback_port().unwrap());
     let sim_session = ZenohOptions::listening(&endpoint).open().unwrap();
@@ -80,7 +85,12 @@ fn run_policy_under_attack(
     let controller =
         std::thread::spawn(move || serve_controller(&ctrl_session, &ccfg, policy, None));
     let evil_keys = keys.clone();
-    let evil = std::thread::spawn(move || intruder(evil_session, evil_keys));
+    let (ready, listening) = std::sync::mpsc::channel();
+    let evil = std::thread::spawn(move || intruder(evil_session, evil_keys, ready));
+    // Until the intruder listens (or gives up), and then a moment for its subscriber's
+    // declaration to reach the simulator's session, which routes.
+    let _ = listening.recv_timeout(Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(100));
     let cfg = SimConfig {
         keys,
         clock: ClockMode::Lockstep {
@@ -143,10 +153,12 @@ fn rejections(r: &EpisodeReport) -> BTreeMap<String, u32> {
         .collect()
 }
 
-/// Calls `on` with each measurement the intruder sees until it returns false or `limit` passes.
+/// Calls `on` with each measurement the intruder sees until it returns false or `limit` passes
+/// (saying `ready` once it listens).
 fn watch_measurements(
     session: &Session,
     keys: &RunKeys,
+    ready: Ready,
     limit: Duration,
     mut on: impl FnMut(&v1::Measurement) -> bool,
 ) {
@@ -154,6 +166,7 @@ fn watch_measurements(
         .declare_subscriber(keys.measurement())
         .wait()
         .unwrap();
+    let _ = ready.send(());
     let deadline = Instant::now() + limit;
     while Instant::now() < deadline {
         let Ok(Some(s)) = sub.recv_timeout(Duration::from_millis(200)) else {
@@ -175,9 +188,9 @@ fn put(session: &Session, key: &str, payload: Vec<u8>) {
 #[test]
 fn nan_malformed_and_stale_measurements_are_refused_and_counted() {
     let specs = specs(31);
-    let attacked = run_under_attack("h-nan", &specs, |s, keys| {
+    let attacked = run_under_attack("h-nan", &specs, |s, keys, ready| {
         let key = keys.measurement();
-        watch_measurements(&s, &keys, Duration::from_secs(20), |m| {
+        watch_measurements(&s, &keys, ready, Duration::from_secs(20), |m| {
             if m.episode == 0 && m.step == 10 {
                 let next = |dr: Vec<f64>| v1::Measurement {
                     step: 11,
@@ -238,9 +251,10 @@ fn flipped_next_spec(spec: &EpisodeSpec, run: &str) -> Vec<u8> {
 fn a_spoofed_spec_for_the_next_episode_is_never_served() {
     let specs = specs(32);
     let evil_spec = flipped_next_spec(&specs[0], "h-spec");
-    let attacked = run_under_attack("h-spec", &specs, move |s, keys| {
+    let attacked = run_under_attack("h-spec", &specs, move |s, keys, ready| {
         // Right after the last control of episode 0, and again while episode 1 is announced.
         let sub = s.declare_subscriber(keys.control()).wait().unwrap();
+        let _ = ready.send(());
         let deadline = Instant::now() + Duration::from_secs(20);
         while Instant::now() < deadline {
             let Ok(Some(sample)) = sub.recv_timeout(Duration::from_millis(200)) else {
@@ -273,8 +287,8 @@ fn a_spoofed_spec_for_the_next_episode_is_never_served() {
 fn invalid_and_conflicting_specs_mid_episode_are_refused_whole() {
     let specs = specs(33);
     let spec0 = specs[0].clone();
-    let attacked = run_under_attack("h-bad-spec", &specs, move |s, keys| {
-        watch_measurements(&s, &keys, Duration::from_secs(20), |m| {
+    let attacked = run_under_attack("h-bad-spec", &specs, move |s, keys, ready| {
+        watch_measurements(&s, &keys, ready, Duration::from_secs(20), |m| {
             if m.episode == 0 && m.step == 10 {
                 for episode in [0, 1] {
                     let mut w = episode_to_wire(&EpisodeSpec {
@@ -334,7 +348,7 @@ fn invalid_and_conflicting_specs_mid_episode_are_refused_whole() {
 fn puts_on_the_active_key_and_swaps_to_nobody_take_over_nothing() {
     let specs = specs(34);
     let paced = Box::new(Paced(build(&greedy()), PACE));
-    let attacked = run_policy_under_attack("h-active", &specs, paced, |s, keys| {
+    let attacked = run_policy_under_attack("h-active", &specs, paced, |s, keys, ready| {
         put(
             &s,
             &keys.active(),
@@ -345,7 +359,7 @@ fn puts_on_the_active_key_and_swaps_to_nobody_take_over_nothing() {
             .encode_to_vec(),
         );
         let mut refusals = 0;
-        watch_measurements(&s, &keys, Duration::from_secs(20), |m| {
+        watch_measurements(&s, &keys, ready, Duration::from_secs(20), |m| {
             put(
                 &s,
                 &keys.control(),
@@ -397,8 +411,8 @@ fn a_second_sender_under_the_controllers_id_is_detected_at_every_step() {
     // Both senders take PACE per step, so whichever wins a step the other's control arrives
     // while the episode still runs.
     let paced = Box::new(Paced(build(&greedy()), PACE));
-    let attacked = run_policy_under_attack("h-spoof", &specs, paced, |s, keys| {
-        watch_measurements(&s, &keys, Duration::from_secs(20), |m| {
+    let attacked = run_policy_under_attack("h-spoof", &specs, paced, |s, keys, ready| {
+        watch_measurements(&s, &keys, ready, Duration::from_secs(20), |m| {
             std::thread::sleep(PACE);
             put(
                 &s,
@@ -428,7 +442,7 @@ fn a_second_sender_under_the_controllers_id_is_detected_at_every_step() {
 #[test]
 fn garbage_on_every_key_changes_nothing_and_stalls_nobody() {
     let specs = specs(36);
-    let attacked = run_under_attack("h-garbage", &specs, |s, keys| {
+    let attacked = run_under_attack("h-garbage", &specs, |s, keys, ready| {
         let garbage = [
             vec![],
             vec![0xff; 7],
@@ -446,7 +460,7 @@ fn garbage_on_every_key_changes_nothing_and_stalls_nobody() {
             messages::keys::controller_status(keys.prefix(), "greedy"),
         ];
         let mut swap_replies = Vec::new();
-        watch_measurements(&s, &keys, Duration::from_secs(20), |m| {
+        watch_measurements(&s, &keys, ready, Duration::from_secs(20), |m| {
             if m.step % 7 == 3 {
                 for key in &leaves {
                     for g in &garbage {
