@@ -83,6 +83,26 @@ pub(crate) fn teacher_logits(bins: &[u32], shape: (usize, usize, usize), dev: &D
     Tensor::from_vec(one_hot, shape, dev).expect("one logit per bin of each sample")
 }
 
+/// For a regret table (`bins` entries per row, row-major) and the teacher's bin of each row:
+/// every regret is non-negative, each row has a best bin (regret 0), and the teacher's bins
+/// regret under 2% of what the worst bins would.
+#[cfg(test)]
+pub(crate) fn assert_the_teachers_bins_regret_little(
+    table: &[f32],
+    teacher_bins: &[u32],
+    bins: usize,
+) {
+    let (mut teacher, mut worst) = (0.0f64, 0.0f64);
+    for (row, &bin) in table.chunks(bins).zip(teacher_bins) {
+        assert!(row.iter().all(|&r| r >= 0.0));
+        assert!(row.contains(&0.0));
+        teacher += row[bin as usize] as f64;
+        worst += row.iter().cloned().fold(0.0f32, f32::max) as f64;
+    }
+    assert!(worst > 0.0);
+    assert!(teacher < 0.02 * worst, "teacher {teacher}, worst {worst}");
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::filter_walk::state_of_features;

@@ -90,15 +90,7 @@ mod tests {
         let idx: Vec<usize> = (0..data.len()).collect();
         let table = regrets(&data, &values, &idx).unwrap();
         let n = data.config.bins.count;
-        let (mut teacher, mut worst) = (0.0f64, 0.0f64);
-        for (row, &bin) in table.chunks(n).zip(&data.bin) {
-            assert!(row.iter().all(|&r| r >= 0.0));
-            assert!(row.contains(&0.0));
-            teacher += row[bin as usize] as f64;
-            worst += row.iter().cloned().fold(0.0f32, f32::max) as f64;
-        }
-        assert!(worst > 0.0);
-        assert!(teacher < 0.02 * worst, "teacher {teacher}, worst {worst}");
+        super::super::fidelity_loss::assert_the_teachers_bins_regret_little(&table, &data.bin, n);
         let last = &table[(data.steps - 1) * n..data.steps * n];
         assert!(
             last.iter().all(|&r| r == 0.0),
