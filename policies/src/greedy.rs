@@ -217,7 +217,7 @@ impl Greedy {
         let solver = if model.dim() == 2 && !self.config.force_numeric {
             Solver::Bloch(BlochRotation::new(&hc, &p))
         } else {
-            let (tmin, tmax) = self.theta_range(&bounds);
+            let (tmin, tmax) = self.config.theta_range(&bounds);
             Solver::Numeric(Box::new(NumericSearch::new(
                 &hc,
                 &p,
@@ -511,11 +511,6 @@ impl Greedy {
             .control(theta / self.config.span() as f64, &self.name)?;
         self.held = Some(control);
         Ok(control)
-    }
-
-    /// The feasible rotation angles of one decision ([`GreedyConfig::theta_range`]).
-    fn theta_range(&self, bounds: &Bounds) -> (f64, f64) {
-        self.config.theta_range(bounds)
     }
 }
 

@@ -46,11 +46,7 @@ pub fn reduced_bloch(state: &State) -> Result<[f64; 3]> {
         return Ok(state.bloch_vector()?);
     }
     let rho = partial_trace(&state.to_density(), 2, d / 2, Keep::First)?;
-    Ok([
-        2.0 * rho[(1, 0)].re,
-        2.0 * rho[(1, 0)].im,
-        (rho[(0, 0)] - rho[(1, 1)]).re,
-    ])
+    Ok(State::Density(rho).bloch_vector()?)
 }
 
 /// The initial state of the stored features ([`crate::data::dataset::rho_features`]): `Re rho`
@@ -69,9 +65,10 @@ pub fn state_of_features(f: &[f32]) -> Result<State> {
 }
 
 /// Runs the filter of `model` (Rouchon, the data's step) along trajectory `i` of `data`: from
-/// the stored initial state (the qubit's, with the mode in vacuum on the cavity model), with the controls applied (0 over interval 0) and the stored
-/// record, calling `visit(t, rho_{t+1})` after the record of interval `t`, the state control
-/// `t` is decided in.
+/// the stored initial state (the qubit's, with the rest of the system as the data's episodes
+/// start it, [`crate::data::dataset::DatasetConfig::with_the_rest`]), with the controls applied
+/// (0 over interval 0) and the stored record, calling `visit(t, rho_{t+1})` after the record of
+/// interval `t`, the state control `t` is decided in.
 pub fn walk(
     data: &Dataset,
     model: &dyn Model,
@@ -90,11 +87,9 @@ pub fn walk(
         ));
     }
     let t_len = data.steps;
-    let qubit = state_of_features(&data.rho0[8 * i..8 * i + 8])?;
-    let rho0 = match &data.config.cavity {
-        Some(mode) => qubit.tensor(&State::basis(mode.d, 0)?),
-        None => qubit,
-    };
+    let rho0 = data
+        .config
+        .with_the_rest(state_of_features(&data.rho0[8 * i..8 * i + 8])?)?;
     let mut filter = Filter::new(model, Scheme::Rouchon, data.config.dt, rho0)?;
     for t in 0..t_len {
         let applied = if t == 0 {

@@ -229,17 +229,21 @@ impl DatasetConfig {
         }
     }
 
+    /// The initial state of the whole system from its qubit's: times the mode's vacuum on the
+    /// cavity model, times the first basis state of the rest of a model file's system (a
+    /// mode's vacuum), the qubit itself on the bare qubit.
+    pub fn with_the_rest(&self, qubit: State) -> Result<State> {
+        Ok(match (&self.cavity, &self.custom) {
+            (Some(mode), _) => qubit.tensor(&State::basis(mode.d, 0)?),
+            (None, Some(c)) if c.dim > 2 => qubit.tensor(&State::basis(c.dim / 2, 0)?),
+            (None, _) => qubit,
+        })
+    }
+
     /// The episode spec of trajectory `i` from the qubit's initial Bloch vector `r` (times the
     /// mode's vacuum on the cavity model).
     pub fn spec(&self, i: u64, r: [f64; 3]) -> Result<EpisodeSpec> {
-        let qubit = State::from_bloch(r)?;
-        let initial = match (&self.cavity, &self.custom) {
-            (Some(mode), _) => qubit.tensor(&State::basis(mode.d, 0)?),
-            // A model file's qubit and the rest of its system in its first basis state (a
-            // mode's vacuum).
-            (None, Some(c)) if c.dim > 2 => qubit.tensor(&State::basis(c.dim / 2, 0)?),
-            (None, _) => qubit,
-        };
+        let initial = self.with_the_rest(State::from_bloch(r)?)?;
         Ok(EpisodeSpec {
             model: self.model(),
             scheme: Scheme::Rouchon,
