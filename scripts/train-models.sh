@@ -167,6 +167,19 @@ for cell in gru rnn; do
     stages "${!list}" "models/cavity-$cell" "" --policy "$cell" --batch 64
   fi
 done
+# Whether each model this run wrote has the same weights as the commit's (training is
+# deterministic, so it should: a difference means the recipe above is not what made them).
+for dir in models/*/; do
+  name=$(basename "$dir")
+  pick "${name#qubit-}" || continue
+  if ! git cat-file -e "HEAD:models/$name/model.safetensors" 2>/dev/null; then
+    echo "train-models: $name is new (not in the commit)" >&2
+  elif [[ $(git show "HEAD:models/$name/model.safetensors" | sha256sum) == $(sha256sum <"$dir/model.safetensors") ]]; then
+    echo "train-models: $name: the same weights as the commit's, bit for bit" >&2
+  else
+    echo "train-models: $name: weights differ from the commit's" >&2
+  fi
+done
 # The tables: on the weights under models/ as they are now (the binary embeds them, so cargo
 # rebuilds it first), each into its own folder of $DATA/tables, stamped with the weights' hashes.
 if pick tables; then
