@@ -570,6 +570,12 @@ impl Script {
             json!(hex(&outcome.encode_to_vec())),
         );
     }
+
+    fn yet_to_finish(&mut self) -> Vec<String> {
+        let waiting = self.s().yet_to_finish();
+        self.push(json!({"op": "yet_to_finish"}), json!(waiting));
+        waiting
+    }
 }
 
 /// The spec of episode `episode` of run `run` (the qubit, `steps` steps, bounds +-2; with
@@ -635,6 +641,8 @@ struct Scene<'a> {
     accepted: std::collections::BTreeMap<(u64, String), Controls>,
     /// Values per control.
     controls: usize,
+    /// Steps of the episode (a status may say it served all of them).
+    steps: u64,
 }
 
 const IDS: [&str; 4] = ["a", "b", "c", "zz"];
@@ -663,7 +671,11 @@ fn random_status(rng: &mut Rng, scene: &Scene<'_>) -> Vec<u8> {
         } else {
             scene.episode + 1
         },
-        step: 0,
+        step: match rng.below(5) {
+            0 => scene.steps,
+            1 => scene.steps - 1,
+            _ => 0,
+        },
         spec_digest: digest,
     }
     .encode_to_vec()
@@ -768,6 +780,7 @@ fn generated_script() -> Script {
             digest: 0,
             accepted: Default::default(),
             controls: 1,
+            steps: 5,
         };
         sc.status(random_status(&mut rng, &nothing));
         sc.control(random_control(&mut rng, &nothing, named, 0, 5));
@@ -784,6 +797,7 @@ fn generated_script() -> Script {
                 digest: protocol::spec_digest(&wire),
                 accepted: Default::default(),
                 controls: spec.controls(),
+                steps: steps as u64,
             };
             sc.begin(&spec, wire);
             for _ in 0..rng.below(10) {
@@ -875,6 +889,11 @@ fn generated_script() -> Script {
                 steps as u64,
             ));
             sc.finish(rng.uniform(0.4, 0.9), rng.uniform(-1.0, 1.0));
+            sc.yet_to_finish();
+            for _ in 0..rng.below(4) {
+                sc.status(random_status(&mut rng, &scene));
+                sc.yet_to_finish();
+            }
             sc.control(random_control(
                 &mut rng,
                 &scene,
@@ -923,6 +942,8 @@ for op in json.load(open(sys.argv[3])):
         r = s.can_start()
     elif kind == "hand_over":
         r = s.hand_over()
+    elif kind == "yet_to_finish":
+        r = s.yet_to_finish()
     elif kind == "start":
         s.start()
     elif kind == "answered":

@@ -220,7 +220,9 @@ impl Context {
             tracing::info!(id = %self.id, active = s.role == Role::Active, step = s.step, "role changed");
         }
         self.act(st, &s, publish);
-        if s.role_changed {
+        // After the last step the status says so (`step = steps`): the simulator waits for
+        // it from every controller before it ends the run.
+        if s.role_changed || s.last {
             self.announce(st);
         }
         if s.last {

@@ -528,6 +528,31 @@ class Bridge:
         with self.lock:
             return self.session.active
 
+    def wait_for_controllers(self, wait_s=2.0, most_s=60.0):
+        """After the run's last episode: keeps the session open until every controller that put
+        a status for this run has said it served the last step (a status with step = steps),
+        or `wait_s` passes without a status (`most_s` in all). Closing at once would drop the
+        measurements still in flight to a standby that lags behind (`qloop sim` waits the same way)."""
+        started = time.monotonic()
+        deadline = started + wait_s
+        while True:
+            with self.lock:
+                waiting = self.session.yet_to_finish()
+            if not waiting:
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                log.info("controllers %s did not say they finished the run; ending without them", waiting)
+                return
+            try:
+                item = self.inbound.get(timeout=left)
+            except queue.Empty:
+                continue
+            if item[0] == "status":
+                with self.lock:
+                    self.session.on_status(item[1])
+                deadline = min(time.monotonic() + wait_s, started + most_s)
+
     def close(self):
         """Undeclares everything and closes the session."""
         self.zenoh.close()
@@ -952,6 +977,7 @@ def serve(a):
             row = bridge.finish_episode(spec, trace)
             log.info("episode %d: %s", episode, row)
             rows.append(row)
+        bridge.wait_for_controllers()
     finally:
         bridge.close()
         if writer_file:

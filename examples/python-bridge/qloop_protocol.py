@@ -187,6 +187,7 @@ class _Episode:
     digest: int
     held: tuple  # one value per control Hamiltonian
     ready: list = field(default_factory=list)
+    served_all: set = field(default_factory=set)  # said they served the last step
     previous: list = field(default_factory=list)  # ready for the previous episode
     started: bool = False
     finished: bool = False
@@ -249,6 +250,7 @@ class SimSession:
         self.pending: str | None = None
         self.announced: str | None = None
         self.seen: set = set()  # every controller ever ready in this run
+        self.heard: set = set()  # every controller that put a status naming this run
         self.episode: _Episode | None = None
 
     def begin(self, spec, wire: bytes):
@@ -274,6 +276,8 @@ class SimSession:
         st = self.m.decode(self.m.ControllerStatus, payload)
         if st is None:
             return StatusEvent("malformed")
+        if st.run == self.run and valid_chunk(st.id):
+            self.heard.add(st.id)
         ep = self.episode
         if ep is None:
             return StatusEvent("ignored")
@@ -283,11 +287,23 @@ class SimSession:
             return StatusEvent("wrong-spec", st.id)
         if st.id not in ep.ready:
             ep.ready.append(st.id)
+        if st.step >= ep.spec.steps:
+            ep.served_all.add(st.id)
         self.seen.add(st.id)
         became_active = self.active is None and st.active and not ep.started
         if became_active:
             self.active = st.id
         return StatusEvent("ready", st.id, became_active)
+
+    def yet_to_finish(self) -> list:
+        """The controllers that put a status for this run and have not yet said they served
+        this episode's last step; after the run's last episode a bridge keeps its links open
+        until this is empty (or a few seconds pass without a status), so that a lagging
+        standby gets every measurement."""
+        ep = self.episode
+        if ep is None:
+            return []
+        return sorted(i for i in self.heard if i not in ep.served_all)
 
     def can_start(self) -> bool:
         """Whether the episode can start: the active controller is ready for its spec."""

@@ -72,6 +72,9 @@ struct Episode {
     digest: u64,
     /// Controllers ready for this spec, in the order they said so.
     ready: Vec<String>,
+    /// Controllers that said they served this episode's last step (a status with
+    /// `step = steps`).
+    served_all: BTreeSet<String>,
     /// Controllers that were ready for the previous episode (they are alive and will be ready
     /// for this one in a moment).
     previous: Vec<String>,
@@ -123,6 +126,9 @@ pub struct SimSession {
     /// Every controller that was ever ready in this run (a swap to one that is not ready yet
     /// is worth asking again).
     seen: BTreeSet<String>,
+    /// Every controller that put a status naming this run, for any episode (one that lags
+    /// behind is never ready in time, and still has to finish).
+    heard: BTreeSet<String>,
     episode: Option<Episode>,
 }
 
@@ -138,6 +144,7 @@ impl SimSession {
             pending: None,
             announced: None,
             seen: BTreeSet::new(),
+            heard: BTreeSet::new(),
             episode: None,
         }
     }
@@ -157,6 +164,7 @@ impl SimSession {
             spec,
             wire,
             ready: Vec::new(),
+            served_all: BTreeSet::new(),
             started: false,
             finished: false,
             published: 0,
@@ -195,6 +203,9 @@ impl SimSession {
         let Ok(st) = v1::ControllerStatus::decode_bytes(payload) else {
             return StatusEvent::Malformed;
         };
+        if st.run == self.run && valid_chunk(&st.id) {
+            self.heard.insert(st.id.clone());
+        }
         let Some(ep) = self.episode.as_mut() else {
             return StatusEvent::Ignored;
         };
@@ -207,6 +218,9 @@ impl SimSession {
         if !ep.ready.contains(&st.id) {
             ep.ready.push(st.id.clone());
         }
+        if st.step >= ep.spec.steps as u64 {
+            ep.served_all.insert(st.id.clone());
+        }
         self.seen.insert(st.id.clone());
         let became_active = self.active.is_none() && st.active && !ep.started;
         if became_active {
@@ -216,6 +230,20 @@ impl SimSession {
             id: st.id,
             became_active,
         }
+    }
+
+    /// The controllers that put a status for this run (standbys included) and have not yet
+    /// said they served this episode's last step. After a run's last episode the node waits for
+    /// this to empty before it closes its session: a standby that lags behind the active
+    /// controller still has measurements in flight, and they would be lost with the links.
+    pub fn yet_to_finish(&self) -> Vec<String> {
+        self.episode.as_ref().map_or_else(Vec::new, |ep| {
+            self.heard
+                .iter()
+                .filter(|id| !ep.served_all.contains(*id))
+                .cloned()
+                .collect()
+        })
     }
 
     /// Whether the episode can start: the active controller is ready for its spec.

@@ -115,6 +115,43 @@ fn the_simulator_counts_a_controller_ready_only_for_its_own_spec() {
     assert!(s.can_start());
 }
 
+/// A status that says its sender served episode `episode` up to `step`.
+fn progress(id: &str, run: &str, episode: u64, step: u64, digest: u64) -> Vec<u8> {
+    v1::ControllerStatus {
+        id: id.into(),
+        policy: "p".into(),
+        run: run.into(),
+        active: false,
+        episode,
+        step,
+        spec_digest: digest,
+    }
+    .encode_to_vec()
+}
+
+#[test]
+fn the_run_ends_only_when_every_controller_heard_of_served_the_last_step() {
+    let (mut s, d) = started();
+    // `c` lags: its only status names an older episode, so it was never ready in time, and
+    // it still has this episode's measurements to serve.
+    s.on_status(&progress("c", "r", 0, 0, 1));
+    // Statuses of other runs and invalid ids are nobody this run waits for.
+    s.on_status(&progress("x", "other", 2, 10, d));
+    s.on_status(&progress("a/b", "r", 2, 10, d));
+    s.finish(0.5, 0.0);
+    assert_eq!(s.yet_to_finish(), ["a", "b", "c"]);
+    // A status short of the last step (10 steps) does not count, nor one of another episode
+    // or spec.
+    s.on_status(&progress("a", "r", 2, 9, d));
+    s.on_status(&progress("b", "r", 1, 10, d));
+    s.on_status(&progress("c", "r", 2, 10, d ^ 1));
+    assert_eq!(s.yet_to_finish(), ["a", "b", "c"]);
+    for id in ["a", "b", "c"] {
+        s.on_status(&progress(id, "r", 2, 10, d));
+    }
+    assert!(s.yet_to_finish().is_empty());
+}
+
 #[test]
 fn every_kind_of_bad_control_is_named_and_counted() {
     let (mut s, _) = started();

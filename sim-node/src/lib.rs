@@ -2,9 +2,11 @@
 //! over Zenoh (its rules are `protocol::SimSession`). Per episode it publishes the spec (also answered by a queryable),
 //! waits for a controller to announce it is ready, then per step publishes the measurement and
 //! the truth, takes the control back (rejecting and counting bad ones), and at the end
-//! publishes the outcome and the loop statistics.
+//! publishes the outcome and the loop statistics. After the last episode it waits (at most
+//! [`END_WAIT`]) until every controller has served it.
 
 mod config;
+mod end;
 mod episode;
 mod node;
 mod ready;
@@ -12,6 +14,7 @@ mod swap;
 mod wiring;
 
 pub use config::{ClockMode, EpisodeReport, Fallback, SimConfig};
+pub use end::{END_WAIT, END_WAIT_MAX};
 pub use node::{serve, serve_runs};
 pub use protocol::Rejection;
 pub use swap::request_swap;

@@ -18,7 +18,8 @@ use transport::Outlet;
 use zenoh::Session;
 
 /// Serves `specs` one after another as run `cfg.keys`, recording its own traffic into `log`
-/// when given. Returns one report per episode.
+/// when given, then waits for the controllers to finish (`end`). Returns one report per
+/// episode.
 pub fn serve(
     z: &Session,
     cfg: &SimConfig,
@@ -38,10 +39,12 @@ pub fn serve(
         wiring: &wiring,
         history: &history,
     };
-    specs
+    let reports = specs
         .iter()
         .map(|spec| serve_episode(&episode, spec, specs.len()))
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    crate::end::wait_for_controllers(cfg, &session, &rx, &log)?;
+    Ok(reports)
 }
 
 /// The protocol session of run `cfg.keys`.
