@@ -368,7 +368,7 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
     );
     // The greedy-imitating transformer (softmax-mean readout) is within 0.005 of its teacher on
     // both objectives, paired over the same noise (measured on 1000 held-out episodes:
-    // +0.006 time-averaged, +0.011 final).
+    // +0.003 time-averaged, +0.009 final).
     for objective in ["average_fidelity", "final_fidelity"] {
         let (gain, se) = paired("transformer", objective);
         assert!(
@@ -383,7 +383,7 @@ fn eval_reports_the_shipped_transformer_against_teacher_and_baselines() {
         "optimal-taught transformer - greedy: {gain} +- {se}"
     );
     // ... and comes within 0.005 of the optimum on the time-averaged fidelity (measured on 1000
-    // held-out episodes: -0.0042 +- 0.0004, paired to optimal). Both are paired to greedy over
+    // held-out episodes: -0.0039 +- 0.0004, paired to optimal). Both are paired to greedy over
     // the same noise, so their difference is the paired difference; its s.e. is at most the
     // sum of the two.
     let (opt_gain, opt_se) = paired("optimal", "average_fidelity");
