@@ -1,8 +1,9 @@
-//! The end of a run: the node keeps its session open until every controller that was ready in
-//! the run (standbys included) has said it served the last step, or none of them has said
-//! anything for [`END_WAIT`]. Closing at once would drop the measurements still in flight to a controller that
-//! lags behind the active one (and a link closed with unread data is reset, which discards
-//! what the other side had received but not yet read).
+//! The end of a run: the node keeps its session open until every controller that put a status
+//! naming the run (standbys included, and one too far behind to have been ready in time) has
+//! said it served the last step, or none of them has said anything for [`END_WAIT`]. Closing
+//! at once would drop the measurements still in flight to a controller that lags behind the
+//! active one (and a link closed with unread data is reset, which discards what the other side
+//! had received but not yet read).
 
 use crate::wiring::{Inbound, Shared, lock};
 use crate::{Result, SimConfig, SimError};
@@ -18,8 +19,9 @@ pub const END_WAIT: Duration = Duration::from_secs(2);
 /// The longest the end of a run waits in all (statuses from anyone restart [`END_WAIT`]).
 pub const END_WAIT_MAX: Duration = Duration::from_secs(60);
 
-/// Waits until every controller ready in the run has served the last episode's last step, or
-/// [`END_WAIT`] passes without a status (or [`END_WAIT_MAX`] in all); controls that come meanwhile are recorded and ignored.
+/// Waits until every controller heard from in the run has served the last episode's last step,
+/// or [`END_WAIT`] passes without a status (or [`END_WAIT_MAX`] in all); controls that come
+/// meanwhile are recorded and ignored.
 pub(crate) fn wait_for_controllers(
     cfg: &SimConfig,
     session: &Shared,
