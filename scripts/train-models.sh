@@ -196,7 +196,7 @@ if pick tables; then
   LOG=$TABLES/cavity/out.txt once tables_cavity eval --scenario cavity --out "$TABLES/cavity" --timing-episodes 0 \
     --policy transformer,gru,rnn,greedy,greedy=hold:10,greedy=hold:10+whole,random,zero --paired-with transformer
   # Table II: the decision transformer, trained in the measurement, against the linear sweep
-  # and the best of 64 random strings (over an hour on two cores).
+  # and the best of 64 random strings (26 minutes on two cores, alone).
   LOG=$TABLES/ising/out.txt once tables_ising eval --model ising --out "$TABLES/ising"
   {
     echo "commit $(git rev-parse HEAD)$(git diff --quiet -- models || echo ' (models/ changed since)')"
