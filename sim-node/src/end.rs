@@ -1,9 +1,8 @@
 //! The end of a run: the node keeps its session open until every controller that put a status
 //! naming the run (standbys included, and one too far behind to have been ready in time) has
 //! said it served the last step, or none of them has said anything for [`END_WAIT`]. Closing
-//! at once would drop the measurements still in flight to a controller that lags behind the
-//! active one (and a link closed with unread data is reset, which discards what the other side
-//! had received but not yet read).
+//! at once drops the measurements still in flight to a controller that lags behind the active
+//! one: a standby starved of CPU lost the run's last episodes every time it was tried.
 
 use crate::wiring::{Inbound, Shared, lock};
 use crate::{Result, SimConfig, SimError};
