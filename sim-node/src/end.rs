@@ -4,9 +4,8 @@
 //! at once drops the measurements still in flight to a controller that lags behind the active
 //! one: a standby starved of CPU lost the run's last episodes every time it was tried.
 
-use crate::wiring::{Inbound, Shared, lock};
+use crate::wiring::{Inbound, Shared, lock, record_control};
 use crate::{Result, SimConfig, SimError};
-use messages::{Wire, v1};
 use recordings::OwnLog;
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
@@ -30,9 +29,9 @@ pub(crate) fn wait_for_controllers(
     let started = Instant::now();
     let cap = started + END_WAIT_MAX;
     let mut deadline = started + END_WAIT;
-    tracing::debug!(controllers = ?lock(session)?.yet_to_finish(), "waiting for the controllers to finish the run");
+    let mut waiting = lock(session)?.yet_to_finish();
+    tracing::debug!(controllers = ?waiting, "waiting for the controllers to finish the run");
     loop {
-        let waiting = lock(session)?.yet_to_finish();
         if waiting.is_empty() {
             tracing::debug!(
                 waited_s = started.elapsed().as_secs_f64(),
@@ -57,16 +56,11 @@ pub(crate) fn wait_for_controllers(
                 received_ns,
                 sent_ns,
                 ..
-            }) => log.write(
-                &cfg.keys.control(),
-                v1::Control::FULL_NAME,
-                &payload,
-                received_ns,
-                sent_ns.unwrap_or(received_ns),
-            ),
+            }) => record_control(log, &cfg.keys, &payload, received_ns, sent_ns),
             Err(RecvTimeoutError::Disconnected) => {
                 return Err(SimError::Zenoh("subscriptions closed".into()));
             }
         }
+        waiting = lock(session)?.yet_to_finish();
     }
 }

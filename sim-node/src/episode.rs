@@ -1,7 +1,7 @@
 //! One episode's step loop (lockstep or realtime): integrate an interval, publish the
 //! measurement and the truth, take the control back through the session.
 
-use crate::wiring::{History, Inbound, Shared, Wiring, lock, zerr};
+use crate::wiring::{History, Inbound, Shared, Wiring, lock, record_control, zerr};
 use crate::{ClockMode, Result, SimConfig, SimError};
 use messages::{Wire, v1};
 use physics::{Controls, Simulator};
@@ -146,13 +146,7 @@ impl Episode<'_> {
                     return Err(SimError::Zenoh("control subscriber closed".into()));
                 }
             };
-            self.log.write(
-                &self.cfg.keys.control(),
-                v1::Control::FULL_NAME,
-                &payload,
-                received_ns,
-                sent_ns.unwrap_or(received_ns),
-            );
+            record_control(self.log, &self.cfg.keys, &payload, received_ns, sent_ns);
             match lock(self.session)?.on_control(&payload) {
                 ControlEvent::Accepted { lambda: value, .. } => {
                     lambda = value;

@@ -1,7 +1,7 @@
 //! Waiting for an episode's start: the spec is announced until the active controller is ready
 //! for it, and the run is handed over to a ready controller when the active one stays away.
 
-use crate::wiring::{Inbound, Shared, Wiring, lock, zerr};
+use crate::wiring::{Inbound, Shared, Wiring, lock, record_control, zerr};
 use crate::{Result, SimConfig, SimError};
 use messages::{Wire, v1};
 use recordings::OwnLog;
@@ -65,13 +65,7 @@ fn listen_until(
                 sent_ns,
                 ..
             }) => {
-                log.write(
-                    &cfg.keys.control(),
-                    v1::Control::FULL_NAME,
-                    &payload,
-                    received_ns,
-                    sent_ns.unwrap_or(received_ns),
-                );
+                record_control(log, &cfg.keys, &payload, received_ns, sent_ns);
                 tracing::debug!("control before the episode started ignored");
             }
             Err(RecvTimeoutError::Timeout) => return Ok(false),

@@ -190,6 +190,24 @@ fn swap_queryable(z: &Session, keys: &RunKeys, session: Shared, log: OwnLog) -> 
         .map_err(zerr)
 }
 
+/// Records a control that arrived on the run's control key, at the time it arrived (and the
+/// time its sender stamped, when it did).
+pub(crate) fn record_control(
+    log: &OwnLog,
+    keys: &RunKeys,
+    payload: &[u8],
+    received_ns: u64,
+    sent_ns: Option<u64>,
+) {
+    log.write(
+        &keys.control(),
+        v1::Control::FULL_NAME,
+        payload,
+        received_ns,
+        sent_ns.unwrap_or(received_ns),
+    );
+}
+
 /// Replies to `q`, logging a failure (the asker times out).
 fn reply(q: &Query, key: &str, bytes: Vec<u8>, what: &str) {
     if let Err(e) = q.reply(key, bytes).wait() {
